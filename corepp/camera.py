@@ -1,0 +1,159 @@
+"""Pinhole camera intrinsics and the conversion between depth images and point clouds.
+
+Convention (the one the public 3DPotatoTwin partial clouds use, i.e. Open3D's
+``PointCloud.create_from_rgbd_image``): camera frame with x to the right, y down and z forward along the
+optical axis, in metres; pixel (u, v) = (column, row) with depth z maps to
+``x = (u - cx) * z / fx``, ``y = (v - cy) * z / fy``. Points are emitted in row-major pixel order, so a cloud
+written by :func:`depth_to_points` lines up index for index with ``np.nonzero(valid)``.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from corepp.errors import CoreppError
+
+__all__ = [
+    "Intrinsics",
+    "D405_1280x720",
+    "load_intrinsics",
+    "save_intrinsics",
+    "depth_to_points",
+    "points_to_pixels",
+    "render_points_to_depth",
+]
+
+
+@dataclass(frozen=True)
+class Intrinsics:
+    """Pinhole intrinsics of a depth camera (pixels), with the depth image's scale (units per metre)."""
+
+    width: int
+    height: int
+    fx: float
+    fy: float
+    cx: float
+    cy: float
+    depth_scale: float = 1000.0  # depth PNG units per metre: 1000 = millimetres
+
+    @property
+    def matrix(self) -> np.ndarray:
+        """The 3x3 camera matrix K (row-major numpy array)."""
+        return np.array([[self.fx, 0.0, self.cx], [0.0, self.fy, self.cy], [0.0, 0.0, 1.0]])
+
+    def scaled(self, factor: float) -> "Intrinsics":
+        """Intrinsics of the same camera after resizing its images by ``factor``."""
+        return Intrinsics(
+            width=int(round(self.width * factor)),
+            height=int(round(self.height * factor)),
+            fx=self.fx * factor,
+            fy=self.fy * factor,
+            cx=(self.cx + 0.5) * factor - 0.5,
+            cy=(self.cy + 0.5) * factor - 0.5,
+            depth_scale=self.depth_scale,
+        )
+
+
+# The RealSense D405 of the 2023 3DPotatoTwin recordings (reference-facts §1).
+D405_1280x720 = Intrinsics(width=1280, height=720, fx=653.763, fy=652.116, cx=643.484, cy=366.065)
+
+
+def load_intrinsics(path: str | Path) -> Intrinsics:
+    """Read an Open3D-style intrinsics JSON (``intrinsic_matrix`` is the 3x3 K in column-major order).
+
+    A missing ``depth_scale`` defaults to 1000 (millimetres), as some public copies lack it.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise CoreppError("camera intrinsics file is missing", path=path)
+    try:
+        doc = json.loads(path.read_text())
+        k = [float(v) for v in doc["intrinsic_matrix"]]
+        width, height = int(doc["width"]), int(doc["height"])
+    except (ValueError, KeyError, TypeError) as err:
+        raise CoreppError(f"not an Open3D intrinsics JSON ({err!r})", path=path) from err
+    if len(k) != 9:
+        raise CoreppError(f"intrinsic_matrix has {len(k)} values, expected 9", path=path)
+    # Column-major: K[0][0]=k[0], K[1][1]=k[4], K[0][2]=k[6], K[1][2]=k[7].
+    fx, fy, cx, cy = k[0], k[4], k[6], k[7]
+    depth_scale = float(doc.get("depth_scale", 1000.0))
+    if not (fx > 0 and fy > 0 and width > 0 and height > 0 and depth_scale > 0):
+        raise CoreppError(f"implausible intrinsics fx={fx} fy={fy} {width}x{height}", path=path)
+    return Intrinsics(width=width, height=height, fx=fx, fy=fy, cx=cx, cy=cy, depth_scale=depth_scale)
+
+
+def save_intrinsics(intrinsics: Intrinsics, path: str | Path) -> None:
+    """Write intrinsics as Open3D-style JSON (column-major ``intrinsic_matrix``), as the public dataset does."""
+    k = intrinsics.matrix.T.reshape(-1).tolist()  # column-major
+    doc = {
+        "width": intrinsics.width,
+        "height": intrinsics.height,
+        "intrinsic_matrix": k,
+        "depth_scale": intrinsics.depth_scale,
+    }
+    Path(path).parent.mkdir(parents=True, exist_ok=True)
+    Path(path).write_text(json.dumps(doc, indent=2))
+
+
+def depth_to_points(
+    depth_mm: np.ndarray,
+    intrinsics: Intrinsics,
+    mask: np.ndarray | None = None,
+    rgb: np.ndarray | None = None,
+) -> tuple[np.ndarray, np.ndarray | None]:
+    """Back-project a depth image to a point cloud in the camera frame.
+
+    Args:
+        depth_mm: HxW depth in depth-image units (millimetres for ``depth_scale`` 1000); 0 = no depth.
+        intrinsics: The camera; its ``depth_scale`` converts units to metres.
+        mask: Optional HxW boolean mask; only masked pixels with valid depth are kept.
+        rgb: Optional HxWx3 uint8 image; when given, the colours (float64 in [0, 1]) are returned too.
+
+    Returns:
+        ``(points_m, colors)``: Nx3 float64 points in metres in row-major pixel order, and Nx3 colours or None.
+    """
+    depth = np.asarray(depth_mm)
+    if depth.ndim != 2:
+        raise CoreppError(f"depth image must be HxW, got shape {depth.shape}")
+    valid = np.isfinite(depth) & (depth > 0)
+    if mask is not None:
+        if mask.shape != depth.shape:
+            raise CoreppError(f"mask shape {mask.shape} does not match depth shape {depth.shape}")
+        valid &= mask.astype(bool)
+    rows, cols = np.nonzero(valid)
+    z = depth[rows, cols].astype(np.float64) / intrinsics.depth_scale
+    x = (cols - intrinsics.cx) * z / intrinsics.fx
+    y = (rows - intrinsics.cy) * z / intrinsics.fy
+    points_m = np.stack([x, y, z], axis=1)
+    colors = None
+    if rgb is not None:
+        colors = np.asarray(rgb)[rows, cols, :3].astype(np.float64) / 255.0
+    return points_m, colors
+
+
+def points_to_pixels(points_m: np.ndarray, intrinsics: Intrinsics) -> tuple[np.ndarray, np.ndarray]:
+    """Project camera-frame points (metres) to pixel coordinates ``(u, v)`` (float, column and row)."""
+    p = np.asarray(points_m, dtype=np.float64)
+    z = p[:, 2]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        u = p[:, 0] * intrinsics.fx / z + intrinsics.cx
+        v = p[:, 1] * intrinsics.fy / z + intrinsics.cy
+    return u, v
+
+
+def render_points_to_depth(points_m: np.ndarray, intrinsics: Intrinsics) -> np.ndarray:
+    """Z-buffer camera-frame points into a uint16 depth image (nearest point wins), the inverse of
+    :func:`depth_to_points` for clouds that came from a depth image."""
+    u, v = points_to_pixels(points_m, intrinsics)
+    z = np.asarray(points_m)[:, 2] * intrinsics.depth_scale
+    col = np.round(u).astype(np.int64)
+    row = np.round(v).astype(np.int64)
+    ok = (z > 0) & (col >= 0) & (col < intrinsics.width) & (row >= 0) & (row < intrinsics.height)
+    depth = np.full((intrinsics.height, intrinsics.width), np.inf)
+    np.minimum.at(depth, (row[ok], col[ok]), z[ok])
+    depth[~np.isfinite(depth)] = 0
+    return np.round(depth).astype(np.uint16)
