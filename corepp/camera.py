@@ -10,6 +10,7 @@ written by :func:`depth_to_points` lines up index for index with ``np.nonzero(va
 from __future__ import annotations
 
 import json
+import math
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -65,7 +66,9 @@ D405_1280x720 = Intrinsics(width=1280, height=720, fx=653.763, fy=652.116, cx=64
 def load_intrinsics(path: str | Path) -> Intrinsics:
     """Read an Open3D-style intrinsics JSON (``intrinsic_matrix`` is the 3x3 K in column-major order).
 
-    A missing ``depth_scale`` defaults to 1000 (millimetres), as some public copies lack it.
+    A missing ``depth_scale`` defaults to 1000 (millimetres), as some public copies lack it. A matrix written
+    row-major by mistake (cx, cy in the last column instead of the last row) is rejected rather than read as
+    cx = cy = 0.
     """
     path = Path(path)
     if not path.is_file():
@@ -74,15 +77,24 @@ def load_intrinsics(path: str | Path) -> Intrinsics:
         doc = json.loads(path.read_text())
         k = [float(v) for v in doc["intrinsic_matrix"]]
         width, height = int(doc["width"]), int(doc["height"])
-    except (ValueError, KeyError, TypeError) as err:
+        depth_scale = float(doc.get("depth_scale", 1000.0))
+    except (OSError, ValueError, KeyError, TypeError, AttributeError) as err:
         raise CoreppError(f"not an Open3D intrinsics JSON ({err!r})", path=path) from err
     if len(k) != 9:
         raise CoreppError(f"intrinsic_matrix has {len(k)} values, expected 9", path=path)
-    # Column-major: K[0][0]=k[0], K[1][1]=k[4], K[0][2]=k[6], K[1][2]=k[7].
+    if not all(math.isfinite(v) for v in k):
+        raise CoreppError(f"intrinsic_matrix has non-finite values {k}", path=path)
+    # Column-major: K[0][0]=k[0], K[1][1]=k[4], K[0][2]=k[6], K[1][2]=k[7]; k[2] and k[5] are K's last row.
+    if abs(k[2]) > 1e-9 or abs(k[5]) > 1e-9 or abs(k[8] - 1.0) > 1e-9:
+        raise CoreppError(
+            f"intrinsic_matrix {k} is not a column-major K (expected [fx,0,0, 0,fy,0, cx,cy,1]; row-major?)",
+            path=path,
+        )
     fx, fy, cx, cy = k[0], k[4], k[6], k[7]
-    depth_scale = float(doc.get("depth_scale", 1000.0))
-    if not (fx > 0 and fy > 0 and width > 0 and height > 0 and depth_scale > 0):
-        raise CoreppError(f"implausible intrinsics fx={fx} fy={fy} {width}x{height}", path=path)
+    if not (fx > 0 and fy > 0 and width > 0 and height > 0 and depth_scale > 0 and math.isfinite(depth_scale)):
+        raise CoreppError(
+            f"implausible intrinsics fx={fx} fy={fy} {width}x{height} depth_scale={depth_scale}", path=path
+        )
     return Intrinsics(width=width, height=height, fx=fx, fy=fy, cx=cx, cy=cy, depth_scale=depth_scale)
 
 
@@ -131,7 +143,10 @@ def depth_to_points(
     points_m = np.stack([x, y, z], axis=1)
     colors = None
     if rgb is not None:
-        colors = np.asarray(rgb)[rows, cols, :3].astype(np.float64) / 255.0
+        rgb = np.asarray(rgb)
+        if rgb.ndim != 3 or rgb.shape[:2] != depth.shape or rgb.shape[2] < 3:
+            raise CoreppError(f"rgb shape {rgb.shape} does not match depth shape {depth.shape} (expected HxWx3)")
+        colors = rgb[rows, cols, :3].astype(np.float64) / 255.0
     return points_m, colors
 
 
@@ -147,13 +162,20 @@ def points_to_pixels(points_m: np.ndarray, intrinsics: Intrinsics) -> tuple[np.n
 
 def render_points_to_depth(points_m: np.ndarray, intrinsics: Intrinsics) -> np.ndarray:
     """Z-buffer camera-frame points into a uint16 depth image (nearest point wins), the inverse of
-    :func:`depth_to_points` for clouds that came from a depth image."""
-    u, v = points_to_pixels(points_m, intrinsics)
-    z = np.asarray(points_m)[:, 2] * intrinsics.depth_scale
-    col = np.round(u).astype(np.int64)
-    row = np.round(v).astype(np.int64)
-    ok = (z > 0) & (col >= 0) & (col < intrinsics.width) & (row >= 0) & (row < intrinsics.height)
+    :func:`depth_to_points` for clouds that came from a depth image.
+
+    Points behind the camera, outside the image, non-finite, or farther than a uint16 depth can hold
+    (65.535 m at depth scale 1000) are left out rather than wrapped around.
+    """
+    p = np.asarray(points_m, dtype=np.float64).reshape(-1, 3)
+    u, v = points_to_pixels(p, intrinsics)
+    z = p[:, 2] * intrinsics.depth_scale
+    with np.errstate(invalid="ignore"):
+        ok = np.isfinite(u) & np.isfinite(v) & (z > 0) & (np.round(z) <= np.iinfo(np.uint16).max)
+    col = np.round(u[ok]).astype(np.int64)
+    row = np.round(v[ok]).astype(np.int64)
+    inside = (col >= 0) & (col < intrinsics.width) & (row >= 0) & (row < intrinsics.height)
     depth = np.full((intrinsics.height, intrinsics.width), np.inf)
-    np.minimum.at(depth, (row[ok], col[ok]), z[ok])
+    np.minimum.at(depth, (row[inside], col[inside]), z[ok][inside])
     depth[~np.isfinite(depth)] = 0
     return np.round(depth).astype(np.uint16)

@@ -18,6 +18,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "reconstruct": ("corepp.train.cli:reconstruct_main", "latent optimisation with the decoder frozen"),
     "complete-cloud": ("corepp.train.cli:complete_cloud_main", "complete a partial cloud PLY by latent optimisation"),
     "train-encoder": ("corepp.train.cli:train_encoder_main", "stage 2: train the CoRe++ or CoRe encoder"),
+    "fit-baseline": ("corepp.train.cli:fit_baseline_main", "fit the oriented-box linear regression on train + val"),
     "complete": ("corepp.complete:cli_main", "complete one frame (or a tuber of a dataset) and print its volume"),
     "evaluate": ("corepp.evaluate:cli_main", "evaluate methods on a dataset split and write the paper's tables"),
     "bench": ("corepp.bench:cli_main", "per-stage timings of the paper-faithful and the fastest path"),

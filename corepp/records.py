@@ -90,6 +90,7 @@ class Tuber:
         mesh_path: Ground-truth OBJ (public layout), or None when the layout has only points.
         gt_points_path: 20k points on the ground-truth surface, or None.
         frames: The tuber's frames, sorted by vertical position.
+        sdf_samples_path: Precomputed DeepSDF samples (re-organised layout's ``laser/samples.npz``), or None.
     """
 
     tuber_id: str
@@ -104,6 +105,7 @@ class Tuber:
     mesh_path: Path | None
     gt_points_path: Path | None
     frames: tuple[Frame, ...] = ()
+    sdf_samples_path: Path | None = None
 
     def load_mesh(self) -> "trimesh.Trimesh":
         """Read the ground-truth mesh (metres), checked to be non-empty (see :func:`corepp.data.load_mesh`)."""

@@ -1,0 +1,359 @@
+"""The one inference entry point: frame(s) in, latent + watertight mesh + volume + timings out.
+
+Training validation, ``corepp evaluate``, ``corepp complete``, the benchmark and the viewer all go through
+:class:`Completer`, so a number in a table and a mesh in the browser come from the same code path.
+
+Methods:
+    ``corepp``   CoRe++ encoder -> latent -> decoder -> mesh (paper: ``hull`` meshing).
+    ``core``     CoRe encoder (no depth filter, depth in metres) -> latent -> decoder (paper: ``mcubes``).
+    ``deepsdf``  latent + pose optimised against the filtered partial cloud with the decoder frozen
+                 (paper: 800 iterations, ~33 s per tuber; best accuracy, far too slow for a harvester).
+    ``linear``   the oriented-box linear regression on the filtered partial cloud (no mesh).
+
+Meshes are in metres in the ground truth's canonical frame (centred at its centroid, principal axes along
+x, y, z), the frame the decoder was trained in. Failures never raise out of :meth:`Completer.complete`
+for bad frames: the :class:`Completion` carries ``status="failed"`` and the reason, so batches go on.
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from typing import Literal, Sequence
+
+import numpy as np
+import torch
+
+from corepp.camera import Intrinsics
+from corepp.errors import CoreppError
+from corepp.records import Frame, FrameImages
+
+Method = Literal["corepp", "core", "deepsdf", "linear"]
+MeshMode = Literal["hull", "mcubes", "adaptive"]
+METHODS: tuple[str, ...] = ("corepp", "core", "deepsdf", "linear")
+PAPER_MESHING: dict[str, str] = {"corepp": "hull", "core": "mcubes", "deepsdf": "mcubes"}
+STAGES = ("preprocess", "encoder", "decoder", "meshing", "volume")
+
+
+@dataclass(frozen=True)
+class CompleterConfig:
+    """How to complete a frame.
+
+    Attributes:
+        method: See the module docstring.
+        meshing: Mesher; ``None`` = ``adaptive`` (ours: surface-interpolating, watertight, keeps concavities).
+            Use :meth:`paper` for the published per-method meshers.
+        dtype: ``bfloat16`` runs the networks under CPU/CUDA autocast (several times faster on AMX CPUs).
+        reconstruct_iterations: Iterations of the ``deepsdf`` latent + pose optimisation.
+        device: ``"cpu"``, ``"cuda"``; None = CUDA when present.
+    """
+
+    method: Method = "corepp"
+    meshing: MeshMode | None = None
+    dtype: Literal["float32", "bfloat16"] = "float32"
+    reconstruct_iterations: int = 800
+    device: str | None = None
+
+    @property
+    def mesh_mode(self) -> str:
+        return self.meshing or "adaptive"
+
+    @classmethod
+    def paper(cls, method: Method = "corepp") -> "CompleterConfig":
+        """The published pipeline of ``method`` (its paper mesher, float32)."""
+        return cls(method=method, meshing=PAPER_MESHING.get(method, "adaptive"), dtype="float32")  # type: ignore[arg-type]
+
+
+@dataclass
+class Completion:
+    """The result of completing one frame.
+
+    Attributes:
+        name: ``<tuber>_<NNN>`` of the frame (or "" for raw images).
+        method: The method used.
+        status: ``"ok"`` or ``"failed"``.
+        reason: Why it failed (or warnings of a success, e.g. a downscaled crop).
+        latent: (L,) float32, or None (``linear`` / failure before the encoder).
+        mesh: Watertight trimesh in metres (canonical frame), or None.
+        volume_ml: Predicted volume, or None when failed.
+        timings_ms: Per-stage wall time: preprocess, encoder, decoder, meshing, volume, total.
+        n_queries: Decoder queries made by the mesher.
+        pose_mesh_to_camera: ``deepsdf`` only: the fitted 4x4 pose of the mesh in the camera frame.
+        warnings: Non-fatal notes from preprocessing and meshing.
+    """
+
+    name: str
+    method: str
+    status: Literal["ok", "failed"] = "failed"
+    reason: str = ""
+    latent: np.ndarray | None = None
+    mesh: object | None = None
+    volume_ml: float | None = None
+    timings_ms: dict[str, float] = field(default_factory=dict)
+    n_queries: int = 0
+    pose_mesh_to_camera: np.ndarray | None = None
+    warnings: list[str] = field(default_factory=list)
+
+    @property
+    def ok(self) -> bool:
+        return self.status == "ok"
+
+
+@dataclass
+class _Input:
+    name: str
+    images: FrameImages | None
+    intrinsics: Intrinsics | None
+    error: str = ""
+
+
+class Completer:
+    """Completes frames with one method; models are loaded once and shared (thread-safe for inference).
+
+    Args:
+        config: Method, mesher, precision, device.
+        decoder_path, encoder_path, baseline_path: Weights (path stems without suffix); default: the shipped
+            ones in ``assets/`` (see :func:`corepp.weights.default_paths`).
+    """
+
+    def __init__(
+        self,
+        config: CompleterConfig = CompleterConfig(),
+        *,
+        decoder_path: str | Path | None = None,
+        encoder_path: str | Path | None = None,
+        baseline_path: str | Path | None = None,
+    ) -> None:
+        from corepp import models, weights
+        from corepp.meshing import MeshingConfig, QueryCube
+        from corepp.preprocess import PreprocessConfig
+
+        if config.method not in METHODS:
+            raise CoreppError(f"unknown method {config.method!r}; choose one of {', '.join(METHODS)}")
+        self.config = config
+        self.device = torch.device(config.device) if config.device else models.default_device()
+        paths = weights.default_paths()
+        self.decoder = None
+        self.encoder = None
+        self.baseline = None
+        self.cube = QueryCube()
+        self.meshing = MeshingConfig(mode=config.mesh_mode)  # type: ignore[arg-type]
+        self.preprocess_config = PreprocessConfig(variant="core" if config.method == "core" else "corepp")
+        if config.method == "linear":
+            from corepp.baseline import VolumeRegression
+
+            self.baseline = VolumeRegression.load(Path(baseline_path or weights.assets_dir() / "baseline.json"))
+            return
+        self.decoder, manifest = weights.load_model(decoder_path or paths["decoder"], expect_architecture="deepsdf-decoder")
+        self.decoder.to(self.device).eval()
+        self.decoder_manifest = manifest
+        if "query_cube" in manifest:
+            self.cube = QueryCube.from_dict(manifest["query_cube"])
+        if config.method in ("corepp", "core"):
+            enc_path = encoder_path or paths[f"encoder_{config.method}"]
+            self.encoder, enc_manifest = weights.load_model(
+                enc_path, expect_architecture=f"{config.method}-encoder", expect_latent_size=self.decoder.latent_size
+            )
+            self.encoder.to(self.device).eval()
+            if "preprocess" in enc_manifest:
+                self.preprocess_config = PreprocessConfig.from_dict(enc_manifest["preprocess"])
+
+    # ------------------------------------------------------------------ decoding (shared with the viewer)
+    def sdf_fn(self, latent: np.ndarray, *, timer: dict[str, float] | None = None):
+        """The decoder as an ``Nx3 metres -> N metres`` function for one latent (adds its time to ``timer``)."""
+        from corepp.models import decoder_sdf
+
+        if self.decoder is None:
+            raise CoreppError(f"method {self.config.method!r} has no decoder")
+        lat = torch.from_numpy(np.asarray(latent, dtype=np.float32))
+
+        def fn(points_m: np.ndarray) -> np.ndarray:
+            t = time.perf_counter()
+            out = decoder_sdf(self.decoder, lat, points_m, dtype=self.config.dtype)
+            if timer is not None:
+                timer["decoder"] = timer.get("decoder", 0.0) + (time.perf_counter() - t) * 1000
+            return out
+
+        return fn
+
+    def decode(self, latent: np.ndarray, *, meshing: MeshMode | None = None) -> tuple[object | None, float | None, dict, str, int]:
+        """Mesh one latent: ``(mesh, volume_ml, timings_ms, failure_reason, n_queries)``."""
+        from corepp.meshing import MeshingConfig, mesh_sdf
+        from corepp.metrics import mesh_volume_ml
+
+        cfg = self.meshing if meshing is None else MeshingConfig(mode=meshing)
+        timer: dict[str, float] = {"decoder": 0.0}
+        t = time.perf_counter()
+        res = mesh_sdf(self.sdf_fn(latent, timer=timer), cube=self.cube, config=cfg)
+        timer["meshing"] = (time.perf_counter() - t) * 1000 - timer["decoder"]
+        if not res.ok or res.mesh is None:
+            return None, None, timer, res.reason or "meshing failed", res.n_queries
+        t = time.perf_counter()
+        try:
+            volume = mesh_volume_ml(res.mesh)
+        except CoreppError as err:
+            timer["volume"] = (time.perf_counter() - t) * 1000
+            return res.mesh, None, timer, str(err), res.n_queries
+        timer["volume"] = (time.perf_counter() - t) * 1000
+        return res.mesh, volume, timer, "", res.n_queries
+
+    # ------------------------------------------------------------------ frames
+    @staticmethod
+    def _load(item: Frame | tuple[FrameImages, Intrinsics]) -> _Input:
+        if isinstance(item, Frame):
+            try:
+                return _Input(item.name, item.load(), item.intrinsics)
+            except CoreppError as err:
+                return _Input(item.name, None, item.intrinsics, str(err))
+        images, intrinsics = item
+        return _Input("", images, intrinsics)
+
+    def complete(self, item: Frame | tuple[FrameImages, Intrinsics]) -> Completion:
+        """Complete one frame (a :class:`Frame` or ``(FrameImages, Intrinsics)``)."""
+        return self.complete_batch([item])[0]
+
+    def complete_batch(self, items: Sequence[Frame | tuple[FrameImages, Intrinsics]]) -> list[Completion]:
+        """Complete many frames; the encoder runs once on the whole batch, the mesher per frame."""
+        from corepp.preprocess import preprocess_frame
+
+        method = self.config.method
+        inputs = [self._load(item) for item in items]
+        results = [Completion(name=inp.name, method=method) for inp in inputs]
+        pre = [None] * len(inputs)
+        for i, inp in enumerate(inputs):
+            if inp.error:
+                results[i].reason = inp.error
+                continue
+            t = time.perf_counter()
+            try:
+                pre[i] = preprocess_frame(inp.images.rgb, inp.images.depth_mm, inp.images.mask, config=self.preprocess_config)
+                results[i].warnings += list(pre[i].warnings)
+            except CoreppError as err:
+                results[i].reason = f"preprocess: {err}"
+            results[i].timings_ms["preprocess"] = (time.perf_counter() - t) * 1000
+        ready = [i for i, p in enumerate(pre) if p is not None]
+        if method in ("corepp", "core") and ready:
+            self._encode(results, [pre[i] for i in ready], ready)
+        for i in ready:
+            r = results[i]
+            if method == "linear":
+                self._linear(r, pre[i], inputs[i].intrinsics)
+            elif method == "deepsdf":
+                self._deepsdf(r, pre[i], inputs[i].intrinsics)
+            if r.latent is not None and method != "linear":
+                mesh, volume, timer, reason, n = self.decode(r.latent)
+                r.timings_ms.update(timer)
+                r.mesh, r.volume_ml, r.n_queries = mesh, volume, n
+                if volume is None:
+                    r.reason = reason
+                else:
+                    r.status = "ok"
+                    if reason:
+                        r.warnings.append(reason)
+        for r in results:
+            for stage in STAGES:
+                r.timings_ms.setdefault(stage, 0.0)
+            r.timings_ms["total"] = sum(r.timings_ms[s] for s in STAGES)
+            if r.ok and r.warnings and not r.reason:
+                r.reason = "; ".join(r.warnings)
+        return results
+
+    def _encode(self, results: list[Completion], pres: list, idx: list[int]) -> None:
+        from corepp.models import encode
+
+        batch = np.stack([p.tensor for p in pres]).astype(np.float32)
+        t = time.perf_counter()
+        with torch.autocast(self.device.type, dtype=torch.bfloat16, enabled=self.config.dtype == "bfloat16"):
+            latents = encode(self.encoder, batch, batch=len(batch))
+        per_frame = (time.perf_counter() - t) * 1000 / len(idx)
+        for i, z in zip(idx, latents):
+            results[i].latent = np.asarray(z, dtype=np.float32)
+            results[i].timings_ms["encoder"] = per_frame
+
+    def _partial_cloud(self, pre, intrinsics: Intrinsics) -> np.ndarray:
+        from corepp.camera import depth_to_points
+
+        points_m, _ = depth_to_points(pre.filtered_depth_mm, intrinsics)
+        return points_m
+
+    def _linear(self, r: Completion, pre, intrinsics: Intrinsics) -> None:
+        from corepp.baseline import partial_cloud_dims_mm
+
+        t = time.perf_counter()
+        try:
+            dims = partial_cloud_dims_mm(pre.filtered_depth_mm, intrinsics)
+            r.volume_ml = float(self.baseline.predict(np.asarray(dims, dtype=np.float64)[None])[0])
+            r.status = "ok"
+        except CoreppError as err:
+            r.reason = f"linear: {err}"
+        r.timings_ms["volume"] = (time.perf_counter() - t) * 1000
+
+    def _deepsdf(self, r: Completion, pre, intrinsics: Intrinsics) -> None:
+        from corepp.train.config import ReconstructConfig
+        from corepp.train.reconstruct import reconstruct_from_partial
+
+        t = time.perf_counter()
+        iters = self.config.reconstruct_iterations
+        cfg = ReconstructConfig(iterations=iters, lr_decay_at=iters // 2, bf16=self.config.dtype == "bfloat16")
+        try:
+            fit = reconstruct_from_partial(self.decoder, self._partial_cloud(pre, intrinsics), config=cfg)
+            r.latent, r.pose_mesh_to_camera = fit.latent, fit.pose_mesh_to_camera
+        except CoreppError as err:
+            r.reason = f"deepsdf: {err}"
+        r.timings_ms["encoder"] = (time.perf_counter() - t) * 1000  # the optimisation stands in for the encoder
+
+
+def with_method(config: CompleterConfig, method: Method) -> CompleterConfig:
+    """``config`` with another method (keeping mesher, precision and device)."""
+    return replace(config, method=method)
+
+
+def cli_main(argv: list[str]) -> int:
+    """``corepp complete FRAME_RGB.png | --data DIR --tuber ID``: print the volume and write the mesh."""
+    from corepp import data
+
+    p = argparse.ArgumentParser(prog="corepp complete", description=cli_main.__doc__)
+    p.add_argument("rgb", nargs="?", type=Path, help="an <id>_rgb_<NNN>.png of a dataset in the public layout")
+    p.add_argument("--data", type=Path, help="dataset root (with --tuber)")
+    p.add_argument("--tuber", help="complete every frame of this tuber")
+    p.add_argument("--method", choices=METHODS, default="corepp")
+    p.add_argument("--meshing", choices=["hull", "mcubes", "adaptive"], default=None)
+    p.add_argument("--dtype", choices=["float32", "bfloat16"], default="float32")
+    p.add_argument("--out", type=Path, default=Path("."), help="folder for the meshes (PLY)")
+    a = p.parse_args(argv)
+    frames = _frames_for_cli(a, data)
+    completer = Completer(CompleterConfig(method=a.method, meshing=a.meshing, dtype=a.dtype))
+    a.out.mkdir(parents=True, exist_ok=True)
+    failed = 0
+    for frame, r in zip(frames, completer.complete_batch(frames)):
+        if not r.ok:
+            failed += 1
+            print(f"{frame.name}: FAILED ({r.reason})")
+            continue
+        line = f"{frame.name}: volume_ml {r.volume_ml:.1f}  ({r.timings_ms['total']:.0f} ms)"
+        if r.mesh is not None:
+            path = a.out / f"{frame.name}_{a.method}.ply"
+            r.mesh.export(path)
+            line += f"  mesh {path}"
+        print(line)
+    return 1 if failed == len(frames) else 0
+
+
+def _frames_for_cli(a, data) -> list[Frame]:
+    from corepp import layout
+
+    if a.rgb is not None:
+        m = layout.RGB_PATTERN.match(a.rgb.name)
+        if not m:
+            raise CoreppError("expected a file named <id>_rgb_<NNN>.png", path=a.rgb)
+        root = a.rgb.resolve().parents[3]
+        ds = data.open_dataset(root)
+        frames = [f for f in ds.frames(tuber_id=m["id"]) if f.frame_key == m["key"]]
+        if not frames:
+            raise CoreppError(f"frame {m['key']} of tuber {m['id']} is not in the dataset at {root}", path=a.rgb)
+        return frames
+    if a.data is None or a.tuber is None:
+        raise CoreppError("give an <id>_rgb_<NNN>.png, or --data DIR --tuber ID")
+    return data.open_dataset(a.data).frames(tuber_id=a.tuber)

@@ -1,0 +1,416 @@
+"""``corepp evaluate``: every method on every frame of a split, and the paper's analysis tables.
+
+Outputs in ``--out`` (all reproducible from the per-frame table):
+
+- ``frames.parquet`` / ``frames.csv``: one row per frame (wide): ``tuber_id, frame_key, frame, vertical_px,
+  band, cultivar, split, true_volume_ml, size_class, elongation, concavity_mm`` and per method ``m``
+  ``{m}_volume_ml, {m}_error_ml, {m}_rel_error_pct, {m}_chamfer_mm, {m}_precision, {m}_recall, {m}_fscore,
+  {m}_preprocess_ms, {m}_encoder_ms, {m}_decoder_ms, {m}_meshing_ms, {m}_volume_ms, {m}_total_ms,
+  {m}_n_queries, {m}_status, {m}_reason``.
+- ``summary.md`` and ``summary_<table>.csv`` for the tables ``methods`` (paper Table 3), ``size_classes``
+  (Table 4), ``cultivars`` (Table 5), ``bands`` (13 image bands), ``worst`` (worst tubers).
+- ``rows.jsonl``: the raw (frame, method) rows, appended as they finish; a rerun reuses them (resumable).
+
+Failures are never dropped silently: each table has ``n`` (frames evaluated), ``n_failed``, the RMSE over the
+successful frames and ``rmse_failed_as_zero_ml`` (a failed frame counted as predicting 0 ml, which is what the
+reference implementation records before silently dropping such frames).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Iterable, Sequence
+
+import numpy as np
+import pandas as pd
+from tqdm import tqdm
+
+from corepp.complete import METHODS, STAGES, Completer, CompleterConfig
+from corepp.errors import CoreppError
+from corepp.records import Frame, Tuber
+
+# The paper's 13 horizontal image bands (vertical pixel position of the tuber's centre) and size classes.
+BAND_EDGES_PX: tuple[int, ...] = (0, 100, 150, 200, 250, 300, 350, 400, 450, 500, 550, 600, 650, 720)
+SIZE_EDGES_ML: tuple[float, ...] = (0.0, 100.0, 150.0, 200.0, 500.0)
+METRIC_FIELDS = ("volume_ml", "error_ml", "rel_error_pct", "chamfer_mm", "precision", "recall", "fscore")
+
+
+def band_label(vertical_px: float) -> str:
+    """The paper's band of a vertical position: ``"0-100"``, ``"100-150"``, ..., ``"650-720"``."""
+    for lo, hi in zip(BAND_EDGES_PX[:-1], BAND_EDGES_PX[1:]):
+        if vertical_px < hi or hi == BAND_EDGES_PX[-1]:
+            return f"{lo}-{hi}"
+    return f"{BAND_EDGES_PX[-2]}-{BAND_EDGES_PX[-1]}"  # pragma: no cover
+
+
+BAND_LABELS: tuple[str, ...] = tuple(f"{lo}-{hi}" for lo, hi in zip(BAND_EDGES_PX[:-1], BAND_EDGES_PX[1:]))
+
+
+def size_class(volume_ml: float | None) -> str:
+    """The paper's size class of a true volume: ``"0-100"``, ``"100-150"``, ``"150-200"``, ``"200-500"``."""
+    if volume_ml is None or not math.isfinite(volume_ml):
+        return ""
+    for lo, hi in zip(SIZE_EDGES_ML[:-1], SIZE_EDGES_ML[1:]):
+        if volume_ml < hi:
+            return f"{lo:g}-{hi:g}"
+    return f">{SIZE_EDGES_ML[-1]:g}"
+
+
+SIZE_LABELS: tuple[str, ...] = tuple(f"{lo:g}-{hi:g}" for lo, hi in zip(SIZE_EDGES_ML[:-1], SIZE_EDGES_ML[1:]))
+
+
+@dataclass(frozen=True)
+class EvaluateConfig:
+    """What to evaluate.
+
+    Attributes:
+        methods: Methods to run (see :mod:`corepp.complete`).
+        meshing: Mesher for the neural methods; None = ``adaptive``; ``"paper"`` = each method's published one.
+        dtype: Network precision.
+        chamfer_points: Points sampled on each predicted mesh for Chamfer/F-score (reference: 1,000,000).
+        threshold_mm: F-score threshold (paper: 5 mm).
+        deepsdf_frames_per_tuber: The DeepSDF row costs ~800 decoder passes per frame; it runs on this many
+            frames per tuber (the ones nearest the image centre; 0 = all frames).
+        reconstruct_iterations: DeepSDF iterations (paper: 800).
+        workers: Parallel worker processes (each with one torch thread).
+    """
+
+    methods: tuple[str, ...] = ("corepp", "core", "linear")
+    meshing: str | None = None
+    dtype: str = "float32"
+    chamfer_points: int = 1_000_000
+    threshold_mm: float = 5.0
+    deepsdf_frames_per_tuber: int = 1
+    reconstruct_iterations: int = 800
+    workers: int = 1
+
+
+@dataclass
+class _Job:
+    frame: Frame
+    methods: list[str]
+
+
+def _completer_config(method: str, config: EvaluateConfig) -> CompleterConfig:
+    if config.meshing == "paper":
+        return CompleterConfig.paper(method)  # type: ignore[arg-type]
+    return CompleterConfig(method=method, meshing=config.meshing, dtype=config.dtype,  # type: ignore[arg-type]
+                           reconstruct_iterations=config.reconstruct_iterations)
+
+
+class _Evaluator:
+    """Holds one Completer per method and the ground truth cache of a worker."""
+
+    def __init__(self, config: EvaluateConfig, paths: dict) -> None:
+        self.config = config
+        self.completers = {m: Completer(_completer_config(m, config), **paths.get(m, {})) for m in config.methods}
+        self._gt_points: dict[str, np.ndarray] = {}
+
+    def gt_points(self, tuber: Tuber) -> np.ndarray:
+        if tuber.tuber_id not in self._gt_points:
+            self._gt_points[tuber.tuber_id] = tuber.load_gt_points()
+        return self._gt_points[tuber.tuber_id]
+
+    def rows(self, frame: Frame, tuber: Tuber, methods: Iterable[str]) -> list[dict]:
+        from corepp.metrics import surface_metrics
+
+        out = []
+        for method in methods:
+            r = self.completers[method].complete(frame)
+            row = {"frame": frame.name, "method": method, "status": r.status, "reason": r.reason,
+                   "volume_ml": r.volume_ml, "n_queries": r.n_queries}
+            row.update({f"{s}_ms": r.timings_ms.get(s, 0.0) for s in (*STAGES, "total")})
+            if r.ok and r.mesh is not None:
+                try:
+                    sm = surface_metrics(r.mesh, self.gt_points(tuber), n_pred_points=self.config.chamfer_points,
+                                         threshold_mm=self.config.threshold_mm, seed=0)
+                    row.update(chamfer_mm=sm.chamfer_mm, precision=sm.precision, recall=sm.recall, fscore=sm.fscore)
+                except CoreppError as err:
+                    row["reason"] = (row["reason"] + "; " if row["reason"] else "") + f"metrics: {err}"
+            out.append(row)
+        return out
+
+
+_WORKER: _Evaluator | None = None
+_WORKER_TUBERS: dict[str, Tuber] = {}
+
+
+def _init_worker(config: EvaluateConfig, paths: dict, tubers: dict[str, Tuber]) -> None:
+    import torch
+
+    global _WORKER, _WORKER_TUBERS
+    torch.set_num_threads(1)
+    _WORKER = _Evaluator(config, paths)
+    _WORKER_TUBERS = tubers
+
+
+def _run_job(job: _Job) -> list[dict]:
+    assert _WORKER is not None
+    return _WORKER.rows(job.frame, _WORKER_TUBERS[job.frame.tuber_id], job.methods)
+
+
+def _deepsdf_frames(frames: Sequence[Frame], per_tuber: int, image_height: int) -> set[str]:
+    """Names of the frames the DeepSDF row runs on: ``per_tuber`` nearest the image centre per tuber."""
+    if per_tuber <= 0:
+        return {f.name for f in frames}
+    by_tuber: dict[str, list[Frame]] = {}
+    for f in frames:
+        by_tuber.setdefault(f.tuber_id, []).append(f)
+    centre = image_height / 2
+    return {f.name for fs in by_tuber.values() for f in sorted(fs, key=lambda f: abs(f.vertical_px - centre))[:per_tuber]}
+
+
+def tuber_shape_factors(tuber: Tuber) -> dict[str, float]:
+    """Elongation (longest / shortest side of the GT's bounding box) and concavity (GT vs its hull, mm)."""
+    from corepp.metrics import concavity_factor_mm, elongation_factor
+
+    try:
+        mesh = tuber.load_mesh()
+        return {"elongation": float(elongation_factor(mesh)), "concavity_mm": float(concavity_factor_mm(mesh))}
+    except CoreppError:
+        return {"elongation": math.nan, "concavity_mm": math.nan}
+
+
+def evaluate(
+    tubers: Sequence[Tuber],
+    out_dir: Path,
+    *,
+    config: EvaluateConfig = EvaluateConfig(),
+    model_paths: dict | None = None,
+    progress: bool = True,
+) -> pd.DataFrame:
+    """Evaluate ``config.methods`` on every frame of ``tubers`` and write the tables to ``out_dir``.
+
+    Resumable: rows already in ``out_dir/rows.jsonl`` (same frame and method) are reused.
+
+    Returns:
+        The wide per-frame table.
+    """
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    for m in config.methods:
+        if m not in METHODS:
+            raise CoreppError(f"unknown method {m!r}; choose from {', '.join(METHODS)}")
+    (out_dir / "config.json").write_text(json.dumps(asdict(config), indent=1))
+    tuber_by_id = {t.tuber_id: t for t in tubers}
+    frames = [f for t in tubers for f in t.frames]
+    if not frames:
+        raise CoreppError("no frames to evaluate", path=out_dir)
+    rows_path = out_dir / "rows.jsonl"
+    done = _read_rows(rows_path)
+    done_keys = {(r["frame"], r["method"]) for r in done}
+    height = frames[0].intrinsics.height
+    deepsdf_names = _deepsdf_frames(frames, config.deepsdf_frames_per_tuber, height) if "deepsdf" in config.methods else set()
+    jobs = []
+    for f in frames:
+        todo = [m for m in config.methods if (f.name, m) not in done_keys and (m != "deepsdf" or f.name in deepsdf_names)]
+        if todo:
+            jobs.append(_Job(f, todo))
+    paths = model_paths or {}
+    bar = tqdm(total=len(jobs), desc="evaluating", unit="frame", disable=not progress)
+    with rows_path.open("a") as sink:
+        def emit(rows: list[dict]) -> None:
+            for row in rows:
+                sink.write(json.dumps(row) + "\n")
+            sink.flush()
+            done.extend(rows)
+            bar.update(1)
+
+        if config.workers > 1 and len(jobs) > 1:
+            import multiprocessing as mp
+
+            ctx = mp.get_context("spawn")
+            with ctx.Pool(config.workers, initializer=_init_worker, initargs=(config, paths, tuber_by_id)) as pool:
+                for rows in pool.imap(_run_job, jobs, chunksize=1):
+                    emit(rows)
+        elif jobs:
+            ev = _Evaluator(config, paths)
+            for job in jobs:
+                emit(ev.rows(job.frame, tuber_by_id[job.frame.tuber_id], job.methods))
+    bar.close()
+    shape = {t.tuber_id: tuber_shape_factors(t) for t in tubers}
+    table = frame_table(frames, tuber_by_id, done, config.methods, shape)
+    table.to_parquet(out_dir / "frames.parquet", index=False)
+    table.to_csv(out_dir / "frames.csv", index=False)
+    write_summaries(table, config.methods, out_dir)
+    return table
+
+
+def _read_rows(path: Path) -> list[dict]:
+    if not path.exists():
+        return []
+    rows = []
+    for i, line in enumerate(path.read_text().splitlines()):
+        if not line.strip():
+            continue
+        try:
+            rows.append(json.loads(line))
+        except json.JSONDecodeError:
+            # A line cut by an interrupted run: drop it (it will be recomputed) but say so.
+            tqdm.write(f"note: {path}:{i + 1} is incomplete and will be recomputed")
+    return rows
+
+
+def frame_table(frames: Sequence[Frame], tubers: dict[str, Tuber], rows: list[dict], methods: Sequence[str],
+                shape: dict[str, dict] | None = None) -> pd.DataFrame:
+    """The wide per-frame table from the raw (frame, method) rows (the last row of a pair wins)."""
+    by_key = {(r["frame"], r["method"]): r for r in rows}
+    records = []
+    for f in frames:
+        t = tubers[f.tuber_id]
+        true = t.volume_ml
+        rec = {"tuber_id": f.tuber_id, "frame_key": f.frame_key, "frame": f.name, "vertical_px": f.vertical_px,
+               "band": band_label(f.vertical_px), "cultivar": f.cultivar, "split": f.split,
+               "true_volume_ml": true if true is not None else math.nan, "size_class": size_class(true)}
+        rec.update((shape or {}).get(f.tuber_id, {}))
+        for m in methods:
+            r = by_key.get((f.name, m))
+            if r is None:
+                rec[f"{m}_status"] = "skipped"
+                continue
+            vol = r.get("volume_ml")
+            err = (vol - true) if (vol is not None and true is not None) else math.nan
+            rec[f"{m}_volume_ml"] = vol if vol is not None else math.nan
+            rec[f"{m}_error_ml"] = err
+            rec[f"{m}_rel_error_pct"] = 100.0 * err / true if true else math.nan
+            for k in ("chamfer_mm", "precision", "recall", "fscore"):
+                rec[f"{m}_{k}"] = r.get(k, math.nan)
+            for s in (*STAGES, "total"):
+                rec[f"{m}_{s}_ms"] = r.get(f"{s}_ms", math.nan)
+            rec[f"{m}_n_queries"] = r.get("n_queries", 0)
+            rec[f"{m}_status"] = r["status"]
+            rec[f"{m}_reason"] = r.get("reason", "")
+        records.append(rec)
+    return pd.DataFrame.from_records(records)
+
+
+def _group_stats(df: pd.DataFrame, m: str) -> dict:
+    """Accuracy and time of method ``m`` over the frames of ``df`` (skipped frames are not counted)."""
+    status = df.get(f"{m}_status", pd.Series(["skipped"] * len(df), index=df.index))
+    ran = df[status != "skipped"]
+    ok = ran[ran[f"{m}_status"] == "ok"] if len(ran) else ran
+    n, n_ok = len(ran), len(ok)
+    err = ok[f"{m}_error_ml"].to_numpy(dtype=float) if n_ok else np.zeros(0)
+    err_zero = np.concatenate([err, -ran.loc[ran[f"{m}_status"] != "ok", "true_volume_ml"].to_numpy(dtype=float)]) if n else err
+    def mean(col: str) -> float:
+        return float(np.nanmean(ok[col].to_numpy(dtype=float))) if n_ok and col in ok and ok[col].notna().any() else math.nan
+    return {
+        "n": n, "n_failed": n - n_ok,
+        "rmse_ml": float(np.sqrt(np.mean(err**2))) if n_ok else math.nan,
+        "rmse_failed_as_zero_ml": float(np.sqrt(np.mean(err_zero**2))) if n else math.nan,
+        "bias_ml": float(np.mean(err)) if n_ok else math.nan,
+        "mae_ml": float(np.mean(np.abs(err))) if n_ok else math.nan,
+        "mean_abs_rel_error_pct": float(np.mean(np.abs(ok[f"{m}_rel_error_pct"]))) if n_ok else math.nan,
+        "chamfer_mm": mean(f"{m}_chamfer_mm"), "precision_pct": mean(f"{m}_precision"),
+        "recall_pct": mean(f"{m}_recall"), "fscore_pct": mean(f"{m}_fscore"),
+        "time_ms": mean(f"{m}_total_ms"),
+        "time_p90_ms": float(np.nanpercentile(ok[f"{m}_total_ms"], 90)) if n_ok else math.nan,
+    }
+
+
+def summary_tables(table: pd.DataFrame, methods: Sequence[str]) -> dict[str, pd.DataFrame]:
+    """The paper's analysis tables computed from the per-frame table."""
+    methods_rows = [{"method": m, **_group_stats(table, m)} for m in methods]
+    out = {"methods": pd.DataFrame(methods_rows)}
+    for name, col, labels in (("size_classes", "size_class", SIZE_LABELS), ("cultivars", "cultivar", None),
+                              ("bands", "band", BAND_LABELS)):
+        keys = labels if labels is not None else sorted(table[col].dropna().unique())
+        rows = []
+        for key in keys:
+            part = table[table[col] == key]
+            row = {col: key, "n_frames": len(part)}
+            for m in methods:
+                s = _group_stats(part, m)
+                row.update({f"{m}_rmse_ml": s["rmse_ml"], f"{m}_n_failed": s["n_failed"], f"{m}_n": s["n"]})
+                if name != "bands":
+                    row.update({f"{m}_chamfer_mm": s["chamfer_mm"], f"{m}_fscore_pct": s["fscore_pct"]})
+            rows.append(row)
+        out[name] = pd.DataFrame(rows)
+    primary = next((m for m in ("corepp", *methods) if m in methods), None)
+    if primary is not None and f"{primary}_error_ml" in table:
+        t = table.assign(_abs=table[f"{primary}_error_ml"].abs())
+        worst = (t.groupby("tuber_id")
+                  .agg(cultivar=("cultivar", "first"), true_volume_ml=("true_volume_ml", "first"),
+                       n_frames=("frame", "size"), mean_abs_error_ml=("_abs", "mean"),
+                       mean_error_ml=(f"{primary}_error_ml", "mean"), worst_frame=("_abs", "idxmax"))
+                  .reset_index())
+        worst["worst_frame"] = [table.loc[i, "frame"] if isinstance(i, (int, np.integer)) else "" for i in worst["worst_frame"]]
+        worst = worst.sort_values("mean_abs_error_ml", ascending=False, na_position="first").head(10)
+        worst.insert(0, "method", primary)
+        out["worst"] = worst.reset_index(drop=True)
+    return out
+
+
+def _markdown(df: pd.DataFrame) -> str:
+    cols = list(df.columns)
+    def fmt(v) -> str:
+        if isinstance(v, float):
+            return "nan" if not math.isfinite(v) else f"{v:.2f}"
+        return str(v)
+    lines = ["| " + " | ".join(cols) + " |", "|" + "---|" * len(cols)]
+    lines += ["| " + " | ".join(fmt(v) for v in row) + " |" for row in df.itertuples(index=False)]
+    return "\n".join(lines)
+
+
+TITLES = {
+    "methods": "Methods: accuracy and time per tuber (paper Table 3)",
+    "size_classes": "Size classes (paper Table 4)",
+    "cultivars": "Cultivars (paper Table 5)",
+    "bands": "13 image bands by vertical position: volume RMSE per region",
+    "worst": "Worst tubers (mean absolute volume error over their frames)",
+}
+
+
+def write_summaries(table: pd.DataFrame, methods: Sequence[str], out_dir: Path) -> dict[str, pd.DataFrame]:
+    """Write ``summary.md`` and one ``summary_<name>.csv`` per table."""
+    tables = summary_tables(table, methods)
+    parts = ["# corepp evaluation", "",
+             f"{len(table)} frames of {table['tuber_id'].nunique()} tubers. RMSE over successful frames; "
+             "failures are counted in n_failed and in rmse_failed_as_zero_ml. Chamfer distance: the reference "
+             "variant (mean unsquared nearest-neighbour distance in each direction, the two averaged, mm)."]
+    for name, df in tables.items():
+        df.to_csv(out_dir / f"summary_{name}.csv", index=False)
+        parts += ["", f"## {TITLES[name]}", "", _markdown(df)]
+    (out_dir / "summary.md").write_text("\n".join(parts) + "\n")
+    return tables
+
+
+def cli_main(argv: list[str]) -> int:
+    """``corepp evaluate --data DIR --split test --out RESULTS``."""
+    from corepp.data import open_dataset
+
+    p = argparse.ArgumentParser(prog="corepp evaluate", description=cli_main.__doc__)
+    p.add_argument("--data", type=Path, required=True)
+    p.add_argument("--split", default="test")
+    p.add_argument("--out", type=Path, required=True)
+    p.add_argument("--methods", default="corepp,core,linear", help=f"comma-separated from {','.join(METHODS)}")
+    p.add_argument("--meshing", default=None, choices=["hull", "mcubes", "adaptive", "paper"],
+                   help="mesher of the neural methods (default adaptive; 'paper' = hull for CoRe++, mcubes for CoRe)")
+    p.add_argument("--dtype", default="float32", choices=["float32", "bfloat16"])
+    p.add_argument("--chamfer-points", type=int, default=1_000_000)
+    p.add_argument("--deepsdf-frames-per-tuber", type=int, default=1)
+    p.add_argument("--reconstruct-iterations", type=int, default=800)
+    p.add_argument("--workers", type=int, default=1)
+    p.add_argument("--tubers", type=int, default=0, help="evaluate only the first N tubers (0 = all)")
+    a = p.parse_args(argv)
+    config = EvaluateConfig(methods=tuple(m.strip() for m in a.methods.split(",") if m.strip()), meshing=a.meshing,
+                            dtype=a.dtype, chamfer_points=a.chamfer_points,
+                            deepsdf_frames_per_tuber=a.deepsdf_frames_per_tuber,
+                            reconstruct_iterations=a.reconstruct_iterations, workers=a.workers)
+    tubers = open_dataset(a.data).tubers(split=a.split)
+    if a.tubers:
+        tubers = tubers[: a.tubers]
+    missing = [t.tuber_id for t in tubers if t.volume_ml is None or t.mesh_path is None]
+    if missing:
+        raise CoreppError(f"{len(missing)} tubers lack a ground-truth mesh or mesh volume: {missing[:5]}", path=a.data)
+    t0 = time.perf_counter()
+    evaluate(tubers, a.out, config=config)
+    print((a.out / "summary.md").read_text())
+    print(f"evaluated in {time.perf_counter() - t0:.0f} s; tables in {a.out}")
+    return 0

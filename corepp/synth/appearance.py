@@ -1,0 +1,158 @@
+"""Surface colours (albedo) of tubers, tare and the conveyor belt, as functions of position on the object.
+
+Colours are evaluated in each object's own frame, so texture sticks to the surface as the object moves and
+turns. Skin = cultivar base colour x smooth 3D value noise (blotches), plus dark lenticels (sub-mm dots),
+darker eyes and, for field-harvested cultivars, patches of soil. The belt is dark rubber with transverse
+ribs and, on field rows, soil dust.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import trimesh
+from scipy.ndimage import map_coordinates
+from scipy.spatial import cKDTree
+
+__all__ = ["SKIN_RGB", "FIELD_CULTIVARS", "SkinModel", "TareModel", "BeltModel"]
+
+# Linear-ish base skin colours (0..1) per cultivar: Sayaka light buff, Kitahime pale yellow, Corolle yellow.
+SKIN_RGB: dict[str, tuple[float, float, float]] = {
+    "Sayaka": (0.74, 0.60, 0.42),
+    "Kitahime": (0.80, 0.68, 0.48),
+    "Corolle": (0.84, 0.71, 0.42),
+}
+# Field-harvested cultivars (soil on skin and belt, tare); the others come from the barn (clean).
+FIELD_CULTIVARS = frozenset({"Sayaka"})
+_SOIL_RGB = np.array([0.36, 0.27, 0.19])
+
+
+class _ValueNoise3D:
+    """Smooth random field on a lattice with ``cell_m`` spacing (trilinear), values in about [-1, 1]."""
+
+    def __init__(self, lo_m: np.ndarray, hi_m: np.ndarray, cell_m: float, rng: np.random.Generator) -> None:
+        self.lo = lo_m - 2 * cell_m
+        self.cell = cell_m
+        shape = np.ceil((hi_m - self.lo) / cell_m).astype(int) + 3
+        self.grid = rng.uniform(-1.0, 1.0, tuple(shape))
+
+    def __call__(self, points_m: np.ndarray) -> np.ndarray:
+        coords = ((points_m - self.lo) / self.cell).T
+        return map_coordinates(self.grid, coords, order=1, mode="nearest")
+
+
+@dataclass
+class SkinModel:
+    """Skin colour of one tuber (object frame)."""
+
+    base: np.ndarray
+    blotch: _ValueNoise3D
+    fine: _ValueNoise3D
+    soil: _ValueNoise3D | None
+    soil_level: float
+    lenticels: cKDTree
+    lenticel_radius_m: float
+    eyes: cKDTree | None
+
+    @classmethod
+    def for_tuber(cls, mesh: trimesh.Trimesh, cultivar: str, rng: np.random.Generator) -> "SkinModel":
+        lo, hi = mesh.bounds
+        base = np.array(SKIN_RGB.get(cultivar, SKIN_RGB["Sayaka"])) * rng.uniform(0.92, 1.06)
+        base = base * np.exp(rng.normal(0.0, 0.03, 3))
+        n_lent = int(mesh.area * 1e4 * rng.uniform(1.0, 2.0))  # ~1-2 per cm2
+        face = rng.choice(len(mesh.faces), size=n_lent, p=mesh.area_faces / mesh.area)
+        bary = rng.dirichlet(np.ones(3), size=n_lent)
+        lent = np.einsum("ni,nij->nj", bary, mesh.triangles[face])
+        eyes = mesh.metadata.get("eye_points_m")
+        field = cultivar in FIELD_CULTIVARS
+        return cls(
+            base=base,
+            blotch=_ValueNoise3D(lo, hi, 0.012, rng),
+            fine=_ValueNoise3D(lo, hi, 0.002, rng),
+            soil=_ValueNoise3D(lo, hi, 0.015, rng) if field else None,
+            soil_level=rng.uniform(0.2, 0.6),
+            lenticels=cKDTree(lent),
+            lenticel_radius_m=rng.uniform(0.0004, 0.0007),
+            eyes=cKDTree(np.asarray(eyes)) if eyes is not None and len(eyes) else None,
+        )
+
+    def albedo(self, points_m: np.ndarray) -> np.ndarray:
+        """Nx3 colours in [0, 1] at object-frame surface points."""
+        shade = 1.0 + 0.07 * self.blotch(points_m) + 0.05 * self.fine(points_m)
+        rgb = self.base[None, :] * shade[:, None]
+        dist, _ = self.lenticels.query(points_m, k=1, distance_upper_bound=0.002)
+        dark = np.exp(-((np.minimum(dist, 0.01) / self.lenticel_radius_m) ** 2))
+        rgb = rgb * (1.0 - 0.35 * dark[:, None]) + 0.35 * dark[:, None] * np.array([0.45, 0.33, 0.22])
+        if self.eyes is not None:
+            dist, _ = self.eyes.query(points_m, k=1, distance_upper_bound=0.01)
+            eye = np.exp(-((np.minimum(dist, 0.02) / 0.0022) ** 2))
+            rgb = rgb * (1.0 - 0.45 * eye[:, None])
+        if self.soil is not None:
+            amount = np.clip((self.soil(points_m) - (1.0 - 2 * self.soil_level)) * 1.5, 0.0, 0.85)
+            rgb = rgb * (1 - amount[:, None]) + amount[:, None] * _SOIL_RGB
+        return rgb
+
+
+@dataclass
+class TareModel:
+    """Colour of a clod (soil brown) or a stone (grey), with mottling."""
+
+    base: np.ndarray
+    noise: _ValueNoise3D
+
+    @classmethod
+    def for_object(cls, mesh: trimesh.Trimesh, rng: np.random.Generator) -> "TareModel":
+        kind = mesh.metadata.get("kind", "clod")
+        if kind == "stone":
+            base = np.full(3, rng.uniform(0.35, 0.6)) * np.exp(rng.normal(0, 0.05, 3))
+        else:
+            base = _SOIL_RGB * rng.uniform(0.7, 1.2)
+        lo, hi = mesh.bounds
+        return cls(base=base, noise=_ValueNoise3D(lo, hi, 0.002, rng))
+
+    def albedo(self, points_m: np.ndarray) -> np.ndarray:
+        return self.base[None, :] * (1.0 + 0.15 * self.noise(points_m))[:, None]
+
+
+@dataclass
+class BeltModel:
+    """Conveyor belt texture as a function of belt coordinates (x across, y along the belt, metres)."""
+
+    base: float
+    rib_pitch_m: float
+    noise_coarse: np.ndarray
+    noise_fine: np.ndarray
+    dust: float
+    cell_coarse_m: float = 0.02
+    cell_fine_m: float = 0.0015
+
+    @classmethod
+    def random(cls, rng: np.random.Generator, *, field: bool, extent_m: float = 1.6) -> "BeltModel":
+        n_c = int(extent_m / 0.02) + 4
+        n_f = int(extent_m / 0.0015) + 4
+        return cls(
+            base=rng.uniform(0.10, 0.16),
+            rib_pitch_m=rng.uniform(0.035, 0.05),
+            noise_coarse=rng.uniform(-1, 1, (n_c, n_c)),
+            noise_fine=rng.uniform(-1, 1, (n_f, n_f)).astype(np.float32),
+            dust=rng.uniform(0.25, 0.5) if field else 0.0,
+        )
+
+    def albedo(self, x_m: np.ndarray, y_m: np.ndarray) -> np.ndarray:
+        half = 0.8
+        cx = (x_m + half) / self.cell_coarse_m
+        cy = (y_m + half) / self.cell_coarse_m
+        coarse = map_coordinates(self.noise_coarse, np.stack([cy, cx]), order=1, mode="wrap")
+        fine = map_coordinates(
+            self.noise_fine, np.stack([(y_m + half) / self.cell_fine_m, (x_m + half) / self.cell_fine_m]),
+            order=0, mode="wrap",
+        )
+        phase = np.mod(y_m / self.rib_pitch_m, 1.0)
+        rib = np.where(phase < 0.12, 0.55, 1.0)  # dark grooves between ribs
+        grey = self.base * (1.0 + 0.12 * coarse + 0.10 * fine) * rib
+        rgb = np.stack([grey, grey, grey * 1.03], axis=-1)
+        if self.dust > 0:
+            amount = np.clip(self.dust * (0.6 + 0.5 * coarse) + 0.1 * fine, 0.0, 0.8)
+            rgb = rgb * (1 - amount[:, None]) + amount[:, None] * _SOIL_RGB * 0.8
+        return rgb

@@ -1,0 +1,91 @@
+"""Configuration and summary of a synthetic dataset."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Literal
+
+from corepp.errors import CoreppError
+
+__all__ = ["SynthConfig", "SynthSummary", "DEFAULT_CULTIVAR_WEIGHTS"]
+
+# Roughly the real mix (82 % Sayaka) but with enough Corolle and Kitahime to matter in training and tests.
+DEFAULT_CULTIVAR_WEIGHTS: dict[str, float] = {"Sayaka": 0.6, "Kitahime": 0.2, "Corolle": 0.2}
+
+
+@dataclass(frozen=True)
+class SynthConfig:
+    """What to synthesise.
+
+    Attributes:
+        tubers: Number of marked tubers (one recording each).
+        seed: Master seed; tuber ids are ``syn{seed}-{i:03d}`` so datasets with different seeds never share ids.
+        cultivars: Cultivars to draw from.
+        cultivar_weights: Mixing weights (same order as ``cultivars``); None = :data:`DEFAULT_CULTIVAR_WEIGHTS`
+            (renormalised over the chosen cultivars). Counts are allotted by largest remainder, then shuffled.
+        split: ``auto`` = deterministic 70/15/15 train/val/test; otherwise every tuber gets that split.
+        frames_per_tuber: Inclusive range of frames per recording.
+        camera_height_mm: Camera height above the belt (the belt lies 15 mm further, ~345 mm depth in 2023).
+        tare: Soil clods and stones on field-harvested (Sayaka) recordings.
+        neighbours: Inclusive range of how many other tubers share the belt with the marked one.
+        workers: Processes; results do not depend on it.
+        progress: Show a tqdm progress bar.
+    """
+
+    tubers: int = 12
+    seed: int = 0
+    cultivars: tuple[str, ...] = ("Sayaka", "Kitahime", "Corolle")
+    cultivar_weights: tuple[float, ...] | None = None
+    split: Literal["auto", "train", "val", "test"] = "auto"
+    frames_per_tuber: tuple[int, int] = (20, 30)
+    camera_height_mm: float = 330.0
+    tare: bool = True
+    neighbours: tuple[int, int] = (6, 14)
+    workers: int = 1
+    progress: bool = True
+
+    def __post_init__(self) -> None:
+        from corepp.synth.shapes import CULTIVAR_SHAPES
+
+        if self.tubers < 1:
+            raise CoreppError(f"tubers must be >= 1, got {self.tubers}")
+        if not self.cultivars:
+            raise CoreppError("at least one cultivar is needed")
+        unknown = [c for c in self.cultivars if c not in CULTIVAR_SHAPES]
+        if unknown:
+            raise CoreppError(f"unknown cultivar(s) {unknown}; known: {sorted(CULTIVAR_SHAPES)}")
+        if self.cultivar_weights is not None and (
+            len(self.cultivar_weights) != len(self.cultivars) or min(self.cultivar_weights) < 0
+            or sum(self.cultivar_weights) <= 0
+        ):
+            raise CoreppError("cultivar_weights must be non-negative, one per cultivar, not all zero")
+        if self.split not in ("auto", "train", "val", "test"):
+            raise CoreppError(f"split must be auto|train|val|test, got {self.split!r}")
+        lo, hi = self.frames_per_tuber
+        if not 1 <= lo <= hi <= 200:
+            raise CoreppError(f"frames_per_tuber must satisfy 1 <= lo <= hi <= 200, got {self.frames_per_tuber}")
+        if not 150.0 <= self.camera_height_mm <= 1000.0:
+            raise CoreppError(f"camera_height_mm {self.camera_height_mm} is outside 150..1000")
+        if not 0 <= self.neighbours[0] <= self.neighbours[1] <= 60:
+            raise CoreppError(f"neighbours must satisfy 0 <= lo <= hi <= 60, got {self.neighbours}")
+        if self.workers < 1:
+            raise CoreppError(f"workers must be >= 1, got {self.workers}")
+
+    def weights(self) -> list[float]:
+        if self.cultivar_weights is not None:
+            w = list(self.cultivar_weights)
+        else:
+            w = [DEFAULT_CULTIVAR_WEIGHTS.get(c, 0.2) for c in self.cultivars]
+        total = sum(w)
+        return [x / total for x in w]
+
+
+@dataclass(frozen=True)
+class SynthSummary:
+    """What :func:`corepp.synth.synthesize` wrote."""
+
+    out_dir: str
+    tuber_ids: tuple[str, ...]
+    n_frames: int
+    seconds: float
+    frames_per_tuber: dict[str, int] = field(default_factory=dict)

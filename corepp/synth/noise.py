@@ -1,0 +1,117 @@
+"""A RealSense D405-like depth noise model applied to clean ray-cast depth.
+
+- Axial noise with standard deviation growing with the square of the distance (stereo: sd ~ z^2 / (f b)),
+  sub-millimetre at 0.3 m, plus a faint spatially correlated wobble.
+- Flying pixels: at depth discontinuities some pixels take a depth between foreground and background.
+- Stereo occlusion shadows: background next to the left edge of a nearer object is seen by one imager
+  only and gets no depth (width = f b (1/z_near - 1/z_far) pixels, about 5-8 px for a tuber on the belt).
+- Holes: random dropouts, dark spots (little texture to match) and specular spots on tuber tops.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.ndimage import zoom
+
+__all__ = ["DepthNoise", "apply_depth_noise"]
+
+
+@dataclass(frozen=True)
+class DepthNoise:
+    """Parameters of the depth noise model (defaults: D405 at 1280x720, about 0.3 m)."""
+
+    sd_mm_at_300: float = 0.45
+    wobble_mm: float = 0.25
+    edge_jump_mm: float = 6.0
+    flying_prob: float = 0.35
+    baseline_m: float = 0.018
+    fx: float = 653.763
+    dropout_prob: float = 0.002
+    dark_luma: float = 0.10
+    dark_dropout_prob: float = 0.5
+    specular_cos: float = 0.997
+    specular_dropout_prob: float = 0.4
+
+
+def _low_res_noise(shape: tuple[int, int], factor: int, rng: np.random.Generator) -> np.ndarray:
+    small = rng.standard_normal((shape[0] // factor + 2, shape[1] // factor + 2))
+    big = zoom(small, factor, order=1)
+    return big[: shape[0], : shape[1]]
+
+
+def apply_depth_noise(
+    depth_m: np.ndarray,
+    *,
+    luma: np.ndarray,
+    facing_cos: np.ndarray,
+    rng: np.random.Generator,
+    model: DepthNoise = DepthNoise(),
+    active: np.ndarray | None = None,
+) -> np.ndarray:
+    """Noisy uint16 depth in mm from clean depth in metres (inf / 0 = no hit).
+
+    Args:
+        depth_m: HxW clean depth (z) in metres.
+        luma: HxW rendered brightness in [0, 1] (dark spots lose depth).
+        facing_cos: HxW cosine between surface normal and viewing ray (specular spots lose depth).
+        rng: Random generator of this frame.
+        model: Noise parameters.
+        active: Optional HxW mask of pixels near which depth can jump (e.g. objects over a flat belt);
+            edge effects are computed only in its dilated bounding box, which is much faster.
+    """
+    full_h, full_w = depth_m.shape
+    if active is not None and active.any():
+        rr, cc = np.nonzero(active)
+        pad = 12
+        r0, r1 = max(rr.min() - pad, 0), min(rr.max() + pad + 1, full_h)
+        c0, c1 = max(cc.min() - pad, 0), min(cc.max() + pad + 1, full_w)
+    else:
+        r0, r1, c0, c1 = 0, full_h, 0, full_w
+    h, w = depth_m.shape
+    valid = np.isfinite(depth_m) & (depth_m > 0)
+    z = np.where(valid, depth_m, 0.0).astype(np.float32)
+    z_mm = z * np.float32(1000.0)
+    sd = np.float32(model.sd_mm_at_300) * (z / np.float32(0.3)) ** 2
+    noisy = (z_mm + sd * rng.standard_normal((h, w), dtype=np.float32)
+             + np.float32(model.wobble_mm) * _low_res_noise((h, w), 16, rng).astype(np.float32))
+
+    # Flying pixels at depth edges (4-neighbourhood jumps), inside the active window.
+    win = (slice(r0, r1), slice(c0, c1))
+    zw, vw = z_mm[win], valid[win]
+    edge = np.zeros(zw.shape, dtype=bool)
+    far = np.zeros(zw.shape, dtype=np.float32)
+    for axis in (0, 1):
+        for shift in (1, -1):
+            nb = np.roll(zw, shift, axis=axis)
+            jump = vw & (nb > 0) & (np.abs(nb - zw) > model.edge_jump_mm)
+            edge |= jump
+            far = np.where(jump, np.maximum(far, nb), far)
+    mixing = rng.random(zw.shape, dtype=np.float32)
+    fly = edge & (rng.random(zw.shape, dtype=np.float32) < model.flying_prob)
+    noisy[win] = np.where(fly, zw + mixing * (np.where(far > 0, far, zw) - zw) * 0.8, noisy[win])
+
+    # Stereo occlusion shadow left of nearer surfaces.
+    shadow = np.zeros((h, w), dtype=bool)
+    fb = np.float32(model.fx * model.baseline_m)
+    zs = z[win]
+    vs = valid[win]
+    inv = np.where(vs, 1.0 / np.where(vs, zs, 1.0), 0.0).astype(np.float32)
+    jump = np.float32(model.edge_jump_mm / 1000.0)
+    sh = np.zeros(zs.shape, dtype=bool)
+    for s in range(1, 10):
+        right_inv = np.zeros_like(inv)
+        right_inv[:, :-s] = inv[:, s:]
+        right = np.zeros_like(zs)
+        right[:, :-s] = zs[:, s:]
+        sh |= vs & (right > 0) & (right < zs - jump) & (fb * (right_inv - inv) >= s)
+    shadow[win] = sh
+
+    holes = rng.random((h, w), dtype=np.float32) < model.dropout_prob
+    holes |= (luma < model.dark_luma) & (rng.random((h, w), dtype=np.float32) < model.dark_dropout_prob)
+    spec_blob = _low_res_noise((h, w), 4, rng) > 0.0
+    holes |= (facing_cos > model.specular_cos) & spec_blob & (rng.random((h, w), dtype=np.float32) < model.specular_dropout_prob)
+    keep = valid & ~shadow & ~holes
+    out = np.where(keep, np.round(noisy), 0.0)
+    return np.clip(out, 0, 65535).astype(np.uint16)

@@ -1,0 +1,184 @@
+"""Write a whole synthetic dataset in the public 3DPotatoTwin layout.
+
+Every tuber gets its own random stream, ``SeedSequence(seed).spawn(...)[i + 1]`` (stream 0 draws the
+dataset-level choices: cultivars and splits), so tuber ``i`` is the same whatever ``workers`` or the order
+in which processes finish.
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import multiprocessing as mp
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+from tqdm import tqdm
+
+from corepp import camera, layout
+from corepp.errors import CoreppError
+from corepp.metrics import mesh_volume_ml, sample_surface_points_m
+from corepp.synth.config import SynthConfig, SynthSummary
+from corepp.synth.real_stats import DENSITY_G_PER_ML
+from corepp.synth.scene import plan_recording, render_frame
+from corepp.synth.shapes import generate_tuber_mesh
+from corepp.synth.writer import write_depth_png, write_obj, write_ply, write_poses, write_rgba_png
+
+__all__ = ["synthesize", "tuber_id_for"]
+
+_MIN_MASK_PX = 1500  # frames where the marked tuber is (nearly) invisible are not written
+_PIN_COLOURS = ("red", "blue", "yellow", "green", "white", "orange")
+
+
+def tuber_id_for(seed: int, index: int) -> str:
+    """The id of tuber ``index`` of the dataset with ``seed`` (unique across seeds)."""
+    return f"syn{seed}-{index:03d}"
+
+
+@dataclass(frozen=True)
+class _Task:
+    index: int
+    tuber_id: str
+    cultivar: str
+    split: str
+    seed: np.random.SeedSequence
+    out_dir: str
+    config: SynthConfig
+
+
+def _allot(n: int, weights: list[float], rng: np.random.Generator) -> list[int]:
+    """Largest-remainder counts of ``n`` for ``weights``, as a shuffled list of category indices."""
+    raw = np.asarray(weights) * n
+    counts = np.floor(raw).astype(int)
+    order = np.argsort(-(raw - counts), kind="stable")
+    counts[order[: n - counts.sum()]] += 1
+    labels = np.repeat(np.arange(len(weights)), counts)
+    rng.shuffle(labels)
+    return labels.tolist()
+
+
+def _splits(n: int, config: SynthConfig, rng: np.random.Generator) -> list[str]:
+    if config.split != "auto":
+        return [config.split] * n
+    n_train = int(round(0.70 * n))
+    n_val = int(round(0.15 * n))
+    labels = ["train"] * n_train + ["val"] * n_val + ["test"] * (n - n_train - n_val)
+    perm = rng.permutation(n)
+    return [labels[i] for i in np.argsort(perm)]
+
+
+def _ellipse_perimeter(a: float, b: float) -> float:
+    """Ramanujan's approximation for the perimeter of an ellipse with semi-axes a, b."""
+    h = ((a - b) / (a + b)) ** 2
+    return float(np.pi * (a + b) * (1 + 3 * h / (10 + np.sqrt(4 - 3 * h))))
+
+
+def _render_tuber(task: _Task) -> dict[str, object]:
+    """Generate, render and write one tuber; return its ground-truth row and frame count."""
+    cfg = task.config
+    root = Path(task.out_dir)
+    rng = np.random.default_rng(task.seed)
+    intr = camera.D405_1280x720
+    mesh = generate_tuber_mesh(task.cultivar, rng)
+    n_frames = int(rng.integers(cfg.frames_per_tuber[0], cfg.frames_per_tuber[1] + 1))
+    n_neigh = int(rng.integers(cfg.neighbours[0], cfg.neighbours[1] + 1))
+    rec = plan_recording(
+        cultivar=task.cultivar, rng=rng, intrinsics=intr, n_frames=n_frames,
+        camera_height_mm=cfg.camera_height_mm, n_neighbours=n_neigh, tare=cfg.tare, marked_mesh=mesh,
+    )
+    tid = task.tuber_id
+    poses: dict[str, np.ndarray] = {}
+    for k in range(n_frames):
+        frame = render_frame(rec, k, intr)
+        key = layout.frame_key_for(frame.centre_row)
+        if key in poses or int(frame.mask.sum()) < _MIN_MASK_PX:
+            continue
+        poses[key] = frame.pose
+        write_rgba_png(layout.rgb_path(root, tid, key), frame.rgb, frame.mask)
+        write_depth_png(layout.depth_path(root, tid, key), frame.depth_mm)
+        points, colours = camera.depth_to_points(frame.depth_mm, intr, frame.mask, frame.rgb)
+        write_ply(layout.pcd_path(root, tid, key), points, colours)
+    if not poses:
+        raise CoreppError(f"tuber {tid}: no frame showed the marked tuber (internal error)")
+    write_poses(layout.pose_path(root, tid), tid, poses)
+    write_obj(layout.mesh_path(root, tid), mesh)
+    write_ply(layout.gt_points_path(root, tid), sample_surface_points_m(mesh, 20000, seed=int(rng.integers(2**31))))
+
+    volume = mesh_volume_ml(mesh)
+    ext_mm = np.asarray(mesh.extents) * 1000.0  # canonical frame: x longest, z = height on the belt
+    caliper = ext_mm + rng.normal(0.0, 1.0, 3)
+    row = {
+        "label": tid,
+        "unique_id": tid,
+        "ros_bag_name": f"synthetic_seed{cfg.seed}.bag",
+        "measurement_day": "",
+        "split": task.split,
+        "field_center_latitude": "",
+        "field_center_longitude": "",
+        "cultivar": task.cultivar,
+        "pin_color": _PIN_COLOURS[int(rng.integers(len(_PIN_COLOURS)))],
+        "weight_g_inctack": f"{DENSITY_G_PER_ML * volume * rng.normal(1.0, 0.01) + rng.uniform(0.8, 1.6):.1f}",
+        "x1_length_mm": f"{caliper[0]:.1f}",
+        "x2_width_mm": f"{caliper[1]:.1f}",
+        "x3_depth_mm": f"{caliper[2]:.1f}",
+        "x1_circ_cm": f"{_ellipse_perimeter(ext_mm[0] / 2, ext_mm[1] / 2) / 10 * rng.normal(1.0, 0.01):.1f}",
+        "x2_circ_cm": f"{_ellipse_perimeter(ext_mm[1] / 2, ext_mm[2] / 2) / 10 * rng.normal(1.0, 0.01):.1f}",
+        "volume_ml": f"{max(1.0, volume + rng.normal(0.0, max(1.5, 0.015 * volume))):.0f}",
+        "volume_metashape": f"{volume:.3f}",
+        "note": "synthetic",
+    }
+    return {"row": row, "frames": len(poses)}
+
+
+def synthesize(out_dir: Path, config: SynthConfig = SynthConfig()) -> SynthSummary:
+    """Write ``config.tubers`` synthetic recordings under ``out_dir`` in the public layout.
+
+    Args:
+        out_dir: Dataset root (created). An existing ``ground_truth.csv`` there is overwritten.
+        config: What to synthesise.
+
+    Returns:
+        The ids written, the number of frames and the wall time.
+    """
+    t0 = time.perf_counter()
+    out_dir = Path(out_dir)
+    try:
+        out_dir.mkdir(parents=True, exist_ok=True)
+    except OSError as err:
+        raise CoreppError(f"cannot create output directory ({err})", path=out_dir) from err
+    streams = np.random.SeedSequence(config.seed).spawn(config.tubers + 1)
+    top = np.random.default_rng(streams[0])
+    cultivar_idx = _allot(config.tubers, config.weights(), top)
+    splits = _splits(config.tubers, config, top)
+    tasks = [
+        _Task(i, tuber_id_for(config.seed, i), config.cultivars[cultivar_idx[i]], splits[i], streams[i + 1],
+              str(out_dir), config)
+        for i in range(config.tubers)
+    ]
+    camera.save_intrinsics(camera.D405_1280x720, layout.intrinsics_path(out_dir))
+    bar = tqdm(total=len(tasks), desc="synth tubers", unit="tuber", disable=not config.progress)
+    results: list[dict[str, object]] = []
+    if config.workers == 1:
+        for task in tasks:
+            results.append(_render_tuber(task))
+            bar.update()
+    else:
+        with mp.get_context("spawn").Pool(config.workers) as pool:
+            for res in pool.imap(_render_tuber, tasks):
+                results.append(res)
+                bar.update()
+    bar.close()
+
+    buf = io.StringIO()
+    writer = csv.DictWriter(buf, fieldnames=layout.GROUND_TRUTH_COLUMNS, lineterminator="\n")
+    writer.writeheader()
+    for res in results:
+        writer.writerow(res["row"])
+    (out_dir / layout.GROUND_TRUTH_CSV).write_text(buf.getvalue())
+    frames = {str(res["row"]["label"]): int(res["frames"]) for res in results}
+    return SynthSummary(
+        out_dir=str(out_dir), tuber_ids=tuple(t.tuber_id for t in tasks), n_frames=sum(frames.values()),
+        seconds=time.perf_counter() - t0, frames_per_tuber=frames,
+    )

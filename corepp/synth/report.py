@@ -1,0 +1,114 @@
+"""Compare synthetic tuber shapes with the real per-cultivar statistics (25/50/75 % quantiles).
+
+Metrics come from :mod:`corepp.metrics` (volume by signed tetrahedra, sphericity, convexity, principal-axis
+extents), so the synthetic data is judged by the same code that evaluates completions.
+"""
+
+from __future__ import annotations
+
+import csv
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import trimesh
+from tqdm import tqdm
+
+from corepp import layout, metrics
+from corepp.errors import CoreppError
+from corepp.synth.real_stats import ABSOLUTE_TOLERANCE, METRICS, QUANTILE_LEVELS, REAL_STATS, RELATIVE_TOLERANCE
+
+__all__ = ["ShapeStats", "shape_stats", "compare", "dataset_stats", "format_table", "ReportCell"]
+
+REPORT_LEVELS = (0.25, 0.50, 0.75)
+
+
+@dataclass(frozen=True)
+class ShapeStats:
+    """The real-stats metrics of one mesh."""
+
+    major_cm: float
+    middle_cm: float
+    minor_cm: float
+    volume_ml: float
+    aspect: float
+    sphericity: float
+    convexity: float
+
+
+@dataclass(frozen=True)
+class ReportCell:
+    cultivar: str
+    metric: str
+    level: float
+    synthetic: float
+    real: float
+    ok: bool
+
+
+def shape_stats(mesh: trimesh.Trimesh) -> ShapeStats:
+    """Principal extents (cm), volume (ml), aspect, sphericity and convexity of a watertight mesh."""
+    axes_cm = metrics.principal_axes_m(mesh) * 100.0
+    return ShapeStats(
+        major_cm=float(axes_cm[0]), middle_cm=float(axes_cm[1]), minor_cm=float(axes_cm[2]),
+        volume_ml=metrics.mesh_volume_ml(mesh), aspect=float(axes_cm[0] / axes_cm[2]),
+        sphericity=metrics.sphericity(mesh), convexity=metrics.convexity(mesh),
+    )
+
+
+def compare(stats_by_cultivar: dict[str, list[ShapeStats]]) -> list[ReportCell]:
+    """Quantile cells (synthetic vs real) with pass/fail: ±10 % for sizes and aspect, ±0.01 for shape."""
+    cells = []
+    for cultivar, stats in stats_by_cultivar.items():
+        if cultivar not in REAL_STATS or not stats:
+            continue
+        for metric in METRICS:
+            values = np.array([getattr(s, metric) for s in stats])
+            for level in REPORT_LEVELS:
+                syn = float(np.quantile(values, level))
+                real = float(REAL_STATS[cultivar][metric][QUANTILE_LEVELS.index(level)])
+                if metric in RELATIVE_TOLERANCE:
+                    ok = abs(syn / real - 1.0) <= RELATIVE_TOLERANCE[metric]
+                else:
+                    ok = abs(syn - real) <= ABSOLUTE_TOLERANCE[metric]
+                cells.append(ReportCell(cultivar, metric, level, syn, real, ok))
+    return cells
+
+
+def dataset_stats(root: Path, *, progress: bool = True) -> dict[str, list[ShapeStats]]:
+    """Shape statistics of every ground-truth mesh of a dataset, grouped by cultivar."""
+    gt = Path(root) / layout.GROUND_TRUTH_CSV
+    if not gt.is_file():
+        raise CoreppError("no ground_truth.csv (is this a dataset root?)", path=gt)
+    with gt.open(newline="") as fh:
+        rows = list(csv.DictReader(fh))
+    if not rows or "label" not in rows[0] or "cultivar" not in rows[0]:
+        raise CoreppError("ground_truth.csv lacks the label/cultivar columns or is empty", path=gt)
+    out: dict[str, list[ShapeStats]] = {}
+    for row in tqdm(rows, desc="report meshes", unit="mesh", disable=not progress):
+        path = layout.mesh_path(Path(root), row["label"])
+        if not path.is_file():
+            continue
+        try:
+            mesh = trimesh.load(path, force="mesh", process=False)
+        except Exception as err:  # trimesh raises many kinds
+            raise CoreppError(f"cannot read mesh ({err})", path=path) from err
+        out.setdefault(row["cultivar"], []).append(shape_stats(mesh))
+    if not out:
+        raise CoreppError("no ground-truth meshes found", path=Path(root))
+    return out
+
+
+def format_table(cells: list[ReportCell], counts: dict[str, int]) -> str:
+    """A plain-text table: per cultivar and metric, synthetic/real at 25/50/75 % with pass/fail marks."""
+    lines = [f"{'cultivar':9s} {'n':>4s} {'metric':11s} " + " ".join(f"{f'q{int(l*100)} syn/real':>22s}" for l in REPORT_LEVELS)]
+    by_key: dict[tuple[str, str], list[ReportCell]] = {}
+    for cell in cells:
+        by_key.setdefault((cell.cultivar, cell.metric), []).append(cell)
+    for (cultivar, metric), row in by_key.items():
+        fmt = "{:.3f}" if metric in ABSOLUTE_TOLERANCE else "{:.2f}" if metric != "volume_ml" else "{:.1f}"
+        parts = [f"{fmt.format(c.synthetic)}/{fmt.format(c.real)} {'ok' if c.ok else 'FAIL'}" for c in row]
+        lines.append(f"{cultivar:9s} {counts.get(cultivar, 0):4d} {metric:11s} " + " ".join(f"{p:>22s}" for p in parts))
+    n_ok = sum(c.ok for c in cells)
+    lines.append(f"{n_ok}/{len(cells)} cells within tolerance (±10 % sizes/aspect, ±0.01 sphericity/convexity)")
+    return "\n".join(lines)

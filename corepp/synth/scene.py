@@ -1,0 +1,377 @@
+"""One harvester recording: a marked tuber and its neighbours carried up the image by the belt, rendered.
+
+Geometry (camera frame, metres: x right, y down, z along the optical axis): the belt is the plane
+``z = belt_depth``; every object rests on it on its flattest side (its lowest point touches the plane). The
+belt moves towards -y, so objects travel from the bottom of the image (row ~720) to the top (row ~0).
+
+Each frame is ray cast with Open3D's RaycastingScene (one ray per pixel, the first hit wins, so only the
+visible top surfaces are seen); the hit geometry ids give the marked tuber's visible-pixel mask, the hit
+points give colour (albedo in the object's own frame x Lambertian shading from the box's LEDs) and the hit
+depths give clean depth, to which :mod:`corepp.synth.noise` adds the D405-like noise.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+import open3d as o3d
+import trimesh
+
+from corepp.camera import Intrinsics
+from corepp.synth.appearance import FIELD_CULTIVARS, BeltModel, SkinModel, TareModel
+from corepp.synth.noise import apply_depth_noise
+from corepp.synth.shapes import generate_tuber_mesh
+from corepp.synth.tare import generate_tare_mesh
+
+__all__ = ["SceneObject", "Recording", "RenderedFrame", "plan_recording", "render_frame", "rest_rotation"]
+
+# The camera looks down through a window: the belt is this much further than the nominal camera height
+# (2023 recordings: camera ~330 mm above the belt, belt at ~345 mm depth).
+BELT_DEPTH_OFFSET_MM = 15.0
+
+
+@dataclass
+class SceneObject:
+    """A rigid object on the belt: its mesh (own frame), colour model and pose at frame 0 (camera frame)."""
+
+    mesh: trimesh.Trimesh
+    albedo: SkinModel | TareModel
+    pose0: np.ndarray  # 4x4 object -> camera at frame 0
+    vertices32: np.ndarray = field(init=False)
+    faces32: np.ndarray = field(init=False)
+
+    def __post_init__(self) -> None:
+        self.vertices32 = np.asarray(self.mesh.vertices, dtype=np.float64)
+        self.faces32 = np.asarray(self.mesh.faces, dtype=np.uint32)
+
+
+@dataclass
+class Recording:
+    """Everything needed to render the frames of one marked tuber.
+
+    Attributes:
+        marked: The marked tuber (index 0 of the scene objects).
+        others: Neighbouring tubers and tare.
+        marked_poses: Per frame 4x4 mesh -> camera of the marked tuber.
+        belt_shift_m: Per frame displacement of the belt along y (metres, negative = up the image).
+        belt_depth_m: Depth of the belt plane.
+        belt: Belt texture; light: lighting of this recording.
+    """
+
+    marked: SceneObject
+    others: list[SceneObject]
+    marked_poses: list[np.ndarray]
+    belt_shift_m: np.ndarray
+    belt_depth_m: float
+    belt: BeltModel
+    light: "Lighting"
+    frame_seeds: list[np.random.SeedSequence]
+    belt_cache: tuple[np.ndarray, np.ndarray, float] | None = None
+
+
+@dataclass(frozen=True)
+class Lighting:
+    """Per-recording lighting: LED positions (camera frame), brightness and colour gains (colour temperature)."""
+
+    leds_m: np.ndarray
+    brightness: float
+    gains: np.ndarray
+    ambient: float
+
+
+@dataclass(frozen=True)
+class RenderedFrame:
+    rgb: np.ndarray  # HxWx3 uint8
+    depth_mm: np.ndarray  # HxW uint16
+    mask: np.ndarray  # HxW bool
+    pose: np.ndarray  # 4x4 marked mesh -> camera
+    centre_row: float
+
+
+def rest_rotation() -> np.ndarray:
+    """Rotation taking the canonical tuber frame (flat side at -z) to lying on the belt seen from above.
+
+    Mesh -z (the flattened side) must point down, i.e. along camera +z: a half turn about x.
+    """
+    return np.diag([1.0, -1.0, -1.0])
+
+
+def _yaw(theta: float) -> np.ndarray:
+    c, s = np.cos(theta), np.sin(theta)
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+
+
+def _resting_pose(mesh: trimesh.Trimesh, yaw: float, xy_m: np.ndarray, belt_depth_m: float) -> np.ndarray:
+    rot = _yaw(yaw) @ rest_rotation()
+    z_low = float((mesh.vertices @ rot.T)[:, 2].max())  # lowest point = largest depth
+    pose = np.eye(4)
+    pose[:3, :3] = rot
+    pose[:3, 3] = [xy_m[0], xy_m[1], belt_depth_m - z_low]
+    return pose
+
+
+def _footprint_support(mesh: trimesh.Trimesh, pose: np.ndarray, direction: np.ndarray) -> float:
+    """Support function of the object's footprint on the belt (xy) in ``direction`` (unit 2-vector)."""
+    pts = mesh.vertices @ pose[:3, :3].T
+    return float((pts[:, :2] @ direction).max())
+
+
+def _lighting(rng: np.random.Generator) -> Lighting:
+    leds = np.array([[-0.12, -0.08, 0.0], [0.12, -0.08, 0.0], [-0.12, 0.08, 0.0], [0.12, 0.08, 0.0]])
+    leds = leds + rng.normal(0.0, 0.01, leds.shape)
+    # Colour temperature around 6000 K: blue/red balance drifts a little between recordings.
+    t = rng.normal(0.0, 0.04)
+    gains = np.array([1.0 + t, 1.0, 1.0 - t]) * np.exp(rng.normal(0.0, 0.015, 3))
+    return Lighting(leds_m=leds, brightness=float(rng.uniform(0.85, 1.15)), gains=gains,
+                    ambient=float(rng.uniform(0.18, 0.3)))
+
+
+def plan_recording(
+    *,
+    cultivar: str,
+    rng: np.random.Generator,
+    intrinsics: Intrinsics,
+    n_frames: int,
+    camera_height_mm: float,
+    n_neighbours: int,
+    tare: bool,
+    marked_mesh: trimesh.Trimesh | None = None,
+) -> Recording:
+    """Lay out one recording: the marked tuber's path and poses, neighbours touching it, tare, lighting."""
+    belt_depth = (camera_height_mm + BELT_DEPTH_OFFSET_MM) / 1000.0
+    mesh = marked_mesh if marked_mesh is not None else generate_tuber_mesh(cultivar, rng)
+    skin = SkinModel.for_tuber(mesh, cultivar, rng)
+    yaw0 = float(rng.uniform(0.0, 2 * np.pi))
+    pose_centre = _resting_pose(mesh, yaw0, np.zeros(2), belt_depth)
+    z_centre = float(pose_centre[2, 3])
+
+    # Path: centre row from near the bottom to near the top; the tuber may stick out of the image partly.
+    pts = mesh.vertices @ pose_centre[:3, :3].T
+    half_len_px = 0.5 * (pts[:, 1].max() - pts[:, 1].min()) * intrinsics.fy / z_centre
+    margin = 0.6 * half_len_px
+    v_start = intrinsics.height - 1 - margin + rng.uniform(-0.1, 0.1) * half_len_px
+    v_end = margin + rng.uniform(-0.1, 0.1) * half_len_px
+    rows = np.linspace(v_start, v_end, n_frames) + rng.normal(0.0, 1.5, n_frames)
+    u0 = float(rng.uniform(0.3, 0.7) * intrinsics.width)
+    cols = u0 + np.cumsum(rng.normal(0.0, 1.0, n_frames))
+    yaws = yaw0 + np.cumsum(rng.normal(0.0, np.deg2rad(1.2), n_frames))
+    poses = []
+    for row, col, yaw in zip(rows, cols, yaws):
+        x = (col - intrinsics.cx) * z_centre / intrinsics.fx
+        y = (row - intrinsics.cy) * z_centre / intrinsics.fy
+        poses.append(_resting_pose(mesh, float(yaw), np.array([x, y]), belt_depth))
+    y0 = poses[0][1, 3]
+    shift = np.array([p[1, 3] - y0 for p in poses])
+    marked = SceneObject(mesh=mesh, albedo=skin, pose0=poses[0])
+
+    # Neighbours and tare, in belt coordinates at frame 0, placed without overlap (footprint support test).
+    placed: list[tuple[trimesh.Trimesh, np.ndarray]] = [(mesh, poses[0])]
+    others: list[SceneObject] = []
+    z_mid = belt_depth - 0.03
+    x_half = (intrinsics.width / 2) * z_mid / intrinsics.fx
+    y_top = (0 - intrinsics.cy) * z_mid / intrinsics.fy
+    y_bottom = (intrinsics.height - intrinsics.cy) * z_mid / intrinsics.fy - shift[-1]
+    is_field = cultivar in FIELD_CULTIVARS
+    kinds = ["tuber"] * n_neighbours
+    if tare and is_field:
+        kinds += ["clod"] * int(rng.integers(3, 10)) + ["stone"] * int(rng.integers(0, 4))
+    n_touch = min(int(rng.integers(1, 4)), n_neighbours)
+    for i, kind in enumerate(kinds):
+        if kind == "tuber":
+            obj_mesh = generate_tuber_mesh(cultivar, rng, voxel_mm=2.0)
+            albedo: SkinModel | TareModel = SkinModel.for_tuber(obj_mesh, cultivar, rng)
+        else:
+            obj_mesh = generate_tare_mesh(kind, rng)
+            albedo = TareModel.for_object(obj_mesh, rng)
+        yaw = float(rng.uniform(0, 2 * np.pi))
+        for _attempt in range(30):
+            if i < n_touch:  # touching the marked tuber
+                ang = rng.uniform(0, 2 * np.pi)
+                d = np.array([np.cos(ang), np.sin(ang)])
+                probe = _resting_pose(obj_mesh, yaw, np.zeros(2), belt_depth)
+                dist = _footprint_support(mesh, poses[0], d) + _footprint_support(obj_mesh, probe, -d)
+                xy = poses[0][:2, 3] + d * dist * rng.uniform(0.9, 1.0)
+            else:
+                xy = np.array([rng.uniform(-x_half, x_half), rng.uniform(y_top, y_bottom)])
+                xy[0] = 0.6 * xy[0] + 0.4 * poses[0][0, 3]  # crowd around the marked tuber's lane
+            pose = _resting_pose(obj_mesh, yaw, xy, belt_depth)
+            if all(_separated(obj_mesh, pose, m2, p2, allow=0.1 if (i < n_touch and j == 0) else 0.0)
+                   for j, (m2, p2) in enumerate(placed)):
+                placed.append((obj_mesh, pose))
+                others.append(SceneObject(mesh=obj_mesh, albedo=albedo, pose0=pose))
+                break
+    seeds = np.random.SeedSequence(int(rng.integers(0, 2**63))).spawn(n_frames)
+    return Recording(
+        marked=marked, others=others, marked_poses=poses, belt_shift_m=shift, belt_depth_m=belt_depth,
+        belt=BeltModel.random(rng, field=is_field), light=_lighting(rng), frame_seeds=seeds,
+    )
+
+
+def _separated(m1: trimesh.Trimesh, p1: np.ndarray, m2: trimesh.Trimesh, p2: np.ndarray, *, allow: float) -> bool:
+    """Whether two footprints overlap by at most ``allow`` of their support sum along the centre line."""
+    delta = p2[:2, 3] - p1[:2, 3]
+    dist = float(np.linalg.norm(delta))
+    if dist < 1e-9:
+        return False
+    d = delta / dist
+    reach = _footprint_support(m1, p1, d) + _footprint_support(m2, p2, -d)
+    return dist >= reach * (1.0 - allow) * 0.98
+
+
+_RAY_CACHE: dict[Intrinsics, np.ndarray] = {}
+
+
+def _ray_directions(intrinsics: Intrinsics) -> np.ndarray:
+    if intrinsics not in _RAY_CACHE:
+        v, u = np.mgrid[0 : intrinsics.height, 0 : intrinsics.width]
+        d = np.stack(
+            [(u - intrinsics.cx) / intrinsics.fx, (v - intrinsics.cy) / intrinsics.fy, np.ones(u.shape)], axis=-1
+        )
+        _RAY_CACHE[intrinsics] = d.astype(np.float32)
+    return _RAY_CACHE[intrinsics]
+
+
+def _shade(points: np.ndarray, normals: np.ndarray, light: Lighting) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Lambertian shading (ambient + LEDs with inverse-square falloff), Blinn sheen and facing cosine."""
+    view = -points / np.maximum(np.linalg.norm(points, axis=-1, keepdims=True), 1e-9)
+    flip = np.sum(normals * view, axis=-1) < 0
+    normals = np.where(flip[:, None], -normals, normals)
+    facing = np.sum(normals * view, axis=-1)
+    diffuse = np.zeros(len(points), dtype=np.float32)
+    spec = np.zeros(len(points), dtype=np.float32)
+    for led in light.leds_m.astype(np.float32):
+        to_led = led - points
+        dist = np.sqrt(np.sum(to_led * to_led, axis=-1))
+        l_dir = to_led / np.maximum(dist, 1e-6)[:, None]
+        diffuse += np.clip(np.sum(normals * l_dir, axis=-1), 0.0, None) * (0.33 / np.maximum(dist, 0.1)) ** 2
+        half = l_dir + view
+        half /= np.maximum(np.sqrt(np.sum(half * half, axis=-1)), 1e-9)[:, None]
+        spec += np.clip(np.sum(normals * half, axis=-1), 0.0, None) ** 60
+    n = len(light.leds_m)
+    shade = light.ambient + (1.0 - light.ambient) * diffuse / n
+    return shade, spec / n, facing
+
+
+def _belt_strip(rec: Recording, intrinsics: Intrinsics) -> tuple[np.ndarray, float]:
+    """The lit belt as an image strip tall enough for the whole recording, and its pixels per metre of travel.
+
+    The belt is a plane at constant depth facing the camera, so its image just slides up by
+    ``shift * fy / depth`` pixels per frame: render it once, crop per frame.
+    """
+    z_b = rec.belt_depth_m
+    px_per_m = intrinsics.fy / z_b
+    extra = int(np.ceil(-rec.belt_shift_m.min() * px_per_m)) + 2
+    h, w = intrinsics.height + extra, intrinsics.width
+    v, u = np.mgrid[0:h, 0:w].astype(np.float32)
+    x = (u - intrinsics.cx) / intrinsics.fx * z_b
+    y = (v - intrinsics.cy) / intrinsics.fy * z_b
+    albedo = rec.belt.albedo(x.ravel(), y.ravel()).astype(np.float32)
+    # Shading depends on the pixel in the camera, not on the belt position: use the frame-0 geometry.
+    vc, uc = np.mgrid[0 : intrinsics.height, 0 : intrinsics.width].astype(np.float32)
+    pts = np.stack([(uc - intrinsics.cx) / intrinsics.fx * z_b, (vc - intrinsics.cy) / intrinsics.fy * z_b,
+                    np.full(uc.shape, z_b, np.float32)], axis=-1).reshape(-1, 3)
+    normals = np.tile(np.array([[0.0, 0.0, -1.0]], np.float32), (len(pts), 1))
+    shade, _, _ = _shade(pts, normals, rec.light)
+    return albedo.reshape(h, w, 3), shade.reshape(intrinsics.height, intrinsics.width), px_per_m
+
+
+_TONE_LUT = (np.linspace(0.0, 1.0, 4096, dtype=np.float32) ** np.float32(1 / 1.6)).astype(np.float32)
+_VIGNETTE: dict[tuple[int, int], np.ndarray] = {}
+
+
+def _vignette(h: int, w: int) -> np.ndarray:
+    if (h, w) not in _VIGNETTE:
+        x = (np.arange(w, dtype=np.float32) - w / 2) / w
+        y = (np.arange(h, dtype=np.float32)[:, None] - h / 2) / w
+        _VIGNETTE[(h, w)] = (1.0 - 0.35 * (x * x + y * y)).astype(np.float32)
+    return _VIGNETTE[(h, w)]
+
+
+def render_frame(rec: Recording, k: int, intrinsics: Intrinsics) -> RenderedFrame:
+    """Ray cast frame ``k`` of the recording and add sensor noise.
+
+    Rays are cast only where some object can project (the union of the objects' image bounding boxes);
+    every other pixel sees the belt plane, whose depth is exactly ``belt_depth`` (it faces the camera).
+    """
+    rng = np.random.default_rng(rec.frame_seeds[k])
+    if rec.belt_cache is None:
+        rec.belt_cache = _belt_strip(rec, intrinsics)
+    strip, belt_shade, px_per_m = rec.belt_cache
+    h, w = intrinsics.height, intrinsics.width
+    scene = o3d.t.geometry.RaycastingScene()
+    poses = [rec.marked_poses[k]]
+    for obj in rec.others:
+        pose = obj.pose0.copy()
+        pose[1, 3] += rec.belt_shift_m[k]
+        poses.append(pose)
+    objects = [rec.marked] + rec.others
+    cover = np.zeros((h, w), dtype=bool)
+    ids = []
+    for obj, pose in zip(objects, poses):
+        verts = (obj.vertices32 @ pose[:3, :3].T + pose[:3, 3]).astype(np.float32)
+        u = verts[:, 0] * intrinsics.fx / verts[:, 2] + intrinsics.cx
+        v = verts[:, 1] * intrinsics.fy / verts[:, 2] + intrinsics.cy
+        c0, c1 = int(max(np.floor(u.min()) - 1, 0)), int(min(np.ceil(u.max()) + 2, w))
+        r0, r1 = int(max(np.floor(v.min()) - 1, 0)), int(min(np.ceil(v.max()) + 2, h))
+        if c0 >= c1 or r0 >= r1:
+            ids.append(-1)
+            continue
+        cover[r0:r1, c0:c1] = True
+        ids.append(scene.add_triangles(o3d.core.Tensor(verts), o3d.core.Tensor(obj.faces32)))
+    dirs = _ray_directions(intrinsics)
+    rows, cols = np.nonzero(cover)
+    d_sel = dirs[rows, cols]
+    t = np.full((h, w), np.inf, dtype=np.float32)
+    gid = np.full((h, w), -1, dtype=np.int64)
+    normals_sel = np.zeros((0, 3), np.float32)
+    if len(rows):
+        rays = np.concatenate([np.zeros_like(d_sel), d_sel], axis=-1)
+        hit = scene.cast_rays(o3d.core.Tensor(rays))
+        t_sel = hit["t_hit"].numpy()
+        g_sel = hit["geometry_ids"].numpy().astype(np.int64)
+        g_sel[~np.isfinite(t_sel)] = -1
+        t[rows, cols] = t_sel
+        gid[rows, cols] = g_sel
+        normals_sel = hit["primitive_normals"].numpy()
+    on_obj = gid >= 0
+
+    offset = int(round(-rec.belt_shift_m[k] * px_per_m))
+    # Belt pixels: albedo x (shading x vignetting x brightness, fixed in the camera) x colour gains.
+    cam_gain = belt_shade * _vignette(h, w) * np.float32(rec.light.brightness)
+    linear = strip[offset : offset + h] * cam_gain[..., None]
+    facing = np.ones((h, w), dtype=np.float32)
+    if on_obj.any():
+        sel_in_rays = gid[rows, cols] >= 0
+        o_rows, o_cols = rows[sel_in_rays], cols[sel_in_rays]
+        o_gid = gid[o_rows, o_cols]
+        pts = d_sel[sel_in_rays] * t[o_rows, o_cols][:, None]
+        albedo = np.zeros((len(pts), 3), dtype=np.float32)
+        is_tuber = np.zeros(len(pts), dtype=bool)
+        for obj, pose, oid in zip(objects, poses, ids):
+            if oid < 0:
+                continue
+            sel = o_gid == oid
+            if not sel.any():
+                continue
+            local = (pts[sel].astype(np.float64) - pose[:3, 3]) @ pose[:3, :3]
+            albedo[sel] = obj.albedo.albedo(local)
+            is_tuber[sel] = isinstance(obj.albedo, SkinModel)
+        shade, spec, face = _shade(pts, normals_sel[sel_in_rays], rec.light)
+        gain = _vignette(h, w)[o_rows, o_cols] * np.float32(rec.light.brightness)
+        linear[o_rows, o_cols] = (albedo * shade[:, None] + (0.12 * spec * is_tuber)[:, None]) * gain[:, None]
+        facing[o_rows, o_cols] = face
+    linear = linear * rec.light.gains.astype(np.float32)
+    # Tone curve through a lookup table, then sensor noise in 8-bit units.
+    idx = np.clip(linear * np.float32(4095.0), 0, 4095).astype(np.int32)
+    srgb = _TONE_LUT[idx]
+    noisy = srgb * np.float32(255.0) + rng.standard_normal(srgb.shape, dtype=np.float32) * np.float32(2.0)
+    rgb = np.clip(np.rint(noisy), 0, 255).astype(np.uint8)
+
+    mask = (gid == ids[0]) & (ids[0] >= 0)
+    depth_clean = np.where(on_obj, t, np.float32(rec.belt_depth_m))
+    depth_mm = apply_depth_noise(depth_clean, luma=srgb.mean(axis=-1), facing_cos=facing, rng=rng,
+                                 active=on_obj)
+    pose = rec.marked_poses[k]
+    centre_row = float(pose[1, 3] * intrinsics.fy / pose[2, 3] + intrinsics.cy)
+    return RenderedFrame(rgb=rgb, depth_mm=depth_mm, mask=mask, pose=pose, centre_row=centre_row)

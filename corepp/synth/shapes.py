@@ -1,0 +1,302 @@
+"""Irregular, watertight potato tuber meshes drawn from per-cultivar shape statistics.
+
+A tuber is the zero level set of an implicit function: a super-ellipsoid with the cultivar's axes whose
+radius is modulated by low-order smooth noise over directions (asymmetry), a softly flattened resting side,
+small Gaussian eye dents and, now and then, knobs or a pinched (bilobed) waist. It is meshed at about 1 mm
+with marching cubes, centred at its centre of mass and turned into its principal frame (x longest, z
+shortest), then scaled along those axes to the sampled principal extents, so the axis statistics follow the
+target distribution exactly while the irregularity only changes volume, sphericity and convexity.
+
+The sizes come from a Gaussian copula: each axis' marginal is the real data's quantile function
+(5/25/50/75/95 %, log-linearly interpolated, which keeps the real skew), and the axes are correlated
+so that volume and aspect ratio spread like the real ones. The parameters below were calibrated against
+``/work/shared/spec/real-tuber-stats.md`` (see :mod:`corepp.synth.report`) and are frozen here.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import trimesh
+from scipy.special import ndtr
+from skimage.measure import marching_cubes
+
+from corepp.errors import CoreppError
+from corepp.synth import real_stats
+
+__all__ = ["CultivarShape", "CULTIVAR_SHAPES", "generate_tuber_mesh", "sample_extents_mm", "principal_frame"]
+
+_VOXEL_MM = 1.0
+
+
+@dataclass(frozen=True)
+class CultivarShape:
+    """Shape parameters of one cultivar (calibrated, frozen).
+
+    Attributes:
+        rho_major_middle, rho_major_minor, rho_middle_minor: Copula correlations between the axes' log sizes.
+        exponent: Super-ellipsoid exponent (2 = ellipsoid; < 2 pointier ends, > 2 boxier).
+        low_noise: Amplitude of the low-order radial modulation (fraction of the radius).
+        flatten: How far the resting side is cut (fraction of the minor semi-axis).
+        eyes: Range of the number of eye dents.
+        eye_depth_mm: Depth of an eye dent.
+        knob_prob: Probability of one to three knobs.
+        pinch_prob: Probability of a pinched, bilobed (concave) tuber.
+        bump_amp: Amplitude (fraction of the radius) of the mid-frequency bumps and hollows.
+        exponent_size_slope: Change of ``exponent`` per standard deviation of size: larger tubers are fuller,
+            which the real volume quantiles need (volume spreads more than the product of the axes).
+        axis_scale: Multipliers on the (major, middle, minor) marginals, compensating the bias that sorting
+            the middle and minor axis (which are nearly equal) puts into their quantiles.
+    """
+
+    rho_major_middle: float
+    rho_major_minor: float
+    rho_middle_minor: float
+    exponent: float
+    low_noise: float
+    flatten: float
+    eyes: tuple[int, int]
+    eye_depth_mm: float
+    knob_prob: float
+    pinch_prob: float
+    bump_amp: float
+    exponent_size_slope: float = 0.0
+    axis_scale: tuple[float, float, float] = (1.02, 1.04, 1.04)
+
+
+CULTIVAR_SHAPES: dict[str, CultivarShape] = {
+    "Sayaka": CultivarShape(0.90, 0.85, 0.95, 2.00, 0.06, 0.20, (8, 16), 3.0, 0.12, 0.04, 0.06, 0.30,
+                            (1.02, 1.04, 1.04)),
+    "Kitahime": CultivarShape(0.93, 0.93, 0.95, 1.75, 0.05, 0.18, (8, 14), 2.5, 0.06, 0.02, 0.06, 0.60,
+                              (1.0, 1.0, 1.0)),
+    "Corolle": CultivarShape(0.85, 0.85, 0.95, 1.95, 0.09, 0.18, (10, 18), 3.0, 0.10, 0.05, 0.075, 0.10,
+                             (1.0, 1.02, 1.05)),
+}
+
+
+def _check_cultivar(cultivar: str) -> CultivarShape:
+    if cultivar not in CULTIVAR_SHAPES:
+        raise CoreppError(f"unknown cultivar {cultivar!r}; known: {sorted(CULTIVAR_SHAPES)}")
+    return CULTIVAR_SHAPES[cultivar]
+
+
+def _quantile_function(levels: np.ndarray, values: np.ndarray, u: np.ndarray) -> np.ndarray:
+    """Inverse CDF through the given quantiles, linear in (normal score, log value), extrapolated gently."""
+    z_levels = np.sqrt(2.0) * _erfinv(2.0 * levels - 1.0)
+    z = np.sqrt(2.0) * _erfinv(np.clip(2.0 * u - 1.0, -0.999, 0.999))
+    log_v = np.log(values)
+    out = np.interp(z, z_levels, log_v)
+    lo_slope = (log_v[1] - log_v[0]) / (z_levels[1] - z_levels[0])
+    hi_slope = (log_v[-1] - log_v[-2]) / (z_levels[-1] - z_levels[-2])
+    out = np.where(z < z_levels[0], log_v[0] + 0.6 * lo_slope * (z - z_levels[0]), out)
+    out = np.where(z > z_levels[-1], log_v[-1] + 0.6 * hi_slope * (z - z_levels[-1]), out)
+    return np.exp(out)
+
+
+def _erfinv(x: np.ndarray) -> np.ndarray:
+    from scipy.special import erfinv
+
+    return erfinv(x)
+
+
+def sample_extents_mm(cultivar: str, rng: np.random.Generator) -> tuple[np.ndarray, float]:
+    """Principal extents (major, middle, minor) in mm of one tuber of ``cultivar``, sorted descending, and
+    its size score (mean normal score of the axes, about N(0, 1))."""
+    shape = _check_cultivar(cultivar)
+    corr = np.array(
+        [
+            [1.0, shape.rho_major_middle, shape.rho_major_minor],
+            [shape.rho_major_middle, 1.0, shape.rho_middle_minor],
+            [shape.rho_major_minor, shape.rho_middle_minor, 1.0],
+        ]
+    )
+    z = np.linalg.cholesky(corr) @ rng.standard_normal(3)
+    u = ndtr(z)
+    stats = real_stats.REAL_STATS[cultivar]
+    levels = np.asarray(real_stats.QUANTILE_LEVELS)
+    out = np.array(
+        [
+            _quantile_function(levels, np.asarray(stats[name]) * 10.0, np.array([u[i]]))[0] * shape.axis_scale[i]
+            for i, name in enumerate(("major_cm", "middle_cm", "minor_cm"))
+        ]
+    )
+    out = np.sort(out)[::-1]
+    out[1] = min(out[1], out[0] * 0.97)  # never a body of revolution about the major axis
+    return out, float(np.mean(z))
+
+
+def _random_directions(rng: np.random.Generator, n: int) -> np.ndarray:
+    v = rng.standard_normal((n, 3))
+    return v / np.linalg.norm(v, axis=1, keepdims=True)
+
+
+_TABLE_THETA = 121  # polar samples (0..pi) of the radial table; the pole axis is y (away from the tuber's ends)
+_TABLE_PHI = 240  # azimuth samples (0..2pi), wrapping
+
+
+def _table_directions() -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    theta = np.linspace(0.0, np.pi, _TABLE_THETA)
+    phi = np.linspace(0.0, 2 * np.pi, _TABLE_PHI, endpoint=False)
+    t, f = np.meshgrid(theta, phi, indexing="ij")
+    # Pole along +y: y = cos(theta); x, z on the equator circle.
+    return np.sin(t) * np.cos(f), np.cos(t), np.sin(t) * np.sin(f)
+
+
+def _bumps(dx, dy, dz, centres: np.ndarray, amps: np.ndarray, widths: np.ndarray) -> np.ndarray:
+    """Sum of Gaussian bumps in angle: amp * exp(-(1 - cos angle) / width^2)."""
+    out = np.zeros_like(dx)
+    for centre, amp, width in zip(centres, amps, widths):
+        cos = dx * centre[0] + dy * centre[1] + dz * centre[2]
+        out += amp * np.exp(-(1.0 - cos) / (width * width))
+    return out
+
+
+def _radius_table(
+    shape: CultivarShape, semi_mm: np.ndarray, size_score: float, rng: np.random.Generator
+) -> tuple[np.ndarray, np.ndarray]:
+    """Surface radius (mm) as a function of direction on a (theta, phi) table, and the eye directions.
+
+    The tuber is star-shaped about its centre: along each direction d the surface lies at
+    ``R(d) = m(d) / q(d)`` with ``q`` the super-ellipsoid's homogeneous norm and ``m`` the modulation
+    (low-order asymmetry, mid-frequency bumps, knobs, pinch, eye dents), then softly cut by the resting plane.
+    """
+    a, b, c = semi_mm
+    dx, dy, dz = _table_directions()
+    p = float(np.clip(shape.exponent + shape.exponent_size_slope * size_score, 1.5, 2.6))
+    q = (np.abs(dx / a) ** p + np.abs(dy / b) ** p + np.abs(dz / c) ** p) ** (1.0 / p)
+    coef2 = rng.normal(0.0, 1.0, 6)
+    coef3 = rng.normal(0.0, 1.0, 4)
+    low = (
+        coef2[0] * dx * dy + coef2[1] * dy * dz + coef2[2] * dx * dz
+        + coef2[3] * (dx * dx - dy * dy) + coef2[4] * (2 * dz * dz - dx * dx - dy * dy) / 2 + coef2[5] * dx
+        + coef3[0] * dx * dx * dx + coef3[1] * dx * dy * dy + coef3[2] * dx * dz * dz + coef3[3] * dy * dy * dy
+    )
+    m = 1.0 + shape.low_noise * low / 2.0
+    n_bumps = 40
+    m = m + _bumps(
+        dx, dy, dz, _random_directions(rng, n_bumps),
+        rng.normal(0.0, shape.bump_amp, n_bumps), rng.uniform(0.18, 0.35, n_bumps),
+    )
+    if rng.random() < shape.pinch_prob:
+        depth = rng.uniform(0.08, 0.18)
+        centre = rng.uniform(-0.25, 0.25)
+        m = m * (1.0 - depth * np.exp(-((dx - centre) ** 2) / 0.04))
+    n_knobs = int(rng.integers(1, 4)) if rng.random() < shape.knob_prob else 0
+    if n_knobs:
+        m = m + _bumps(
+            dx, dy, dz, _random_directions(rng, n_knobs),
+            rng.uniform(0.06, 0.18, n_knobs), rng.uniform(0.12, 0.25, n_knobs),
+        )
+    radius = m / q
+    n_eyes = int(rng.integers(shape.eyes[0], shape.eyes[1] + 1))
+    eyes = _random_directions(rng, n_eyes)
+    radius = radius - _bumps(
+        dx, dy, dz, eyes,
+        shape.eye_depth_mm * rng.uniform(0.6, 1.4, n_eyes),
+        rng.uniform(2.0, 3.5, n_eyes) / float(np.mean(semi_mm)),
+    )
+    # Flattened resting side (-z): soft minimum with the distance to the plane z = -(1 - flatten) c.
+    with np.errstate(divide="ignore"):
+        r_plane = np.where(dz < -1e-6, (1.0 - shape.flatten) * c / np.maximum(-dz, 1e-6), np.inf)
+    k = 0.08 * c
+    diff = np.clip(r_plane - radius, -10 * k, 10 * k)
+    soft = radius - k * np.log1p(np.exp(-diff / k)) + k * np.log1p(np.exp(-10.0))
+    radius = np.where(np.isfinite(r_plane), np.minimum(soft, radius), radius)
+    return radius, eyes
+
+
+def _implicit(
+    shape: CultivarShape, semi_mm: np.ndarray, size_score: float, rng: np.random.Generator, voxel_mm: float
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The field |p| - R(p/|p|) on a 1 mm grid (negative inside), its grid origin (mm) and eye points (mm)."""
+    from scipy.ndimage import map_coordinates
+
+    table, eyes = _radius_table(shape, semi_mm, size_score, rng)
+    dirs = np.stack(_table_directions(), axis=-1)
+    half = (np.abs(dirs) * table[..., None]).reshape(-1, 3).max(axis=0) + 3.0 * voxel_mm
+    axes = [np.arange(-h, h + voxel_mm, voxel_mm) for h in half]
+    x, y, z = np.meshgrid(*axes, indexing="ij", sparse=True)
+    r = np.sqrt(x * x + y * y + z * z) + 1e-9
+    theta = np.arccos(np.clip(y / r, -1.0, 1.0)) * ((_TABLE_THETA - 1) / np.pi)
+    phi = np.mod(np.arctan2(z, x), 2 * np.pi) * (_TABLE_PHI / (2 * np.pi))
+    # Wrap phi by appending the first column.
+    padded = np.concatenate([table, table[:, :1]], axis=1)
+    coords = np.stack(np.broadcast_arrays(theta, phi)).reshape(2, -1)
+    surface = map_coordinates(padded, coords, order=1, mode="nearest").reshape(r.shape if r.ndim == 3 else theta.shape)
+    field = np.broadcast_to(r, surface.shape) - surface
+    origin = np.array([ax[0] for ax in axes])
+    # Eye points: along each eye direction at the table radius.
+    et = np.arccos(np.clip(eyes[:, 1], -1, 1)) * ((_TABLE_THETA - 1) / np.pi)
+    ep = np.mod(np.arctan2(eyes[:, 2], eyes[:, 0]), 2 * np.pi) * (_TABLE_PHI / (2 * np.pi))
+    er = map_coordinates(padded, np.stack([et, ep]), order=1, mode="nearest")
+    return field, origin, eyes * er[:, None]
+
+
+def principal_frame(mesh: trimesh.Trimesh) -> np.ndarray:
+    """4x4 transform putting ``mesh`` at its centre of mass with principal axes x (longest), y, z (shortest).
+
+    Axis signs are fixed so the transform is a proper rotation and deterministic: x points to the side with the
+    larger third moment, and z to the rounder side (the flatter side lies at -z).
+    """
+    centre = mesh.center_mass
+    inertia = mesh.moment_inertia
+    evals, evecs = np.linalg.eigh(inertia)  # ascending: smallest moment = longest axis first
+    rot = evecs.T.copy()
+    pts = (mesh.vertices - centre) @ rot.T
+    for i in (0,):
+        if np.sum(pts[:, i] ** 3) < 0:
+            rot[i] *= -1
+    pts = (mesh.vertices - centre) @ rot.T
+    # Flatter side: more area close to the extreme plane.
+    zmin, zmax = pts[:, 2].min(), pts[:, 2].max()
+    near_lo = np.count_nonzero(pts[:, 2] < zmin + 2.5e-3 * (zmax - zmin) / 0.05)
+    near_hi = np.count_nonzero(pts[:, 2] > zmax - 2.5e-3 * (zmax - zmin) / 0.05)
+    if near_hi > near_lo:
+        rot[2] *= -1
+    rot[1] = np.cross(rot[2], rot[0])
+    transform = np.eye(4)
+    transform[:3, :3] = rot
+    transform[:3, 3] = -rot @ centre
+    return transform
+
+
+def generate_tuber_mesh(cultivar: str, rng: np.random.Generator, *, voxel_mm: float = _VOXEL_MM) -> trimesh.Trimesh:
+    """One random tuber of ``cultivar``: watertight, metres, centred at its centroid, principal frame.
+
+    ``mesh.metadata["eye_points_m"]`` holds the eye positions (on the surface, same frame), used to darken
+    the skin around them when rendering.
+
+    Args:
+        cultivar: One of :data:`CULTIVAR_SHAPES` (Sayaka, Kitahime, Corolle).
+        rng: The random generator; the same state gives the same mesh.
+        voxel_mm: Marching-cubes cell size; 1 mm for ground truth, coarser is fine for background tubers.
+    """
+    shape = _check_cultivar(cultivar)
+    extents_mm, size_score = sample_extents_mm(cultivar, rng)
+    field, origin, eye_points = _implicit(shape, extents_mm / 2.0, size_score, rng, voxel_mm)
+    verts, faces, _, _ = marching_cubes(field, level=0.0, spacing=(voxel_mm,) * 3)
+    verts = (verts + origin) / 1000.0
+    # marching_cubes orients faces for increasing field = outward here; trimesh wants CCW from outside.
+    mesh = trimesh.Trimesh(vertices=verts, faces=faces[:, ::-1], process=False)
+    mesh.merge_vertices()
+    if mesh.euler_number != 2:  # a stray sub-voxel island: keep the tuber itself
+        mesh = max(mesh.split(only_watertight=False), key=lambda part: len(part.faces))
+    if mesh.volume < 0:
+        mesh.invert()
+    if not mesh.is_watertight:
+        raise CoreppError(f"generated {cultivar} tuber is not watertight (internal error)")
+    transform = principal_frame(mesh)
+    mesh.apply_transform(transform)
+    eye_points = (eye_points / 1000.0) @ transform[:3, :3].T + transform[:3, 3]
+    # Scale along the principal axes to the sampled extents (keeps the axes principal).
+    scale = (extents_mm / 1000.0) / mesh.extents
+    mesh.vertices = mesh.vertices * scale
+    eye_points = eye_points * scale
+    shift = mesh.center_mass
+    mesh.vertices = mesh.vertices - shift
+    eye_points = eye_points - shift
+    idx = np.argmin(((mesh.vertices[None, :, :] - eye_points[:, None, :]) ** 2).sum(-1), axis=1)
+    mesh.metadata["eye_points_m"] = mesh.vertices[idx].copy()
+    mesh.metadata["cultivar"] = cultivar
+    return mesh

@@ -1,0 +1,207 @@
+"""Command-line entry points of the training stages (registered in :mod:`corepp.cli`)."""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+import numpy as np
+
+from corepp.errors import CoreppError
+
+
+def _threads(n: int | None) -> None:
+    if n:
+        import torch
+
+        torch.set_num_threads(n)
+
+
+def _common(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: torch's choice)")
+    p.add_argument("--seed", type=int, default=None, help="override the preset's seed")
+
+
+def train_decoder_main(argv: list[str]) -> int:
+    """``corepp train-decoder --data DIR --out RUN [--preset cpu]``: stage 1 on the train split's meshes."""
+    from corepp.data import open_dataset
+    from corepp.train.config import DECODER_PRESETS, decoder_preset
+    from corepp.train.decoder import train_decoder
+
+    p = argparse.ArgumentParser(prog="corepp train-decoder", description=train_decoder_main.__doc__)
+    p.add_argument("--data", type=Path, required=True, help="dataset root (public or re-organised layout)")
+    p.add_argument("--out", type=Path, required=True, help="run folder (checkpoint, history, exported weights); rerun to resume")
+    p.add_argument("--preset", default="cpu", choices=sorted(DECODER_PRESETS), help="schedule (default: cpu; 'paper' = 1001 epochs)")
+    p.add_argument("--epochs", type=int, default=None)
+    p.add_argument("--latent-size", type=int, default=None)
+    p.add_argument("--augment-copies", type=int, default=None)
+    p.add_argument("--cache", type=Path, default=None, help="SDF sample cache folder (default RUN/sdf_cache)")
+    _common(p)
+    a = p.parse_args(argv)
+    _threads(a.threads)
+    config = decoder_preset(a.preset, epochs=a.epochs, latent_size=a.latent_size, augment_copies=a.augment_copies, seed=a.seed)
+    ds = open_dataset(a.data)
+    result = train_decoder(
+        ds.tubers(split="train"), ds.tubers(split="val"), a.out, config=config, cache_dir=a.cache,
+        data_note=f"{ds.root.name} ({ds.layout} layout), preset {a.preset}",
+    )
+    print(json.dumps({"decoder": str(result.decoder_path), "latents": str(result.latents_path), "best_epoch": result.best_epoch,
+                      "val_chamfer_mm": result.best_val_chamfer_mm, "seconds": round(result.seconds, 1)}, indent=1))
+    return 0
+
+
+def train_encoder_main(argv: list[str]) -> int:
+    """``corepp train-encoder --data DIR --arch corepp|core --decoder D --latents L --out RUN``: stage 2."""
+    from corepp.data import open_dataset
+    from corepp.train.config import ENCODER_PRESETS, encoder_preset
+    from corepp.train.encoder import train_encoder
+
+    p = argparse.ArgumentParser(prog="corepp train-encoder", description=train_encoder_main.__doc__)
+    p.add_argument("--data", type=Path, required=True)
+    p.add_argument("--arch", choices=["corepp", "core"], default="corepp")
+    p.add_argument("--decoder", type=Path, required=True, help="decoder weights (path without .safetensors)")
+    p.add_argument("--latents", type=Path, required=True, help="training latents written by train-decoder")
+    p.add_argument("--out", type=Path, required=True)
+    p.add_argument("--preset", default="cpu", choices=sorted(ENCODER_PRESETS))
+    p.add_argument("--epochs", type=int, default=None)
+    p.add_argument("--frames-per-tuber", type=int, default=None)
+    _common(p)
+    a = p.parse_args(argv)
+    _threads(a.threads)
+    core = a.arch == "core"
+    config = encoder_preset(
+        a.preset, arch=a.arch, epochs=a.epochs, seed=a.seed, frames_per_tuber=a.frames_per_tuber,
+        loss="l1" if core else None, w_contrastive=0.0 if core else None,
+        val_meshing="mcubes" if core else None, val_metric="chamfer" if core else None,
+    )
+    ds = open_dataset(a.data)
+    summary = train_encoder(
+        ds.frames(split="train"), ds.tubers(split="val"), a.decoder, a.latents, a.out, config=config,
+        data_note=f"{ds.root.name} ({ds.layout} layout), preset {a.preset}",
+    )
+    print(json.dumps({"encoder": str(summary["path"]), "best": summary["best"], "seconds": round(summary["seconds"], 1),
+                      "preprocess_failures": summary["failures"]}, indent=1, default=str))
+    return 0
+
+
+def reconstruct_main(argv: list[str]) -> int:
+    """``corepp reconstruct --data DIR --split val --decoder D --out LATENTS``: latents of complete GT shapes."""
+    from corepp import sdf, weights
+    from corepp.data import open_dataset
+    from corepp.train.config import ReconstructConfig
+    from corepp.train.reconstruct import reconstruct_from_samples
+    from corepp.train.shapes import cached_samples, training_meshes
+
+    p = argparse.ArgumentParser(prog="corepp reconstruct", description=reconstruct_main.__doc__)
+    p.add_argument("--data", type=Path, required=True)
+    p.add_argument("--split", default="val")
+    p.add_argument("--decoder", type=Path, default=None, help="default: the shipped decoder")
+    p.add_argument("--out", type=Path, required=True, help="latents file to write (safetensors + manifest)")
+    p.add_argument("--iterations", type=int, default=800)
+    p.add_argument("--cache", type=Path, default=None)
+    _common(p)
+    a = p.parse_args(argv)
+    _threads(a.threads)
+    decoder, _ = weights.load_model(a.decoder or weights.default_paths()["decoder"], expect_architecture="deepsdf-decoder")
+    tubers = open_dataset(a.data).tubers(split=a.split)
+    if not tubers:
+        raise CoreppError(f"split {a.split!r} has no tubers", path=a.data)
+    cache = a.cache or a.out.parent / "sdf_cache"
+    samples = [s for _, _, s in cached_samples(training_meshes(tubers), cache, augment_copies=0, seed=a.seed or 0)]
+    config = ReconstructConfig(iterations=a.iterations, lr_decay_at=a.iterations // 2, seed=a.seed or 0)
+    latents, losses = reconstruct_from_samples(decoder, samples, config=config)
+    import torch
+
+    weights.save_tensors(a.out, {"latents": torch.from_numpy(latents)},
+                         manifest={"tuber_ids": [t.tuber_id for t in tubers], "latent_size": int(latents.shape[1]),
+                                   "kind": "reconstructed-latents", "iterations": a.iterations,
+                                   "final_loss_mean": float(np.mean(losses))})
+    print(f"wrote {len(tubers)} latents to {a.out} (mean final loss {np.mean(losses):.4f})")
+    return 0
+
+
+def complete_cloud_main(argv: list[str]) -> int:
+    """``corepp complete-cloud FILE.ply [--out MESH.ply]``: complete a partial cloud by latent + pose optimisation."""
+    import trimesh
+
+    from corepp import weights
+    from corepp.data import load_partial_cloud
+    from corepp.meshing import MeshingConfig, QueryCube, mesh_sdf
+    from corepp.metrics import mesh_volume_ml
+    from corepp.models import decoder_sdf
+    from corepp.train.config import ReconstructConfig
+    from corepp.train.reconstruct import reconstruct_from_partial
+
+    p = argparse.ArgumentParser(prog="corepp complete-cloud", description=complete_cloud_main.__doc__)
+    p.add_argument("cloud", type=Path, help="partial cloud PLY in camera coordinates (metres), e.g. <id>_pcd_NNN.ply")
+    p.add_argument("--decoder", type=Path, default=None)
+    p.add_argument("--out", type=Path, default=None, help="mesh to write (default: FILE_completed.ply)")
+    p.add_argument("--iterations", type=int, default=800)
+    p.add_argument("--meshing", choices=["hull", "mcubes", "adaptive"], default="adaptive")
+    p.add_argument("--camera-frame", action="store_true", help="write the mesh in camera coordinates (default: mesh frame)")
+    _common(p)
+    a = p.parse_args(argv)
+    _threads(a.threads)
+    decoder, manifest = weights.load_model(a.decoder or weights.default_paths()["decoder"], expect_architecture="deepsdf-decoder")
+    points_m, _ = load_partial_cloud(a.cloud)
+    fit = reconstruct_from_partial(decoder, points_m, config=ReconstructConfig(iterations=a.iterations, lr_decay_at=a.iterations // 2),
+                                   show_progress=True)
+    cube = QueryCube.from_dict(manifest["query_cube"])
+    import torch
+
+    lat = torch.from_numpy(fit.latent)
+    res = mesh_sdf(lambda q: decoder_sdf(decoder, lat, q), cube=cube, config=MeshingConfig(mode=a.meshing))
+    if res.mesh is None:
+        raise CoreppError(f"completion failed: {res.reason}", path=a.cloud)
+    mesh: trimesh.Trimesh = res.mesh.copy()
+    if a.camera_frame:
+        mesh.apply_transform(fit.pose_mesh_to_camera)
+    out = a.out or a.cloud.with_name(a.cloud.stem + "_completed.ply")
+    mesh.export(out)
+    print(f"volume_ml {mesh_volume_ml(res.mesh):.1f}  mesh {out}")
+    return 0
+
+
+def fit_baseline_main(argv: list[str]) -> int:
+    """``corepp fit-baseline --data DIR --out assets/baseline.json``: the oriented-box linear regression.
+
+    Fitted on the train + val frames (as in the paper), on the partial cloud after the same preprocessing
+    (histogram depth filter + mask) the networks see. Frames that fail preprocessing are listed, not dropped
+    silently.
+    """
+    from corepp.baseline import VolumeRegression, partial_cloud_dims_mm
+    from corepp.data import open_dataset
+    from corepp.preprocess import PreprocessConfig, preprocess_frame
+    from tqdm import tqdm
+
+    p = argparse.ArgumentParser(prog="corepp fit-baseline", description=fit_baseline_main.__doc__)
+    p.add_argument("--data", type=Path, required=True)
+    p.add_argument("--out", type=Path, required=True)
+    p.add_argument("--splits", default="train,val")
+    a = p.parse_args(argv)
+    ds = open_dataset(a.data)
+    tubers = [t for s in a.splits.split(",") for t in ds.tubers(split=s.strip())]
+    dims, volumes, failures = [], [], []
+    config = PreprocessConfig()
+    for frame, tuber in tqdm([(f, t) for t in tubers for f in t.frames], desc="partial-cloud boxes", unit="frame"):
+        if tuber.volume_ml is None:
+            failures.append((frame.name, "tuber has no mesh volume"))
+            continue
+        try:
+            img = frame.load()
+            pre = preprocess_frame(img.rgb, img.depth_mm, img.mask, config=config)
+            dims.append(partial_cloud_dims_mm(pre.filtered_depth_mm, frame.intrinsics))
+            volumes.append(tuber.volume_ml)
+        except CoreppError as err:
+            failures.append((frame.name, str(err)))
+    if len(dims) < 4:
+        raise CoreppError(f"only {len(dims)} usable frames to fit the regression", path=a.data)
+    model = VolumeRegression()
+    model.fit(np.asarray(dims, dtype=np.float64), np.asarray(volumes, dtype=np.float64))
+    pred = model.predict(np.asarray(dims, dtype=np.float64))
+    rmse = float(np.sqrt(np.mean((pred - np.asarray(volumes)) ** 2)))
+    model.save(a.out)
+    print(f"fitted on {len(dims)} frames of {len(tubers)} tubers (train RMSE {rmse:.1f} ml); "
+          f"{len(failures)} frames failed preprocessing: {failures[:3]}")
+    return 0

@@ -1,0 +1,167 @@
+"""Training configs and named schedules.
+
+The defaults are the paper's schedule (reference-facts §4). The paper's 1001-epoch decoder run on 2,607 shapes
+takes weeks on a 2-core CPU, so scaled schedules are offered as named presets. They are scaled by *samples
+seen*, not by shrinking the networks: the architectures stay exactly the paper's, only the number of shapes,
+augmented copies, samples per step and epochs change, and learning-rate milestones sit at the same fractions
+of training as in the paper (halving at 30 %, 60 %, 90 %; the encoder's exponential decay reaches the same
+final factor 0.97**100).
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, fields, replace
+from typing import Any, Literal
+
+
+def _from_dict(cls, data: dict[str, Any]):
+    names = {f.name for f in fields(cls)}
+    return cls(**{k: v for k, v in data.items() if k in names})
+
+
+@dataclass(frozen=True)
+class DecoderTrainConfig:
+    """Stage 1: the DeepSDF auto-decoder (decoder + one latent per training shape)."""
+
+    latent_size: int = 32
+    epochs: int = 1001
+    shapes_per_batch: int = 16
+    samples_per_shape: int = 16384  # per shape per step, half positive, half negative
+    samples_kept_per_shape: int = 200_000  # SDF samples cached per shape (the paper keeps 100k pos + 100k neg)
+    augment_copies: int = 10  # augmented copies per training tuber (paper: 10)
+    lr_decoder: float = 5e-4
+    lr_latent: float = 1e-3
+    lr_halve_every: int = 300  # epochs
+    code_reg_lambda: float = 1e-4
+    code_reg_ramp_epochs: int = 100
+    clamp_m: float = 0.01  # DeepSDF's clamp of 0.1 on unit-sphere shapes is ~1 cm on a tuber
+    dropout: float = 0.2
+    snapshot_every: int = 10
+    val_every: int = 10  # epochs between validation (Chamfer of reconstructed val shapes)
+    val_shapes: int = 0  # 0 = all val shapes
+    val_reconstruct_iters: int = 800
+    val_meshing: Literal["hull", "mcubes", "adaptive"] = "adaptive"
+    bf16: bool = True
+    seed: int = 0
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> "DecoderTrainConfig":
+        return _from_dict(cls, data)
+
+
+@dataclass(frozen=True)
+class ReconstructConfig:
+    """Latent optimisation with the decoder frozen (DeepSDF's inference; paper: 800 iterations)."""
+
+    iterations: int = 800
+    lr: float = 0.1
+    lr_decay_at: int = 400  # multiply lr by 0.1 here
+    samples_per_iter: int = 8192
+    clamp_m: float = 0.01
+    code_reg_lambda: float = 1e-4
+    bf16: bool = True
+    seed: int = 0
+    # partial-cloud reconstruction only:
+    free_space_samples: int = 2048  # points on camera rays in front of the observed surface (sdf > 0 there)
+    free_space_weight: float = 0.5
+    pose_lr: float = 0.01
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+
+@dataclass(frozen=True)
+class EncoderTrainConfig:
+    """Stage 2: an image encoder trained onto the frozen decoder's latents."""
+
+    arch: Literal["corepp", "core"] = "corepp"
+    epochs: int = 100
+    batch_size: int = 12
+    lr: float = 1e-4
+    weight_decay: float = 1e-6
+    lr_gamma: float = 0.97  # exponential decay per epoch
+    w_mse: float = 1.0
+    w_contrastive: float = 0.05
+    contrastive_margin: float = 0.5
+    loss: Literal["mse", "l1"] = "mse"  # CoRe used L1
+    rotate_deg: float = 45.0
+    flip: bool = True
+    brightness: float = 0.5
+    saturation: float = 0.5
+    hue: float = 0.1
+    frames_per_tuber: int = 0  # 0 = all frames of each training tuber
+    val_frames_per_tuber: int = 0  # 0 = all; validation frames per val tuber
+    val_meshing: Literal["hull", "mcubes", "adaptive"] = "hull"
+    val_metric: Literal["volume_rmse", "chamfer"] = "volume_rmse"  # CoRe validated with marching cubes + Chamfer
+    bf16: bool = True
+    seed: int = 0
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> "EncoderTrainConfig":
+        return _from_dict(cls, data)
+
+
+DECODER_PRESETS: dict[str, DecoderTrainConfig] = {
+    "paper": DecoderTrainConfig(),
+    # Fits this 2-core CPU in about half an hour on ~110 training tubers: 3 augmented copies, 4,096 samples per
+    # shape per step, 8 shapes per step; milestones at the paper's fractions of training.
+    "cpu": DecoderTrainConfig(
+        epochs=40,
+        shapes_per_batch=8,
+        samples_per_shape=4096,
+        samples_kept_per_shape=60_000,
+        augment_copies=3,
+        lr_halve_every=12,
+        code_reg_ramp_epochs=4,
+        snapshot_every=5,
+        val_every=10,
+        val_shapes=8,
+        val_reconstruct_iters=200,
+    ),
+    # A few steps on a few shapes: used by the tests.
+    "smoke": DecoderTrainConfig(
+        epochs=40,
+        shapes_per_batch=4,
+        samples_per_shape=512,
+        samples_kept_per_shape=8_000,
+        augment_copies=0,
+        lr_halve_every=1000,
+        code_reg_ramp_epochs=1,
+        snapshot_every=20,
+        val_every=20,
+        val_shapes=1,
+        val_reconstruct_iters=20,
+        val_meshing="mcubes",
+    ),
+}
+
+ENCODER_PRESETS: dict[str, EncoderTrainConfig] = {
+    "paper": EncoderTrainConfig(),
+    # ~15 epochs on a frame subset; the decay per epoch is chosen so training ends at the paper's 0.97**100.
+    "cpu": EncoderTrainConfig(epochs=15, lr=3e-4, lr_gamma=0.97 ** (100 / 15), frames_per_tuber=12, val_frames_per_tuber=3),
+    "smoke": EncoderTrainConfig(epochs=2, batch_size=4, frames_per_tuber=2, val_frames_per_tuber=1),
+}
+
+
+def decoder_preset(name: str, **overrides: Any) -> DecoderTrainConfig:
+    """A named decoder schedule with optional field overrides."""
+    from corepp.errors import CoreppError
+
+    if name not in DECODER_PRESETS:
+        raise CoreppError(f"unknown decoder preset {name!r}; choose one of {sorted(DECODER_PRESETS)}")
+    return replace(DECODER_PRESETS[name], **{k: v for k, v in overrides.items() if v is not None})
+
+
+def encoder_preset(name: str, **overrides: Any) -> EncoderTrainConfig:
+    """A named encoder schedule with optional field overrides."""
+    from corepp.errors import CoreppError
+
+    if name not in ENCODER_PRESETS:
+        raise CoreppError(f"unknown encoder preset {name!r}; choose one of {sorted(ENCODER_PRESETS)}")
+    return replace(ENCODER_PRESETS[name], **{k: v for k, v in overrides.items() if v is not None})

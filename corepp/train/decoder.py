@@ -1,0 +1,271 @@
+"""Stage 1: train the DeepSDF decoder together with one latent per training shape (auto-decoder).
+
+Loss = L1 between clamped predicted and clamped true signed distances (in decoder units, i.e. metres divided
+by the decoder's ``coord_scale_m``) + ``code_reg_lambda * min(1, epoch / ramp) * mean ||z||`` (DeepSDF's code
+regulariser). Latents start at N(0, 1/sqrt(L)) with max-norm 1. Decoder and latents have their own Adam
+learning rates, halved every ``lr_halve_every`` epochs.
+
+Every epoch ends with a checkpoint (resume by running the same command again); every ``val_every`` epochs
+the validation shapes are reconstructed with the decoder frozen, meshed and compared with their ground-truth
+points by Chamfer distance; the snapshot with the lowest validation Chamfer distance is exported as the
+decoder weights (``decoder.safetensors``) with the training latents (``train_latents.safetensors``).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from corepp.errors import CoreppError
+from corepp.records import Tuber
+from corepp.train.checkpoint import load_checkpoint, save_checkpoint
+from corepp.train.config import DecoderTrainConfig, ReconstructConfig
+from corepp.train.shapes import ShapeBank, cached_samples, pack_samples, training_meshes
+
+
+@dataclass
+class DecoderTrainResult:
+    """Where the trained decoder went and how it validated."""
+
+    out_dir: Path
+    decoder_path: Path
+    latents_path: Path
+    best_epoch: int
+    best_val_chamfer_mm: float
+    history: list[dict]
+    seconds: float
+
+
+def _autocast(enabled: bool, device: torch.device):
+    return torch.autocast(device.type, dtype=torch.bfloat16, enabled=enabled)
+
+
+def decoder_loss(
+    decoder: torch.nn.Module, latents: torch.Tensor, batch: torch.Tensor, *, clamp_m: float, bf16: bool
+) -> torch.Tensor:
+    """Clamped L1 in decoder units between predicted and true sdf of ``batch`` rows (x, y, z, sdf)."""
+    scale = float(decoder.coord_scale_m)
+    with _autocast(bf16, batch.device):
+        pred = decoder(latents, batch[:, :3])
+    pred = pred.float().clamp(-clamp_m, clamp_m)
+    target = batch[:, 3].clamp(-clamp_m, clamp_m)
+    return (pred - target).abs().mean() / scale
+
+
+def train_decoder(
+    train_tubers: list[Tuber],
+    val_tubers: list[Tuber],
+    out_dir: Path,
+    *,
+    config: DecoderTrainConfig = DecoderTrainConfig(),
+    cache_dir: Path | None = None,
+    data_note: str = "",
+    device: torch.device | None = None,
+) -> DecoderTrainResult:
+    """Train (or resume training) the decoder on the ground-truth meshes of ``train_tubers``.
+
+    Args:
+        train_tubers: Tubers whose meshes are the training shapes (plus augmented copies).
+        val_tubers: Tubers for snapshot selection by Chamfer distance (may be empty: then the last epoch wins).
+        out_dir: Run folder: checkpoint, history and the exported weights land here.
+        config: The schedule (see :mod:`corepp.train.config` for presets).
+        cache_dir: Where SDF samples are cached (default ``out_dir / "sdf_cache"``).
+        data_note: A description of the training data for the weights manifest.
+        device: Default: CUDA when present, else CPU.
+    """
+    from corepp import models, weights
+    from corepp.meshing import QueryCube
+
+    t0 = time.perf_counter()
+    if not train_tubers:
+        raise CoreppError("no training tubers: the decoder needs at least one ground-truth mesh")
+    device = device or models.default_device()
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    cache_dir = Path(cache_dir) if cache_dir is not None else out_dir / "sdf_cache"
+    torch.manual_seed(config.seed)
+
+    meshes = training_meshes(train_tubers)
+    cube = QueryCube.from_meshes([m for _, m in meshes])
+    bank = pack_samples(
+        cached_samples(meshes, cache_dir, augment_copies=config.augment_copies, seed=config.seed),
+        kept_per_shape=config.samples_kept_per_shape,
+        seed=config.seed,
+    )
+    val = _ValidationSet.build(val_tubers, cache_dir, config=config)
+
+    decoder = models.DeepSDFDecoder(latent_size=config.latent_size, dropout=config.dropout).to(device)
+    latents = torch.nn.Embedding(len(bank), config.latent_size, max_norm=1.0).to(device)
+    torch.nn.init.normal_(latents.weight, 0.0, 1.0 / math.sqrt(config.latent_size))
+    optimiser = torch.optim.Adam(
+        [{"params": decoder.parameters(), "lr": config.lr_decoder}, {"params": latents.parameters(), "lr": config.lr_latent}]
+    )
+    history: list[dict] = []
+    start_epoch = 0
+    best = {"epoch": -1, "chamfer_mm": math.inf}
+    ckpt_path = out_dir / "checkpoint.pt"
+    state = load_checkpoint(ckpt_path)
+    if state is not None:
+        if state["names"] != bank.names or state["config"] != config.to_dict():
+            raise CoreppError(
+                "checkpoint was written for other shapes or another config; use a new --out folder or delete it",
+                path=ckpt_path,
+            )
+        decoder.load_state_dict(state["decoder"])
+        latents.load_state_dict(state["latents"])
+        optimiser.load_state_dict(state["optimiser"])
+        start_epoch, history, best = int(state["epoch"]) + 1, list(state["history"]), dict(state["best"])
+        torch.set_rng_state(state["torch_rng"])
+        tqdm.write(f"resuming decoder training at epoch {start_epoch}")
+
+    generator = torch.Generator()
+    steps_per_epoch = max(1, math.ceil(len(bank) / config.shapes_per_batch))
+    bar = tqdm(range(start_epoch, config.epochs), desc="decoder", unit="epoch", initial=start_epoch, total=config.epochs)
+    for epoch in bar:
+        # One random stream per epoch: a resumed run draws exactly what an uninterrupted one would have.
+        generator.manual_seed(config.seed * 100_003 + epoch)
+        factor = 0.5 ** (epoch // config.lr_halve_every)
+        optimiser.param_groups[0]["lr"] = config.lr_decoder * factor
+        optimiser.param_groups[1]["lr"] = config.lr_latent * factor
+        reg_weight = config.code_reg_lambda * min(1.0, (epoch + 1) / max(1, config.code_reg_ramp_epochs))
+        decoder.train()
+        order = torch.randperm(len(bank), generator=generator)
+        losses = []
+        for step in range(steps_per_epoch):
+            idx = order[step * config.shapes_per_batch : (step + 1) * config.shapes_per_batch]
+            if len(idx) == 0:
+                continue
+            batch = bank.draw(idx, config.samples_per_shape, generator).to(device)
+            z = latents(idx.to(device))  # max-norm renormalisation happens here
+            z_rows = z.repeat_interleave(config.samples_per_shape, dim=0)
+            loss = decoder_loss(decoder, z_rows, batch, clamp_m=config.clamp_m, bf16=config.bf16)
+            reg = reg_weight * z.norm(dim=1).mean()
+            optimiser.zero_grad(set_to_none=True)
+            (loss + reg).backward()
+            optimiser.step()
+            losses.append(float(loss.detach()))
+        record = {"epoch": epoch, "loss": float(np.mean(losses)), "lr_decoder": optimiser.param_groups[0]["lr"]}
+        last = epoch == config.epochs - 1
+        if val.tubers and ((epoch + 1) % config.val_every == 0 or last):
+            record.update(val.evaluate(decoder, cube, config=config))
+            if record["val_chamfer_mm"] < best["chamfer_mm"]:
+                best = {"epoch": epoch, "chamfer_mm": record["val_chamfer_mm"]}
+                _save_snapshot(out_dir / "best", decoder, latents, bank)
+        elif not val.tubers and last:
+            best = {"epoch": epoch, "chamfer_mm": math.nan}
+            _save_snapshot(out_dir / "best", decoder, latents, bank)
+        if (epoch + 1) % config.snapshot_every == 0:
+            _save_snapshot(out_dir / "snapshots" / f"epoch_{epoch:04d}", decoder, latents, bank)
+        history.append(record)
+        bar.set_postfix(loss=f"{record['loss']:.4f}", **({"val_cd_mm": f"{record['val_chamfer_mm']:.2f}"} if "val_chamfer_mm" in record else {}))
+        save_checkpoint(
+            ckpt_path,
+            {
+                "epoch": epoch,
+                "names": bank.names,
+                "config": config.to_dict(),
+                "decoder": decoder.state_dict(),
+                "latents": latents.state_dict(),
+                "optimiser": optimiser.state_dict(),
+                "history": history,
+                "best": best,
+                "torch_rng": torch.get_rng_state(),  # dropout draws from it: resume must continue the stream
+            },
+        )
+        (out_dir / "history.json").write_text(json.dumps(history, indent=1))
+    bar.close()
+
+    # Export the best snapshot as shipped-format weights.
+    best_state = weights.load_tensors(out_dir / "best" / "state")[0]
+    decoder.load_state_dict({k[len("decoder.") :]: v for k, v in best_state.items() if k.startswith("decoder.")})
+    train_latents = best_state["latents"]
+    copy0 = [i for i, name in enumerate(bank.names) if "#aug" not in name]
+    manifest = {
+        "training": {
+            "stage": "decoder",
+            "data": data_note,
+            "n_train_tubers": len(train_tubers),
+            "n_shapes": len(bank),
+            "n_val_tubers": len(val.tubers),
+            "schedule": config.to_dict(),
+            "best_epoch": best["epoch"],
+        },
+        "validation": {"chamfer_mm": best["chamfer_mm"]},
+        "query_cube": cube.to_dict(),
+    }
+    decoder_path = out_dir / "decoder"
+    weights.save_model(decoder, decoder_path, manifest=manifest)
+    latents_path = out_dir / "train_latents"
+    weights.save_tensors(
+        latents_path,
+        {"latents": train_latents[copy0].float().contiguous()},
+        manifest={"tuber_ids": [bank.names[i] for i in copy0], "latent_size": config.latent_size, "kind": "train-latents"},
+    )
+    return DecoderTrainResult(
+        out_dir=out_dir,
+        decoder_path=decoder_path,
+        latents_path=latents_path,
+        best_epoch=int(best["epoch"]),
+        best_val_chamfer_mm=float(best["chamfer_mm"]),
+        history=history,
+        seconds=time.perf_counter() - t0,
+    )
+
+
+def _save_snapshot(path: Path, decoder: torch.nn.Module, latents: torch.nn.Embedding, bank: ShapeBank) -> None:
+    from corepp import weights
+
+    tensors = {f"decoder.{k}": v.detach().float().cpu().contiguous() for k, v in decoder.state_dict().items()}
+    tensors["latents"] = latents.weight.detach().float().cpu().contiguous()
+    path.mkdir(parents=True, exist_ok=True)
+    weights.save_tensors(path / "state", tensors, manifest={"names": bank.names, "kind": "decoder-snapshot"})
+
+
+@dataclass
+class _ValidationSet:
+    """Validation shapes: SDF samples for latent reconstruction and GT points for the Chamfer distance."""
+
+    tubers: list[Tuber]
+    samples: list
+    gt_points: list[np.ndarray]
+
+    @classmethod
+    def build(cls, tubers: list[Tuber], cache_dir: Path, *, config: DecoderTrainConfig) -> "_ValidationSet":
+        if config.val_shapes:
+            tubers = tubers[: config.val_shapes]
+        if not tubers:
+            return cls([], [], [])
+        meshes = training_meshes(tubers)
+        samples = [s for _, _, s in cached_samples(meshes, cache_dir, augment_copies=0, seed=config.seed)]
+        return cls(list(tubers), samples, [t.load_gt_points() for t in tubers])
+
+    def evaluate(self, decoder: torch.nn.Module, cube, *, config: DecoderTrainConfig) -> dict:
+        """Reconstruct each val shape's latent with the decoder frozen, mesh it, Chamfer against GT points."""
+        from corepp.meshing import MeshingConfig, mesh_sdf
+        from corepp.metrics import surface_metrics
+        from corepp.models import decoder_sdf
+        from corepp.train.reconstruct import reconstruct_from_samples
+
+        recon = ReconstructConfig(iterations=config.val_reconstruct_iters, lr_decay_at=config.val_reconstruct_iters // 2,
+                                  bf16=config.bf16, seed=config.seed)
+        z, _ = reconstruct_from_samples(decoder, self.samples, config=recon, show_progress=False)
+        chamfers, failures = [], 0
+        for latent, gt in zip(z, self.gt_points):
+            lat = torch.from_numpy(latent)
+            result = mesh_sdf(lambda p: decoder_sdf(decoder, lat, p, dtype="bfloat16" if config.bf16 else "float32"),
+                              cube=cube, config=MeshingConfig(mode=config.val_meshing))
+            if result.mesh is None:
+                failures += 1
+                continue
+            chamfers.append(surface_metrics(result.mesh, gt, n_pred_points=100_000).chamfer_mm)
+        decoder.train()
+        # A failed reconstruction counts as a bad one (not dropped): it gets the cube size as its distance.
+        penalty = [float(cube.half_extent_m * 1000.0)] * failures
+        return {"val_chamfer_mm": float(np.mean(chamfers + penalty)), "val_failures": failures}

@@ -1,0 +1,260 @@
+"""Stage 2: train an image encoder (CoRe++ or CoRe) onto the frozen decoder's latents.
+
+Targets are the auto-decoder latents of the training tubers (copy 0 of each shape), so every frame of a tuber
+has the same target. Loss (CoRe++) = ``w_mse * MSE + w_contrastive * contrastive`` where the contrastive term,
+over the pairs of a batch, pulls latents of the same tuber together (their distance) and pushes different
+tubers apart (``max(0, margin - distance)``), each averaged over its pairs; CoRe used L1 alone. Batches are
+drawn as pairs of frames of the same tuber so the "same tuber" term is never empty.
+
+Each epoch ends with validation on the val split — decode each val frame's latent, mesh it, volume RMSE
+against the ground-truth mesh volume (CoRe: marching cubes + Chamfer distance) — and a checkpoint; the best
+epoch is exported as ``encoder_<arch>.safetensors``.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from corepp.errors import CoreppError
+from corepp.records import Frame, Tuber
+from corepp.train.augment import augment_batch
+from corepp.train.checkpoint import load_checkpoint, save_checkpoint
+from corepp.train.config import EncoderTrainConfig
+
+
+@dataclass
+class PreparedFrames:
+    """Preprocessed network inputs of many frames (float16 to halve memory) and what could not be used."""
+
+    frames: list[Frame]
+    tensors: np.ndarray  # (N, 4, 304, 304) float16
+    failures: list[tuple[str, str]]  # (frame name, reason)
+
+
+def select_frames(frames: list[Frame], per_tuber: int) -> list[Frame]:
+    """``per_tuber`` frames of each tuber, evenly spread over its vertical positions (0 = all)."""
+    if per_tuber <= 0:
+        return list(frames)
+    by_tuber: dict[str, list[Frame]] = {}
+    for f in frames:
+        by_tuber.setdefault(f.tuber_id, []).append(f)
+    out = []
+    for fs in by_tuber.values():
+        fs = sorted(fs, key=lambda f: f.vertical_px)
+        idx = np.unique(np.round(np.linspace(0, len(fs) - 1, min(per_tuber, len(fs)))).astype(int))
+        out += [fs[i] for i in idx]
+    return out
+
+
+def prepare_frames(frames: list[Frame], preprocess_config, *, desc: str = "preprocessing") -> PreparedFrames:
+    """Read and preprocess frames with the one preprocessing function; failures are kept with their reason."""
+    from corepp.preprocess import preprocess_frame
+
+    kept, tensors, failures = [], [], []
+    for frame in tqdm(frames, desc=desc, unit="frame", leave=False):
+        try:
+            images = frame.load()
+            pre = preprocess_frame(images.rgb, images.depth_mm, images.mask, config=preprocess_config)
+        except CoreppError as err:
+            failures.append((frame.name, str(err)))
+            continue
+        kept.append(frame)
+        tensors.append(pre.tensor.astype(np.float16))
+    shape = (0, 4, preprocess_config.size_px, preprocess_config.size_px)
+    return PreparedFrames(kept, np.stack(tensors) if tensors else np.zeros(shape, np.float16), failures)
+
+
+def contrastive_loss(z: torch.Tensor, ids: torch.Tensor, *, margin: float) -> torch.Tensor:
+    """Magistri et al.'s attraction/repulsion loss over the pairs of a batch (each term a mean over its pairs)."""
+    d2 = ((z[:, None, :] - z[None, :, :]) ** 2).sum(-1)
+    dist = torch.sqrt(d2 + 1e-12)
+    same = ids[:, None] == ids[None, :]
+    off_diag = ~torch.eye(len(z), dtype=torch.bool)
+    pos = same & off_diag
+    neg = ~same
+    loss = z.new_zeros(())
+    if pos.any():
+        loss = loss + dist[pos].mean()
+    if neg.any():
+        loss = loss + torch.relu(margin - dist[neg]).mean()
+    return loss
+
+
+def _pair_batches(tuber_index: np.ndarray, batch_size: int, rng: np.random.Generator) -> list[np.ndarray]:
+    """An epoch of batches, each made of pairs of frames of the same tuber (every frame used once)."""
+    by_tuber: dict[int, list[int]] = {}
+    for i, t in enumerate(tuber_index):
+        by_tuber.setdefault(int(t), []).append(i)
+    pairs: list[list[int]] = []
+    for idx in by_tuber.values():
+        idx = list(rng.permutation(idx))
+        if len(idx) % 2:
+            idx.append(int(rng.choice(idx)))
+        pairs += [idx[i : i + 2] for i in range(0, len(idx), 2)]
+    order = rng.permutation(len(pairs))
+    per_batch = max(1, batch_size // 2)
+    return [np.array([j for p in order[i : i + per_batch] for j in pairs[p]]) for i in range(0, len(order), per_batch)]
+
+
+def train_encoder(
+    train_frames: list[Frame],
+    val_tubers: list[Tuber],
+    decoder_path: Path,
+    latents_path: Path,
+    out_dir: Path,
+    *,
+    config: EncoderTrainConfig = EncoderTrainConfig(),
+    preprocess_config=None,
+    data_note: str = "",
+    device: torch.device | None = None,
+) -> dict:
+    """Train (or resume) an encoder; returns a summary with the best epoch and its validation metrics."""
+    from corepp import models, weights
+    from corepp.preprocess import PreprocessConfig
+
+    t_start = time.perf_counter()
+    device = device or models.default_device()
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    preprocess_config = preprocess_config or PreprocessConfig(variant="corepp" if config.arch == "corepp" else "core")
+    torch.manual_seed(config.seed)
+    rng = np.random.default_rng(config.seed)
+
+    decoder, dec_manifest = weights.load_model(decoder_path, expect_architecture="deepsdf-decoder")
+    decoder.to(device).eval()
+    latent_tensors, lat_manifest = weights.load_tensors(latents_path)
+    targets_by_id = dict(zip(lat_manifest["tuber_ids"], latent_tensors["latents"].float().numpy()))
+    latent_size = int(dec_manifest["latent_size"])
+
+    frames = [f for f in select_frames(train_frames, config.frames_per_tuber) if f.tuber_id in targets_by_id]
+    missing = sorted({f.tuber_id for f in train_frames} - set(targets_by_id))
+    if missing:
+        tqdm.write(f"note: {len(missing)} training tubers have no decoder latent and are skipped: {missing[:5]}...")
+    if not frames:
+        raise CoreppError("no training frames with a decoder latent: train the decoder on these tubers first", path=latents_path)
+    train = prepare_frames(frames, preprocess_config, desc="preprocessing train frames")
+    val_frames = select_frames([f for t in val_tubers for f in t.frames], config.val_frames_per_tuber)
+    val = prepare_frames(val_frames, preprocess_config, desc="preprocessing val frames")
+    volumes = {t.tuber_id: t.volume_ml for t in val_tubers}
+    gt_points = {t.tuber_id: t.load_gt_points() for t in val_tubers} if config.val_metric == "chamfer" else {}
+    tuber_names = sorted({f.tuber_id for f in train.frames})
+    tuber_index = np.array([tuber_names.index(f.tuber_id) for f in train.frames])
+    targets = torch.from_numpy(np.stack([targets_by_id[f.tuber_id] for f in train.frames]))
+
+    encoder = models.build_encoder(config.arch, latent_size).to(device)
+    opt = torch.optim.Adam(encoder.parameters(), lr=config.lr, weight_decay=config.weight_decay)
+    sched = torch.optim.lr_scheduler.ExponentialLR(opt, gamma=config.lr_gamma)
+    history: list[dict] = []
+    best = {"epoch": -1, "score": math.inf}
+    start = 0
+    ckpt_path = out_dir / "checkpoint.pt"
+    state = load_checkpoint(ckpt_path)
+    if state is not None:
+        if state["config"] != config.to_dict() or state["frames"] != [f.name for f in train.frames]:
+            raise CoreppError("checkpoint belongs to another config or frame set; use a new --out folder", path=ckpt_path)
+        encoder.load_state_dict(state["encoder"])
+        opt.load_state_dict(state["optimiser"])
+        sched.load_state_dict(state["scheduler"])
+        start, history, best = int(state["epoch"]) + 1, list(state["history"]), dict(state["best"])
+        tqdm.write(f"resuming encoder training at epoch {start}")
+
+    gen = torch.Generator().manual_seed(config.seed)
+    for _ in range(start):  # keep the random streams identical to an uninterrupted run
+        _pair_batches(tuber_index, config.batch_size, rng)
+    bar = tqdm(range(start, config.epochs), desc=f"encoder {config.arch}", unit="epoch", initial=start, total=config.epochs)
+    for epoch in bar:
+        gen.manual_seed(config.seed * 1000 + epoch)
+        encoder.train()
+        losses = []
+        for idx in _pair_batches(tuber_index, config.batch_size, rng):
+            x = torch.from_numpy(train.tensors[idx].astype(np.float32))
+            x = augment_batch(x, gen, config).to(device)
+            y = targets[idx].to(device)
+            with torch.autocast(device.type, dtype=torch.bfloat16, enabled=config.bf16):
+                z = encoder(x)
+            z = z.float()
+            if config.loss == "l1":
+                loss = (z - y).abs().mean()
+            else:
+                loss = config.w_mse * ((z - y) ** 2).mean()
+                if config.w_contrastive:
+                    ids = torch.from_numpy(tuber_index[idx])
+                    loss = loss + config.w_contrastive * contrastive_loss(z, ids, margin=config.contrastive_margin)
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            opt.step()
+            losses.append(float(loss))
+        sched.step()
+        record = {"epoch": epoch, "loss": float(np.mean(losses)), "lr": opt.param_groups[0]["lr"]}
+        record.update(_validate(encoder, decoder, dec_manifest, val, volumes, gt_points, config=config))
+        score = record["val_chamfer_mm"] if config.val_metric == "chamfer" else record["val_volume_rmse_ml"]
+        if score < best["score"]:
+            best = {"epoch": epoch, "score": score, **{k: v for k, v in record.items() if k.startswith("val_")}}
+            (out_dir / "best").mkdir(exist_ok=True)
+            weights.save_model(encoder, out_dir / "best" / f"encoder_{config.arch}", manifest={"training": {"epoch": epoch}}, half=False)
+        history.append(record)
+        bar.set_postfix(loss=f"{record['loss']:.4f}", val=f"{score:.2f}")
+        save_checkpoint(ckpt_path, {
+            "epoch": epoch, "config": config.to_dict(), "frames": [f.name for f in train.frames],
+            "encoder": encoder.state_dict(), "optimiser": opt.state_dict(), "scheduler": sched.state_dict(),
+            "history": history, "best": best,
+        })
+        (out_dir / "history.json").write_text(json.dumps(history, indent=1))
+    bar.close()
+
+    best_encoder, _ = weights.load_model(out_dir / "best" / f"encoder_{config.arch}")
+    manifest = {
+        "preprocess": preprocess_config.to_dict(),
+        "decoder": {"file": Path(decoder_path).name, "sha256": dec_manifest.get("sha256")},
+        "training": {
+            "stage": "encoder", "arch": config.arch, "data": data_note, "n_train_frames": len(train.frames),
+            "n_train_tubers": len(tuber_names), "preprocess_failures": len(train.failures),
+            "n_val_frames": len(val.frames), "schedule": config.to_dict(), "best_epoch": best["epoch"],
+            "seconds": time.perf_counter() - t_start,
+        },
+        "validation": {k: v for k, v in best.items() if k.startswith("val_")},
+    }
+    path = out_dir / f"encoder_{config.arch}"
+    weights.save_model(best_encoder, path, manifest=manifest)
+    (out_dir / "preprocess_failures.json").write_text(json.dumps(train.failures + val.failures, indent=1))
+    return {"path": path, "best": best, "history": history, "seconds": time.perf_counter() - t_start,
+            "failures": len(train.failures) + len(val.failures)}
+
+
+def _validate(encoder, decoder, dec_manifest: dict, val: PreparedFrames, volumes: dict, gt_points: dict, *,
+              config: EncoderTrainConfig) -> dict:
+    """Volume RMSE (and Chamfer for CoRe-style validation) of the val frames' decoded latents."""
+    from corepp.meshing import MeshingConfig, QueryCube, mesh_sdf
+    from corepp.metrics import mesh_volume_ml, surface_metrics
+    from corepp.models import decoder_sdf, encode
+
+    if not val.frames:
+        return {"val_volume_rmse_ml": math.nan}
+    cube = QueryCube.from_dict(dec_manifest["query_cube"])
+    latents = encode(encoder, val.tensors.astype(np.float32))
+    errors, chamfers, failures = [], [], 0
+    dtype = "bfloat16" if config.bf16 else "float32"
+    for frame, z in zip(val.frames, latents):
+        lat = torch.from_numpy(z)
+        res = mesh_sdf(lambda p: decoder_sdf(decoder, lat, p, dtype=dtype), cube=cube, config=MeshingConfig(mode=config.val_meshing))
+        true = volumes.get(frame.tuber_id)
+        if res.mesh is None or true is None:
+            failures += 1
+            errors.append(true or 0.0)  # a failed completion counts as predicting 0 ml: never dropped
+            continue
+        errors.append(mesh_volume_ml(res.mesh, require_watertight=False) - true)
+        if frame.tuber_id in gt_points:
+            chamfers.append(surface_metrics(res.mesh, gt_points[frame.tuber_id], n_pred_points=50_000).chamfer_mm)
+    out = {"val_volume_rmse_ml": float(np.sqrt(np.mean(np.square(errors)))), "val_failures": failures}
+    if gt_points:
+        out["val_chamfer_mm"] = float(np.mean(chamfers)) if chamfers else math.inf
+    encoder.train()
+    return out

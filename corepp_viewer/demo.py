@@ -1,0 +1,119 @@
+"""The built-in demo: a small synthetic test set generated once into a cache folder.
+
+``corepp-viewer`` without ``--data`` serves this. The set is deterministic (fixed seed, fixed size) and
+small enough to generate in about a minute here; it is written to a temporary sibling folder and renamed
+when complete, so an interrupted generation is simply redone next time and never half-read.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import shutil
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Callable
+
+from corepp.errors import CoreppError
+
+_DONE = ".complete"
+
+
+@dataclass(frozen=True)
+class DemoConfig:
+    """The demo set: ``tubers`` test tubers with ``frames_per_tuber`` frames each, from ``seed``."""
+
+    tubers: int = 12
+    frames_per_tuber: int = 12
+    seed: int = 2024
+
+
+def cache_root() -> Path:
+    """``$XDG_CACHE_HOME/corepp`` or ``~/.cache/corepp``."""
+    base = os.environ.get("XDG_CACHE_HOME") or str(Path.home() / ".cache")
+    return Path(base).expanduser() / "corepp"
+
+
+def demo_dir(config: DemoConfig = DemoConfig()) -> Path:
+    """Where the demo set of ``config`` lives: ``<cache>/demo-<version>-<seed>`` (+ size when not default)."""
+    from corepp import __version__
+
+    name = f"demo-{__version__}-{config.seed}"
+    if (config.tubers, config.frames_per_tuber) != (DemoConfig.tubers, DemoConfig.frames_per_tuber):
+        name += f"-{config.tubers}x{config.frames_per_tuber}"
+    return cache_root() / name
+
+
+def ensure_demo_dataset(config: DemoConfig = DemoConfig(), *,
+                        progress: Callable[[float, str], None] | None = None) -> Path:
+    """The demo dataset folder, generated with :func:`corepp.synth.synthesize` on first use.
+
+    Args:
+        config: Size and seed.
+        progress: Called with (percent 0-100, text) while generating (the page's progress bar).
+
+    Raises:
+        CoreppError: The generator is unavailable or failed.
+    """
+    out = demo_dir(config)
+    if (out / _DONE).is_file():
+        return out
+    try:
+        from corepp.synth import SynthConfig, synthesize  # type: ignore[attr-defined]
+    except ImportError as err:
+        raise CoreppError(f"the synthetic generator (corepp.synth.synthesize) is not available: {err}") from err
+    tmp = out.with_name(out.name + ".partial")
+    shutil.rmtree(tmp, ignore_errors=True)
+    tmp.mkdir(parents=True)
+    synth_config = SynthConfig(tubers=config.tubers, seed=config.seed, split="test",
+                               frames_per_tuber=(config.frames_per_tuber, config.frames_per_tuber))
+    stop = _watch(tmp, config.tubers, progress) if progress else None
+    try:
+        synthesize(tmp, synth_config)
+    except Exception as err:
+        raise CoreppError(f"generating the demo dataset failed: {err}", path=tmp) from err
+    finally:
+        if stop is not None:
+            stop()
+    (tmp / _DONE).write_text(json.dumps(asdict(config)))
+    shutil.rmtree(out, ignore_errors=True)
+    tmp.rename(out)
+    return out
+
+
+def _watch(folder: Path, n_tubers: int, progress: Callable[[float, str], None]) -> Callable[[], None]:
+    """Report generation progress by counting the tubers' image folders written so far."""
+    import threading
+
+    from corepp import layout
+
+    event = threading.Event()
+
+    def run() -> None:
+        while not event.wait(1.0):
+            root = folder / layout.IMAGE_DIR
+            n = len([p for p in root.iterdir() if p.is_dir()]) if root.is_dir() else 0
+            progress(100.0 * n / n_tubers, f"generating the demo dataset: tuber {n} of {n_tubers} (once; cached)")
+
+    threading.Thread(target=run, name="demo-progress", daemon=True).start()
+    return event.set
+
+
+def results_dir_for(data: Path, split: str) -> Path:
+    """A cache folder for the evaluation of ``data``/``split`` with the current weights.
+
+    Keyed by the dataset path, the split and the weights' checksums, so new weights never reuse old rows.
+    """
+    from corepp import weights
+
+    h = hashlib.sha256(f"{Path(data).resolve()}|{split}".encode())
+    for name, path in sorted(weights.default_paths().items()):
+        try:
+            h.update(str(weights.read_manifest(path).get("sha256", "")).encode())
+        except Exception:  # noqa: BLE001 - missing weights: the completer reports it; key on the path alone
+            h.update(name.encode())
+    baseline = weights.assets_dir() / "baseline.json"
+    if baseline.is_file():
+        h.update(hashlib.sha256(baseline.read_bytes()).hexdigest().encode())
+    return cache_root() / "results" / h.hexdigest()[:16]

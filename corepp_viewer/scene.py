@@ -1,0 +1,164 @@
+"""Pure array helpers behind the viewer's images and 3D scene (no viser here, so each is testable alone).
+
+Images: the mask outline on the RGB frame, the colourised depth, the network input's RGB and depth parts and
+a colourbar; all ``HxWx3 uint8`` because that is what ``gui.add_image`` takes, downscaled before they go on
+the wire (a 1280x720 PNG per slider step would stall the page).
+
+Geometry: per-vertex distance of a completion to the ground truth (mm) and its colours, the partial cloud
+moved into the mesh frame (by the recording's true pose, or by centroid + ICP registration when there is
+none) and PLY bytes for the download button.
+"""
+
+from __future__ import annotations
+
+import io
+from dataclasses import dataclass
+from typing import Literal
+
+import cv2
+import numpy as np
+
+# Distances at or above this many millimetres get the colormap's last colour (the legend says so).
+DISTANCE_CMAP_MAX_MM = 10.0
+_CMAP = cv2.COLORMAP_TURBO
+
+
+def downscale(image: np.ndarray, *, max_width_px: int = 480) -> np.ndarray:
+    """``image`` shrunk (area interpolation) so that it is at most ``max_width_px`` wide."""
+    h, w = image.shape[:2]
+    if w <= max_width_px:
+        return image
+    scale = max_width_px / w
+    return cv2.resize(image, (max_width_px, max(1, round(h * scale))), interpolation=cv2.INTER_AREA)
+
+
+def rgb_with_mask_outline(rgb: np.ndarray, mask: np.ndarray, *, color: tuple[int, int, int] = (0, 255, 0),
+                          thickness_px: int = 3) -> np.ndarray:
+    """The RGB frame with the tuber mask's outline drawn on it (HxWx3 uint8)."""
+    out = np.ascontiguousarray(rgb[..., :3], dtype=np.uint8).copy()
+    contours, _ = cv2.findContours(mask.astype(np.uint8), cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
+    cv2.drawContours(out, contours, -1, color, thickness_px)
+    return out
+
+
+def colorize(values: np.ndarray, *, valid: np.ndarray | None = None, lo: float | None = None,
+             hi: float | None = None) -> np.ndarray:
+    """A scalar image through the turbo colormap (HxWx3 uint8 RGB); invalid pixels black.
+
+    ``lo``/``hi`` default to the 1st/99th percentile of the valid values, so one hot pixel does not wash
+    the picture out.
+    """
+    v = np.asarray(values, dtype=np.float64)
+    ok = np.isfinite(v) if valid is None else (valid & np.isfinite(v))
+    if not ok.any():
+        return np.zeros((*v.shape, 3), np.uint8)
+    lo = float(np.percentile(v[ok], 1)) if lo is None else lo
+    hi = float(np.percentile(v[ok], 99)) if hi is None else hi
+    scaled = np.clip((v - lo) / max(hi - lo, 1e-9), 0, 1)
+    img = cv2.applyColorMap((scaled * 255).astype(np.uint8), _CMAP)[..., ::-1]
+    img = np.ascontiguousarray(img)
+    img[~ok] = 0
+    return img
+
+
+def colorize_depth(depth_mm: np.ndarray) -> np.ndarray:
+    """Depth in mm (0 = none) as a colour image; near is blue, far is red."""
+    d = np.asarray(depth_mm)
+    return colorize(d.astype(np.float64), valid=d > 0)
+
+
+def network_input_images(tensor: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The 4xSxS network input as two SxSx3 uint8 images: its RGB part and its (colourised) depth part."""
+    t = np.asarray(tensor, dtype=np.float32)
+    rgb = (np.clip(np.transpose(t[:3], (1, 2, 0)), 0, 1) * 255).astype(np.uint8)
+    depth = t[3]
+    valid = depth != 0
+    return np.ascontiguousarray(rgb), colorize(depth, valid=valid if valid.any() else None)
+
+
+def colorbar_image(*, max_mm: float = DISTANCE_CMAP_MAX_MM, width_px: int = 256, height_px: int = 18) -> np.ndarray:
+    """A horizontal legend strip of the distance colormap, 0 mm (left) to ``max_mm`` (right)."""
+    ramp = np.tile(np.linspace(0, 255, width_px).astype(np.uint8), (height_px, 1))
+    return np.ascontiguousarray(cv2.applyColorMap(ramp, _CMAP)[..., ::-1])
+
+
+def distance_colors(distances_mm: np.ndarray, *, max_mm: float = DISTANCE_CMAP_MAX_MM) -> np.ndarray:
+    """Nx3 uint8 colours of distances (0 = blue ... ``max_mm`` and above = dark red)."""
+    scaled = np.clip(np.asarray(distances_mm, dtype=np.float64) / max_mm, 0, 1)
+    return cv2.applyColorMap((scaled * 255).astype(np.uint8)[:, None], _CMAP)[:, 0, ::-1].copy()
+
+
+def vertex_distances_mm(vertices_m: np.ndarray, gt_points_m: np.ndarray) -> np.ndarray:
+    """Distance of each vertex to the nearest ground-truth surface point, in millimetres."""
+    from scipy.spatial import cKDTree
+
+    dist, _ = cKDTree(np.asarray(gt_points_m, dtype=np.float64)).query(np.asarray(vertices_m, dtype=np.float64))
+    return dist * 1000.0
+
+
+def transform_points(points_m: np.ndarray, matrix: np.ndarray) -> np.ndarray:
+    """Apply a 4x4 rigid transform to Nx3 points."""
+    p = np.asarray(points_m, dtype=np.float64)
+    return p @ matrix[:3, :3].T + matrix[:3, 3]
+
+
+@dataclass(frozen=True)
+class Placement:
+    """How the partial cloud was put into the mesh frame.
+
+    Attributes:
+        points_m: Nx3 cloud in the mesh frame.
+        method: ``"pose"`` (the recording's true mesh->camera pose, inverted) or ``"icp"`` (registered to the
+            completion: centroid alignment then point-to-point ICP) or ``"centroid"`` (ICP unavailable/failed).
+        rmse_mm: Mean distance of the placed cloud to the target surface after placement (NaN if unknown).
+    """
+
+    points_m: np.ndarray
+    method: Literal["pose", "icp", "centroid"]
+    rmse_mm: float = float("nan")
+
+
+def place_partial_cloud(points_cam_m: np.ndarray, *, pose_mesh_to_camera: np.ndarray | None,
+                        target_points_m: np.ndarray | None, max_iterations: int = 40) -> Placement:
+    """Move a camera-frame partial cloud into the (canonical) mesh frame.
+
+    With the recording's pose (synthetic data) the inverse pose is exact. Without it (real recordings) the
+    cloud is registered to ``target_points_m`` (points on the completion): centroids are aligned, shifted by
+    the half-depth the camera cannot see (the visible cap's centroid sits above the body's), then refined
+    by point-to-point ICP.
+    """
+    pts = np.asarray(points_cam_m, dtype=np.float64)
+    if pose_mesh_to_camera is not None:
+        return Placement(transform_points(pts, np.linalg.inv(np.asarray(pose_mesh_to_camera, np.float64))), "pose")
+    if target_points_m is None or len(target_points_m) == 0 or len(pts) == 0:
+        return Placement(pts - pts.mean(axis=0) if len(pts) else pts, "centroid")
+    target = np.asarray(target_points_m, dtype=np.float64)
+    init = np.eye(4)
+    init[:3, 3] = target.mean(axis=0) - pts.mean(axis=0)
+    try:
+        import open3d as o3d
+
+        src = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts))
+        dst = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(target))
+        reg = o3d.pipelines.registration.registration_icp(
+            src, dst, 0.01, init, o3d.pipelines.registration.TransformationEstimationPointToPoint(),
+            o3d.pipelines.registration.ICPConvergenceCriteria(max_iteration=max_iterations))
+        return Placement(transform_points(pts, np.asarray(reg.transformation)), "icp", float(reg.inlier_rmse) * 1000)
+    except Exception:  # noqa: BLE001 - registration is a display nicety; fall back to the centroid
+        return Placement(transform_points(pts, init), "centroid")
+
+
+def mesh_ply_bytes(mesh: object) -> bytes:
+    """A trimesh mesh as binary PLY bytes (for ``send_file_download``)."""
+    buf = io.BytesIO()
+    mesh.export(buf, file_type="ply")  # type: ignore[attr-defined]
+    return buf.getvalue()
+
+
+def subsample(points: np.ndarray, colors: np.ndarray | None, *, max_points: int, seed: int = 0
+              ) -> tuple[np.ndarray, np.ndarray | None]:
+    """At most ``max_points`` of a cloud (a fixed random subset, so the same frame looks the same)."""
+    if len(points) <= max_points:
+        return points, colors
+    idx = np.sort(np.random.default_rng(seed).choice(len(points), max_points, replace=False))
+    return points[idx], (colors[idx] if colors is not None else None)

@@ -1,0 +1,586 @@
+"""State the viewer shares between its browser clients: the dataset, the models, caches and the results table.
+
+Every browser client has its own selection (:mod:`corepp_viewer.panels`), but the expensive things are made
+once and shared here: the completers (one per method, loaded lazily), completed frames, loaded frames and
+ground-truth meshes. Each cache sits behind a lock, and each (frame, method) completion is computed once even
+when two clients ask for it at the same time (a per-key lock; the second caller waits for the first).
+
+The evaluation table is computed by :func:`corepp.evaluate.evaluate` in a background thread (resumable
+through its ``rows.jsonl``); while it runs, a monitor thread rebuilds a partial table from the rows written so
+far, so sorting by error and the region chart improve as results come in.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import threading
+import time
+import traceback
+from collections import OrderedDict
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable, Generic, Hashable, TypeVar
+
+import numpy as np
+import pandas as pd
+
+from corepp.errors import CoreppError
+from corepp.records import Frame, FrameImages, Tuber
+
+K = TypeVar("K", bound=Hashable)
+V = TypeVar("V")
+
+NEURAL_METHODS: tuple[str, ...] = ("core", "corepp")
+TABLE_METHODS: tuple[str, ...] = ("corepp", "core", "linear")
+METHOD_TITLES: dict[str, str] = {"corepp": "CoRe++", "core": "CoRe", "linear": "Linear regression"}
+
+
+class LruCache(Generic[K, V]):
+    """A small thread-safe LRU cache whose values are computed once per key (concurrent callers wait).
+
+    Args:
+        max_items: Entries kept; the least recently used is dropped beyond that.
+    """
+
+    def __init__(self, max_items: int) -> None:
+        self.max_items = max_items
+        self._items: OrderedDict[K, V] = OrderedDict()
+        self._lock = threading.Lock()
+        self._key_locks: dict[K, threading.Lock] = {}
+
+    def get(self, key: K, compute: Callable[[], V]) -> V:
+        with self._lock:
+            if key in self._items:
+                self._items.move_to_end(key)
+                return self._items[key]
+            key_lock = self._key_locks.setdefault(key, threading.Lock())
+        with key_lock:
+            with self._lock:
+                if key in self._items:
+                    return self._items[key]
+            value = compute()
+            with self._lock:
+                self._items[key] = value
+                while len(self._items) > self.max_items:
+                    self._items.popitem(last=False)
+                self._key_locks.pop(key, None)
+            return value
+
+    def peek(self, key: K) -> V | None:
+        with self._lock:
+            return self._items.get(key)
+
+    def __len__(self) -> int:
+        with self._lock:
+            return len(self._items)
+
+
+class LatestWorker:
+    """Runs ``fn(value)`` on a background thread for the newest submitted value only (no backlog).
+
+    A slider sends many values while it is dragged; each one replaces the pending one, so the worker
+    always works on what the user asks for now, and finishes with the last value.
+    """
+
+    def __init__(self, fn: Callable[[Any], None], *, name: str = "latest-worker") -> None:
+        self._fn = fn
+        self._cond = threading.Condition()
+        self._pending: list[Any] = []
+        self._busy = False
+        self._closed = False
+        self.errors: list[str] = []
+        self._thread = threading.Thread(target=self._run, name=name, daemon=True)
+        self._thread.start()
+
+    def submit(self, value: Any) -> None:
+        with self._cond:
+            self._pending = [value]
+            self._cond.notify_all()
+
+    def _run(self) -> None:
+        while True:
+            with self._cond:
+                while not self._pending and not self._closed:
+                    self._cond.wait()
+                if self._closed:
+                    return
+                value = self._pending.pop()
+                self._busy = True
+            try:
+                self._fn(value)
+            except Exception:  # noqa: BLE001 - a worker must survive one bad request
+                self.errors.append(traceback.format_exc())
+            finally:
+                with self._cond:
+                    self._busy = False
+                    self._cond.notify_all()
+
+    def wait_idle(self, timeout_s: float = 60.0) -> bool:
+        """Block until nothing is pending or running (True), or the timeout passed (False)."""
+        deadline = time.monotonic() + timeout_s
+        with self._cond:
+            while self._pending or self._busy:
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    return False
+                self._cond.wait(left)
+        return True
+
+    def close(self, *, join_timeout_s: float = 0.0) -> None:
+        """Stop after the current request (waiting up to ``join_timeout_s`` for it to finish)."""
+        with self._cond:
+            self._closed = True
+            self._pending = []
+            self._cond.notify_all()
+        if join_timeout_s > 0 and self._thread is not threading.current_thread():
+            self._thread.join(join_timeout_s)
+
+
+@dataclass
+class FrameResult:
+    """One method's result on one frame, as the viewer shows it.
+
+    Attributes:
+        method: ``corepp``, ``core`` or ``linear``.
+        status: ``ok`` / ``failed``.
+        reason: Failure reason or warnings.
+        volume_ml: Predicted volume or None.
+        mesh: The completion (trimesh, metres, canonical frame) or None.
+        latent: The latent or None.
+        timings_ms: Stage timings.
+        metrics: chamfer_mm, precision, recall, fscore (NaN when unknown).
+        source: ``table`` (from the evaluation results) or ``live`` (computed in the viewer).
+    """
+
+    method: str
+    status: str = "failed"
+    reason: str = ""
+    volume_ml: float | None = None
+    mesh: object | None = None
+    latent: np.ndarray | None = None
+    timings_ms: dict[str, float] = field(default_factory=dict)
+    metrics: dict[str, float] = field(default_factory=dict)
+    vertex_distance_mm: np.ndarray | None = None
+    source: str = "live"
+
+
+@dataclass
+class Progress:
+    """What the background job is doing: ``percent`` 0-100 and a status line."""
+
+    percent: float = 0.0
+    text: str = "starting"
+    done: bool = False
+
+
+class SharedState:
+    """Dataset, models, caches and the evaluation table shared by all clients.
+
+    Args:
+        split: The split shown (``test``).
+        results_dir: Where the evaluation is written / resumed.
+        chamfer_points: Points sampled on a predicted mesh for Chamfer/F-score (viewer: 100k, not the
+            reference's 1M, to keep the background evaluation short).
+        evaluate: Run the evaluation in the background (tests switch it off).
+        interactive_coarse, interactive_target: The adaptive mesher's first and finest grid for the latent
+            slider (8 -> 32: about 10k decoder queries instead of about 40k).
+        fast_meshing: Complete frames with that coarse grid too (quicker pages, slightly coarser meshes).
+    """
+
+    def __init__(self, *, split: str = "test", results_dir: Path, chamfer_points: int = 100_000,
+                 evaluate: bool = True, interactive_coarse: int = 8, interactive_target: int = 32,
+                 fast_meshing: bool = False) -> None:
+        self.split = split
+        self.results_dir = Path(results_dir)
+        self.chamfer_points = chamfer_points
+        self.run_evaluation = evaluate
+        self.interactive_coarse = interactive_coarse
+        self.interactive_target = interactive_target
+        self.fast_meshing = fast_meshing
+        self.dataset = None
+        self.tubers: list[Tuber] = []
+        self.frames_by_name: dict[str, Frame] = {}
+        self.table: pd.DataFrame | None = None
+        self.progress = Progress()
+        self.error: str = ""
+        self._lock = threading.RLock()
+        self._listeners: list[Callable[[str], None]] = []
+        self._completers: dict[str, object] = {}
+        self._completer_errors: dict[str, str] = {}
+        self._completer_lock = threading.Lock()
+        self.images: LruCache[str, FrameImages] = LruCache(64)
+        self.preprocessed: LruCache[tuple[str, str], object] = LruCache(64)
+        self.results: LruCache[tuple[str, str], FrameResult] = LruCache(256)
+        self.meshes: LruCache[str, object] = LruCache(64)
+        self.gt_points_cache: LruCache[str, np.ndarray] = LruCache(64)
+        self.latents: LruCache[str, np.ndarray] = LruCache(256)
+        # Interpolation meshes by (tuber a, tuber b, t in hundredths): the slider's step is 0.01, so once a
+        # pair is prefilled every slider position is a cache hit.
+        self.latent_meshes: LruCache[tuple[str, str, int], tuple[object | None, float | None, str]] = LruCache(1024)
+        self._prefill_pair: tuple[str, str] | None = None
+        self._prefill = LatestWorker(self._prefill_line, name="latent-prefill")
+
+    def close(self) -> None:
+        """Stop the background interpolation prefill (the evaluation thread is a daemon and resumable)."""
+        self._prefill_pair = None
+        self._prefill.close(join_timeout_s=10.0)
+
+    # ------------------------------------------------------------------ listeners
+    def subscribe(self, fn: Callable[[str], None]) -> None:
+        """Call ``fn(event)`` on ``"dataset"`` (data ready), ``"table"`` (results grew), ``"progress"``."""
+        with self._lock:
+            self._listeners.append(fn)
+
+    def unsubscribe(self, fn: Callable[[str], None]) -> None:
+        with self._lock:
+            if fn in self._listeners:
+                self._listeners.remove(fn)
+
+    def _emit(self, event: str) -> None:
+        with self._lock:
+            listeners = list(self._listeners)
+        for fn in listeners:
+            try:
+                fn(event)
+            except Exception:  # noqa: BLE001 - one broken client must not stop the others
+                traceback.print_exc()
+
+    def set_progress(self, percent: float, text: str, *, done: bool = False) -> None:
+        self.progress = Progress(float(np.clip(percent, 0, 100)), text, done)
+        self._emit("progress")
+
+    # ------------------------------------------------------------------ dataset
+    def set_dataset(self, dataset) -> None:
+        """Use ``dataset``'s ``split`` tubers (those with a ground-truth volume)."""
+        tubers = [t for t in dataset.tubers(split=self.split) if t.frames]
+        if not tubers:
+            raise CoreppError(f"no {self.split!r} tubers with frames", path=dataset.root)
+        with self._lock:
+            self.dataset = dataset
+            self.tubers = tubers
+            self.frames_by_name = {f.name: f for t in tubers for f in t.frames}
+        self._load_table_from_disk()
+        self._emit("dataset")
+
+    @property
+    def ready(self) -> bool:
+        return self.dataset is not None
+
+    def tuber(self, tuber_id: str) -> Tuber:
+        for t in self.tubers:
+            if t.tuber_id == tuber_id:
+                return t
+        raise CoreppError(f"unknown tuber {tuber_id!r}")
+
+    def up_vector(self) -> np.ndarray:
+        """The mesh frame's "up" for display: towards the camera of the first frame with a known pose.
+
+        A top-view camera sees the tuber's upper side; showing that side on top makes the partial cloud sit
+        where one expects it. Without poses (real recordings) the canonical frame's +z is used.
+        """
+        for t in self.tubers:
+            for f in t.frames:
+                if f.pose_mesh_to_camera is not None:
+                    towards_camera = -np.asarray(f.pose_mesh_to_camera, np.float64)[:3, :3].T @ [0.0, 0.0, 1.0]
+                    axis = int(np.argmax(np.abs(towards_camera)))
+                    up = np.zeros(3)
+                    up[axis] = np.sign(towards_camera[axis])
+                    return up
+        return np.array([0.0, 0.0, 1.0])
+
+    def cultivars(self) -> list[str]:
+        return sorted({t.cultivar for t in self.tubers if t.cultivar})
+
+    # ------------------------------------------------------------------ models
+    def completer(self, method: str, *, interactive: bool = False):
+        """The shared :class:`corepp.complete.Completer` of ``method`` (loaded on first use).
+
+        ``interactive=True`` gives the CoRe++ decoder under bf16 for the latent slider.
+
+        Raises:
+            CoreppError: The weights are missing or broken (the message is remembered and repeated).
+        """
+        from corepp.complete import Completer, CompleterConfig
+
+        key = f"{method}:interactive" if interactive else method
+        with self._completer_lock:
+            if key in self._completers:
+                return self._completers[key]
+            if key in self._completer_errors:
+                raise CoreppError(self._completer_errors[key])
+            config = (CompleterConfig(method="corepp", meshing="adaptive", dtype="bfloat16") if interactive
+                      else CompleterConfig(method=method, meshing="adaptive"))  # type: ignore[arg-type]
+            try:
+                completer = Completer(config)
+                if self.fast_meshing and completer.decoder is not None:
+                    from corepp.meshing import MeshingConfig
+
+                    completer.meshing = MeshingConfig(mode="adaptive", coarse_resolution=self.interactive_coarse,
+                                                      target_resolution=self.interactive_target)
+            except CoreppError as err:
+                self._completer_errors[key] = f"cannot load the {method} model: {err}"
+                raise CoreppError(self._completer_errors[key]) from err
+            self._completers[key] = completer
+            return completer
+
+    # ------------------------------------------------------------------ per-frame data
+    def frame_images(self, frame: Frame) -> FrameImages:
+        return self.images.get(frame.name, frame.load)
+
+    def preprocess(self, frame: Frame, variant: str = "corepp"):
+        """The frame's preprocessed network input (with the CoRe++ model's config when it loads)."""
+        from corepp.preprocess import PreprocessConfig, preprocess_frame
+
+        def compute():
+            try:
+                config = self.completer(variant).preprocess_config
+            except CoreppError:
+                config = PreprocessConfig(variant=variant)  # type: ignore[arg-type]
+            im = self.frame_images(frame)
+            return preprocess_frame(im.rgb, im.depth_mm, im.mask, config=config)
+
+        return self.preprocessed.get((frame.name, variant), compute)
+
+    def gt_mesh(self, tuber: Tuber):
+        return self.meshes.get(tuber.tuber_id, tuber.load_mesh)
+
+    def gt_points(self, tuber: Tuber) -> np.ndarray:
+        return self.gt_points_cache.get(tuber.tuber_id, tuber.load_gt_points)
+
+    def partial_cloud(self, frame: Frame) -> tuple[np.ndarray, np.ndarray]:
+        """The frame's partial cloud in the camera frame (metres) with its RGB colours (uint8)."""
+        from corepp.camera import depth_to_points
+        from corepp.data import load_partial_cloud
+
+        if frame.pcd_path is not None and Path(frame.pcd_path).is_file():
+            points, colors = load_partial_cloud(frame.pcd_path)
+        else:
+            im = self.frame_images(frame)
+            points, colors = depth_to_points(im.depth_mm, frame.intrinsics, im.mask, im.rgb)
+        if colors is None:
+            colors = np.full((len(points), 3), 0.6)
+        colors = np.asarray(colors)
+        if colors.dtype != np.uint8:
+            colors = (np.clip(colors, 0, 1) * 255).astype(np.uint8)
+        return np.asarray(points), colors
+
+    def result(self, frame: Frame, method: str) -> FrameResult:
+        """``method`` on ``frame``: completed live (cached), with metrics from the table when it has them."""
+        return self.results.get((frame.name, method), lambda: self._compute_result(frame, method))
+
+    def _compute_result(self, frame: Frame, method: str) -> FrameResult:
+        from corepp.metrics import surface_metrics
+
+        from corepp_viewer.scene import vertex_distances_mm
+
+        res = FrameResult(method=method)
+        try:
+            c = self.completer(method).complete(frame)
+        except CoreppError as err:
+            res.reason = str(err)
+            return res
+        except Exception as err:  # noqa: BLE001 - the page shows the reason instead of crashing
+            res.reason = f"{type(err).__name__}: {err}"
+            return res
+        res.status, res.reason, res.volume_ml = c.status, c.reason, c.volume_ml
+        res.mesh, res.latent, res.timings_ms = c.mesh, c.latent, dict(c.timings_ms)
+        res.metrics = {k: math.nan for k in ("chamfer_mm", "precision", "recall", "fscore")}
+        if c.ok and c.mesh is not None:
+            tuber = self.tuber(frame.tuber_id)
+            try:
+                gt = self.gt_points(tuber)
+                res.vertex_distance_mm = vertex_distances_mm(np.asarray(c.mesh.vertices), gt)
+                row = self.table_row(frame, method)
+                if row is not None and math.isfinite(row.get("chamfer_mm", math.nan)):
+                    res.metrics = {k: row[k] for k in res.metrics}
+                    res.source = "table"
+                else:
+                    sm = surface_metrics(c.mesh, gt, n_pred_points=self.chamfer_points, threshold_mm=5.0, seed=0)
+                    res.metrics = {"chamfer_mm": sm.chamfer_mm, "precision": sm.precision, "recall": sm.recall,
+                                   "fscore": sm.fscore}
+            except CoreppError as err:
+                res.reason = (res.reason + "; " if res.reason else "") + f"metrics: {err}"
+        return res
+
+    def latent_of_tuber(self, tuber: Tuber) -> np.ndarray:
+        """The interpolation endpoint of a tuber: the CoRe++ encoder's latent of its most central frame.
+
+        The ground-truth latents of test tubers are not on disk (only training shapes have optimised
+        latents), so the encoder's latent of the frame nearest the image centre stands in for them.
+        """
+        from corepp.models import encode
+
+        def compute() -> np.ndarray:
+            completer = self.completer("corepp")
+            centre = tuber.frames[0].intrinsics.height / 2
+            frame = min(tuber.frames, key=lambda f: abs(f.vertical_px - centre))
+            pre = self.preprocess(frame, "corepp")
+            return np.asarray(encode(completer.encoder, pre.tensor[None].astype(np.float32), batch=1)[0], np.float32)
+
+        return self.latents.get(tuber.tuber_id, compute)
+
+    def decode_interactive(self, latent: np.ndarray) -> tuple[object | None, float | None, str]:
+        """Mesh a latent fast (bf16, coarse adaptive grid) for the interpolation slider."""
+        from corepp.meshing import MeshingConfig, mesh_sdf
+        from corepp.metrics import mesh_volume_ml
+
+        completer = self.completer("corepp", interactive=True)
+        cfg = MeshingConfig(mode="adaptive", coarse_resolution=self.interactive_coarse,
+                            target_resolution=self.interactive_target)
+        res = mesh_sdf(completer.sdf_fn(latent), cube=completer.cube, config=cfg)
+        if not res.ok or res.mesh is None:
+            return None, None, res.reason or "meshing failed"
+        try:
+            return res.mesh, mesh_volume_ml(res.mesh), ""
+        except CoreppError as err:
+            return res.mesh, None, str(err)
+
+    def interpolation_mesh(self, a: str, b: str, t: float) -> tuple[object | None, float | None, str]:
+        """The mesh, volume and failure reason at ``t`` (rounded to 0.01) between tubers ``a`` and ``b``."""
+        from corepp.interpolate import latent_at
+
+        step = int(round(float(np.clip(t, 0, 1)) * 100))
+
+        def compute():
+            za, zb = self.latent_of_tuber(self.tuber(a)), self.latent_of_tuber(self.tuber(b))
+            return self.decode_interactive(latent_at(za, zb, step / 100))
+
+        return self.latent_meshes.get((a, b, step), compute)
+
+    def prefill_interpolation(self, a: str, b: str) -> None:
+        """Mesh the line between ``a`` and ``b`` in the background: the paper's 7 stops first, then every
+        0.01 (a newer pair interrupts an older one)."""
+        self._prefill_pair = (a, b)
+        self._prefill.submit((a, b))
+
+    def _prefill_line(self, pair: tuple[str, str]) -> None:
+        stops = [round(100 * k / 6) for k in range(7)]
+        order = stops + [s for s in range(101) if s not in stops]
+        for step in order:
+            if self._prefill_pair != pair:
+                return
+            try:
+                self.interpolation_mesh(pair[0], pair[1], step / 100)
+            except CoreppError:
+                return
+
+    # ------------------------------------------------------------------ results table
+    def table_row(self, frame: Frame, method: str) -> dict[str, Any] | None:
+        """The results-table metrics of ``method`` on ``frame`` (None when not evaluated yet)."""
+        table = self.table
+        if table is None or f"{method}_status" not in table:
+            return None
+        rows = table[table["frame"] == frame.name]
+        if rows.empty or rows.iloc[0][f"{method}_status"] == "skipped":
+            return None
+        r = rows.iloc[0]
+        out = {"status": r[f"{method}_status"], "reason": r.get(f"{method}_reason", ""),
+               "volume_ml": r.get(f"{method}_volume_ml", math.nan), "true_volume_ml": r["true_volume_ml"],
+               "error_ml": r.get(f"{method}_error_ml", math.nan)}
+        for k in ("chamfer_mm", "precision", "recall", "fscore", "preprocess_ms", "encoder_ms", "decoder_ms",
+                  "meshing_ms", "volume_ms", "total_ms"):
+            out[k] = float(r.get(f"{method}_{k}", math.nan))
+        return out
+
+    def _load_table_from_disk(self) -> None:
+        path = self.results_dir / "frames.parquet"
+        if path.is_file():
+            try:
+                table = pd.read_parquet(path)
+            except Exception:  # noqa: BLE001 - a broken table is recomputed by the evaluation
+                return
+            if set(table["frame"]) >= set(self.frames_by_name):
+                self.table = table
+                self.progress = Progress(100.0, f"results loaded from {path}", True)
+
+    def _partial_table(self) -> tuple[pd.DataFrame, int] | None:
+        from corepp.evaluate import frame_table
+
+        rows_path = self.results_dir / "rows.jsonl"
+        if not rows_path.is_file():
+            return None
+        rows = []
+        for line in rows_path.read_text().splitlines():
+            try:
+                rows.append(json.loads(line))
+            except json.JSONDecodeError:
+                continue
+        if not rows:
+            return None
+        frames = [f for t in self.tubers for f in t.frames]
+        return frame_table(frames, {t.tuber_id: t for t in self.tubers}, rows, TABLE_METHODS), len(rows)
+
+    def evaluate_in_background(self) -> threading.Thread:
+        """Start :func:`corepp.evaluate.evaluate` on a thread, and a monitor that publishes partial tables."""
+        thread = threading.Thread(target=self._evaluate, name="corepp-evaluate", daemon=True)
+        thread.start()
+        return thread
+
+    def _evaluate(self) -> None:
+        from corepp.evaluate import EvaluateConfig, evaluate
+
+        if self.table is not None:
+            self.set_progress(100, "results ready", done=True)
+            return
+        total = sum(len(t.frames) for t in self.tubers) * len(TABLE_METHODS)
+        stop = threading.Event()
+
+        def monitor() -> None:
+            seen = -1
+            while not stop.wait(1.0):
+                try:
+                    got = self._partial_table()
+                except Exception:  # noqa: BLE001 - a half-written file; try again next second
+                    continue
+                if got is None:
+                    continue
+                table, n = got
+                if n != seen:
+                    seen = n
+                    self.table = table
+                    self.set_progress(100 * min(n, total) / total, f"evaluating: {n // len(TABLE_METHODS)} of "
+                                      f"{total // len(TABLE_METHODS)} frames")
+                    self._emit("table")
+
+        watcher = threading.Thread(target=monitor, name="corepp-evaluate-monitor", daemon=True)
+        watcher.start()
+        try:
+            self.set_progress(0, "evaluating the test split in the background (frames complete on demand)")
+            table = evaluate(self.tubers, self.results_dir, progress=False,
+                             config=EvaluateConfig(methods=TABLE_METHODS, chamfer_points=self.chamfer_points))
+            stop.set()
+            watcher.join()
+            self.table = table
+            self.set_progress(100, f"results ready ({len(table)} frames; {self.results_dir})", done=True)
+            self._emit("table")
+        except Exception as err:  # noqa: BLE001 - the viewer keeps working on demand
+            stop.set()
+            self.error = f"evaluation failed: {err}"
+            self.set_progress(self.progress.percent, self.error, done=True)
+
+    # ------------------------------------------------------------------ tuber ordering
+    def tuber_summary(self) -> pd.DataFrame:
+        """One row per tuber: id, cultivar, true volume, size class, CoRe++ mean |error| (NaN if unknown),
+        worst frame (largest |error|, or the most central frame before results exist)."""
+        from corepp.evaluate import size_class
+
+        table = self.table
+        rows = []
+        for t in self.tubers:
+            err = math.nan
+            worst = ""
+            if table is not None and "corepp_error_ml" in table:
+                part = table[(table["tuber_id"] == t.tuber_id)]
+                errs = part["corepp_error_ml"].abs()
+                if errs.notna().any():
+                    err = float(errs.mean())
+                    worst = str(part.loc[errs.idxmax(), "frame"])
+            if not worst:
+                centre = t.frames[0].intrinsics.height / 2
+                worst = min(t.frames, key=lambda f: abs(f.vertical_px - centre)).name
+            rows.append({"tuber_id": t.tuber_id, "cultivar": t.cultivar,
+                         "true_volume_ml": t.volume_ml if t.volume_ml is not None else math.nan,
+                         "size_class": size_class(t.volume_ml), "abs_error_ml": err, "worst_frame": worst,
+                         "n_frames": len(t.frames)})
+        return pd.DataFrame(rows)

@@ -1,0 +1,157 @@
+"""Stage 1 / stage 2 training: a tiny run learns, resumes exactly, exports loadable weights."""
+
+from __future__ import annotations
+
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+import trimesh
+
+from corepp import weights
+from corepp.records import Tuber
+from corepp.train import decoder as dec
+from corepp.train.augment import colour, geometric
+from corepp.train.config import ReconstructConfig, decoder_preset
+from corepp.train.encoder import contrastive_loss, _pair_batches
+from corepp.train.reconstruct import reconstruct_from_partial, reconstruct_from_samples
+
+
+def _tuber(tmp: Path, name: str, radii_m: tuple[float, float, float], split: str) -> Tuber:
+    mesh = trimesh.creation.icosphere(subdivisions=3)
+    mesh.apply_scale(radii_m)
+    path = tmp / f"{name}.obj"
+    mesh.export(path)
+    volume = float(mesh.volume * 1e6)
+    return Tuber(tuber_id=name, cultivar="Sayaka", split=split, volume_ml=volume, volume_water_ml=volume,
+                 length_mm=None, width_mm=None, depth_mm=None, weight_g=None, mesh_path=path, gt_points_path=None)
+
+
+@pytest.fixture(scope="module")
+def shapes(tmp_path_factory):
+    tmp = tmp_path_factory.mktemp("shapes")
+    train = [_tuber(tmp, f"t{i}", r, "train") for i, r in enumerate([(0.045, 0.03, 0.025), (0.035, 0.032, 0.03), (0.05, 0.025, 0.022)])]
+    val = [_tuber(tmp, "v0", (0.04, 0.03, 0.026), "val")]
+    return train, val
+
+
+@pytest.fixture(scope="module")
+def trained(shapes, tmp_path_factory):
+    train, val = shapes
+    out = tmp_path_factory.mktemp("run")
+    config = decoder_preset("smoke")
+    return dec.train_decoder(train, val, out, config=config, cache_dir=out / "cache"), config
+
+
+def test_decoder_loss_decreases_and_exports(trained, shapes):
+    result, _ = trained
+    losses = [h["loss"] for h in result.history]
+    assert np.mean(losses[-5:]) < 0.7 * np.mean(losses[:5]), losses
+    assert any("val_chamfer_mm" in h for h in result.history)
+    model, manifest = weights.load_model(result.decoder_path, expect_architecture="deepsdf-decoder")
+    assert manifest["query_cube"]["half_extent_m"] >= 0.05  # holds the largest training shape (50 mm)
+    lat, lat_manifest = weights.load_tensors(result.latents_path)
+    assert lat_manifest["tuber_ids"] == [t.tuber_id for t in shapes[0]]
+    assert lat["latents"].shape == (3, model.latent_size)
+
+
+def test_decoder_resume_matches_uninterrupted_run(shapes, tmp_path, monkeypatch):
+    train, val = shapes
+    config = decoder_preset("smoke", epochs=4, val_every=100)
+    full = dec.train_decoder(train, [], tmp_path / "full", config=config, cache_dir=tmp_path / "cache")
+
+    calls = {"n": 0}
+    real_save = dec.save_checkpoint
+
+    def interrupting_save(path, state):
+        real_save(path, state)
+        calls["n"] += 1
+        if calls["n"] == 2:
+            raise KeyboardInterrupt  # the machine went away after epoch 2's checkpoint
+
+    monkeypatch.setattr(dec, "save_checkpoint", interrupting_save)
+    with pytest.raises(KeyboardInterrupt):
+        dec.train_decoder(train, [], tmp_path / "resumed", config=config, cache_dir=tmp_path / "cache")
+    monkeypatch.setattr(dec, "save_checkpoint", real_save)
+    resumed = dec.train_decoder(train, [], tmp_path / "resumed", config=config, cache_dir=tmp_path / "cache")
+    assert [h["loss"] for h in resumed.history] == pytest.approx([h["loss"] for h in full.history], rel=1e-6)
+    a, _ = weights.load_tensors(full.latents_path)
+    b, _ = weights.load_tensors(resumed.latents_path)
+    assert torch.allclose(a["latents"], b["latents"])
+
+
+def test_checkpoint_of_other_config_is_refused(shapes, tmp_path):
+    from corepp.errors import CoreppError
+
+    train, _ = shapes
+    config = decoder_preset("smoke", epochs=1, val_every=100)
+    dec.train_decoder(train, [], tmp_path, config=config, cache_dir=tmp_path / "cache")
+    with pytest.raises(CoreppError, match="checkpoint"):
+        dec.train_decoder(train, [], tmp_path, config=replace(config, lr_decoder=1e-3), cache_dir=tmp_path / "cache")
+
+
+def test_reconstruction_fits_better_than_the_mean_shape(trained, shapes):
+    from corepp import sdf
+    from corepp.train.shapes import cached_samples, training_meshes
+
+    result, config = trained
+    model, _ = weights.load_model(result.decoder_path)
+    samples = [s for _, _, s in cached_samples(training_meshes(shapes[1]), result.out_dir / "cache", augment_copies=0, seed=0)]
+    cfg = ReconstructConfig(iterations=40, lr_decay_at=30, samples_per_iter=2048)
+    _, fitted = reconstruct_from_samples(model, samples, config=cfg, show_progress=False)
+    _, mean_shape = reconstruct_from_samples(model, samples, config=replace(cfg, iterations=1, lr=0.0), show_progress=False)
+    assert fitted[0] < mean_shape[0]
+
+
+def test_partial_reconstruction_rejects_bad_clouds(trained):
+    from corepp.errors import CoreppError
+
+    model, _ = weights.load_model(trained[0].decoder_path)
+    with pytest.raises(CoreppError, match="at least 10 points"):
+        reconstruct_from_partial(model, np.zeros((3, 3)))
+    bad = np.random.default_rng(0).normal(size=(50, 3))
+    bad[4, 1] = np.nan
+    with pytest.raises(CoreppError, match="NaN"):
+        reconstruct_from_partial(model, bad)
+
+
+def test_contrastive_loss_attracts_same_and_repels_different_tubers():
+    ids = torch.tensor([0, 0, 1, 1])
+    far = torch.tensor([[0.0, 0.0], [0.0, 0.0], [5.0, 0.0], [5.0, 0.0]])
+    assert float(contrastive_loss(far, ids, margin=0.5)) == pytest.approx(0.0, abs=1e-5)
+    close = torch.tensor([[0.0, 0.0], [1.0, 0.0], [0.1, 0.0], [1.1, 0.0]])
+    assert float(contrastive_loss(close, ids, margin=0.5)) > 0.5
+
+
+def test_pair_batches_use_every_frame_in_same_tuber_pairs():
+    rng = np.random.default_rng(0)
+    tuber_index = np.array([0, 0, 0, 1, 1, 2, 2, 2, 2])
+    batches = _pair_batches(tuber_index, 4, rng)
+    used = np.concatenate(batches)
+    assert set(used.tolist()) == set(range(len(tuber_index)))
+    for b in batches:
+        for i in range(0, len(b), 2):
+            assert tuber_index[b[i]] == tuber_index[b[i + 1]]
+
+
+def test_geometric_augmentation_keeps_channels_aligned():
+    gen = torch.Generator().manual_seed(0)
+    x = torch.zeros(3, 4, 64, 64)
+    x[:, :, 10:30, 20:50] = torch.rand(3, 1, 20, 30)  # the same pattern in all channels
+    y = geometric(x, gen, rotate_deg=45.0, flip=True)
+    for c in range(1, 4):
+        assert torch.equal(y[:, 0], y[:, c])
+    assert not torch.equal(x, y)
+
+
+def test_colour_jitter_touches_rgb_only_and_keeps_background_black():
+    gen = torch.Generator().manual_seed(1)
+    x = torch.zeros(2, 4, 16, 16)
+    x[:, :3, 4:12, 4:12] = 0.5
+    x[:, 3, 4:12, 4:12] = 0.7
+    y = colour(x, gen, brightness=0.5, saturation=0.5, hue=0.1)
+    assert torch.equal(y[:, 3], x[:, 3])
+    assert torch.all(y[:, :3, :4] == 0)
+    assert not torch.allclose(y[:, :3, 4:12, 4:12], x[:, :3, 4:12, 4:12])

@@ -1,0 +1,461 @@
+"""In-process tests of the viewer: drive the GUI handles (setting ``.value`` fires the callbacks) and check what
+the session shows (visible nodes, labels, volumes, images, downloads).
+
+The data is a tiny synthetic set written here (ellipsoid tubers, ray-cast 640x360 frames with true poses),
+independent of the generator's evolving options; the weights are the shipped ones when ``assets/`` (or
+``$COREPP_ASSETS``) has all of them, else smoke weights trained once per session on that set. No test
+depends on the weights being good: they check the viewer's behaviour, not the model's accuracy.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+import os
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from corepp import layout
+from corepp.camera import Intrinsics, save_intrinsics
+
+N_TRAIN, N_VAL, N_TEST, FRAMES = 4, 1, 3, 3
+
+
+def write_tiny_dataset(root: Path, *, seed: int = 0) -> Path:
+    """Ellipsoid tubers in the public layout: meshes, 20k GT points, RGBA+depth frames and true poses."""
+    import cv2
+    import open3d as o3d
+    import trimesh
+
+    from corepp.data import write_points_ply
+
+    rng = np.random.default_rng(seed)
+    cam = Intrinsics(640, 360, 325.0, 325.0, 320.0, 180.0)
+    save_intrinsics(cam, layout.intrinsics_path(root))
+    u, w = np.meshgrid(np.arange(cam.width), np.arange(cam.height))
+    dirs = np.stack([(u - cam.cx) / cam.fx, (w - cam.cy) / cam.fy, np.ones(u.shape)], -1).reshape(-1, 3)
+    rays = np.concatenate([np.zeros_like(dirs), dirs], 1).astype(np.float32)
+    rows = []
+    splits = ["train"] * N_TRAIN + ["val"] * N_VAL + ["test"] * N_TEST
+    for i, split in enumerate(splits):
+        tid = f"V{i:02d}"
+        axes = np.sort(rng.uniform([0.026, 0.021, 0.017], [0.05, 0.034, 0.027]))[::-1]
+        mesh = trimesh.creation.icosphere(subdivisions=3)
+        mesh.vertices = mesh.vertices * axes
+        mesh.export(_mkparent(layout.mesh_path(root, tid)))
+        write_points_ply(layout.gt_points_path(root, tid), trimesh.sample.sample_surface(mesh, 20000, seed=0)[0])
+        vol = mesh.volume * 1e6
+        rows.append({"label": tid, "split": split, "cultivar": ["Alpha", "Beta"][i % 2], "volume_ml": f"{vol:.2f}",
+                     "volume_metashape": f"{vol:.2f}", "x1_length_mm": f"{2000 * axes[0]:.1f}",
+                     "x2_width_mm": f"{2000 * axes[1]:.1f}", "x3_depth_mm": f"{2000 * axes[2]:.1f}"})
+        poses = {}
+        for v in np.linspace(70, 290, FRAMES):
+            yaw = rng.uniform(-0.5, 0.5)
+            z = 0.36 - axes[2]
+            pose = np.eye(4)
+            pose[:3, :3] = [[np.cos(yaw), -np.sin(yaw), 0], [np.sin(yaw), np.cos(yaw), 0], [0, 0, 1]]
+            pose[:3, 3] = [rng.uniform(-0.02, 0.02), (v - cam.cy) / cam.fy * z, z]
+            key = layout.frame_key_for(v)
+            poses[key] = pose.tolist()
+            placed = mesh.copy().apply_transform(pose)
+            scene = o3d.t.geometry.RaycastingScene()
+            scene.add_triangles(o3d.core.Tensor(placed.vertices.astype(np.float32)),
+                                o3d.core.Tensor(placed.faces.astype(np.uint32)))
+            t_hit = scene.cast_rays(o3d.core.Tensor(rays))["t_hit"].numpy().reshape(cam.height, cam.width)
+            mask = np.isfinite(t_hit)
+            depth = np.where(mask, t_hit * 1000, 360.0 + rng.normal(0, 1, t_hit.shape))
+            rgb = np.full((cam.height, cam.width, 3), 90, np.uint8)
+            shade = np.clip(1.3 - (depth - depth[mask].min()) / 40, 0.5, 1.2)[..., None]
+            rgb = np.where(mask[..., None], np.clip(np.array([150, 115, 70]) * shade, 0, 255), rgb).astype(np.uint8)
+            rgba = np.dstack([rgb, mask.astype(np.uint8) * 255])
+            cv2.imwrite(str(_mkparent(layout.rgb_path(root, tid, key))), cv2.cvtColor(rgba, cv2.COLOR_RGBA2BGRA))
+            cv2.imwrite(str(layout.depth_path(root, tid, key)), np.clip(depth, 0, 65535).astype(np.uint16))
+        _mkparent(layout.pose_path(root, tid)).write_text(
+            json.dumps({"tuber_id": tid, "convention": "mesh_to_camera", "frames": poses}))
+    with (root / layout.GROUND_TRUTH_CSV).open("w", newline="") as fh:
+        writer = csv.DictWriter(fh, fieldnames=layout.GROUND_TRUTH_COLUMNS)
+        writer.writeheader()
+        writer.writerows(rows)
+    return root
+
+
+def _mkparent(path: Path) -> Path:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    return path
+
+
+def _shipped_assets() -> Path | None:
+    from corepp import weights
+
+    root = weights.assets_dir()
+    names = ["decoder.json", "encoder_corepp.json", "encoder_core.json", "baseline.json"]
+    return root if all((root / n).is_file() for n in names) else None
+
+
+def train_smoke_weights(data: Path, out: Path) -> Path:
+    """Smoke-preset weights trained on ``data`` (decoder, both encoders, baseline) in ``out``."""
+    import shutil
+
+    from corepp.baseline import VolumeRegression, partial_cloud_dims_mm
+    from corepp.data import open_dataset
+    from corepp.preprocess import preprocess_frame
+    from corepp.train import cli
+
+    run, assets = out / "run", out / "assets"
+    assets.mkdir(parents=True, exist_ok=True)
+    assert cli.train_decoder_main(["--data", str(data), "--out", str(run), "--preset", "smoke", "--epochs", "30",
+                                   "--threads", "2"]) == 0
+    for arch in ("corepp", "core"):
+        assert cli.train_encoder_main(["--data", str(data), "--arch", arch, "--decoder", str(run / "decoder"),
+                                       "--latents", str(run / "train_latents"), "--out", str(out / arch),
+                                       "--preset", "smoke", "--epochs", "2", "--threads", "2"]) == 0
+        for f in (out / arch).glob(f"encoder_{arch}.*"):
+            shutil.copy(f, assets / f.name)
+    for f in run.glob("decoder.*"):
+        shutil.copy(f, assets / f.name)
+    dims, vols = [], []
+    for t in open_dataset(data).tubers(split="train"):
+        for fr in t.frames:
+            im = fr.load()
+            pre = preprocess_frame(im.rgb, im.depth_mm, im.mask)
+            dims.append(partial_cloud_dims_mm(pre.filtered_depth_mm, fr.intrinsics))
+            vols.append(t.volume_ml)
+    VolumeRegression().fit(np.array(dims), np.array(vols)).save(assets / "baseline.json")
+    return assets
+
+
+@pytest.fixture(scope="session")
+def viewer_data(tmp_path_factory) -> Path:
+    return write_tiny_dataset(tmp_path_factory.mktemp("viewer_data"))
+
+
+@pytest.fixture(scope="session")
+def viewer_assets(viewer_data, tmp_path_factory) -> Path:
+    """Shipped weights when complete, else smoke weights (sets ``COREPP_ASSETS`` for the session)."""
+    shipped = _shipped_assets()
+    root = shipped or train_smoke_weights(viewer_data, tmp_path_factory.mktemp("viewer_weights"))
+    old = os.environ.get("COREPP_ASSETS")
+    os.environ["COREPP_ASSETS"] = str(root)
+    yield root
+    if old is None:
+        os.environ.pop("COREPP_ASSETS", None)
+    else:
+        os.environ["COREPP_ASSETS"] = old
+
+
+@pytest.fixture(scope="module")
+def app(viewer_data, viewer_assets, tmp_path_factory):
+    from corepp_viewer.app import ViewerApp, ViewerConfig
+
+    application = ViewerApp(ViewerConfig(data=viewer_data, results=tmp_path_factory.mktemp("viewer_results"),
+                                         port=0, evaluate=False, fast_meshing=True)).start()
+    assert application.wait_ready(60), application.state.error
+    yield application
+    application.stop()
+
+
+@pytest.fixture(scope="module")
+def session(app):
+    from corepp_viewer.panels import ClientSession, HeadlessClient
+
+    s = ClientSession(app.state, HeadlessClient(app.server))
+    assert s.wait_idle(180), s.frame_worker.errors
+    yield s
+    s.close()
+
+
+def _results_table(app):
+    """The evaluation table of the test split built from the viewer's own live results (real numbers)."""
+    from corepp.evaluate import frame_table
+
+    st = app.state
+    rows = []
+    for t in st.tubers:
+        for f in t.frames:
+            for m in ("corepp", "core", "linear"):
+                r = st.result(f, m)
+                rows.append({"frame": f.name, "method": m, "status": r.status, "reason": r.reason,
+                             "volume_ml": r.volume_ml, "n_queries": 0, **{f"{k}_ms": v for k, v in r.timings_ms.items()},
+                             **r.metrics})
+    return frame_table([f for t in st.tubers for f in t.frames], {t.tuber_id: t for t in st.tubers}, rows,
+                       ("corepp", "core", "linear"))
+
+
+# ---------------------------------------------------------------------------------------------- pure helpers
+def test_images_are_uint8_rgb_and_downscaled():
+    from corepp_viewer import scene as sc
+
+    rgb = np.zeros((720, 1280, 3), np.uint8)
+    mask = np.zeros((720, 1280), bool)
+    mask[300:400, 500:700] = True
+    out = sc.downscale(sc.rgb_with_mask_outline(rgb, mask))
+    assert out.shape == (270, 480, 3) and out.dtype == np.uint8
+    assert out[..., 1].max() == 255 and out[..., 0].max() == 0  # a green outline, nothing else
+    depth = np.zeros((720, 1280), np.uint16)
+    depth[mask] = np.linspace(300, 340, mask.sum()).astype(np.uint16)
+    col = sc.colorize_depth(depth)
+    assert col.shape == (720, 1280, 3) and col.dtype == np.uint8
+    assert not col[~mask].any() and col[mask].any()
+    tensor = np.zeros((4, 304, 304), np.float32)
+    tensor[:3] = 0.5
+    tensor[3, 100:200, 100:200] = np.linspace(0.1, 0.9, 100)[None]
+    net_rgb, net_depth = sc.network_input_images(tensor)
+    assert net_rgb.shape == net_depth.shape == (304, 304, 3)
+    assert net_rgb[0, 0, 0] == 127 and not net_depth[0, 0].any() and net_depth[150, 150].any()
+
+
+def test_distance_colours_run_from_blue_to_red():
+    from corepp_viewer import scene as sc
+
+    c = sc.distance_colors(np.array([0.0, sc.DISTANCE_CMAP_MAX_MM, 100.0]))
+    assert c.dtype == np.uint8 and c.shape == (3, 3)
+    assert c[0, 2] > c[0, 0] and c[1, 0] > c[1, 2]  # near = blue, far = red
+    assert (c[1] == c[2]).all()  # clipped at the legend's maximum
+    assert sc.colorbar_image().shape == (18, 256, 3)
+
+
+def test_partial_cloud_placement_inverts_the_pose_and_registers_without_one():
+    from corepp_viewer import scene as sc
+
+    rng = np.random.default_rng(0)
+    surface = rng.normal(size=(3000, 3))
+    surface = 0.03 * surface / np.linalg.norm(surface, axis=1, keepdims=True)
+    top = surface[surface[:, 2] > 0]
+    pose = np.eye(4)
+    c, s = np.cos(0.4), np.sin(0.4)
+    pose[:3, :3] = [[c, -s, 0], [s, c, 0], [0, 0, 1]]
+    pose[:3, 3] = [0.05, -0.1, 0.33]
+    cam = sc.transform_points(top, pose)
+    exact = sc.place_partial_cloud(cam, pose_mesh_to_camera=pose, target_points_m=None)
+    assert exact.method == "pose" and np.allclose(exact.points_m, top, atol=1e-9)
+    shifted = top + [0.2, 0.1, -0.3]  # no pose: registered onto the surface
+    reg = sc.place_partial_cloud(shifted, pose_mesh_to_camera=None, target_points_m=surface)
+    assert reg.method == "icp"
+    assert sc.vertex_distances_mm(reg.points_m, surface).mean() < 3.0
+
+
+def test_latest_worker_drops_stale_requests():
+    from corepp_viewer.state import LatestWorker
+
+    seen = []
+
+    def slow(v):
+        time.sleep(0.05)
+        seen.append(v)
+
+    w = LatestWorker(slow)
+    for v in range(20):
+        w.submit(v)
+    assert w.wait_idle(5)
+    w.close()
+    assert seen[-1] == 19 and len(seen) < 5
+
+
+def test_band_chart_marks_the_best_band():
+    import pandas as pd
+
+    from corepp_viewer import charts
+
+    bands = pd.DataFrame({"band": ["0-100", "100-150", "150-200"], "n_frames": [3, 4, 0],
+                          "corepp_rmse_ml": [9.0, 4.0, math.nan], "corepp_n": [3, 4, 0],
+                          "core_rmse_ml": [12.0, 8.0, math.nan], "core_n": [3, 4, 0]})
+    assert charts.best_band(bands) == "100-150"
+    fig = charts.band_figure(bands, ("corepp", "core"))
+    assert [t.name for t in fig.data][:2] == ["CoRe++", "CoRe"]
+    assert fig.layout.annotations[0].x == "100-150"
+
+
+# ---------------------------------------------------------------------------------------------- the app
+def test_serves_at_once_and_prints_url(viewer_data, viewer_assets, tmp_path):
+    from corepp_viewer.app import ViewerApp, ViewerConfig
+
+    t0 = time.perf_counter()
+    application = ViewerApp(ViewerConfig(data=viewer_data, results=tmp_path, port=0, evaluate=False)).start()
+    try:
+        serving_s = time.perf_counter() - t0
+        assert application.url.startswith("http://127.0.0.1:")
+        assert serving_s < 10
+        assert application.wait_ready(30)
+    finally:
+        application.stop()
+
+
+def test_session_shows_the_frame_and_all_layers(session, app):
+    st = app.state
+    assert session.frame_name in st.frames_by_name
+    assert session.tuber_id == st.frames_by_name[session.frame_name].tuber_id
+    visible = session.visible_nodes()
+    assert {"/compare/partial", "/compare/gt", "/compare/gt_label", "/compare/core_label",
+            "/compare/corepp_label"} <= visible
+    tuber = st.tuber(session.tuber_id)
+    assert session.labels["/compare/gt_label"] == f"ground truth {tuber.volume_ml:.1f} ml"
+    r = st.result(st.frames_by_name[session.frame_name], "corepp")
+    expected = f"CoRe++ {r.volume_ml:.1f} ml" if r.volume_ml is not None else "CoRe++ failed"
+    assert session.labels["/compare/corepp_label"].startswith(expected)
+    if r.mesh is not None:
+        assert "/compare/corepp" in visible
+    assert session.placement_method == "pose"  # synthetic frames carry their true pose
+    assert session.img_rgb.image.shape[2] == 3 and session.img_rgb.image.shape[1] <= 480
+    assert session.img_net_rgb.image.shape == (304, 304, 3)
+    assert "| volume ml |" in session.metrics.content and "computed now" in session.metrics.content
+
+
+def test_layer_toggles_and_layout(session):
+    session.layer["core"].value = False
+    session.layer["partial"].value = False
+    assert session.wait_idle(60)
+    visible = session.visible_nodes()
+    assert "/compare/core" not in visible and "/compare/core_label" not in visible
+    assert "/compare/partial" not in visible and "/compare/gt" in visible
+    session.layer["core"].value = True
+    session.layer["partial"].value = True
+    session.layout.value = "overlaid"
+    assert session.wait_idle(60)
+    assert np.allclose(session.nodes["/compare/gt"].position, 0)
+    session.layout.value = "side by side"
+    session.wireframe.value = True
+    assert session.wait_idle(60)
+    assert session.nodes["/compare/gt"].position[0] < 0
+    if "/compare/corepp" in session.nodes:
+        assert session.nodes["/compare/corepp"].wireframe is True
+    session.wireframe.value = False
+    assert session.wait_idle(60)
+
+
+def test_frame_slider_and_worst_frame(session, app):
+    tuber = app.state.tuber(session.tuber_id)
+    session.frame_slider.value = len(tuber.frames) - 1
+    assert session.wait_idle(120)
+    assert session.frame_name == tuber.frames[-1].name
+    assert f"frame **{tuber.frames[-1].frame_key}**" in session.frame_info.content
+
+
+def test_results_table_sorts_worst_first_and_fills_the_charts(session, app):
+    st = app.state
+    st.table = _results_table(app)
+    st._emit("table")
+    st.progress.done = True
+    session._refresh_tables()
+    per_tuber = st.table.assign(a=st.table["corepp_error_ml"].abs()).groupby("tuber_id")["a"].mean()
+    expected = list(per_tuber.sort_values(ascending=False).index)
+    assert session.tuber_order() == expected
+    session.sort_by.value = "volume"
+    vols = {t.tuber_id: t.volume_ml for t in st.tubers}
+    assert session.tuber_order() == sorted(vols, key=lambda k: -vols[k])
+    session.cultivar.value = "Beta"
+    assert all(st.tuber(t).cultivar == "Beta" for t in session.tuber_order())
+    session.cultivar.value = "all"
+    session.sort_by.value = "error"
+    worst = expected[0]
+    session.select_tuber(worst)
+    session.select_worst_frame()
+    assert session.wait_idle(120)
+    frames = st.table[st.table["tuber_id"] == worst]
+    assert session.frame_name == frames.loc[frames["corepp_error_ml"].abs().idxmax(), "frame"]
+    assert "results table" in session.metrics.content
+    fig = session.band_plot.figure
+    assert {t.name for t in fig.data} >= {"CoRe++", "CoRe", "Linear regression"}
+    assert "Best CoRe++ band" in session.size_md.content and "Cultivars" in session.cultivar_md.content
+
+
+def test_latent_slider_updates_mesh_and_volume(session, app):
+    session.scene_mode.value = "interpolation"
+    assert session.wait_idle(120)
+    visible = session.visible_nodes()
+    assert not any(n.startswith("/compare/") for n in visible)
+    assert {"/latent/gt_a", "/latent/gt_b", "/latent/label"} <= visible
+    by_vol = sorted(app.state.tubers, key=lambda t: t.volume_ml)
+    assert (session.end_a.value, session.end_b.value) == (by_vol[0].tuber_id, by_vol[-1].tuber_id)
+    labels = []
+    for t in (0.0, 1.0):
+        session.t_slider.value = t
+        assert session.wait_idle(120)
+        assert session.latent_t == t
+        labels.append(session.labels["/latent/label"])
+        assert labels[-1].startswith(f"t = {t:.2f}:")
+    assert labels[0] != labels[1]
+    session.stop_slider.value = 1
+    assert session.wait_idle(60)
+    assert session.latent_t == 0.0
+    session.stop_slider.value = 7
+    assert session.wait_idle(60) and session.latent_t == 1.0
+    session.show_ends.value = False
+    assert "/latent/gt_a" not in session.visible_nodes()
+    session.scene_mode.value = "comparison"
+    assert "/compare/gt" in session.visible_nodes()
+
+
+def test_exports_mesh_and_csv(session, app):
+    session.download_csv()
+    name, content = session.client.downloads[-1]
+    assert name == "corepp_results.csv" and content.decode().startswith("tuber_id,")
+    session.download_mesh()
+    r = app.state.results.peek((session.frame_name, "corepp"))
+    if r is not None and r.mesh is not None:
+        name, content = session.client.downloads[-1]
+        assert name == f"{session.frame_name}_corepp.ply" and content.startswith(b"ply")
+    else:
+        assert session.client.notifications
+
+
+def test_two_clients_keep_their_own_selection(app, session):
+    from corepp_viewer.panels import ClientSession, HeadlessClient
+
+    other = ClientSession(app.state, HeadlessClient(app.server))
+    try:
+        assert other.wait_idle(120)
+        ids = other.tuber_order()
+        target = next(t for t in ids if t != session.tuber_id)
+        before = session.tuber_id
+        other.select_tuber(target)
+        assert other.wait_idle(120)
+        assert other.tuber_id == target and session.tuber_id == before
+    finally:
+        other.close()
+
+
+def test_failed_model_shows_reason_not_crash(viewer_data, tmp_path, monkeypatch):
+    from corepp_viewer.app import ViewerApp, ViewerConfig
+    from corepp_viewer.panels import ClientSession, HeadlessClient
+
+    monkeypatch.setenv("COREPP_ASSETS", str(tmp_path / "no_weights"))
+    application = ViewerApp(ViewerConfig(data=viewer_data, results=tmp_path / "r", port=0, evaluate=False)).start()
+    try:
+        assert application.wait_ready(30)
+        s = ClientSession(application.state, HeadlessClient(application.server))
+        assert s.wait_idle(60) and not s.frame_worker.errors
+        assert s.labels["/compare/corepp_label"].startswith("CoRe++ failed: cannot load the corepp model")
+        assert "/compare/gt" in s.visible_nodes() and "/compare/partial" in s.visible_nodes()
+        s.scene_mode.value = "interpolation"
+        assert s.wait_idle(60)
+        assert "failed" in s.labels["/latent/label"]
+        s.close()
+    finally:
+        application.stop()
+
+
+def test_cli_rejects_missing_data_folder(tmp_path, capsys):
+    from corepp_viewer.app import main
+
+    assert main(["--data", str(tmp_path / "nope")]) == 1
+    assert "does not exist" in capsys.readouterr().err
+
+
+@pytest.mark.slow
+def test_background_evaluation_fills_the_table(viewer_data, viewer_assets, tmp_path):
+    from corepp_viewer.app import ViewerApp, ViewerConfig
+
+    application = ViewerApp(ViewerConfig(data=viewer_data, results=tmp_path, port=0, chamfer_points=5000)).start()
+    try:
+        deadline = time.monotonic() + 600
+        while not application.state.progress.done and time.monotonic() < deadline:
+            time.sleep(0.5)
+        st = application.state
+        assert st.progress.percent == 100 and st.table is not None and not st.error
+        assert len(st.table) == N_TEST * FRAMES and (tmp_path / "frames.parquet").is_file()
+    finally:
+        application.stop()
