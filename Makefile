@@ -21,3 +21,29 @@ test: deps
 # The quick loop while developing: no slow or browser tests.
 test-fast:
 	$(PY) -m pytest -q -m "not slow and not browser"
+
+# ---------------------------------------------------------------------------------------------------------
+# How the shipped weights in assets/ were made (fixed seeds; about 1.5 h on a quiet 2-core CPU).
+# Train data: 160 synthetic tubers (seed 1, 70/15/15 split); held-out test set: 51 tubers (seed 7).
+RUNS ?= runs
+THREADS ?= 2
+
+.PHONY: weights evaluate-test
+$(RUNS)/train/ground_truth.csv:
+	corepp synth $(RUNS)/train --tubers 160 --seed 1 --frames-per-tuber 12 16 --workers 2
+$(RUNS)/test51/ground_truth.csv:
+	corepp synth $(RUNS)/test51 --tubers 51 --seed 7 --split test --workers 2
+
+weights: $(RUNS)/train/ground_truth.csv
+	corepp train-decoder --data $(RUNS)/train --out $(RUNS)/decoder --preset cpu --threads $(THREADS)
+	corepp train-encoder --data $(RUNS)/train --arch corepp --decoder $(RUNS)/decoder/decoder \
+		--latents $(RUNS)/decoder/train_latents --out $(RUNS)/enc_corepp --preset cpu --threads $(THREADS)
+	corepp train-encoder --data $(RUNS)/train --arch core --decoder $(RUNS)/decoder/decoder \
+		--latents $(RUNS)/decoder/train_latents --out $(RUNS)/enc_core --preset cpu --threads $(THREADS)
+	corepp fit-baseline --data $(RUNS)/train --out assets/baseline.json
+	cp $(RUNS)/decoder/decoder.safetensors $(RUNS)/decoder/decoder.json assets/
+	cp $(RUNS)/enc_corepp/encoder_corepp.safetensors $(RUNS)/enc_corepp/encoder_corepp.json assets/
+	cp $(RUNS)/enc_core/encoder_core.safetensors $(RUNS)/enc_core/encoder_core.json assets/
+
+evaluate-test: $(RUNS)/test51/ground_truth.csv
+	corepp evaluate --data $(RUNS)/test51 --split test --out $(RUNS)/results_test51 --chamfer-points 200000

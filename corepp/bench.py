@@ -100,7 +100,7 @@ def cli_main(argv: list[str]) -> int:
     a = p.parse_args(argv)
     if a.threads:
         torch.set_num_threads(a.threads)
-    tubers = open_dataset(a.data).tubers(split=a.split)
+    tubers = open_dataset(a.data).tubers(split=a.split, require_ground_truth=True)
     frames_all = [f for t in tubers for f in t.frames]
     idx = np.unique(np.linspace(0, len(frames_all) - 1, min(a.frames, len(frames_all))).astype(int))
     frames = [frames_all[i] for i in idx]

@@ -403,12 +403,10 @@ def cli_main(argv: list[str]) -> int:
                             dtype=a.dtype, chamfer_points=a.chamfer_points,
                             deepsdf_frames_per_tuber=a.deepsdf_frames_per_tuber,
                             reconstruct_iterations=a.reconstruct_iterations, workers=a.workers)
-    tubers = open_dataset(a.data).tubers(split=a.split)
+    # Every evaluated tuber needs its mesh, GT points and mesh volume: one error lists all that lack them.
+    tubers = open_dataset(a.data).tubers(split=a.split, require_ground_truth=True)
     if a.tubers:
         tubers = tubers[: a.tubers]
-    missing = [t.tuber_id for t in tubers if t.volume_ml is None or t.mesh_path is None]
-    if missing:
-        raise CoreppError(f"{len(missing)} tubers lack a ground-truth mesh or mesh volume: {missing[:5]}", path=a.data)
     t0 = time.perf_counter()
     evaluate(tubers, a.out, config=config)
     print((a.out / "summary.md").read_text())

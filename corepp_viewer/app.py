@@ -92,6 +92,9 @@ class ViewerApp:
         self.server = viser.ViserServer(host=self.config.host, port=self.config.port, label="corepp viewer",
                                         verbose=False)
         self.server.gui.configure_theme(titlebar_content=None, dark_mode=False)
+        # Looking slightly right of the middle keeps the side-by-side row clear of the control panel.
+        self.server.initial_camera.position = (0.06, -0.30, 0.17)
+        self.server.initial_camera.look_at = (0.06, 0.0, 0.0)
         self.server.on_client_connect(self._on_connect)
         self.server.on_client_disconnect(self._on_disconnect)
         self.loader = threading.Thread(target=self._load, name="corepp-loader", daemon=True)

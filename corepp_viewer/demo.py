@@ -67,7 +67,8 @@ def ensure_demo_dataset(config: DemoConfig = DemoConfig(), *,
     shutil.rmtree(tmp, ignore_errors=True)
     tmp.mkdir(parents=True)
     synth_config = SynthConfig(tubers=config.tubers, seed=config.seed, split="test",
-                               frames_per_tuber=(config.frames_per_tuber, config.frames_per_tuber))
+                               frames_per_tuber=(config.frames_per_tuber, config.frames_per_tuber),
+                               workers=max(1, min(2, os.cpu_count() or 1)))  # same bytes for any worker count
     stop = _watch(tmp, config.tubers, progress) if progress else None
     try:
         synthesize(tmp, synth_config)
@@ -93,8 +94,10 @@ def _watch(folder: Path, n_tubers: int, progress: Callable[[float, str], None]) 
     def run() -> None:
         while not event.wait(1.0):
             root = folder / layout.IMAGE_DIR
-            n = len([p for p in root.iterdir() if p.is_dir()]) if root.is_dir() else 0
-            progress(100.0 * n / n_tubers, f"generating the demo dataset: tuber {n} of {n_tubers} (once; cached)")
+            started = len([p for p in root.iterdir() if p.is_dir()]) if root.is_dir() else 0
+            done = max(0, started - 1)  # a tuber's folder appears when its rendering starts
+            progress(100.0 * done / n_tubers, f"generating the demo dataset (once, then cached): {done} of "
+                     f"{n_tubers} tubers done")
 
     threading.Thread(target=run, name="demo-progress", daemon=True).start()
     return event.set

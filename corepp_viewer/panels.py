@@ -164,13 +164,11 @@ class ClientSession:
             self.band_plot = gui.add_plotly(charts.band_figure(_empty_bands(), TABLE_METHODS), aspect=1.2)
             self.size_md = gui.add_markdown("")
             self.cultivar_md = gui.add_markdown("")
-        self._compare_root = self.client.scene.add_frame("/compare", show_axes=False)
-        self._latent_root = self.client.scene.add_frame("/latent", show_axes=False, visible=False)
+        # The scene's up is +z; the roots turn the mesh frame's "up" (towards the camera) onto it.
         self.up = st.up_vector()
-        self.client.scene.set_up_direction(tuple(self.up))
-        side = np.array([0.0, -1.0, 0.0]) if abs(self.up[1]) < 0.9 else np.array([0.0, 0.0, -1.0])
-        self.client.camera.look_at = (0.0, 0.0, 0.0)
-        self.client.camera.position = tuple(0.30 * side + 0.16 * self.up)
+        wxyz = _quat_to_z(self.up)
+        self._compare_root = self.client.scene.add_frame("/compare", show_axes=False, wxyz=wxyz)
+        self._latent_root = self.client.scene.add_frame("/latent", show_axes=False, visible=False, wxyz=wxyz)
         self.sort_by.on_update(lambda _: self._refresh_tuber_list())
         self.cultivar.on_update(lambda _: self._refresh_tuber_list())
         self.size.on_update(lambda _: self._refresh_tuber_list())
@@ -350,7 +348,7 @@ class ClientSession:
                     self._add_mesh(f"/compare/{m}", r.mesh, colors, SOLID_COLORS[m], slots[m], visible, solid)
                 text = (f"{METHOD_TITLES[m]} {r.volume_ml:.1f} ml" if r.volume_ml is not None
                         else f"{METHOD_TITLES[m]} failed: {r.reason[:80]}")
-                self._add_label(f"/compare/{m}_label", text, slots[m] + top + 0.012 * self.up, visible)
+                self._add_label(f"/compare/{m}_label", text, slots[m] + top, visible)
             try:
                 points, colors = st.partial_cloud(frame)
                 target = np.asarray(results["corepp"].mesh.vertices) if results["corepp"].mesh is not None else None
@@ -520,6 +518,21 @@ class ClientSession:
         data = table.to_csv(index=False).encode()
         self.client.send_file_download("corepp_results.csv", data)
         self.last_download = ("corepp_results.csv", len(data))
+
+
+def _quat_to_z(up: np.ndarray) -> tuple[float, float, float, float]:
+    """The rotation (wxyz) that turns the unit vector ``up`` onto +z."""
+    u = np.asarray(up, np.float64) / np.linalg.norm(up)
+    z = np.array([0.0, 0.0, 1.0])
+    d = float(u @ z)
+    if d > 1 - 1e-9:
+        return (1.0, 0.0, 0.0, 0.0)
+    if d < -1 + 1e-9:
+        return (0.0, 1.0, 0.0, 0.0)  # half a turn about x keeps the side-by-side axis (x) in place
+    axis = np.cross(u, z)
+    axis /= np.linalg.norm(axis)
+    half = np.arccos(d) / 2
+    return (float(np.cos(half)), *(float(v) for v in np.sin(half) * axis))
 
 
 def _empty_bands():

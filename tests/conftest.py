@@ -161,3 +161,12 @@ def tiny_public(tmp_path: Path) -> Path:
 def tiny_reorganised(tmp_path: Path) -> Path:
     """Root of a fresh tiny re-organised dataset (see ``REORGANISED_TUBERS``); 64x48 frames."""
     return build_reorganised(tmp_path / "reorganised")
+
+
+@pytest.fixture(scope="session")
+def tiny_assets(tmp_path_factory):
+    """A 7-tuber synthetic dataset (5 train / 1 val / 1 test, 3 frames each) with weights trained on it by
+    the real training code on the ``smoke`` schedules (see ``tests/tiny_assets.py``); built once per session."""
+    from tiny_assets import build_tiny_assets
+
+    return build_tiny_assets(tmp_path_factory.mktemp("tiny_assets"))

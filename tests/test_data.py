@@ -497,6 +497,21 @@ def test_textured_obj_split_along_uv_seams_is_merged_watertight(tmp_path: Path) 
     assert mesh.is_watertight and mesh.volume == pytest.approx(0.05 * 0.04 * 0.03)
 
 
+def test_clean_mesh_with_coincident_vertices_is_not_pinched_by_merging(tmp_path: Path) -> None:
+    # Two closed tetrahedra whose edges coincide in space but not in connectivity (what marching cubes makes
+    # where two sheets touch): watertight as stored; merging vertices would give an edge with four faces.
+    tet = np.array([[0, 0, 0], [0.01, 0, 0], [0, 0.01, 0], [0, 0, 0.01]])
+    other = tet * [1, -1, -1]  # rotated 180 degrees about x: shares the edge (0,0,0)-(0.01,0,0) in space
+    faces = np.array([[0, 2, 1], [0, 1, 3], [0, 3, 2], [1, 2, 3]])
+    lines = [f"v {x} {y} {z}" for x, y, z in np.vstack([tet, other])]
+    lines += [f"f {a + 1} {b + 1} {c + 1}" for a, b, c in faces]
+    lines += [f"f {a + 5} {b + 5} {c + 5}" for a, b, c in faces]
+    (tmp_path / "pinch.obj").write_text("\n".join(lines) + "\n")
+    mesh = load_mesh(tmp_path / "pinch.obj")
+    assert len(mesh.vertices) == 8 and mesh.is_watertight
+    assert mesh.volume == pytest.approx(2 * 0.01**3 / 6)
+
+
 def test_points_ply_round_trip_is_exact_for_float32_and_deterministic(tmp_path: Path) -> None:
     rng = np.random.default_rng(0)
     points = rng.normal(0, 0.05, size=(1000, 3)).astype(np.float32)

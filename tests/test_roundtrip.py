@@ -17,8 +17,6 @@ from corepp.camera import depth_to_points
 from corepp.data import load_partial_cloud, open_dataset
 
 synth = pytest.importorskip("corepp.synth")
-if not hasattr(synth, "synthesize"):  # the package exists before its entry point does
-    pytest.skip("corepp.synth.synthesize is not written yet", allow_module_level=True)
 
 CULTIVARS = {"Sayaka", "Kitahime", "Corolle"}
 

@@ -31,9 +31,11 @@ _MAX_PLAUSIBLE_EXTENT_M = 1.0
 def load_mesh(path: str | Path) -> "trimesh.Trimesh":
     """Read a ground-truth mesh (OBJ, PLY, STL, ... in metres) as one :class:`trimesh.Trimesh`.
 
-    Materials and texture coordinates are skipped and coincident vertices merged, so that a textured
-    structure-from-motion OBJ (whose vertices are split along UV seams) is watertight when its surface is.
-    A mesh larger than 1 m is logged as a warning: the files are expected in metres.
+    Geometry only: materials and texture coordinates are dropped. The connectivity is kept as stored, since
+    merging coincident vertices can pinch a clean marching-cubes mesh into a non-manifold one; only when the
+    stored mesh is not watertight are coincident vertices merged, which closes a textured structure-from-motion
+    OBJ whose vertices are split along UV seams. A mesh larger than 1 m is logged as a warning: the files are
+    expected in metres.
 
     Raises:
         CoreppError: Missing or unreadable file, no faces, or non-finite vertices.
@@ -44,15 +46,19 @@ def load_mesh(path: str | Path) -> "trimesh.Trimesh":
     if not path.is_file():
         raise CoreppError("ground-truth mesh file is missing", path=path)
     try:
-        mesh = trimesh.load(path, force="mesh", process=True, skip_materials=True)
+        loaded = trimesh.load(path, force="mesh", process=False, skip_materials=True)
     except Exception as err:  # trimesh raises many types for corrupt files
         raise CoreppError(f"mesh cannot be read ({type(err).__name__}: {err})", path=path) from err
-    if not isinstance(mesh, trimesh.Trimesh) or len(mesh.faces) == 0 or len(mesh.vertices) == 0:
+    if not isinstance(loaded, trimesh.Trimesh) or len(loaded.faces) == 0 or len(loaded.vertices) == 0:
         raise CoreppError("mesh has no faces (empty or corrupt file)", path=path)
-    if not np.all(np.isfinite(mesh.vertices)):
+    vertices, faces = np.asarray(loaded.vertices, dtype=np.float64), np.asarray(loaded.faces)
+    if not np.all(np.isfinite(vertices)):
         raise CoreppError("mesh has NaN or infinite vertex coordinates", path=path)
-    # Geometry only: rebuild without UVs/normals so coincident vertices merge (trimesh keeps UV seams split).
-    mesh = trimesh.Trimesh(vertices=np.asarray(mesh.vertices), faces=np.asarray(mesh.faces), process=True)
+    mesh = trimesh.Trimesh(vertices=vertices, faces=faces, process=False)
+    if not mesh.is_watertight:
+        merged = trimesh.Trimesh(vertices=vertices, faces=faces, process=True)
+        if merged.is_watertight:
+            mesh = merged
     extent = float(np.max(mesh.extents))
     if extent > _MAX_PLAUSIBLE_EXTENT_M:
         log.warning("%s: mesh is %.3g units across; meshes are expected in metres (millimetres?)", path, extent)

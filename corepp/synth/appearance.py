@@ -105,7 +105,7 @@ class TareModel:
     def for_object(cls, mesh: trimesh.Trimesh, rng: np.random.Generator) -> "TareModel":
         kind = mesh.metadata.get("kind", "clod")
         if kind == "stone":
-            base = np.full(3, rng.uniform(0.35, 0.6)) * np.exp(rng.normal(0, 0.05, 3))
+            base = rng.uniform(0.35, 0.6) * np.array([1.0, 0.96, 0.88]) * np.exp(rng.normal(0, 0.03, 3))
         else:
             base = _SOIL_RGB * rng.uniform(0.7, 1.2)
         lo, hi = mesh.bounds

@@ -12,6 +12,8 @@ def _parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="corepp synth", description=__doc__)
     p.add_argument("out", nargs="?", type=Path, help="dataset root to write")
     p.add_argument("--report", type=Path, metavar="DIR", help="compare DIR's meshes with the real statistics")
+    p.add_argument("--report-sample", type=int, metavar="N",
+                   help="with --report: also (or, with --report -, only) compare N fresh shapes per cultivar")
     p.add_argument("--tubers", type=int, default=12)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--cultivars", nargs="+", default=["Sayaka", "Kitahime", "Corolle"])
@@ -29,12 +31,23 @@ def main(argv: list[str]) -> int:
     """Entry point (``corepp synth ...``); returns the exit code (1 when a report cell fails)."""
     args = _parser().parse_args(argv)
     if args.report is not None:
-        from corepp.synth.report import compare, dataset_stats, format_table
+        from corepp.synth.report import compare, dataset_stats, format_table, sample_stats
 
-        stats = dataset_stats(args.report, progress=not args.quiet)
-        cells = compare(stats)
-        print(format_table(cells, {k: len(v) for k, v in stats.items()}))
-        return 0 if all(c.ok for c in cells) else 1
+        ok = True
+        if str(args.report) != "-":
+            stats = dataset_stats(args.report, progress=not args.quiet)
+            cells = compare(stats)
+            print(f"dataset {args.report}:")
+            print(format_table(cells, {k: len(v) for k, v in stats.items()}))
+            ok &= all(c.ok for c in cells)
+        if args.report_sample:
+            stats = sample_stats(args.report_sample, seed=args.seed, cultivars=tuple(args.cultivars),
+                                 progress=not args.quiet)
+            cells = compare(stats)
+            print(f"fresh sample, {args.report_sample} shapes per cultivar (seed {args.seed}):")
+            print(format_table(cells, {k: len(v) for k, v in stats.items()}))
+            ok &= all(c.ok for c in cells)
+        return 0 if ok else 1
     if args.out is None:
         _parser().error("OUT is required (or use --report DIR)")
     from corepp.synth import SynthConfig, synthesize

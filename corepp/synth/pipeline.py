@@ -1,8 +1,8 @@
 """Write a whole synthetic dataset in the public 3DPotatoTwin layout.
 
 Every tuber gets its own random stream, ``SeedSequence(seed).spawn(...)[i + 1]`` (stream 0 draws the
-dataset-level choices: cultivars and splits), so tuber ``i`` is the same whatever ``workers`` or the order
-in which processes finish.
+dataset-level choices: cultivars, splits and the stratified sizes), so tuber ``i`` is the same whatever
+``workers`` or the order in which processes finish.
 """
 
 from __future__ import annotations
@@ -23,7 +23,7 @@ from corepp.metrics import mesh_volume_ml, sample_surface_points_m
 from corepp.synth.config import SynthConfig, SynthSummary
 from corepp.synth.real_stats import DENSITY_G_PER_ML
 from corepp.synth.scene import plan_recording, render_frame
-from corepp.synth.shapes import generate_tuber_mesh
+from corepp.synth.shapes import generate_tuber_mesh, stratified_size_normals
 from corepp.synth.writer import write_depth_png, write_obj, write_ply, write_poses, write_rgba_png
 
 __all__ = ["synthesize", "tuber_id_for"]
@@ -44,6 +44,7 @@ class _Task:
     cultivar: str
     split: str
     seed: np.random.SeedSequence
+    size_normal: tuple[float, float, float]
     out_dir: str
     config: SynthConfig
 
@@ -81,7 +82,7 @@ def _render_tuber(task: _Task) -> dict[str, object]:
     root = Path(task.out_dir)
     rng = np.random.default_rng(task.seed)
     intr = camera.D405_1280x720
-    mesh = generate_tuber_mesh(task.cultivar, rng)
+    mesh = generate_tuber_mesh(task.cultivar, rng, size_normal=np.asarray(task.size_normal))
     n_frames = int(rng.integers(cfg.frames_per_tuber[0], cfg.frames_per_tuber[1] + 1))
     n_neigh = int(rng.integers(cfg.neighbours[0], cfg.neighbours[1] + 1))
     rec = plan_recording(
@@ -152,9 +153,16 @@ def synthesize(out_dir: Path, config: SynthConfig = SynthConfig()) -> SynthSumma
     top = np.random.default_rng(streams[0])
     cultivar_idx = _allot(config.tubers, config.weights(), top)
     splits = _splits(config.tubers, config, top)
+    # Sizes are stratified per cultivar over the dataset (Latin hypercube), so even a 10-tuber cultivar
+    # spans its real size distribution.
+    sizes = np.zeros((config.tubers, 3))
+    for c in range(len(config.cultivars)):
+        members = [i for i in range(config.tubers) if cultivar_idx[i] == c]
+        if members:
+            sizes[members] = stratified_size_normals(len(members), top)
     tasks = [
         _Task(i, tuber_id_for(config.seed, i), config.cultivars[cultivar_idx[i]], splits[i], streams[i + 1],
-              str(out_dir), config)
+              tuple(float(x) for x in sizes[i]), str(out_dir), config)
         for i in range(config.tubers)
     ]
     camera.save_intrinsics(camera.D405_1280x720, layout.intrinsics_path(out_dir))

@@ -18,7 +18,7 @@ from corepp import layout, metrics
 from corepp.errors import CoreppError
 from corepp.synth.real_stats import ABSOLUTE_TOLERANCE, METRICS, QUANTILE_LEVELS, REAL_STATS, RELATIVE_TOLERANCE
 
-__all__ = ["ShapeStats", "shape_stats", "compare", "dataset_stats", "format_table", "ReportCell"]
+__all__ = ["ShapeStats", "shape_stats", "compare", "dataset_stats", "sample_stats", "format_table", "ReportCell"]
 
 REPORT_LEVELS = (0.25, 0.50, 0.75)
 
@@ -96,6 +96,25 @@ def dataset_stats(root: Path, *, progress: bool = True) -> dict[str, list[ShapeS
         out.setdefault(row["cultivar"], []).append(shape_stats(mesh))
     if not out:
         raise CoreppError("no ground-truth meshes found", path=Path(root))
+    return out
+
+
+def sample_stats(
+    n_per_cultivar: int, *, seed: int = 0, cultivars: tuple[str, ...] = ("Sayaka", "Kitahime", "Corolle"),
+    progress: bool = True,
+) -> dict[str, list[ShapeStats]]:
+    """Statistics of ``n_per_cultivar`` freshly generated shapes per cultivar (no rendering; sizes from a
+    Latin hypercube, as :func:`corepp.synth.synthesize` draws them)."""
+    from corepp.synth.shapes import generate_tuber_mesh, stratified_size_normals
+
+    out: dict[str, list[ShapeStats]] = {}
+    for i, cultivar in enumerate(cultivars):
+        rng = np.random.default_rng(np.random.SeedSequence(seed).spawn(len(cultivars))[i])
+        sizes = stratified_size_normals(n_per_cultivar, rng)
+        out[cultivar] = [
+            shape_stats(generate_tuber_mesh(cultivar, rng, size_normal=sizes[j]))
+            for j in tqdm(range(n_per_cultivar), desc=f"shapes {cultivar}", disable=not progress)
+        ]
     return out
 
 

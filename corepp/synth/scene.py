@@ -38,12 +38,12 @@ class SceneObject:
     mesh: trimesh.Trimesh
     albedo: SkinModel | TareModel
     pose0: np.ndarray  # 4x4 object -> camera at frame 0
-    vertices32: np.ndarray = field(init=False)
-    faces32: np.ndarray = field(init=False)
+    vertices_m: np.ndarray = field(init=False)
+    faces_u32: np.ndarray = field(init=False)
 
     def __post_init__(self) -> None:
-        self.vertices32 = np.asarray(self.mesh.vertices, dtype=np.float64)
-        self.faces32 = np.asarray(self.mesh.faces, dtype=np.uint32)
+        self.vertices_m = np.asarray(self.mesh.vertices, dtype=np.float64)
+        self.faces_u32 = np.asarray(self.mesh.faces, dtype=np.uint32)
 
 
 @dataclass
@@ -309,7 +309,7 @@ def render_frame(rec: Recording, k: int, intrinsics: Intrinsics) -> RenderedFram
     cover = np.zeros((h, w), dtype=bool)
     ids = []
     for obj, pose in zip(objects, poses):
-        verts = (obj.vertices32 @ pose[:3, :3].T + pose[:3, 3]).astype(np.float32)
+        verts = (obj.vertices_m @ pose[:3, :3].T + pose[:3, 3]).astype(np.float32)
         u = verts[:, 0] * intrinsics.fx / verts[:, 2] + intrinsics.cx
         v = verts[:, 1] * intrinsics.fy / verts[:, 2] + intrinsics.cy
         c0, c1 = int(max(np.floor(u.min()) - 1, 0)), int(min(np.ceil(u.max()) + 2, w))
@@ -318,7 +318,7 @@ def render_frame(rec: Recording, k: int, intrinsics: Intrinsics) -> RenderedFram
             ids.append(-1)
             continue
         cover[r0:r1, c0:c1] = True
-        ids.append(scene.add_triangles(o3d.core.Tensor(verts), o3d.core.Tensor(obj.faces32)))
+        ids.append(scene.add_triangles(o3d.core.Tensor(verts), o3d.core.Tensor(obj.faces_u32)))
     dirs = _ray_directions(intrinsics)
     rows, cols = np.nonzero(cover)
     d_sel = dirs[rows, cols]

@@ -19,13 +19,16 @@ from dataclasses import dataclass
 
 import numpy as np
 import trimesh
-from scipy.special import ndtr
+from scipy.special import erfinv, ndtr
 from skimage.measure import marching_cubes
 
 from corepp.errors import CoreppError
 from corepp.synth import real_stats
 
-__all__ = ["CultivarShape", "CULTIVAR_SHAPES", "generate_tuber_mesh", "sample_extents_mm", "principal_frame"]
+__all__ = [
+    "CultivarShape", "CULTIVAR_SHAPES", "generate_tuber_mesh", "sample_extents_mm", "stratified_size_normals",
+    "principal_frame",
+]
 
 _VOXEL_MM = 1.0
 
@@ -48,6 +51,7 @@ class CultivarShape:
             which the real volume quantiles need (volume spreads more than the product of the axes).
         axis_scale: Multipliers on the (major, middle, minor) marginals, compensating the bias that sorting
             the middle and minor axis (which are nearly equal) puts into their quantiles.
+        exponent_small_slope: The slope for smaller-than-median tubers (None = ``exponent_size_slope``).
     """
 
     rho_major_middle: float
@@ -62,16 +66,17 @@ class CultivarShape:
     pinch_prob: float
     bump_amp: float
     exponent_size_slope: float = 0.0
-    axis_scale: tuple[float, float, float] = (1.02, 1.04, 1.04)
+    axis_scale: tuple[float, float, float] = (1.0, 1.0, 1.0)
+    exponent_small_slope: float | None = None
 
 
 CULTIVAR_SHAPES: dict[str, CultivarShape] = {
     "Sayaka": CultivarShape(0.90, 0.85, 0.95, 2.00, 0.06, 0.20, (8, 16), 3.0, 0.12, 0.04, 0.06, 0.30,
                             (1.02, 1.04, 1.04)),
-    "Kitahime": CultivarShape(0.93, 0.93, 0.95, 1.75, 0.05, 0.18, (8, 14), 2.5, 0.06, 0.02, 0.06, 0.60,
-                              (1.0, 1.0, 1.0)),
+    "Kitahime": CultivarShape(0.93, 0.93, 0.95, 1.65, 0.05, 0.18, (8, 14), 3.0, 0.06, 0.02, 0.06, 0.95,
+                              (1.0, 1.0, 1.0), 0.05),
     "Corolle": CultivarShape(0.85, 0.85, 0.95, 1.95, 0.09, 0.18, (10, 18), 3.0, 0.10, 0.05, 0.075, 0.10,
-                             (1.0, 1.02, 1.05)),
+                             (1.0, 1.02, 0.98)),
 }
 
 
@@ -83,8 +88,8 @@ def _check_cultivar(cultivar: str) -> CultivarShape:
 
 def _quantile_function(levels: np.ndarray, values: np.ndarray, u: np.ndarray) -> np.ndarray:
     """Inverse CDF through the given quantiles, linear in (normal score, log value), extrapolated gently."""
-    z_levels = np.sqrt(2.0) * _erfinv(2.0 * levels - 1.0)
-    z = np.sqrt(2.0) * _erfinv(np.clip(2.0 * u - 1.0, -0.999, 0.999))
+    z_levels = np.sqrt(2.0) * erfinv(2.0 * levels - 1.0)
+    z = np.sqrt(2.0) * erfinv(np.clip(2.0 * u - 1.0, -0.999, 0.999))
     log_v = np.log(values)
     out = np.interp(z, z_levels, log_v)
     lo_slope = (log_v[1] - log_v[0]) / (z_levels[1] - z_levels[0])
@@ -94,15 +99,24 @@ def _quantile_function(levels: np.ndarray, values: np.ndarray, u: np.ndarray) ->
     return np.exp(out)
 
 
-def _erfinv(x: np.ndarray) -> np.ndarray:
-    from scipy.special import erfinv
+def stratified_size_normals(n: int, rng: np.random.Generator) -> np.ndarray:
+    """``n`` x 3 standard-normal size scores from a Latin hypercube: every marginal is stratified, so the
+    size quantiles of a modest sample (a dataset's tubers of one cultivar, a calibration sample) sit close
+    to the target ones instead of wandering by +-10 % as independent draws do at n = 60."""
+    from scipy.stats import qmc
 
-    return erfinv(x)
+    u = qmc.LatinHypercube(d=3, seed=rng).random(n)
+    return np.sqrt(2.0) * erfinv(np.clip(2.0 * u - 1.0, -0.9999, 0.9999))
 
 
-def sample_extents_mm(cultivar: str, rng: np.random.Generator) -> tuple[np.ndarray, float]:
+def sample_extents_mm(
+    cultivar: str, rng: np.random.Generator, *, size_normal: np.ndarray | None = None
+) -> tuple[np.ndarray, float]:
     """Principal extents (major, middle, minor) in mm of one tuber of ``cultivar``, sorted descending, and
-    its size score (mean normal score of the axes, about N(0, 1))."""
+    its size score (mean normal score of the axes, about N(0, 1)).
+
+    ``size_normal`` (3 independent standard-normal scores, e.g. from :func:`stratified_size_normals`)
+    replaces the random draw."""
     shape = _check_cultivar(cultivar)
     corr = np.array(
         [
@@ -111,7 +125,8 @@ def sample_extents_mm(cultivar: str, rng: np.random.Generator) -> tuple[np.ndarr
             [shape.rho_major_minor, shape.rho_middle_minor, 1.0],
         ]
     )
-    z = np.linalg.cholesky(corr) @ rng.standard_normal(3)
+    e = rng.standard_normal(3) if size_normal is None else np.asarray(size_normal, dtype=float)
+    z = np.linalg.cholesky(corr) @ e
     u = ndtr(z)
     stats = real_stats.REAL_STATS[cultivar]
     levels = np.asarray(real_stats.QUANTILE_LEVELS)
@@ -163,7 +178,10 @@ def _radius_table(
     """
     a, b, c = semi_mm
     dx, dy, dz = _table_directions()
-    p = float(np.clip(shape.exponent + shape.exponent_size_slope * size_score, 1.5, 2.6))
+    slope = shape.exponent_size_slope
+    if size_score < 0 and shape.exponent_small_slope is not None:
+        slope = shape.exponent_small_slope
+    p = float(np.clip(shape.exponent + slope * size_score, 1.5, 2.6))
     q = (np.abs(dx / a) ** p + np.abs(dy / b) ** p + np.abs(dz / c) ** p) ** (1.0 / p)
     coef2 = rng.normal(0.0, 1.0, 6)
     coef3 = rng.normal(0.0, 1.0, 4)
@@ -241,13 +259,12 @@ def principal_frame(mesh: trimesh.Trimesh) -> np.ndarray:
     """
     centre = mesh.center_mass
     inertia = mesh.moment_inertia
-    evals, evecs = np.linalg.eigh(inertia)  # ascending: smallest moment = longest axis first
+    _, evecs = np.linalg.eigh(inertia)  # ascending: smallest moment = longest axis first
     rot = evecs.T.copy()
     pts = (mesh.vertices - centre) @ rot.T
-    for i in (0,):
-        if np.sum(pts[:, i] ** 3) < 0:
-            rot[i] *= -1
-    pts = (mesh.vertices - centre) @ rot.T
+    if np.sum(pts[:, 0] ** 3) < 0:
+        rot[0] *= -1
+        pts[:, 0] *= -1
     # Flatter side: more area close to the extreme plane.
     zmin, zmax = pts[:, 2].min(), pts[:, 2].max()
     near_lo = np.count_nonzero(pts[:, 2] < zmin + 2.5e-3 * (zmax - zmin) / 0.05)
@@ -261,7 +278,13 @@ def principal_frame(mesh: trimesh.Trimesh) -> np.ndarray:
     return transform
 
 
-def generate_tuber_mesh(cultivar: str, rng: np.random.Generator, *, voxel_mm: float = _VOXEL_MM) -> trimesh.Trimesh:
+def generate_tuber_mesh(
+    cultivar: str,
+    rng: np.random.Generator,
+    *,
+    voxel_mm: float = _VOXEL_MM,
+    size_normal: np.ndarray | None = None,
+) -> trimesh.Trimesh:
     """One random tuber of ``cultivar``: watertight, metres, centred at its centroid, principal frame.
 
     ``mesh.metadata["eye_points_m"]`` holds the eye positions (on the surface, same frame), used to darken
@@ -271,9 +294,10 @@ def generate_tuber_mesh(cultivar: str, rng: np.random.Generator, *, voxel_mm: fl
         cultivar: One of :data:`CULTIVAR_SHAPES` (Sayaka, Kitahime, Corolle).
         rng: The random generator; the same state gives the same mesh.
         voxel_mm: Marching-cubes cell size; 1 mm for ground truth, coarser is fine for background tubers.
+        size_normal: Optional 3 standard-normal size scores (stratified sampling); None = drawn from ``rng``.
     """
     shape = _check_cultivar(cultivar)
-    extents_mm, size_score = sample_extents_mm(cultivar, rng)
+    extents_mm, size_score = sample_extents_mm(cultivar, rng, size_normal=size_normal)
     field, origin, eye_points = _implicit(shape, extents_mm / 2.0, size_score, rng, voxel_mm)
     verts, faces, _, _ = marching_cubes(field, level=0.0, spacing=(voxel_mm,) * 3)
     verts = (verts + origin) / 1000.0

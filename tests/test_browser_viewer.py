@@ -1,0 +1,149 @@
+"""Real-browser tests of the viewer: Debian Chromium driven by Python playwright (never ``playwright install``).
+
+They open the viewer on the tiny synthetic set of ``test_viewer``, pick the worst tuber in the dropdown, toggle
+a layer, drag the latent slider and see the mesh node replaced, and find the region chart. Scene nodes are read
+from the page's ``window.__viserMutable.nodeRefFromName``; the Python side is read from the app's sessions.
+"""
+
+from __future__ import annotations
+
+import os
+import time
+from pathlib import Path
+
+import pytest
+
+from test_viewer import _results_table, viewer_assets, viewer_data  # noqa: F401  (session fixtures)
+
+pytestmark = pytest.mark.browser
+
+CHROMIUM = "/usr/lib/chromium/chromium"
+ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
+        "--disable-background-networking", "--disable-component-update", "--disable-sync", "--use-gl=angle",
+        "--use-angle=swiftshader", "--enable-unsafe-swiftshader"]
+# The first vertices of the first geometry under a node: changes when the mesh is replaced by another shape.
+GEOMETRY = ("(() => { let c = null; n.traverse(o => { if (c === null && o.geometry) "
+            "c = Array.from(o.geometry.attributes.position.array.slice(0, 9)).join(','); }); return c; })()")
+SCREENSHOT = Path(__file__).resolve().parents[1] / "assets" / "viewer.png"
+
+
+@pytest.fixture(scope="module")
+def browser_app(viewer_data, viewer_assets, tmp_path_factory):  # noqa: F811
+    from corepp_viewer.app import ViewerApp, ViewerConfig
+
+    app = ViewerApp(ViewerConfig(data=viewer_data, results=tmp_path_factory.mktemp("browser_results"), port=0,
+                                 evaluate=False, fast_meshing=True)).start()
+    assert app.wait_ready(60)
+    app.state.table = _results_table(app)  # real results, computed by the viewer's own completer
+    yield app
+    app.stop()
+
+
+@pytest.fixture(scope="module")
+def page(browser_app):
+    if not os.path.exists(CHROMIUM):
+        pytest.skip("Debian chromium is not installed")
+    sync_api = pytest.importorskip("playwright.sync_api")
+    with sync_api.sync_playwright() as p:
+        browser = p.chromium.launch(executable_path=CHROMIUM, args=ARGS)
+        pg = browser.new_page(viewport={"width": 1400, "height": 860})
+        pg.goto(browser_app.url)
+        pg.wait_for_function("() => !document.body.innerText.includes('Connecting...')", timeout=60_000)
+        yield pg
+        browser.close()
+
+
+def _session(app, timeout_s: float = 30):
+    deadline = time.monotonic() + timeout_s
+    while not app.sessions and time.monotonic() < deadline:
+        time.sleep(0.05)
+    session = next(iter(app.sessions.values()))
+    assert session.wait_idle(180), session.frame_worker.errors
+    return session
+
+
+def _node(page, name: str, expr: str = "n.visible"):
+    return page.evaluate(f"() => {{ const n = window.__viserMutable.nodeRefFromName[{name!r}]; "
+                         f"return n == null ? null : {expr}; }}")
+
+
+def _wait_node(page, name: str, expr: str, expected, timeout_s: float = 30) -> None:
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if _node(page, name, expr) == expected:
+            return
+        time.sleep(0.1)
+    raise AssertionError(f"{name}: {expr} != {expected!r} (is {_node(page, name, expr)!r})")
+
+
+def test_pick_worst_tuber_and_toggle_layers(page, browser_app):
+    session = _session(browser_app)
+    worst = session.state.tuber_summary().sort_values("abs_error_ml", ascending=False).iloc[0]["tuber_id"]
+    page.get_by_label("Tuber", exact=True).click()
+    page.get_by_role("option").filter(has_text=worst).first.click()
+    deadline = time.monotonic() + 30
+    while session.tuber_id != worst and time.monotonic() < deadline:
+        time.sleep(0.1)
+    assert session.tuber_id == worst and session.wait_idle(180)
+    _wait_node(page, "/compare/gt", "n.visible", True)
+    _wait_node(page, "/compare/partial", "n.visible", True)
+    page.get_by_label("Ground truth", exact=True).click()
+    _wait_node(page, "/compare/gt", "n.visible", False)
+    page.get_by_label("Ground truth", exact=True).click()
+    _wait_node(page, "/compare/gt", "n.visible", True)
+    page.get_by_role("button", name="Worst frame").click()
+    assert session.wait_idle(180)
+    frames = session.state.table[session.state.table["tuber_id"] == worst]
+    assert session.frame_name == frames.loc[frames["corepp_error_ml"].abs().idxmax(), "frame"]
+
+
+def test_drag_latent_slider_changes_the_mesh(page, browser_app):
+    session = _session(browser_app)
+    page.get_by_label("Scene", exact=True).click()
+    page.get_by_role("option", name="interpolation").click()
+    page.get_by_role("tab", name="Latent").click()
+    deadline = time.monotonic() + 60
+    while session.latent_t is None and time.monotonic() < deadline:
+        time.sleep(0.1)
+    assert session.wait_idle(120)
+    _wait_node(page, "/latent", "n.visible", True)
+    _wait_node(page, "/compare", "n.visible", False)
+    before = _node(page, "/latent/mesh", GEOMETRY)
+    before_t = session.latent_t
+    thumb = page.get_by_role("slider").first
+    thumb.focus()
+    for _ in range(10):
+        page.keyboard.press("ArrowRight")
+    page.keyboard.press("End")
+    deadline = time.monotonic() + 60
+    while session.latent_t != 1.0 and time.monotonic() < deadline:
+        time.sleep(0.1)
+    assert session.wait_idle(120)
+    assert session.latent_t == 1.0 != before_t
+    assert session.labels["/latent/label"].startswith("t = 1.00:")
+    deadline = time.monotonic() + 30
+    while _node(page, "/latent/mesh", GEOMETRY) == before and time.monotonic() < deadline:
+        time.sleep(0.1)
+    if session.latent_mesh_vertices:
+        after = _node(page, "/latent/mesh", GEOMETRY)
+        assert after is not None and after != before
+
+
+def test_region_chart_and_screenshot(page, browser_app):
+    session = _session(browser_app)
+    session._refresh_tables()
+    page.get_by_role("tab", name="Regions").click()
+    page.wait_for_selector(".js-plotly-plot", timeout=30_000)
+    assert "Volume RMSE per image band" in page.locator(".js-plotly-plot").first.inner_text()
+    assert "Best CoRe++ band" in page.inner_text("body")
+    # The README's screenshot: the comparison scene with the Tubers tab.
+    page.get_by_label("Scene", exact=True).click()
+    page.get_by_role("option", name="comparison").click()
+    page.get_by_role("tab", name="Tubers").click()
+    _wait_node(page, "/compare", "n.visible", True)
+    for close in page.locator(".mantine-Notification-closeButton").all():
+        close.click()
+    time.sleep(1.5)
+    if os.environ.get("COREPP_VIEWER_SCREENSHOT"):
+        SCREENSHOT.parent.mkdir(exist_ok=True)
+        page.screenshot(path=str(SCREENSHOT), type="png")

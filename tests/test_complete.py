@@ -1,0 +1,97 @@
+"""The one inference entry point, end to end on a tiny synthetic set with smoke-trained weights."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from corepp.complete import STAGES, Completer, CompleterConfig
+from corepp.data import open_dataset
+from corepp.metrics import is_watertight, mesh_volume_ml
+from corepp.records import FrameImages
+
+
+@pytest.fixture(scope="module")
+def frames(tiny_assets):
+    return open_dataset(tiny_assets.root).frames(split="test")
+
+
+@pytest.fixture(scope="module")
+def corepp_completer(tiny_assets):
+    return Completer(CompleterConfig(method="corepp"), **_paths(tiny_assets, "corepp"))
+
+
+def _paths(tiny, method):
+    a = tiny.assets
+    return {"decoder_path": a / "decoder", "encoder_path": a / f"encoder_{method}", "baseline_path": a / "baseline.json"}
+
+
+def test_completion_has_latent_mesh_volume_and_timings(corepp_completer, frames):
+    r = corepp_completer.complete(frames[0])
+    assert r.name == frames[0].name
+    assert r.latent is not None and r.latent.shape == (corepp_completer.decoder.latent_size,)
+    assert set(STAGES) | {"total"} <= set(r.timings_ms)
+    assert r.timings_ms["total"] == pytest.approx(sum(r.timings_ms[s] for s in STAGES))
+    assert r.timings_ms["encoder"] > 0 and r.timings_ms["preprocess"] > 0
+    if r.ok:
+        assert is_watertight(r.mesh)
+        assert r.volume_ml == pytest.approx(mesh_volume_ml(r.mesh))
+        assert r.n_queries > 0
+    else:
+        assert r.reason  # a failure always says why
+
+
+def test_inference_is_deterministic_and_batch_matches_single(corepp_completer, frames):
+    a = corepp_completer.complete(frames[0])
+    b = corepp_completer.complete(frames[0])
+    assert np.array_equal(a.latent, b.latent)
+    assert a.volume_ml == b.volume_ml
+    batch = corepp_completer.complete_batch(frames[:3])
+    assert np.allclose(batch[0].latent, a.latent, atol=1e-5)
+    assert [r.name for r in batch] == [f.name for f in frames[:3]]
+
+
+def test_bad_frame_fails_with_reason_and_batch_goes_on(corepp_completer, frames):
+    img = frames[0].load()
+    empty = FrameImages(rgb=img.rgb, depth_mm=img.depth_mm, mask=np.zeros_like(img.mask))
+    results = corepp_completer.complete_batch([(empty, frames[0].intrinsics), frames[1]])
+    assert results[0].status == "failed" and "mask" in results[0].reason
+    assert results[0].volume_ml is None
+    assert results[1].latent is not None
+
+
+def test_missing_file_is_a_failed_completion_naming_the_file(corepp_completer, frames, tmp_path):
+    from dataclasses import replace
+
+    gone = replace(frames[0], rgb_path=tmp_path / "nope_rgb_100.png")
+    r = corepp_completer.complete(gone)
+    assert r.status == "failed" and "nope_rgb_100.png" in r.reason
+
+
+def test_linear_baseline_and_paper_meshers(tiny_assets, frames):
+    lin = Completer(CompleterConfig(method="linear"), **_paths(tiny_assets, "corepp"))
+    r = lin.complete(frames[0])
+    assert r.ok and r.volume_ml > 0 and r.mesh is None
+    hull = Completer(CompleterConfig.paper("corepp"), **_paths(tiny_assets, "corepp"))
+    assert hull.meshing.mode == "hull" and hull.config.dtype == "float32"
+    r = hull.complete(frames[0])
+    if r.ok:
+        assert r.n_queries == 20**3
+
+
+def test_core_uses_its_own_preprocessing(tiny_assets, frames):
+    core = Completer(CompleterConfig(method="core"), **_paths(tiny_assets, "core"))
+    assert core.preprocess_config.variant == "core"
+    assert core.complete(frames[0]).latent is not None
+
+
+def test_cli_complete_prints_volume_and_writes_mesh(tiny_assets, frames, tmp_path, monkeypatch, capsys):
+    from corepp.cli import main
+
+    monkeypatch.setenv("COREPP_ASSETS", str(tiny_assets.assets))
+    code = main(["complete", str(frames[0].rgb_path), "--out", str(tmp_path), "--method", "linear"])
+    out = capsys.readouterr().out
+    assert code == 0 and "volume_ml" in out and frames[0].name in out
+    code = main(["complete", str(tmp_path / "not_a_frame.png")])
+    assert code == 1
+    assert "expected a file named" in capsys.readouterr().err

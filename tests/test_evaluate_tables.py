@@ -1,0 +1,116 @@
+"""The summary tables of ``corepp evaluate``, recomputed independently from a per-frame table."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from corepp.evaluate import BAND_LABELS, band_label, size_class, summary_tables, write_summaries
+
+
+def test_band_and_size_class_edges():
+    assert band_label(0) == "0-100"
+    assert band_label(99.9) == "0-100"
+    assert band_label(100) == "100-150"
+    assert band_label(649) == "600-650"
+    assert band_label(650) == "650-720"
+    assert band_label(720) == "650-720"
+    assert len(BAND_LABELS) == 13
+    assert size_class(99.0) == "0-100"
+    assert size_class(100.0) == "100-150"
+    assert size_class(499.0) == "200-500"
+    assert size_class(None) == ""
+
+
+def _table(seed: int = 0, n: int = 120) -> pd.DataFrame:
+    rng = np.random.default_rng(seed)
+    true = rng.uniform(50, 300, n)
+    vpos = rng.integers(0, 720, n)
+    df = pd.DataFrame({
+        "tuber_id": [f"t{i // 6}" for i in range(n)],
+        "frame": [f"t{i // 6}_{v:03d}" for i, v in enumerate(vpos)],
+        "vertical_px": vpos,
+        "band": [band_label(v) for v in vpos],
+        "cultivar": rng.choice(["Sayaka", "Corolle"], n),
+        "true_volume_ml": true,
+        "size_class": [size_class(t) for t in true],
+    })
+    for m, sd in (("corepp", 10.0), ("linear", 30.0)):
+        pred = true + rng.normal(0, sd, n)
+        status = np.where(rng.random(n) < 0.05, "failed", "ok")
+        df[f"{m}_volume_ml"] = np.where(status == "ok", pred, np.nan)
+        df[f"{m}_error_ml"] = df[f"{m}_volume_ml"] - true
+        df[f"{m}_rel_error_pct"] = 100 * df[f"{m}_error_ml"] / true
+        df[f"{m}_chamfer_mm"] = np.where(status == "ok", rng.uniform(1, 4, n), np.nan) if m == "corepp" else np.nan
+        df[f"{m}_fscore"] = np.where(status == "ok", rng.uniform(70, 99, n), np.nan) if m == "corepp" else np.nan
+        df[f"{m}_precision"] = df[f"{m}_fscore"]
+        df[f"{m}_recall"] = df[f"{m}_fscore"]
+        df[f"{m}_total_ms"] = rng.uniform(5, 50, n)
+        df[f"{m}_status"] = status
+    return df
+
+
+def _rmse(err) -> float:
+    err = np.asarray(err, dtype=float)
+    err = err[np.isfinite(err)]
+    return float(np.sqrt(np.mean(err**2))) if len(err) else math.nan
+
+
+def test_method_table_matches_an_independent_computation():
+    df = _table()
+    tables = summary_tables(df, ["corepp", "linear"])
+    methods = tables["methods"].set_index("method")
+    for m in ("corepp", "linear"):
+        ok = df[df[f"{m}_status"] == "ok"]
+        assert methods.loc[m, "n"] == len(df)
+        assert methods.loc[m, "n_failed"] == int((df[f"{m}_status"] != "ok").sum()) > 0
+        assert methods.loc[m, "rmse_ml"] == pytest.approx(_rmse(ok[f"{m}_volume_ml"] - ok["true_volume_ml"]))
+        # a failure counts as predicting 0 ml in the second RMSE: never dropped silently
+        with_zero = np.where(df[f"{m}_status"] == "ok", df[f"{m}_volume_ml"] - df["true_volume_ml"], -df["true_volume_ml"])
+        assert methods.loc[m, "rmse_failed_as_zero_ml"] == pytest.approx(_rmse(with_zero))
+    assert methods.loc["corepp", "chamfer_mm"] == pytest.approx(df.loc[df.corepp_status == "ok", "corepp_chamfer_mm"].mean())
+
+
+def test_band_size_and_cultivar_tables_match_groupby():
+    df = _table(1)
+    tables = summary_tables(df, ["corepp", "linear"])
+    bands = tables["bands"].set_index("band")
+    assert list(bands.index) == list(BAND_LABELS)
+    assert bands["n_frames"].sum() == len(df)
+    for band, part in df.groupby("band"):
+        ok = part[part.corepp_status == "ok"]
+        assert bands.loc[band, "corepp_rmse_ml"] == pytest.approx(_rmse(ok.corepp_error_ml))
+        assert bands.loc[band, "corepp_n_failed"] == int((part.corepp_status != "ok").sum())
+    sizes = tables["size_classes"].set_index("size_class")
+    for cls, part in df.groupby("size_class"):
+        ok = part[part.linear_status == "ok"]
+        assert sizes.loc[cls, "linear_rmse_ml"] == pytest.approx(_rmse(ok.linear_error_ml))
+    cultivars = tables["cultivars"].set_index("cultivar")
+    assert set(cultivars.index) == {"Sayaka", "Corolle"}
+    assert cultivars["n_frames"].sum() == len(df)
+
+
+def test_worst_tubers_are_sorted_by_mean_absolute_error():
+    df = _table(2)
+    worst = summary_tables(df, ["corepp", "linear"])["worst"]
+    expected = df.assign(a=df.corepp_error_ml.abs()).groupby("tuber_id")["a"].mean().sort_values(ascending=False)
+    assert list(worst["tuber_id"]) == list(expected.index[:10])
+    assert worst["mean_abs_error_ml"].iloc[0] == pytest.approx(expected.iloc[0])
+    row = worst.iloc[0]
+    frames = df[df.tuber_id == row.tuber_id]
+    assert row.worst_frame == frames.loc[frames.corepp_error_ml.abs().idxmax(), "frame"]
+
+
+def test_summaries_are_written_as_markdown_and_csv(tmp_path):
+    df = _table(3)
+    write_summaries(df, ["corepp", "linear"], tmp_path)
+    text = (tmp_path / "summary.md").read_text()
+    for title in ("Table 3", "Table 4", "Table 5", "13 image bands", "Worst tubers"):
+        assert title in text
+    for name in ("methods", "size_classes", "cultivars", "bands", "worst"):
+        assert (tmp_path / f"summary_{name}.csv").exists()
+    back = pd.read_csv(tmp_path / "summary_methods.csv")
+    assert set(back["method"]) == {"corepp", "linear"}
