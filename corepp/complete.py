@@ -139,6 +139,7 @@ class Completer:
         self.encoder = None
         self.baseline = None
         self.cube = QueryCube()
+        self.clamp_m: float | None = None
         self.meshing = MeshingConfig(mode=config.mesh_mode)  # type: ignore[arg-type]
         self.preprocess_config = PreprocessConfig(variant="core" if config.method == "core" else "corepp")
         if config.method == "linear":
@@ -151,6 +152,8 @@ class Completer:
         self.decoder_manifest = manifest
         if "query_cube" in manifest:
             self.cube = QueryCube.from_dict(manifest["query_cube"])
+        self.clamp_m = decoder_clamp_m(manifest)
+        self.meshing = MeshingConfig.for_learned_sdf(config.mesh_mode, clamp_m=self.clamp_m)  # type: ignore[arg-type]
         if config.method in ("corepp", "core"):
             enc_path = encoder_path or paths[f"encoder_{config.method}"]
             self.encoder, enc_manifest = weights.load_model(
@@ -183,7 +186,7 @@ class Completer:
         from corepp.meshing import MeshingConfig, mesh_sdf
         from corepp.metrics import mesh_volume_ml
 
-        cfg = self.meshing if meshing is None else MeshingConfig(mode=meshing)
+        cfg = self.meshing if meshing is None else MeshingConfig.for_learned_sdf(meshing, clamp_m=self.clamp_m)
         timer: dict[str, float] = {"decoder": 0.0}
         t = time.perf_counter()
         res = mesh_sdf(self.sdf_fn(latent, timer=timer), cube=self.cube, config=cfg)
@@ -303,6 +306,12 @@ class Completer:
         except CoreppError as err:
             r.reason = f"deepsdf: {err}"
         r.timings_ms["encoder"] = (time.perf_counter() - t) * 1000  # the optimisation stands in for the encoder
+
+
+def decoder_clamp_m(manifest: dict) -> float | None:
+    """The loss clamp a decoder was trained with (from its manifest), or None when not recorded."""
+    value = manifest.get("training", {}).get("schedule", {}).get("clamp_m")
+    return float(value) if value is not None else None
 
 
 def with_method(config: CompleterConfig, method: Method) -> CompleterConfig:

@@ -18,8 +18,16 @@ Three meshers share one interface, :func:`mesh_sdf`:
 
 Why the narrow band is safe: a true SDF is 1-Lipschitz, so if a cell corner has ``|sdf| ≥`` the cell
 diagonal, no point of the cell can be on the surface. A learned SDF is only approximately Lipschitz, hence
-``band_factor`` (≥ 1 widens the band) and the rule "refine when the *smallest* corner ``|sdf|`` is within
-the band or the corners disagree in sign", which is looser than the Lipschitz bound.
+``band_factor`` (≥ 1 widens the band).
+
+A decoder trained DeepSDF-style with its loss clamped at ``±clamp`` only knows the distance up to about the
+clamp: further away it reports "at least that far", never the true, larger value. When the coarse cell
+diagonal exceeds the clamp, every cell would then look "near" and be refined, which is as costly as a dense
+grid. ``max_band_m`` caps the band for such SDFs (about half the training clamp is right); cells are then
+refined where their corners disagree in sign or lie within the capped band, plus ``dilate_cells`` rings of
+neighbours, which catches a surface that grazes a cell without changing the sign of its corners. Only
+features smaller than a coarse cell that touch no sign-changing cell can be missed; a tuber is several
+coarse cells across.
 
 The SDF convention: ``sdf_fn(points)`` takes an Nx3 float32 array in **metres** and returns N signed
 distances in metres, negative inside. Meshes come out in the same metric frame.
@@ -139,6 +147,10 @@ class MeshingConfig:
             power of two (64 → the spacing of a 64³ voxel grid, 65³ nodes when dense).
         band_factor: A cell is refined when its corners change sign or the smallest corner |sdf| is below
             ``band_factor`` × the cell diagonal (1.0 is the Lipschitz-safe band of a true SDF).
+        max_band_m: Cap of that band, for SDFs that saturate away from the surface (decoders trained with a
+            clamped loss; see the module docstring). None = no cap (exact for true SDFs).
+        dilate_cells: Rings of neighbouring cells added to the refined set at every level (use 1 with
+            ``max_band_m``).
         largest_component_only: Keep only the connected component enclosing the largest volume (a tuber is
             one body; a learned SDF may add floating blobs). ``mcubes`` and ``adaptive`` only.
         hull_voxel_sizes_m: Voxel sizes of the ``hull`` retries when the hull is not watertight.
@@ -150,6 +162,8 @@ class MeshingConfig:
     coarse_resolution: int = 16
     target_resolution: int = 64
     band_factor: float = 1.0
+    max_band_m: float | None = None
+    dilate_cells: int = 0
     largest_component_only: bool = True
     hull_voxel_sizes_m: tuple[float, ...] = (0.01, 0.02, 0.03, 0.04, 0.05)
     query_batch_size: int = 65_536
@@ -172,8 +186,22 @@ class MeshingConfig:
             )
         if not self.band_factor > 0:
             raise CoreppError(f"band_factor must be > 0, got {self.band_factor}")
+        if self.max_band_m is not None and not self.max_band_m > 0:
+            raise CoreppError(f"max_band_m must be > 0 or None, got {self.max_band_m}")
+        if self.dilate_cells < 0:
+            raise CoreppError(f"dilate_cells must be >= 0, got {self.dilate_cells}")
         if self.query_batch_size < 1:
             raise CoreppError(f"query_batch_size must be >= 1, got {self.query_batch_size}")
+
+    @classmethod
+    def for_learned_sdf(cls, mode: Literal["hull", "mcubes", "adaptive"], *, clamp_m: float | None) -> "MeshingConfig":
+        """The mesher for a decoder trained with its loss clamped at ``±clamp_m`` (None: treat as a true SDF).
+
+        Only ``adaptive`` changes: its band is capped at half the clamp, with one ring of dilation.
+        """
+        if mode != "adaptive" or clamp_m is None:
+            return cls(mode=mode)
+        return cls(mode=mode, max_band_m=0.5 * float(clamp_m), dilate_cells=1)
 
     @property
     def levels(self) -> int:
@@ -446,6 +474,20 @@ def _active_cells(values: np.ndarray, band_m: float) -> np.ndarray:
     return ((lo <= 0) & (hi > 0)) | (far < band_m)
 
 
+def _band_m(config: MeshingConfig, spacing_m: float) -> float:
+    band = config.band_factor * spacing_m * math.sqrt(3.0)
+    return band if config.max_band_m is None else min(band, config.max_band_m)
+
+
+def _dilate(cells: np.ndarray, rings: int) -> np.ndarray:
+    """Add ``rings`` layers of face/edge/corner neighbours to a boolean cell grid."""
+    if rings <= 0:
+        return cells
+    from scipy.ndimage import binary_dilation
+
+    return binary_dilation(cells, structure=np.ones((3, 3, 3), dtype=bool), iterations=rings)
+
+
 def _cells_to_nodes(cells: np.ndarray) -> np.ndarray:
     """Nodes (n+1 per axis) touched by the given cells (n per axis)."""
     nodes = np.zeros(tuple(s + 1 for s in cells.shape), dtype=bool)
@@ -462,7 +504,7 @@ def _mesh_adaptive(sdf: _CountingSdf, cube: QueryCube, config: MeshingConfig, re
     lower = cube.lower_m
     values = sdf(grid_points_m(cube, cells + 1)).reshape((cells + 1,) * 3)
     known = np.ones(values.shape, dtype=bool)
-    active = _active_cells(values, config.band_factor * spacing * math.sqrt(3.0))
+    active = _dilate(_active_cells(values, _band_m(config, spacing)), config.dilate_cells)
     for level in range(config.levels):
         if not active.any():
             break
@@ -480,7 +522,7 @@ def _mesh_adaptive(sdf: _CountingSdf, cube: QueryCube, config: MeshingConfig, re
             values[todo] = sdf(lower + idx * spacing)  # argwhere and boolean indexing share C order
             known |= todo
         if level + 1 < config.levels:  # the finest level is not split again
-            active = children & _active_cells(values, config.band_factor * spacing * math.sqrt(3.0))
+            active = _dilate(children & _active_cells(values, _band_m(config, spacing)), config.dilate_cells)
     # Dense-equivalent cost is measured at the target spacing, even if refinement stopped early.
     result.dense_queries = (config.target_resolution + 1) ** 3
     _surface_from_grid(values, lower_m=lower, spacing_m=spacing, config=config, result=result)

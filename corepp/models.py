@@ -174,6 +174,11 @@ class DeepSDFDecoder(nn.Module):
         n_layers: Number of hidden layers (>= 2); the skip enters before layer ``n_layers // 2 + 1``.
         dropout: Dropout probability of every hidden layer (active in ``train()`` only).
         coord_scale_m: Length that maps to 1.0 inside the network, metres.
+        geometric_init: Initialise the weights so the untrained decoder already approximates the SDF of a
+            sphere of ``init_radius_m`` (Atzmon & Lipman's geometric initialisation for ReLU MLPs; the latent
+            columns start at zero so every latent begins as the same sphere). Training converges much faster
+            from a valid SDF than from a constant, which matters on a CPU budget; the architecture is unchanged.
+        init_radius_m: Radius of that initial sphere (a typical tuber's mean radius).
     """
 
     architecture = "deepsdf-decoder"
@@ -185,6 +190,8 @@ class DeepSDFDecoder(nn.Module):
         n_layers: int = 8,
         dropout: float = 0.2,
         coord_scale_m: float = 0.1,
+        geometric_init: bool = True,
+        init_radius_m: float = 0.035,
     ) -> None:
         super().__init__()
         self.latent_size = check_latent_size(latent_size)
@@ -207,9 +214,16 @@ class DeepSDFDecoder(nn.Module):
         for i in range(self.n_layers):
             d_in = in_dim if i == 0 else self.hidden
             d_out = self.hidden - in_dim if i == self.skip_layer - 1 else self.hidden
-            layers.append(weight_norm(nn.Linear(d_in, d_out)))
+            linear = nn.Linear(d_in, d_out)
+            if geometric_init:
+                _geometric_init_hidden(linear, latent_size=self.latent_size, takes_input=i in (0, self.skip_layer))
+            layers.append(weight_norm(linear))  # weight norm starts at g = ||v||: the init is kept exactly
         self.layers = nn.ModuleList(layers)
         self.out = nn.Linear(self.hidden, 1)
+        if geometric_init:
+            # Output ~ |xyz| - r in network units: the untrained decoder is already a sphere's SDF.
+            nn.init.normal_(self.out.weight, mean=float(np.sqrt(np.pi) / np.sqrt(self.hidden)), std=1e-5)
+            nn.init.constant_(self.out.bias, -init_radius_m / self.coord_scale_m)
         self.relu = nn.ReLU()
         self.drop = nn.Dropout(self.dropout_p)
         self.query_count = 0
@@ -253,6 +267,20 @@ class DeepSDFDecoder(nn.Module):
                 x = torch.cat([x, inp], dim=1)
             x = self.drop(self.relu(layer(x)))
         return torch.tanh(self.out(x)).squeeze(1) * self.coord_scale_m
+
+
+def _geometric_init_hidden(linear: nn.Linear, *, latent_size: int, takes_input: bool) -> None:
+    """Geometric initialisation of a hidden layer: N(0, sqrt(2/out)) weights, zero bias; where the layer reads
+    the network input ``[z, xyz]`` (first layer and the skip), the latent columns start at zero."""
+    out_dim = linear.weight.shape[0]
+    nn.init.normal_(linear.weight, 0.0, float(np.sqrt(2.0) / np.sqrt(out_dim)))
+    nn.init.zeros_(linear.bias)
+    if takes_input:
+        in_dim = linear.weight.shape[1]
+        xyz_end = in_dim  # [z, xyz] sits at the end of the layer's input in both cases
+        z_start = xyz_end - 3 - latent_size
+        with torch.no_grad():
+            linear.weight[:, z_start : xyz_end - 3] = 0.0
 
 
 def default_device() -> torch.device:

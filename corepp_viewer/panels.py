@@ -286,13 +286,15 @@ class ClientSession:
         if kind == "frame":
             self._show_images(frame)
         results: dict[str, FrameResult] = {}
+        self._draw_comparison(frame, results)  # ground truth and partial cloud at once, completions as they come
         for m in TABLE_METHODS:
             if self.frame_name != name:  # a newer frame was asked for: drop this one
                 return
             results[m] = self.state.result(frame, m)
+            if m in ("corepp", "core") and self.frame_name == name:
+                self._draw_comparison(frame, results)
         if self.frame_name != name:
             return
-        self._draw_comparison(frame, results)
         self._show_metrics(frame, results)
 
     def _show_images(self, frame) -> None:
@@ -341,17 +343,23 @@ class ClientSession:
                 self._add_label("/compare/gt_label", f"ground truth {tuber.volume_ml:.1f} ml" if tuber.volume_ml else
                                 "ground truth", slots["gt"] + top, self.layer["gt"].value)
             for m in ("core", "corepp"):
-                r = results[m]
+                r = results.get(m)
                 visible = self.layer[m].value
+                if r is None:
+                    self._add_label(f"/compare/{m}_label", f"{METHOD_TITLES[m]}: completing…", slots[m] + top, visible)
+                    continue
                 if r.mesh is not None:
                     colors = None if solid or r.vertex_distance_mm is None else sc.distance_colors(r.vertex_distance_mm)
                     self._add_mesh(f"/compare/{m}", r.mesh, colors, SOLID_COLORS[m], slots[m], visible, solid)
                 text = (f"{METHOD_TITLES[m]} {r.volume_ml:.1f} ml" if r.volume_ml is not None
                         else f"{METHOD_TITLES[m]} failed: {r.reason[:80]}")
                 self._add_label(f"/compare/{m}_label", text, slots[m] + top, visible)
+            if frame.pose_mesh_to_camera is None and "corepp" not in results:
+                return  # registration needs the CoRe++ completion: the cloud comes with it
             try:
                 points, colors = st.partial_cloud(frame)
-                target = np.asarray(results["corepp"].mesh.vertices) if results["corepp"].mesh is not None else None
+                corepp = results.get("corepp")
+                target = np.asarray(corepp.mesh.vertices) if corepp is not None and corepp.mesh is not None else None
                 placed = sc.place_partial_cloud(points, pose_mesh_to_camera=frame.pose_mesh_to_camera,
                                                 target_points_m=target)
                 pts, cols = sc.subsample(placed.points_m, colors, max_points=40_000)

@@ -206,6 +206,7 @@ class SharedState:
         self.error: str = ""
         self._lock = threading.RLock()
         self._listeners: list[Callable[[str], None]] = []
+        self._eval_proc = None
         self._completers: dict[str, object] = {}
         self._completer_errors: dict[str, str] = {}
         self._completer_lock = threading.Lock()
@@ -222,7 +223,14 @@ class SharedState:
         self._prefill = LatestWorker(self._prefill_line, name="latent-prefill")
 
     def close(self) -> None:
-        """Stop the background interpolation prefill (the evaluation thread is a daemon and resumable)."""
+        """Stop the background evaluation (resumable from its rows) and the interpolation prefill."""
+        proc = self._eval_proc
+        if proc is not None and proc.poll() is None:
+            proc.terminate()
+            try:
+                proc.wait(10)
+            except Exception:  # noqa: BLE001
+                proc.kill()
         self._prefill_pair = None
         self._prefill.close(join_timeout_s=10.0)
 
@@ -512,52 +520,71 @@ class SharedState:
         return frame_table(frames, {t.tuber_id: t for t in self.tubers}, rows, TABLE_METHODS), len(rows)
 
     def evaluate_in_background(self) -> threading.Thread:
-        """Start :func:`corepp.evaluate.evaluate` on a thread, and a monitor that publishes partial tables."""
+        """Run ``corepp evaluate`` (resumable) in a low-priority child process and follow its rows.
+
+        A child process at ``nice 10`` with one torch thread keeps the page responsive: a frame a user asks
+        for is completed in this process at normal priority while the table fills in behind it. A monitor
+        rebuilds a partial table from ``rows.jsonl`` every second, so sorting and charts improve as it runs.
+        """
         thread = threading.Thread(target=self._evaluate, name="corepp-evaluate", daemon=True)
         thread.start()
         return thread
 
     def _evaluate(self) -> None:
-        from corepp.evaluate import EvaluateConfig, evaluate
+        import os
+        import subprocess
+        import sys
 
         if self.table is not None:
             self.set_progress(100, "results ready", done=True)
             return
-        total = sum(len(t.frames) for t in self.tubers) * len(TABLE_METHODS)
-        stop = threading.Event()
-
-        def monitor() -> None:
+        n_frames = sum(len(t.frames) for t in self.tubers)
+        total = n_frames * len(TABLE_METHODS)
+        self.results_dir.mkdir(parents=True, exist_ok=True)
+        log_path = self.results_dir / "evaluate.log"
+        cmd = [sys.executable, "-m", "corepp.cli", "evaluate", "--data", str(self.dataset.root), "--split", self.split,
+               "--out", str(self.results_dir), "--methods", ",".join(TABLE_METHODS),
+               "--chamfer-points", str(self.chamfer_points)]
+        env = {**os.environ, "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
+        self.set_progress(0, f"evaluating {n_frames} frames in the background (pick any frame meanwhile: it is "
+                             "completed on demand)")
+        with log_path.open("w") as log:
+            try:
+                self._eval_proc = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, env=env)
+            except OSError as err:
+                self.error = f"evaluation could not start: {err}"
+                self.set_progress(0, self.error, done=True)
+                return
+            try:
+                os.setpriority(os.PRIO_PROCESS, self._eval_proc.pid, 10)
+            except (OSError, AttributeError):
+                pass
             seen = -1
-            while not stop.wait(1.0):
+            while self._eval_proc.poll() is None:
+                time.sleep(1.0)
                 try:
                     got = self._partial_table()
-                except Exception:  # noqa: BLE001 - a half-written file; try again next second
+                except Exception:  # noqa: BLE001 - a half-written line; read again next second
                     continue
-                if got is None:
-                    continue
-                table, n = got
-                if n != seen:
-                    seen = n
-                    self.table = table
-                    self.set_progress(100 * min(n, total) / total, f"evaluating: {n // len(TABLE_METHODS)} of "
-                                      f"{total // len(TABLE_METHODS)} frames")
+                if got is not None and got[1] != seen:
+                    self.table, seen = got
+                    done = min(seen, total) // len(TABLE_METHODS)
+                    self.set_progress(100 * min(seen, total) / total, f"evaluating in the background: {done} of "
+                                      f"{n_frames} frames (results table: {self.results_dir})")
                     self._emit("table")
-
-        watcher = threading.Thread(target=monitor, name="corepp-evaluate-monitor", daemon=True)
-        watcher.start()
-        try:
-            self.set_progress(0, "evaluating the test split in the background (frames complete on demand)")
-            table = evaluate(self.tubers, self.results_dir, progress=False,
-                             config=EvaluateConfig(methods=TABLE_METHODS, chamfer_points=self.chamfer_points))
-            stop.set()
-            watcher.join()
-            self.table = table
-            self.set_progress(100, f"results ready ({len(table)} frames; {self.results_dir})", done=True)
-            self._emit("table")
-        except Exception as err:  # noqa: BLE001 - the viewer keeps working on demand
-            stop.set()
-            self.error = f"evaluation failed: {err}"
+        if self._eval_proc.returncode != 0:
+            tail = log_path.read_text()[-600:] if log_path.is_file() else ""
+            self.error = f"evaluation failed (exit {self._eval_proc.returncode}); see {log_path}: {tail.strip()[-300:]}"
             self.set_progress(self.progress.percent, self.error, done=True)
+            return
+        try:
+            self.table = pd.read_parquet(self.results_dir / "frames.parquet")
+        except Exception as err:  # noqa: BLE001
+            self.error = f"evaluation finished but its table cannot be read: {err}"
+            self.set_progress(100, self.error, done=True)
+            return
+        self.set_progress(100, f"results ready: {len(self.table)} frames ({self.results_dir})", done=True)
+        self._emit("table")
 
     # ------------------------------------------------------------------ tuber ordering
     def tuber_summary(self) -> pd.DataFrame:

@@ -115,8 +115,10 @@ def test_decoder_sdf_bfloat16_close_to_float32() -> None:
     a = decoder_sdf(dec, z, pts)
     b = decoder_sdf(dec, z, pts, dtype="bfloat16")
     assert b.dtype == np.float32
-    diff = np.max(np.abs(a - b))
-    assert 0 < diff < 1e-4  # really ran in bf16, and within 0.1 mm
+    diff = np.abs(a - b)
+    assert diff.max() > 0  # really ran in bf16
+    # bf16 keeps 8 mantissa bits per layer: the error is relative to |sdf| (a few 0.1 mm at 5 cm, ~0.1 mm near the surface).
+    assert np.all(diff < 1e-4 + 0.02 * np.abs(a))
     with pytest.raises(CoreppError):
         decoder_sdf(dec, z, pts, dtype="float16")  # type: ignore[arg-type]
     with pytest.raises(CoreppError):

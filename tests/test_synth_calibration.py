@@ -2,20 +2,22 @@
 
 from __future__ import annotations
 
-import numpy as np
 import pytest
 
-from corepp.synth.report import compare, shape_stats
-from corepp.synth.shapes import CULTIVAR_SHAPES, generate_tuber_mesh, stratified_size_normals
+from corepp.synth.report import compare, sample_stats
+from corepp.synth.shapes import CULTIVAR_SHAPES
+
+
+@pytest.fixture(scope="module")
+def sample() -> dict:
+    # Same sample as ``corepp synth --report - --report-sample 60 --seed 2024`` prints.
+    return sample_stats(60, seed=2024, cultivars=("Sayaka", "Kitahime", "Corolle"), progress=False)
 
 
 @pytest.mark.slow
 @pytest.mark.parametrize("cultivar", sorted(CULTIVAR_SHAPES))
-def test_quantiles_match_real_statistics(cultivar: str) -> None:
-    rng = np.random.default_rng(2024)
-    sizes = stratified_size_normals(60, rng)
-    stats = [shape_stats(generate_tuber_mesh(cultivar, rng, size_normal=sizes[i])) for i in range(60)]
-    failed = [c for c in compare({cultivar: stats}) if not c.ok]
+def test_quantiles_match_real_statistics(sample: dict, cultivar: str) -> None:
+    failed = [c for c in compare({cultivar: sample[cultivar]}) if not c.ok]
     assert not failed, "\n".join(f"{c.metric} q{c.level}: {c.synthetic:.3f} vs real {c.real:.3f}" for c in failed)
 
 

@@ -133,11 +133,31 @@ def viewer_data(tmp_path_factory) -> Path:
     return write_tiny_dataset(tmp_path_factory.mktemp("viewer_data"))
 
 
+def _smoke_cache_dir(request) -> Path:
+    """A pytest-cache folder for smoke weights, keyed by the code that defines and trains the models."""
+    import hashlib
+
+    import corepp
+
+    h = hashlib.sha256()
+    pkg = Path(corepp.__file__).parent
+    for rel in ("models.py", "weights.py", "preprocess.py", "train/decoder.py", "train/encoder.py", "train/config.py"):
+        if (pkg / rel).is_file():
+            h.update((pkg / rel).read_bytes())
+    h.update(Path(__file__).read_bytes())
+    return Path(request.config.cache.mkdir(f"corepp_viewer_smoke_weights_{h.hexdigest()[:12]}"))
+
+
 @pytest.fixture(scope="session")
-def viewer_assets(viewer_data, tmp_path_factory) -> Path:
-    """Shipped weights when complete, else smoke weights (sets ``COREPP_ASSETS`` for the session)."""
-    shipped = _shipped_assets()
-    root = shipped or train_smoke_weights(viewer_data, tmp_path_factory.mktemp("viewer_weights"))
+def viewer_assets(viewer_data, request) -> Path:
+    """Shipped weights when complete, else smoke weights trained once and kept in the pytest cache (sets
+    ``COREPP_ASSETS`` for the session)."""
+    root = _shipped_assets()
+    if root is None:
+        cache = _smoke_cache_dir(request)
+        root = cache / "assets"
+        if not (root / "baseline.json").is_file():
+            root = train_smoke_weights(viewer_data, cache)
     old = os.environ.get("COREPP_ASSETS")
     os.environ["COREPP_ASSETS"] = str(root)
     yield root

@@ -127,6 +127,7 @@ def complete_cloud_main(argv: list[str]) -> int:
 
     from corepp import weights
     from corepp.data import load_partial_cloud
+    from corepp.complete import decoder_clamp_m
     from corepp.meshing import MeshingConfig, QueryCube, mesh_sdf
     from corepp.metrics import mesh_volume_ml
     from corepp.models import decoder_sdf
@@ -151,7 +152,8 @@ def complete_cloud_main(argv: list[str]) -> int:
     import torch
 
     lat = torch.from_numpy(fit.latent)
-    res = mesh_sdf(lambda q: decoder_sdf(decoder, lat, q), cube=cube, config=MeshingConfig(mode=a.meshing))
+    res = mesh_sdf(lambda q: decoder_sdf(decoder, lat, q), cube=cube,
+                   config=MeshingConfig.for_learned_sdf(a.meshing, clamp_m=decoder_clamp_m(manifest)))
     if res.mesh is None:
         raise CoreppError(f"completion failed: {res.reason}", path=a.cloud)
     mesh: trimesh.Trimesh = res.mesh.copy()

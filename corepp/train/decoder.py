@@ -260,7 +260,7 @@ class _ValidationSet:
         for latent, gt in zip(z, self.gt_points):
             lat = torch.from_numpy(latent)
             result = mesh_sdf(lambda p: decoder_sdf(decoder, lat, p, dtype="bfloat16" if config.bf16 else "float32"),
-                              cube=cube, config=MeshingConfig(mode=config.val_meshing))
+                              cube=cube, config=MeshingConfig.for_learned_sdf(config.val_meshing, clamp_m=config.clamp_m))
             if result.mesh is None:
                 failures += 1
                 continue

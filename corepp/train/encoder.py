@@ -232,6 +232,7 @@ def train_encoder(
 def _validate(encoder, decoder, dec_manifest: dict, val: PreparedFrames, volumes: dict, gt_points: dict, *,
               config: EncoderTrainConfig) -> dict:
     """Volume RMSE (and Chamfer for CoRe-style validation) of the val frames' decoded latents."""
+    from corepp.complete import decoder_clamp_m
     from corepp.meshing import MeshingConfig, QueryCube, mesh_sdf
     from corepp.metrics import mesh_volume_ml, surface_metrics
     from corepp.models import decoder_sdf, encode
@@ -239,12 +240,13 @@ def _validate(encoder, decoder, dec_manifest: dict, val: PreparedFrames, volumes
     if not val.frames:
         return {"val_volume_rmse_ml": math.nan}
     cube = QueryCube.from_dict(dec_manifest["query_cube"])
+    meshing = MeshingConfig.for_learned_sdf(config.val_meshing, clamp_m=decoder_clamp_m(dec_manifest))
     latents = encode(encoder, val.tensors.astype(np.float32))
     errors, chamfers, failures = [], [], 0
     dtype = "bfloat16" if config.bf16 else "float32"
     for frame, z in zip(val.frames, latents):
         lat = torch.from_numpy(z)
-        res = mesh_sdf(lambda p: decoder_sdf(decoder, lat, p, dtype=dtype), cube=cube, config=MeshingConfig(mode=config.val_meshing))
+        res = mesh_sdf(lambda p: decoder_sdf(decoder, lat, p, dtype=dtype), cube=cube, config=meshing)
         true = volumes.get(frame.tuber_id)
         if res.mesh is None or true is None:
             failures += 1
