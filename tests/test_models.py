@@ -117,8 +117,10 @@ def test_decoder_sdf_bfloat16_close_to_float32() -> None:
     assert b.dtype == np.float32
     diff = np.abs(a - b)
     assert diff.max() > 0  # really ran in bf16
-    # bf16 keeps 8 mantissa bits per layer: the error is relative to |sdf| (a few 0.1 mm at 5 cm, ~0.1 mm near the surface).
-    assert np.all(diff < 1e-4 + 0.02 * np.abs(a))
+    # bf16 rounds the inputs too (8 mantissa bits: xyz/0.1 m of ~0.8 is quantised to ~0.3 mm), so the
+    # error is a fraction of a millimetre: below 1 mm anywhere and 0.3 mm within 5 mm of the surface.
+    assert diff.max() < 1e-3
+    assert diff[np.abs(a) < 0.005].max() < 3e-4
     with pytest.raises(CoreppError):
         decoder_sdf(dec, z, pts, dtype="float16")  # type: ignore[arg-type]
     with pytest.raises(CoreppError):

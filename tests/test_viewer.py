@@ -189,14 +189,18 @@ def session(app):
 
 
 def _results_table(app):
-    """The evaluation table of the test split built from the viewer's own live results (real numbers)."""
+    """The evaluation table of the test split built from the viewer's own live results (real numbers).
+
+    CoRe++ and the linear regression only (CoRe shows as not evaluated): the sort and the charts need no more,
+    and it halves the test's time.
+    """
     from corepp.evaluate import frame_table
 
     st = app.state
     rows = []
     for t in st.tubers:
         for f in t.frames:
-            for m in ("corepp", "core", "linear"):
+            for m in ("corepp", "linear"):
                 r = st.result(f, m)
                 rows.append({"frame": f.name, "method": m, "status": r.status, "reason": r.reason,
                              "volume_ml": r.volume_ml, "n_queries": 0, **{f"{k}_ms": v for k, v in r.timings_ms.items()},
