@@ -24,13 +24,13 @@ test-fast:
 
 # ---------------------------------------------------------------------------------------------------------
 # How the shipped weights in assets/ were made (fixed seeds; about 1.5 h on a quiet 2-core CPU).
-# Train data: 160 synthetic tubers (seed 1, 70/15/15 split); held-out test set: 51 tubers (seed 7).
+# Train data: 120 synthetic tubers (seed 1, 70/15/15 split); held-out test set: 51 tubers (seed 7).
 RUNS ?= runs
 THREADS ?= 2
 
 .PHONY: weights evaluate-test
 $(RUNS)/train/ground_truth.csv:
-	corepp synth $(RUNS)/train --tubers 160 --seed 1 --frames-per-tuber 12 16 --workers 2
+	corepp synth $(RUNS)/train --tubers 120 --seed 1 --frames-per-tuber 8 10 --workers 2
 $(RUNS)/test51/ground_truth.csv:
 	corepp synth $(RUNS)/test51 --tubers 51 --seed 7 --split test --workers 2
 

@@ -83,7 +83,7 @@ class ViewerApp:
         self.started_at = time.perf_counter()
         results = self.config.results
         # The results folder needs the data path; for the demo it is known before generation.
-        data_path = self.config.data if self.config.data is not None else ensure_demo_path(self.config.demo)
+        data_path = self.config.data if self.config.data is not None else _demo_path(self.config.demo)
         if results is None:
             results = results_dir_for(data_path, self.config.split)
         self.state = SharedState(split=self.config.split, results_dir=results,
@@ -162,7 +162,7 @@ class ViewerApp:
             self.server.stop()
 
 
-def ensure_demo_path(demo: DemoConfig) -> Path:
+def _demo_path(demo: DemoConfig) -> Path:
     """The demo folder (not generated here: generation runs on the loader thread, after serving starts)."""
     from corepp_viewer.demo import demo_dir
 

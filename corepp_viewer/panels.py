@@ -103,6 +103,8 @@ class ClientSession:
             if self.state.progress.done or now - self._last_chart_update > 5.0:
                 self._last_chart_update = now
                 self._refresh_tables()
+            if self.state.progress.done and self.frame_name:
+                self.frame_worker.submit(("redraw", self.frame_name))  # the readout now comes from the table
 
     # ------------------------------------------------------------------ GUI
     def build(self) -> None:
@@ -215,6 +217,10 @@ class ClientSession:
         return labels
 
     def _refresh_tuber_list(self) -> None:
+        with self._lock:  # GUI callbacks and the table monitor both re-sort
+            self._refresh_tuber_list_locked()
+
+    def _refresh_tuber_list_locked(self) -> None:
         labels = self._tuber_labels()
         options = tuple(labels) or ("(none)",)
         current = self.tuber_id
@@ -238,6 +244,10 @@ class ClientSession:
         self.tuber.value = label
 
     def _on_tuber(self) -> None:
+        with self._lock:
+            self._on_tuber_locked()
+
+    def _on_tuber_locked(self) -> None:
         if self._suspend:
             return
         tid = self._tuber_options.get(self.tuber.value)
@@ -364,7 +374,7 @@ class ClientSession:
                                                 target_points_m=target)
                 pts, cols = sc.subsample(placed.points_m, colors, max_points=40_000)
                 self.placement_method = placed.method
-                h = scene.add_point_cloud("/compare/partial", pts.astype(np.float32), cols, point_size=0.0015,
+                h = scene.add_point_cloud("/compare/partial", pts.astype(np.float32), cols, point_size=0.001,
                                           precision="float32", position=slots["partial"],
                                           visible=self.layer["partial"].value)
                 self.nodes["/compare/partial"] = h
@@ -445,7 +455,9 @@ class ClientSession:
                                 self.show_ends.value)
 
     def _update_endpoint_visibility(self) -> None:
-        for name, h in self.nodes.items():
+        with self._lock:
+            nodes = list(self.nodes.items())
+        for name, h in nodes:
             if name.startswith("/latent/gt_"):
                 h.visible = self.show_ends.value
 
@@ -481,7 +493,8 @@ class ClientSession:
     def visible_nodes(self) -> set[str]:
         """Names of the scene nodes that are shown (their own flag and their root's)."""
         roots = {"/compare": self._compare_root.visible, "/latent": self._latent_root.visible}
-        return {n for n, h in self.nodes.items() if h.visible and roots.get("/" + n.split("/")[1], True)}
+        with self._lock:
+            return {n for n, h in self.nodes.items() if h.visible and roots.get("/" + n.split("/")[1], True)}
 
     def _refresh_tables(self) -> None:
         from corepp.evaluate import summary_tables

@@ -185,7 +185,8 @@ class SharedState:
         evaluate: Run the evaluation in the background (tests switch it off).
         interactive_coarse, interactive_target: The adaptive mesher's first and finest grid for the latent
             slider (8 -> 32: about 10k decoder queries instead of about 40k).
-        fast_meshing: Complete frames with that coarse grid too (quicker pages, slightly coarser meshes).
+        fast_meshing: Complete frames with that coarse grid and bf16 too (quicker pages, slightly coarser
+            meshes; the results table keeps the evaluation's float32 numbers).
     """
 
     def __init__(self, *, split: str = "test", results_dir: Path, chamfer_points: int = 100_000,
@@ -317,8 +318,9 @@ class SharedState:
                 return self._completers[key]
             if key in self._completer_errors:
                 raise CoreppError(self._completer_errors[key])
-            config = (CompleterConfig(method="corepp", meshing="adaptive", dtype="bfloat16") if interactive
-                      else CompleterConfig(method=method, meshing="adaptive"))  # type: ignore[arg-type]
+            dtype = "bfloat16" if (interactive or self.fast_meshing) else "float32"
+            config = CompleterConfig(method="corepp" if interactive else method, meshing="adaptive",  # type: ignore[arg-type]
+                                     dtype=dtype)
             try:
                 completer = Completer(config)
                 if self.fast_meshing and completer.decoder is not None:

@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import os
 import time
-from pathlib import Path
 
 import pytest
 
@@ -24,7 +23,6 @@ ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-f
 # The first vertices of the first geometry under a node: changes when the mesh is replaced by another shape.
 GEOMETRY = ("(() => { let c = null; n.traverse(o => { if (c === null && o.geometry) "
             "c = Array.from(o.geometry.attributes.position.array.slice(0, 9)).join(','); }); return c; })()")
-SCREENSHOT = Path(__file__).resolve().parents[1] / "assets" / "viewer.png"
 
 
 @pytest.fixture(scope="module")
@@ -32,7 +30,7 @@ def browser_app(viewer_data, viewer_assets, tmp_path_factory):  # noqa: F811
     from corepp_viewer.app import ViewerApp, ViewerConfig
 
     app = ViewerApp(ViewerConfig(data=viewer_data, results=tmp_path_factory.mktemp("browser_results"), port=0,
-                                 evaluate=False, fast_meshing=True)).start()
+                                 evaluate=False, fast_meshing=True, chamfer_points=5000)).start()
     assert app.wait_ready(60)
     app.state.table = _results_table(app)  # real results, computed by the viewer's own completer
     yield app
@@ -129,21 +127,10 @@ def test_drag_latent_slider_changes_the_mesh(page, browser_app):
         assert after is not None and after != before
 
 
-def test_region_chart_and_screenshot(page, browser_app):
+def test_region_chart(page, browser_app):
     session = _session(browser_app)
     session._refresh_tables()
     page.get_by_role("tab", name="Regions").click()
     page.wait_for_selector(".js-plotly-plot", timeout=30_000)
     assert "Volume RMSE per image band" in page.locator(".js-plotly-plot").first.inner_text()
     assert "Best CoRe++ band" in page.inner_text("body")
-    # The README's screenshot: the comparison scene with the Tubers tab.
-    page.get_by_label("Scene", exact=True).click()
-    page.get_by_role("option", name="comparison").click()
-    page.get_by_role("tab", name="Tubers").click()
-    _wait_node(page, "/compare", "n.visible", True)
-    for close in page.locator(".mantine-Notification-closeButton").all():
-        close.click()
-    time.sleep(1.5)
-    if os.environ.get("COREPP_VIEWER_SCREENSHOT"):
-        SCREENSHOT.parent.mkdir(exist_ok=True)
-        page.screenshot(path=str(SCREENSHOT), type="png")

@@ -144,7 +144,9 @@ def _smoke_cache_dir(request) -> Path:
     for rel in ("models.py", "weights.py", "preprocess.py", "train/decoder.py", "train/encoder.py", "train/config.py"):
         if (pkg / rel).is_file():
             h.update((pkg / rel).read_bytes())
-    h.update(Path(__file__).read_bytes())
+    import inspect
+
+    h.update(inspect.getsource(write_tiny_dataset).encode() + inspect.getsource(train_smoke_weights).encode())
     return Path(request.config.cache.mkdir(f"corepp_viewer_smoke_weights_{h.hexdigest()[:12]}"))
 
 
@@ -172,7 +174,7 @@ def app(viewer_data, viewer_assets, tmp_path_factory):
     from corepp_viewer.app import ViewerApp, ViewerConfig
 
     application = ViewerApp(ViewerConfig(data=viewer_data, results=tmp_path_factory.mktemp("viewer_results"),
-                                         port=0, evaluate=False, fast_meshing=True)).start()
+                                         port=0, evaluate=False, fast_meshing=True, chamfer_points=5000)).start()
     assert application.wait_ready(60), application.state.error
     yield application
     application.stop()
@@ -188,6 +190,9 @@ def session(app):
     s.close()
 
 
+_TABLES: dict[str, object] = {}
+
+
 def _results_table(app):
     """The evaluation table of the test split built from the viewer's own live results (real numbers).
 
@@ -197,6 +202,9 @@ def _results_table(app):
     from corepp.evaluate import frame_table
 
     st = app.state
+    key = str(st.dataset.root)
+    if key in _TABLES:  # computed once per test session (the browser tests reuse it)
+        return _TABLES[key].copy()
     rows = []
     for t in st.tubers:
         for f in t.frames:
@@ -205,8 +213,9 @@ def _results_table(app):
                 rows.append({"frame": f.name, "method": m, "status": r.status, "reason": r.reason,
                              "volume_ml": r.volume_ml, "n_queries": 0, **{f"{k}_ms": v for k, v in r.timings_ms.items()},
                              **r.metrics})
-    return frame_table([f for t in st.tubers for f in t.frames], {t.tuber_id: t for t in st.tubers}, rows,
-                       ("corepp", "core", "linear"))
+    _TABLES[key] = frame_table([f for t in st.tubers for f in t.frames], {t.tuber_id: t for t in st.tubers}, rows,
+                               ("corepp", "core", "linear"))
+    return _TABLES[key].copy()
 
 
 # ---------------------------------------------------------------------------------------------- pure helpers
@@ -483,3 +492,30 @@ def test_background_evaluation_fills_the_table(viewer_data, viewer_assets, tmp_p
         assert len(st.table) == N_TEST * FRAMES and (tmp_path / "frames.parquet").is_file()
     finally:
         application.stop()
+
+
+def test_demo_and_results_folders_live_in_the_cache(tmp_path, monkeypatch):
+    from corepp import __version__
+    from corepp_viewer.demo import DemoConfig, demo_dir, results_dir_for
+
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path))
+    assert demo_dir() == tmp_path / "corepp" / f"demo-{__version__}-{DemoConfig.seed}"
+    assert demo_dir(DemoConfig(tubers=2, frames_per_tuber=3)).name.endswith("-2x3")
+    a, b = results_dir_for(tmp_path / "a", "test"), results_dir_for(tmp_path / "b", "test")
+    assert a != b and a.parent == tmp_path / "corepp" / "results"
+    assert results_dir_for(tmp_path / "a", "test") == a  # stable: a restart resumes the same rows
+
+
+@pytest.mark.slow
+def test_demo_dataset_is_generated_once(tmp_path, monkeypatch):
+    from corepp.data import open_dataset
+    from corepp_viewer.demo import DemoConfig, ensure_demo_dataset
+
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path))
+    config = DemoConfig(tubers=1, frames_per_tuber=2, seed=5)
+    seen = []
+    root = ensure_demo_dataset(config, progress=lambda p, text: seen.append(p))
+    tubers = open_dataset(root).tubers(split="test")
+    assert len(tubers) == 1 and len(tubers[0].frames) == 2
+    stamp = (root / ".complete").stat().st_mtime
+    assert ensure_demo_dataset(config) == root and (root / ".complete").stat().st_mtime == stamp

@@ -40,6 +40,7 @@ class DecoderTrainConfig:
     val_every: int = 10  # epochs between validation (Chamfer of reconstructed val shapes)
     val_shapes: int = 0  # 0 = all val shapes
     val_reconstruct_iters: int = 800
+    val_samples_per_iter: int = 8192
     val_meshing: Literal["hull", "mcubes", "adaptive"] = "adaptive"
     bf16: bool = True
     seed: int = 0
@@ -109,20 +110,24 @@ class EncoderTrainConfig:
 
 DECODER_PRESETS: dict[str, DecoderTrainConfig] = {
     "paper": DecoderTrainConfig(),
-    # Fits this 2-core CPU in about half an hour on ~110 training tubers: 3 augmented copies, 4,096 samples per
-    # shape per step, 8 shapes per step; milestones at the paper's fractions of training.
+    # Fits this 2-core CPU in about 20 minutes on ~85 training tubers: 3 augmented copies, 2,048 samples per
+    # shape per step, 8 shapes per step, 30 epochs; milestones at the paper's fractions of training. Dropout is
+    # off: with so few steps, dropout's train/eval mismatch dominates (measured after 150 steps on 5 shapes:
+    # inside/outside agreement of the eval-mode decoder 46 % with dropout 0.2, see README).
     "cpu": DecoderTrainConfig(
-        epochs=40,
+        epochs=30,
         shapes_per_batch=8,
-        samples_per_shape=4096,
-        samples_kept_per_shape=60_000,
+        samples_per_shape=2048,
+        samples_kept_per_shape=50_000,
         augment_copies=3,
-        lr_halve_every=12,
-        code_reg_ramp_epochs=4,
+        lr_halve_every=9,
+        code_reg_ramp_epochs=3,
+        dropout=0.0,
         snapshot_every=5,
         val_every=10,
-        val_shapes=8,
-        val_reconstruct_iters=200,
+        val_shapes=4,
+        val_reconstruct_iters=100,
+        val_samples_per_iter=2048,
     ),
     # A few steps on a few shapes: used by the tests.
     "smoke": DecoderTrainConfig(
@@ -137,6 +142,8 @@ DECODER_PRESETS: dict[str, DecoderTrainConfig] = {
         val_every=20,
         val_shapes=1,
         val_reconstruct_iters=20,
+        val_samples_per_iter=1024,
+        dropout=0.0,
         val_meshing="mcubes",
     ),
 }
@@ -144,7 +151,7 @@ DECODER_PRESETS: dict[str, DecoderTrainConfig] = {
 ENCODER_PRESETS: dict[str, EncoderTrainConfig] = {
     "paper": EncoderTrainConfig(),
     # ~15 epochs on a frame subset; the decay per epoch is chosen so training ends at the paper's 0.97**100.
-    "cpu": EncoderTrainConfig(epochs=15, lr=3e-4, lr_gamma=0.97 ** (100 / 15), frames_per_tuber=12, val_frames_per_tuber=3),
+    "cpu": EncoderTrainConfig(epochs=25, lr=3e-4, lr_gamma=0.97 ** (100 / 25), frames_per_tuber=12, val_frames_per_tuber=3),
     "smoke": EncoderTrainConfig(epochs=2, batch_size=4, frames_per_tuber=2, val_frames_per_tuber=1),
 }
 

@@ -254,7 +254,7 @@ class _ValidationSet:
         from corepp.train.reconstruct import reconstruct_from_samples
 
         recon = ReconstructConfig(iterations=config.val_reconstruct_iters, lr_decay_at=config.val_reconstruct_iters // 2,
-                                  bf16=config.bf16, seed=config.seed)
+                                  samples_per_iter=config.val_samples_per_iter, bf16=config.bf16, seed=config.seed)
         z, _ = reconstruct_from_samples(decoder, self.samples, config=recon, show_progress=False)
         chamfers, failures = [], 0
         for latent, gt in zip(z, self.gt_points):

@@ -1,0 +1,63 @@
+"""Save a screenshot of the viewer (the README's ``assets/viewer.png``) with headless Chromium.
+
+``python -m corepp_viewer.screenshot [--data DIR] [--out assets/viewer.png]`` serves the viewer in-process
+(without the background evaluation), opens it in Debian's Chromium through playwright, waits for the first
+frame's completions and writes a PNG. Needs ``playwright`` (Python) and ``/usr/lib/chromium/chromium``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+CHROMIUM = "/usr/lib/chromium/chromium"
+CHROMIUM_ARGS = ("--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
+                 "--disable-background-networking", "--disable-component-update", "--disable-sync",
+                 "--use-gl=angle", "--use-angle=swiftshader", "--enable-unsafe-swiftshader")
+
+
+def save_screenshot(out: Path, *, data: Path | None = None, width_px: int = 1280, height_px: int = 760,
+                    timeout_s: float = 600.0) -> Path:
+    """Serve the viewer on ``data`` (None = the demo), wait for the first frame, and write ``out`` (PNG)."""
+    from playwright.sync_api import sync_playwright
+
+    from corepp_viewer.app import ViewerApp, ViewerConfig
+
+    app = ViewerApp(ViewerConfig(data=data, port=0, evaluate=False)).start()
+    try:
+        if not app.wait_ready(timeout_s):
+            raise RuntimeError(f"the viewer's data did not load: {app.state.error}")
+        with sync_playwright() as p:
+            browser = p.chromium.launch(executable_path=CHROMIUM, args=list(CHROMIUM_ARGS))
+            page = browser.new_page(viewport={"width": width_px, "height": height_px})
+            page.goto(app.url)
+            page.wait_for_function("() => !document.body.innerText.includes('Connecting...')", timeout=60_000)
+            deadline = time.monotonic() + 30
+            while not app.sessions and time.monotonic() < deadline:
+                time.sleep(0.05)
+            session = next(iter(app.sessions.values()))
+            session.wait_idle(timeout_s)
+            for close in page.locator(".mantine-Notification-closeButton").all():
+                close.click()
+            time.sleep(2.0)  # let the renderer settle
+            out.parent.mkdir(parents=True, exist_ok=True)
+            page.screenshot(path=str(out), type="png")
+            browser.close()
+    finally:
+        app.stop()
+    return out
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="python -m corepp_viewer.screenshot", description=__doc__)
+    p.add_argument("--data", type=Path, default=None, help="dataset root (default: the built-in demo)")
+    p.add_argument("--out", type=Path, default=Path("assets/viewer.png"))
+    a = p.parse_args(sys.argv[1:] if argv is None else argv)
+    print(save_screenshot(a.out, data=a.data))
+    return 0
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())
