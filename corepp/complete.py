@@ -47,6 +47,8 @@ class CompleterConfig:
             Use :meth:`paper` for the published per-method meshers.
         dtype: ``bfloat16`` runs the networks under CPU/CUDA autocast (several times faster on AMX CPUs).
         reconstruct_iterations: Iterations of the ``deepsdf`` latent + pose optimisation.
+        reconstruct_points: Observed points per iteration of that optimisation (a quarter as many free-space
+            points are added).
         device: ``"cpu"``, ``"cuda"``; None = CUDA when present.
     """
 
@@ -54,6 +56,7 @@ class CompleterConfig:
     meshing: MeshMode | None = None
     dtype: Literal["float32", "bfloat16"] = "float32"
     reconstruct_iterations: int = 800
+    reconstruct_points: int = 8192
     device: str | None = None
 
     @property
@@ -299,7 +302,9 @@ class Completer:
 
         t = time.perf_counter()
         iters = self.config.reconstruct_iterations
-        cfg = ReconstructConfig(iterations=iters, lr_decay_at=iters // 2, bf16=self.config.dtype == "bfloat16")
+        n = self.config.reconstruct_points
+        cfg = ReconstructConfig(iterations=iters, lr_decay_at=iters // 2, samples_per_iter=n,
+                                free_space_samples=max(1, n // 4), bf16=self.config.dtype == "bfloat16")
         try:
             fit = reconstruct_from_partial(self.decoder, self._partial_cloud(pre, intrinsics), config=cfg)
             r.latent, r.pose_mesh_to_camera = fit.latent, fit.pose_mesh_to_camera

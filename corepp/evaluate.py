@@ -77,7 +77,9 @@ class EvaluateConfig:
         threshold_mm: F-score threshold (paper: 5 mm).
         deepsdf_frames_per_tuber: The DeepSDF row costs ~800 decoder passes per frame; it runs on this many
             frames per tuber (the ones nearest the image centre; 0 = all frames).
+        deepsdf_max_tubers: ...and on at most this many tubers (0 = all), spread evenly over the list.
         reconstruct_iterations: DeepSDF iterations (paper: 800).
+        reconstruct_points: DeepSDF observed points per iteration.
         workers: Parallel worker processes (each with one torch thread).
     """
 
@@ -87,7 +89,9 @@ class EvaluateConfig:
     chamfer_points: int = 1_000_000
     threshold_mm: float = 5.0
     deepsdf_frames_per_tuber: int = 1
+    deepsdf_max_tubers: int = 0
     reconstruct_iterations: int = 800
+    reconstruct_points: int = 8192
     workers: int = 1
 
 
@@ -101,7 +105,8 @@ def _completer_config(method: str, config: EvaluateConfig) -> CompleterConfig:
     if config.meshing == "paper":
         return CompleterConfig.paper(method)  # type: ignore[arg-type]
     return CompleterConfig(method=method, meshing=config.meshing, dtype=config.dtype,  # type: ignore[arg-type]
-                           reconstruct_iterations=config.reconstruct_iterations)
+                           reconstruct_iterations=config.reconstruct_iterations,
+                           reconstruct_points=config.reconstruct_points)
 
 
 class _Evaluator:
@@ -155,15 +160,19 @@ def _run_job(job: _Job) -> list[dict]:
     return _WORKER.rows(job.frame, _WORKER_TUBERS[job.frame.tuber_id], job.methods)
 
 
-def _deepsdf_frames(frames: Sequence[Frame], per_tuber: int, image_height: int) -> set[str]:
-    """Names of the frames the DeepSDF row runs on: ``per_tuber`` nearest the image centre per tuber."""
-    if per_tuber <= 0:
-        return {f.name for f in frames}
+def _deepsdf_frames(frames: Sequence[Frame], per_tuber: int, image_height: int, max_tubers: int = 0) -> set[str]:
+    """Names of the frames the DeepSDF row runs on: ``per_tuber`` nearest the image centre per tuber, on at
+    most ``max_tubers`` tubers evenly spread over the list (0 = no limit)."""
     by_tuber: dict[str, list[Frame]] = {}
     for f in frames:
         by_tuber.setdefault(f.tuber_id, []).append(f)
+    groups = list(by_tuber.values())
+    if max_tubers and len(groups) > max_tubers:
+        groups = [groups[i] for i in np.unique(np.linspace(0, len(groups) - 1, max_tubers).round().astype(int))]
+    if per_tuber <= 0:
+        return {f.name for fs in groups for f in fs}
     centre = image_height / 2
-    return {f.name for fs in by_tuber.values() for f in sorted(fs, key=lambda f: abs(f.vertical_px - centre))[:per_tuber]}
+    return {f.name for fs in groups for f in sorted(fs, key=lambda f: abs(f.vertical_px - centre))[:per_tuber]}
 
 
 def tuber_shape_factors(tuber: Tuber) -> dict[str, float]:
@@ -206,7 +215,8 @@ def evaluate(
     done = _read_rows(rows_path)
     done_keys = {(r["frame"], r["method"]) for r in done}
     height = frames[0].intrinsics.height
-    deepsdf_names = _deepsdf_frames(frames, config.deepsdf_frames_per_tuber, height) if "deepsdf" in config.methods else set()
+    deepsdf_names = (_deepsdf_frames(frames, config.deepsdf_frames_per_tuber, height, config.deepsdf_max_tubers)
+                     if "deepsdf" in config.methods else set())
     jobs = []
     for f in frames:
         todo = [m for m in config.methods if (f.name, m) not in done_keys and (m != "deepsdf" or f.name in deepsdf_names)]
@@ -395,14 +405,17 @@ def cli_main(argv: list[str]) -> int:
     p.add_argument("--dtype", default="float32", choices=["float32", "bfloat16"])
     p.add_argument("--chamfer-points", type=int, default=1_000_000)
     p.add_argument("--deepsdf-frames-per-tuber", type=int, default=1)
+    p.add_argument("--deepsdf-max-tubers", type=int, default=0, help="run DeepSDF on at most N tubers (0 = all)")
     p.add_argument("--reconstruct-iterations", type=int, default=800)
+    p.add_argument("--reconstruct-points", type=int, default=8192)
     p.add_argument("--workers", type=int, default=1)
     p.add_argument("--tubers", type=int, default=0, help="evaluate only the first N tubers (0 = all)")
     a = p.parse_args(argv)
     config = EvaluateConfig(methods=tuple(m.strip() for m in a.methods.split(",") if m.strip()), meshing=a.meshing,
                             dtype=a.dtype, chamfer_points=a.chamfer_points,
-                            deepsdf_frames_per_tuber=a.deepsdf_frames_per_tuber,
-                            reconstruct_iterations=a.reconstruct_iterations, workers=a.workers)
+                            deepsdf_frames_per_tuber=a.deepsdf_frames_per_tuber, deepsdf_max_tubers=a.deepsdf_max_tubers,
+                            reconstruct_iterations=a.reconstruct_iterations, reconstruct_points=a.reconstruct_points,
+                            workers=a.workers)
     # Every evaluated tuber needs its mesh, GT points and mesh volume: one error lists all that lack them.
     tubers = open_dataset(a.data).tubers(split=a.split, require_ground_truth=True)
     if a.tubers:

@@ -14,6 +14,7 @@ Usage::
 from __future__ import annotations
 
 import argparse
+import signal
 import sys
 import threading
 import time
@@ -185,6 +186,10 @@ def parse_args(argv: list[str] | None = None) -> ViewerConfig:
                         evaluate=not a.no_evaluate, chamfer_points=a.chamfer_points, fast_meshing=a.fast)
 
 
+def _interrupt(signum: int, frame: object) -> None:
+    raise KeyboardInterrupt
+
+
 def main(argv: list[str] | None = None) -> int:
     """Entry point of the ``corepp-viewer`` console script."""
     config = parse_args(sys.argv[1:] if argv is None else argv)
@@ -192,6 +197,8 @@ def main(argv: list[str] | None = None) -> int:
         print(f"corepp-viewer: error: {config.data}: dataset folder does not exist", file=sys.stderr)
         return 1
     app = ViewerApp(config).start()
+    # SIGTERM (service managers, `kill`) shuts down like Ctrl-C: the evaluation child stops, rows stay resumable.
+    signal.signal(signal.SIGTERM, _interrupt)
     print(f"corepp viewer at {app.url}  (data: {config.data or 'built-in demo'}; results: {app.state.results_dir})",
           flush=True)
     try:

@@ -36,6 +36,17 @@ TABLE_METHODS: tuple[str, ...] = ("corepp", "core", "linear")
 METHOD_TITLES: dict[str, str] = {"corepp": "CoRe++", "core": "CoRe", "linear": "Linear regression"}
 
 
+def _die_with_parent() -> None:
+    """In the evaluation child (Linux): get SIGTERM when the viewer dies, even by SIGKILL (no orphans)."""
+    try:
+        import ctypes
+        import signal
+
+        ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG = 1
+    except (OSError, AttributeError):
+        pass
+
+
 class LruCache(Generic[K, V]):
     """A small thread-safe LRU cache whose values are computed once per key (concurrent callers wait).
 
@@ -552,7 +563,8 @@ class SharedState:
                              "completed on demand)")
         with log_path.open("w") as log:
             try:
-                self._eval_proc = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, env=env)
+                self._eval_proc = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, env=env,
+                                                   preexec_fn=_die_with_parent)
             except OSError as err:
                 self.error = f"evaluation could not start: {err}"
                 self.set_progress(0, self.error, done=True)

@@ -147,7 +147,13 @@ def _smoke_cache_dir(request) -> Path:
     import inspect
 
     h.update(inspect.getsource(write_tiny_dataset).encode() + inspect.getsource(train_smoke_weights).encode())
-    return Path(request.config.cache.mkdir(f"corepp_viewer_smoke_weights_{h.hexdigest()[:12]}"))
+    folder = Path(request.config.cache.mkdir(f"corepp_viewer_smoke_weights_{h.hexdigest()[:12]}"))
+    import shutil
+
+    for stale in folder.parent.glob("corepp_viewer_smoke_weights_*"):  # weights of older code
+        if stale != folder:
+            shutil.rmtree(stale, ignore_errors=True)
+    return folder
 
 
 @pytest.fixture(scope="session")

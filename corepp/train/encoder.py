@@ -196,7 +196,10 @@ def train_encoder(
         record = {"epoch": epoch, "loss": float(np.mean(losses)), "lr": opt.param_groups[0]["lr"]}
         record.update(_validate(encoder, decoder, dec_manifest, val, volumes, gt_points, config=config))
         score = record["val_chamfer_mm"] if config.val_metric == "chamfer" else record["val_volume_rmse_ml"]
-        if score < best["score"]:
+        # Without a usable validation score (no val split, or every val frame failed) the latest epoch wins.
+        best_ok = math.isfinite(best["score"])
+        better = (not best_ok or score < best["score"]) if math.isfinite(score) else not best_ok
+        if better:
             best = {"epoch": epoch, "score": score, **{k: v for k, v in record.items() if k.startswith("val_")}}
             (out_dir / "best").mkdir(exist_ok=True)
             weights.save_model(encoder, out_dir / "best" / f"encoder_{config.arch}", manifest={"training": {"epoch": epoch}}, half=False)
