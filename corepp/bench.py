@@ -24,6 +24,15 @@ from corepp.records import Frame
 
 PAPER = ("hull", "float32", 1)
 
+# Named meshers: the paper's hull and CoRe's marching cubes on the 20^3 grid, and our adaptive mesher at two
+# effective resolutions (16 -> 64, the library default, and the coarser 8 -> 32 the viewer uses interactively).
+MESHERS: dict[str, tuple[str, dict]] = {
+    "hull": ("hull", {}),
+    "mcubes": ("mcubes", {}),
+    "adaptive": ("adaptive", {}),
+    "adaptive-32": ("adaptive", {"coarse_resolution": 8, "target_resolution": 32}),
+}
+
 
 @dataclass
 class BenchRow:
@@ -36,7 +45,11 @@ class BenchRow:
 def bench_config(frames: list[Frame], truth: dict[str, float], *, meshing: str, dtype: str, batch: int,
                  warmup: int = 2, paths: dict | None = None) -> dict:
     """Per-tuber timings and accuracy of one configuration on ``frames``."""
-    completer = Completer(CompleterConfig(method="corepp", meshing=meshing, dtype=dtype), **(paths or {}))  # type: ignore[arg-type]
+    from corepp.meshing import MeshingConfig
+
+    mode, overrides = MESHERS[meshing]
+    completer = Completer(CompleterConfig(method="corepp", meshing=mode, dtype=dtype), **(paths or {}))  # type: ignore[arg-type]
+    completer.meshing = MeshingConfig.for_learned_sdf(mode, clamp_m=completer.clamp_m, **overrides)  # type: ignore[arg-type]
     completer.complete_batch(frames[:warmup])  # warm caches and kernels, untimed
     per_tuber: list[dict] = []
     wall = 0.0
@@ -60,7 +73,7 @@ def bench_config(frames: list[Frame], truth: dict[str, float], *, meshing: str, 
     return out
 
 
-def run_bench(frames: list[Frame], truth: dict[str, float], *, meshings=("hull", "mcubes", "adaptive"),
+def run_bench(frames: list[Frame], truth: dict[str, float], *, meshings=tuple(MESHERS),
               dtypes=("float32", "bfloat16"), batches=(1, 16), paths: dict | None = None) -> pd.DataFrame:
     """All configurations as one table (one row each)."""
     rows = []

@@ -194,14 +194,17 @@ class MeshingConfig:
             raise CoreppError(f"query_batch_size must be >= 1, got {self.query_batch_size}")
 
     @classmethod
-    def for_learned_sdf(cls, mode: Literal["hull", "mcubes", "adaptive"], *, clamp_m: float | None) -> "MeshingConfig":
+    def for_learned_sdf(
+        cls, mode: Literal["hull", "mcubes", "adaptive"], *, clamp_m: float | None, **overrides: object
+    ) -> "MeshingConfig":
         """The mesher for a decoder trained with its loss clamped at ``±clamp_m`` (None: treat as a true SDF).
 
         Only ``adaptive`` changes: its band is capped at half the clamp, with one ring of dilation.
+        ``overrides`` set other fields (e.g. ``coarse_resolution=8, target_resolution=32``).
         """
         if mode != "adaptive" or clamp_m is None:
-            return cls(mode=mode)
-        return cls(mode=mode, max_band_m=0.5 * float(clamp_m), dilate_cells=1)
+            return cls(mode=mode, **overrides)  # type: ignore[arg-type]
+        return cls(mode=mode, max_band_m=0.5 * float(clamp_m), dilate_cells=1, **overrides)  # type: ignore[arg-type]
 
     @property
     def levels(self) -> int:

@@ -64,7 +64,8 @@ def test_cli_evaluate_refuses_tubers_without_ground_truth(tiny_assets, tmp_path,
     root = tmp_path / "data"
     shutil.copytree(tiny_assets.root, root)
     gt = pd.read_csv(root / "ground_truth.csv", keep_default_na=False)
-    gt.loc[gt["split"] == "test", "volume_metashape"] = ""
+    gt["volume_metashape"] = gt["volume_metashape"].astype(object)
+    gt.loc[gt["split"] == "test", "volume_metashape"] = ""  # the test tuber's mesh volume is missing
     gt.to_csv(root / "ground_truth.csv", index=False)
     code = main(["evaluate", "--data", str(root), "--split", "test", "--out", str(tmp_path / "r")])
     assert code == 1

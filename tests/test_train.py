@@ -155,3 +155,45 @@ def test_colour_jitter_touches_rgb_only_and_keeps_background_black():
     assert torch.equal(y[:, 3], x[:, 3])
     assert torch.all(y[:, :3, :4] == 0)
     assert not torch.allclose(y[:, :3, 4:12, 4:12], x[:, :3, 4:12, 4:12])
+
+
+def test_encoder_without_validation_keeps_the_last_epoch(tiny_assets, tmp_path):
+    from corepp.data import open_dataset
+    from corepp.train.config import encoder_preset
+    from corepp.train.encoder import train_encoder
+
+    run = tiny_assets.root.parent / "run" / "decoder"
+    frames = open_dataset(tiny_assets.root).frames(split="train")
+    out = train_encoder(frames, [], run / "decoder", run / "train_latents", tmp_path, config=encoder_preset("smoke"))
+    assert out["best"]["epoch"] == 1  # no val split: nothing to select on, the latest epoch is exported
+    model, manifest = weights.load_model(out["path"], expect_architecture="corepp-encoder")
+    assert manifest["training"]["n_train_frames"] == min(len(frames), 2 * len({f.tuber_id for f in frames}))
+    assert manifest["preprocess"]["variant"] == "corepp"
+
+
+class _SphereDecoder(torch.nn.Module):
+    """An analytic 'decoder': a sphere at the mesh origin whose radius is 30 mm + 10 mm x latent[0]."""
+
+    latent_size = 8
+    coord_scale_m = 0.1
+
+    def __init__(self):
+        super().__init__()
+        self.dummy = torch.nn.Parameter(torch.zeros(1))  # so the decoder has a device and parameters
+
+    def forward(self, latents, xyz_m):
+        return xyz_m.norm(dim=1) - (0.03 + 0.01 * latents[:, 0]) + 0 * self.dummy
+
+
+def test_partial_reconstruction_recovers_size_and_position_from_the_top_view():
+    # The visible upper half of a 35 mm sphere whose centre is 300 mm in front of the camera.
+    rng = np.random.default_rng(0)
+    d = rng.normal(size=(4000, 3))
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    d = d[d[:, 2] < -0.2]  # the side facing the camera (camera looks along +z)
+    centre = np.array([0.01, -0.02, 0.30])
+    cloud = centre + 0.035 * d
+    fit = reconstruct_from_partial(_SphereDecoder(), cloud, config=ReconstructConfig(iterations=300, lr_decay_at=200,
+                                                                                       samples_per_iter=1024, bf16=False))
+    assert 0.03 + 0.01 * fit.latent[0] == pytest.approx(0.035, abs=0.002)
+    assert np.allclose(fit.pose_mesh_to_camera[:3, 3], centre, atol=0.003)

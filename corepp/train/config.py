@@ -150,8 +150,11 @@ DECODER_PRESETS: dict[str, DecoderTrainConfig] = {
 
 ENCODER_PRESETS: dict[str, EncoderTrainConfig] = {
     "paper": EncoderTrainConfig(),
-    # ~15 epochs on a frame subset; the decay per epoch is chosen so training ends at the paper's 0.97**100.
-    "cpu": EncoderTrainConfig(epochs=25, lr=3e-4, lr_gamma=0.97 ** (100 / 25), frames_per_tuber=12, val_frames_per_tuber=3),
+    # 20 epochs; the decay per epoch is chosen so training ends at the paper's 0.97**100.
+    # Best-epoch selection uses the mesher we ship (adaptive): selecting by the hull's volumes, which run ~30 %
+    # small, would favour epochs whose latents decode to oversized shapes.
+    "cpu": EncoderTrainConfig(epochs=20, lr=3e-4, lr_gamma=0.97 ** (100 / 20), frames_per_tuber=12,
+                              val_frames_per_tuber=2, val_meshing="adaptive"),
     "smoke": EncoderTrainConfig(epochs=2, batch_size=4, frames_per_tuber=2, val_frames_per_tuber=1),
 }
 

@@ -7,14 +7,16 @@
     ``_pcd_NNN.ply`` files): observed points must lie on the zero level set, and points on the camera rays in
     front of them must be outside (free space). This is the paper's "DeepSDF" row.
 
-Both follow the paper's schedule (800 Adam iterations, lr 0.1 decayed x0.1 at 400) with the loss on signed
-distances clamped to ``clamp_m``. Several shapes are optimised at once as one batch of independent latents.
+Both follow the paper's schedule (800 Adam iterations, lr 0.1 decayed x0.1 at 400) with an L1 loss on signed
+distances clamped to ``clamp_m`` (the decoder's training loss, as DeepSDF's own reconstruction does). Several shapes are optimised at once as one batch of independent latents.
 """
 
 from __future__ import annotations
 
 import math
+from contextlib import contextmanager
 from dataclasses import dataclass
+from typing import Iterator
 
 import numpy as np
 import torch
@@ -31,6 +33,22 @@ FLIP_MESH_TO_CAMERA = np.diag([1.0, -1.0, -1.0])
 
 def _autocast(enabled: bool, device: torch.device):
     return torch.autocast(device.type, dtype=torch.bfloat16, enabled=enabled)
+
+
+@contextmanager
+def frozen(decoder: torch.nn.Module) -> Iterator[torch.device]:
+    """Decoder in eval mode with gradients off for its weights (only the latent/pose are optimised); restores
+    both on exit. Yields the decoder's device."""
+    was_training = decoder.training
+    decoder.eval()
+    for p in decoder.parameters():
+        p.requires_grad_(False)
+    try:
+        yield next(decoder.parameters()).device
+    finally:
+        for p in decoder.parameters():
+            p.requires_grad_(True)
+        decoder.train(was_training)
 
 
 def _lr_at(config: ReconstructConfig, it: int) -> float:
@@ -51,26 +69,15 @@ def reconstruct_from_samples(
     """
     if not samples:
         return np.zeros((0, decoder.latent_size), np.float32), np.zeros(0)
-    device = next(decoder.parameters()).device
-    was_training = decoder.training
-    decoder.eval()
-    for p in decoder.parameters():
-        p.requires_grad_(False)
     gen = torch.Generator().manual_seed(config.seed)
     k, n = len(samples), config.samples_per_iter
-    pools = []
-    for s in samples:
-        xyzs = np.concatenate([s.points_m, s.sdf_m[:, None]], axis=1).astype(np.float32)
-        pools.append(torch.from_numpy(xyzs))
-    z = torch.zeros(k, decoder.latent_size, device=device, requires_grad=True)
-    with torch.no_grad():
-        z.normal_(0.0, 1e-4, generator=None)
-    opt = torch.optim.Adam([z], lr=config.lr)
+    pools = [torch.from_numpy(np.concatenate([s.points_m, s.sdf_m[:, None]], axis=1).astype(np.float32)) for s in samples]
     scale = float(decoder.coord_scale_m)
     per_shape = torch.zeros(k)
-    it_range = tqdm(range(config.iterations), desc="reconstruct", unit="it", leave=False, disable=not show_progress)
-    try:
-        for it in it_range:
+    with frozen(decoder) as device:
+        z = (torch.randn(k, decoder.latent_size, generator=gen) * 1e-4).to(device).requires_grad_(True)
+        opt = torch.optim.Adam([z], lr=config.lr)
+        for it in tqdm(range(config.iterations), desc="reconstruct", unit="it", leave=False, disable=not show_progress):
             for g in opt.param_groups:
                 g["lr"] = _lr_at(config, it)
             batch = torch.stack([pool[torch.randint(0, len(pool), (n,), generator=gen)] for pool in pools]).to(device)
@@ -85,10 +92,6 @@ def reconstruct_from_samples(
             loss.backward()
             opt.step()
             per_shape = err.detach().cpu()
-    finally:
-        for p in decoder.parameters():
-            p.requires_grad_(True)
-        decoder.train(was_training)
     return z.detach().cpu().numpy().astype(np.float32), per_shape.numpy()
 
 
@@ -161,22 +164,18 @@ def reconstruct_from_partial(
 
 def _fit_partial(decoder, pts: np.ndarray, t0: np.ndarray, theta0: float, *, config: ReconstructConfig,
                  show_progress: bool) -> PartialFit:
-    device = next(decoder.parameters()).device
-    was_training = decoder.training
-    decoder.eval()
-    for p in decoder.parameters():
-        p.requires_grad_(False)
     gen = torch.Generator().manual_seed(config.seed)
     cloud = torch.from_numpy(pts.astype(np.float32))
     flip = torch.from_numpy(FLIP_MESH_TO_CAMERA.astype(np.float32))
-    z = torch.zeros(1, decoder.latent_size, requires_grad=True)
-    t = torch.tensor(t0, dtype=torch.float32, requires_grad=True)
-    theta = torch.tensor(float(theta0), requires_grad=True)
-    opt = torch.optim.Adam([{"params": [z], "lr": config.lr}, {"params": [t, theta], "lr": config.pose_lr}])
     scale = float(decoder.coord_scale_m)
     n_surf = min(config.samples_per_iter, len(cloud))
     loss_value = math.inf
-    try:
+    with frozen(decoder) as device:
+        flip = flip.to(device)
+        z = torch.zeros(1, decoder.latent_size, device=device, requires_grad=True)
+        t = torch.tensor(t0, dtype=torch.float32, device=device, requires_grad=True)
+        theta = torch.tensor(float(theta0), device=device, requires_grad=True)
+        opt = torch.optim.Adam([{"params": [z], "lr": config.lr}, {"params": [t, theta], "lr": config.pose_lr}])
         for it in tqdm(range(config.iterations), desc="fit partial", leave=False, disable=not show_progress):
             decay = 0.1 if it >= config.lr_decay_at else 1.0
             opt.param_groups[0]["lr"] = config.lr * decay
@@ -198,13 +197,9 @@ def _fit_partial(decoder, pts: np.ndarray, t0: np.ndarray, theta0: float, *, con
             opt.zero_grad(set_to_none=True)
             loss.backward()
             opt.step()
-            loss_value = float(loss)
-    finally:
-        for p in decoder.parameters():
-            p.requires_grad_(True)
-        decoder.train(was_training)
+            loss_value = float(loss.detach())
     pose = np.eye(4)
     with torch.no_grad():
-        pose[:3, :3] = (_yaw_matrix(theta) @ flip).numpy()
-        pose[:3, 3] = t.numpy()
-    return PartialFit(latent=z.detach()[0].numpy().astype(np.float32), pose_mesh_to_camera=pose, loss=loss_value)
+        pose[:3, :3] = (_yaw_matrix(theta) @ flip).cpu().numpy()
+        pose[:3, 3] = t.cpu().numpy()
+    return PartialFit(latent=z.detach()[0].cpu().numpy().astype(np.float32), pose_mesh_to_camera=pose, loss=loss_value)
