@@ -122,10 +122,10 @@ def cli_main(argv: list[str]) -> int:
     paper, fastest, ratio = compare(table)
     with pd.option_context("display.width", 250, "display.max_columns", 30, "display.float_format", "{:.1f}".format):
         print(table.to_string(index=False))
-    print(f"\npaper-faithful (CoRe++, hull, float32, batch 1): {paper.wall_ms_per_tuber:.1f} ms/tuber, "
-          f"RMSE {paper.volume_rmse_ml:.1f} ml")
-    print(f"fastest ({fastest.meshing}, {fastest.dtype}, batch {fastest.batch}): {fastest.wall_ms_per_tuber:.1f} ms/tuber, "
-          f"RMSE {fastest.volume_rmse_ml:.1f} ml")
+    print(f"\npaper-faithful (CoRe++, hull, float32, batch 1): {paper['wall_ms_per_tuber']:.1f} ms/tuber, "
+          f"RMSE {paper['volume_rmse_ml']:.1f} ml")
+    print(f"fastest no less accurate ({fastest['meshing']}, {fastest['dtype']}, batch {fastest['batch']}): "
+          f"{fastest['wall_ms_per_tuber']:.1f} ms/tuber, RMSE {fastest['volume_rmse_ml']:.1f} ml")
     print(f"speed-up: {ratio:.2f}x on {torch.get_num_threads()} threads, {len(frames)} frames")
     if a.out:
         table.to_csv(a.out, index=False)
