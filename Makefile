@@ -23,7 +23,7 @@ test-fast:
 	$(PY) -m pytest -q -m "not slow and not browser"
 
 # ---------------------------------------------------------------------------------------------------------
-# How the shipped weights in assets/ were made (fixed seeds; about 1.5 h on a quiet 2-core CPU).
+# How the shipped weights in assets/ were made (fixed seeds; about 1.5 h on a 2-core CPU).
 # Train data: 120 synthetic tubers (seed 1, 70/15/15 split); held-out test set: 51 tubers (seed 7).
 RUNS ?= runs
 THREADS ?= 2
@@ -32,7 +32,7 @@ THREADS ?= 2
 $(RUNS)/train/ground_truth.csv:
 	corepp synth $(RUNS)/train --tubers 120 --seed 1 --frames-per-tuber 8 10 --workers 2
 $(RUNS)/test51/ground_truth.csv:
-	corepp synth $(RUNS)/test51 --tubers 51 --seed 7 --split test --workers 2
+	corepp synth $(RUNS)/test51 --tubers 51 --seed 7 --split test --frames-per-tuber 12 16 --workers 2
 
 weights: $(RUNS)/train/ground_truth.csv
 	corepp train-decoder --data $(RUNS)/train --out $(RUNS)/decoder --preset cpu --threads $(THREADS)
@@ -46,4 +46,4 @@ weights: $(RUNS)/train/ground_truth.csv
 	cp $(RUNS)/enc_core/encoder_core.safetensors $(RUNS)/enc_core/encoder_core.json assets/
 
 evaluate-test: $(RUNS)/test51/ground_truth.csv
-	corepp evaluate --data $(RUNS)/test51 --split test --out $(RUNS)/results_test51 --chamfer-points 200000
+	corepp evaluate --data $(RUNS)/test51 --split test --out $(RUNS)/results_test51 --chamfer-points 200000 --workers 2 --dtype bfloat16
