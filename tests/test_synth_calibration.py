@@ -10,8 +10,10 @@ from corepp.synth.shapes import CULTIVAR_SHAPES
 
 @pytest.fixture(scope="module")
 def sample() -> dict:
-    # Same sample as ``corepp synth --report - --report-sample 60 --seed 2024`` prints.
-    return sample_stats(60, seed=2024, cultivars=("Sayaka", "Kitahime", "Corolle"), progress=False)
+    # Same sample as the default ``corepp synth --report -`` prints (150 shapes per cultivar, seed 0).
+    from corepp.synth.cli import DEFAULT_REPORT_SAMPLE
+
+    return sample_stats(DEFAULT_REPORT_SAMPLE, seed=0, cultivars=("Sayaka", "Kitahime", "Corolle"), progress=False)
 
 
 @pytest.mark.slow
@@ -38,3 +40,15 @@ def test_workers_do_not_change_results(tmp_path) -> None:
         assert (layout.image_dir(tmp_path / "one", tid) / name).read_bytes() == (
             layout.image_dir(tmp_path / "two", tid) / name
         ).read_bytes()
+
+
+def test_report_dash_prints_a_fresh_sample_by_default(monkeypatch, capsys) -> None:
+    """``corepp synth --report -`` alone must compare a fresh sample, not print nothing and succeed."""
+    from corepp.synth import cli
+
+    monkeypatch.setattr(cli, "DEFAULT_REPORT_SAMPLE", 2)
+    code = cli.main(["--report", "-", "--quiet", "--cultivars", "Kitahime"])
+    out = capsys.readouterr().out
+    assert "fresh sample, 2 shapes per cultivar (seed 0)" in out
+    assert "Kitahime" in out and "volume_ml" in out
+    assert code in (0, 1)  # two shapes cannot match quartiles; the exit code reports it either way

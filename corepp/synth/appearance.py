@@ -139,20 +139,36 @@ class BeltModel:
             dust=rng.uniform(0.25, 0.5) if field else 0.0,
         )
 
-    def albedo(self, x_m: np.ndarray, y_m: np.ndarray) -> np.ndarray:
+    def albedo_grid(self, x_m: np.ndarray, y_m: np.ndarray) -> np.ndarray:
+        """HxWx3 colours of the belt on the grid ``y_m[i] x x_m[j]`` (belt coordinates, metres).
+
+        The belt is seen head-on, so an image of it samples an axis-aligned grid of belt coordinates; the
+        texture lookups are then separable (row and column indices computed once), which is much faster
+        than interpolating every pixel's coordinates independently.
+        """
         half = 0.8
-        cx = (x_m + half) / self.cell_coarse_m
-        cy = (y_m + half) / self.cell_coarse_m
-        coarse = map_coordinates(self.noise_coarse, np.stack([cy, cx]), order=1, mode="wrap")
-        fine = map_coordinates(
-            self.noise_fine, np.stack([(y_m + half) / self.cell_fine_m, (x_m + half) / self.cell_fine_m]),
-            order=0, mode="wrap",
-        )
+        x_m = np.asarray(x_m, dtype=np.float64)
+        y_m = np.asarray(y_m, dtype=np.float64)
+        # Coarse noise: bilinear, wrapping.
+        n_cy, n_cx = self.noise_coarse.shape
+        cy, cx = (y_m + half) / self.cell_coarse_m, (x_m + half) / self.cell_coarse_m
+        iy, ix = np.floor(cy).astype(np.int64), np.floor(cx).astype(np.int64)
+        fy, fx = (cy - iy).astype(np.float32)[:, None], (cx - ix).astype(np.float32)[None, :]
+        g = self.noise_coarse.astype(np.float32)
+        y0, y1 = (iy % n_cy)[:, None], ((iy + 1) % n_cy)[:, None]
+        x0, x1 = (ix % n_cx)[None, :], ((ix + 1) % n_cx)[None, :]
+        coarse = ((1 - fy) * ((1 - fx) * g[y0, x0] + fx * g[y0, x1])
+                  + fy * ((1 - fx) * g[y1, x0] + fx * g[y1, x1]))
+        # Fine noise: nearest cell, wrapping.
+        n_fy, n_fx = self.noise_fine.shape
+        jy = np.rint((y_m + half) / self.cell_fine_m).astype(np.int64) % n_fy
+        jx = np.rint((x_m + half) / self.cell_fine_m).astype(np.int64) % n_fx
+        fine = self.noise_fine[jy[:, None], jx[None, :]]
         phase = np.mod(y_m / self.rib_pitch_m, 1.0)
-        rib = np.where(phase < 0.12, 0.55, 1.0)  # dark grooves between ribs
-        grey = self.base * (1.0 + 0.12 * coarse + 0.10 * fine) * rib
-        rgb = np.stack([grey, grey, grey * 1.03], axis=-1)
+        rib = np.where(phase < 0.12, 0.55, 1.0).astype(np.float32)[:, None]  # dark grooves between ribs
+        grey = np.float32(self.base) * (1.0 + 0.12 * coarse + 0.10 * fine) * rib
+        rgb = np.stack([grey, grey, grey * np.float32(1.03)], axis=-1)
         if self.dust > 0:
-            amount = np.clip(self.dust * (0.6 + 0.5 * coarse) + 0.1 * fine, 0.0, 0.8)
-            rgb = rgb * (1 - amount[:, None]) + amount[:, None] * _SOIL_RGB * 0.8
-        return rgb
+            amount = np.clip(np.float32(self.dust) * (0.6 + 0.5 * coarse) + 0.1 * fine, 0.0, 0.8)[..., None]
+            rgb = rgb * (1 - amount) + amount * (_SOIL_RGB * 0.8).astype(np.float32)
+        return rgb.astype(np.float32)

@@ -5,7 +5,11 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-__all__ = ["main"]
+__all__ = ["main", "DEFAULT_REPORT_SAMPLE"]
+
+# Shapes per cultivar of ``--report -``: at 150 the sampling noise of a quartile is a few per cent, well
+# inside the +-10 % bounds (at 60 it is about +-8 %, so a calibrated generator would fail by chance).
+DEFAULT_REPORT_SAMPLE = 150
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -13,7 +17,8 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("out", nargs="?", type=Path, help="dataset root to write")
     p.add_argument("--report", type=Path, metavar="DIR", help="compare DIR's meshes with the real statistics")
     p.add_argument("--report-sample", type=int, metavar="N",
-                   help="with --report: also (or, with --report -, only) compare N fresh shapes per cultivar")
+                   help="with --report DIR: also compare N fresh shapes per cultivar; with --report -: only "
+                        f"those (default {DEFAULT_REPORT_SAMPLE})")
     p.add_argument("--tubers", type=int, default=12)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--cultivars", nargs="+", default=["Sayaka", "Kitahime", "Corolle"])
@@ -40,11 +45,12 @@ def main(argv: list[str]) -> int:
             print(f"dataset {args.report}:")
             print(format_table(cells, {k: len(v) for k, v in stats.items()}))
             ok &= all(c.ok for c in cells)
-        if args.report_sample:
-            stats = sample_stats(args.report_sample, seed=args.seed, cultivars=tuple(args.cultivars),
+        n_sample = args.report_sample or (DEFAULT_REPORT_SAMPLE if str(args.report) == "-" else 0)
+        if n_sample:
+            stats = sample_stats(n_sample, seed=args.seed, cultivars=tuple(args.cultivars),
                                  progress=not args.quiet)
             cells = compare(stats)
-            print(f"fresh sample, {args.report_sample} shapes per cultivar (seed {args.seed}):")
+            print(f"fresh sample, {n_sample} shapes per cultivar (seed {args.seed}):")
             print(format_table(cells, {k: len(v) for k, v in stats.items()}))
             ok &= all(c.ok for c in cells)
         return 0 if ok else 1

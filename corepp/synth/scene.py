@@ -14,6 +14,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
+import cv2
 import numpy as np
 import open3d as o3d
 import trimesh
@@ -68,6 +69,7 @@ class Recording:
     light: "Lighting"
     frame_seeds: list[np.random.SeedSequence]
     belt_cache: tuple[np.ndarray, np.ndarray, float] | None = None
+    noise_field: np.ndarray | None = None
 
 
 @dataclass(frozen=True)
@@ -233,50 +235,82 @@ def _ray_directions(intrinsics: Intrinsics) -> np.ndarray:
 
 
 def _shade(points: np.ndarray, normals: np.ndarray, light: Lighting) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Lambertian shading (ambient + LEDs with inverse-square falloff), Blinn sheen and facing cosine."""
-    view = -points / np.maximum(np.linalg.norm(points, axis=-1, keepdims=True), 1e-9)
-    flip = np.sum(normals * view, axis=-1) < 0
-    normals = np.where(flip[:, None], -normals, normals)
-    facing = np.sum(normals * view, axis=-1)
-    diffuse = np.zeros(len(points), dtype=np.float32)
-    spec = np.zeros(len(points), dtype=np.float32)
-    for led in light.leds_m.astype(np.float32):
-        to_led = led - points
-        dist = np.sqrt(np.sum(to_led * to_led, axis=-1))
-        l_dir = to_led / np.maximum(dist, 1e-6)[:, None]
-        diffuse += np.clip(np.sum(normals * l_dir, axis=-1), 0.0, None) * (0.33 / np.maximum(dist, 0.1)) ** 2
-        half = l_dir + view
-        half /= np.maximum(np.sqrt(np.sum(half * half, axis=-1)), 1e-9)[:, None]
-        spec += np.clip(np.sum(normals * half, axis=-1), 0.0, None) ** 60
-    n = len(light.leds_m)
-    shade = light.ambient + (1.0 - light.ambient) * diffuse / n
+    """Lambertian shading (ambient + LEDs with inverse-square falloff), Blinn sheen and facing cosine.
+
+    Written per coordinate in float32 (three N-vectors instead of Nx3 reductions): this runs on every
+    object pixel of every frame, and the component form is about three times faster.
+    """
+    px, py, pz = (np.ascontiguousarray(points[:, i], dtype=np.float32) for i in range(3))
+    nx, ny, nz = (np.ascontiguousarray(normals[:, i], dtype=np.float32) for i in range(3))
+    inv_r = np.float32(1.0) / np.maximum(np.sqrt(px * px + py * py + pz * pz), np.float32(1e-9))
+    vx, vy, vz = -px * inv_r, -py * inv_r, -pz * inv_r
+    facing = nx * vx + ny * vy + nz * vz
+    sign = np.where(facing < 0, np.float32(-1.0), np.float32(1.0))  # normals towards the camera
+    nx, ny, nz, facing = nx * sign, ny * sign, nz * sign, facing * sign
+    diffuse = np.zeros(len(px), dtype=np.float32)
+    spec = np.zeros(len(px), dtype=np.float32)
+    for lx, ly, lz in light.leds_m.astype(np.float32):
+        dx, dy, dz = lx - px, ly - py, lz - pz
+        dist = np.sqrt(dx * dx + dy * dy + dz * dz)
+        inv_d = np.float32(1.0) / np.maximum(dist, np.float32(1e-6))
+        dx, dy, dz = dx * inv_d, dy * inv_d, dz * inv_d
+        falloff = np.float32(0.33) / np.maximum(dist, np.float32(0.1))
+        diffuse += np.maximum(nx * dx + ny * dy + nz * dz, np.float32(0.0)) * falloff * falloff
+        hx, hy, hz = dx + vx, dy + vy, dz + vz
+        inv_h = np.float32(1.0) / np.maximum(np.sqrt(hx * hx + hy * hy + hz * hz), np.float32(1e-9))
+        c = np.maximum((nx * hx + ny * hy + nz * hz) * inv_h, np.float32(0.0))
+        c4 = (c * c) ** 2
+        c8 = c4 * c4
+        c16 = c8 * c8
+        spec += c16 * c16 * c16 * c8 * c4  # c ** 60
+    n = np.float32(len(light.leds_m))
+    shade = np.float32(light.ambient) + np.float32(1.0 - light.ambient) * diffuse / n
     return shade, spec / n, facing
 
 
-def _belt_strip(rec: Recording, intrinsics: Intrinsics) -> tuple[np.ndarray, float]:
-    """The lit belt as an image strip tall enough for the whole recording, and its pixels per metre of travel.
+def _belt_strip(rec: Recording, intrinsics: Intrinsics) -> tuple[np.ndarray, np.ndarray, float]:
+    """The belt as an albedo image strip tall enough for the whole recording, its camera-fixed shading, and
+    its pixels per metre of travel.
 
     The belt is a plane at constant depth facing the camera, so its image just slides up by
-    ``shift * fy / depth`` pixels per frame: render it once, crop per frame.
+    ``shift * fy / depth`` pixels per frame: texture it once, crop per frame.
     """
     z_b = rec.belt_depth_m
     px_per_m = intrinsics.fy / z_b
     extra = int(np.ceil(-rec.belt_shift_m.min() * px_per_m)) + 2
     h, w = intrinsics.height + extra, intrinsics.width
-    v, u = np.mgrid[0:h, 0:w].astype(np.float32)
-    x = (u - intrinsics.cx) / intrinsics.fx * z_b
-    y = (v - intrinsics.cy) / intrinsics.fy * z_b
-    albedo = rec.belt.albedo(x.ravel(), y.ravel()).astype(np.float32)
+    x = (np.arange(w) - intrinsics.cx) / intrinsics.fx * z_b
+    y = (np.arange(h) - intrinsics.cy) / intrinsics.fy * z_b
+    albedo = rec.belt.albedo_grid(x, y)
     # Shading depends on the pixel in the camera, not on the belt position: use the frame-0 geometry.
     vc, uc = np.mgrid[0 : intrinsics.height, 0 : intrinsics.width].astype(np.float32)
     pts = np.stack([(uc - intrinsics.cx) / intrinsics.fx * z_b, (vc - intrinsics.cy) / intrinsics.fy * z_b,
                     np.full(uc.shape, z_b, np.float32)], axis=-1).reshape(-1, 3)
     normals = np.tile(np.array([[0.0, 0.0, -1.0]], np.float32), (len(pts), 1))
     shade, _, _ = _shade(pts, normals, rec.light)
-    return albedo.reshape(h, w, 3), shade.reshape(intrinsics.height, intrinsics.width), px_per_m
+    return albedo, shade.reshape(intrinsics.height, intrinsics.width), px_per_m
 
 
-_TONE_LUT = (np.linspace(0.0, 1.0, 4096, dtype=np.float32) ** np.float32(1 / 1.6)).astype(np.float32)
+_NOISE_PAD = 48
+
+
+def _noise_window(rec: Recording, intrinsics: Intrinsics, rng: np.random.Generator, channels: int) -> np.ndarray:
+    """A random HxW(xC) window of the recording's unit Gaussian noise field (``channels`` 3: RGB read noise,
+    1: axial depth noise).
+
+    Drawing 3.7 M Gaussians per frame was a seventh of the render time; one padded field per recording,
+    cropped at a random offset per frame, looks the same to any consumer of single frames.
+    """
+    if rec.noise_field is None:
+        field_rng = np.random.default_rng(rec.frame_seeds[0].spawn(1)[0])
+        shape = (intrinsics.height + _NOISE_PAD, intrinsics.width + _NOISE_PAD, 4)
+        rec.noise_field = field_rng.standard_normal(shape, dtype=np.float32)
+    dy, dx = (int(v) for v in rng.integers(0, _NOISE_PAD + 1, 2))
+    window = rec.noise_field[dy : dy + intrinsics.height, dx : dx + intrinsics.width]
+    return window[..., :3] if channels == 3 else window[..., 3]
+
+
+_TONE_LUT_255 = (np.linspace(0.0, 1.0, 4096, dtype=np.float32) ** np.float32(1 / 1.6) * np.float32(255.0)).astype(np.float32)
 _VIGNETTE: dict[tuple[int, int], np.ndarray] = {}
 
 
@@ -361,17 +395,20 @@ def render_frame(rec: Recording, k: int, intrinsics: Intrinsics) -> RenderedFram
         gain = _vignette(h, w)[o_rows, o_cols] * np.float32(rec.light.brightness)
         linear[o_rows, o_cols] = (albedo * shade[:, None] + (0.12 * spec * is_tuber)[:, None]) * gain[:, None]
         facing[o_rows, o_cols] = face
-    linear = linear * rec.light.gains.astype(np.float32)
-    # Tone curve through a lookup table, then sensor noise in 8-bit units.
-    idx = np.clip(linear * np.float32(4095.0), 0, 4095).astype(np.int32)
-    srgb = _TONE_LUT[idx]
-    noisy = srgb * np.float32(255.0) + rng.standard_normal(srgb.shape, dtype=np.float32) * np.float32(2.0)
-    rgb = np.clip(np.rint(noisy), 0, 255).astype(np.uint8)
+    # Colour gains and the tone curve (a lookup table straight to 8-bit units), then read noise (sd 2).
+    np.multiply(linear, (rec.light.gains * 4095.0).astype(np.float32), out=linear)
+    np.clip(linear, 0.0, 4095.0, out=linear)
+    noisy = _TONE_LUT_255[linear.astype(np.int16)]
+    noisy += _noise_window(rec, intrinsics, rng, 3) * np.float32(2.0)
+    noisy += np.float32(0.5)
+    np.clip(noisy, 0.0, 255.0, out=noisy)
+    rgb = noisy.astype(np.uint8)
+    luma = cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY).astype(np.float32) * np.float32(1.0 / 255.0)
 
     mask = (gid == ids[0]) & (ids[0] >= 0)
     depth_clean = np.where(on_obj, t, np.float32(rec.belt_depth_m))
-    depth_mm = apply_depth_noise(depth_clean, luma=srgb.mean(axis=-1), facing_cos=facing, rng=rng,
-                                 active=on_obj)
+    depth_mm = apply_depth_noise(depth_clean, luma=luma, facing_cos=facing, rng=rng, active=on_obj,
+                                 unit_noise=_noise_window(rec, intrinsics, rng, 1))
     pose = rec.marked_poses[k]
     centre_row = float(pose[1, 3] * intrinsics.fy / pose[2, 3] + intrinsics.cy)
     return RenderedFrame(rgb=rgb, depth_mm=depth_mm, mask=mask, pose=pose, centre_row=centre_row)

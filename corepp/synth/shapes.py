@@ -75,8 +75,10 @@ CULTIVAR_SHAPES: dict[str, CultivarShape] = {
                             (1.0, 1.0, 1.0)),
     "Kitahime": CultivarShape(0.93, 0.93, 0.95, 1.65, 0.05, 0.18, (8, 14), 3.0, 0.06, 0.02, 0.07, 0.95,
                               (1.0, 1.0, 1.0), -0.35),
-    "Corolle": CultivarShape(0.85, 0.85, 0.95, 1.95, 0.09, 0.18, (10, 18), 3.0, 0.10, 0.05, 0.075, 0.10,
-                             (1.0, 1.02, 0.98)),
+    # Corolle's real volumes have a long lower tail (q25 65 ml against a 103 ml median): small Corolle
+    # tubers are slimmer-ended than large ones, hence the steeper slope below the median.
+    "Corolle": CultivarShape(0.85, 0.85, 0.95, 1.95, 0.09, 0.18, (10, 18), 3.0, 0.10, 0.05, 0.075, 0.03,
+                             (1.0, 1.02, 0.98), 0.42),
 }
 
 
