@@ -110,7 +110,7 @@ class EncoderTrainConfig:
 
 DECODER_PRESETS: dict[str, DecoderTrainConfig] = {
     "paper": DecoderTrainConfig(),
-    # Fits this 2-core CPU in about 20 minutes on ~85 training tubers: 3 augmented copies, 2,048 samples per
+    # Fits this 2-core CPU in about 20 minutes on ~200 training tubers: 2 augmented copies, 2,048 samples per
     # shape per step, 8 shapes per step, 30 epochs; milestones at the paper's fractions of training. Dropout is
     # off: with so few steps, dropout's train/eval mismatch dominates (measured after 150 steps on 5 shapes:
     # inside/outside agreement of the eval-mode decoder 46 % with dropout 0.2, see README).
@@ -119,7 +119,7 @@ DECODER_PRESETS: dict[str, DecoderTrainConfig] = {
         shapes_per_batch=8,
         samples_per_shape=2048,
         samples_kept_per_shape=50_000,
-        augment_copies=3,
+        augment_copies=2,
         lr_halve_every=9,
         code_reg_ramp_epochs=3,
         dropout=0.0,
@@ -150,10 +150,11 @@ DECODER_PRESETS: dict[str, DecoderTrainConfig] = {
 
 ENCODER_PRESETS: dict[str, EncoderTrainConfig] = {
     "paper": EncoderTrainConfig(),
-    # 20 epochs; the decay per epoch is chosen so training ends at the paper's 0.97**100.
+    # 14 epochs (about 40 minutes per encoder on one core for ~1,200 training frames); the decay per epoch is
+    # chosen so training ends at the paper's 0.97**100.
     # Best-epoch selection uses the mesher we ship (adaptive): selecting by the hull's volumes, which run ~30 %
     # small, would favour epochs whose latents decode to oversized shapes.
-    "cpu": EncoderTrainConfig(epochs=20, lr=3e-4, lr_gamma=0.97 ** (100 / 20), frames_per_tuber=12,
+    "cpu": EncoderTrainConfig(epochs=14, lr=3e-4, lr_gamma=0.97 ** (100 / 14), frames_per_tuber=12,
                               val_frames_per_tuber=2, val_meshing="adaptive"),
     "smoke": EncoderTrainConfig(epochs=2, batch_size=4, frames_per_tuber=2, val_frames_per_tuber=1),
 }

@@ -150,6 +150,8 @@ def train_encoder(
     targets = torch.from_numpy(np.stack([targets_by_id[f.tuber_id] for f in train.frames]))
 
     encoder = models.build_encoder(config.arch, latent_size).to(device)
+    with torch.no_grad():  # start from the mean latent (a resumed run overwrites this from its checkpoint)
+        encoder.head.bias.copy_(targets.mean(dim=0))
     opt = torch.optim.Adam(encoder.parameters(), lr=config.lr, weight_decay=config.weight_decay)
     sched = torch.optim.lr_scheduler.ExponentialLR(opt, gamma=config.lr_gamma)
     history: list[dict] = []
