@@ -23,14 +23,14 @@ test-fast:
 	$(PY) -m pytest -q -m "not slow and not browser"
 
 # ---------------------------------------------------------------------------------------------------------
-# How the shipped weights in assets/ were made (fixed seeds; about 1.5 h on a 2-core CPU).
-# Train data: 120 synthetic tubers (seed 1, 70/15/15 split); held-out test set: 51 tubers (seed 7).
+# How the shipped weights in assets/ were made (fixed seeds; about 1 h on a 2-core CPU).
+# Train data: 280 synthetic tubers (seed 11, 70/15/15 split); held-out test set: 51 tubers (seed 7).
 RUNS ?= runs
 THREADS ?= 2
 
 .PHONY: weights evaluate-test
 $(RUNS)/train/ground_truth.csv:
-	corepp synth $(RUNS)/train --tubers 120 --seed 1 --frames-per-tuber 8 10 --workers 2
+	corepp synth $(RUNS)/train --tubers 280 --seed 11 --frames-per-tuber 5 7 --workers 2
 $(RUNS)/test51/ground_truth.csv:
 	corepp synth $(RUNS)/test51 --tubers 51 --seed 7 --split test --frames-per-tuber 12 16 --workers 2
 

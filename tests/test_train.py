@@ -197,3 +197,19 @@ def test_partial_reconstruction_recovers_size_and_position_from_the_top_view():
                                                                                        samples_per_iter=1024, bf16=False))
     assert 0.03 + 0.01 * fit.latent[0] == pytest.approx(0.035, abs=0.002)
     assert np.allclose(fit.pose_mesh_to_camera[:3, 3], centre, atol=0.003)
+
+
+def test_latent_init_std_sets_the_starting_spread_of_the_codes(shapes, tmp_path):
+    """The cpu preset starts the latents near zero; with the latent lr at 0 the exported codes are the init."""
+    train, val = shapes
+    spreads = {}
+    for init in (1.0, 0.1):
+        config = replace(decoder_preset("smoke"), epochs=1, lr_latent=0.0, latent_init_std=init, val_every=1000)
+        result = dec.train_decoder(train, val, tmp_path / f"run{init}", config=config, cache_dir=tmp_path / "cache")
+        lat, _ = weights.load_tensors(result.latents_path)
+        spreads[init] = float(lat["latents"].float().std())
+    assert spreads[0.1] < 0.2 * spreads[1.0], spreads
+    cpu = decoder_preset("cpu")
+    # The cpu preset gives each latent about the paper's total travel (lr x updates) in its 30 epochs.
+    paper = decoder_preset("paper")
+    assert 0.5 < (cpu.lr_latent * cpu.epochs) / (paper.lr_latent * paper.epochs) < 2.0

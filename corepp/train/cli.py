@@ -66,13 +66,18 @@ def train_encoder_main(argv: list[str]) -> int:
     p.add_argument("--preset", default="cpu", choices=sorted(ENCODER_PRESETS))
     p.add_argument("--epochs", type=int, default=None)
     p.add_argument("--frames-per-tuber", type=int, default=None)
+    p.add_argument("--loss", choices=["mse", "l1"], default=None,
+                   help="ablation: latent loss (default: MSE for corepp, L1 for core)")
+    p.add_argument("--w-contrastive", type=float, default=None,
+                   help="ablation: weight of the contrastive term (default: 0.05 for corepp, 0 for core)")
     _common(p)
     a = p.parse_args(argv)
     _threads(a.threads)
     core = a.arch == "core"
     config = encoder_preset(
         a.preset, arch=a.arch, epochs=a.epochs, seed=a.seed, frames_per_tuber=a.frames_per_tuber,
-        loss="l1" if core else None, w_contrastive=0.0 if core else None,
+        loss=a.loss or ("l1" if core else None),
+        w_contrastive=a.w_contrastive if a.w_contrastive is not None else (0.0 if core else None),
         val_meshing="mcubes" if core else None, val_metric="chamfer" if core else None,
     )
     ds = open_dataset(a.data)

@@ -31,6 +31,7 @@ class DecoderTrainConfig:
     augment_copies: int = 10  # augmented copies per training tuber (paper: 10)
     lr_decoder: float = 5e-4
     lr_latent: float = 1e-3
+    latent_init_std: float = 1.0  # latents start as N(0, (latent_init_std / sqrt(L))^2) (DeepSDF's CodeInitStdDev)
     lr_halve_every: int = 300  # epochs
     code_reg_lambda: float = 1e-4
     code_reg_ramp_epochs: int = 100
@@ -111,7 +112,13 @@ class EncoderTrainConfig:
 DECODER_PRESETS: dict[str, DecoderTrainConfig] = {
     "paper": DecoderTrainConfig(),
     # Fits this 2-core CPU in about 20 minutes on ~200 training tubers: 2 augmented copies, 2,048 samples per
-    # shape per step, 8 shapes per step, 30 epochs; milestones at the paper's fractions of training. Dropout is
+    # shape per step, 8 shapes per step, 30 epochs; milestones at the paper's fractions of training.
+    # Latents: each latent is updated once per epoch, so 30 epochs give it 30 Adam steps where the paper gives
+    # 1,001. With the paper's lr (1e-3) and init (std 1/sqrt(L), norm ~1) the latents stay at their random
+    # start (measured: latent PCA flat, the top component explains 6 % of the variance, volume spread over all
+    # of them), which no image encoder can learn to predict. So the latent lr is scaled by the same factor
+    # (1e-3 x 1001/30 ~ 3e-2, the paper's total latent travel) and the latents start near zero (std 0.1/sqrt(L)),
+    # so that the codes are shaped by the shapes rather than by the initialisation. Dropout is
     # off: with so few steps, dropout's train/eval mismatch dominates (measured after 150 steps on 5 shapes:
     # inside/outside agreement of the eval-mode decoder 46 % with dropout 0.2, see README).
     "cpu": DecoderTrainConfig(
@@ -120,6 +127,8 @@ DECODER_PRESETS: dict[str, DecoderTrainConfig] = {
         samples_per_shape=2048,
         samples_kept_per_shape=50_000,
         augment_copies=2,
+        lr_latent=3e-2,
+        latent_init_std=0.1,
         lr_halve_every=9,
         code_reg_ramp_epochs=3,
         dropout=0.0,

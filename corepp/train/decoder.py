@@ -103,7 +103,7 @@ def train_decoder(
 
     decoder = models.DeepSDFDecoder(latent_size=config.latent_size, dropout=config.dropout).to(device)
     latents = torch.nn.Embedding(len(bank), config.latent_size, max_norm=1.0).to(device)
-    torch.nn.init.normal_(latents.weight, 0.0, 1.0 / math.sqrt(config.latent_size))
+    torch.nn.init.normal_(latents.weight, 0.0, config.latent_init_std / math.sqrt(config.latent_size))
     optimiser = torch.optim.Adam(
         [{"params": decoder.parameters(), "lr": config.lr_decoder}, {"params": latents.parameters(), "lr": config.lr_latent}]
     )
