@@ -26,11 +26,11 @@ PAPER = ("hull", "float32", 1)
 
 # Named meshers: the paper's hull and CoRe's marching cubes on the 20^3 grid, and our adaptive mesher at two
 # effective resolutions (16 -> 64, the library default, and the coarser 8 -> 32 the viewer uses interactively).
-MESHERS: dict[str, tuple[str, dict]] = {
-    "hull": ("hull", {}),
-    "mcubes": ("mcubes", {}),
-    "adaptive": ("adaptive", {}),
-    "adaptive-32": ("adaptive", {"coarse_resolution": 8, "target_resolution": 32}),
+MESHERS: dict[str, tuple[str, tuple[int, int] | None]] = {
+    "hull": ("hull", None),
+    "mcubes": ("mcubes", None),
+    "adaptive": ("adaptive", None),
+    "adaptive-32": ("adaptive", (8, 32)),
 }
 
 
@@ -45,11 +45,9 @@ class BenchRow:
 def bench_config(frames: list[Frame], truth: dict[str, float], *, meshing: str, dtype: str, batch: int,
                  warmup: int = 2, paths: dict | None = None) -> dict:
     """Per-tuber timings and accuracy of one configuration on ``frames``."""
-    from corepp.meshing import MeshingConfig
-
-    mode, overrides = MESHERS[meshing]
-    completer = Completer(CompleterConfig(method="corepp", meshing=mode, dtype=dtype), **(paths or {}))  # type: ignore[arg-type]
-    completer.meshing = MeshingConfig.for_learned_sdf(mode, clamp_m=completer.clamp_m, **overrides)  # type: ignore[arg-type]
+    mode, resolution = MESHERS[meshing]
+    config = CompleterConfig(method="corepp", meshing=mode, dtype=dtype, mesh_resolution=resolution)  # type: ignore[arg-type]
+    completer = Completer(config, **(paths or {}))
     completer.complete_batch(frames[:warmup])  # warm caches and kernels, untimed
     per_tuber: list[dict] = []
     wall = 0.0

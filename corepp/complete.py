@@ -46,6 +46,8 @@ class CompleterConfig:
         meshing: Mesher; ``None`` = ``adaptive`` (ours: surface-interpolating, watertight, keeps concavities).
             Use :meth:`paper` for the published per-method meshers.
         dtype: ``bfloat16`` runs the networks under CPU/CUDA autocast (several times faster on AMX CPUs).
+        mesh_resolution: ``(coarse, target)`` grid of the ``adaptive`` mesher; None = its defaults (16 -> 64).
+            The viewer's interactive path and the bench's ``adaptive-32`` use ``(8, 32)``.
         reconstruct_iterations: Iterations of the ``deepsdf`` latent + pose optimisation.
         reconstruct_points: Observed points per iteration of that optimisation (a quarter as many free-space
             points are added).
@@ -55,6 +57,7 @@ class CompleterConfig:
     method: Method = "corepp"
     meshing: MeshMode | None = None
     dtype: Literal["float32", "bfloat16"] = "float32"
+    mesh_resolution: tuple[int, int] | None = None
     reconstruct_iterations: int = 800
     reconstruct_points: int = 8192
     device: str | None = None
@@ -62,6 +65,14 @@ class CompleterConfig:
     @property
     def mesh_mode(self) -> str:
         return self.meshing or "adaptive"
+
+    @property
+    def mesh_overrides(self) -> dict[str, int]:
+        """The :class:`corepp.meshing.MeshingConfig` fields this config sets beyond the mode."""
+        if self.mesh_resolution is None:
+            return {}
+        coarse, target = self.mesh_resolution
+        return {"coarse_resolution": int(coarse), "target_resolution": int(target)}
 
     @classmethod
     def paper(cls, method: Method = "corepp") -> "CompleterConfig":
@@ -143,7 +154,7 @@ class Completer:
         self.baseline = None
         self.cube = QueryCube()
         self.clamp_m: float | None = None
-        self.meshing = MeshingConfig(mode=config.mesh_mode)  # type: ignore[arg-type]
+        self.meshing = MeshingConfig(mode=config.mesh_mode, **config.mesh_overrides)  # type: ignore[arg-type]
         self.preprocess_config = PreprocessConfig(variant="core" if config.method == "core" else "corepp")
         if config.method == "linear":
             from corepp.baseline import VolumeRegression
@@ -156,7 +167,8 @@ class Completer:
         if "query_cube" in manifest:
             self.cube = QueryCube.from_dict(manifest["query_cube"])
         self.clamp_m = decoder_clamp_m(manifest)
-        self.meshing = MeshingConfig.for_learned_sdf(config.mesh_mode, clamp_m=self.clamp_m)  # type: ignore[arg-type]
+        self.meshing = MeshingConfig.for_learned_sdf(config.mesh_mode, clamp_m=self.clamp_m,  # type: ignore[arg-type]
+                                                     **config.mesh_overrides)
         if config.method in ("corepp", "core"):
             enc_path = encoder_path or paths[f"encoder_{config.method}"]
             self.encoder, enc_manifest = weights.load_model(

@@ -330,15 +330,12 @@ class SharedState:
             if key in self._completer_errors:
                 raise CoreppError(self._completer_errors[key])
             dtype = "bfloat16" if (interactive or self.fast_meshing) else "float32"
+            coarse = interactive or self.fast_meshing
             config = CompleterConfig(method="corepp" if interactive else method, meshing="adaptive",  # type: ignore[arg-type]
-                                     dtype=dtype)
+                                     dtype=dtype,
+                                     mesh_resolution=(self.interactive_coarse, self.interactive_target) if coarse else None)
             try:
                 completer = Completer(config)
-                if self.fast_meshing and completer.decoder is not None:
-                    from corepp.meshing import MeshingConfig
-
-                    completer.meshing = MeshingConfig(mode="adaptive", coarse_resolution=self.interactive_coarse,
-                                                      target_resolution=self.interactive_target)
             except CoreppError as err:
                 self._completer_errors[key] = f"cannot load the {method} model: {err}"
                 raise CoreppError(self._completer_errors[key]) from err
@@ -443,19 +440,8 @@ class SharedState:
 
     def decode_interactive(self, latent: np.ndarray) -> tuple[object | None, float | None, str]:
         """Mesh a latent fast (bf16, coarse adaptive grid) for the interpolation slider."""
-        from corepp.meshing import MeshingConfig, mesh_sdf
-        from corepp.metrics import mesh_volume_ml
-
-        completer = self.completer("corepp", interactive=True)
-        cfg = MeshingConfig(mode="adaptive", coarse_resolution=self.interactive_coarse,
-                            target_resolution=self.interactive_target)
-        res = mesh_sdf(completer.sdf_fn(latent), cube=completer.cube, config=cfg)
-        if not res.ok or res.mesh is None:
-            return None, None, res.reason or "meshing failed"
-        try:
-            return res.mesh, mesh_volume_ml(res.mesh), ""
-        except CoreppError as err:
-            return res.mesh, None, str(err)
+        mesh, volume_ml, _, reason, _ = self.completer("corepp", interactive=True).decode(latent)
+        return mesh, volume_ml, reason
 
     def interpolation_mesh(self, a: str, b: str, t: float) -> tuple[object | None, float | None, str]:
         """The mesh, volume and failure reason at ``t`` (rounded to 0.01) between tubers ``a`` and ``b``."""

@@ -95,3 +95,15 @@ def test_cli_complete_prints_volume_and_writes_mesh(tiny_assets, frames, tmp_pat
     code = main(["complete", str(tmp_path / "not_a_frame.png")])
     assert code == 1
     assert "expected a file named" in capsys.readouterr().err
+
+
+def test_mesh_resolution_sets_the_adaptive_grid_and_keeps_the_clamp_band(tiny_assets):
+    """The viewer's and the bench's coarse grid goes through the config, not a patched-in MeshingConfig, so the
+    band cap for a clamp-trained decoder stays on."""
+    default = Completer(CompleterConfig(method="corepp"), **_paths(tiny_assets, "corepp"))
+    coarse = Completer(CompleterConfig(method="corepp", mesh_resolution=(8, 32)), **_paths(tiny_assets, "corepp"))
+    assert (default.meshing.coarse_resolution, default.meshing.target_resolution) == (16, 64)
+    assert (coarse.meshing.coarse_resolution, coarse.meshing.target_resolution) == (8, 32)
+    assert coarse.clamp_m is not None
+    assert coarse.meshing.max_band_m == default.meshing.max_band_m == pytest.approx(0.5 * coarse.clamp_m)
+    assert coarse.meshing.dilate_cells == 1

@@ -213,3 +213,29 @@ def test_latent_init_std_sets_the_starting_spread_of_the_codes(shapes, tmp_path)
     # The cpu preset gives each latent about the paper's total travel (lr x updates) in its 30 epochs.
     paper = decoder_preset("paper")
     assert 0.5 < (cpu.lr_latent * cpu.epochs) / (paper.lr_latent * paper.epochs) < 2.0
+
+
+@pytest.mark.parametrize(
+    ("argv", "expected"),
+    [
+        ([], ("mse", 0.05)),  # CoRe++: the paper's MSE + 0.05 contrastive
+        (["--loss", "l1", "--w-contrastive", "0"], ("l1", 0.0)),  # the loss ablation
+        (["--arch", "core"], ("l1", 0.0)),  # CoRe: L1
+        (["--arch", "core", "--loss", "mse", "--w-contrastive", "0.1"], ("mse", 0.1)),
+    ],
+)
+def test_train_encoder_cli_loss_flags_reach_the_config(tiny_assets, tmp_path, monkeypatch, argv, expected):
+    import corepp.train.encoder as enc
+    from corepp.train.cli import train_encoder_main
+
+    seen = {}
+
+    def fake_train_encoder(train_frames, val_tubers, decoder_path, latents_path, out_dir, *, config, data_note):
+        seen["config"] = config
+        return {"path": out_dir / "x", "best": {}, "seconds": 0.0, "failures": 0}
+
+    monkeypatch.setattr(enc, "train_encoder", fake_train_encoder)
+    code = train_encoder_main(["--data", str(tiny_assets.root), "--decoder", "d", "--latents", "l",
+                               "--out", str(tmp_path), *argv])
+    assert code == 0
+    assert (seen["config"].loss, seen["config"].w_contrastive) == expected

@@ -302,7 +302,10 @@ def _noise_window(rec: Recording, intrinsics: Intrinsics, rng: np.random.Generat
     cropped at a random offset per frame, looks the same to any consumer of single frames.
     """
     if rec.noise_field is None:
-        field_rng = np.random.default_rng(rec.frame_seeds[0].spawn(1)[0])
+        # The first child of frame 0's seed, built explicitly: ``spawn`` would bump that seed's child counter.
+        first = rec.frame_seeds[0]
+        field_rng = np.random.default_rng(
+            np.random.SeedSequence(first.entropy, spawn_key=first.spawn_key + (0,), pool_size=first.pool_size))
         shape = (intrinsics.height + _NOISE_PAD, intrinsics.width + _NOISE_PAD, 4)
         rec.noise_field = field_rng.standard_normal(shape, dtype=np.float32)
     dy, dx = (int(v) for v in rng.integers(0, _NOISE_PAD + 1, 2))

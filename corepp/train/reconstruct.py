@@ -8,7 +8,8 @@
     front of them must be outside (free space). This is the paper's "DeepSDF" row.
 
 Both follow the paper's schedule (800 Adam iterations, lr 0.1 decayed x0.1 at 400) with an L1 loss on signed
-distances clamped to ``clamp_m`` (the decoder's training loss, as DeepSDF's own reconstruction does). Several shapes are optimised at once as one batch of independent latents.
+distances clamped to ``clamp_m`` (the decoder's training loss, as DeepSDF's own reconstruction does). Several
+shapes are optimised at once as one batch of independent latents.
 """
 
 from __future__ import annotations
