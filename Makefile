@@ -46,4 +46,4 @@ weights: $(RUNS)/train/ground_truth.csv
 	cp $(RUNS)/enc_core/encoder_core.safetensors $(RUNS)/enc_core/encoder_core.json assets/
 
 evaluate-test: $(RUNS)/test51/ground_truth.csv
-	corepp evaluate --data $(RUNS)/test51 --split test --out $(RUNS)/results_test51 --chamfer-points 200000 --workers 2 --dtype bfloat16
+	corepp evaluate --data $(RUNS)/test51 --split test --out $(RUNS)/results_test51 --chamfer-points 200000 --workers 2 --dtype auto

@@ -19,6 +19,7 @@ import numpy as np
 import pandas as pd
 from tqdm import tqdm
 
+from corepp.accel import native_bf16
 from corepp.complete import STAGES, Completer, CompleterConfig
 from corepp.records import Frame
 
@@ -125,6 +126,8 @@ def cli_main(argv: list[str]) -> int:
     print(f"fastest no less accurate ({fastest['meshing']}, {fastest['dtype']}, batch {fastest['batch']}): "
           f"{fastest['wall_ms_per_tuber']:.1f} ms/tuber, RMSE {fastest['volume_rmse_ml']:.1f} ml")
     print(f"speed-up: {ratio:.2f}x on {torch.get_num_threads()} threads, {len(frames)} frames")
+    native = "native" if native_bf16("cpu") else "emulated (slower than float32 here; dtype=auto picks float32)"
+    print(f"bf16 on this CPU: {native}")
     if a.out:
         table.to_csv(a.out, index=False)
     return 0

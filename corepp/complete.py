@@ -26,6 +26,7 @@ from typing import Literal, Sequence
 import numpy as np
 import torch
 
+from corepp.accel import resolve_dtype
 from corepp.camera import Intrinsics
 from corepp.errors import CoreppError
 from corepp.records import Frame, FrameImages
@@ -45,7 +46,9 @@ class CompleterConfig:
         method: See the module docstring.
         meshing: Mesher; ``None`` = ``adaptive`` (ours: surface-interpolating, watertight, keeps concavities).
             Use :meth:`paper` for the published per-method meshers.
-        dtype: ``bfloat16`` runs the networks under CPU/CUDA autocast (several times faster on AMX CPUs).
+        dtype: ``bfloat16`` runs the networks under CPU/CUDA autocast (several times faster on AMX CPUs,
+            slower on CPUs without native bf16); ``auto`` picks bf16 only where it is native
+            (:mod:`corepp.accel`); the resolved value is the completer's ``dtype``.
         mesh_resolution: ``(coarse, target)`` grid of the ``adaptive`` mesher; None = its defaults (16 -> 64).
             The viewer's interactive path and the bench's ``adaptive-32`` use ``(8, 32)``.
         reconstruct_iterations: Iterations of the ``deepsdf`` latent + pose optimisation.
@@ -56,7 +59,7 @@ class CompleterConfig:
 
     method: Method = "corepp"
     meshing: MeshMode | None = None
-    dtype: Literal["float32", "bfloat16"] = "float32"
+    dtype: Literal["float32", "bfloat16", "auto"] = "float32"
     mesh_resolution: tuple[int, int] | None = None
     reconstruct_iterations: int = 800
     reconstruct_points: int = 8192
@@ -148,6 +151,7 @@ class Completer:
             raise CoreppError(f"unknown method {config.method!r}; choose one of {', '.join(METHODS)}")
         self.config = config
         self.device = torch.device(config.device) if config.device else models.default_device()
+        self.dtype = resolve_dtype(config.dtype, self.device)
         paths = weights.default_paths()
         self.decoder = None
         self.encoder = None
@@ -189,7 +193,7 @@ class Completer:
 
         def fn(points_m: np.ndarray) -> np.ndarray:
             t = time.perf_counter()
-            out = decoder_sdf(self.decoder, lat, points_m, dtype=self.config.dtype)
+            out = decoder_sdf(self.decoder, lat, points_m, dtype=self.dtype)
             if timer is not None:
                 timer["decoder"] = timer.get("decoder", 0.0) + (time.perf_counter() - t) * 1000
             return out
@@ -283,7 +287,7 @@ class Completer:
 
         batch = np.stack([p.tensor for p in pres]).astype(np.float32)
         t = time.perf_counter()
-        with torch.autocast(self.device.type, dtype=torch.bfloat16, enabled=self.config.dtype == "bfloat16"):
+        with torch.autocast(self.device.type, dtype=torch.bfloat16, enabled=self.dtype == "bfloat16"):
             latents = encode(self.encoder, batch, batch=len(batch))
         per_frame = (time.perf_counter() - t) * 1000 / len(idx)
         for i, z in zip(idx, latents):
@@ -316,7 +320,7 @@ class Completer:
         iters = self.config.reconstruct_iterations
         n = self.config.reconstruct_points
         cfg = ReconstructConfig(iterations=iters, lr_decay_at=iters // 2, samples_per_iter=n,
-                                free_space_samples=max(1, n // 4), bf16=self.config.dtype == "bfloat16")
+                                free_space_samples=max(1, n // 4), bf16=self.dtype == "bfloat16")
         try:
             fit = reconstruct_from_partial(self.decoder, self._partial_cloud(pre, intrinsics), config=cfg)
             r.latent, r.pose_mesh_to_camera = fit.latent, fit.pose_mesh_to_camera
@@ -346,7 +350,8 @@ def cli_main(argv: list[str]) -> int:
     p.add_argument("--tuber", help="complete every frame of this tuber")
     p.add_argument("--method", choices=METHODS, default="corepp")
     p.add_argument("--meshing", choices=["hull", "mcubes", "adaptive"], default=None)
-    p.add_argument("--dtype", choices=["float32", "bfloat16"], default="float32")
+    p.add_argument("--dtype", choices=["float32", "bfloat16", "auto"], default="float32",
+                   help="auto: bfloat16 only where this machine computes it natively")
     p.add_argument("--out", type=Path, default=Path("."), help="folder for the meshes (PLY)")
     a = p.parse_args(argv)
     frames = _frames_for_cli(a, data)

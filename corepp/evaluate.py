@@ -23,7 +23,7 @@ import json
 import math
 import os
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Iterable, Sequence
 
@@ -31,8 +31,10 @@ import numpy as np
 import pandas as pd
 from tqdm import tqdm
 
+from corepp.accel import resolve_dtype
 from corepp.complete import METHODS, STAGES, Completer, CompleterConfig
 from corepp.errors import CoreppError
+from corepp.models import default_device
 from corepp.records import Frame, Tuber
 
 # The paper's 13 horizontal image bands (vertical pixel position of the tuber's centre) and size classes.
@@ -72,7 +74,7 @@ class EvaluateConfig:
     Attributes:
         methods: Methods to run (see :mod:`corepp.complete`).
         meshing: Mesher for the neural methods; None = ``adaptive``; ``"paper"`` = each method's published one.
-        dtype: Network precision.
+        dtype: Network precision: ``float32``, ``bfloat16`` or ``auto`` (bf16 where it is native).
         chamfer_points: Points sampled on each predicted mesh for Chamfer/F-score (reference: 1,000,000).
         threshold_mm: F-score threshold (paper: 5 mm).
         deepsdf_frames_per_tuber: The DeepSDF row costs ~800 decoder passes per frame; it runs on this many
@@ -206,6 +208,8 @@ def evaluate(
     for m in config.methods:
         if m not in METHODS:
             raise CoreppError(f"unknown method {m!r}; choose from {', '.join(METHODS)}")
+    # "auto" is resolved here, once, so config.json says which precision ran and every worker uses it.
+    config = replace(config, dtype=resolve_dtype(config.dtype, default_device()))
     (out_dir / "config.json").write_text(json.dumps(asdict(config), indent=1))
     tuber_by_id = {t.tuber_id: t for t in tubers}
     frames = [f for t in tubers for f in t.frames]
@@ -402,7 +406,8 @@ def cli_main(argv: list[str]) -> int:
     p.add_argument("--methods", default="corepp,core,linear", help=f"comma-separated from {','.join(METHODS)}")
     p.add_argument("--meshing", default=None, choices=["hull", "mcubes", "adaptive", "paper"],
                    help="mesher of the neural methods (default adaptive; 'paper' = hull for CoRe++, mcubes for CoRe)")
-    p.add_argument("--dtype", default="float32", choices=["float32", "bfloat16"])
+    p.add_argument("--dtype", default="float32", choices=["float32", "bfloat16", "auto"],
+                   help="network precision; auto = bfloat16 only where this machine computes it natively")
     p.add_argument("--chamfer-points", type=int, default=1_000_000)
     p.add_argument("--deepsdf-frames-per-tuber", type=int, default=1)
     p.add_argument("--deepsdf-max-tubers", type=int, default=0, help="run DeepSDF on at most N tubers (0 = all)")

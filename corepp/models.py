@@ -22,6 +22,7 @@ import torch
 from torch import nn
 from torch.nn.utils.parametrizations import weight_norm
 
+from corepp.accel import resolve_dtype
 from corepp.errors import CoreppError
 
 __all__ = [
@@ -320,7 +321,7 @@ def decoder_sdf(
     points_m: np.ndarray,
     *,
     batch: int = 4096,
-    dtype: Literal["float32", "bfloat16"] = "float32",
+    dtype: Literal["float32", "bfloat16", "auto"] = "float32",
 ) -> np.ndarray:
     """Deterministic signed distances of many points for one latent.
 
@@ -334,19 +335,20 @@ def decoder_sdf(
         points_m: ``[N, 3]`` query points in metres.
         batch: Points per forward pass.
         dtype: ``"bfloat16"`` runs under ``torch.autocast`` with bfloat16 (about 4x faster on CPUs with
-            AMX/AVX-512-bf16, sdf error of order 1e-4 m); ``"float32"`` is exact.
+            AMX/AVX-512-bf16, but slower than float32 on CPUs without them; sdf error of order 1e-4 m);
+            ``"float32"`` is exact; ``"auto"`` is bf16 only where the device computes it natively
+            (:func:`corepp.accel.resolve_dtype`).
 
     Returns:
         ``[N]`` float32 signed distance in metres (negative inside).
     """
-    if dtype not in ("float32", "bfloat16"):
-        raise CoreppError(f"dtype must be 'float32' or 'bfloat16', got {dtype!r}")
     if batch < 1:
         raise CoreppError(f"batch must be positive, got {batch}")
     pts = np.asarray(points_m)
     if pts.ndim != 2 or pts.shape[1] != 3:
         raise CoreppError(f"points must be an [N, 3] array, got shape {pts.shape}")
     device = _module_device(decoder)
+    dtype = resolve_dtype(dtype, device)  # raises for an unknown dtype
     z = torch.as_tensor(np.asarray(latent) if isinstance(latent, np.ndarray) else latent)
     z = z.detach().to(device=device, dtype=torch.float32).reshape(-1)
     if z.shape[0] != decoder.latent_size:

@@ -196,7 +196,7 @@ class SharedState:
         evaluate: Run the evaluation in the background (tests switch it off).
         interactive_coarse, interactive_target: The adaptive mesher's first and finest grid for the latent
             slider (8 -> 32: about 10k decoder queries instead of about 40k).
-        fast_meshing: Complete frames with that coarse grid and bf16 too (quicker pages, slightly coarser
+        fast_meshing: Complete frames with that coarse grid and bf16 where native (quicker pages, slightly coarser
             meshes; the results table keeps the evaluation's float32 numbers).
     """
 
@@ -329,7 +329,8 @@ class SharedState:
                 return self._completers[key]
             if key in self._completer_errors:
                 raise CoreppError(self._completer_errors[key])
-            dtype = "bfloat16" if (interactive or self.fast_meshing) else "float32"
+            # bf16 only where this machine computes it natively: emulated bf16 is slower than float32.
+            dtype = "auto" if (interactive or self.fast_meshing) else "float32"
             coarse = interactive or self.fast_meshing
             config = CompleterConfig(method="corepp" if interactive else method, meshing="adaptive",  # type: ignore[arg-type]
                                      dtype=dtype,
@@ -439,7 +440,7 @@ class SharedState:
         return self.latents.get(tuber.tuber_id, compute)
 
     def decode_interactive(self, latent: np.ndarray) -> tuple[object | None, float | None, str]:
-        """Mesh a latent fast (bf16, coarse adaptive grid) for the interpolation slider."""
+        """Mesh a latent fast (coarse adaptive grid; bf16 where native) for the interpolation slider."""
         mesh, volume_ml, _, reason, _ = self.completer("corepp", interactive=True).decode(latent)
         return mesh, volume_ml, reason
 

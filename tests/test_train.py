@@ -10,11 +10,11 @@ import pytest
 import torch
 import trimesh
 
-from corepp import weights
+from corepp import accel, weights
 from corepp.records import Tuber
 from corepp.train import decoder as dec
 from corepp.train.augment import colour, geometric
-from corepp.train.config import ReconstructConfig, decoder_preset
+from corepp.train.config import ENCODER_PRESETS, ReconstructConfig, decoder_preset, encoder_preset
 from corepp.train.encoder import contrastive_loss, _pair_batches
 from corepp.train.reconstruct import reconstruct_from_partial, reconstruct_from_samples
 
@@ -52,6 +52,8 @@ def test_decoder_loss_decreases_and_exports(trained, shapes):
     assert any("val_chamfer_mm" in h for h in result.history)
     model, manifest = weights.load_model(result.decoder_path, expect_architecture="deepsdf-decoder")
     assert manifest["query_cube"]["half_extent_m"] >= 0.05  # holds the largest training shape (50 mm)
+    # the precision that really ran is recorded, not just the config's "bf16 where native" wish
+    assert manifest["training"]["precision"] == accel.precision("cpu", bf16=manifest["training"]["schedule"]["bf16"])
     lat, lat_manifest = weights.load_tensors(result.latents_path)
     assert lat_manifest["tuber_ids"] == [t.tuber_id for t in shapes[0]]
     assert lat["latents"].shape == (3, model.latent_size)
@@ -169,6 +171,7 @@ def test_encoder_without_validation_keeps_the_last_epoch(tiny_assets, tmp_path):
     model, manifest = weights.load_model(out["path"], expect_architecture="corepp-encoder")
     assert manifest["training"]["n_train_frames"] == min(len(frames), 2 * len({f.tuber_id for f in frames}))
     assert manifest["preprocess"]["variant"] == "corepp"
+    assert manifest["training"]["precision"] in ("float32", "bfloat16")
 
 
 class _SphereDecoder(torch.nn.Module):
@@ -213,6 +216,21 @@ def test_latent_init_std_sets_the_starting_spread_of_the_codes(shapes, tmp_path)
     # The cpu preset gives each latent about the paper's total travel (lr x updates) in its 30 epochs.
     paper = decoder_preset("paper")
     assert 0.5 < (cpu.lr_latent * cpu.epochs) / (paper.lr_latent * paper.epochs) < 2.0
+
+
+@pytest.mark.parametrize("name", ["cpu", "cpu-long"])
+def test_scaled_encoder_presets_end_at_the_paper_learning_rate(name):
+    """A shortened schedule must not stop at a larger (or far smaller) lr than the paper's 100 epochs reach."""
+    paper, short = encoder_preset("paper"), encoder_preset(name)
+    assert short.epochs < paper.epochs
+    end_paper = paper.lr * paper.lr_gamma ** paper.epochs
+    end_short = short.lr * short.lr_gamma ** short.epochs
+    assert end_short == pytest.approx(end_paper * short.lr / paper.lr, rel=1e-6)
+    # everything but the schedule is the paper's: loss, augmentation, batch size
+    same = ("loss", "w_mse", "w_contrastive", "contrastive_margin", "batch_size", "rotate_deg", "flip",
+            "brightness", "saturation", "hue")
+    assert all(getattr(short, f) == getattr(paper, f) for f in same)
+    assert set(ENCODER_PRESETS) >= {"paper", "cpu", "cpu-long", "smoke"}
 
 
 @pytest.mark.parametrize(

@@ -6,6 +6,10 @@ seen*, not by shrinking the networks: the architectures stay exactly the paper's
 augmented copies, samples per step and epochs change, and learning-rate milestones sit at the same fractions
 of training as in the paper (halving at 30 %, 60 %, 90 %; the encoder's exponential decay reaches the same
 final factor 0.97**100).
+
+``bf16`` in every config means "bf16 autocast where the hardware computes it natively" (AMX/AVX512-BF16 CPUs,
+bf16 GPUs; :mod:`corepp.accel`); elsewhere float32 runs, because emulated bf16 is slower. The training
+manifests record the precision that ran.
 """
 
 from __future__ import annotations
@@ -43,7 +47,7 @@ class DecoderTrainConfig:
     val_reconstruct_iters: int = 800
     val_samples_per_iter: int = 8192
     val_meshing: Literal["hull", "mcubes", "adaptive"] = "adaptive"
-    bf16: bool = True
+    bf16: bool = True  # where native (module docstring)
     seed: int = 0
 
     def to_dict(self) -> dict[str, Any]:
@@ -64,7 +68,7 @@ class ReconstructConfig:
     samples_per_iter: int = 8192
     clamp_m: float = 0.01
     code_reg_lambda: float = 1e-4
-    bf16: bool = True
+    bf16: bool = True  # where native (module docstring)
     seed: int = 0
     # partial-cloud reconstruction only:
     free_space_samples: int = 2048  # points on camera rays in front of the observed surface (sdf > 0 there)
@@ -98,7 +102,7 @@ class EncoderTrainConfig:
     val_frames_per_tuber: int = 0  # 0 = all; validation frames per val tuber
     val_meshing: Literal["hull", "mcubes", "adaptive"] = "hull"
     val_metric: Literal["volume_rmse", "chamfer"] = "volume_rmse"  # CoRe validated with marching cubes + Chamfer
-    bf16: bool = True
+    bf16: bool = True  # where native (module docstring)
     seed: int = 0
 
     def to_dict(self) -> dict[str, Any]:
@@ -165,6 +169,12 @@ ENCODER_PRESETS: dict[str, EncoderTrainConfig] = {
     # small, would favour epochs whose latents decode to oversized shapes.
     "cpu": EncoderTrainConfig(epochs=14, lr=3e-4, lr_gamma=0.97 ** (100 / 14), frames_per_tuber=12,
                               val_frames_per_tuber=2, val_meshing="adaptive"),
+    # The same at 30 epochs (decay 0.97**(100/30) per epoch, again ending at 0.97**100): about 1 h per encoder
+    # on one AMX core (120 s/epoch CoRe++, 103 s CoRe, measured), many hours without native bf16. On 14 epochs
+    # the MSE-trained CoRe++ encoder was still shrinking its volumes toward the mean (test slope 0.85 against
+    # CoRe's 0.96) with the lr already down to 4 %; this gives both losses room. Not yet run to the end.
+    "cpu-long": EncoderTrainConfig(epochs=30, lr=3e-4, lr_gamma=0.97 ** (100 / 30), frames_per_tuber=12,
+                                   val_frames_per_tuber=2, val_meshing="adaptive"),
     "smoke": EncoderTrainConfig(epochs=2, batch_size=4, frames_per_tuber=2, val_frames_per_tuber=1),
 }
 

@@ -23,6 +23,7 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
+from corepp import accel
 from corepp.errors import CoreppError
 from corepp.records import Tuber
 from corepp.train.checkpoint import load_checkpoint, save_checkpoint
@@ -43,16 +44,12 @@ class DecoderTrainResult:
     seconds: float
 
 
-def _autocast(enabled: bool, device: torch.device):
-    return torch.autocast(device.type, dtype=torch.bfloat16, enabled=enabled)
-
-
 def decoder_loss(
     decoder: torch.nn.Module, latents: torch.Tensor, batch: torch.Tensor, *, clamp_m: float, bf16: bool
 ) -> torch.Tensor:
     """Clamped L1 in decoder units between predicted and true sdf of ``batch`` rows (x, y, z, sdf)."""
     scale = float(decoder.coord_scale_m)
-    with _autocast(bf16, batch.device):
+    with accel.autocast(batch.device, bf16=bf16):
         pred = decoder(latents, batch[:, :3])
     pred = pred.float().clamp(-clamp_m, clamp_m)
     target = batch[:, 3].clamp(-clamp_m, clamp_m)
@@ -195,6 +192,7 @@ def train_decoder(
             "n_shapes": len(bank),
             "n_val_tubers": len(val.tubers),
             "schedule": config.to_dict(),
+            "precision": accel.precision(device, bf16=config.bf16),
             "best_epoch": best["epoch"],
         },
         "validation": {"chamfer_mm": best["chamfer_mm"]},
@@ -257,9 +255,10 @@ class _ValidationSet:
                                   samples_per_iter=config.val_samples_per_iter, bf16=config.bf16, seed=config.seed)
         z, _ = reconstruct_from_samples(decoder, self.samples, config=recon, show_progress=False)
         chamfers, failures = [], 0
+        dtype = accel.precision(next(decoder.parameters()).device, bf16=config.bf16)
         for latent, gt in zip(z, self.gt_points):
             lat = torch.from_numpy(latent)
-            result = mesh_sdf(lambda p: decoder_sdf(decoder, lat, p, dtype="bfloat16" if config.bf16 else "float32"),
+            result = mesh_sdf(lambda p: decoder_sdf(decoder, lat, p, dtype=dtype),
                               cube=cube, config=MeshingConfig.for_learned_sdf(config.val_meshing, clamp_m=config.clamp_m))
             if result.mesh is None:
                 failures += 1

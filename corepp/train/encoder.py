@@ -23,6 +23,7 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
+from corepp import accel
 from corepp.errors import CoreppError
 from corepp.records import Frame, Tuber
 from corepp.train.augment import augment_batch
@@ -180,7 +181,7 @@ def train_encoder(
             x = torch.from_numpy(train.tensors[idx].astype(np.float32))
             x = augment_batch(x, gen, config).to(device)
             y = targets[idx].to(device)
-            with torch.autocast(device.type, dtype=torch.bfloat16, enabled=config.bf16):
+            with accel.autocast(device, bf16=config.bf16):
                 z = encoder(x)
             z = z.float()
             if config.loss == "l1":
@@ -223,6 +224,7 @@ def train_encoder(
             "stage": "encoder", "arch": config.arch, "data": data_note, "n_train_frames": len(train.frames),
             "n_train_tubers": len(tuber_names), "preprocess_failures": len(train.failures),
             "n_val_frames": len(val.frames), "schedule": config.to_dict(), "best_epoch": best["epoch"],
+            "precision": accel.precision(device, bf16=config.bf16),
             "seconds": time.perf_counter() - t_start,
         },
         "validation": {k: v for k, v in best.items() if k.startswith("val_")},
@@ -248,7 +250,7 @@ def _validate(encoder, decoder, dec_manifest: dict, val: PreparedFrames, volumes
     meshing = MeshingConfig.for_learned_sdf(config.val_meshing, clamp_m=decoder_clamp_m(dec_manifest))
     latents = encode(encoder, val.tensors.astype(np.float32))
     errors, chamfers, failures = [], [], 0
-    dtype = "bfloat16" if config.bf16 else "float32"
+    dtype = accel.precision(next(decoder.parameters()).device, bf16=config.bf16)
     for frame, z in zip(val.frames, latents):
         lat = torch.from_numpy(z)
         res = mesh_sdf(lambda p: decoder_sdf(decoder, lat, p, dtype=dtype), cube=cube, config=meshing)

@@ -23,6 +23,7 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
+from corepp import accel
 from corepp.errors import CoreppError
 from corepp.train.config import ReconstructConfig
 
@@ -30,10 +31,6 @@ from corepp.train.config import ReconstructConfig
 # pointing up, away from the belt) looks back at the camera, i.e. camera -z; x stays x. A yaw about the
 # camera's z axis and a translation complete the pose.
 FLIP_MESH_TO_CAMERA = np.diag([1.0, -1.0, -1.0])
-
-
-def _autocast(enabled: bool, device: torch.device):
-    return torch.autocast(device.type, dtype=torch.bfloat16, enabled=enabled)
 
 
 @contextmanager
@@ -84,7 +81,7 @@ def reconstruct_from_samples(
             batch = torch.stack([pool[torch.randint(0, len(pool), (n,), generator=gen)] for pool in pools]).to(device)
             xyz = batch[..., :3].reshape(-1, 3)
             target = batch[..., 3].clamp(-config.clamp_m, config.clamp_m)
-            with _autocast(config.bf16, device):
+            with accel.autocast(device, bf16=config.bf16):
                 pred = decoder(z.repeat_interleave(n, dim=0), xyz)
             pred = pred.float().reshape(k, n).clamp(-config.clamp_m, config.clamp_m)
             err = ((pred - target) / scale).abs().mean(dim=1)
@@ -188,7 +185,7 @@ def _fit_partial(decoder, pts: np.ndarray, t0: np.ndarray, theta0: float, *, con
             cam = torch.cat([surf, free]).to(device)
             rot = _yaw_matrix(theta) @ flip  # mesh -> camera rotation
             mesh_pts = (cam - t) @ rot  # = rot^T (p - t), row-vector form
-            with _autocast(config.bf16, device):
+            with accel.autocast(device, bf16=config.bf16):
                 sdf = decoder(z.expand(len(mesh_pts), -1), mesh_pts)
             sdf = sdf.float() / scale
             clamp = config.clamp_m / scale
