@@ -85,7 +85,7 @@ def resolve_dtype(dtype: str, device: torch.device | str = "cpu") -> Literal["fl
 def autocast(device: torch.device | str, *, bf16: bool) -> AbstractContextManager:
     """bf16 autocast on ``device`` when ``bf16`` is asked for AND the device computes it natively."""
     device = torch.device(device)
-    return torch.autocast(device.type, dtype=torch.bfloat16, enabled=bool(bf16) and native_bf16(device))
+    return torch.autocast(device.type, dtype=torch.bfloat16, enabled=precision(device, bf16=bf16) == "bfloat16")
 
 
 def precision(device: torch.device | str, *, bf16: bool) -> Literal["float32", "bfloat16"]:

@@ -26,7 +26,7 @@ from typing import Literal, Sequence
 import numpy as np
 import torch
 
-from corepp.accel import resolve_dtype
+from corepp.accel import Dtype, resolve_dtype
 from corepp.camera import Intrinsics
 from corepp.errors import CoreppError
 from corepp.records import Frame, FrameImages
@@ -59,7 +59,7 @@ class CompleterConfig:
 
     method: Method = "corepp"
     meshing: MeshMode | None = None
-    dtype: Literal["float32", "bfloat16", "auto"] = "float32"
+    dtype: Dtype = "float32"
     mesh_resolution: tuple[int, int] | None = None
     reconstruct_iterations: int = 800
     reconstruct_points: int = 8192

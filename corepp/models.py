@@ -22,7 +22,7 @@ import torch
 from torch import nn
 from torch.nn.utils.parametrizations import weight_norm
 
-from corepp.accel import resolve_dtype
+from corepp.accel import Dtype, resolve_dtype
 from corepp.errors import CoreppError
 
 __all__ = [
@@ -321,7 +321,7 @@ def decoder_sdf(
     points_m: np.ndarray,
     *,
     batch: int = 4096,
-    dtype: Literal["float32", "bfloat16", "auto"] = "float32",
+    dtype: Dtype = "float32",
 ) -> np.ndarray:
     """Deterministic signed distances of many points for one latent.
 

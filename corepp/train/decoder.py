@@ -255,7 +255,7 @@ class _ValidationSet:
                                   samples_per_iter=config.val_samples_per_iter, bf16=config.bf16, seed=config.seed)
         z, _ = reconstruct_from_samples(decoder, self.samples, config=recon, show_progress=False)
         chamfers, failures = [], 0
-        dtype = accel.precision(next(decoder.parameters()).device, bf16=config.bf16)
+        dtype = "auto" if config.bf16 else "float32"  # decoder_sdf resolves "auto" on the decoder's device
         for latent, gt in zip(z, self.gt_points):
             lat = torch.from_numpy(latent)
             result = mesh_sdf(lambda p: decoder_sdf(decoder, lat, p, dtype=dtype),

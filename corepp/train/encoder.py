@@ -250,7 +250,7 @@ def _validate(encoder, decoder, dec_manifest: dict, val: PreparedFrames, volumes
     meshing = MeshingConfig.for_learned_sdf(config.val_meshing, clamp_m=decoder_clamp_m(dec_manifest))
     latents = encode(encoder, val.tensors.astype(np.float32))
     errors, chamfers, failures = [], [], 0
-    dtype = accel.precision(next(decoder.parameters()).device, bf16=config.bf16)
+    dtype = "auto" if config.bf16 else "float32"  # decoder_sdf resolves "auto" on the decoder's device
     for frame, z in zip(val.frames, latents):
         lat = torch.from_numpy(z)
         res = mesh_sdf(lambda p: decoder_sdf(decoder, lat, p, dtype=dtype), cube=cube, config=meshing)
