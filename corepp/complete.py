@@ -18,6 +18,7 @@ for bad frames: the :class:`Completion` carries ``status="failed"`` and the reas
 from __future__ import annotations
 
 import argparse
+import math
 import time
 from dataclasses import dataclass, field, replace
 from pathlib import Path
@@ -55,6 +56,8 @@ class CompleterConfig:
         reconstruct_points: Observed points per iteration of that optimisation (a quarter as many free-space
             points are added).
         device: ``"cpu"``, ``"cuda"``; None = CUDA when present.
+        belt_depth_mm: The belt's depth (mm) for belt-relative depth normalisation where frames show no belt;
+            None = estimated per frame (:func:`corepp.preprocess.preprocess_frame`).
     """
 
     method: Method = "corepp"
@@ -64,6 +67,11 @@ class CompleterConfig:
     reconstruct_iterations: int = 800
     reconstruct_points: int = 8192
     device: str | None = None
+    belt_depth_mm: float | None = None
+
+    def __post_init__(self) -> None:
+        if self.belt_depth_mm is not None and not (math.isfinite(self.belt_depth_mm) and 50.0 <= self.belt_depth_mm <= 5000.0):
+            raise CoreppError(f"--belt-depth-mm {self.belt_depth_mm} is implausible (expected 50..5000 mm)")
 
     @property
     def mesh_mode(self) -> str:
@@ -250,7 +258,8 @@ class Completer:
                 continue
             t = time.perf_counter()
             try:
-                pre[i] = preprocess_frame(inp.images.rgb, inp.images.depth_mm, inp.images.mask, config=self.preprocess_config)
+                pre[i] = preprocess_frame(inp.images.rgb, inp.images.depth_mm, inp.images.mask,
+                                          config=self.preprocess_config, belt_depth_mm=self.config.belt_depth_mm)
                 results[i].warnings += list(pre[i].warnings)
             except CoreppError as err:
                 results[i].reason = f"preprocess: {err}"
@@ -353,9 +362,11 @@ def cli_main(argv: list[str]) -> int:
     p.add_argument("--dtype", choices=["float32", "bfloat16", "auto"], default="float32",
                    help="auto: bfloat16 only where this machine computes it natively")
     p.add_argument("--out", type=Path, default=Path("."), help="folder for the meshes (PLY)")
+    p.add_argument("--belt-depth-mm", type=float, default=None,
+                   help="belt depth for belt-relative depth normalisation where the frame shows no belt (default: estimated)")
     a = p.parse_args(argv)
     frames = _frames_for_cli(a, data)
-    completer = Completer(CompleterConfig(method=a.method, meshing=a.meshing, dtype=a.dtype))
+    completer = Completer(CompleterConfig(method=a.method, meshing=a.meshing, dtype=a.dtype, belt_depth_mm=a.belt_depth_mm))
     a.out.mkdir(parents=True, exist_ok=True)
     failed = 0
     for frame, r in zip(frames, completer.complete_batch(frames)):

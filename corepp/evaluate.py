@@ -83,6 +83,7 @@ class EvaluateConfig:
         reconstruct_iterations: DeepSDF iterations (paper: 800).
         reconstruct_points: DeepSDF observed points per iteration.
         workers: Parallel worker processes (each with one torch thread).
+        belt_depth_mm: Belt depth for belt-relative normalisation where frames show no belt (None = estimated).
     """
 
     methods: tuple[str, ...] = ("corepp", "core", "linear")
@@ -95,6 +96,7 @@ class EvaluateConfig:
     reconstruct_iterations: int = 800
     reconstruct_points: int = 8192
     workers: int = 1
+    belt_depth_mm: float | None = None
 
 
 @dataclass
@@ -108,7 +110,7 @@ def _completer_config(method: str, config: EvaluateConfig) -> CompleterConfig:
         return CompleterConfig.paper(method)  # type: ignore[arg-type]
     return CompleterConfig(method=method, meshing=config.meshing, dtype=config.dtype,  # type: ignore[arg-type]
                            reconstruct_iterations=config.reconstruct_iterations,
-                           reconstruct_points=config.reconstruct_points)
+                           reconstruct_points=config.reconstruct_points, belt_depth_mm=config.belt_depth_mm)
 
 
 class _Evaluator:
@@ -414,13 +416,15 @@ def cli_main(argv: list[str]) -> int:
     p.add_argument("--reconstruct-iterations", type=int, default=800)
     p.add_argument("--reconstruct-points", type=int, default=8192)
     p.add_argument("--workers", type=int, default=1)
+    p.add_argument("--belt-depth-mm", type=float, default=None,
+                   help="belt depth for belt-relative depth normalisation where frames show no belt (default: estimated)")
     p.add_argument("--tubers", type=int, default=0, help="evaluate only the first N tubers (0 = all)")
     a = p.parse_args(argv)
     config = EvaluateConfig(methods=tuple(m.strip() for m in a.methods.split(",") if m.strip()), meshing=a.meshing,
                             dtype=a.dtype, chamfer_points=a.chamfer_points,
                             deepsdf_frames_per_tuber=a.deepsdf_frames_per_tuber, deepsdf_max_tubers=a.deepsdf_max_tubers,
                             reconstruct_iterations=a.reconstruct_iterations, reconstruct_points=a.reconstruct_points,
-                            workers=a.workers)
+                            workers=a.workers, belt_depth_mm=a.belt_depth_mm)
     # Every evaluated tuber needs its mesh, GT points and mesh volume: one error lists all that lack them.
     tubers = open_dataset(a.data).tubers(split=a.split, require_ground_truth=True)
     if a.tubers:

@@ -9,12 +9,15 @@ CoRe++ (``variant="corepp"``, reference-facts §2), in this order:
    on the crop only, so a 1280x720 frame takes a few milliseconds.
 3. **Mask** RGB and depth to the tuber pixels that keep a valid depth after the filter (``valid_mask``).
 4. **Normalise depth**: ``d' = (d − lo) / (hi − lo)`` on valid pixels, 0 elsewhere. ``normalisation="fixed"``
-   uses ``[depth_min_mm, depth_max_mm]`` = [230, 350] mm (the 2023 camera height, belt ≈ 345 mm).
-   ``normalisation="belt"`` places the same window relative to the belt depth estimated from the frame
-   (:func:`estimate_belt_depth_mm`): ``[belt − (belt_ref_mm − depth_min_mm), belt + (depth_max_mm −
-   belt_ref_mm)]`` = [belt − 115, belt + 5] mm by default, so recordings with another camera height (2025:
-   belt ≈ 460 mm) give the network the same height-above-belt signal. Values are not clipped; a warning is
-   recorded when valid depth falls outside the window.
+   is the paper's: ``[depth_min_mm, depth_max_mm]`` = [230, 350] mm, made for the 2023 camera height (belt ≈
+   345 mm); on the 2025 recordings (belt ≈ 460 mm) it puts every tuber below the window's far end and the
+   published method's volumes come out at about a third. ``normalisation="belt"`` (the default) places the
+   same window relative to the belt depth: ``[belt − (belt_ref_mm − depth_min_mm), belt + (depth_max_mm −
+   belt_ref_mm)]`` = [belt − 115, belt + 5] mm, so every camera height gives the network the same
+   height-above-belt signal. The belt depth is estimated from the frame (:func:`estimate_belt_depth_mm`), or
+   given (``belt_depth_mm``, the CLIs' ``--belt-depth-mm``) where no belt is in view; with neither, the fixed
+   window is used and a warning says so. Values are not clipped; a warning is recorded when valid depth
+   falls outside the window.
 5. **Pad** centred with zeros to 304x304. A crop larger than 304 px is downscaled to fit (RGB with
    ``cv2.INTER_AREA``, depth and mask with nearest neighbour so no depth is invented at the edges), the
    factor is returned in ``scale`` and a warning is recorded; nothing is silently cut.
@@ -30,6 +33,7 @@ Holes: depth 0, negative, NaN or ±inf (float arrays) are all "no depth".
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass, field, fields
 from typing import Any, Literal
@@ -59,7 +63,7 @@ class PreprocessConfig:
     Attributes:
         variant: ``"corepp"`` (CoRe++) or ``"core"`` (CoRe); see the module docstring.
         depth_min_mm, depth_max_mm: The fixed normalisation window (2023 camera height).
-        normalisation: ``"fixed"`` window, or ``"belt"``: the window shifted with the estimated belt depth.
+        normalisation: ``"belt"``: the window shifted with the belt depth (default), or the paper's ``"fixed"``.
         belt_ref_mm: Belt depth the fixed window was made for (2023: ≈ 345 mm).
         crop_margin_px: Margin around the mask's bounding box.
         size_px: Side of the square output.
@@ -72,7 +76,7 @@ class PreprocessConfig:
     variant: Literal["corepp", "core"] = "corepp"
     depth_min_mm: float = 230.0
     depth_max_mm: float = 350.0
-    normalisation: Literal["fixed", "belt"] = "fixed"
+    normalisation: Literal["fixed", "belt"] = "belt"
     belt_ref_mm: float = 345.0
     crop_margin_px: int = 20
     size_px: int = 304
@@ -274,6 +278,7 @@ def preprocess_frame(
     mask: np.ndarray,
     *,
     config: PreprocessConfig = PreprocessConfig(),
+    belt_depth_mm: float | None = None,
 ) -> Preprocessed:
     """Turn one RGB-D frame and the marked tuber's mask into the encoder input (see the module docstring).
 
@@ -282,6 +287,8 @@ def preprocess_frame(
         depth_mm: HxW depth in mm (uint16, or float with NaN/inf as holes).
         mask: HxW mask of the tuber (bool or 0/255).
         config: Settings.
+        belt_depth_mm: The belt's depth in this recording, for ``normalisation="belt"`` where the frame shows
+            no belt; None = estimate it from the frame.
 
     Returns:
         The tensor and what the later stages need (crop box, scale, filtered depth, warnings).
@@ -304,11 +311,13 @@ def preprocess_frame(
     if not np.any(d_c[m_c] > 0):
         raise CoreppError("no valid depth under the mask (all zero / NaN)")
     belt: float | None = None
+    if belt_depth_mm is not None and not (math.isfinite(belt_depth_mm) and 50.0 <= belt_depth_mm <= 5000.0):
+        raise CoreppError(f"belt depth {belt_depth_mm} mm is implausible (expected 50..5000 mm)")
     if config.variant == "corepp":
         filt = filter_depth(d_c, m_c, config=config)
         valid = filt > 0
         if config.normalisation == "belt":
-            belt = estimate_belt_depth_mm(depth_raw, m)
+            belt = belt_depth_mm if belt_depth_mm is not None else estimate_belt_depth_mm(depth_raw, m)
             if belt is None:
                 warnings.append("no belt depth visible: fixed depth window used")
                 lo, hi = config.depth_min_mm, config.depth_max_mm

@@ -6,9 +6,10 @@ Records are cheap handles: they hold paths and metadata, and read pixels or mesh
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Literal
 
 import numpy as np
 
@@ -16,6 +17,11 @@ from corepp.camera import Intrinsics
 
 if TYPE_CHECKING:  # pragma: no cover
     import trimesh
+
+    from corepp.data.canonical import CanonicalFrame
+
+#: Which frame GT geometry is returned in: the canonical frame (:mod:`corepp.data.canonical`) or the file's.
+GtFrame = Literal["canonical", "file"]
 
 
 @dataclass(frozen=True)
@@ -47,8 +53,9 @@ class Frame:
         rgb_path, depth_path: The image files (RGBA PNG with the mask in alpha; uint16 depth PNG, or .npy).
         mask_path: A separate mask image (re-organised layout); None when the mask is the RGBA alpha.
         pcd_path: The public partial cloud of this frame, when present.
-        pose_mesh_to_camera: 4x4 transform from the ground-truth mesh frame to the camera frame, when known
-            (synthetic recordings); None for real recordings.
+        pose_mesh_to_camera: 4x4 transform from the ground-truth *file* frame to the camera frame, when known
+            (synthetic recordings); None for real recordings. For the canonical frame that every consumer
+            works in, use :meth:`Tuber.pose_canonical_to_camera`.
     """
 
     tuber_id: str
@@ -107,29 +114,75 @@ class Tuber:
     frames: tuple[Frame, ...] = ()
     sdf_samples_path: Path | None = None
 
-    def load_mesh(self) -> "trimesh.Trimesh":
-        """Read the ground-truth mesh (metres), checked to be non-empty (see :func:`corepp.data.load_mesh`)."""
+    def load_mesh(self, *, frame: GtFrame = "canonical") -> "trimesh.Trimesh":
+        """Read the ground-truth mesh (metres), checked to be non-empty (see :func:`corepp.data.load_mesh`).
+
+        Args:
+            frame: ``"canonical"`` (default): in the one canonical frame of ground truth
+                (:mod:`corepp.data.canonical`), where the decoder, the metrics and the viewer work.
+                ``"file"``: as stored (real files: the structure-from-motion frame).
+        """
         from corepp.data import load_mesh
 
         if self.mesh_path is None:
             from corepp.errors import CoreppError
 
             raise CoreppError(f"tuber {self.tuber_id} has no ground-truth mesh")
-        return load_mesh(self.mesh_path)
+        mesh = load_mesh(self.mesh_path)
+        return mesh if frame == "file" else self.canonical_frame().mesh_to_canonical(mesh)
 
-    def load_gt_points(self) -> np.ndarray:
-        """Read the ground-truth surface points (Nx3 metres) (see :func:`corepp.data.load_points`)."""
+    def load_gt_points(self, *, frame: GtFrame = "canonical") -> np.ndarray:
+        """Read the ground-truth surface points (Nx3 metres) (see :func:`corepp.data.load_points`).
+
+        Without a GT cloud on disk, a fixed-seed sample of the mesh stands in for it. ``frame`` as in
+        :meth:`load_mesh`.
+        """
+        points = self._file_gt_points()
+        return points if frame == "file" else self.canonical_frame().to_canonical(points)
+
+    def canonical_frame(self) -> "CanonicalFrame":
+        """The transform from this tuber's GT file frame into the canonical frame (cached per file version)."""
+        source = self.gt_points_path if self.gt_points_path is not None else self.mesh_path
+        if source is None:
+            from corepp.errors import CoreppError
+
+            raise CoreppError(f"tuber {self.tuber_id} has no ground-truth mesh or points")
+        try:
+            st = Path(source).stat()
+            version = (st.st_mtime_ns, st.st_size)
+        except OSError:
+            version = (0, 0)  # the reader below names the missing file
+        return _canonical_frame_cached(self.gt_points_path, self.mesh_path, version)
+
+    def pose_canonical_to_camera(self, frame: Frame) -> np.ndarray | None:
+        """``frame``'s 4x4 pose of the canonical GT frame in the camera frame, or None when it has no pose."""
+        if frame.pose_mesh_to_camera is None:
+            return None
+        return self.canonical_frame().pose_canonical_to(frame.pose_mesh_to_camera)
+
+    def _file_gt_points(self) -> np.ndarray:
         from corepp.data import load_points
 
         if self.gt_points_path is None:
-            return _sample(self.load_mesh())
+            return _sample(self.load_mesh(frame="file"))
         return load_points(self.gt_points_path)
 
 
-def _sample(mesh: "trimesh.Trimesh", n: int = 20000) -> np.ndarray:
+@functools.lru_cache(maxsize=4096)
+def _canonical_frame_cached(points_path: Path | None, mesh_path: Path | None, version: tuple[int, int]) -> "CanonicalFrame":
+    from corepp.data.canonical import canonical_frame
+    from corepp.data.geometry import load_mesh, load_points
+
+    points = load_points(points_path) if points_path is not None else _sample(load_mesh(mesh_path))
+    return canonical_frame(points)
+
+
+def _sample(mesh: "trimesh.Trimesh") -> np.ndarray:
     """Deterministic surface sample used when a layout ships no GT points file."""
     import trimesh
 
-    points, _ = trimesh.sample.sample_surface(mesh, n, seed=0)
+    from corepp.data.canonical import GT_SAMPLE_POINTS
+
+    points, _ = trimesh.sample.sample_surface(mesh, GT_SAMPLE_POINTS, seed=0)
     return np.asarray(points)
 

@@ -11,9 +11,9 @@ scales (σ = 2.5 mm and 10 mm by default; most of the decoder's capacity goes wh
 a uniform share (10 %) in the fixed query cube (±80 mm, the cube the inference grid spans) so the decoder
 also learns "far outside" everywhere it will be queried.
 
-Frames: every mesh is centred at its centroid before sampling (the volume centroid for a watertight
-mesh, else the area-weighted surface centroid); :attr:`SdfSamples.centroid_m` records the offset that was
-subtracted, so ``points_m + centroid_m`` are in the mesh file's frame.
+Frames: samples are drawn in the frame the mesh is given in, which for ground truth is the canonical frame
+(:mod:`corepp.data.canonical`: ``Tuber.load_mesh()``); this module centres nothing itself. Augmented
+copies are re-centred on their surface centroid, the canonical frame's definition of the origin.
 """
 
 from __future__ import annotations
@@ -24,20 +24,20 @@ import os
 import zipfile
 import zlib
 from collections.abc import Sequence
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
 import trimesh
 from tqdm import tqdm
 
+from corepp.data.canonical import surface_centroid_m
 from corepp.errors import CoreppError
 
 __all__ = [
     "SdfSampleConfig",
     "AugmentConfig",
     "SdfSamples",
-    "centre_mesh",
     "signed_distance",
     "sample_sdf",
     "augment_mesh",
@@ -46,7 +46,7 @@ __all__ = [
     "load_samples",
 ]
 
-CACHE_FORMAT = 1
+CACHE_FORMAT = 2  # 2: samples in the given (canonical) frame, no centroid offset
 
 
 @dataclass(frozen=True)
@@ -59,7 +59,8 @@ class SdfSampleConfig:
         sigmas_m: Standard deviations of the near-surface Gaussian perturbations (DeepSDF-like, scaled to
             tubers: 2.5 mm ~ the mesh detail that matters, 10 mm ~ the shell around it).
         uniform_share: Fraction of samples drawn uniformly in the query cube.
-        cube_half_m: Half side of the query cube (centred at the origin); must match the inference grid.
+        cube_half_m: Half side of the cube (centred at the origin) the uniform samples fill and every shape must
+            fit in; training passes the decoder's query cube when it is larger than this default.
         n_rays: Odd number of rays voting on inside/outside.
     """
 
@@ -128,12 +129,10 @@ class SdfSamples:
     Attributes:
         points_m: ``[N, 3]`` float32 sample positions, metres.
         sdf_m: ``[N]`` float32 signed distance, metres (negative inside).
-        centroid_m: ``[3]`` float64 centroid subtracted from the mesh before sampling.
     """
 
     points_m: np.ndarray
     sdf_m: np.ndarray
-    centroid_m: np.ndarray = field(default_factory=lambda: np.zeros(3))
 
     def __len__(self) -> int:
         return int(self.sdf_m.shape[0])
@@ -158,7 +157,7 @@ class SdfSamples:
             return rng.choice(idx, size=k, replace=len(idx) < k)
 
         sel = np.concatenate([pick(pos, n_pos), pick(neg, n_neg)])
-        return SdfSamples(self.points_m[sel], self.sdf_m[sel], self.centroid_m.copy())
+        return SdfSamples(self.points_m[sel], self.sdf_m[sel])
 
 
 def _check_mesh(mesh: trimesh.Trimesh, name: str = "mesh") -> None:
@@ -168,25 +167,13 @@ def _check_mesh(mesh: trimesh.Trimesh, name: str = "mesh") -> None:
         raise CoreppError(f"{name} has non-finite vertices")
 
 
-def _centroid(mesh: trimesh.Trimesh) -> np.ndarray:
-    if mesh.is_watertight and abs(mesh.volume) > 1e-12:
-        return np.asarray(mesh.center_mass, dtype=np.float64)
-    return np.asarray(mesh.centroid, dtype=np.float64)
-
-
-def centre_mesh(mesh: trimesh.Trimesh) -> tuple[trimesh.Trimesh, np.ndarray]:
-    """A copy of ``mesh`` moved so its centroid is at the origin, and the centroid that was subtracted.
-
-    The centroid is the volume centroid when the mesh is watertight, else the area-weighted surface
-    centroid. Inverted (inside-out) watertight meshes are fixed so normals point outward.
-    """
+def _outward(mesh: trimesh.Trimesh) -> trimesh.Trimesh:
+    """A checked copy of ``mesh`` whose normals point outward (an inside-out watertight mesh is inverted)."""
     _check_mesh(mesh)
     out = mesh.copy()
     if out.is_watertight and out.volume < 0:
         out.invert()
-    c = _centroid(out)
-    out.apply_translation(-c)
-    return out, c
+    return out
 
 
 def signed_distance(mesh: trimesh.Trimesh, points_m: np.ndarray, *, n_rays: int = 3) -> np.ndarray:
@@ -227,17 +214,17 @@ def sample_sdf(mesh: trimesh.Trimesh, *, config: SdfSampleConfig = SdfSampleConf
         seed: Same seed, same mesh → same bytes.
 
     Returns:
-        Samples in the mesh's centred frame, with the centroid offset.
+        Samples in the mesh's frame (ground truth: the canonical frame).
 
     Raises:
-        CoreppError: For an empty mesh or a mesh that does not fit in the query cube.
+        CoreppError: For an empty mesh or a mesh that does not fit in the cube.
     """
-    centred, c = centre_mesh(mesh)
+    centred = _outward(mesh)
     reach = float(np.abs(centred.vertices).max())
     if reach >= config.cube_half_m:
         raise CoreppError(
-            f"mesh reaches {reach * 1000:.0f} mm from its centroid, outside the ±{config.cube_half_m * 1000:.0f} "
-            "mm query cube (is it in metres?)"
+            f"mesh reaches {reach * 1000:.0f} mm from the origin, outside the ±{config.cube_half_m * 1000:.0f} "
+            "mm query cube (is it in metres, and in the canonical frame?)"
         )
     rng = np.random.default_rng(seed)
     n_uniform = int(round(config.n_samples * config.uniform_share))
@@ -249,7 +236,7 @@ def sample_sdf(mesh: trimesh.Trimesh, *, config: SdfSampleConfig = SdfSampleConf
     uniform = rng.uniform(-config.cube_half_m, config.cube_half_m, size=(n_uniform, 3))
     pts = np.clip(np.concatenate([near, uniform]), -config.cube_half_m, config.cube_half_m).astype(np.float32)
     sdf = signed_distance(centred, pts, n_rays=config.n_rays)
-    return SdfSamples(points_m=pts, sdf_m=sdf, centroid_m=c)
+    return SdfSamples(points_m=pts, sdf_m=sdf)
 
 
 def _principal_extents(vertices: np.ndarray) -> np.ndarray:
@@ -272,13 +259,14 @@ def _draw_transform(rng: np.random.Generator, cfg: AugmentConfig) -> np.ndarray:
 def augment_mesh(
     mesh: trimesh.Trimesh, rng: np.random.Generator, *, config: AugmentConfig = AugmentConfig()
 ) -> trimesh.Trimesh:
-    """A randomly scaled, rotated (about z) and sheared copy of ``mesh``, centred at its centroid.
+    """A randomly scaled, rotated (about z) and sheared copy of ``mesh``, centred at its surface centroid.
 
-    Applied about the centroid as ``shear @ rot_z @ scale`` (scale first, in the mesh's own axes), with
+    Applied about the origin (the canonical frame's centre) as ``shear @ rot_z @ scale`` (scale first, in the
+    mesh's own axes), then re-centred with :func:`corepp.data.canonical.surface_centroid_m`, with
     the limits described in :class:`AugmentConfig`. A linear map keeps the mesh watertight; a negative
     determinant cannot occur (all scales positive, shear/rotation have determinant 1).
     """
-    centred, _ = centre_mesh(mesh)
+    centred = _outward(mesh)
     verts = np.asarray(centred.vertices, dtype=np.float64)
     m = np.eye(3)
     for _ in range(max(1, config.max_tries)):
@@ -288,7 +276,7 @@ def augment_mesh(
             break
     new = verts @ m.T
     out = trimesh.Trimesh(vertices=new, faces=np.asarray(centred.faces), process=False)
-    out, _ = centre_mesh(out)
+    out.apply_translation(-surface_centroid_m(out))
     reach = float(np.linalg.norm(out.vertices, axis=1).max())
     if reach > config.max_half_extent_m:
         out.apply_scale(config.max_half_extent_m / reach)
@@ -331,7 +319,6 @@ def _save_npz(path: Path, samples: SdfSamples, **extra: object) -> None:
             fh,
             points_m=samples.points_m,
             sdf_m=samples.sdf_m,
-            centroid_m=samples.centroid_m,
             **{k: np.asarray(v) for k, v in extra.items()},
         )
     os.replace(tmp, path)
@@ -418,9 +405,8 @@ def load_samples(path: str | Path) -> SdfSamples:
         with np.load(p) as data:
             pts = np.asarray(data["points_m"], dtype=np.float32)
             sdf = np.asarray(data["sdf_m"], dtype=np.float32)
-            c = np.asarray(data["centroid_m"], dtype=np.float64) if "centroid_m" in data.files else np.zeros(3)
     except (OSError, ValueError, KeyError, zlib.error, EOFError, zipfile.BadZipFile) as err:
         raise CoreppError(f"cannot read SDF samples ({err})", path=p) from err
     if pts.ndim != 2 or pts.shape[1] != 3 or sdf.shape != (pts.shape[0],):
         raise CoreppError(f"SDF samples have shapes {pts.shape} and {sdf.shape}", path=p)
-    return SdfSamples(points_m=pts, sdf_m=sdf, centroid_m=c)
+    return SdfSamples(points_m=pts, sdf_m=sdf)

@@ -371,8 +371,8 @@ class ClientSession:
                 points, colors = st.partial_cloud(frame)
                 corepp = results.get("corepp")
                 target = np.asarray(corepp.mesh.vertices) if corepp is not None and corepp.mesh is not None else None
-                placed = sc.place_partial_cloud(points, pose_mesh_to_camera=frame.pose_mesh_to_camera,
-                                                target_points_m=target)
+                pose = st.tuber(frame.tuber_id).pose_canonical_to_camera(frame)  # canonical GT frame -> camera
+                placed = sc.place_partial_cloud(points, pose_mesh_to_camera=pose, target_points_m=target)
                 pts, cols = sc.subsample(placed.points_m, colors, max_points=40_000)
                 self.placement_method = placed.method
                 h = scene.add_point_cloud("/compare/partial", pts.astype(np.float32), cols, point_size=0.001,

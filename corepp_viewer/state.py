@@ -302,7 +302,8 @@ class SharedState:
         for t in self.tubers:
             for f in t.frames:
                 if f.pose_mesh_to_camera is not None:
-                    towards_camera = -np.asarray(f.pose_mesh_to_camera, np.float64)[:3, :3].T @ [0.0, 0.0, 1.0]
+                    pose = t.pose_canonical_to_camera(f)  # the meshes shown are in the canonical GT frame
+                    towards_camera = -pose[:3, :3].T @ [0.0, 0.0, 1.0]
                     axis = int(np.argmax(np.abs(towards_camera)))
                     up = np.zeros(3)
                     up[axis] = np.sign(towards_camera[axis])

@@ -177,10 +177,12 @@ def test_belt_normalisation_follows_camera_height() -> None:
     rgb, depth, mask = _scene()
     rgb2, depth_high, mask2 = _scene(belt_mm=460.0)
     assert estimate_belt_depth_mm(depth_high, mask2) == pytest.approx(460.0, abs=1)
-    fixed = preprocess_frame(rgb, depth, mask)
-    high_fixed = preprocess_frame(rgb2, depth_high, mask2)
+    paper = PreprocessConfig(normalisation="fixed")
+    fixed = preprocess_frame(rgb, depth, mask, config=paper)
+    high_fixed = preprocess_frame(rgb2, depth_high, mask2, config=paper)
     assert any("outside the normalisation window" in w for w in high_fixed.warnings)
-    belt = preprocess_frame(rgb2, depth_high, mask2, config=PreprocessConfig(normalisation="belt"))
+    assert PreprocessConfig().normalisation == "belt"  # the default: 2025 frames work without configuration
+    belt = preprocess_frame(rgb2, depth_high, mask2)
     assert belt.belt_mm == pytest.approx(460.0, abs=1)
     assert belt.depth_window_mm == pytest.approx((345.0, 465.0), abs=1)
     np.testing.assert_allclose(belt.tensor[3], fixed.tensor[3], atol=0.01)
@@ -189,6 +191,12 @@ def test_belt_normalisation_follows_camera_height() -> None:
     only = np.where(mask, depth, 0).astype(np.uint16)
     res = preprocess_frame(rgb, only, mask, config=PreprocessConfig(normalisation="belt"))
     assert res.depth_window_mm == (230.0, 350.0) and any("belt" in w for w in res.warnings)
+    # ...unless the belt depth is given (the CLIs' --belt-depth-mm): then the window follows it
+    given = preprocess_frame(rgb2, np.where(mask2, depth_high, 0).astype(np.uint16), mask2, belt_depth_mm=460.0)
+    assert given.depth_window_mm == pytest.approx((345.0, 465.0)) and given.warnings == []
+    np.testing.assert_allclose(given.tensor[3], fixed.tensor[3], atol=0.01)
+    with pytest.raises(CoreppError, match="belt depth"):
+        preprocess_frame(rgb, depth, mask, belt_depth_mm=-3.0)
 
 
 def test_core_variant_uses_metres_without_filter_or_depth_mask() -> None:

@@ -23,7 +23,7 @@ from corepp.sdf import (
 SMALL = SdfSampleConfig(n_samples=4000)
 
 
-def _sphere(radius: float = 0.03, offset=(0.1, -0.2, 0.3)) -> trimesh.Trimesh:
+def _sphere(radius: float = 0.03, offset=(0.0, 0.0, 0.0)) -> trimesh.Trimesh:
     m = trimesh.creation.icosphere(subdivisions=4, radius=radius)
     m.apply_translation(offset)
     return m
@@ -38,7 +38,6 @@ def _tuber() -> trimesh.Trimesh:
 def test_sphere_sdf_matches_closed_form_and_sign_convention() -> None:
     r = 0.03
     s = sample_sdf(_sphere(r), config=SMALL, seed=0)
-    np.testing.assert_allclose(s.centroid_m, [0.1, -0.2, 0.3], atol=1e-9)
     assert s.points_m.dtype == np.float32 and s.sdf_m.dtype == np.float32 and len(s) == 4000
     exact = np.linalg.norm(s.points_m, axis=1) - r
     # icosphere (5120 faces) deviates from the sphere by < 0.1 mm
@@ -157,3 +156,13 @@ def test_load_samples_errors(tmp_path: Path) -> None:
     bad.write_bytes(b"garbage")
     with pytest.raises(CoreppError, match="cannot read"):
         load_samples(bad)
+
+
+def test_samples_stay_in_the_given_frame_and_an_uncentred_mesh_is_refused() -> None:
+    # Centring is the data layer's job (corepp.data.canonical); a mesh left in its file frame (real GT sits
+    # ~0.11 m above the origin) must be refused with a clear message, not silently re-centred.
+    with pytest.raises(CoreppError, match="canonical frame"):
+        sample_sdf(_sphere(0.03, offset=(0.004, -0.003, 0.11)), config=SMALL, seed=0)
+    s = sample_sdf(_sphere(0.03, offset=(0.002, 0.0, 0.0)), config=SMALL, seed=0)
+    exact = np.linalg.norm(s.points_m - [0.002, 0.0, 0.0], axis=1) - 0.03
+    assert np.max(np.abs(s.sdf_m - exact)) < 1e-4

@@ -127,6 +127,24 @@ def test_contrastive_loss_attracts_same_and_repels_different_tubers():
     assert float(contrastive_loss(close, ids, margin=0.5)) > 0.5
 
 
+def test_contrastive_sum_is_the_papers_form_over_all_pairs():
+    # The paper (and the reference's hinge-embedding loss, margin 0.5) sums over every ordered pair of the
+    # batch; the averaged form divides each term by its pair count (12 same + 132 different pairs at batch 12).
+    g = torch.Generator().manual_seed(0)
+    z = torch.randn(12, 32, generator=g) * 0.05
+    ids = torch.arange(6).repeat_interleave(2)
+    dist = torch.cdist(z, z)
+    same = (ids[:, None] == ids[None, :]) & ~torch.eye(12, dtype=torch.bool)
+    diff = ids[:, None] != ids[None, :]
+    expected = dist[same].sum() + torch.relu(0.5 - dist[diff]).sum()
+    assert float(contrastive_loss(z, ids, margin=0.5)) == pytest.approx(float(expected), rel=1e-4)
+    mean = float(contrastive_loss(z, ids, margin=0.5, reduction="mean"))
+    assert mean == pytest.approx(float(dist[same].mean() + torch.relu(0.5 - dist[diff]).mean()), rel=1e-4)
+    assert float(expected) / mean > 10  # the averaged form is one to two orders of magnitude weaker at batch 12
+    assert encoder_preset("paper").contrastive_reduction == "sum"
+    assert encoder_preset("paper").contrastive_margin == 0.5
+
+
 def test_pair_batches_use_every_frame_in_same_tuber_pairs():
     rng = np.random.default_rng(0)
     tuber_index = np.array([0, 0, 0, 1, 1, 2, 2, 2, 2])
@@ -227,6 +245,7 @@ def test_scaled_encoder_presets_end_at_the_paper_learning_rate(name):
     end_short = short.lr * short.lr_gamma ** short.epochs
     assert end_short == pytest.approx(end_paper * short.lr / paper.lr, rel=1e-6)
     # everything but the schedule is the paper's: loss, augmentation, batch size
+    # (the cpu presets average the contrastive term instead of summing it: see ENCODER_PRESETS and the README)
     same = ("loss", "w_mse", "w_contrastive", "contrastive_margin", "batch_size", "rotate_deg", "flip",
             "brightness", "saturation", "hue")
     assert all(getattr(short, f) == getattr(paper, f) for f in same)
@@ -248,7 +267,7 @@ def test_train_encoder_cli_loss_flags_reach_the_config(tiny_assets, tmp_path, mo
 
     seen = {}
 
-    def fake_train_encoder(train_frames, val_tubers, decoder_path, latents_path, out_dir, *, config, data_note):
+    def fake_train_encoder(train_frames, val_tubers, decoder_path, latents_path, out_dir, *, config, data_note, device):
         seen["config"] = config
         return {"path": out_dir / "x", "best": {}, "seconds": 0.0, "failures": 0}
 

@@ -23,6 +23,27 @@ def _common(p: argparse.ArgumentParser) -> None:
     p.add_argument("--seed", type=int, default=None, help="override the preset's seed")
 
 
+def _device(name: str | None):
+    """The training device: ``--device cpu|cuda|cuda:N``; None = CUDA when present, else the CPU."""
+    import torch
+
+    from corepp import models
+
+    if name is None:
+        return models.default_device()
+    if name.startswith("cuda") and not torch.cuda.is_available():
+        raise CoreppError(f"--device {name}: this machine has no CUDA device")
+    try:
+        return torch.device(name)
+    except RuntimeError as err:
+        raise CoreppError(f"--device {name!r} is not a device (use cpu, cuda or cuda:N)") from err
+
+
+def _training(p: argparse.ArgumentParser) -> None:
+    _common(p)
+    p.add_argument("--device", default=None, help="cpu, cuda or cuda:N (default: CUDA when present, else the CPU)")
+
+
 def train_decoder_main(argv: list[str]) -> int:
     """``corepp train-decoder --data DIR --out RUN [--preset cpu]``: stage 1 on the train split's meshes."""
     from corepp.data import open_dataset
@@ -37,14 +58,15 @@ def train_decoder_main(argv: list[str]) -> int:
     p.add_argument("--latent-size", type=int, default=None)
     p.add_argument("--augment-copies", type=int, default=None)
     p.add_argument("--cache", type=Path, default=None, help="SDF sample cache folder (default RUN/sdf_cache)")
-    _common(p)
+    _training(p)
     a = p.parse_args(argv)
     _threads(a.threads)
+    device = _device(a.device)
     config = decoder_preset(a.preset, epochs=a.epochs, latent_size=a.latent_size, augment_copies=a.augment_copies, seed=a.seed)
     ds = open_dataset(a.data)
     result = train_decoder(
         ds.tubers(split="train"), ds.tubers(split="val"), a.out, config=config, cache_dir=a.cache,
-        data_note=f"{ds.root.name} ({ds.layout} layout), preset {a.preset}",
+        data_note=f"{ds.root.name} ({ds.layout} layout), preset {a.preset}", device=device,
     )
     print(json.dumps({"decoder": str(result.decoder_path), "latents": str(result.latents_path), "best_epoch": result.best_epoch,
                       "val_chamfer_mm": result.best_val_chamfer_mm, "seconds": round(result.seconds, 1)}, indent=1))
@@ -70,20 +92,24 @@ def train_encoder_main(argv: list[str]) -> int:
                    help="ablation: latent loss (default: MSE for corepp, L1 for core)")
     p.add_argument("--w-contrastive", type=float, default=None,
                    help="ablation: weight of the contrastive term (default: 0.05 for corepp, 0 for core)")
-    _common(p)
+    p.add_argument("--contrastive", choices=["sum", "mean"], default=None,
+                   help="contrastive term summed over the batch's pairs (the paper) or averaged (default: the preset's)")
+    _training(p)
     a = p.parse_args(argv)
     _threads(a.threads)
+    device = _device(a.device)
     core = a.arch == "core"
     config = encoder_preset(
         a.preset, arch=a.arch, epochs=a.epochs, seed=a.seed, frames_per_tuber=a.frames_per_tuber,
         loss=a.loss or ("l1" if core else None),
         w_contrastive=a.w_contrastive if a.w_contrastive is not None else (0.0 if core else None),
+        contrastive_reduction=a.contrastive,
         val_meshing="mcubes" if core else None, val_metric="chamfer" if core else None,
     )
     ds = open_dataset(a.data)
     summary = train_encoder(
         ds.frames(split="train"), ds.tubers(split="val"), a.decoder, a.latents, a.out, config=config,
-        data_note=f"{ds.root.name} ({ds.layout} layout), preset {a.preset}",
+        data_note=f"{ds.root.name} ({ds.layout} layout), preset {a.preset}", device=device,
     )
     print(json.dumps({"encoder": str(summary["path"]), "best": summary["best"], "seconds": round(summary["seconds"], 1),
                       "preprocess_failures": summary["failures"]}, indent=1, default=str))
@@ -96,7 +122,8 @@ def reconstruct_main(argv: list[str]) -> int:
     from corepp.data import open_dataset
     from corepp.train.config import ReconstructConfig
     from corepp.train.reconstruct import reconstruct_from_samples
-    from corepp.train.shapes import cached_samples, training_meshes
+    from corepp.meshing import QueryCube
+    from corepp.train.shapes import cached_samples, sample_config, training_meshes
 
     p = argparse.ArgumentParser(prog="corepp reconstruct", description=reconstruct_main.__doc__)
     p.add_argument("--data", type=Path, required=True)
@@ -108,12 +135,15 @@ def reconstruct_main(argv: list[str]) -> int:
     _common(p)
     a = p.parse_args(argv)
     _threads(a.threads)
-    decoder, _ = weights.load_model(a.decoder or weights.default_paths()["decoder"], expect_architecture="deepsdf-decoder")
+    decoder, manifest = weights.load_model(a.decoder or weights.default_paths()["decoder"], expect_architecture="deepsdf-decoder")
     tubers = open_dataset(a.data).tubers(split=a.split)
     if not tubers:
         raise CoreppError(f"split {a.split!r} has no tubers", path=a.data)
     cache = a.cache or a.out.parent / "sdf_cache"
-    samples = [s for _, _, s in cached_samples(training_meshes(tubers), cache, augment_copies=0, seed=a.seed or 0)]
+    sample = sample_config(samples_per_shape=sdf.SdfSampleConfig().n_samples,
+                           cube_half_m=QueryCube.from_dict(manifest["query_cube"]).half_extent_m)
+    samples = [s for _, _, s in cached_samples(training_meshes(tubers), cache, augment_copies=0, seed=a.seed or 0,
+                                               sample=sample)]
     config = ReconstructConfig(iterations=a.iterations, lr_decay_at=a.iterations // 2, seed=a.seed or 0)
     latents, losses = reconstruct_from_samples(decoder, samples, config=config)
     import torch

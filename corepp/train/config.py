@@ -92,6 +92,9 @@ class EncoderTrainConfig:
     w_mse: float = 1.0
     w_contrastive: float = 0.05
     contrastive_margin: float = 0.5
+    # "sum" over the batch's pairs is the paper's (and the reference's hinge-embedding loss, 12 x 12 pairs at
+    # batch 12); "mean" averages each term over its pairs, about 100x weaker at batch 12 (the cpu presets).
+    contrastive_reduction: Literal["sum", "mean"] = "sum"
     loss: Literal["mse", "l1"] = "mse"  # CoRe used L1
     rotate_deg: float = 45.0
     flip: bool = True
@@ -167,14 +170,16 @@ ENCODER_PRESETS: dict[str, EncoderTrainConfig] = {
     # chosen so training ends at the paper's 0.97**100.
     # Best-epoch selection uses the mesher we ship (adaptive): selecting by the hull's volumes, which run ~30 %
     # small, would favour epochs whose latents decode to oversized shapes.
+    # The contrastive term is averaged over pairs here (the weights shipped so far trained with it): summed,
+    # at w 0.05 it outweighs the MSE on our small-norm latents (latents start at std 0.1/sqrt(L)).
     "cpu": EncoderTrainConfig(epochs=14, lr=3e-4, lr_gamma=0.97 ** (100 / 14), frames_per_tuber=12,
-                              val_frames_per_tuber=2, val_meshing="adaptive"),
+                              val_frames_per_tuber=2, val_meshing="adaptive", contrastive_reduction="mean"),
     # The same at 30 epochs (decay 0.97**(100/30) per epoch, again ending at 0.97**100): about 1 h per encoder
     # on one AMX core (120 s/epoch CoRe++, 103 s CoRe, measured), many hours without native bf16. On 14 epochs
     # the MSE-trained CoRe++ encoder was still shrinking its volumes toward the mean (test slope 0.85 against
     # CoRe's 0.96) with the lr already down to 4 %; this gives both losses room. Not yet run to the end.
     "cpu-long": EncoderTrainConfig(epochs=30, lr=3e-4, lr_gamma=0.97 ** (100 / 30), frames_per_tuber=12,
-                                   val_frames_per_tuber=2, val_meshing="adaptive"),
+                                   val_frames_per_tuber=2, val_meshing="adaptive", contrastive_reduction="mean"),
     "smoke": EncoderTrainConfig(epochs=2, batch_size=4, frames_per_tuber=2, val_frames_per_tuber=1),
 }
 

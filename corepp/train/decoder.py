@@ -28,7 +28,7 @@ from corepp.errors import CoreppError
 from corepp.records import Tuber
 from corepp.train.checkpoint import load_checkpoint, save_checkpoint
 from corepp.train.config import DecoderTrainConfig, ReconstructConfig
-from corepp.train.shapes import ShapeBank, cached_samples, pack_samples, training_meshes
+from corepp.train.shapes import ShapeBank, cached_samples, fits_cube, pack_samples, sample_config, training_meshes
 
 
 @dataclass
@@ -90,13 +90,15 @@ def train_decoder(
     torch.manual_seed(config.seed)
 
     meshes = training_meshes(train_tubers)
+    # The cube grows to hold every training tuber (canonical frame), so no training tuber can fall outside it.
     cube = QueryCube.from_meshes([m for _, m in meshes])
+    sample = sample_config(samples_per_shape=config.samples_kept_per_shape, cube_half_m=cube.half_extent_m)
     bank = pack_samples(
-        cached_samples(meshes, cache_dir, augment_copies=config.augment_copies, seed=config.seed),
+        cached_samples(meshes, cache_dir, augment_copies=config.augment_copies, seed=config.seed, sample=sample),
         kept_per_shape=config.samples_kept_per_shape,
         seed=config.seed,
     )
-    val = _ValidationSet.build(val_tubers, cache_dir, config=config)
+    val = _ValidationSet.build(val_tubers, cache_dir, config=config, sample=sample)
 
     decoder = models.DeepSDFDecoder(latent_size=config.latent_size, dropout=config.dropout).to(device)
     latents = torch.nn.Embedding(len(bank), config.latent_size, max_norm=1.0).to(device)
@@ -191,6 +193,7 @@ def train_decoder(
             "n_train_tubers": len(train_tubers),
             "n_shapes": len(bank),
             "n_val_tubers": len(val.tubers),
+            "val_tubers_outside_cube": val.outside_cube,
             "schedule": config.to_dict(),
             "precision": accel.precision(device, bf16=config.bf16),
             "best_epoch": best["epoch"],
@@ -233,16 +236,22 @@ class _ValidationSet:
     tubers: list[Tuber]
     samples: list
     gt_points: list[np.ndarray]
+    outside_cube: list[str]
 
     @classmethod
-    def build(cls, tubers: list[Tuber], cache_dir: Path, *, config: DecoderTrainConfig) -> "_ValidationSet":
-        if config.val_shapes:
-            tubers = tubers[: config.val_shapes]
-        if not tubers:
-            return cls([], [], [])
-        meshes = training_meshes(tubers)
-        samples = [s for _, _, s in cached_samples(meshes, cache_dir, augment_copies=0, seed=config.seed)]
-        return cls(list(tubers), samples, [t.load_gt_points() for t in tubers])
+    def build(cls, tubers: list[Tuber], cache_dir: Path, *, config: DecoderTrainConfig, sample) -> "_ValidationSet":
+        """The first ``val_shapes`` val tubers; one larger than the training cube is reported and left out."""
+        chosen = tubers[: config.val_shapes] if config.val_shapes else list(tubers)
+        meshes = training_meshes(chosen)
+        outside = [name for name, mesh in meshes if not fits_cube(mesh, sample)]
+        if outside:
+            tqdm.write(f"note: {len(outside)} val tubers reach outside the query cube and are not validated on: {outside[:5]}")
+        keep = [(t, (name, m)) for t, (name, m) in zip(chosen, meshes) if name not in outside]
+        if not keep:
+            return cls([], [], [], outside)
+        used = [nm for _, nm in keep]
+        samples = [s for _, _, s in cached_samples(used, cache_dir, augment_copies=0, seed=config.seed, sample=sample)]
+        return cls([t for t, _ in keep], samples, [t.load_gt_points() for t, _ in keep], outside)
 
     def evaluate(self, decoder: torch.nn.Module, cube, *, config: DecoderTrainConfig) -> dict:
         """Reconstruct each val shape's latent with the decoder frozen, mesh it, Chamfer against GT points."""
@@ -260,8 +269,8 @@ class _ValidationSet:
             lat = torch.from_numpy(latent)
             result = mesh_sdf(lambda p: decoder_sdf(decoder, lat, p, dtype=dtype),
                               cube=cube, config=MeshingConfig.for_learned_sdf(config.val_meshing, clamp_m=config.clamp_m))
-            if result.mesh is None:
-                failures += 1
+            if result.mesh is None or not result.mesh.is_watertight:
+                failures += 1  # an open surface's Chamfer would flatter it: scored as a failure instead
                 continue
             chamfers.append(surface_metrics(result.mesh, gt, n_pred_points=100_000).chamfer_mm)
         decoder.train()

@@ -3,7 +3,9 @@
 Targets are the auto-decoder latents of the training tubers (copy 0 of each shape), so every frame of a tuber
 has the same target. Loss (CoRe++) = ``w_mse * MSE + w_contrastive * contrastive`` where the contrastive term,
 over the pairs of a batch, pulls latents of the same tuber together (their distance) and pushes different
-tubers apart (``max(0, margin - distance)``), each averaged over its pairs; CoRe used L1 alone. Batches are
+tubers apart (``max(0, margin - distance)``), summed over all ordered pairs of the batch as the paper and the
+reference's hinge-embedding loss do (``contrastive_reduction="sum"``), or each term averaged over its pairs
+(``"mean"``, the cpu presets); CoRe used L1 alone. Batches are
 drawn as pairs of frames of the same tuber so the "same tuber" term is never empty.
 
 Each epoch ends with validation on the val split — decode each val frame's latent, mesh it, volume RMSE
@@ -18,6 +20,7 @@ import math
 import time
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Literal
 
 import numpy as np
 import torch
@@ -73,8 +76,14 @@ def prepare_frames(frames: list[Frame], preprocess_config, *, desc: str = "prepr
     return PreparedFrames(kept, np.stack(tensors) if tensors else np.zeros(shape, np.float16), failures)
 
 
-def contrastive_loss(z: torch.Tensor, ids: torch.Tensor, *, margin: float) -> torch.Tensor:
-    """Magistri et al.'s attraction/repulsion loss over the pairs of a batch (each term a mean over its pairs)."""
+def contrastive_loss(
+    z: torch.Tensor, ids: torch.Tensor, *, margin: float, reduction: Literal["sum", "mean"] = "sum"
+) -> torch.Tensor:
+    """Magistri et al.'s attraction/repulsion loss over the ordered pairs of a batch (the module docstring).
+
+    ``reduction="sum"``: the paper's form, a sum over all ordered pairs (the diagonal contributes nothing).
+    ``"mean"``: each of the two terms averaged over its own pairs.
+    """
     d2 = ((z[:, None, :] - z[None, :, :]) ** 2).sum(-1)
     dist = torch.sqrt(d2 + 1e-12)
     same = ids[:, None] == ids[None, :]
@@ -82,10 +91,11 @@ def contrastive_loss(z: torch.Tensor, ids: torch.Tensor, *, margin: float) -> to
     pos = same & off_diag
     neg = ~same
     loss = z.new_zeros(())
+    reduce = torch.sum if reduction == "sum" else torch.mean
     if pos.any():
-        loss = loss + dist[pos].mean()
+        loss = loss + reduce(dist[pos])
     if neg.any():
-        loss = loss + torch.relu(margin - dist[neg]).mean()
+        loss = loss + reduce(torch.relu(margin - dist[neg]))
     return loss
 
 
@@ -190,7 +200,8 @@ def train_encoder(
                 loss = config.w_mse * ((z - y) ** 2).mean()
                 if config.w_contrastive:
                     ids = torch.from_numpy(tuber_index[idx])
-                    loss = loss + config.w_contrastive * contrastive_loss(z, ids, margin=config.contrastive_margin)
+                    loss = loss + config.w_contrastive * contrastive_loss(
+                        z, ids, margin=config.contrastive_margin, reduction=config.contrastive_reduction)
             opt.zero_grad(set_to_none=True)
             loss.backward()
             opt.step()
@@ -249,20 +260,28 @@ def _validate(encoder, decoder, dec_manifest: dict, val: PreparedFrames, volumes
     cube = QueryCube.from_dict(dec_manifest["query_cube"])
     meshing = MeshingConfig.for_learned_sdf(config.val_meshing, clamp_m=decoder_clamp_m(dec_manifest))
     latents = encode(encoder, val.tensors.astype(np.float32))
-    errors, chamfers, failures = [], [], 0
+    errors, chamfers, failures, no_truth = [], [], 0, 0
     dtype = "auto" if config.bf16 else "float32"  # decoder_sdf resolves "auto" on the decoder's device
     for frame, z in zip(val.frames, latents):
+        true = volumes.get(frame.tuber_id)
+        if true is None:
+            no_truth += 1  # nothing to score against: counted, never scored as a perfect 0 ml error
+            continue
         lat = torch.from_numpy(z)
         res = mesh_sdf(lambda p: decoder_sdf(decoder, lat, p, dtype=dtype), cube=cube, config=meshing)
-        true = volumes.get(frame.tuber_id)
-        if res.mesh is None or true is None:
+        try:
+            if res.mesh is None:
+                raise CoreppError(res.reason or "no mesh")
+            volume = mesh_volume_ml(res.mesh)  # an open mesh has no volume: a failure, never a number
+        except CoreppError:
             failures += 1
-            errors.append(true or 0.0)  # a failed completion counts as predicting 0 ml: never dropped
+            errors.append(true)  # a failed completion counts as predicting 0 ml: never dropped
             continue
-        errors.append(mesh_volume_ml(res.mesh, require_watertight=False) - true)
+        errors.append(volume - true)
         if frame.tuber_id in gt_points:
             chamfers.append(surface_metrics(res.mesh, gt_points[frame.tuber_id], n_pred_points=50_000).chamfer_mm)
-    out = {"val_volume_rmse_ml": float(np.sqrt(np.mean(np.square(errors)))), "val_failures": failures}
+    rmse = float(np.sqrt(np.mean(np.square(errors)))) if errors else math.nan
+    out = {"val_volume_rmse_ml": rmse, "val_failures": failures, "val_frames_without_volume": no_truth}
     if gt_points:
         out["val_chamfer_mm"] = float(np.mean(chamfers)) if chamfers else math.inf
     encoder.train()

@@ -72,7 +72,7 @@ def pack_samples(named_samples: list[tuple[str, str, "object"]], *, kept_per_sha
 
 
 def training_meshes(tubers: list[Tuber]) -> list[tuple[str, "object"]]:
-    """Load the ground-truth meshes of ``tubers`` (clear error for any that lacks one)."""
+    """Load the ground-truth meshes of ``tubers`` in the canonical frame (clear error for any that lacks one)."""
     from tqdm import tqdm
 
     out = []
@@ -83,13 +83,33 @@ def training_meshes(tubers: list[Tuber]) -> list[tuple[str, "object"]]:
     return out
 
 
-def cached_samples(
-    meshes: list[tuple[str, "object"]], cache_dir: Path, *, augment_copies: int, seed: int
-) -> list[tuple[str, str, "object"]]:
-    """SDF samples of every mesh and its augmented copies, through the on-disk cache of :mod:`corepp.sdf`."""
+def sample_config(*, samples_per_shape: int, cube_half_m: float) -> "object":
+    """The SDF sampling of stage 1: ``samples_per_shape`` samples per shape (``samples_kept_per_shape`` of
+    the schedule), uniform ones filling the decoder's query cube (or the default cube when that is larger).
+    """
     from corepp import sdf
 
-    paths = sdf.build_sample_cache(meshes, cache_dir, config=sdf.SdfSampleConfig(), seed=seed, augment_copies=augment_copies)
+    default = sdf.SdfSampleConfig()
+    return sdf.SdfSampleConfig(n_samples=samples_per_shape, cube_half_m=max(default.cube_half_m, cube_half_m))
+
+
+def fits_cube(mesh: "object", sample: "object") -> bool:
+    """Whether ``mesh`` (canonical frame) lies inside the sampling cube of ``sample``."""
+    return float(np.abs(np.asarray(mesh.vertices)).max()) < sample.cube_half_m
+
+
+def cached_samples(
+    meshes: list[tuple[str, "object"]], cache_dir: Path, *, augment_copies: int, seed: int, sample: "object" = None
+) -> list[tuple[str, str, "object"]]:
+    """SDF samples of every mesh and its augmented copies, through the on-disk cache of :mod:`corepp.sdf`.
+
+    Args:
+        sample: The :class:`corepp.sdf.SdfSampleConfig` (from :func:`sample_config`); None = its defaults.
+    """
+    from corepp import sdf
+
+    sample = sample or sdf.SdfSampleConfig()
+    paths = sdf.build_sample_cache(meshes, cache_dir, config=sample, seed=seed, augment_copies=augment_copies)
     per_mesh = 1 + augment_copies
     if len(paths) != len(meshes) * per_mesh:
         raise CoreppError(f"SDF cache returned {len(paths)} files for {len(meshes)} meshes x {per_mesh} copies", path=cache_dir)
