@@ -39,6 +39,18 @@ def best_band(bands: pd.DataFrame, method: str = "corepp") -> str | None:
     return str(bands.loc[bands[col].idxmin(), "band"])
 
 
+def band_counts(bands: pd.DataFrame, methods: Sequence[str]) -> list[str]:
+    """Per band "evaluated/all": frames with a result of any method so far, of the band's frames (a partial
+    table lists every frame, so the plain frame count would not move while the evaluation runs)."""
+    total = [int(n) for n in bands["n_frames"]]
+    done = [0] * len(total)
+    for m in methods:
+        col = f"{m}_n"
+        if col in bands:
+            done = [max(d, int(v)) for d, v in zip(done, bands[col].fillna(0))]
+    return [f"{d}/{t}" if t else "0" for d, t in zip(done, total)]
+
+
 def band_figure(bands: pd.DataFrame, methods: Sequence[str]):
     """Grouped bars of volume RMSE per image band, frame counts as text, the best CoRe++ band marked."""
     import plotly.graph_objects as go
@@ -52,14 +64,15 @@ def band_figure(bands: pd.DataFrame, methods: Sequence[str]):
         counts = [f"n={int(n)}" if n else "" for n in bands.get(f"{m}_n", [0] * len(bands))]
         fig.add_bar(name=METHOD_TITLES.get(m, m), x=x, y=bands[col], marker_color=_COLORS.get(m),
                     hovertext=counts, hovertemplate="%{x}: %{y:.1f} ml (%{hovertext})<extra></extra>")
-    fig.add_scatter(name="frames", x=x, y=[0] * len(x), mode="text", text=[str(int(n)) for n in bands["n_frames"]],
+    fig.add_scatter(name="frames", x=x, y=[0] * len(x), mode="text", text=band_counts(bands, methods),
                     textposition="top center", showlegend=False, hoverinfo="skip")
     best = best_band(bands)
     if best is not None:
         y = float(bands.loc[bands["band"] == best, "corepp_rmse_ml"].iloc[0])
         fig.add_annotation(x=best, y=y, text="best", showarrow=True, arrowhead=2, ay=-30)
     fig.update_layout(barmode="group", height=320, margin=dict(l=40, r=10, t=30, b=60),
-                      title=dict(text="Volume RMSE per image band (ml); numbers: frames", font=dict(size=12)),
+                      title=dict(text="Volume RMSE per image band (ml); numbers: frames evaluated / frames",
+                                 font=dict(size=12)),
                       xaxis=dict(title="vertical position (px)", tickangle=-45), yaxis=dict(title="RMSE (ml)"),
                       legend=dict(orientation="h", y=1.12, x=0))
     return fig

@@ -15,6 +15,7 @@ from __future__ import annotations
 import math
 import threading
 import time
+from collections import deque
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
@@ -32,6 +33,7 @@ LAYOUTS = ("side by side", "overlaid")
 COLOR_MODES = ("distance to GT", "solid")
 SCENE_MODES = ("comparison", "interpolation")
 N_STOPS = 7  # the paper's latent-interpolation figure
+TABLE_REFRESH_S = 2.0  # the Regions tab and tables redraw at most this often while rows arrive
 SOLID_COLORS = {"gt": (170, 170, 170), "core": (255, 150, 60), "corepp": (70, 140, 230), "latent": (120, 190, 120)}
 LAYERS = ("partial", "gt", "core", "corepp")
 LAYER_TITLES = {"partial": "Partial cloud", "gt": "Ground truth", "core": "CoRe", "corepp": "CoRe++"}
@@ -59,11 +61,14 @@ class ClientSession:
         self.latent_volume_ml: float | None = None
         self.latent_mesh_vertices: int = 0
         self.latent_reason: str = ""
-        self.latencies_ms: list[float] = []
+        self.latencies_ms: deque[float] = deque(maxlen=1000)  # the newest only: a long session stays bounded
         self.last_download: tuple[str, int] | None = None
         self.placement_method: str = ""
         self._endpoints: tuple[str, str] | None = None
         self._last_chart_update = 0.0
+        self.tables_shown_rows = -1  # rows of the table the Regions tab shows (tests wait on it)
+        self._tables_timer: threading.Timer | None = None
+        self._closed = False
         gui = client.gui
         gui.configure_theme(control_width="large")
         self.progress = gui.add_progress_bar(state.progress.percent, animated=not state.progress.done)
@@ -77,6 +82,11 @@ class ClientSession:
     # ------------------------------------------------------------------ lifecycle
     def close(self) -> None:
         self.state.unsubscribe(self._on_state)
+        with self._lock:
+            self._closed = True
+            timer, self._tables_timer = self._tables_timer, None
+        if timer is not None:
+            timer.cancel()
         self.frame_worker.close(join_timeout_s=10.0)
         self.latent_worker.close(join_timeout_s=10.0)
 
@@ -87,9 +97,9 @@ class ClientSession:
         return ok and self.latent_worker.wait_idle(max(0.1, timeout_s - (time.monotonic() - t0)))
 
     def _status_text(self) -> str:
-        p = self.state.progress
-        err = f"\n\n**{self.state.error}**" if self.state.error else ""
-        return f"**Status:** {p.text}{err}"
+        p, st = self.state.progress, self.state
+        notes = [n for n in (st.error, st.results_problem) if n and n not in p.text]
+        return f"**Status:** {p.text}" + "".join(f"\n\n**{n}**" for n in notes)
 
     def _on_state(self, event: str) -> None:
         if event == "progress":
@@ -99,10 +109,7 @@ class ClientSession:
         elif event == "dataset" and not self.built:
             self.build()
         elif event == "table" and self.built:
-            now = time.monotonic()
-            if self.state.progress.done or now - self._last_chart_update > 5.0:
-                self._last_chart_update = now
-                self._refresh_tables()
+            self._schedule_tables()
             if self.state.progress.done and self.frame_name:
                 self.frame_worker.submit(("redraw", self.frame_name))  # the readout now comes from the table
 
@@ -184,7 +191,7 @@ class ClientSession:
         self.export_csv.on_click(lambda _: self.download_csv())
         self.end_a.on_update(lambda _: self._on_endpoints())
         self.end_b.on_update(lambda _: self._on_endpoints())
-        self.t_slider.on_update(lambda _: self.request_latent(self.t_slider.value))
+        self.t_slider.on_update(lambda _: self.request_latent())
         self.stop_slider.on_update(lambda _: self._on_stop())
         self.show_ends.on_update(lambda _: self._update_endpoint_visibility())
         self._refresh_tables()
@@ -424,15 +431,20 @@ class ClientSession:
 
     # ------------------------------------------------------------------ latent interpolation
     def _on_endpoints(self) -> None:
-        self.request_latent(self.t_slider.value)
+        self.request_latent()
 
     def _on_stop(self) -> None:
         t = (int(self.stop_slider.value) - 1) / (N_STOPS - 1)
         self.t_slider.value = round(t, 4)
 
-    def request_latent(self, t: float) -> None:
-        """Ask for the mesh at ``t`` (the newest request wins; the submit time is kept for the latency)."""
-        self.latent_worker.submit((float(t), time.perf_counter()))
+    def request_latent(self, t: float | None = None) -> None:
+        """Ask for the mesh at ``t``, by default the slider's value *when the worker starts on it*.
+
+        viser runs update callbacks in a thread pool, so two callbacks of one fast drag can finish out of
+        order; a value read in the callback could then replace a newer one. Reading the slider when the work
+        starts makes the latest value win whatever the order (the submit time is kept for the latency).
+        """
+        self.latent_worker.submit((None if t is None else float(t), time.perf_counter()))
 
     def _ensure_endpoints(self) -> tuple[str, str]:
         a, b = self.end_a.value, self.end_b.value
@@ -462,8 +474,10 @@ class ClientSession:
             if name.startswith("/latent/gt_"):
                 h.visible = self.show_ends.value
 
-    def _show_latent(self, request: tuple[float, float]) -> None:
+    def _show_latent(self, request: tuple[float | None, float]) -> None:
         t, t_submit = request
+        if t is None:
+            t = float(self.t_slider.value)
         try:
             a, b = self._ensure_endpoints()
             mesh, volume, reason = self.state.interpolation_mesh(a, b, t)
@@ -489,7 +503,7 @@ class ClientSession:
         self._compare_root.visible = not interp
         self._latent_root.visible = interp
         if interp and self.latent_t is None:
-            self.request_latent(self.t_slider.value)
+            self.request_latent()
 
     def visible_nodes(self) -> set[str]:
         """Names of the scene nodes that are shown (their own flag and their root's)."""
@@ -497,25 +511,51 @@ class ClientSession:
         with self._lock:
             return {n for n, h in self.nodes.items() if h.visible and roots.get("/" + n.split("/")[1], True)}
 
-    def _refresh_tables(self) -> None:
-        from corepp.evaluate import summary_tables
+    def _schedule_tables(self) -> None:
+        """Refresh the Regions tab and the tables soon: at most every ``TABLE_REFRESH_S`` while rows arrive,
+        and always once after the last row (a trailing refresh), so the page ends on the newest table."""
+        with self._lock:
+            if self._closed or self._tables_timer is not None:
+                return  # the pending refresh will read the newest table
+            delay = max(0.0, self._last_chart_update + TABLE_REFRESH_S - time.monotonic())
+            self._tables_timer = threading.Timer(delay, self._run_scheduled_tables)
+            self._tables_timer.daemon = True
+            self._tables_timer.start()
 
-        table = self.state.table
+    def _run_scheduled_tables(self) -> None:
+        with self._lock:
+            self._tables_timer = None
+            self._last_chart_update = time.monotonic()
+            if self._closed:
+                return
+        try:
+            self._refresh_tables()
+        except Exception:  # noqa: BLE001 - a client that went away; the console gets the details
+            import traceback
+
+            traceback.print_exc()
+
+    def _refresh_tables(self) -> None:
+        """The band chart, size classes and cultivars from the table so far (the tuber order too)."""
+        st = self.state
+        table = st.table
         if table is None:
             self.size_md.content = "*Size classes and cultivars appear as the evaluation finishes frames.*"
             return
-        try:
-            tables = summary_tables(table, TABLE_METHODS)
-        except Exception as err:  # noqa: BLE001 - partial tables may lack columns; say so, keep going
-            self.size_md.content = f"*tables not available yet ({err})*"
+        tables = st.region_tables()
+        n, total = st.frames_evaluated(), len(st.frames_by_name)
+        live = "" if st.table_complete else f"*{n} of {total} frames evaluated so far; this tab fills in as rows arrive.*\n\n"
+        if tables is None:
+            self.size_md.content = live + "*The region tables cannot be made from these rows yet.*"
             return
         self.band_plot.figure = charts.band_figure(tables["bands"], TABLE_METHODS)
         best = charts.best_band(tables["bands"])
-        n = int(sum(table.get("corepp_status", []) != "skipped")) if "corepp_status" in table else 0
-        self.size_md.content = (f"**Best CoRe++ band:** {best or '–'} ({n} frames evaluated)\n\n**Size classes**\n\n"
+        self.size_md.content = (f"{live}**Best CoRe++ band:** {best or '–'} ({n} frames evaluated)\n\n"
+                                "**Size classes**\n\n"
                                 + charts.group_markdown(tables["size_classes"], "size_classes", TABLE_METHODS))
         self.cultivar_md.content = "**Cultivars**\n\n" + charts.group_markdown(tables["cultivars"], "cultivars",
                                                                                TABLE_METHODS)
+        self.tables_shown_rows = st.rows_read
         if self.sort_by.value == "error":
             self._refresh_tuber_list()
 

@@ -36,6 +36,29 @@ TABLE_METHODS: tuple[str, ...] = ("corepp", "core", "linear")
 METHOD_TITLES: dict[str, str] = {"corepp": "CoRe++", "core": "CoRe", "linear": "Linear regression"}
 
 
+def unexpected(err: BaseException, doing: str) -> str:
+    """Words for the page about an error that is not one of ours (a bug): the details go to the console,
+    never a raw library message to the page."""
+    if isinstance(err, OSError) and err.strerror:
+        where = f"{err.filename}: " if err.filename else ""
+        return f"{doing} failed: {where}{err.strerror}"
+    traceback.print_exception(type(err), err, err.__traceback__)
+    return f"{doing} failed unexpectedly ({type(err).__name__}; details on the console)"
+
+
+def _last_error_line(log_path: Path) -> str:
+    """The evaluation log's last line when it is one of corepp's one-line errors ("error: ..."), else ""
+    (a traceback's last line is a raw library message: the page points to the log instead)."""
+    try:
+        lines = [ln.strip() for ln in log_path.read_text(errors="replace").splitlines() if ln.strip()]
+    except OSError:
+        return ""
+    import re
+
+    m = re.match(r"(?:corepp [\w-]+: )?error: (.+)", lines[-1]) if lines else None
+    return m.group(1)[:300] if m else ""
+
+
 def _die_with_parent() -> None:
     """In the evaluation child (Linux): get SIGTERM when the viewer dies, even by SIGKILL (no orphans)."""
     try:
@@ -216,6 +239,11 @@ class SharedState:
         self.table: pd.DataFrame | None = None
         self.progress = Progress()
         self.error: str = ""
+        self.results_problem: str = ""  # a results-folder or evaluation problem, in words (not fatal)
+        self.rows_read = 0  # distinct (frame, method) rows in the table so far
+        self.table_complete = False  # the finished table of every frame (nothing left to evaluate)
+        self._closing = False
+        self._region_cache: tuple[pd.DataFrame, dict[str, pd.DataFrame] | None] | None = None
         self._lock = threading.RLock()
         self._listeners: list[Callable[[str], None]] = []
         self._eval_proc = None
@@ -236,6 +264,7 @@ class SharedState:
 
     def close(self) -> None:
         """Stop the background evaluation (resumable from its rows) and the interpolation prefill."""
+        self._closing = True
         proc = self._eval_proc
         if proc is not None and proc.poll() is None:
             proc.terminate()
@@ -401,7 +430,7 @@ class SharedState:
             res.reason = str(err)
             return res
         except Exception as err:  # noqa: BLE001 - the page shows the reason instead of crashing
-            res.reason = f"{type(err).__name__}: {err}"
+            res.reason = unexpected(err, f"completing {frame.name} with {method}")
             return res
         res.status, res.reason, res.volume_ml = c.status, c.reason, c.volume_ml
         res.mesh, res.latent, res.timings_ms = c.mesh, c.latent, dict(c.timings_ms)
@@ -492,33 +521,105 @@ class SharedState:
             out[k] = float(r.get(f"{method}_{k}", math.nan))
         return out
 
+    # The results folder. Whatever goes wrong with it (read-only, a file, unreadable rows, a child that dies)
+    # is said on the page in words (``results_problem``); the page keeps serving what it has and completes
+    # frames on demand. Raw library messages go to the console only.
     def _load_table_from_disk(self) -> None:
+        """Use the finished table when it covers every frame, else the rows written so far (a partial or
+        interrupted run: every tab shows them, with or without the background evaluation)."""
         path = self.results_dir / "frames.parquet"
         if path.is_file():
             try:
                 table = pd.read_parquet(path)
-            except Exception:  # noqa: BLE001 - a broken table is recomputed by the evaluation
-                return
-            if set(table["frame"]) >= set(self.frames_by_name):
-                self.table = table
-                self.progress = Progress(100.0, f"results loaded from {path}", True)
+            except Exception as err:  # noqa: BLE001 - a broken table is recomputed (or the rows are used)
+                print(f"corepp-viewer: {path}: cannot read ({type(err).__name__}: {err}); using rows.jsonl")
+            else:
+                if "frame" in table and set(table["frame"]) >= set(self.frames_by_name):
+                    self.table, self.table_complete = table, True
+                    self.rows_read = len(table) * len(TABLE_METHODS)
+                    self.progress = Progress(100.0, f"results loaded from {path}", True)
+                    return
+        got = self._read_partial_table()
+        if got is not None:
+            self.table, self.rows_read = got
 
-    def _partial_table(self) -> tuple[pd.DataFrame, int] | None:
+    def _rows_text(self) -> str | None:
+        """rows.jsonl's text (None when there is none); a problem reading it is said on the page."""
+        rows_path = self.results_dir / "rows.jsonl"
+        try:
+            if not rows_path.is_file():
+                return None
+            return rows_path.read_text(encoding="utf-8", errors="replace")
+        except OSError as err:
+            self._say_results_problem(f"cannot read {rows_path} ({err.strerror or 'unreadable'})")
+            return None
+
+    def _read_partial_table(self) -> tuple[pd.DataFrame, int] | None:
+        """The wide table from rows.jsonl's complete lines (a line cut by a kill is skipped), with the number
+        of distinct (frame, method) rows; None when there are none."""
         from corepp.evaluate import frame_table
 
-        rows_path = self.results_dir / "rows.jsonl"
-        if not rows_path.is_file():
+        text = self._rows_text()
+        if not text:
             return None
         rows = []
-        for line in rows_path.read_text().splitlines():
+        for line in text.splitlines():
             try:
-                rows.append(json.loads(line))
+                row = json.loads(line)
             except json.JSONDecodeError:
                 continue
+            if isinstance(row, dict) and row.get("frame") in self.frames_by_name and "method" in row \
+                    and "status" in row:
+                rows.append(row)
         if not rows:
             return None
         frames = [f for t in self.tubers for f in t.frames]
-        return frame_table(frames, {t.tuber_id: t for t in self.tubers}, rows, TABLE_METHODS), len(rows)
+        table = frame_table(frames, {t.tuber_id: t for t in self.tubers}, rows, TABLE_METHODS)
+        return table, len({(r["frame"], r["method"]) for r in rows})
+
+    def _say_results_problem(self, text: str) -> None:
+        if text != self.results_problem:
+            self.results_problem = text
+            self._emit("progress")
+
+    def results_writable(self) -> str | None:
+        """Why the evaluation cannot write into the results folder (None when it can)."""
+        import os
+        import tempfile
+
+        d = self.results_dir
+        try:
+            d.mkdir(parents=True, exist_ok=True)
+        except OSError as err:
+            return f"the results folder {d} cannot be created ({err.strerror or err})"
+        if not d.is_dir():
+            return f"the results folder {d} is not a folder"
+        try:
+            fd, probe = tempfile.mkstemp(prefix=".corepp-write-test-", dir=d)
+            os.close(fd)
+            os.unlink(probe)
+        except OSError as err:
+            return f"the results folder {d} is not writable ({err.strerror or err})"
+        return None
+
+    def _repair_rows_file(self) -> None:
+        """Cut a last line left incomplete by a killed run, so the resumed run appends on a fresh line (the
+        cut row is recomputed; the complete rows stay as they are)."""
+        rows_path = self.results_dir / "rows.jsonl"
+        try:
+            with rows_path.open("rb+") as fh:
+                fh.seek(0, 2)
+                size = fh.tell()
+                if size == 0:
+                    return
+                fh.seek(max(0, size - 1))
+                if fh.read(1) == b"\n":
+                    return
+                fh.seek(0)
+                data = fh.read()
+                fh.truncate(data.rfind(b"\n") + 1)
+        except FileNotFoundError:
+            return
 
     def evaluate_in_background(self) -> threading.Thread:
         """Run ``corepp evaluate`` (resumable) in a low-priority child process and follow its rows.
@@ -527,66 +628,158 @@ class SharedState:
         for is completed in this process at normal priority while the table fills in behind it. A monitor
         rebuilds a partial table from ``rows.jsonl`` every second, so sorting and charts improve as it runs.
         """
-        thread = threading.Thread(target=self._evaluate, name="corepp-evaluate", daemon=True)
+        thread = threading.Thread(target=self._evaluate_guarded, name="corepp-evaluate", daemon=True)
         thread.start()
         return thread
+
+    def _evaluate_guarded(self) -> None:
+        """:meth:`_evaluate`, with any unexpected failure said on the page instead of killing the thread
+        silently (the page's progress would freeze)."""
+        try:
+            self._evaluate()
+        except Exception as err:  # noqa: BLE001 - the page must show the problem and keep serving
+            traceback.print_exc()
+            self._stop_evaluation_with(f"the background evaluation stopped unexpectedly ({type(err).__name__}); "
+                                       "see the console")
+
+    def _stop_evaluation_with(self, text: str) -> None:
+        have = self.have_text()
+        self.results_problem = text
+        self.set_progress(self.progress.percent, f"{text}. {have}", done=True)
+
+    def have_text(self) -> str:
+        """What the page can show now, in words (after a problem, or with the evaluation off)."""
+        n_frames = len(self.frames_by_name)
+        done = self.frames_evaluated()
+        if done:
+            return (f"Showing the results of {done} of {n_frames} frames; other frames are completed on demand "
+                    "when picked.")
+        return "Frames are completed on demand when picked."
+
+    def frames_evaluated(self) -> int:
+        """Frames with a CoRe++ row in the table so far."""
+        table = self.table
+        if table is None or "corepp_status" not in table:
+            return 0
+        return int((table["corepp_status"] != "skipped").sum())
+
+    def evaluation_command(self) -> list[str]:
+        """The child process that fills ``rows.jsonl`` (``corepp evaluate``, resumable; tests swap it)."""
+        import sys
+
+        return [sys.executable, "-m", "corepp.cli", "evaluate", "--data", str(self.dataset.root), "--split",
+                self.split, "--out", str(self.results_dir), "--methods", ",".join(TABLE_METHODS),
+                "--chamfer-points", str(self.chamfer_points)]
 
     def _evaluate(self) -> None:
         import os
         import subprocess
-        import sys
 
-        if self.table is not None:
+        if self.table_complete:
             self.set_progress(100, "results ready", done=True)
             return
         n_frames = sum(len(t.frames) for t in self.tubers)
         total = n_frames * len(TABLE_METHODS)
-        self.results_dir.mkdir(parents=True, exist_ok=True)
+        problem = self.results_writable()
+        if problem is not None:
+            self._stop_evaluation_with(f"Not evaluating in the background: {problem}")
+            return
+        self._repair_rows_file()
         log_path = self.results_dir / "evaluate.log"
-        cmd = [sys.executable, "-m", "corepp.cli", "evaluate", "--data", str(self.dataset.root), "--split", self.split,
-               "--out", str(self.results_dir), "--methods", ",".join(TABLE_METHODS),
-               "--chamfer-points", str(self.chamfer_points)]
+        cmd = self.evaluation_command()
         env = {**os.environ, "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
-        self.set_progress(0, f"evaluating {n_frames} frames in the background (pick any frame meanwhile: it is "
-                             "completed on demand)")
-        with log_path.open("w") as log:
+        self.set_progress(100 * min(self.rows_read, total) / total,
+                          f"evaluating {n_frames} frames in the background (pick any frame meanwhile: it is "
+                          "completed on demand)")
+        try:
+            log = log_path.open("a")
+        except OSError as err:
+            self._stop_evaluation_with(f"Not evaluating in the background: cannot write {log_path} "
+                                       f"({err.strerror or err})")
+            return
+        with log:
             try:
                 self._eval_proc = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, env=env,
                                                    preexec_fn=_die_with_parent)
             except OSError as err:
-                self.error = f"evaluation could not start: {err}"
-                self.set_progress(0, self.error, done=True)
+                self._stop_evaluation_with(f"the background evaluation could not start ({err.strerror or err})")
                 return
             try:
                 os.setpriority(os.PRIO_PROCESS, self._eval_proc.pid, 10)
             except (OSError, AttributeError):
                 pass
             seen = -1
-            while self._eval_proc.poll() is None:
-                time.sleep(1.0)
+            while True:
+                finished = self._eval_proc.poll() is not None
                 try:
-                    got = self._partial_table()
+                    got = self._read_partial_table()
                 except Exception:  # noqa: BLE001 - a half-written line; read again next second
-                    continue
+                    got = None
                 if got is not None and got[1] != seen:
-                    self.table, seen = got
+                    with self._lock:
+                        self.table, seen = got
+                        self.rows_read = seen
                     done = min(seen, total) // len(TABLE_METHODS)
                     self.set_progress(100 * min(seen, total) / total, f"evaluating in the background: {done} of "
                                       f"{n_frames} frames (results table: {self.results_dir})")
                     self._emit("table")
-        if self._eval_proc.returncode != 0:
-            tail = log_path.read_text()[-600:] if log_path.is_file() else ""
-            self.error = f"evaluation failed (exit {self._eval_proc.returncode}); see {log_path}: {tail.strip()[-300:]}"
-            self.set_progress(self.progress.percent, self.error, done=True)
+                if finished:
+                    break
+                time.sleep(1.0)
+        code = self._eval_proc.returncode
+        if code != 0:
+            if self._closing:
+                return
+            how = f"was killed (signal {-code})" if code < 0 else f"failed (exit {code})"
+            last = _last_error_line(log_path)
+            self._stop_evaluation_with(f"The background evaluation {how}" + (f": {last}" if last else "") +
+                                       f"; the rows so far are kept in {self.results_dir} and a restart resumes "
+                                       f"them (log: {log_path})")
             return
         try:
-            self.table = pd.read_parquet(self.results_dir / "frames.parquet")
+            table = pd.read_parquet(self.results_dir / "frames.parquet")
         except Exception as err:  # noqa: BLE001
-            self.error = f"evaluation finished but its table cannot be read: {err}"
-            self.set_progress(100, self.error, done=True)
-            return
-        self.set_progress(100, f"results ready: {len(self.table)} frames ({self.results_dir})", done=True)
+            print(f"corepp-viewer: {self.results_dir / 'frames.parquet'}: {type(err).__name__}: {err}")
+            if self.table is None or self.rows_read < total:
+                self._stop_evaluation_with("the evaluation finished but its table cannot be read (see the console)")
+                return
+            table = self.table  # every row is in rows.jsonl: its table is the whole table
+        with self._lock:
+            self.table, self.table_complete = table, True
+        self.set_progress(100, f"results ready: {len(table)} frames ({self.results_dir})", done=True)
         self._emit("table")
+
+    def region_tables(self) -> dict[str, pd.DataFrame] | None:
+        """Bands, size classes and cultivars of the table so far (computed once per table, for all clients).
+
+        A partial table has tubers with no CoRe++ error yet, on which the library's worst-tuber table
+        (``summary_tables``' ``idxmax``) fails; the viewer does not show that table, so non-ok rows get a
+        neutral error in a copy (those rows' errors are not used by the other tables).
+
+        Returns None when there is no table yet or the tables cannot be made (said on the console).
+        """
+        from corepp.evaluate import summary_tables
+
+        table = self.table
+        if table is None:
+            return None
+        with self._lock:
+            cached = self._region_cache
+            if cached is not None and cached[0] is table:
+                return cached[1]
+        safe = table.copy()
+        for m in TABLE_METHODS:
+            col, status = f"{m}_error_ml", f"{m}_status"
+            if col in safe and status in safe:
+                safe.loc[(safe[status] != "ok") & safe[col].isna(), col] = 0.0
+        try:
+            tables = summary_tables(safe, TABLE_METHODS)
+        except Exception as err:  # noqa: BLE001 - never a raw message on the page; the console says it
+            print(f"corepp-viewer: region tables: {type(err).__name__}: {err}")
+            tables = None
+        with self._lock:
+            self._region_cache = (table, tables)
+        return tables
 
     # ------------------------------------------------------------------ tuber ordering
     def tuber_summary(self) -> pd.DataFrame:

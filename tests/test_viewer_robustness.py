@@ -1,0 +1,337 @@
+"""The viewer under bad input and faults: host and port checked before anything starts, oversized HTTP requests
+answered with a 4xx, a broken results folder said on the page while the page keeps serving, partial results
+shown on every tab, and the Regions tab filling in live as rows arrive.
+
+The rows of the live tests come from a stand-in for ``corepp evaluate`` (:func:`fake_evaluator`) that appends
+prepared rows to ``rows.jsonl`` one at a time, so the monitor, the tables and the messages are tested without
+the minutes a real evaluation takes (the real one runs in the slow tests of ``test_viewer_load``).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import socket
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from test_viewer import viewer_assets, viewer_data  # noqa: F401  (session fixtures)
+
+RAW_MARKERS = ("idxmax", "Traceback", "Errno", "NaN values", "skipna")
+
+
+def dataset_state(data: Path, tmp: Path):
+    """The viewer's shared state on ``data`` without a server (to know its frames)."""
+    from corepp.data import open_dataset
+    from corepp_viewer.state import SharedState
+
+    st = SharedState(results_dir=tmp / "unused", evaluate=False)
+    st.set_dataset(open_dataset(data))
+    return st
+
+
+def fake_rows(state, *, failed_tuber: str | None = None) -> list[dict]:
+    """One row per (frame, method) of ``state``'s frames: plausible volumes; every CoRe++ row of
+    ``failed_tuber`` failed (a tuber without any CoRe++ error is what broke the library's worst table)."""
+    rows = []
+    for t in state.tubers:
+        for i, f in enumerate(t.frames):
+            for m in ("corepp", "core", "linear"):
+                failed = m == "corepp" and t.tuber_id == failed_tuber
+                rows.append({"frame": f.name, "method": m, "status": "failed" if failed else "ok",
+                             "reason": "no grid point is inside the shape" if failed else "",
+                             "volume_ml": None if failed else t.volume_ml * (1.05 + 0.02 * i),
+                             "chamfer_mm": 2.0, "precision": 90.0, "recall": 88.0, "fscore": 89.0,
+                             "total_ms": 100.0, "n_queries": 1000})
+    return rows
+
+
+FAKE_EVALUATOR = r"""
+import json, os, sys, time
+src, dest, delay, code = sys.argv[1], sys.argv[2], float(sys.argv[3]), int(sys.argv[4])
+rows = [json.loads(l) for l in open(src)]
+with open(dest, "a") as out:
+    for r in rows:
+        out.write(json.dumps(r) + "\n")
+        out.flush()
+        time.sleep(delay)
+if code < 0:
+    os.kill(os.getpid(), -code)  # as a kill -9 does
+sys.exit(code)
+"""
+
+
+def fake_evaluator(tmp_path: Path, rows: list[dict], dest: Path, *, delay_s: float, exit_code: int = 0) -> list[str]:
+    """A command that appends ``rows`` to ``dest`` one every ``delay_s`` and exits with ``exit_code`` (a negative
+    one: killed by that signal)."""
+    script, src = tmp_path / "fake_evaluate.py", tmp_path / "fake_rows.jsonl"
+    script.write_text(FAKE_EVALUATOR)
+    src.write_text("".join(json.dumps(r) + "\n" for r in rows))
+    return [sys.executable, str(script), str(src), str(dest), str(delay_s), str(exit_code)]
+
+
+def _wait(cond, timeout_s: float = 60.0, step_s: float = 0.1) -> bool:
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if cond():
+            return True
+        time.sleep(step_s)
+    return cond()
+
+
+def _page_text(session) -> str:
+    return "\n".join([session.status.content, session.size_md.content, session.cultivar_md.content,
+                      session.metrics.content, *session.labels.values()])
+
+
+# ---------------------------------------------------------------------------------------------- host and port
+def test_port_and_host_are_checked_with_one_line_naming_the_option(capsys):
+    from corepp.errors import CoreppError
+    from corepp_viewer.app import main
+    from corepp_viewer.serve import check_host, check_port
+
+    for port in (99999, -5, 65536):
+        with pytest.raises(CoreppError, match=r"--port"):
+            check_port(port)
+    check_port(0)
+    check_port(65535)
+    for host in ("999.1.1.1", "1.2.3", "8.8.8.8", "no-such-host.invalid", ""):
+        with pytest.raises(CoreppError, match=r"--host"):
+            check_host(host)
+    check_host("127.0.0.1")
+    check_host("localhost")
+
+    for argv, code in ((["--port", "99999"], 2), (["--port", "-5"], 2), (["--port", "abc"], 2),
+                       (["--host", "999.1.1.1", "--port", "0"], 1), (["--chamfer-points", "0"], 2)):
+        with pytest.raises(SystemExit) if code == 2 else contextlib.nullcontext():
+            assert main(argv) == code
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and err[0].startswith("corepp-viewer: error:"), err
+        option = next(a for a in argv if a.startswith("--"))
+        assert option in err[0], err
+
+
+def test_data_that_is_a_file_is_named_as_such(tmp_path, capsys):
+    from corepp_viewer.app import main
+
+    f = tmp_path / "ground_truth.csv"
+    f.write_text("label\n")
+    assert main(["--data", str(f), "--port", "0"]) == 1
+    err = capsys.readouterr().err.strip()
+    assert "is a file, not a dataset folder" in err and "\n" not in err
+
+
+def test_busy_port_is_said_on_the_console(viewer_data, tmp_path):  # noqa: F811
+    from corepp_viewer.app import ViewerApp, ViewerConfig
+
+    with socket.socket() as busy:
+        busy.bind(("127.0.0.1", 0))
+        busy.listen()
+        port = busy.getsockname()[1]
+        app = ViewerApp(ViewerConfig(data=viewer_data, results=tmp_path, port=port, evaluate=False)).start()
+        try:
+            assert app.server.get_port() != port
+            assert app.port_note == f"port {port} is in use; serving on {app.server.get_port()} instead"
+        finally:
+            app.stop()
+
+
+# ---------------------------------------------------------------------------------------------- HTTP limits
+def _raw_status(port: int, request: bytes) -> str:
+    with socket.create_connection(("127.0.0.1", port), timeout=20) as c:
+        c.sendall(request)
+        data = b""
+        while b"\r\n" not in data:
+            chunk = c.recv(4096)
+            if not chunk:
+                break
+            data += chunk
+    return data.split(b"\r\n")[0].decode()
+
+
+def test_long_urls_and_headers_get_a_4xx_and_the_server_stays_up():
+    from corepp_viewer.serve import start_viser
+
+    server = start_viser("127.0.0.1", 0, verbose=False)
+    port = server.get_port()
+    try:
+        def get(target: str, headers: str = "") -> str:
+            return _raw_status(port, f"GET {target} HTTP/1.1\r\nHost: x\r\n{headers}Connection: close\r\n\r\n".encode())
+
+        assert get("/").endswith("200 OK")
+        for n in (8_000, 20_000):
+            assert get("/" + "a" * n).startswith("HTTP/1.1 414"), n
+            assert get("/" + "ab/" * (n // 3)).startswith("HTTP/1.1 414"), n
+        assert get("/" + "a" * 1000).startswith("HTTP/1.1 414")  # one segment longer than a file name
+        assert get("/?q=" + "a" * 100_000).startswith("HTTP/1.1 414")
+        assert get("/", "X-Big: " + "a" * 100_000 + "\r\n").startswith("HTTP/1.1 431")
+        assert get("/../../etc/passwd").startswith("HTTP/1.1 404")
+        assert get("/%2e%2e/%2e%2e/etc/passwd").startswith("HTTP/1.1 404")
+        assert get("/").endswith("200 OK")
+    finally:
+        server.stop()
+
+
+# ---------------------------------------------------------------------------------------------- results folder
+def _app(data, results, **kw):
+    from corepp_viewer.app import ViewerApp, ViewerConfig
+
+    app = ViewerApp(ViewerConfig(data=data, results=results, port=0, fast_meshing=True, chamfer_points=2000,
+                                 **kw)).start()
+    assert app.wait_ready(60), app.state.error
+    return app
+
+
+def _session(app):
+    from corepp_viewer.panels import ClientSession, HeadlessClient
+
+    return ClientSession(app.state, HeadlessClient(app.server))
+
+
+def test_unwritable_results_folder_is_said_on_the_page_and_the_page_keeps_serving(viewer_data, viewer_assets,  # noqa: F811
+                                                                                   tmp_path):
+    blocker = tmp_path / "a_file"
+    blocker.write_text("not a folder")
+    app = _app(viewer_data, blocker / "res")  # cannot be created: its parent is a file
+    try:
+        st = app.state
+        assert _wait(lambda: st.progress.done, 30)
+        assert "cannot be created" in st.results_problem and "Not evaluating" in st.progress.text
+        s = _session(app)
+        try:
+            assert s.wait_idle(180) and not s.frame_worker.errors
+            assert "cannot be created" in s.status.content
+            assert s.labels["/compare/corepp_label"].startswith(("CoRe++ ", "CoRe++ failed"))
+            assert not any(k in _page_text(s) for k in RAW_MARKERS)
+        finally:
+            s.close()
+    finally:
+        app.stop()
+
+
+def test_read_only_results_with_rows_are_shown(viewer_data, viewer_assets, tmp_path, monkeypatch):  # noqa: F811
+    from corepp_viewer.state import SharedState
+
+    probe = dataset_state(viewer_data, tmp_path)
+    rows = fake_rows(probe)
+    res = tmp_path / "res"
+    res.mkdir()
+    n_frames = len(rows) // 3
+    (res / "rows.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows[:12]))  # 4 frames
+    monkeypatch.setattr(SharedState, "results_writable",
+                        lambda self: f"the results folder {self.results_dir} is not writable (Read-only file system)")
+    app = _app(viewer_data, res)
+    try:
+        st = app.state
+        assert _wait(lambda: st.progress.done, 30)
+        assert "not writable" in st.results_problem
+        assert st.frames_evaluated() == 4 and f"4 of {n_frames} frames" in st.progress.text
+        s = _session(app)
+        try:
+            assert s.wait_idle(180)
+            assert "not writable" in s.status.content
+            assert f"4 of {n_frames} frames evaluated so far" in s.size_md.content
+            assert "Best CoRe++ band" in s.size_md.content
+        finally:
+            s.close()
+    finally:
+        app.stop()
+
+
+def test_partial_results_folder_shows_its_rows_on_every_tab_with_evaluation_off(viewer_data, viewer_assets,  # noqa: F811
+                                                                                tmp_path):
+    probe = dataset_state(viewer_data, tmp_path)
+    rows = fake_rows(probe, failed_tuber=probe.tubers[0].tuber_id)
+    names = [f.name for t in probe.tubers for f in t.frames]
+    res = tmp_path / "res"
+    res.mkdir()
+    done = rows[: 3 * 5]  # 5 frames: tuber 0 (all CoRe++ failed) and 2 frames of tuber 1
+    (res / "rows.jsonl").write_text("".join(json.dumps(r) + "\n" for r in done) + '{"frame": "cut by a ki')
+    app = _app(viewer_data, res, evaluate=False)
+    try:
+        st = app.state
+        assert st.table is not None and st.frames_evaluated() == 5
+        assert "Evaluation off" in st.progress.text and f"5 of {len(names)} frames" in st.progress.text
+        s = _session(app)
+        try:
+            assert s.wait_idle(180) and not s.frame_worker.errors
+            text = s.size_md.content
+            assert f"5 of {len(names)} frames evaluated so far" in text and "Best CoRe++ band" in text
+            assert not any(k in _page_text(s) for k in RAW_MARKERS), _page_text(s)
+            counts = [t for t in s.band_plot.figure.data if t.name == "frames"][0].text
+            assert sum(int(c.split("/")[0]) for c in counts) == 5
+            # Tubers tab: evaluated tubers first (by error), the readout from the table
+            order = s.tuber_order()
+            assert order[0] == st.tubers[1].tuber_id
+            s.select_tuber(st.tubers[1].tuber_id)
+            assert s.wait_idle(180)
+            assert "results table" in s.metrics.content
+        finally:
+            s.close()
+    finally:
+        app.stop()
+
+
+def test_regions_fill_in_live_as_rows_arrive(viewer_data, viewer_assets, tmp_path, monkeypatch):  # noqa: F811
+    from corepp_viewer import panels
+    from corepp_viewer.state import SharedState
+
+    monkeypatch.setattr(panels, "TABLE_REFRESH_S", 0.2)
+    probe = dataset_state(viewer_data, tmp_path)
+    rows = fake_rows(probe, failed_tuber=probe.tubers[-1].tuber_id)
+    res = tmp_path / "res"
+    cmd = fake_evaluator(tmp_path, rows, res / "rows.jsonl", delay_s=0.25, exit_code=0)
+    monkeypatch.setattr(SharedState, "evaluation_command", lambda self: cmd)
+    app = _app(viewer_data, res)
+    try:
+        st = app.state
+        s = _session(app)
+        try:
+            seen: list[int] = []
+            texts: list[str] = []
+
+            def sample() -> bool:
+                n = s.tables_shown_rows
+                if n > 0 and (not seen or n != seen[-1]):
+                    seen.append(n)
+                    texts.append(s.size_md.content + s.cultivar_md.content + s.status.content)
+                return st.progress.done or _eval_finished(st)
+
+            _wait(sample, 120, 0.05)
+            assert _wait(lambda: s.tables_shown_rows == len(rows), 30)
+            # several partial tables shown on the way, growing
+            partial = [n for n in seen if 0 < n < len(rows)]
+            assert len(partial) >= 2 and partial == sorted(partial)
+            assert any("evaluated so far" in t and "Best CoRe++ band" in t for t in texts)
+            assert not any(k in t for t in texts for k in RAW_MARKERS)
+        finally:
+            s.close()
+    finally:
+        app.stop()
+
+
+def _eval_finished(st) -> bool:
+    proc = st._eval_proc
+    return proc is not None and proc.poll() is not None
+
+
+def test_a_killed_evaluation_is_said_in_words_and_the_rows_stay(viewer_data, viewer_assets, tmp_path,  # noqa: F811
+                                                                monkeypatch):
+    from corepp_viewer.state import SharedState
+
+    probe = dataset_state(viewer_data, tmp_path)
+    rows = fake_rows(probe)
+    res = tmp_path / "res"
+    cmd = fake_evaluator(tmp_path, rows[:6], res / "rows.jsonl", delay_s=0.05, exit_code=-9)
+    monkeypatch.setattr(SharedState, "evaluation_command", lambda self: cmd)
+    app = _app(viewer_data, res)
+    try:
+        st = app.state
+        assert _wait(lambda: st.progress.done, 60)
+        assert "was killed (signal 9)" in st.results_problem and "a restart resumes" in st.results_problem
+        assert st.frames_evaluated() == 2 and st.table is not None
+    finally:
+        app.stop()
