@@ -27,6 +27,17 @@ def tiny(tmp_path_factory: pytest.TempPathFactory) -> Path:
     return root
 
 
+TINY_EXACT = SynthConfig(tubers=1, seed=5, frames_per_tuber=(3, 3), neighbours=(2, 3), mask="exact", progress=False)
+
+
+@pytest.fixture(scope="module")
+def tiny_exact(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """Tuber 0 of ``tiny`` (same stream) with exact masks."""
+    root = tmp_path_factory.mktemp("synth_exact")
+    synthesize(root, TINY_EXACT)
+    return root
+
+
 def _rows(root: Path) -> list[dict[str, str]]:
     with (root / layout.GROUND_TRUTH_CSV).open(newline="") as fh:
         return list(csv.DictReader(fh))
@@ -36,6 +47,12 @@ def _frames(root: Path, tid: str) -> dict[str, np.ndarray]:
     doc = json.loads(layout.pose_path(root, tid).read_text())
     assert doc["tuber_id"] == tid and "mesh (metres) -> camera (metres)" in doc["convention"]
     return {k: np.asarray(v) for k, v in doc["frames"].items()}
+
+
+def _principal_to_sfm(root: Path, tid: str) -> np.ndarray:
+    doc = json.loads(layout.pose_path(root, tid).read_text())
+    assert "principal frame" in doc["principal_to_sfm_convention"]
+    return np.asarray(doc["principal_to_sfm"])
 
 
 def _load(root: Path, tid: str, key: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -55,13 +72,17 @@ def test_layout_is_complete(tiny: Path) -> None:
         tid = row["label"]
         assert row["unique_id"] == tid and row["cultivar"] in CULTIVAR_SHAPES
         assert row["split"] in ("train", "val", "test")
+        assert row["measurement_day"].startswith("2023-")  # the default set-up
         vol = float(row["volume_metashape"])
         mesh = trimesh.load(layout.mesh_path(tiny, tid), force="mesh", process=False)
         assert mesh.is_watertight
         assert vol == pytest.approx(mesh.volume * 1e6, rel=1e-3)
         assert float(row["volume_ml"]) == pytest.approx(vol, rel=0.1)
         assert float(row["weight_g_inctack"]) == pytest.approx(1.07 * vol, rel=0.06)
-        ext = np.sort(mesh.extents)[::-1] * 1000
+        principal = mesh.copy()
+        principal.apply_transform(np.linalg.inv(_principal_to_sfm(tiny, tid)))
+        ext = principal.extents * 1000  # x longest, z shortest in the principal frame
+        assert ext[0] >= ext[1] >= ext[2] * 0.98
         for col, e in zip(("x1_length_mm", "x2_width_mm", "x3_depth_mm"), ext):
             assert float(row[col]) == pytest.approx(e, abs=5.0)
         gt_pts = np.asarray(o3d.io.read_point_cloud(str(layout.gt_points_path(tiny, tid))).points)
@@ -82,8 +103,9 @@ def test_frames_move_bottom_to_top(tiny: Path) -> None:
         frames = _frames(tiny, row["label"])
         rows_px = [int(k) for k in frames]  # written in frame order
         assert rows_px == sorted(rows_px, reverse=True)
+        centroid_file = _principal_to_sfm(tiny, row["label"])[:, 3]  # centre of mass, mesh file frame
         for key, pose in frames.items():  # the key is the centre's row
-            centre = pose[:3, 3]
+            centre = (pose @ centroid_file)[:3]
             v = centre[1] * camera.D405_1280x720.fy / centre[2] + camera.D405_1280x720.cy
             assert layout.frame_key_for(v) == key
 
@@ -111,7 +133,8 @@ def _cast_alone(mesh: trimesh.Trimesh, pose: np.ndarray) -> tuple[np.ndarray, np
     return np.isfinite(t), np.where(np.isfinite(t), t * 1000.0, 0.0)
 
 
-def test_mask_is_the_visible_marked_tuber_and_pose_maps_mesh_onto_depth(tiny: Path) -> None:
+def test_mask_is_the_visible_marked_tuber_and_pose_maps_mesh_onto_depth(tiny_exact: Path) -> None:
+    tiny = tiny_exact
     for row in _rows(tiny):
         tid = row["label"]
         mesh = trimesh.load(layout.mesh_path(tiny, tid), force="mesh", process=False)
@@ -128,7 +151,30 @@ def test_mask_is_the_visible_marked_tuber_and_pose_maps_mesh_onto_depth(tiny: Pa
             assert np.mean(diff < 3.0) > 0.9
             # The tuber rests on the belt: its lowest point is at the belt depth.
             lowest_mm = (mesh.vertices @ pose[:3, :3].T + pose[:3, 3])[:, 2].max() * 1000
-            assert lowest_mm == pytest.approx(TINY.camera_height_mm + 15.0, abs=0.01)
+            assert lowest_mm == pytest.approx(330.0 + 15.0, abs=0.01)
+
+
+def test_polygon_masks_trace_the_exact_ones_and_bleed(tiny: Path, tiny_exact: Path) -> None:
+    """The default masks are annotator polygons around the exact visible pixels: same frames, nearly the
+    same pixels, a few cut off and a few bled onto the belt or a neighbour, whose depth the cloud keeps."""
+    tid = tuber_id_for(5, 0)
+    assert _frames(tiny, tid).keys() == _frames(tiny_exact, tid).keys()
+    bled = 0
+    for key in _frames(tiny, tid):
+        rgb_p, depth_p, alpha_p = _load(tiny, tid, key)
+        rgb_e, depth_e, alpha_e = _load(tiny_exact, tid, key)
+        assert np.array_equal(rgb_p, rgb_e) and np.array_equal(depth_p, depth_e)  # only the mask differs
+        poly, exact = alpha_p > 0, alpha_e > 0
+        assert (poly & exact).sum() / (poly | exact).sum() > 0.85
+        assert (poly != exact).any()
+        # Straight edges: the outline simplifies to few vertices, unlike the pixel-exact one.
+        contours, _ = cv2.findContours(poly.astype(np.uint8), cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
+        assert sum(len(cv2.approxPolyDP(c, 1.5, True)) for c in contours) <= 60
+        bleed = poly & ~exact
+        bled += int((bleed & (depth_p > 0)).sum())
+        cloud = o3d.io.read_point_cloud(str(layout.pcd_path(tiny, tid, key)))
+        assert len(cloud.points) == int((poly & (depth_p > 0)).sum())  # one point per masked depth pixel
+    assert bled > 0
 
 
 def test_same_seed_same_bytes_and_ids_differ_by_seed(tmp_path: Path, tiny: Path) -> None:

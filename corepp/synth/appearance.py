@@ -2,8 +2,10 @@
 
 Colours are evaluated in each object's own frame, so texture sticks to the surface as the object moves and
 turns. Skin = cultivar base colour x smooth 3D value noise (blotches), plus dark lenticels (sub-mm dots),
-darker eyes and, for field-harvested cultivars, patches of soil. The belt is dark rubber with transverse
-ribs and, on field rows, soil dust.
+darker eyes and, for field-harvested cultivars, soil. The field cultivar (Sayaka) is darker than the barn
+ones and mottled with soil at two scales (README, "Data": field tubers are darker and soil-mottled), so
+colour alone does not separate it from the soil clods it travels with. The belt is dark rubber with
+transverse ribs and, on field rows, soil dust.
 """
 
 from __future__ import annotations
@@ -17,15 +19,16 @@ from scipy.spatial import cKDTree
 
 __all__ = ["SKIN_RGB", "FIELD_CULTIVARS", "SkinModel", "TareModel", "BeltModel"]
 
-# Linear-ish base skin colours (0..1) per cultivar: Sayaka light buff, Kitahime pale yellow, Corolle yellow.
+# Linear-ish base skin colours (0..1) per cultivar: Sayaka darker buff (field-grown, before washing),
+# Kitahime pale yellow, Corolle yellow.
 SKIN_RGB: dict[str, tuple[float, float, float]] = {
-    "Sayaka": (0.74, 0.60, 0.42),
+    "Sayaka": (0.52, 0.40, 0.27),
     "Kitahime": (0.80, 0.68, 0.48),
     "Corolle": (0.84, 0.71, 0.42),
 }
 # Field-harvested cultivars (soil on skin and belt, tare); the others come from the barn (clean).
 FIELD_CULTIVARS = frozenset({"Sayaka"})
-_SOIL_RGB = np.array([0.36, 0.27, 0.19])
+_SOIL_RGB = np.array([0.34, 0.24, 0.15])
 
 
 class _ValueNoise3D:
@@ -50,7 +53,9 @@ class SkinModel:
     blotch: _ValueNoise3D
     fine: _ValueNoise3D
     soil: _ValueNoise3D | None
+    soil_fine: _ValueNoise3D | None
     soil_level: float
+    soil_rgb: np.ndarray
     lenticels: cKDTree
     lenticel_radius_m: float
     eyes: cKDTree | None
@@ -71,7 +76,9 @@ class SkinModel:
             blotch=_ValueNoise3D(lo, hi, 0.012, rng),
             fine=_ValueNoise3D(lo, hi, 0.002, rng),
             soil=_ValueNoise3D(lo, hi, 0.015, rng) if field else None,
-            soil_level=rng.uniform(0.2, 0.6),
+            soil_fine=_ValueNoise3D(lo, hi, 0.004, rng) if field else None,
+            soil_level=rng.uniform(0.35, 0.7),
+            soil_rgb=_SOIL_RGB * rng.uniform(0.8, 1.1) * np.exp(rng.normal(0.0, 0.04, 3)),
             lenticels=cKDTree(lent),
             lenticel_radius_m=rng.uniform(0.0004, 0.0007),
             eyes=cKDTree(np.asarray(eyes)) if eyes is not None and len(eyes) else None,
@@ -88,9 +95,11 @@ class SkinModel:
             dist, _ = self.eyes.query(points_m, k=1, distance_upper_bound=0.01)
             eye = np.exp(-((np.minimum(dist, 0.02) / 0.0022) ** 2))
             rgb = rgb * (1.0 - 0.45 * eye[:, None])
-        if self.soil is not None:
-            amount = np.clip((self.soil(points_m) - (1.0 - 2 * self.soil_level)) * 1.5, 0.0, 0.85)
-            rgb = rgb * (1 - amount[:, None]) + amount[:, None] * _SOIL_RGB
+        if self.soil is not None and self.soil_fine is not None:
+            # Coarse patches of caked soil plus a fine mottle of specks everywhere.
+            mottle = 0.7 * self.soil(points_m) + 0.45 * self.soil_fine(points_m)
+            amount = np.clip((mottle - (1.0 - 2 * self.soil_level)) * 1.5, 0.0, 0.9)
+            rgb = rgb * (1 - amount[:, None]) + amount[:, None] * self.soil_rgb
         return rgb
 
 

@@ -7,10 +7,33 @@ from typing import Literal
 
 from corepp.errors import CoreppError
 
-__all__ = ["SynthConfig", "SynthSummary", "DEFAULT_CULTIVAR_WEIGHTS"]
+__all__ = ["SynthConfig", "SynthSummary", "DEFAULT_CULTIVAR_WEIGHTS", "SetupPreset", "SETUPS"]
 
 # Roughly the real mix (82 % Sayaka) but with enough Corolle and Kitahime to matter in training and tests.
 DEFAULT_CULTIVAR_WEIGHTS: dict[str, float] = {"Sayaka": 0.6, "Kitahime": 0.2, "Corolle": 0.2}
+
+
+@dataclass(frozen=True)
+class SetupPreset:
+    """One real recording set-up (README, "Data"; paper, "Data acquisition").
+
+    Attributes:
+        name: ``2023`` or ``2025``; also the year of ``measurement_day`` in ground_truth.csv, which is how an
+            evaluation tells the set-ups apart.
+        camera_height_mm: Inclusive range of the camera height above the belt, drawn per recording (the belt
+            lies :data:`corepp.synth.scene.BELT_DEPTH_OFFSET_MM` further: 2023 ~345 mm, 2025 ~460-470 mm).
+        measurement_days: Dates a recording of this set-up is stamped with (one drawn per recording).
+    """
+
+    name: str
+    camera_height_mm: tuple[float, float]
+    measurement_days: tuple[str, ...]
+
+
+SETUPS: dict[str, SetupPreset] = {
+    "2023": SetupPreset("2023", (330.0, 330.0), ("2023-09-12", "2023-09-13", "2023-09-14", "2023-09-15")),
+    "2025": SetupPreset("2025", (445.0, 455.0), ("2025-09-16", "2025-09-17", "2025-09-18", "2025-09-19")),
+}
 
 
 @dataclass(frozen=True)
@@ -25,7 +48,17 @@ class SynthConfig:
             (renormalised over the chosen cultivars). Counts are allotted by largest remainder, then shuffled.
         split: ``auto`` = deterministic 70/15/15 train/val/test; otherwise every tuber gets that split.
         frames_per_tuber: Inclusive range of frames per recording.
-        camera_height_mm: Camera height above the belt (the belt lies 15 mm further, ~345 mm depth in 2023).
+        setup: Recording set-up (:data:`SETUPS`): ``2023`` (camera ~330 mm above the belt), ``2025`` (belt at
+            ~460-470 mm), or ``mixed`` (each recording one of the two, half each, fixed by the seed).
+        camera_height_mm: Explicit camera height above the belt for every recording, overriding the set-up's
+            range (the belt lies 15 mm further); None = from the set-up. ``measurement_day`` still follows
+            the set-up.
+        mask: ``polygon`` = an annotator-like polygon (12-40 jittered vertices along the visible
+            silhouette, so it cuts into the tuber in places and bleeds onto the belt or a neighbour in others,
+            as the real LabelMe masks do); ``exact`` = the ray-cast visible pixels.
+        overwrite: Write into a non-empty ``out_dir`` after removing the files of the dataset there (its
+            ground_truth.csv and every tuber it lists or a generator id names); without it a non-empty
+            ``out_dir`` is refused.
         tare: Soil clods and stones on field-harvested (Sayaka) recordings.
         neighbours: Inclusive range of how many other tubers share the belt with the marked one.
         workers: Processes; results do not depend on it.
@@ -38,7 +71,10 @@ class SynthConfig:
     cultivar_weights: tuple[float, ...] | None = None
     split: Literal["auto", "train", "val", "test"] = "auto"
     frames_per_tuber: tuple[int, int] = (20, 30)
-    camera_height_mm: float = 330.0
+    setup: Literal["2023", "2025", "mixed"] = "2023"
+    camera_height_mm: float | None = None
+    mask: Literal["polygon", "exact"] = "polygon"
+    overwrite: bool = False
     tare: bool = True
     neighbours: tuple[int, int] = (6, 14)
     workers: int = 1
@@ -64,7 +100,11 @@ class SynthConfig:
         lo, hi = self.frames_per_tuber
         if not 1 <= lo <= hi <= 200:
             raise CoreppError(f"frames_per_tuber must satisfy 1 <= lo <= hi <= 200, got {self.frames_per_tuber}")
-        if not 150.0 <= self.camera_height_mm <= 1000.0:
+        if self.setup not in ("2023", "2025", "mixed"):
+            raise CoreppError(f"setup must be 2023|2025|mixed, got {self.setup!r}")
+        if self.mask not in ("polygon", "exact"):
+            raise CoreppError(f"mask must be polygon|exact, got {self.mask!r}")
+        if self.camera_height_mm is not None and not 150.0 <= self.camera_height_mm <= 1000.0:
             raise CoreppError(f"camera_height_mm {self.camera_height_mm} is outside 150..1000")
         if not 0 <= self.neighbours[0] <= self.neighbours[1] <= 60:
             raise CoreppError(f"neighbours must satisfy 0 <= lo <= hi <= 60, got {self.neighbours}")

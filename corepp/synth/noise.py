@@ -6,6 +6,12 @@
 - Stereo occlusion shadows: background next to the left edge of a nearer object is seen by one imager
   only and gets no depth (width = f b (1/z_near - 1/z_far) pixels, about 5-8 px for a tuber on the belt).
 - Holes: random dropouts, dark spots (little texture to match) and specular spots on tuber tops.
+- Lost flanks: stereo matching fails where the surface is seen at grazing incidence (the two imagers see
+  it foreshortened differently) and in a band along depth edges (the matching window straddles the
+  edge), so the D405 loses a tuber's steep flanks and its silhouette. On a real 2023 frame the partial
+  cloud's depth extent (0.5-99.5 percentiles) is about half the tuber's height; a ray caster without this
+  dropout sees two thirds. The dropout is thresholded with spatially correlated noise, so it comes in
+  ragged patches, not salt and pepper.
 """
 
 from __future__ import annotations
@@ -20,7 +26,15 @@ __all__ = ["DepthNoise", "apply_depth_noise"]
 
 @dataclass(frozen=True)
 class DepthNoise:
-    """Parameters of the depth noise model (defaults: D405 at 1280x720, about 0.3 m)."""
+    """Parameters of the depth noise model (defaults: D405 at 1280x720, about 0.3 m).
+
+    ``grazing_cos``: depth is lost where the cosine between the surface normal and the viewing ray falls
+    below about this value (``grazing_width`` = softness, in cosine units). ``silhouette_band_px``: depth
+    is lost within about this many pixels of a depth edge, on both sides (``silhouette_width_px`` =
+    softness). ``dropout_patchiness``: weight of the correlated noise added to both scores before
+    thresholding. The defaults were calibrated toward the real frame's extent ratio (about 0.5, see the
+    module docstring; one real sample, so a direction rather than a target).
+    """
 
     sd_mm_at_300: float = 0.45
     wobble_mm: float = 0.25
@@ -33,6 +47,11 @@ class DepthNoise:
     dark_dropout_prob: float = 0.5
     specular_cos: float = 0.997
     specular_dropout_prob: float = 0.4
+    grazing_cos: float = 0.40
+    grazing_width: float = 0.08
+    silhouette_band_px: float = 3.0
+    silhouette_width_px: float = 1.0
+    dropout_patchiness: float = 0.6
 
 
 def _low_res_noise(shape: tuple[int, int], factor: int, rng: np.random.Generator) -> np.ndarray:
@@ -121,6 +140,12 @@ def apply_depth_noise(
     holes |= (luma < model.dark_luma) & (rng.random((h, w), dtype=np.float32) < model.dark_dropout_prob)
     spec_blob = _low_res_noise((h, w), 4, rng) > 0.0
     holes |= (facing_cos > model.specular_cos) & spec_blob & (rng.random((h, w), dtype=np.float32) < model.specular_dropout_prob)
+    # Lost flanks and silhouette band (see the module docstring), inside the active window.
+    dist = cv2.distanceTransform(np.where(edge, 0, 255).astype(np.uint8), cv2.DIST_L2, 3)
+    graze = (np.float32(model.grazing_cos) - facing_cos[win]) / np.float32(model.grazing_width)
+    band = (np.float32(model.silhouette_band_px) - dist) / np.float32(model.silhouette_width_px)
+    patch = _low_res_noise(zw.shape, 4, rng) * np.float32(model.dropout_patchiness)
+    holes[win] |= np.maximum(graze, band) + patch > 0
     keep = valid & ~shadow & ~holes
     out = np.where(keep, np.round(noisy), 0.0)
     return np.clip(out, 0, 65535).astype(np.uint16)

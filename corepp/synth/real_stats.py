@@ -57,3 +57,9 @@ CALIPER_MM: dict[str, tuple[tuple[float, float], ...]] = {
 }
 
 DENSITY_G_PER_ML = 1.07
+
+# Smallest and largest real mesh volume per cultivar (ml); no real tuber is larger than 458 ml.
+MIN_VOLUME_ML: dict[str, float] = {"Sayaka": 34.0, "Kitahime": 86.0, "Corolle": 49.0}
+MAX_VOLUME_ML: dict[str, float] = {"Sayaka": 458.0, "Kitahime": 324.0, "Corolle": 280.0}
+# A synthetic tuber may exceed its cultivar's real maximum by at most this fraction.
+MAX_VOLUME_MARGIN = 0.10

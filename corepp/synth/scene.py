@@ -20,8 +20,10 @@ import open3d as o3d
 import trimesh
 
 from corepp.camera import Intrinsics
+from corepp.synth.annotate import polygon_mask
 from corepp.synth.appearance import FIELD_CULTIVARS, BeltModel, SkinModel, TareModel
 from corepp.synth.noise import apply_depth_noise
+from corepp.synth.pin import PIN_RGB, generate_pin_mesh
 from corepp.synth.shapes import generate_tuber_mesh
 from corepp.synth.tare import generate_tare_mesh
 
@@ -30,15 +32,23 @@ __all__ = ["SceneObject", "Recording", "RenderedFrame", "plan_recording", "rende
 # The camera looks down through a window: the belt is this much further than the nominal camera height
 # (2023 recordings: camera ~330 mm above the belt, belt at ~345 mm depth).
 BELT_DEPTH_OFFSET_MM = 15.0
+# Share of neighbouring tubers that carry a pin too (they are dataset tubers as well, recorded together).
+NEIGHBOUR_PIN_PROB = 0.5
 
 
 @dataclass
 class SceneObject:
-    """A rigid object on the belt: its mesh (own frame), colour model and pose at frame 0 (camera frame)."""
+    """A rigid object on the belt: its mesh (own frame), colour model and pose at frame 0 (camera frame).
+
+    ``pin`` (own frame, moves with the object) is a thumbtack of colour ``pin_rgb``; its pixels belong to
+    the object in the mask.
+    """
 
     mesh: trimesh.Trimesh
     albedo: SkinModel | TareModel
     pose0: np.ndarray  # 4x4 object -> camera at frame 0
+    pin: trimesh.Trimesh | None = None
+    pin_rgb: np.ndarray | None = None
     vertices_m: np.ndarray = field(init=False)
     faces_u32: np.ndarray = field(init=False)
 
@@ -86,9 +96,10 @@ class Lighting:
 class RenderedFrame:
     rgb: np.ndarray  # HxWx3 uint8
     depth_mm: np.ndarray  # HxW uint16
-    mask: np.ndarray  # HxW bool
-    pose: np.ndarray  # 4x4 marked mesh -> camera
+    mask: np.ndarray  # HxW bool, the mask written (polygon or exact)
+    pose: np.ndarray  # 4x4 marked mesh (principal frame) -> camera
     centre_row: float
+    mask_exact: np.ndarray  # HxW bool, the marked tuber's (and its pin's) visible pixels
 
 
 def rest_rotation() -> np.ndarray:
@@ -139,11 +150,18 @@ def plan_recording(
     n_neighbours: int,
     tare: bool,
     marked_mesh: trimesh.Trimesh | None = None,
+    pin_color: str | None = None,
 ) -> Recording:
-    """Lay out one recording: the marked tuber's path and poses, neighbours touching it, tare, lighting."""
+    """Lay out one recording: the marked tuber's path and poses, neighbours touching it, tare, lighting.
+
+    ``pin_color`` (a :data:`corepp.synth.pin.PIN_RGB` key) pins a thumbtack of that colour into the marked
+    tuber; None = no pin.
+    """
     belt_depth = (camera_height_mm + BELT_DEPTH_OFFSET_MM) / 1000.0
     mesh = marked_mesh if marked_mesh is not None else generate_tuber_mesh(cultivar, rng)
     skin = SkinModel.for_tuber(mesh, cultivar, rng)
+    pin = generate_pin_mesh(mesh, rng) if pin_color is not None else None
+    pin_rgb = _pin_albedo(pin_color, rng) if pin_color is not None else None
     yaw0 = float(rng.uniform(0.0, 2 * np.pi))
     pose_centre = _resting_pose(mesh, yaw0, np.zeros(2), belt_depth)
     z_centre = float(pose_centre[2, 3])
@@ -165,7 +183,7 @@ def plan_recording(
         poses.append(_resting_pose(mesh, float(yaw), np.array([x, y]), belt_depth))
     y0 = poses[0][1, 3]
     shift = np.array([p[1, 3] - y0 for p in poses])
-    marked = SceneObject(mesh=mesh, albedo=skin, pose0=poses[0])
+    marked = SceneObject(mesh=mesh, albedo=skin, pose0=poses[0], pin=pin, pin_rgb=pin_rgb)
 
     # Neighbours and tare, in belt coordinates at frame 0, placed without overlap (footprint support test).
     placed: list[tuple[trimesh.Trimesh, np.ndarray]] = [(mesh, poses[0])]
@@ -183,9 +201,15 @@ def plan_recording(
         if kind == "tuber":
             obj_mesh = generate_tuber_mesh(cultivar, rng, voxel_mm=2.0)
             albedo: SkinModel | TareModel = SkinModel.for_tuber(obj_mesh, cultivar, rng)
+            if rng.random() < NEIGHBOUR_PIN_PROB:
+                obj_pin = generate_pin_mesh(obj_mesh, rng)
+                obj_pin_rgb = _pin_albedo(sorted(PIN_RGB)[int(rng.integers(len(PIN_RGB)))], rng)
+            else:
+                obj_pin, obj_pin_rgb = None, None
         else:
             obj_mesh = generate_tare_mesh(kind, rng)
             albedo = TareModel.for_object(obj_mesh, rng)
+            obj_pin, obj_pin_rgb = None, None
         yaw = float(rng.uniform(0, 2 * np.pi))
         for _attempt in range(30):
             if i < n_touch:  # touching the marked tuber
@@ -201,13 +225,18 @@ def plan_recording(
             if all(_separated(obj_mesh, pose, m2, p2, allow=0.1 if (i < n_touch and j == 0) else 0.0)
                    for j, (m2, p2) in enumerate(placed)):
                 placed.append((obj_mesh, pose))
-                others.append(SceneObject(mesh=obj_mesh, albedo=albedo, pose0=pose))
+                others.append(SceneObject(mesh=obj_mesh, albedo=albedo, pose0=pose, pin=obj_pin, pin_rgb=obj_pin_rgb))
                 break
     seeds = np.random.SeedSequence(int(rng.integers(0, 2**63))).spawn(n_frames)
     return Recording(
         marked=marked, others=others, marked_poses=poses, belt_shift_m=shift, belt_depth_m=belt_depth,
         belt=BeltModel.random(rng, field=is_field), light=_lighting(rng), frame_seeds=seeds,
     )
+
+
+def _pin_albedo(color: str, rng: np.random.Generator) -> np.ndarray:
+    """The pin's plastic colour, varying a little from pin to pin."""
+    return np.clip(np.asarray(PIN_RGB[color]) * np.exp(rng.normal(0.0, 0.04, 3)), 0.0, 1.0)
 
 
 def _separated(m1: trimesh.Trimesh, p1: np.ndarray, m2: trimesh.Trimesh, p2: np.ndarray, *, allow: float) -> bool:
@@ -325,11 +354,15 @@ def _vignette(h: int, w: int) -> np.ndarray:
     return _VIGNETTE[(h, w)]
 
 
-def render_frame(rec: Recording, k: int, intrinsics: Intrinsics) -> RenderedFrame:
+def render_frame(
+    rec: Recording, k: int, intrinsics: Intrinsics, *, mask_mode: str = "polygon"
+) -> RenderedFrame:
     """Ray cast frame ``k`` of the recording and add sensor noise.
 
     Rays are cast only where some object can project (the union of the objects' image bounding boxes);
     every other pixel sees the belt plane, whose depth is exactly ``belt_depth`` (it faces the camera).
+    ``mask_mode`` ``polygon`` draws the written mask as an annotator would (:mod:`corepp.synth.annotate`),
+    ``exact`` writes the visible pixels.
     """
     rng = np.random.default_rng(rec.frame_seeds[k])
     if rec.belt_cache is None:
@@ -345,17 +378,28 @@ def render_frame(rec: Recording, k: int, intrinsics: Intrinsics) -> RenderedFram
     objects = [rec.marked] + rec.others
     cover = np.zeros((h, w), dtype=bool)
     ids = []
+    pin_ids: list[int] = []  # per object, the pin's geometry id (-1 = none or out of view)
     for obj, pose in zip(objects, poses):
         verts = (obj.vertices_m @ pose[:3, :3].T + pose[:3, 3]).astype(np.float32)
-        u = verts[:, 0] * intrinsics.fx / verts[:, 2] + intrinsics.cx
-        v = verts[:, 1] * intrinsics.fy / verts[:, 2] + intrinsics.cy
+        pin_verts = None
+        if obj.pin is not None:
+            pin_verts = (np.asarray(obj.pin.vertices) @ pose[:3, :3].T + pose[:3, 3]).astype(np.float32)
+        box = verts if pin_verts is None else np.concatenate([verts, pin_verts])
+        u = box[:, 0] * intrinsics.fx / box[:, 2] + intrinsics.cx
+        v = box[:, 1] * intrinsics.fy / box[:, 2] + intrinsics.cy
         c0, c1 = int(max(np.floor(u.min()) - 1, 0)), int(min(np.ceil(u.max()) + 2, w))
         r0, r1 = int(max(np.floor(v.min()) - 1, 0)), int(min(np.ceil(v.max()) + 2, h))
         if c0 >= c1 or r0 >= r1:
             ids.append(-1)
+            pin_ids.append(-1)
             continue
         cover[r0:r1, c0:c1] = True
         ids.append(scene.add_triangles(o3d.core.Tensor(verts), o3d.core.Tensor(obj.faces_u32)))
+        if pin_verts is not None:
+            pin_ids.append(scene.add_triangles(o3d.core.Tensor(pin_verts),
+                                               o3d.core.Tensor(np.asarray(obj.pin.faces, dtype=np.uint32))))
+        else:
+            pin_ids.append(-1)
     dirs = _ray_directions(intrinsics)
     rows, cols = np.nonzero(cover)
     d_sel = dirs[rows, cols]
@@ -384,19 +428,22 @@ def render_frame(rec: Recording, k: int, intrinsics: Intrinsics) -> RenderedFram
         o_gid = gid[o_rows, o_cols]
         pts = d_sel[sel_in_rays] * t[o_rows, o_cols][:, None]
         albedo = np.zeros((len(pts), 3), dtype=np.float32)
-        is_tuber = np.zeros(len(pts), dtype=bool)
-        for obj, pose, oid in zip(objects, poses, ids):
+        sheen = np.zeros(len(pts), dtype=np.float32)  # specular weight: moist skin 0.12, plastic 0.35
+        for obj, pose, oid, pid in zip(objects, poses, ids, pin_ids):
             if oid < 0:
                 continue
             sel = o_gid == oid
-            if not sel.any():
-                continue
-            local = (pts[sel].astype(np.float64) - pose[:3, 3]) @ pose[:3, :3]
-            albedo[sel] = obj.albedo.albedo(local)
-            is_tuber[sel] = isinstance(obj.albedo, SkinModel)
+            if sel.any():
+                local = (pts[sel].astype(np.float64) - pose[:3, 3]) @ pose[:3, :3]
+                albedo[sel] = obj.albedo.albedo(local)
+                sheen[sel] = 0.12 if isinstance(obj.albedo, SkinModel) else 0.0
+            if pid >= 0 and obj.pin_rgb is not None:
+                sel = o_gid == pid
+                albedo[sel] = obj.pin_rgb
+                sheen[sel] = 0.35
         shade, spec, face = _shade(pts, normals_sel[sel_in_rays], rec.light)
         gain = _vignette(h, w)[o_rows, o_cols] * np.float32(rec.light.brightness)
-        linear[o_rows, o_cols] = (albedo * shade[:, None] + (0.12 * spec * is_tuber)[:, None]) * gain[:, None]
+        linear[o_rows, o_cols] = (albedo * shade[:, None] + (sheen * spec)[:, None]) * gain[:, None]
         facing[o_rows, o_cols] = face
     # Colour gains and the tone curve (a lookup table straight to 8-bit units), then read noise (sd 2).
     np.multiply(linear, (rec.light.gains * 4095.0).astype(np.float32), out=linear)
@@ -408,10 +455,14 @@ def render_frame(rec: Recording, k: int, intrinsics: Intrinsics) -> RenderedFram
     rgb = noisy.astype(np.uint8)
     luma = cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY).astype(np.float32) * np.float32(1.0 / 255.0)
 
-    mask = (gid == ids[0]) & (ids[0] >= 0)
+    exact = (gid == ids[0]) & (ids[0] >= 0)
+    if pin_ids[0] >= 0:
+        exact |= gid == pin_ids[0]
     depth_clean = np.where(on_obj, t, np.float32(rec.belt_depth_m))
     depth_mm = apply_depth_noise(depth_clean, luma=luma, facing_cos=facing, rng=rng, active=on_obj,
                                  unit_noise=_noise_window(rec, intrinsics, rng, 1))
+    mask = polygon_mask(exact, rng) if mask_mode == "polygon" else exact
     pose = rec.marked_poses[k]
     centre_row = float(pose[1, 3] * intrinsics.fy / pose[2, 3] + intrinsics.cy)
-    return RenderedFrame(rgb=rgb, depth_mm=depth_mm, mask=mask, pose=pose, centre_row=centre_row)
+    return RenderedFrame(rgb=rgb, depth_mm=depth_mm, mask=mask, pose=pose, centre_row=centre_row,
+                         mask_exact=exact)

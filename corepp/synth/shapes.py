@@ -27,10 +27,15 @@ from corepp.synth import real_stats
 
 __all__ = [
     "CultivarShape", "CULTIVAR_SHAPES", "generate_tuber_mesh", "sample_extents_mm", "stratified_size_normals",
-    "principal_frame",
+    "principal_frame", "mesh_defects",
 ]
 
 _VOXEL_MM = 1.0
+# Field values closer to the level than this (fraction of a voxel) are pushed off it before marching cubes.
+# A grid corner exactly on the surface makes marching cubes emit zero-area triangles (several output vertices
+# at that corner) which, once coincident vertices are merged, pinch the surface into edges shared by four
+# faces and tiny separate bodies. Moving the surface by at most 2 % of a voxel (0.02 mm) is invisible.
+_LEVEL_CLEARANCE = 0.02
 
 
 @dataclass(frozen=True)
@@ -301,6 +306,8 @@ def generate_tuber_mesh(
     shape = _check_cultivar(cultivar)
     extents_mm, size_score = sample_extents_mm(cultivar, rng, size_normal=size_normal)
     field, origin, eye_points = _implicit(shape, extents_mm / 2.0, size_score, rng, voxel_mm)
+    clearance = _LEVEL_CLEARANCE * voxel_mm
+    field = np.where(np.abs(field) < clearance, np.where(field < 0, -clearance, clearance), field)
     verts, faces, _, _ = marching_cubes(field, level=0.0, spacing=(voxel_mm,) * 3)
     verts = (verts + origin) / 1000.0
     # marching_cubes orients faces for increasing field = outward here; trimesh wants CCW from outside.
@@ -322,7 +329,51 @@ def generate_tuber_mesh(
     shift = mesh.center_mass
     mesh.vertices = mesh.vertices - shift
     eye_points = eye_points - shift
+    eye_points = _cap_volume(mesh, eye_points, cultivar)
     idx = np.argmin(((mesh.vertices[None, :, :] - eye_points[:, None, :]) ** 2).sum(-1), axis=1)
     mesh.metadata["eye_points_m"] = mesh.vertices[idx].copy()
     mesh.metadata["cultivar"] = cultivar
+    defects = mesh_defects(mesh)
+    if defects:
+        raise CoreppError(f"generated {cultivar} tuber is not one clean manifold body: {'; '.join(defects)} "
+                          "(internal error)")
     return mesh
+
+
+def _cap_volume(mesh: trimesh.Trimesh, eye_points_m: np.ndarray, cultivar: str) -> np.ndarray:
+    """Shrink ``mesh`` (in place, about its centre of mass at the origin) to at most the cultivar's volume
+    cap; returns the eye points scaled alike.
+
+    The size copula's upper tail is extrapolated beyond the real 95th percentile, and irregularity adds
+    volume on top of the axes, so without a cap a few tubers per thousand exceed the largest real tuber
+    (Sayaka 458 ml) by far; no real tuber does.
+    """
+    cap_ml = real_stats.MAX_VOLUME_ML[cultivar] * (1.0 + real_stats.MAX_VOLUME_MARGIN)
+    volume_ml = float(mesh.volume) * 1e6
+    if volume_ml <= cap_ml:
+        return eye_points_m
+    factor = (cap_ml / volume_ml * 0.999) ** (1.0 / 3.0)
+    mesh.vertices = mesh.vertices * factor
+    return eye_points_m * factor
+
+
+def mesh_defects(mesh: trimesh.Trimesh) -> list[str]:
+    """What keeps ``mesh`` from being one watertight, consistently wound manifold body without degenerate
+    faces, as trimesh checks it; empty when it is clean."""
+    out = []
+    if not mesh.is_watertight:
+        out.append("not watertight")
+    if not mesh.is_winding_consistent:
+        out.append("inconsistent winding")
+    _, counts = np.unique(mesh.edges_sorted, axis=0, return_counts=True)
+    if (counts > 2).any():
+        out.append(f"{int((counts > 2).sum())} edges shared by more than 2 faces")
+    n_degenerate = int((~mesh.nondegenerate_faces()).sum())
+    if n_degenerate:
+        out.append(f"{n_degenerate} degenerate faces")
+    n_bodies = len(mesh.split(only_watertight=False))
+    if n_bodies != 1:
+        out.append(f"{n_bodies} bodies")
+    if len(mesh.vertices) and len(np.unique(mesh.faces)) != len(mesh.vertices):
+        out.append("unreferenced vertices")
+    return out

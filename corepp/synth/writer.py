@@ -15,9 +15,14 @@ import trimesh
 
 from corepp.errors import CoreppError
 
-__all__ = ["write_rgba_png", "write_depth_png", "write_ply", "write_obj", "write_poses", "POSE_CONVENTION"]
+__all__ = ["write_rgba_png", "write_depth_png", "write_ply", "write_obj", "write_poses", "POSE_CONVENTION",
+           "PRINCIPAL_TO_SFM_CONVENTION"]
 
 POSE_CONVENTION = "4x4 row-major, p_camera = T @ [p_mesh, 1]: mesh (metres) -> camera (metres)"
+PRINCIPAL_TO_SFM_CONVENTION = (
+    "4x4 row-major, p_mesh = T @ [p_principal, 1]: the shape's principal frame (centre of mass at the origin, "
+    "x longest, z shortest = height on the belt) -> the mesh file's SfM-like frame (metres)"
+)
 
 # PNG encoding: the "sub" row filter with Huffman-only deflate. Measured on a 1280x720 RGBA frame with
 # sensor noise: 31 ms and 1.65 MB, against 108 ms and 1.86 MB for OpenCV's default adaptive filters at
@@ -71,18 +76,29 @@ def write_obj(path: Path, mesh: trimesh.Trimesh) -> None:
     _ensure_parent(path)
     v = np.asarray(mesh.vertices)
     f = np.asarray(mesh.faces) + 1
-    lines = ["# corepp.synth ground-truth tuber mesh, metres, canonical principal frame"]
+    lines = ["# corepp.synth ground-truth tuber mesh, metres, SfM-like frame (see the pose sidecar)"]
     lines += [f"v {a:.7f} {b:.7f} {c:.7f}" for a, b, c in v]
     lines += [f"f {a} {b} {c}" for a, b, c in f]
     path.write_text("\n".join(lines) + "\n")
 
 
-def write_poses(path: Path, tuber_id: str, poses: dict[str, np.ndarray]) -> None:
-    """The pose sidecar: per frame key, the 4x4 row-major mesh -> camera transform."""
+def _rows(matrix: np.ndarray) -> list[list[float]]:
+    return [[round(float(x), 9) for x in row] for row in matrix]
+
+
+def write_poses(
+    path: Path, tuber_id: str, poses: dict[str, np.ndarray], *, principal_to_sfm: np.ndarray | None = None
+) -> None:
+    """The pose sidecar: per frame key, the 4x4 row-major mesh (file frame) -> camera transform.
+
+    ``principal_to_sfm`` (written under that key with its convention) is the transform from the shape's
+    principal frame to the mesh file's frame, so an overlay or a test can put the ground truth back in the
+    frame it was generated in; readers that only need the poses ignore it.
+    """
     _ensure_parent(path)
-    doc = {
-        "tuber_id": tuber_id,
-        "convention": POSE_CONVENTION,
-        "frames": {key: [[round(float(x), 9) for x in row] for row in pose] for key, pose in poses.items()},
-    }
+    doc: dict[str, object] = {"tuber_id": tuber_id, "convention": POSE_CONVENTION}
+    if principal_to_sfm is not None:
+        doc["principal_to_sfm_convention"] = PRINCIPAL_TO_SFM_CONVENTION
+        doc["principal_to_sfm"] = _rows(principal_to_sfm)
+    doc["frames"] = {key: _rows(pose) for key, pose in poses.items()}
     path.write_text(json.dumps(doc, indent=1) + "\n")
