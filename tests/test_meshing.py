@@ -7,7 +7,7 @@ import pytest
 import trimesh
 
 from corepp.errors import CoreppError
-from corepp.meshing import MeshingConfig, QueryCube, config_to_dict, grid_points_m, mesh_sdf
+from corepp.meshing import MeshingConfig, QueryCube, config_to_dict, grid_points_m, mesh_sdf, mesh_sdf_batch
 from corepp.metrics import is_watertight, mesh_volume_ml
 
 # --- analytic shapes (metres; every SDF below is 1-Lipschitz with the exact zero set) -------------------
@@ -203,7 +203,7 @@ def test_adaptive_finds_a_shape_smaller_than_the_coarse_spacing():
 # --- failures and edge cases -------------------------------------------------------------------------------
 
 
-@pytest.mark.parametrize("mode", ["hull", "mcubes", "adaptive"])
+@pytest.mark.parametrize("mode", ["hull", "mcubes", "adaptive", "star"])
 def test_positive_everywhere_fails_with_a_reason(mode):
     res = mesh_sdf(lambda p: np.full(len(p), 0.5, dtype=np.float32), config=MeshingConfig(mode=mode))
     assert res.status == "failed" and not res.ok
@@ -223,7 +223,7 @@ def test_hull_needs_four_inside_points():
     assert res.status == "failed" and "only 3 of 8000" in res.reason
 
 
-@pytest.mark.parametrize("mode", ["hull", "mcubes", "adaptive"])
+@pytest.mark.parametrize("mode", ["hull", "mcubes", "adaptive", "star"])
 def test_nan_sdf_is_a_failed_completion(mode):
     def nan_sdf(p):
         out = ellipsoid(p)
@@ -282,3 +282,126 @@ def test_mesh_is_in_metres_in_the_cube_frame():
     np.testing.assert_allclose(res.mesh.extents, [0.06] * 3, atol=1e-3)
     # Faces point outwards (positive signed volume).
     assert res.mesh.volume > 0
+
+
+# --- the star (ray) mesher ---------------------------------------------------------------------------------
+
+
+def clamped(fn, clamp_m=0.01):
+    """A DeepSDF-style decoder's view of an SDF: distances beyond the training clamp saturate."""
+    return lambda p: np.clip(fn(p), -clamp_m, clamp_m)
+
+
+STAR = MeshingConfig.for_learned_sdf("star", clamp_m=0.01)
+
+
+def test_star_is_exact_on_the_ellipsoid_with_a_tenth_of_the_grid_queries():
+    for fn in (ellipsoid, clamped(ellipsoid)):
+        res = mesh_sdf(Counting(fn), config=STAR)
+        assert res.ok and res.watertight and is_watertight(res.mesh)
+        assert res.n_queries <= 800  # the 20^3 grid: 8,000; measured 633
+        assert abs(rel_err(mesh_volume_ml(res.mesh), ELLIPSOID_ML)) < 0.002  # measured -0.01 %
+        assert res.star.star_shaped and res.star.fallback == ""
+        # The mesh encloses exactly the Lebedev quadrature volume that is reported.
+        assert mesh_volume_ml(res.mesh) == pytest.approx(res.star.volume_quadrature_ml, rel=1e-9)
+    adaptive = mesh_sdf(clamped(ellipsoid), config=MeshingConfig.for_learned_sdf("adaptive", clamp_m=0.01))
+    assert abs(rel_err(mesh_volume_ml(res.mesh), ELLIPSOID_ML)) < abs(rel_err(mesh_volume_ml(adaptive.mesh), ELLIPSOID_ML))
+
+
+def test_star_rotated_off_centre_ellipsoid():
+    rot = np.linalg.qr(np.random.default_rng(0).normal(size=(3, 3)))[0]
+    shift = np.array([0.006, -0.004, 0.003])
+
+    def fn(p):
+        return ELLIPSOID_AXES_M.min() * (np.linalg.norm(((p.astype(np.float64) - shift) @ rot) / ELLIPSOID_AXES_M, axis=1) - 1)
+
+    res = mesh_sdf(clamped(fn), config=STAR)
+    assert res.ok and res.star.star_shaped
+    assert abs(rel_err(mesh_volume_ml(res.mesh), ELLIPSOID_ML)) < 0.003
+
+
+def test_star_tolerates_a_bf16_like_staircase_sdf():
+    # A bf16 decoder's output moves in steps of about 0.07 mm and is offset by a few hundredths of a mm.
+    def staircase(p):
+        return np.round((ellipsoid(p) - 3e-5) / 7e-5) * 7e-5
+
+    res = mesh_sdf(clamped(staircase), config=STAR)
+    assert res.ok and res.star.unconverged_rays == 0 and res.star.grazing_rays == 0
+    assert abs(rel_err(mesh_volume_ml(res.mesh), ELLIPSOID_ML)) < 0.006
+
+
+def test_star_counts_rays_that_cross_the_surface_twice_and_falls_back_when_told():
+    # A body with a satellite along +x: the ray towards it leaves the body, enters the satellite, leaves again.
+    def body_and_satellite(p):
+        return np.minimum(sphere(0.025)(p), sphere(0.012, (0.045, 0.0, 0.0))(p))
+
+    kept = mesh_sdf(clamped(body_and_satellite), config=STAR)
+    assert kept.ok and kept.star.multi_crossing_rays >= 1 and kept.star.fallback == ""
+    assert "star-shapedness doubtful" in kept.reason
+    strict = mesh_sdf(clamped(body_and_satellite),
+                      config=MeshingConfig.for_learned_sdf("star", clamp_m=0.01, star_max_suspect_fraction=0.0))
+    assert strict.ok and strict.star.fallback == "adaptive" and "fell back to adaptive" in strict.reason
+    assert strict.n_queries > kept.n_queries  # the fallback's grid queries are counted too
+
+
+def test_star_falls_back_to_the_grid_when_the_centre_is_outside():
+    res = mesh_sdf(clamped(torus), config=STAR)  # the centre is in the hole: no ray from it works
+    assert res.ok and res.star.fallback == "adaptive" and "centre is outside" in res.reason
+    assert rel_err(mesh_volume_ml(res.mesh), TORUS_ML) == pytest.approx(0.0, abs=0.03)
+    off = mesh_sdf(clamped(torus), config=MeshingConfig.for_learned_sdf("star", clamp_m=0.01, star_fallback="none"))
+    assert off.status == "failed" and "centre is outside" in off.reason
+
+
+def test_star_dented_shape_falls_back_or_stays_accurate():
+    res = mesh_sdf(clamped(dented), config=STAR)
+    assert res.ok and res.watertight
+    assert abs(rel_err(mesh_volume_ml(res.mesh), DENT_ML)) < 0.02
+
+
+def test_star_clipped_by_the_cube_is_flagged_and_watertight():
+    res = mesh_sdf(sphere(0.09), config=STAR)  # larger than the ±77 mm cube
+    assert res.ok and res.watertight and res.star.clipped_rays > 0 and "clipped" in res.reason
+
+
+def test_star_batch_matches_single_shapes_and_batches_the_rays():
+    radii = (0.02, 0.03, 0.04)
+    calls = []
+
+    def batch_fn(p, idx):
+        calls.append(len(p))
+        r = np.asarray(radii)[idx]
+        return np.clip(np.linalg.norm(p.astype(np.float64), axis=1) - r, -0.01, 0.01)
+
+    results = mesh_sdf_batch(batch_fn, 3, config=STAR)
+    assert len(calls) <= 14  # centre, scan, 4 coarse steps, at most 6 fine steps, whatever the shape count
+    for r, res in zip(radii, results):
+        single = mesh_sdf(clamped(sphere(r)), config=STAR)
+        assert res.ok and res.n_queries == single.n_queries
+        np.testing.assert_allclose(res.mesh.vertices, single.mesh.vertices, atol=1e-7)
+        assert mesh_volume_ml(res.mesh) == pytest.approx(4 / 3 * np.pi * r**3 * 1e6, rel=2e-3)
+
+
+def test_star_batch_nan_fails_only_its_shape_and_grid_modes_work_too():
+    def batch_fn(p, idx):
+        out = np.linalg.norm(p.astype(np.float64), axis=1) - 0.03
+        out[idx == 1] = np.nan
+        return out
+
+    a, b = mesh_sdf_batch(batch_fn, 2, config=STAR)
+    assert a.ok and b.status == "failed" and "NaN" in b.reason
+    grid = mesh_sdf_batch(lambda p, idx: np.linalg.norm(p.astype(np.float64), axis=1) - 0.03, 2,
+                          config=MeshingConfig(mode="mcubes"))
+    assert all(r.ok and r.n_queries == 8000 for r in grid)
+    with pytest.raises(CoreppError, match="n_shapes"):
+        mesh_sdf_batch(batch_fn, 0)
+
+
+def test_star_config_validation_and_learned_sdf_defaults():
+    with pytest.raises(CoreppError, match="star_order"):
+        MeshingConfig(mode="star", star_order=16)
+    with pytest.raises(CoreppError, match="star_min_evals"):
+        MeshingConfig(mode="star", star_min_evals=4, star_max_evals=3)
+    with pytest.raises(CoreppError, match="star_fallback"):
+        MeshingConfig(mode="star", star_fallback="hull")  # type: ignore[arg-type]
+    assert STAR.sdf_clamp_m == 0.01 and STAR.max_band_m == 0.005 and STAR.dilate_cells == 1
+    assert config_to_dict(STAR)["mode"] == "star"
