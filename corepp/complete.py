@@ -33,7 +33,7 @@ from corepp.errors import CoreppError
 from corepp.records import Frame, FrameImages
 
 Method = Literal["corepp", "core", "deepsdf", "linear"]
-MeshMode = Literal["hull", "mcubes", "adaptive"]
+MeshMode = Literal["hull", "mcubes", "adaptive", "star"]
 METHODS: tuple[str, ...] = ("corepp", "core", "deepsdf", "linear")
 PAPER_MESHING: dict[str, str] = {"corepp": "hull", "core": "mcubes", "deepsdf": "mcubes"}
 STAGES = ("preprocess", "encoder", "decoder", "meshing", "volume")
@@ -45,8 +45,10 @@ class CompleterConfig:
 
     Attributes:
         method: See the module docstring.
-        meshing: Mesher; ``None`` = ``adaptive`` (ours: surface-interpolating, watertight, keeps concavities).
-            Use :meth:`paper` for the published per-method meshers.
+        meshing: Mesher; ``None`` = ``star`` (ours: one root per ray from the cube centre, ≈10x fewer decoder
+            queries than the 20³ grid, Lebedev-quadrature volume, watertight by construction; falls back to
+            ``adaptive`` where the shape is not star-shaped). ``adaptive`` is the grid mesher that keeps
+            concavities. Use :meth:`paper` for the published per-method meshers.
         dtype: ``bfloat16`` runs the networks under CPU/CUDA autocast (several times faster on AMX CPUs,
             slower on CPUs without native bf16); ``auto`` picks bf16 only where it is native
             (:mod:`corepp.accel`); the resolved value is the completer's ``dtype``.
@@ -75,7 +77,7 @@ class CompleterConfig:
 
     @property
     def mesh_mode(self) -> str:
-        return self.meshing or "adaptive"
+        return self.meshing or "star"
 
     @property
     def mesh_overrides(self) -> dict[str, int]:
@@ -358,7 +360,8 @@ def cli_main(argv: list[str]) -> int:
     p.add_argument("--data", type=Path, help="dataset root (with --tuber)")
     p.add_argument("--tuber", help="complete every frame of this tuber")
     p.add_argument("--method", choices=METHODS, default="corepp")
-    p.add_argument("--meshing", choices=["hull", "mcubes", "adaptive"], default=None)
+    p.add_argument("--meshing", choices=["hull", "mcubes", "adaptive", "star"], default=None,
+                   help="default star (rays from the centre; adaptive grid fallback where not star-shaped)")
     p.add_argument("--dtype", choices=["float32", "bfloat16", "auto"], default="float32",
                    help="auto: bfloat16 only where this machine computes it natively")
     p.add_argument("--out", type=Path, default=Path("."), help="folder for the meshes (PLY)")
