@@ -198,7 +198,7 @@ class MeshingConfig:
     star_order: int = 17
     star_coarse_order: int = 7
     star_scan_samples: int = 8
-    star_coarse_evals: int = 4
+    star_coarse_evals: int = 2
     star_min_evals: int = 2
     star_max_evals: int = 6
     star_tol_m: float = 5e-5
@@ -786,17 +786,18 @@ def _star_solve(
 
     # 1. Centre and coarse scan: K samples per coarse ray from the centre to the cube; the sign pattern says
     #    how often each ray crosses the surface and brackets the outermost exit.
-    f_centre = sdf(np.repeat(centre[None].astype(np.float32), n_shapes, axis=0), shape_ids)
-    for rep, fc in zip(reports, f_centre):
-        rep.centre_sdf_m = float(fc)
     dirs_c, _ = _lebedev(config.star_coarse_order)
     exit_c = _ray_exit_m(centre, dirs_c, cube)
     k = config.star_scan_samples
     t_scan = exit_c[None, :, None] * (np.arange(1, k + 1) / k)[None, None, :]  # (1, Nc, K)
     t_scan = np.broadcast_to(t_scan, (n_shapes, len(dirs_c), k))
-    s_idx = np.repeat(shape_ids, len(dirs_c) * k)
     pts = centre + t_scan.reshape(n_shapes, -1)[..., None] * np.repeat(dirs_c, k, axis=0)[None]
-    f_scan = sdf(pts.reshape(-1, 3).astype(np.float32), s_idx).reshape(n_shapes, len(dirs_c), k)
+    pts = np.concatenate([np.broadcast_to(centre, (n_shapes, 1, 3)), pts], axis=1)  # the centre goes first
+    f_all = sdf(pts.reshape(-1, 3).astype(np.float32), np.repeat(shape_ids, 1 + len(dirs_c) * k))
+    f_all = f_all.reshape(n_shapes, 1 + len(dirs_c) * k)
+    f_centre, f_scan = f_all[:, 0], f_all[:, 1:].reshape(n_shapes, len(dirs_c), k)
+    for rep, fc in zip(reports, f_centre):
+        rep.centre_sdf_m = float(fc)
     inside = np.concatenate([np.broadcast_to((f_centre < 0)[:, None, None], (n_shapes, len(dirs_c), 1)),
                              f_scan < 0], axis=2)
     exits = inside[..., :-1] & ~inside[..., 1:]  # (S, Nc, K): exit between sample j and j+1
@@ -810,7 +811,7 @@ def _star_solve(
     flo, fhi = np.take_along_axis(f_full, j, 2)[..., 0], np.take_along_axis(f_full, j + 1, 2)[..., 0]
     has_exit = n_exits > 0
 
-    # 2. Coarse refinement inside the bracket (regula falsi from both ends, bisection safeguard).
+    # 2. Coarse refinement inside the bracket (secant from the bracket ends, bisection safeguard).
     sep = config.star_min_separation_m
     rays = _Rays.start(np.where(has_exit, hi, exit_c[None]), np.where(has_exit, fhi, -1.0), min_separation_m=sep)
     rays.lo, rays.hi = np.where(has_exit, lo, np.nan), np.where(has_exit, hi, np.nan)
@@ -1024,9 +1025,10 @@ def mesh_sdf_batch(
     Why ``star`` is fast: the decoder costs a fixed ≈3.7 MFLOP per query and already runs at the CPU's GEMM
     limit, so only fewer queries help. A tuber is star-shaped about its centroid (near the cube centre in
     the decoder's canonical frame), so its surface is one radius per direction: 26 coarse rays are scanned
-    end to end (8 samples each; this brackets the surface and counts crossings), refined by 4 bracketed
-    secant steps, and their smooth interpolation warm-starts 110 fine rays on a Lebedev rule, which converge
-    in 2-3 secant steps. That is about 640-800 queries per shape (the 20³ grid: 8,000), the volume is the
+    end to end (8 samples each, with the centre in the same call; this brackets the surface and counts
+    crossings), refined by 2 bracketed secant steps, and their smooth interpolation warm-starts 110 fine rays
+    on a Lebedev rule, which converge in 2-3 chord/secant steps. That is about 520-650 queries per shape in
+    6-8 SDF calls (the 20³ grid: 8,000; measured on the shipped decoder's test latents), the volume is the
     Lebedev quadrature ⅓ Σ wᵢ rᵢ³, and the mesh (an icosphere carrying the interpolated radii) is watertight
     by construction. Where a ray crosses the surface more than once or grazes it (:class:`StarReport`), the
     result says so, and beyond ``star_max_suspect_fraction`` the grid mesher ``star_fallback`` is used.

@@ -299,7 +299,7 @@ def test_star_is_exact_on_the_ellipsoid_with_a_tenth_of_the_grid_queries():
     for fn in (ellipsoid, clamped(ellipsoid)):
         res = mesh_sdf(Counting(fn), config=STAR)
         assert res.ok and res.watertight and is_watertight(res.mesh)
-        assert res.n_queries <= 800  # the 20^3 grid: 8,000; measured 633
+        assert res.n_queries <= 800  # the 20^3 grid: 8,000; measured 577
         assert abs(rel_err(mesh_volume_ml(res.mesh), ELLIPSOID_ML)) < 0.002  # measured -0.01 %
         assert res.star.star_shaped and res.star.fallback == ""
         # The mesh encloses exactly the Lebedev quadrature volume that is reported.
@@ -373,7 +373,7 @@ def test_star_batch_matches_single_shapes_and_batches_the_rays():
         return np.clip(np.linalg.norm(p.astype(np.float64), axis=1) - r, -0.01, 0.01)
 
     results = mesh_sdf_batch(batch_fn, 3, config=STAR)
-    assert len(calls) <= 14  # centre, scan, 4 coarse steps, at most 6 fine steps, whatever the shape count
+    assert len(calls) <= 9  # centre + scan, 2 coarse steps, at most 6 fine steps, whatever the shape count
     for r, res in zip(radii, results):
         single = mesh_sdf(clamped(sphere(r)), config=STAR)
         assert res.ok and res.n_queries == single.n_queries
