@@ -25,6 +25,10 @@ COMMANDS: dict[str, tuple[str, str]] = {
 }
 
 
+# Commands whose rerun picks up where an interrupted run stopped.
+RESUMABLE = frozenset({"evaluate", "train-decoder", "train-encoder"})
+
+
 def _usage() -> str:
     width = max(len(name) for name in COMMANDS)
     lines = ["usage: corepp COMMAND [options]   (corepp COMMAND --help for its options)", "", "commands:"]
@@ -49,6 +53,22 @@ def main(argv: list[str] | None = None) -> int:
     except CoreppError as err:
         print(f"corepp {name}: error: {err}", file=sys.stderr)
         return 1
+    except OSError as err:
+        # The file system said no (read-only, full, a link loop in a dataset): one line naming the file.
+        print(f"corepp {name}: error: {_os_error(err)}", file=sys.stderr)
+        return 1
+    except KeyboardInterrupt:
+        # Results are written row by row (evaluate) or checkpointed (training): what finished is kept.
+        hint = "; rerun to resume" if name in RESUMABLE else ""
+        print(f"corepp {name}: interrupted{hint}", file=sys.stderr)
+        return 130
+
+
+def _os_error(err: OSError) -> str:
+    """``<file>: <reason>`` of an OSError (both files for a rename), without Python's ``[Errno N]``."""
+    reason = err.strerror or str(err)
+    files = [f for f in (err.filename, err.filename2) if f is not None]
+    return f"{' -> '.join(str(f) for f in files)}: {reason}" if files else reason
 
 
 if __name__ == "__main__":  # pragma: no cover

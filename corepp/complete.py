@@ -17,7 +17,6 @@ for bad frames: the :class:`Completion` carries ``status="failed"`` and the reas
 
 from __future__ import annotations
 
-import argparse
 import math
 import time
 from dataclasses import dataclass, field, replace
@@ -142,7 +141,7 @@ class Completer:
     Args:
         config: Method, mesher, precision, device.
         decoder_path, encoder_path, baseline_path: Weights (path stems without suffix); default: the shipped
-            ones in ``assets/`` (see :func:`corepp.weights.default_paths`).
+            ones in ``corepp/assets/`` (see :func:`corepp.weights.default_paths`).
     """
 
     def __init__(
@@ -248,6 +247,7 @@ class Completer:
 
     def complete_batch(self, items: Sequence[Frame | tuple[FrameImages, Intrinsics]]) -> list[Completion]:
         """Complete many frames; the encoder runs once on the whole batch, the mesher per frame."""
+        from corepp.checks import implausible_frame
         from corepp.preprocess import preprocess_frame
 
         method = self.config.method
@@ -257,6 +257,10 @@ class Completer:
         for i, inp in enumerate(inputs):
             if inp.error:
                 results[i].reason = inp.error
+                continue
+            implausible = implausible_frame(inp.images.mask, inp.images.depth_mm)
+            if implausible:  # preprocessing would accept it and every method return a confident wrong volume
+                results[i].reason = implausible
                 continue
             t = time.perf_counter()
             try:
@@ -354,8 +358,9 @@ def with_method(config: CompleterConfig, method: Method) -> CompleterConfig:
 def cli_main(argv: list[str]) -> int:
     """``corepp complete FRAME_RGB.png | --data DIR --tuber ID``: print the volume and write the mesh."""
     from corepp import data
+    from corepp.checks import ArgumentParser, check_output_dir
 
-    p = argparse.ArgumentParser(prog="corepp complete", description=cli_main.__doc__)
+    p = ArgumentParser(prog="corepp complete", description=cli_main.__doc__)
     p.add_argument("rgb", nargs="?", type=Path, help="an <id>_rgb_<NNN>.png of a dataset in the public layout")
     p.add_argument("--data", type=Path, help="dataset root (with --tuber)")
     p.add_argument("--tuber", help="complete every frame of this tuber")
@@ -368,7 +373,9 @@ def cli_main(argv: list[str]) -> int:
     p.add_argument("--belt-depth-mm", type=float, default=None,
                    help="belt depth for belt-relative depth normalisation where the frame shows no belt (default: estimated)")
     a = p.parse_args(argv)
+    # Inputs and the output folder are checked before the models load, so a bad --out costs no computation.
     frames = _frames_for_cli(a, data)
+    check_output_dir(a.out)
     completer = Completer(CompleterConfig(method=a.method, meshing=a.meshing, dtype=a.dtype, belt_depth_mm=a.belt_depth_mm))
     a.out.mkdir(parents=True, exist_ok=True)
     failed = 0
@@ -382,8 +389,10 @@ def cli_main(argv: list[str]) -> int:
             path = a.out / f"{frame.name}_{a.method}.ply"
             r.mesh.export(path)
             line += f"  mesh {path}"
+        # Warnings (a tuber cut by the image border under-reports its volume) stay on the result's line.
+        line += "".join(f"  WARNING: {w}" for w in r.warnings)
         print(line)
-    return 1 if failed == len(frames) else 0
+    return 1 if failed else 0
 
 
 def _frames_for_cli(a, data) -> list[Frame]:
@@ -393,8 +402,18 @@ def _frames_for_cli(a, data) -> list[Frame]:
         m = layout.RGB_PATTERN.match(a.rgb.name)
         if not m:
             raise CoreppError("expected a file named <id>_rgb_<NNN>.png", path=a.rgb)
-        root = a.rgb.resolve().parents[3]
-        ds = data.open_dataset(root)
+        if not a.rgb.is_file():
+            raise CoreppError("file does not exist" if not a.rgb.exists() else "is not a file", path=a.rgb)
+        parents = a.rgb.resolve().parents
+        layout_hint = "expected it at <dataset>/1_rgbd/1_image/<id>/<id>_rgb_<NNN>.png"
+        if len(parents) < 4:
+            raise CoreppError(f"not inside a dataset: {layout_hint}", path=a.rgb)
+        root = parents[3]
+        try:
+            ds = data.open_dataset(root)
+        except CoreppError as err:  # the layout message lists every expected path: keep its first line only
+            first = str(err).splitlines()[0]
+            raise CoreppError(f"not inside a dataset ({layout_hint}; {first})", path=a.rgb) from err
         frames = [f for f in ds.frames(tuber_id=m["id"]) if f.frame_key == m["key"]]
         if not frames:
             raise CoreppError(f"frame {m['key']} of tuber {m['id']} is not in the dataset at {root}", path=a.rgb)

@@ -18,10 +18,10 @@ reference implementation records before silently dropping such frames).
 
 from __future__ import annotations
 
-import argparse
 import json
 import math
 import os
+import signal
 import time
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
@@ -32,6 +32,7 @@ import pandas as pd
 from tqdm import tqdm
 
 from corepp.accel import resolve_dtype
+from corepp.checks import ArgumentParser, check_output_dir, non_negative_int, positive_int
 from corepp.complete import METHODS, STAGES, Completer, CompleterConfig
 from corepp.errors import CoreppError
 from corepp.models import default_device
@@ -98,6 +99,17 @@ class EvaluateConfig:
     workers: int = 1
     belt_depth_mm: float | None = None
 
+    def __post_init__(self) -> None:
+        # Checked here, not only by the CLI: chamfer_points=0 used to fail every row's metrics one by one.
+        at_least = {"chamfer_points": 1, "reconstruct_iterations": 1, "reconstruct_points": 1, "workers": 1,
+                    "deepsdf_frames_per_tuber": 0, "deepsdf_max_tubers": 0}
+        for name, low in at_least.items():
+            value = getattr(self, name)
+            if not isinstance(value, int) or value < low:
+                raise CoreppError(f"{name} must be an integer >= {low}, got {value!r}")
+        if not (math.isfinite(self.threshold_mm) and self.threshold_mm > 0):
+            raise CoreppError(f"threshold_mm must be > 0, got {self.threshold_mm}")
+
 
 @dataclass
 class _Job:
@@ -154,6 +166,8 @@ def _init_worker(config: EvaluateConfig, paths: dict, tubers: dict[str, Tuber]) 
     import torch
 
     global _WORKER, _WORKER_TUBERS
+    # Ctrl-C reaches the whole process group: the parent stops the pool; workers must not print tracebacks.
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
     torch.set_num_threads(1)
     _WORKER = _Evaluator(config, paths)
     _WORKER_TUBERS = tubers
@@ -197,27 +211,41 @@ def evaluate(
     config: EvaluateConfig = EvaluateConfig(),
     model_paths: dict | None = None,
     progress: bool = True,
+    restart: bool = False,
 ) -> pd.DataFrame:
     """Evaluate ``config.methods`` on every frame of ``tubers`` and write the tables to ``out_dir``.
 
-    Resumable: rows already in ``out_dir/rows.jsonl`` (same frame and method) are reused.
+    Resumable: rows already in ``out_dir/rows.jsonl`` (same frame and method) are reused, but only when
+    ``out_dir/config.json`` says they were made with the same settings and weights (methods may differ:
+    rows are per method); otherwise this raises, and ``restart=True`` discards the old results instead.
+    A line cut by an interrupted run is removed from the file (and recomputed).
 
     Returns:
         The wide per-frame table.
+
+    Raises:
+        CoreppError: Unknown method, no frames, ``out_dir`` not writable, or results from other settings.
     """
     out_dir = Path(out_dir)
-    out_dir.mkdir(parents=True, exist_ok=True)
     for m in config.methods:
         if m not in METHODS:
             raise CoreppError(f"unknown method {m!r}; choose from {', '.join(METHODS)}")
-    # "auto" is resolved here, once, so config.json says which precision ran and every worker uses it.
-    config = replace(config, dtype=resolve_dtype(config.dtype, default_device()))
-    (out_dir / "config.json").write_text(json.dumps(asdict(config), indent=1))
     tuber_by_id = {t.tuber_id: t for t in tubers}
     frames = [f for t in tubers for f in t.frames]
     if not frames:
         raise CoreppError("no frames to evaluate", path=out_dir)
+    check_output_dir(out_dir)
+    # "auto" is resolved here, once, so config.json says which precision ran and every worker uses it.
+    config = replace(config, dtype=resolve_dtype(config.dtype, default_device()))
+    paths = model_paths or {}
+    stored = {**asdict(config), "weights": weights_identity(config.methods, paths)}
     rows_path = out_dir / "rows.jsonl"
+    if restart:
+        _discard_results(out_dir)
+    else:
+        _check_resumable(out_dir, stored)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    (out_dir / CONFIG_JSON).write_text(json.dumps(stored, indent=1))
     done = _read_rows(rows_path)
     done_keys = {(r["frame"], r["method"]) for r in done}
     height = frames[0].intrinsics.height
@@ -228,28 +256,29 @@ def evaluate(
         todo = [m for m in config.methods if (f.name, m) not in done_keys and (m != "deepsdf" or f.name in deepsdf_names)]
         if todo:
             jobs.append(_Job(f, todo))
-    paths = model_paths or {}
     bar = tqdm(total=len(jobs), desc="evaluating", unit="frame", disable=not progress)
-    with rows_path.open("a") as sink:
-        def emit(rows: list[dict]) -> None:
-            for row in rows:
-                sink.write(json.dumps(row) + "\n")
-            sink.flush()
-            done.extend(rows)
-            bar.update(1)
+    try:
+        with rows_path.open("a") as sink:
+            def emit(rows: list[dict]) -> None:
+                # One write per frame: an interrupt lands between frames, never inside a row.
+                sink.write("".join(json.dumps(row) + "\n" for row in rows))
+                sink.flush()
+                done.extend(rows)
+                bar.update(1)
 
-        if config.workers > 1 and len(jobs) > 1:
-            import multiprocessing as mp
+            if config.workers > 1 and len(jobs) > 1:
+                import multiprocessing as mp
 
-            ctx = mp.get_context("spawn")
-            with ctx.Pool(config.workers, initializer=_init_worker, initargs=(config, paths, tuber_by_id)) as pool:
-                for rows in pool.imap(_run_job, jobs, chunksize=1):
-                    emit(rows)
-        elif jobs:
-            ev = _Evaluator(config, paths)
-            for job in jobs:
-                emit(ev.rows(job.frame, tuber_by_id[job.frame.tuber_id], job.methods))
-    bar.close()
+                ctx = mp.get_context("spawn")
+                with ctx.Pool(config.workers, initializer=_init_worker, initargs=(config, paths, tuber_by_id)) as pool:
+                    for rows in pool.imap(_run_job, jobs, chunksize=1):
+                        emit(rows)
+            elif jobs:
+                ev = _Evaluator(config, paths)
+                for job in jobs:
+                    emit(ev.rows(job.frame, tuber_by_id[job.frame.tuber_id], job.methods))
+    finally:
+        bar.close()
     shape = {t.tuber_id: tuber_shape_factors(t) for t in tubers}
     table = frame_table(frames, tuber_by_id, done, config.methods, shape)
     table.to_parquet(out_dir / "frames.parquet", index=False)
@@ -258,18 +287,100 @@ def evaluate(
     return table
 
 
+CONFIG_JSON = "config.json"
+# Settings that do not change a row: the methods (rows are per method) and the number of workers.
+_RESUME_IGNORES = ("methods", "workers")
+
+
+def weights_identity(methods: Sequence[str], model_paths: dict) -> dict[str, dict[str, str]]:
+    """method -> {role: sha256} of the weights it would load (from the manifests; the baseline's file hash).
+
+    Stored in config.json so a rerun with other weights (``COREPP_ASSETS``, retrained assets) does not
+    silently reuse rows of the old ones. An unreadable file is recorded as such; loading it reports why.
+    """
+    import hashlib
+
+    from corepp import weights
+
+    defaults = weights.default_paths()
+    out: dict[str, dict[str, str]] = {}
+    for m in methods:
+        given = model_paths.get(m, {})
+        roles: dict[str, Path] = {}
+        if m == "linear":
+            roles["baseline"] = Path(given.get("baseline_path") or weights.assets_dir() / "baseline.json")
+        else:
+            roles["decoder"] = Path(given.get("decoder_path") or defaults["decoder"])
+            if m in ("corepp", "core"):
+                roles["encoder"] = Path(given.get("encoder_path") or defaults[f"encoder_{m}"])
+        ids: dict[str, str] = {}
+        for role, path in roles.items():
+            try:
+                ids[role] = (hashlib.sha256(path.read_bytes()).hexdigest() if role == "baseline"
+                             else str(weights.read_manifest(path)["sha256"]))
+            except (CoreppError, OSError):
+                ids[role] = "unreadable"
+        out[m] = ids
+    return out
+
+
+def _check_resumable(out_dir: Path, stored: dict) -> None:
+    """Refuse to mix rows made with other settings or weights into this run's tables (one line)."""
+    rows_path, config_path = out_dir / "rows.jsonl", out_dir / CONFIG_JSON
+    if not rows_path.is_file() or rows_path.stat().st_size == 0:
+        return
+    hint = "use another --out, or --restart to discard them"
+    try:
+        old = json.loads(config_path.read_text())
+    except FileNotFoundError:
+        raise CoreppError(f"rows.jsonl holds results but {CONFIG_JSON} is missing, so their settings are "
+                          f"unknown: {hint}", path=out_dir) from None
+    except (OSError, ValueError) as err:
+        raise CoreppError(f"cannot read the stored settings ({err}): {hint}", path=config_path) from err
+    new = json.loads(json.dumps(stored))  # tuples -> lists, as stored
+    diffs = [f"{k}={old.get(k)!r}, now {new.get(k)!r}" for k in new
+             if k not in _RESUME_IGNORES and k != "weights" and old.get(k) != new.get(k)]
+    old_w, new_w = old.get("weights"), new["weights"]
+    if isinstance(old_w, dict):
+        diffs += [f"{m} weights differ" for m in new_w if m in old_w and old_w[m] != new_w[m]]
+    if diffs:
+        raise CoreppError(f"the results here were made with other settings ({'; '.join(diffs)}): {hint}",
+                          path=config_path)
+
+
+def _discard_results(out_dir: Path) -> None:
+    """Remove what :func:`evaluate` wrote in ``out_dir`` (and nothing else) for ``--restart``."""
+    for path in (out_dir / "rows.jsonl", out_dir / CONFIG_JSON, out_dir / "frames.parquet", out_dir / "frames.csv",
+                 out_dir / "summary.md", *out_dir.glob("summary_*.csv")):
+        path.unlink(missing_ok=True)
+
+
 def _read_rows(path: Path) -> list[dict]:
+    """The rows of ``rows.jsonl``. A line cut by an interrupted run is removed from the file (so the next
+    row does not get glued onto it) and its frame recomputed."""
     if not path.exists():
         return []
-    rows = []
-    for i, line in enumerate(path.read_text().splitlines()):
+    text = path.read_text()
+    rows, kept, cut = [], [], 0
+    for line in text.splitlines():
         if not line.strip():
             continue
         try:
-            rows.append(json.loads(line))
+            row = json.loads(line)
         except json.JSONDecodeError:
-            # A line cut by an interrupted run: drop it (it will be recomputed) but say so.
-            tqdm.write(f"note: {path}:{i + 1} is incomplete and will be recomputed")
+            cut += 1
+            continue
+        if not isinstance(row, dict) or "frame" not in row or "method" not in row:
+            cut += 1
+            continue
+        rows.append(row)
+        kept.append(line)
+    if cut or (text and not text.endswith("\n")):
+        tmp = path.with_name(path.name + ".tmp")
+        tmp.write_text("".join(line + "\n" for line in kept))
+        os.replace(tmp, path)
+        if cut:
+            tqdm.write(f"note: {path}: removed {cut} incomplete line(s); their frames will be recomputed")
     return rows
 
 
@@ -310,23 +421,30 @@ def _group_stats(df: pd.DataFrame, m: str) -> dict:
     """Accuracy and time of method ``m`` over the frames of ``df`` (skipped frames are not counted)."""
     status = df.get(f"{m}_status", pd.Series(["skipped"] * len(df), index=df.index))
     ran = df[status != "skipped"]
-    ok = ran[ran[f"{m}_status"] == "ok"] if len(ran) else ran
+    ok_all = ran[ran[f"{m}_status"] == "ok"] if len(ran) else ran
+    # A frame without a ground-truth volume has no error: it counts in n (and in the times) but in no
+    # accuracy number, so it can neither read as error 0 nor turn a whole RMSE into NaN.
+    has_gt = ran["true_volume_ml"].notna() if len(ran) else pd.Series([], dtype=bool)
+    scored = ran[has_gt]
+    ok = scored[scored[f"{m}_status"] == "ok"] if len(scored) else scored
     n, n_ok = len(ran), len(ok)
     err = ok[f"{m}_error_ml"].to_numpy(dtype=float) if n_ok else np.zeros(0)
-    err_zero = np.concatenate([err, -ran.loc[ran[f"{m}_status"] != "ok", "true_volume_ml"].to_numpy(dtype=float)]) if n else err
-    def mean(col: str) -> float:
-        return float(np.nanmean(ok[col].to_numpy(dtype=float))) if n_ok and col in ok and ok[col].notna().any() else math.nan
+    failed_true = scored.loc[scored[f"{m}_status"] != "ok", "true_volume_ml"].to_numpy(dtype=float) if len(scored) else np.zeros(0)
+    err_zero = np.concatenate([err, -failed_true])
+    def mean(col: str) -> float:  # surface metrics and times: every successful frame (no volume needed)
+        return (float(np.nanmean(ok_all[col].to_numpy(dtype=float)))
+                if len(ok_all) and col in ok_all and ok_all[col].notna().any() else math.nan)
     return {
-        "n": n, "n_failed": n - n_ok,
+        "n": n, "n_failed": n - len(ok_all), "n_no_gt": n - len(scored),
         "rmse_ml": float(np.sqrt(np.mean(err**2))) if n_ok else math.nan,
-        "rmse_failed_as_zero_ml": float(np.sqrt(np.mean(err_zero**2))) if n else math.nan,
+        "rmse_failed_as_zero_ml": float(np.sqrt(np.mean(err_zero**2))) if len(err_zero) else math.nan,
         "bias_ml": float(np.mean(err)) if n_ok else math.nan,
         "mae_ml": float(np.mean(np.abs(err))) if n_ok else math.nan,
         "mean_abs_rel_error_pct": float(np.mean(np.abs(ok[f"{m}_rel_error_pct"]))) if n_ok else math.nan,
         "chamfer_mm": mean(f"{m}_chamfer_mm"), "precision_pct": mean(f"{m}_precision"),
         "recall_pct": mean(f"{m}_recall"), "fscore_pct": mean(f"{m}_fscore"),
         "time_ms": mean(f"{m}_total_ms"),
-        "time_p90_ms": float(np.nanpercentile(ok[f"{m}_total_ms"], 90)) if n_ok else math.nan,
+        "time_p90_ms": float(np.nanpercentile(ok_all[f"{m}_total_ms"], 90)) if len(ok_all) else math.nan,
     }
 
 
@@ -401,7 +519,7 @@ def cli_main(argv: list[str]) -> int:
     """``corepp evaluate --data DIR --split test --out RESULTS``."""
     from corepp.data import open_dataset
 
-    p = argparse.ArgumentParser(prog="corepp evaluate", description=cli_main.__doc__)
+    p = ArgumentParser(prog="corepp evaluate", description=cli_main.__doc__)
     p.add_argument("--data", type=Path, required=True)
     p.add_argument("--split", default="test")
     p.add_argument("--out", type=Path, required=True)
@@ -410,16 +528,20 @@ def cli_main(argv: list[str]) -> int:
                    help="mesher of the neural methods (default adaptive; 'paper' = hull for CoRe++, mcubes for CoRe)")
     p.add_argument("--dtype", default="float32", choices=["float32", "bfloat16", "auto"],
                    help="network precision; auto = bfloat16 only where this machine computes it natively")
-    p.add_argument("--chamfer-points", type=int, default=1_000_000)
-    p.add_argument("--deepsdf-frames-per-tuber", type=int, default=1)
-    p.add_argument("--deepsdf-max-tubers", type=int, default=0, help="run DeepSDF on at most N tubers (0 = all)")
-    p.add_argument("--reconstruct-iterations", type=int, default=800)
-    p.add_argument("--reconstruct-points", type=int, default=8192)
-    p.add_argument("--workers", type=int, default=1)
+    p.add_argument("--chamfer-points", type=positive_int, default=EvaluateConfig.chamfer_points)
+    p.add_argument("--deepsdf-frames-per-tuber", type=non_negative_int, default=EvaluateConfig.deepsdf_frames_per_tuber)
+    p.add_argument("--deepsdf-max-tubers", type=non_negative_int, default=EvaluateConfig.deepsdf_max_tubers,
+                   help="run DeepSDF on at most N tubers (0 = all)")
+    p.add_argument("--reconstruct-iterations", type=positive_int, default=EvaluateConfig.reconstruct_iterations)
+    p.add_argument("--reconstruct-points", type=positive_int, default=EvaluateConfig.reconstruct_points)
+    p.add_argument("--workers", type=positive_int, default=EvaluateConfig.workers)
     p.add_argument("--belt-depth-mm", type=float, default=None,
                    help="belt depth for belt-relative depth normalisation where frames show no belt (default: estimated)")
-    p.add_argument("--tubers", type=int, default=0, help="evaluate only the first N tubers (0 = all)")
+    p.add_argument("--tubers", type=non_negative_int, default=0, help="evaluate only the first N tubers (0 = all)")
+    p.add_argument("--restart", action="store_true",
+                   help="discard results in --out made with other settings and start a new table")
     a = p.parse_args(argv)
+    check_output_dir(a.out)  # before the dataset is listed or any model loads
     config = EvaluateConfig(methods=tuple(m.strip() for m in a.methods.split(",") if m.strip()), meshing=a.meshing,
                             dtype=a.dtype, chamfer_points=a.chamfer_points,
                             deepsdf_frames_per_tuber=a.deepsdf_frames_per_tuber, deepsdf_max_tubers=a.deepsdf_max_tubers,
@@ -430,7 +552,7 @@ def cli_main(argv: list[str]) -> int:
     if a.tubers:
         tubers = tubers[: a.tubers]
     t0 = time.perf_counter()
-    evaluate(tubers, a.out, config=config)
+    evaluate(tubers, a.out, config=config, restart=a.restart)
     print((a.out / "summary.md").read_text())
     print(f"evaluated in {time.perf_counter() - t0:.0f} s; tables in {a.out}")
     return 0

@@ -20,6 +20,7 @@ from __future__ import annotations
 import hashlib
 import json
 import os
+from importlib import resources
 from pathlib import Path
 from typing import Any, Mapping
 
@@ -50,11 +51,15 @@ _TENSORS_KIND = "tensors"
 
 
 def assets_dir() -> Path:
-    """Folder of the bundled model weights: ``$COREPP_ASSETS`` if set, else the repository's ``assets/``."""
+    """Folder of the bundled model weights: ``$COREPP_ASSETS`` if set, else ``corepp/assets/`` in the package.
+
+    The weights are package data (not a folder beside the repository), so a ``pip install .`` or a wheel
+    carries them and ``corepp complete`` works from any directory.
+    """
     env = os.environ.get("COREPP_ASSETS")
     if env:
         return Path(env).expanduser()
-    return Path(__file__).resolve().parents[1] / "assets"
+    return Path(str(resources.files("corepp").joinpath("assets")))
 
 
 def default_paths() -> dict[str, Path]:
@@ -200,6 +205,13 @@ def _read_checked(path: str | Path) -> tuple[dict[str, torch.Tensor], dict[str, 
     got = {k: list(v.shape) for k, v in tensors.items()}
     if expected != got:
         raise CoreppError(f"tensors do not match the manifest: {_shape_diff(expected, got)}", path=st_path)
+    # A sha256 only proves the file is the one the manifest describes; weights saved from a diverged run
+    # carry NaNs that would otherwise surface only after a full fit, as "sdf_fn returned NaN".
+    bad = {k: int((~torch.isfinite(v)).sum()) for k, v in tensors.items() if v.is_floating_point()}
+    bad = {k: n for k, n in bad.items() if n}
+    if bad:
+        listed = ", ".join(f"{k} ({n} of {tensors[k].numel()})" for k, n in sorted(bad.items())[:3])
+        raise CoreppError(f"weights hold NaN or infinite values: {listed}", path=st_path)
     tensors = {k: v.float() if v.is_floating_point() else v for k, v in tensors.items()}
     return tensors, manifest
 

@@ -112,7 +112,7 @@ def test_extra_tensors_round_trip(tmp_path: Path) -> None:
 
 def test_assets_dir_and_default_paths(monkeypatch: pytest.MonkeyPatch, tmp_path: Path) -> None:
     monkeypatch.delenv("COREPP_ASSETS", raising=False)
-    assert assets_dir() == Path(__file__).resolve().parents[1] / "assets"
+    assert assets_dir() == Path(__file__).resolve().parents[1] / "corepp" / "assets"
     monkeypatch.setenv("COREPP_ASSETS", str(tmp_path))
     paths = default_paths()
     assert paths["decoder"] == tmp_path / "decoder"

@@ -8,6 +8,7 @@ from pathlib import Path
 
 import numpy as np
 
+from corepp.checks import ArgumentParser, non_negative_float, non_negative_int, positive_int
 from corepp.errors import CoreppError
 
 
@@ -19,7 +20,7 @@ def _threads(n: int | None) -> None:
 
 
 def _common(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: torch's choice)")
+    p.add_argument("--threads", type=positive_int, default=None, help="torch CPU threads (default: torch's choice)")
     p.add_argument("--seed", type=int, default=None, help="override the preset's seed")
 
 
@@ -50,13 +51,13 @@ def train_decoder_main(argv: list[str]) -> int:
     from corepp.train.config import DECODER_PRESETS, decoder_preset
     from corepp.train.decoder import train_decoder
 
-    p = argparse.ArgumentParser(prog="corepp train-decoder", description=train_decoder_main.__doc__)
+    p = ArgumentParser(prog="corepp train-decoder", description=train_decoder_main.__doc__)
     p.add_argument("--data", type=Path, required=True, help="dataset root (public or re-organised layout)")
     p.add_argument("--out", type=Path, required=True, help="run folder (checkpoint, history, exported weights); rerun to resume")
     p.add_argument("--preset", default="cpu", choices=sorted(DECODER_PRESETS), help="schedule (default: cpu; 'paper' = 1001 epochs)")
-    p.add_argument("--epochs", type=int, default=None)
-    p.add_argument("--latent-size", type=int, default=None)
-    p.add_argument("--augment-copies", type=int, default=None)
+    p.add_argument("--epochs", type=positive_int, default=None)
+    p.add_argument("--latent-size", type=positive_int, default=None)
+    p.add_argument("--augment-copies", type=non_negative_int, default=None)
     p.add_argument("--cache", type=Path, default=None, help="SDF sample cache folder (default RUN/sdf_cache)")
     _training(p)
     a = p.parse_args(argv)
@@ -79,18 +80,18 @@ def train_encoder_main(argv: list[str]) -> int:
     from corepp.train.config import ENCODER_PRESETS, encoder_preset
     from corepp.train.encoder import train_encoder
 
-    p = argparse.ArgumentParser(prog="corepp train-encoder", description=train_encoder_main.__doc__)
+    p = ArgumentParser(prog="corepp train-encoder", description=train_encoder_main.__doc__)
     p.add_argument("--data", type=Path, required=True)
     p.add_argument("--arch", choices=["corepp", "core"], default="corepp")
     p.add_argument("--decoder", type=Path, required=True, help="decoder weights (path without .safetensors)")
     p.add_argument("--latents", type=Path, required=True, help="training latents written by train-decoder")
     p.add_argument("--out", type=Path, required=True)
     p.add_argument("--preset", default="cpu", choices=sorted(ENCODER_PRESETS))
-    p.add_argument("--epochs", type=int, default=None)
-    p.add_argument("--frames-per-tuber", type=int, default=None)
+    p.add_argument("--epochs", type=positive_int, default=None)
+    p.add_argument("--frames-per-tuber", type=positive_int, default=None)
     p.add_argument("--loss", choices=["mse", "l1"], default=None,
                    help="ablation: latent loss (default: MSE for corepp, L1 for core)")
-    p.add_argument("--w-contrastive", type=float, default=None,
+    p.add_argument("--w-contrastive", type=non_negative_float, default=None,
                    help="ablation: weight of the contrastive term (default: 0.05 for corepp, 0 for core)")
     p.add_argument("--contrastive", choices=["sum", "mean"], default=None,
                    help="contrastive term summed over the batch's pairs (the paper) or averaged (default: the preset's)")
@@ -125,12 +126,12 @@ def reconstruct_main(argv: list[str]) -> int:
     from corepp.meshing import QueryCube
     from corepp.train.shapes import cached_samples, sample_config, training_meshes
 
-    p = argparse.ArgumentParser(prog="corepp reconstruct", description=reconstruct_main.__doc__)
+    p = ArgumentParser(prog="corepp reconstruct", description=reconstruct_main.__doc__)
     p.add_argument("--data", type=Path, required=True)
     p.add_argument("--split", default="val")
     p.add_argument("--decoder", type=Path, default=None, help="default: the shipped decoder")
     p.add_argument("--out", type=Path, required=True, help="latents file to write (safetensors + manifest)")
-    p.add_argument("--iterations", type=int, default=800)
+    p.add_argument("--iterations", type=positive_int, default=800)
     p.add_argument("--cache", type=Path, default=None)
     _common(p)
     a = p.parse_args(argv)
@@ -161,26 +162,30 @@ def complete_cloud_main(argv: list[str]) -> int:
     import trimesh
 
     from corepp import weights
+    from corepp.checks import check_output_file
     from corepp.data import load_partial_cloud
     from corepp.complete import decoder_clamp_m
     from corepp.meshing import MeshingConfig, QueryCube, mesh_sdf
     from corepp.metrics import mesh_volume_ml
     from corepp.models import decoder_sdf
     from corepp.train.config import ReconstructConfig
-    from corepp.train.reconstruct import reconstruct_from_partial
+    from corepp.train.reconstruct import check_partial_cloud, reconstruct_from_partial
 
-    p = argparse.ArgumentParser(prog="corepp complete-cloud", description=complete_cloud_main.__doc__)
+    p = ArgumentParser(prog="corepp complete-cloud", description=complete_cloud_main.__doc__)
     p.add_argument("cloud", type=Path, help="partial cloud PLY in camera coordinates (metres), e.g. <id>_pcd_NNN.ply")
     p.add_argument("--decoder", type=Path, default=None)
     p.add_argument("--out", type=Path, default=None, help="mesh to write (default: FILE_completed.ply)")
-    p.add_argument("--iterations", type=int, default=800)
+    p.add_argument("--iterations", type=positive_int, default=800)
     p.add_argument("--meshing", choices=["hull", "mcubes", "adaptive"], default="adaptive")
     p.add_argument("--camera-frame", action="store_true", help="write the mesh in camera coordinates (default: mesh frame)")
     _common(p)
     a = p.parse_args(argv)
     _threads(a.threads)
-    decoder, manifest = weights.load_model(a.decoder or weights.default_paths()["decoder"], expect_architecture="deepsdf-decoder")
+    # Output path and cloud first: a bad one must fail before the decoder loads and the fit runs.
+    out = check_output_file(a.out or a.cloud.with_name(a.cloud.stem + "_completed.ply"))
     points_m, _ = load_partial_cloud(a.cloud)
+    check_partial_cloud(points_m, path=a.cloud)
+    decoder, manifest = weights.load_model(a.decoder or weights.default_paths()["decoder"], expect_architecture="deepsdf-decoder")
     fit = reconstruct_from_partial(decoder, points_m, config=ReconstructConfig(iterations=a.iterations, lr_decay_at=a.iterations // 2),
                                    show_progress=True)
     cube = QueryCube.from_dict(manifest["query_cube"])
@@ -194,14 +199,13 @@ def complete_cloud_main(argv: list[str]) -> int:
     mesh: trimesh.Trimesh = res.mesh.copy()
     if a.camera_frame:
         mesh.apply_transform(fit.pose_mesh_to_camera)
-    out = a.out or a.cloud.with_name(a.cloud.stem + "_completed.ply")
     mesh.export(out)
     print(f"volume_ml {mesh_volume_ml(res.mesh):.1f}  mesh {out}")
     return 0
 
 
 def fit_baseline_main(argv: list[str]) -> int:
-    """``corepp fit-baseline --data DIR --out assets/baseline.json``: the oriented-box linear regression.
+    """``corepp fit-baseline --data DIR --out corepp/assets/baseline.json``: the oriented-box linear regression.
 
     Fitted on the train + val frames (as in the paper), on the partial cloud after the same preprocessing
     (histogram depth filter + mask) the networks see. Frames that fail preprocessing are listed, not dropped
@@ -212,7 +216,7 @@ def fit_baseline_main(argv: list[str]) -> int:
     from corepp.preprocess import PreprocessConfig, preprocess_frame
     from tqdm import tqdm
 
-    p = argparse.ArgumentParser(prog="corepp fit-baseline", description=fit_baseline_main.__doc__)
+    p = ArgumentParser(prog="corepp fit-baseline", description=fit_baseline_main.__doc__)
     p.add_argument("--data", type=Path, required=True)
     p.add_argument("--out", type=Path, required=True)
     p.add_argument("--splits", default="train,val")

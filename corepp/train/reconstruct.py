@@ -17,6 +17,7 @@ from __future__ import annotations
 import math
 from contextlib import contextmanager
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Iterator
 
 import numpy as np
@@ -49,6 +50,35 @@ def frozen(decoder: torch.nn.Module) -> Iterator[torch.device]:
         decoder.train(was_training)
 
 
+# A tuber's partial cloud spans a few centimetres (largest tubers ~0.15 m); a whole belt frame at 0.5 m about
+# 0.6 m. A cloud wider than this is not in metres (millimetres give ~50 "m") or not one tuber.
+MAX_CLOUD_EXTENT_M = 1.0
+MIN_CLOUD_POINTS = 10
+
+
+def _check_iterations(config: ReconstructConfig) -> None:
+    """A fit of 0 iterations returns the initial (prior) latent as if it were a result: refuse it."""
+    if config.iterations < 1 or config.samples_per_iter < 1:
+        raise CoreppError(f"reconstruction needs iterations >= 1 and samples_per_iter >= 1, got "
+                          f"{config.iterations} and {config.samples_per_iter}")
+
+
+def check_partial_cloud(points_m: np.ndarray, *, path: str | Path | None = None) -> np.ndarray:
+    """The cloud as (N, 3) float64 metres, or a CoreppError naming ``path``: too few points, NaN/inf, or an
+    extent no tuber has in metres (a cloud in millimetres otherwise fits silently to the prior's volume)."""
+    pts = np.asarray(points_m, dtype=np.float64)
+    if pts.ndim != 2 or pts.shape[1] != 3 or len(pts) < MIN_CLOUD_POINTS:
+        raise CoreppError(f"partial cloud needs at least {MIN_CLOUD_POINTS} points (Nx3), got shape {pts.shape}",
+                          path=path)
+    if not np.isfinite(pts).all():
+        raise CoreppError("partial cloud contains NaN or infinite coordinates", path=path)
+    extent_m = float(np.ptp(pts, axis=0).max())
+    if extent_m > MAX_CLOUD_EXTENT_M:
+        raise CoreppError(f"partial cloud spans {extent_m:.3g} m, more than the {MAX_CLOUD_EXTENT_M:g} m any tuber "
+                          "view does: coordinates must be in metres (millimetres?)", path=path)
+    return pts
+
+
 def _lr_at(config: ReconstructConfig, it: int) -> float:
     return config.lr * (0.1 if it >= config.lr_decay_at else 1.0)
 
@@ -65,6 +95,7 @@ def reconstruct_from_samples(
     Returns:
         ``(latents, losses)``: (K, L) float32 latents and the final per-shape loss.
     """
+    _check_iterations(config)
     if not samples:
         return np.zeros((0, decoder.latent_size), np.float32), np.zeros(0)
     gen = torch.Generator().manual_seed(config.seed)
@@ -147,17 +178,17 @@ def reconstruct_from_partial(
     ``s * p`` with ``s`` in [0.6, 0.97] lie in front of the surface and must have sdf > 0. Two yaw
     initialisations (the cloud's principal direction and its opposite) are tried; the better fit wins.
     """
-    pts = np.asarray(points_m, dtype=np.float64)
-    if pts.ndim != 2 or pts.shape[1] != 3 or len(pts) < 10:
-        raise CoreppError(f"partial cloud needs at least 10 points (Nx3), got shape {pts.shape}")
-    if not np.isfinite(pts).all():
-        raise CoreppError("partial cloud contains NaN or infinite coordinates")
+    _check_iterations(config)
+    pts = check_partial_cloud(points_m)
     t0, theta0 = initial_pose(pts)
     fits = [
         _fit_partial(decoder, pts, t0, theta0 + offset, config=config, show_progress=show_progress)
         for offset in (0.0, math.pi)
     ]
-    return min(fits, key=lambda f: f.loss)
+    best = min(fits, key=lambda f: f.loss if math.isfinite(f.loss) else math.inf)
+    if not math.isfinite(best.loss):
+        raise CoreppError(f"latent fit diverged: final loss {best.loss} (decoder or cloud not finite?)")
+    return best
 
 
 def _fit_partial(decoder, pts: np.ndarray, t0: np.ndarray, theta0: float, *, config: ReconstructConfig,
