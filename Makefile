@@ -23,7 +23,7 @@ test-fast:
 	$(PY) -m pytest -q -m "not slow and not browser"
 
 # ---------------------------------------------------------------------------------------------------------
-# How the shipped weights in assets/ were made (fixed seeds; about 1 h on a 2-core CPU).
+# How the shipped weights in corepp/assets/ (package data, so a wheel ships them) were made (fixed seeds; about 1 h on a 2-core CPU).
 # Train data: 280 synthetic tubers (seed 11, 70/15/15 split); held-out test set: 51 tubers (seed 7).
 RUNS ?= runs
 THREADS ?= 2
@@ -40,10 +40,10 @@ weights: $(RUNS)/train/ground_truth.csv
 		--latents $(RUNS)/decoder/train_latents --out $(RUNS)/enc_corepp --preset cpu --threads $(THREADS)
 	corepp train-encoder --data $(RUNS)/train --arch core --decoder $(RUNS)/decoder/decoder \
 		--latents $(RUNS)/decoder/train_latents --out $(RUNS)/enc_core --preset cpu --threads $(THREADS)
-	corepp fit-baseline --data $(RUNS)/train --out assets/baseline.json
-	cp $(RUNS)/decoder/decoder.safetensors $(RUNS)/decoder/decoder.json assets/
-	cp $(RUNS)/enc_corepp/encoder_corepp.safetensors $(RUNS)/enc_corepp/encoder_corepp.json assets/
-	cp $(RUNS)/enc_core/encoder_core.safetensors $(RUNS)/enc_core/encoder_core.json assets/
+	corepp fit-baseline --data $(RUNS)/train --out corepp/assets/baseline.json
+	cp $(RUNS)/decoder/decoder.safetensors $(RUNS)/decoder/decoder.json corepp/assets/
+	cp $(RUNS)/enc_corepp/encoder_corepp.safetensors $(RUNS)/enc_corepp/encoder_corepp.json corepp/assets/
+	cp $(RUNS)/enc_core/encoder_core.safetensors $(RUNS)/enc_core/encoder_core.json corepp/assets/
 
 evaluate-test: $(RUNS)/test51/ground_truth.csv
 	corepp evaluate --data $(RUNS)/test51 --split test --out $(RUNS)/results_test51 --chamfer-points 200000 --workers 2 --dtype auto
