@@ -36,6 +36,9 @@ _VOXEL_MM = 1.0
 # at that corner) which, once coincident vertices are merged, pinch the surface into edges shared by four
 # faces and tiny separate bodies. Moving the surface by at most 2 % of a voxel (0.02 mm) is invisible.
 _LEVEL_CLEARANCE = 0.02
+# Faces below this area (1 um^2; a 1 mm marching-cubes face is ~0.5 mm^2) count as zero-area: they are what
+# coincident marching-cubes vertices leave, and what rounding to the OBJ's 0.1 um turns into pinches.
+_ZERO_AREA_M2 = 1e-12
 
 
 @dataclass(frozen=True)
@@ -306,19 +309,15 @@ def generate_tuber_mesh(
     shape = _check_cultivar(cultivar)
     extents_mm, size_score = sample_extents_mm(cultivar, rng, size_normal=size_normal)
     field, origin, eye_points = _implicit(shape, extents_mm / 2.0, size_score, rng, voxel_mm)
-    clearance = _LEVEL_CLEARANCE * voxel_mm
-    field = np.where(np.abs(field) < clearance, np.where(field < 0, -clearance, clearance), field)
-    verts, faces, _, _ = marching_cubes(field, level=0.0, spacing=(voxel_mm,) * 3)
-    verts = (verts + origin) / 1000.0
-    # marching_cubes orients faces for increasing field = outward here; trimesh wants CCW from outside.
-    mesh = trimesh.Trimesh(vertices=verts, faces=faces[:, ::-1], process=False)
-    mesh.merge_vertices()
-    if mesh.euler_number != 2:  # a stray sub-voxel island: keep the tuber itself
-        mesh = max(mesh.split(only_watertight=False), key=lambda part: len(part.faces))
-    if mesh.volume < 0:
-        mesh.invert()
-    if not mesh.is_watertight:
-        raise CoreppError(f"generated {cultivar} tuber is not watertight (internal error)")
+    # A wider clearance is the (deterministic, draw-free) fallback should a surface still come out unclean.
+    for clearance_voxels in (_LEVEL_CLEARANCE, 2.5 * _LEVEL_CLEARANCE, 6 * _LEVEL_CLEARANCE):
+        mesh = _surface(field, origin, voxel_mm, clearance_voxels * voxel_mm)
+        defects = mesh_defects(mesh)
+        if not defects:
+            break
+    else:
+        raise CoreppError(f"generated {cultivar} tuber is not one clean manifold body: {'; '.join(defects)} "
+                          "(internal error)")
     transform = principal_frame(mesh)
     mesh.apply_transform(transform)
     eye_points = (eye_points / 1000.0) @ transform[:3, :3].T + transform[:3, 3]
@@ -333,10 +332,22 @@ def generate_tuber_mesh(
     idx = np.argmin(((mesh.vertices[None, :, :] - eye_points[:, None, :]) ** 2).sum(-1), axis=1)
     mesh.metadata["eye_points_m"] = mesh.vertices[idx].copy()
     mesh.metadata["cultivar"] = cultivar
-    defects = mesh_defects(mesh)
-    if defects:
-        raise CoreppError(f"generated {cultivar} tuber is not one clean manifold body: {'; '.join(defects)} "
-                          "(internal error)")
+    return mesh
+
+
+def _surface(field: np.ndarray, origin_mm: np.ndarray, voxel_mm: float, clearance_mm: float) -> trimesh.Trimesh:
+    """Marching cubes of the zero level of ``field`` (mm grid at ``origin_mm``), outward-facing, metres."""
+    field = np.where(np.abs(field) < clearance_mm, np.where(field < 0, -clearance_mm, clearance_mm), field)
+    verts, faces, _, _ = marching_cubes(field, level=0.0, spacing=(voxel_mm,) * 3)
+    verts = (verts + origin_mm) / 1000.0
+    # marching_cubes orients faces for increasing field = outward here; trimesh wants CCW from outside.
+    mesh = trimesh.Trimesh(vertices=verts, faces=faces[:, ::-1], process=False)
+    mesh.merge_vertices()
+    if mesh.euler_number != 2:  # a stray sub-voxel island: keep the tuber itself
+        mesh = max(mesh.split(only_watertight=False), key=lambda part: len(part.faces))
+        mesh.remove_unreferenced_vertices()
+    if mesh.volume < 0:
+        mesh.invert()
     return mesh
 
 
@@ -371,6 +382,9 @@ def mesh_defects(mesh: trimesh.Trimesh) -> list[str]:
     n_degenerate = int((~mesh.nondegenerate_faces()).sum())
     if n_degenerate:
         out.append(f"{n_degenerate} degenerate faces")
+    n_zero = int((mesh.area_faces < _ZERO_AREA_M2).sum())
+    if n_zero:
+        out.append(f"{n_zero} zero-area faces")
     n_bodies = len(mesh.split(only_watertight=False))
     if n_bodies != 1:
         out.append(f"{n_bodies} bodies")
