@@ -64,17 +64,24 @@ def band_figure(bands: pd.DataFrame, methods: Sequence[str]):
         counts = [f"n={int(n)}" if n else "" for n in bands.get(f"{m}_n", [0] * len(bands))]
         fig.add_bar(name=METHOD_TITLES.get(m, m), x=x, y=bands[col], marker_color=_COLORS.get(m),
                     hovertext=counts, hovertemplate="%{x}: %{y:.1f} ml (%{hovertext})<extra></extra>")
-    fig.add_scatter(name="frames", x=x, y=[0] * len(x), mode="text", text=band_counts(bands, methods),
-                    textposition="top center", showlegend=False, hoverinfo="skip")
+    # The counts sit in a row above the plot (not on the bars, which they would hide); the invisible trace
+    # carries them for tests and hover.
+    counts = band_counts(bands, methods)
+    fig.add_scatter(name="frames", x=x, y=[0] * len(x), mode="markers", marker=dict(opacity=0), text=counts,
+                    showlegend=False, hovertemplate="%{x}: %{text} frames<extra></extra>")
+    for band, text in zip(x, counts):
+        fig.add_annotation(x=band, y=1.0, yref="paper", yanchor="bottom", text=text, showarrow=False,
+                           font=dict(size=9, color="#555"))
     best = best_band(bands)
     if best is not None:
         y = float(bands.loc[bands["band"] == best, "corepp_rmse_ml"].iloc[0])
-        fig.add_annotation(x=best, y=y, text="best", showarrow=True, arrowhead=2, ay=-30)
-    fig.update_layout(barmode="group", height=320, margin=dict(l=40, r=10, t=30, b=60),
-                      title=dict(text="Volume RMSE per image band (ml); numbers: frames evaluated / frames",
-                                 font=dict(size=12)),
+        fig.layout.annotations = (dict(x=best, y=y, text="best", showarrow=True, arrowhead=2, ay=-30),
+                                  *fig.layout.annotations)
+    fig.update_layout(barmode="group", height=380, margin=dict(l=40, r=10, t=48, b=120),
+                      title=dict(text="Volume RMSE per image band (ml)<br><sup>above the bars: frames evaluated / "
+                                      "frames in the band</sup>", font=dict(size=12), y=0.98),
                       xaxis=dict(title="vertical position (px)", tickangle=-45), yaxis=dict(title="RMSE (ml)"),
-                      legend=dict(orientation="h", y=1.12, x=0))
+                      legend=dict(orientation="h", y=-0.42, x=0))
     return fig
 
 

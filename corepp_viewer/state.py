@@ -643,6 +643,9 @@ class SharedState:
                                        "see the console")
 
     def _stop_evaluation_with(self, text: str) -> None:
+        import sys
+
+        print(f"corepp-viewer: note: {text}", file=sys.stderr, flush=True)
         have = self.have_text()
         self.results_problem = text
         self.set_progress(self.progress.percent, f"{text}. {have}", done=True)
@@ -719,7 +722,7 @@ class SharedState:
                     with self._lock:
                         self.table, seen = got
                         self.rows_read = seen
-                    done = min(seen, total) // len(TABLE_METHODS)
+                    done = self.frames_evaluated()  # the count the Regions tab shows
                     self.set_progress(100 * min(seen, total) / total, f"evaluating in the background: {done} of "
                                       f"{n_frames} frames (results table: {self.results_dir})")
                     self._emit("table")

@@ -134,3 +134,62 @@ def test_region_chart(page, browser_app):
     page.wait_for_selector(".js-plotly-plot", timeout=30_000)
     assert "Volume RMSE per image band" in page.locator(".js-plotly-plot").first.inner_text()
     assert "Best CoRe++ band" in page.inner_text("body")
+
+
+def test_regions_tab_fills_in_live_in_the_browser(page, viewer_data, viewer_assets, tmp_path,  # noqa: F811
+                                                  monkeypatch):
+    """While rows arrive, the Regions tab in the browser shows more evaluated frames each time, never a raw
+    library message; screenshots go to ``$COREPP_SCREENSHOT_DIR`` when set (else the test's folder).
+
+    A second page of the module's browser (playwright's sync API allows one driver per thread)."""
+    import re
+    from pathlib import Path
+
+    from corepp_viewer import panels
+    from corepp_viewer.app import ViewerApp, ViewerConfig
+    from corepp_viewer.state import SharedState
+    from test_viewer_robustness import RAW_MARKERS, dataset_state, fake_evaluator, fake_rows
+
+    monkeypatch.setattr(panels, "TABLE_REFRESH_S", 0.5)
+    probe = dataset_state(viewer_data, tmp_path)
+    rows = fake_rows(probe, failed_tuber=probe.tubers[-1].tuber_id)  # the tuber that broke the old tables
+    n_frames = len(probe.frames_by_name)
+    res = tmp_path / "res"
+    gate = tmp_path / "go"  # rows start once the browser shows the Regions tab
+    cmd = fake_evaluator(tmp_path, rows, res / "rows.jsonl", delay_s=0.8, gate=gate)
+    monkeypatch.setattr(SharedState, "evaluation_command", lambda self: cmd)
+    shots = Path(os.environ.get("COREPP_SCREENSHOT_DIR") or tmp_path)
+    shots.mkdir(parents=True, exist_ok=True)
+    app = ViewerApp(ViewerConfig(data=viewer_data, results=res, port=0, fast_meshing=True,
+                                 chamfer_points=2000)).start()
+    try:
+        assert app.wait_ready(60)
+        pg = page.context.browser.new_page(viewport={"width": 1400, "height": 900})
+        try:
+            pg.goto(app.url)
+            pg.wait_for_function("() => !document.body.innerText.includes('Connecting...')", timeout=60_000)
+            pg.get_by_role("tab", name="Regions").click()
+            pg.wait_for_selector(".js-plotly-plot", timeout=30_000)
+            gate.write_text("go")
+            counts: list[int] = []
+            deadline = time.monotonic() + 180
+            while time.monotonic() < deadline:
+                body = pg.inner_text("body")
+                assert not any(k in body for k in RAW_MARKERS), body[-1500:]
+                m = re.search(r"(\d+) of (\d+) frames evaluated so far", body)
+                if m and (not counts or int(m.group(1)) != counts[-1]):
+                    counts.append(int(m.group(1)))
+                    pg.screenshot(path=str(shots / f"regions_live_{len(counts):02d}_{m.group(1)}of{m.group(2)}.png"))
+                if "results ready" in body and "evaluated so far" not in body:
+                    break
+                time.sleep(0.3)
+            pg.screenshot(path=str(shots / "regions_live_final.png"))
+            body = pg.inner_text("body")
+        finally:
+            pg.close()
+        partial = [c for c in counts if 0 < c < n_frames]
+        assert len(partial) >= 2 and partial == sorted(partial), counts
+        assert "results ready" in body and "Best CoRe++ band" in body, body[-1500:]
+        assert f"{n_frames}/" in body or "Volume RMSE per image band" in body
+    finally:
+        app.stop()

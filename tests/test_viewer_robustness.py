@@ -52,6 +52,10 @@ def fake_rows(state, *, failed_tuber: str | None = None) -> list[dict]:
 FAKE_EVALUATOR = r"""
 import json, os, sys, time
 src, dest, delay, code = sys.argv[1], sys.argv[2], float(sys.argv[3]), int(sys.argv[4])
+gate = sys.argv[5] if len(sys.argv) > 5 else ""
+deadline = time.monotonic() + 300
+while gate and not os.path.exists(gate) and time.monotonic() < deadline:
+    time.sleep(0.1)
 rows = [json.loads(l) for l in open(src)]
 with open(dest, "a") as out:
     for r in rows:
@@ -64,13 +68,14 @@ sys.exit(code)
 """
 
 
-def fake_evaluator(tmp_path: Path, rows: list[dict], dest: Path, *, delay_s: float, exit_code: int = 0) -> list[str]:
+def fake_evaluator(tmp_path: Path, rows: list[dict], dest: Path, *, delay_s: float, exit_code: int = 0,
+                   gate: Path | None = None) -> list[str]:
     """A command that appends ``rows`` to ``dest`` one every ``delay_s`` and exits with ``exit_code`` (a negative
-    one: killed by that signal)."""
+    one: killed by that signal); with ``gate``, it starts once that file exists."""
     script, src = tmp_path / "fake_evaluate.py", tmp_path / "fake_rows.jsonl"
     script.write_text(FAKE_EVALUATOR)
     src.write_text("".join(json.dumps(r) + "\n" for r in rows))
-    return [sys.executable, str(script), str(src), str(dest), str(delay_s), str(exit_code)]
+    return [sys.executable, str(script), str(src), str(dest), str(delay_s), str(exit_code), str(gate or "")]
 
 
 def _wait(cond, timeout_s: float = 60.0, step_s: float = 0.1) -> bool:
