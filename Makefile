@@ -23,27 +23,44 @@ test-fast:
 	$(PY) -m pytest -q -m "not slow and not browser"
 
 # ---------------------------------------------------------------------------------------------------------
-# How the shipped weights in corepp/assets/ (package data, so a wheel ships them) were made (fixed seeds; about 1 h on a 2-core CPU).
-# Train data: 280 synthetic tubers (seed 11, 70/15/15 split); held-out test set: 51 tubers (seed 7).
+# How the shipped weights were made (fixed seeds), and how to train on your own recordings:
+#   make weights                               synthetic recordings with the real files' conventions, both
+#                                              camera heights (2023 and 2025 set-ups) mixed
+#   make weights DATA=/path/to/3DPotatoTwin    the real dataset (public layout; its ground_truth.csv `split`
+#                                              column picks train / val), e.g. with DEVICE=cuda on a GPU
+# Every stage resumes when rerun (RUNS holds data, checkpoints and logs). WEIGHTS is where the finished
+# weights are copied (default: corepp/assets, the package data a wheel ships).
 RUNS ?= runs
 THREADS ?= 2
+DATA ?= $(RUNS)/train
+DEVICE ?=
+DECODER_PRESET ?= cpu
+ENCODER_PRESET ?= cpu
+WEIGHTS ?= corepp/assets
+DEVICE_FLAG = $(if $(DEVICE),--device $(DEVICE),)
+TRAIN = --threads $(THREADS) $(DEVICE_FLAG)
 
 .PHONY: weights evaluate-test
 $(RUNS)/train/ground_truth.csv:
-	corepp synth $(RUNS)/train --tubers 280 --seed 11 --frames-per-tuber 5 7 --workers 2
-$(RUNS)/test51/ground_truth.csv:
-	corepp synth $(RUNS)/test51 --tubers 51 --seed 7 --split test --frames-per-tuber 12 16 --workers 2
+	corepp synth $(RUNS)/train --tubers 280 --seed 11 --setup mixed --frames-per-tuber 5 7 --workers 2
+$(RUNS)/test2023/ground_truth.csv:
+	corepp synth $(RUNS)/test2023 --tubers 40 --seed 7 --setup 2023 --split test --frames-per-tuber 8 10 --workers 2
+$(RUNS)/test2025/ground_truth.csv:
+	corepp synth $(RUNS)/test2025 --tubers 40 --seed 7 --setup 2025 --split test --frames-per-tuber 8 10 --workers 2
 
-weights: $(RUNS)/train/ground_truth.csv
-	corepp train-decoder --data $(RUNS)/train --out $(RUNS)/decoder --preset cpu --threads $(THREADS)
-	corepp train-encoder --data $(RUNS)/train --arch corepp --decoder $(RUNS)/decoder/decoder \
-		--latents $(RUNS)/decoder/train_latents --out $(RUNS)/enc_corepp --preset cpu --threads $(THREADS)
-	corepp train-encoder --data $(RUNS)/train --arch core --decoder $(RUNS)/decoder/decoder \
-		--latents $(RUNS)/decoder/train_latents --out $(RUNS)/enc_core --preset cpu --threads $(THREADS)
-	corepp fit-baseline --data $(RUNS)/train --out corepp/assets/baseline.json
-	cp $(RUNS)/decoder/decoder.safetensors $(RUNS)/decoder/decoder.json corepp/assets/
-	cp $(RUNS)/enc_corepp/encoder_corepp.safetensors $(RUNS)/enc_corepp/encoder_corepp.json corepp/assets/
-	cp $(RUNS)/enc_core/encoder_core.safetensors $(RUNS)/enc_core/encoder_core.json corepp/assets/
+weights: $(DATA)/ground_truth.csv
+	corepp train-decoder --data $(DATA) --out $(RUNS)/decoder --preset $(DECODER_PRESET) $(TRAIN)
+	corepp train-encoder --data $(DATA) --arch corepp --decoder $(RUNS)/decoder/decoder \
+		--latents $(RUNS)/decoder/train_latents --out $(RUNS)/enc_corepp --preset $(ENCODER_PRESET) $(TRAIN)
+	corepp train-encoder --data $(DATA) --arch core --decoder $(RUNS)/decoder/decoder \
+		--latents $(RUNS)/decoder/train_latents --out $(RUNS)/enc_core --preset $(ENCODER_PRESET) $(TRAIN)
+	mkdir -p $(WEIGHTS)
+	corepp fit-baseline --data $(DATA) --out $(WEIGHTS)/baseline.json
+	cp $(RUNS)/decoder/decoder.safetensors $(RUNS)/decoder/decoder.json $(WEIGHTS)/
+	cp $(RUNS)/enc_corepp/encoder_corepp.safetensors $(RUNS)/enc_corepp/encoder_corepp.json $(WEIGHTS)/
+	cp $(RUNS)/enc_core/encoder_core.safetensors $(RUNS)/enc_core/encoder_core.json $(WEIGHTS)/
 
-evaluate-test: $(RUNS)/test51/ground_truth.csv
-	corepp evaluate --data $(RUNS)/test51 --split test --out $(RUNS)/results_test51 --chamfer-points 200000 --workers 2 --dtype auto
+# The held-out test sets (the same 40 tubers under each camera height) and their evaluation as reported.
+evaluate-test: $(RUNS)/test2023/ground_truth.csv $(RUNS)/test2025/ground_truth.csv
+	corepp evaluate --data $(RUNS)/test2023 --split test --out $(RUNS)/results_test2023 --chamfer-points 200000 --workers 2 --dtype auto
+	corepp evaluate --data $(RUNS)/test2025 --split test --out $(RUNS)/results_test2025 --chamfer-points 200000 --workers 2 --dtype auto

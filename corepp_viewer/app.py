@@ -40,7 +40,7 @@ class ViewerConfig:
         port: Port, 0-65535 (0 = any free one; a busy one moves to the next free one, and says so).
         evaluate: Compute the results table in the background.
         chamfer_points: Points per predicted mesh for Chamfer/F-score in the background evaluation.
-        fast_meshing: Complete frames on demand with the coarse interactive grid (the table keeps the default).
+        fast_meshing: Complete frames on demand with bf16 where native (the table keeps float32).
         demo: Size and seed of the built-in demo set.
     """
 
@@ -226,7 +226,7 @@ def parse_args(argv: list[str] | None = None) -> ViewerConfig:
     p.add_argument("--port", type=_port, default=8080, help="0-65535; 0 = any free port (default: 8080)")
     p.add_argument("--no-evaluate", action="store_true", help="do not compute the results table in the background")
     p.add_argument("--chamfer-points", type=_positive_int, default=100_000)
-    p.add_argument("--fast", action="store_true", help="complete frames on demand with a coarser mesher grid")
+    p.add_argument("--fast", action="store_true", help="complete frames on demand with bf16 where this machine computes it natively")
     a = p.parse_args(argv)
     return ViewerConfig(data=a.data, split=a.split, results=a.results, host=a.host, port=a.port,
                         evaluate=not a.no_evaluate, chamfer_points=a.chamfer_points, fast_meshing=a.fast)

@@ -167,7 +167,7 @@ class ClientSession:
             self.show_ends = gui.add_checkbox("Show endpoint ground truths", initial_value=True)
             self.latent_info = gui.add_markdown(
                 "Endpoints: the CoRe++ latent of each tuber's most central frame (test tubers have no "
-                "optimised ground-truth latent). Meshes: coarse adaptive grid, bf16 decoder where this machine "
+                "optimised ground-truth latent). Meshes: the star mesher (about 550 decoder queries), bf16 decoder where this machine "
                 "computes bf16 natively.")
             self.latent_readout = gui.add_markdown("")
         with tabs.add_tab("Regions"):

@@ -217,21 +217,17 @@ class SharedState:
         chamfer_points: Points sampled on a predicted mesh for Chamfer/F-score (viewer: 100k, not the
             reference's 1M, to keep the background evaluation short).
         evaluate: Run the evaluation in the background (tests switch it off).
-        interactive_coarse, interactive_target: The adaptive mesher's first and finest grid for the latent
-            slider (8 -> 32: about 10k decoder queries instead of about 40k).
-        fast_meshing: Complete frames with that coarse grid and bf16 where native (quicker pages, slightly coarser
-            meshes; the results table keeps the evaluation's float32 numbers).
+        fast_meshing: Complete frames on demand with bf16 where native (quicker pages; the results table keeps
+            the evaluation's float32 numbers). Every mesh uses the library's default mesher (``star``: about
+            550 decoder queries per shape, exact to a fraction of a per cent), as the evaluation does.
     """
 
     def __init__(self, *, split: str = "test", results_dir: Path, chamfer_points: int = 100_000,
-                 evaluate: bool = True, interactive_coarse: int = 8, interactive_target: int = 32,
-                 fast_meshing: bool = False) -> None:
+                 evaluate: bool = True, fast_meshing: bool = False) -> None:
         self.split = split
         self.results_dir = Path(results_dir)
         self.chamfer_points = chamfer_points
         self.run_evaluation = evaluate
-        self.interactive_coarse = interactive_coarse
-        self.interactive_target = interactive_target
         self.fast_meshing = fast_meshing
         self.dataset = None
         self.tubers: list[Tuber] = []
@@ -361,10 +357,7 @@ class SharedState:
                 raise CoreppError(self._completer_errors[key])
             # bf16 only where this machine computes it natively: emulated bf16 is slower than float32.
             dtype = "auto" if (interactive or self.fast_meshing) else "float32"
-            coarse = interactive or self.fast_meshing
-            config = CompleterConfig(method="corepp" if interactive else method, meshing="adaptive",  # type: ignore[arg-type]
-                                     dtype=dtype,
-                                     mesh_resolution=(self.interactive_coarse, self.interactive_target) if coarse else None)
+            config = CompleterConfig(method="corepp" if interactive else method, dtype=dtype)  # type: ignore[arg-type]
             try:
                 completer = Completer(config)
             except CoreppError as err:
@@ -470,7 +463,7 @@ class SharedState:
         return self.latents.get(tuber.tuber_id, compute)
 
     def decode_interactive(self, latent: np.ndarray) -> tuple[object | None, float | None, str]:
-        """Mesh a latent fast (coarse adaptive grid; bf16 where native) for the interpolation slider."""
+        """Mesh a latent fast (the default star mesher; bf16 where native) for the interpolation slider."""
         mesh, volume_ml, _, reason, _ = self.completer("corepp", interactive=True).decode(latent)
         return mesh, volume_ml, reason
 
