@@ -71,6 +71,8 @@ class PreprocessConfig:
         filter_step_mm: Step of the sliding window.
         filter_bins: Histogram bins of both filter stages.
         filter_min_share: Share of pixels a bin needs to be kept.
+        depth_filter: Apply the histogram depth filter (CoRe++); False keeps every masked pixel with depth (the
+            filter ablation: mask bleed onto the belt or a neighbour then reaches the network).
     """
 
     variant: Literal["corepp", "core"] = "corepp"
@@ -84,6 +86,7 @@ class PreprocessConfig:
     filter_step_mm: float = 10.0
     filter_bins: int = 10
     filter_min_share: float = 0.05
+    depth_filter: bool = True
 
     def __post_init__(self) -> None:
         if self.variant not in ("corepp", "core"):
@@ -314,7 +317,7 @@ def preprocess_frame(
     if belt_depth_mm is not None and not (math.isfinite(belt_depth_mm) and 50.0 <= belt_depth_mm <= 5000.0):
         raise CoreppError(f"belt depth {belt_depth_mm} mm is implausible (expected 50..5000 mm)")
     if config.variant == "corepp":
-        filt = filter_depth(d_c, m_c, config=config)
+        filt = filter_depth(d_c, m_c, config=config) if config.depth_filter else np.where(m_c, d_c, 0).astype(np.float32)
         valid = filt > 0
         if config.normalisation == "belt":
             belt = belt_depth_mm if belt_depth_mm is not None else estimate_belt_depth_mm(depth_raw, m)

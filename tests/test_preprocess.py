@@ -233,3 +233,16 @@ def test_full_hd_frame_is_fast() -> None:
         preprocess_frame(rgb, depth, mask, config=PreprocessConfig(normalisation="belt"))
     per_frame_s = (time.perf_counter() - t0) / 5
     assert per_frame_s < 0.05  # a few ms here; loose bound for a shared 2-core machine
+
+
+def test_depth_filter_ablation_keeps_the_mask_bleed() -> None:
+    # A mask that bleeds onto the belt: the filter drops those pixels, the ablation keeps them.
+    rgb, depth, mask = _scene()
+    depth = np.where(mask, depth.astype(np.int32) - 20, depth).astype(np.uint16)  # flanks lost, as on a D405
+    bleed = mask.copy()
+    rows, cols = np.nonzero(mask)
+    bleed[rows.min() : rows.max(), cols.max() : cols.max() + 6] = True
+    with_filter = preprocess_frame(rgb, depth, bleed)
+    without = preprocess_frame(rgb, depth, bleed, config=PreprocessConfig(depth_filter=False))
+    assert without.valid_mask.sum() > with_filter.valid_mask.sum()
+    assert without.filtered_depth_mm.max() > with_filter.filtered_depth_mm.max()  # the belt's depth reached it

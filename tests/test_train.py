@@ -267,7 +267,8 @@ def test_train_encoder_cli_loss_flags_reach_the_config(tiny_assets, tmp_path, mo
 
     seen = {}
 
-    def fake_train_encoder(train_frames, val_tubers, decoder_path, latents_path, out_dir, *, config, data_note, device):
+    def fake_train_encoder(train_frames, val_tubers, decoder_path, latents_path, out_dir, *, config, data_note, device,
+                           preprocess_config):
         seen["config"] = config
         return {"path": out_dir / "x", "best": {}, "seconds": 0.0, "failures": 0}
 

@@ -78,6 +78,7 @@ def train_encoder_main(argv: list[str]) -> int:
     """``corepp train-encoder --data DIR --arch corepp|core --decoder D --latents L --out RUN``: stage 2."""
     from corepp.data import open_dataset
     from corepp.train.config import ENCODER_PRESETS, encoder_preset
+    from corepp.preprocess import PreprocessConfig
     from corepp.train.encoder import train_encoder
 
     p = ArgumentParser(prog="corepp train-encoder", description=train_encoder_main.__doc__)
@@ -93,6 +94,8 @@ def train_encoder_main(argv: list[str]) -> int:
                    help="ablation: latent loss (default: MSE for corepp, L1 for core)")
     p.add_argument("--w-contrastive", type=non_negative_float, default=None,
                    help="ablation: weight of the contrastive term (default: 0.05 for corepp, 0 for core)")
+    p.add_argument("--no-depth-filter", action="store_true",
+                   help="ablation: CoRe++ preprocessing without the histogram depth filter")
     p.add_argument("--contrastive", choices=["sum", "mean"], default=None,
                    help="contrastive term summed over the batch's pairs (the paper) or averaged (default: the preset's)")
     _training(p)
@@ -108,9 +111,15 @@ def train_encoder_main(argv: list[str]) -> int:
         val_meshing="mcubes" if core else None, val_metric="chamfer" if core else None,
     )
     ds = open_dataset(a.data)
+    preprocess = None
+    if a.no_depth_filter:
+        if core:
+            raise CoreppError("--no-depth-filter is a CoRe++ ablation; CoRe has no depth filter")
+        preprocess = PreprocessConfig(variant="corepp", depth_filter=False)
     summary = train_encoder(
         ds.frames(split="train"), ds.tubers(split="val"), a.decoder, a.latents, a.out, config=config,
         data_note=f"{ds.root.name} ({ds.layout} layout), preset {a.preset}", device=device,
+        preprocess_config=preprocess,
     )
     print(json.dumps({"encoder": str(summary["path"]), "best": summary["best"], "seconds": round(summary["seconds"], 1),
                       "preprocess_failures": summary["failures"]}, indent=1, default=str))
