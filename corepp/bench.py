@@ -18,7 +18,7 @@ import argparse
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Literal
+from typing import Callable, Literal
 
 import numpy as np
 import pandas as pd
@@ -46,25 +46,35 @@ MESHERS: dict[str, tuple[str, tuple[int, int] | None]] = {
 
 @dataclass(frozen=True)
 class BenchPath:
-    """One row of the table: a mesher, a precision and how many frames go through together."""
+    """One row of the table: a mesher, a precision, how many frames go through together, and where the volume
+    comes from (``mesh``, or ``head``: the volume head, no mesh built)."""
 
     meshing: str
     dtype: Literal["float32", "bfloat16"]
     batch: int
     label: str = ""
+    volume: Literal["mesh", "head"] = "mesh"
 
 
 #: The rows of one ``corepp bench`` run, paper-faithful first.
 DEFAULT_PATHS: tuple[BenchPath, ...] = (
     BenchPath("hull", "float32", 1, "paper-faithful"),
+    BenchPath("star", "float32", 1, "exact fast path"),
+    BenchPath("star", "bfloat16", 1, "exact fast path"),
+    BenchPath("star", "float32", 16, "batched throughput"),
+    BenchPath("star", "bfloat16", 16, "batched throughput"),
+    BenchPath("star", "float32", 1, "volume head", "head"),
+    BenchPath("star", "bfloat16", 1, "volume head", "head"),
+    BenchPath("star", "float32", 16, "volume head, batched", "head"),
+    BenchPath("star", "bfloat16", 16, "volume head, batched", "head"),
+)
+
+#: Grid meshers for context (``corepp bench --grid-meshers``): CoRe's marching cubes and the adaptive grid.
+GRID_PATHS: tuple[BenchPath, ...] = (
     BenchPath("hull", "bfloat16", 16, "paper mesher, batched"),
     BenchPath("mcubes", "float32", 1, "CoRe mesher"),
     BenchPath("adaptive", "float32", 1, "previous default"),
     BenchPath("adaptive-32", "float32", 1, "coarse grid"),
-    BenchPath("star", "float32", 1, "exact fast mesher"),
-    BenchPath("star", "bfloat16", 1, "exact fast mesher"),
-    BenchPath("star", "float32", 16, "batched throughput"),
-    BenchPath("star", "bfloat16", 16, "batched throughput"),
 )
 
 
@@ -93,93 +103,14 @@ def gemm_peak_gflops(dtype: Literal["float32", "bfloat16"], *, rows: int = 8192,
     return 2.0 * rows * width * width / best / 1e9
 
 
-# ------------------------------------------------------------------------------------------------ batching
-def decoder_batch_sdf(decoder: torch.nn.Module, latents: np.ndarray, *, dtype: str, batch: int = 8192,
-                      timer: dict[str, float] | None = None):
-    """The decoder as a many-shape SDF for :func:`corepp.meshing.mesh_sdf_batch`: ``(points, shape_index)``
-    -> signed distances, each point decoded with its own shape's latent, all in one forward pass per chunk."""
-    device = next(decoder.parameters()).device
-    z_all = torch.as_tensor(np.asarray(latents, dtype=np.float32), device=device)
-
-    def fn(points_m: np.ndarray, shape_index: np.ndarray) -> np.ndarray:
-        t = time.perf_counter()
-        out = np.empty(len(points_m), dtype=np.float32)
-        idx = torch.as_tensor(np.asarray(shape_index, dtype=np.int64), device=device)
-        pts = torch.from_numpy(np.ascontiguousarray(points_m, dtype=np.float32)).to(device)
-        was_training = decoder.training
-        decoder.eval()
-        try:
-            with torch.inference_mode(), torch.autocast(device.type, dtype=torch.bfloat16,
-                                                        enabled=dtype == "bfloat16"):
-                for s in range(0, len(pts), batch):
-                    out[s : s + batch] = decoder(z_all[idx[s : s + batch]], pts[s : s + batch]).float().cpu().numpy()
-        finally:
-            decoder.train(was_training)
-        if timer is not None:
-            timer["decoder"] = timer.get("decoder", 0.0) + (time.perf_counter() - t) * 1000
-        return out
-
-    return fn
-
-
-class _BatchMeshingCompleter(Completer):
-    """A :class:`Completer` whose ``star`` meshes of a batch are solved together (one decoder call per solver
-    step for the rays of all frames), the throughput path this bench measures.
-
-    It hooks the completer's encoder step (all latents of a batch are known right after it) and answers the
-    per-frame :meth:`decode` calls from that batch solution, so everything else (loading, checks,
-    preprocessing, the volume and status) is the library's own code. The per-frame decoder and meshing times
-    are the batch's divided by its frames.
-    """
-
-    def __init__(self, config: CompleterConfig, **paths) -> None:
-        super().__init__(config, **paths)
-        self._batch: dict[bytes, tuple] = {}
-
-    def _encode(self, results, pres, idx) -> None:  # noqa: ANN001 - the parent's signature
-        from corepp.meshing import mesh_sdf_batch
-        from corepp.metrics import mesh_volume_ml
-
-        super()._encode(results, pres, idx)
-        latents = [results[i].latent for i in idx if results[i].latent is not None]
-        self._batch = {}
-        if not latents:
-            return
-        timer: dict[str, float] = {"decoder": 0.0}
-        t = time.perf_counter()
-        fn = decoder_batch_sdf(self.decoder, np.stack(latents), dtype=self.dtype, timer=timer)
-        meshes = mesh_sdf_batch(fn, len(latents), cube=self.cube, config=self.meshing)
-        per = len(latents)
-        share = {"decoder": timer["decoder"] / per,
-                 "meshing": ((time.perf_counter() - t) * 1000 - timer["decoder"]) / per}
-        for z, res in zip(latents, meshes):
-            volume, reason = None, res.reason if not res.ok else ""
-            t_v = time.perf_counter()
-            if res.ok and res.mesh is not None:
-                try:
-                    volume = mesh_volume_ml(res.mesh)
-                except CoreppError as err:
-                    reason = str(err)
-            timings = {**share, "volume": (time.perf_counter() - t_v) * 1000}
-            self._batch[z.tobytes()] = (res.mesh if res.ok else None, volume, timings,
-                                        reason or ("" if volume is not None else "meshing failed"), res.n_queries)
-
-    def decode(self, latent, *, meshing=None):  # noqa: ANN001 - the parent's signature
-        key = np.asarray(latent, dtype=np.float32).tobytes()
-        if meshing is None and key in self._batch:
-            mesh, volume, timings, reason, n = self._batch.pop(key)
-            return mesh, volume, dict(timings), reason, n
-        return super().decode(latent, meshing=meshing)
-
-
 # ------------------------------------------------------------------------------------------------ timing
 def bench_config(frames: list[Frame], truth: dict[str, float], *, meshing: str, dtype: str, batch: int,
-                 warmup: int = 2, paths: dict | None = None) -> dict:
-    """Per-tuber timings and accuracy of one configuration on ``frames``."""
+                 volume: str = "mesh", warmup: int = 2, paths: dict | None = None) -> dict:
+    """Per-tuber timings and accuracy of one configuration on ``frames`` (``volumes`` holds each frame's)."""
     mode, resolution = MESHERS[meshing]
-    config = CompleterConfig(method="corepp", meshing=mode, dtype=dtype, mesh_resolution=resolution)  # type: ignore[arg-type]
-    cls = _BatchMeshingCompleter if (mode == "star" and batch > 1) else Completer
-    completer = cls(config, **(paths or {}))
+    config = CompleterConfig(method="corepp", meshing=mode, dtype=dtype, mesh_resolution=resolution,  # type: ignore[arg-type]
+                             volume=volume)  # type: ignore[arg-type]
+    completer = Completer(config, **(paths or {}))
     completer.complete_batch(frames[: max(warmup, 1)])  # warm caches and kernels, untimed
     per_tuber: list[dict] = []
     wall = 0.0
@@ -190,10 +121,11 @@ def bench_config(frames: list[Frame], truth: dict[str, float], *, meshing: str, 
         wall += time.perf_counter() - t
         for f, r in zip(chunk, results):
             per_tuber.append({**{s: r.timings_ms[s] for s in (*STAGES, "total")}, "queries": r.n_queries,
+                              "volume": r.volume_ml if r.ok and r.volume_ml is not None else np.nan,
                               "error": (r.volume_ml - truth[f.tuber_id]) if r.ok and r.volume_ml is not None else np.nan,
                               "ok": r.ok})
     df = pd.DataFrame(per_tuber)
-    out = {f"{s}_median_ms": float(df[s].median()) for s in (*STAGES, "total")}
+    out: dict = {f"{s}_median_ms": float(df[s].median()) for s in (*STAGES, "total")}
     out["mesher_median_ms"] = float(df[list(MESH_STAGES)].sum(axis=1).median())
     out["total_p90_ms"] = float(df["total"].quantile(0.9))
     out["tubers_per_s"] = len(frames) / wall if wall else float("nan")
@@ -205,6 +137,7 @@ def bench_config(frames: list[Frame], truth: dict[str, float], *, meshing: str, 
     out["decoder_mflop_per_query"] = decoder_flops_per_query(completer.decoder) / 1e6
     out["n_failed"] = int((~df["ok"]).sum())
     out["volume_rmse_ml"] = float(np.sqrt(np.nanmean(df["error"] ** 2))) if df["error"].notna().any() else float("nan")
+    out["volumes"] = df["volume"].to_numpy()
     return out
 
 
@@ -212,19 +145,41 @@ def run_bench(frames: list[Frame], truth: dict[str, float], *, paths_to_run: tup
               peaks: dict[str, float] | None = None, paths: dict | None = None) -> pd.DataFrame:
     """All configurations as one table (one row each); ``peaks`` (GEMM GFLOPS per dtype) adds ``% of peak``."""
     rows = []
+    volumes: list[np.ndarray] = []
     for p in tqdm(paths_to_run, desc="bench", unit="path"):
-        stats = bench_config(frames, truth, meshing=p.meshing, dtype=p.dtype, batch=p.batch, paths=paths)
-        row = {"path": p.label, "meshing": p.meshing, "dtype": p.dtype, "batch": p.batch, **stats}
-        if peaks and p.dtype in peaks:
+        stats = bench_config(frames, truth, meshing=p.meshing, dtype=p.dtype, batch=p.batch, volume=p.volume,
+                             paths=paths)
+        volumes.append(stats.pop("volumes"))
+        row = {"path": p.label, "meshing": p.meshing, "volume": p.volume, "dtype": p.dtype, "batch": p.batch, **stats}
+        if peaks and p.dtype in peaks and p.volume == "mesh":
             row["gemm_peak_gflops"] = peaks[p.dtype]
             row["pct_of_peak"] = 100.0 * stats["decoder_gflops"] / peaks[p.dtype]
         rows.append(row)
     table = pd.DataFrame(rows)
-    paper = table[(table.meshing == PAPER[0]) & (table.dtype == PAPER[1]) & (table.batch == PAPER[2])]
+    # The head's error against the mesher it was fitted to: the same frames through the mesh row of the same
+    # mesher, precision and batch size (same latents), frame by frame.
+    table["vs_mesher_rmse_ml"] = np.nan
+    for i, p in enumerate(paths_to_run):
+        if p.volume != "head":
+            continue
+        twins = [j for j, q in enumerate(paths_to_run)
+                 if q.volume == "mesh" and (q.meshing, q.dtype, q.batch) == (p.meshing, p.dtype, p.batch)]
+        if twins:
+            d = volumes[i] - volumes[twins[0]]
+            if np.isfinite(d).any():
+                table.loc[i, "vs_mesher_rmse_ml"] = float(np.sqrt(np.nanmean(d**2)))
+    paper = _paper_rows(table)
     if len(paper):
         table["speedup"] = float(paper.iloc[0]["wall_ms_per_tuber"]) / table["wall_ms_per_tuber"]
         table["mesher_speedup"] = float(paper.iloc[0]["mesher_median_ms"]) / table["mesher_median_ms"]
     return table
+
+
+def _paper_rows(table: pd.DataFrame) -> pd.DataFrame:
+    rows = (table.meshing == PAPER[0]) & (table.dtype == PAPER[1]) & (table.batch == PAPER[2])
+    if "volume" in table.columns:
+        rows &= table["volume"] == "mesh"
+    return table[rows]
 
 
 def compare(table: pd.DataFrame) -> tuple[pd.Series, pd.Series, float]:
@@ -233,7 +188,7 @@ def compare(table: pd.DataFrame) -> tuple[pd.Series, pd.Series, float]:
     "No less accurate" = volume RMSE at most the paper-faithful path's; when no row qualifies, the most
     accurate row is taken, so the comparison never rewards speed bought with accuracy.
     """
-    paper = table[(table.meshing == PAPER[0]) & (table.dtype == PAPER[1]) & (table.batch == PAPER[2])].iloc[0]
+    paper = _paper_rows(table).iloc[0]
     ok = table[table["volume_rmse_ml"] <= paper["volume_rmse_ml"] + 1e-9]
     if ok.empty:
         ok = table[table["volume_rmse_ml"] == table["volume_rmse_ml"].min()]
@@ -241,15 +196,90 @@ def compare(table: pd.DataFrame) -> tuple[pd.Series, pd.Series, float]:
     return paper, fastest, float(paper["wall_ms_per_tuber"] / fastest["wall_ms_per_tuber"])
 
 
+# ------------------------------------------------------------------------------------------------ encoder
+def encoder_variants(encoder: torch.nn.Module, example: torch.Tensor) -> dict[str, Callable[[torch.Tensor], torch.Tensor]]:
+    """The encoder implementations tried, as ``name -> images -> latents`` (each on its own copy).
+
+    The CoRe++ encoder is ≈1.2 GFLOP per 304x304 frame (its 3x3 convolutions; 2 x MACs), so at this CPU's
+    float32 GEMM peak it cannot run faster than about 1.2 GFLOP / peak per frame; bf16 halves its bytes and, on
+    AMX, more than doubles the convolution throughput. ``torch.compile`` was tried outside the bench (its
+    compile time, minutes here, does not fit a short run).
+    """
+    import copy
+
+    base = copy.deepcopy(encoder).eval()
+    cl = copy.deepcopy(encoder).eval().to(memory_format=torch.channels_last)
+
+    def autocast_bf16(model, to_cl=False):
+        def fn(x):
+            with torch.autocast("cpu", dtype=torch.bfloat16):
+                return model(x.contiguous(memory_format=torch.channels_last) if to_cl else x)
+        return fn
+
+    with torch.inference_mode():
+        frozen = torch.jit.freeze(torch.jit.trace(copy.deepcopy(encoder).eval(), example[:1], check_trace=False))
+    import warnings
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # the eager quantisation API's deprecation notice
+        int8 = torch.ao.quantization.quantize_dynamic(copy.deepcopy(encoder).eval(), {torch.nn.Linear}, dtype=torch.qint8)
+    return {
+        "float32 (shipped)": base,
+        "bfloat16 autocast (dtype=bfloat16)": autocast_bf16(base),
+        "channels-last float32": lambda x: cl(x.contiguous(memory_format=torch.channels_last)),
+        "channels-last bfloat16": autocast_bf16(cl, to_cl=True),
+        "oneDNN fusion (jit trace + freeze)": frozen,
+        "int8 dynamic quantisation (Linear)": int8,
+    }
+
+
+def bench_encoder_options(encoder: torch.nn.Module, images: np.ndarray, *, repeats: int = 3,
+                          win_pct: float = 10.0) -> pd.DataFrame:
+    """ms per frame (best of ``repeats`` over the whole batch) and max |latent difference| to float32 of each
+    :func:`encoder_variants`; ``wins`` = at least ``win_pct`` % faster than float32."""
+    x = torch.from_numpy(np.ascontiguousarray(images, dtype=np.float32))
+    rows = []
+    with torch.inference_mode():
+        ref = encoder.eval()(x).float()
+        for name, fn in encoder_variants(encoder, x).items():
+            fn(x)  # warm up (oneDNN primitive caches, quantised packs)
+            best = float("inf")
+            for _ in range(repeats):
+                t = time.perf_counter()
+                z = fn(x)
+                best = min(best, time.perf_counter() - t)
+            rows.append({"encoder": name, "ms_per_frame": 1000 * best / len(x),
+                         "max_abs_dz": float((z.float() - ref).abs().max())})
+    table = pd.DataFrame(rows)
+    base = float(table.loc[0, "ms_per_frame"])
+    table["speedup"] = base / table["ms_per_frame"]
+    table["wins"] = table["ms_per_frame"] <= base * (1 - win_pct / 100)
+    return table
+
+
 def _positive_int(value: int | None, option: str) -> None:
     if value is not None and value < 1:
         raise CoreppError(f"{option} must be a positive integer, got {value}")
 
 
-_COLUMNS = ["path", "meshing", "dtype", "batch", "preprocess_median_ms", "encoder_median_ms", "decoder_median_ms",
+_COLUMNS = ["path", "meshing", "volume", "dtype", "batch", "load_median_ms", "preprocess_median_ms", "encoder_median_ms", "decoder_median_ms",
             "meshing_median_ms", "mesher_median_ms", "total_median_ms", "total_p90_ms", "wall_ms_per_tuber",
             "tubers_per_s", "queries_per_tuber", "decoder_gflops", "pct_of_peak", "n_failed", "volume_rmse_ml",
-            "mesher_speedup", "speedup"]
+            "vs_mesher_rmse_ml", "mesher_speedup", "speedup"]
+
+
+def _print_encoder_options(frames: list[Frame], paths: dict) -> None:
+    completer = Completer(CompleterConfig(method="corepp", volume="mesh", build_mesh=False))
+    from corepp.preprocess import preprocess_frame
+
+    images = []
+    for f in frames:
+        img = f.load()
+        images.append(preprocess_frame(img.rgb, img.depth_mm, img.mask, config=completer.preprocess_config).tensor)
+    table = bench_encoder_options(completer.encoder, np.stack(images))
+    print(f"\nencoder options (CoRe++ encoder, batch {len(images)}, {torch.get_num_threads()} threads; kept = >= 10 % faster):")
+    with pd.option_context("display.width", 200, "display.float_format", "{:.3g}".format):
+        print(table.to_string(index=False))
 
 
 def cli_main(argv: list[str]) -> int:
@@ -262,6 +292,11 @@ def cli_main(argv: list[str]) -> int:
     p.add_argument("--frames", type=int, default=48, help="frames to time per path (>= 1)")
     p.add_argument("--threads", type=int, default=None, help="torch threads (>= 1; default: torch's choice)")
     p.add_argument("--out", type=Path, default=None, help="also write the table as CSV here")
+    p.add_argument("--volume-head", type=Path, default=None,
+                   help="volume head for the head rows (default: the shipped one; rows skipped when there is none)")
+    p.add_argument("--grid-meshers", action="store_true", help="also time the grid meshers (mcubes, adaptive)")
+    p.add_argument("--encoder-options", action="store_true",
+                   help="also time the encoder variants tried (channels-last, oneDNN freeze, int8 dynamic, bf16)")
     a = p.parse_args(argv)
     # Options first: a bad value costs no computation and gives one line (corepp's CLI prints CoreppError).
     _positive_int(a.frames, "--frames")
@@ -276,7 +311,15 @@ def cli_main(argv: list[str]) -> int:
     frames = [frames_all[i] for i in idx]
     truth = {t.tuber_id: t.volume_ml for t in tubers}
     peaks = {dt: gemm_peak_gflops(dt) for dt in ("float32", "bfloat16")}
-    table = run_bench(frames, truth, peaks=peaks)
+    from corepp import weights
+
+    head_path = a.volume_head or weights.assets_dir() / "volume_head"
+    to_run = DEFAULT_PATHS + (GRID_PATHS if a.grid_meshers else ())
+    paths: dict = {"volume_head_path": head_path}
+    if not weights.model_paths(head_path)[1].is_file():
+        print(f"no volume head at {head_path} (corepp fit-volume-head): head rows skipped")
+        to_run = tuple(q for q in to_run if q.volume != "head")
+    table = run_bench(frames, truth, peaks=peaks, paths_to_run=to_run, paths=paths)
     paper, fastest, ratio = compare(table)
     cols = [c for c in _COLUMNS if c in table.columns]
     with pd.option_context("display.width", 320, "display.max_columns", 40, "display.float_format", "{:.1f}".format):
@@ -286,17 +329,26 @@ def cli_main(argv: list[str]) -> int:
           f"bfloat16 {peaks['bfloat16']:.0f} GFLOPS; decoder {table['decoder_mflop_per_query'].iloc[0]:.2f} MFLOP per query")
     print(f"paper-faithful (CoRe++, hull, float32, batch 1): {paper['wall_ms_per_tuber']:.1f} ms/tuber "
           f"(mesher {paper['mesher_median_ms']:.1f} ms), RMSE {paper['volume_rmse_ml']:.1f} ml")
-    star = table[(table.meshing == "star") & (table.batch == 1) & (table.dtype == "float32")]
+    star = table[(table.meshing == "star") & (table.batch == 1) & (table.dtype == "float32") & (table.volume == "mesh")]
     if len(star):
         s = star.iloc[0]
         print(f"exact fast mesher (star, float32, batch 1): mesher {s['mesher_median_ms']:.1f} ms "
               f"({s['mesher_speedup']:.1f}x faster), frame -> volume {s['wall_ms_per_tuber']:.1f} ms/tuber "
               f"({s['speedup']:.2f}x), {s['queries_per_tuber']:.0f} queries, RMSE {s['volume_rmse_ml']:.1f} ml")
-    print(f"fastest no less accurate ({fastest['meshing']}, {fastest['dtype']}, batch {fastest['batch']}): "
+    heads = table[table.volume == "head"]
+    if len(heads):
+        h = heads.loc[heads["wall_ms_per_tuber"].idxmin()]
+        print(f"volume head ({h['dtype']}, batch {h['batch']}): {h['wall_ms_per_tuber']:.1f} ms/tuber "
+              f"({h['speedup']:.2f}x), RMSE {h['volume_rmse_ml']:.1f} ml; against the star mesher on the same frames "
+              f"RMSE {h['vs_mesher_rmse_ml']:.2f} ml")
+    print(f"fastest no less accurate ({fastest['path']}: {fastest['meshing']}, volume from {fastest['volume']}, "
+          f"{fastest['dtype']}, batch {fastest['batch']}): "
           f"{fastest['wall_ms_per_tuber']:.1f} ms/tuber, RMSE {fastest['volume_rmse_ml']:.1f} ml")
     print(f"speed-up: {ratio:.2f}x on {threads} threads, {len(frames)} frames")
     native = "native" if native_bf16("cpu") else "emulated (slower than float32 here; dtype=auto picks float32)"
     print(f"bf16 on this CPU: {native}")
+    if a.encoder_options:
+        _print_encoder_options(frames, paths)
     if a.out:
         table.to_csv(a.out, index=False)
     return 0

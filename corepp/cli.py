@@ -22,6 +22,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "complete": ("corepp.complete:cli_main", "complete one frame (or a tuber of a dataset) and print its volume"),
     "evaluate": ("corepp.evaluate:cli_main", "evaluate methods on a dataset split and write the paper's tables"),
     "bench": ("corepp.bench:cli_main", "per-stage timings of the paper-faithful and the fastest path"),
+    "fit-volume-head": ("corepp.volume_head:cli_main", "fit the latent -> volume head to a decoder's exact mesher"),
 }
 
 

@@ -18,7 +18,9 @@ for bad frames: the :class:`Completion` carries ``status="failed"`` and the reas
 from __future__ import annotations
 
 import math
+import os
 import time
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Literal, Sequence
@@ -33,9 +35,14 @@ from corepp.records import Frame, FrameImages
 
 Method = Literal["corepp", "core", "deepsdf", "linear"]
 MeshMode = Literal["hull", "mcubes", "adaptive", "star"]
+VolumeSource = Literal["mesh", "head"]
+VOLUME_SOURCES: tuple[str, ...] = ("mesh", "head")
 METHODS: tuple[str, ...] = ("corepp", "core", "deepsdf", "linear")
 PAPER_MESHING: dict[str, str] = {"corepp": "hull", "core": "mcubes", "deepsdf": "mcubes"}
-STAGES = ("preprocess", "encoder", "decoder", "meshing", "volume")
+STAGES = ("load", "preprocess", "encoder", "decoder", "meshing", "volume")
+# Frames of a batch are read by this many threads (PNG decoding, 25-45 ms of CPU per 1280x720 RGBA + 16-bit
+# depth frame, releases the GIL in OpenCV).
+LOAD_THREADS = max(1, min(4, os.cpu_count() or 1))
 
 
 @dataclass(frozen=True)
@@ -59,6 +66,12 @@ class CompleterConfig:
         device: ``"cpu"``, ``"cuda"``; None = CUDA when present.
         belt_depth_mm: The belt's depth (mm) for belt-relative depth normalisation where frames show no belt;
             None = estimated per frame (:func:`corepp.preprocess.preprocess_frame`).
+        volume: Where the volume comes from: ``mesh`` (the mesher's watertight mesh, signed tetrahedra) or
+            ``head`` (:mod:`corepp.volume_head`: a small MLP fitted to this decoder's mesher, ≈0.04 MFLOP
+            instead of ≈520 decoder queries x 3.67 MFLOP; its error against the mesher is in its manifest).
+        build_mesh: Whether completions carry a mesh; None = only when the volume comes from it. With
+            ``volume="head"`` a mesh is built only when asked (``--out``, the viewer), and then
+            :attr:`Completion.volume_mesh_ml` holds the mesher's volume beside the head's.
     """
 
     method: Method = "corepp"
@@ -69,14 +82,23 @@ class CompleterConfig:
     reconstruct_points: int = 8192
     device: str | None = None
     belt_depth_mm: float | None = None
+    volume: VolumeSource = "mesh"
+    build_mesh: bool | None = None
 
     def __post_init__(self) -> None:
+        if self.volume not in VOLUME_SOURCES:
+            raise CoreppError(f"unknown volume source {self.volume!r}; choose one of {', '.join(VOLUME_SOURCES)}")
         if self.belt_depth_mm is not None and not (math.isfinite(self.belt_depth_mm) and 50.0 <= self.belt_depth_mm <= 5000.0):
             raise CoreppError(f"--belt-depth-mm {self.belt_depth_mm} is implausible (expected 50..5000 mm)")
 
     @property
     def mesh_mode(self) -> str:
         return self.meshing or "star"
+
+    @property
+    def meshes(self) -> bool:
+        """Whether completions are meshed (see ``build_mesh``)."""
+        return self.volume == "mesh" if self.build_mesh is None else bool(self.build_mesh)
 
     @property
     def mesh_overrides(self) -> dict[str, int]:
@@ -103,8 +125,13 @@ class Completion:
         reason: Why it failed (or warnings of a success, e.g. a downscaled crop).
         latent: (L,) float32, or None (``linear`` / failure before the encoder).
         mesh: Watertight trimesh in metres (canonical frame), or None.
-        volume_ml: Predicted volume, or None when failed.
-        timings_ms: Per-stage wall time: preprocess, encoder, decoder, meshing, volume, total.
+        volume_ml: Predicted volume, or None when failed (from the mesh or the volume head, see
+            :attr:`CompleterConfig.volume`).
+        volume_mesh_ml: The mesher's volume where a mesh was built (equal to ``volume_ml`` for
+            ``volume="mesh"``); None otherwise.
+        volume_head_ml: The volume head's volume (``volume="head"``); None otherwise.
+        timings_ms: Per-stage wall time: load (reading and decoding the files; a batch's share), preprocess,
+            encoder, decoder, meshing, volume, total.
         n_queries: Decoder queries made by the mesher.
         pose_mesh_to_camera: ``deepsdf`` only: the fitted 4x4 pose of the mesh in the camera frame.
         warnings: Non-fatal notes from preprocessing and meshing.
@@ -117,6 +144,8 @@ class Completion:
     latent: np.ndarray | None = None
     mesh: object | None = None
     volume_ml: float | None = None
+    volume_mesh_ml: float | None = None
+    volume_head_ml: float | None = None
     timings_ms: dict[str, float] = field(default_factory=dict)
     n_queries: int = 0
     pose_mesh_to_camera: np.ndarray | None = None
@@ -142,6 +171,8 @@ class Completer:
         config: Method, mesher, precision, device.
         decoder_path, encoder_path, baseline_path: Weights (path stems without suffix); default: the shipped
             ones in ``corepp/assets/`` (see :func:`corepp.weights.default_paths`).
+        volume_head_path: The volume head (``volume="head"``); default ``corepp/assets/volume_head``. It must
+            have been fitted to this decoder (its manifest records the decoder's sha256).
     """
 
     def __init__(
@@ -151,6 +182,7 @@ class Completer:
         decoder_path: str | Path | None = None,
         encoder_path: str | Path | None = None,
         baseline_path: str | Path | None = None,
+        volume_head_path: str | Path | None = None,
     ) -> None:
         from corepp import models, weights
         from corepp.meshing import MeshingConfig, QueryCube
@@ -165,6 +197,8 @@ class Completer:
         self.decoder = None
         self.encoder = None
         self.baseline = None
+        self.volume_head = None
+        self.volume_head_manifest: dict = {}
         self.cube = QueryCube()
         self.clamp_m: float | None = None
         self.meshing = MeshingConfig(mode=config.mesh_mode, **config.mesh_overrides)  # type: ignore[arg-type]
@@ -182,6 +216,11 @@ class Completer:
         self.clamp_m = decoder_clamp_m(manifest)
         self.meshing = MeshingConfig.for_learned_sdf(config.mesh_mode, clamp_m=self.clamp_m,  # type: ignore[arg-type]
                                                      **config.mesh_overrides)
+        if config.volume == "head":
+            from corepp.volume_head import load_volume_head
+
+            self.volume_head, self.volume_head_manifest = load_volume_head(
+                volume_head_path or weights.assets_dir() / "volume_head", decoder_manifest=manifest)
         if config.method in ("corepp", "core"):
             enc_path = encoder_path or paths[f"encoder_{config.method}"]
             self.encoder, enc_manifest = weights.load_model(
@@ -210,7 +249,8 @@ class Completer:
         return fn
 
     def decode(self, latent: np.ndarray, *, meshing: MeshMode | None = None) -> tuple[object | None, float | None, dict, str, int]:
-        """Mesh one latent: ``(mesh, volume_ml, timings_ms, failure_reason, n_queries)``."""
+        """Mesh one latent: ``(mesh, volume_ml, timings_ms, reason, n_queries)``; ``reason`` is why it failed
+        (volume None) or the mesher's warnings on success (e.g. ``star``: doubtful rays, grid fallback)."""
         from corepp.meshing import MeshingConfig, mesh_sdf
         from corepp.metrics import mesh_volume_ml
 
@@ -228,7 +268,7 @@ class Completer:
             timer["volume"] = (time.perf_counter() - t) * 1000
             return res.mesh, None, timer, str(err), res.n_queries
         timer["volume"] = (time.perf_counter() - t) * 1000
-        return res.mesh, volume, timer, "", res.n_queries
+        return res.mesh, volume, timer, res.reason, res.n_queries  # on success: the mesher's notes (warnings)
 
     # ------------------------------------------------------------------ frames
     @staticmethod
@@ -241,18 +281,32 @@ class Completer:
         images, intrinsics = item
         return _Input("", images, intrinsics)
 
-    def complete(self, item: Frame | tuple[FrameImages, Intrinsics]) -> Completion:
-        """Complete one frame (a :class:`Frame` or ``(FrameImages, Intrinsics)``)."""
-        return self.complete_batch([item])[0]
+    def complete(self, item: Frame | tuple[FrameImages, Intrinsics], *, mesh: bool | None = None) -> Completion:
+        """Complete one frame (a :class:`Frame` or ``(FrameImages, Intrinsics)``); ``mesh`` as in :meth:`complete_batch`."""
+        return self.complete_batch([item], mesh=mesh)[0]
 
-    def complete_batch(self, items: Sequence[Frame | tuple[FrameImages, Intrinsics]]) -> list[Completion]:
-        """Complete many frames; the encoder runs once on the whole batch, the mesher per frame."""
+    def complete_batch(self, items: Sequence[Frame | tuple[FrameImages, Intrinsics]], *,
+                       mesh: bool | None = None) -> list[Completion]:
+        """Complete many frames: the encoder runs once on the whole batch; with ``star`` the mesher solves all
+        frames' rays together (one decoder call per solver step, :func:`corepp.meshing.mesh_sdf_batch`);
+        with ``volume="head"`` the head answers all frames in one call.
+
+        Args:
+            items: Frames, or ``(FrameImages, Intrinsics)`` pairs.
+            mesh: Build meshes; None = :attr:`CompleterConfig.meshes` (with the head: only when asked).
+        """
         from corepp.checks import implausible_frame
         from corepp.preprocess import preprocess_frame
 
         method = self.config.method
-        inputs = [self._load(item) for item in items]
-        results = [Completion(name=inp.name, method=method) for inp in inputs]
+        t = time.perf_counter()
+        if len(items) > 1 and LOAD_THREADS > 1:
+            with ThreadPoolExecutor(min(LOAD_THREADS, len(items))) as pool:
+                inputs = list(pool.map(self._load, items))
+        else:
+            inputs = [self._load(item) for item in items]
+        load_ms = (time.perf_counter() - t) * 1000 / max(1, len(items))
+        results = [Completion(name=inp.name, method=method, timings_ms={"load": load_ms}) for inp in inputs]
         pre = [None] * len(inputs)
         for i, inp in enumerate(inputs):
             if inp.error:
@@ -279,16 +333,13 @@ class Completer:
                 self._linear(r, pre[i], inputs[i].intrinsics)
             elif method == "deepsdf":
                 self._deepsdf(r, pre[i], inputs[i].intrinsics)
-            if r.latent is not None and method != "linear":
-                mesh, volume, timer, reason, n = self.decode(r.latent)
-                r.timings_ms.update(timer)
-                r.mesh, r.volume_ml, r.n_queries = mesh, volume, n
-                if volume is None:
-                    r.reason = reason
-                else:
-                    r.status = "ok"
-                    if reason:
-                        r.warnings.append(reason)
+        if method != "linear":
+            decoded = [results[i] for i in ready if results[i].latent is not None]
+            build = self.config.meshes if mesh is None else bool(mesh)
+            if self.config.volume == "head" and decoded:
+                self._head_volumes(decoded)
+            if build and decoded:
+                self._mesh_all(decoded)
         for r in results:
             for stage in STAGES:
                 r.timings_ms.setdefault(stage, 0.0)
@@ -296,6 +347,73 @@ class Completer:
             if r.ok and r.warnings and not r.reason:
                 r.reason = "; ".join(r.warnings)
         return results
+
+    def _mesh_all(self, results: list[Completion]) -> None:
+        """Mesh the latents of ``results``: all together for ``star`` (one decoder call per solver step for
+        the rays of all frames), one after another for the grid meshers. Decoder and meshing times of a
+        batch are shared equally among its frames."""
+        if self.meshing.mode == "star" and len(results) > 1:
+            decoded = self._decode_batch([r.latent for r in results])
+        else:
+            decoded = [self.decode(r.latent) for r in results]
+        for r, (mesh, volume, timer, reason, n) in zip(results, decoded):
+            if self.config.volume == "head":
+                timer = {k: v for k, v in timer.items() if k != "volume"}  # the volume stage is the head's
+            r.timings_ms.update(timer)
+            r.mesh, r.volume_mesh_ml, r.n_queries = mesh, volume, n
+            if self.config.volume == "mesh":
+                r.volume_ml = volume
+                if volume is None:
+                    r.reason = reason
+                    continue
+                r.status = "ok"
+            if reason and volume is not None:
+                r.warnings.append(reason)
+            elif reason:  # the head gave the volume; the mesh for looking at failed
+                r.warnings.append(f"mesh: {reason}")
+
+    def _decode_batch(self, latents: list[np.ndarray]) -> list[tuple[object | None, float | None, dict, str, int]]:
+        """:meth:`decode` for many latents at once with :func:`corepp.meshing.mesh_sdf_batch`."""
+        from corepp.meshing import mesh_sdf_batch
+        from corepp.metrics import mesh_volume_ml
+        from corepp.models import decoder_batch_sdf
+
+        timer: dict[str, float] = {"decoder": 0.0}
+        t = time.perf_counter()
+        fn = decoder_batch_sdf(self.decoder, np.stack(latents), dtype=self.dtype, timer=timer)
+        meshes = mesh_sdf_batch(fn, len(latents), cube=self.cube, config=self.meshing)
+        per = len(latents)
+        share = {"decoder": timer["decoder"] / per,
+                 "meshing": ((time.perf_counter() - t) * 1000 - timer["decoder"]) / per}
+        out = []
+        for res in meshes:
+            t_v = time.perf_counter()
+            volume, reason = None, res.reason or ("" if res.ok else "meshing failed")
+            if res.ok and res.mesh is not None:
+                try:
+                    volume = mesh_volume_ml(res.mesh)
+                except CoreppError as err:
+                    reason = str(err)
+            out.append((res.mesh if res.ok else None, volume, {**share, "volume": (time.perf_counter() - t_v) * 1000},
+                        reason, res.n_queries))
+        return out
+
+    def _head_volumes(self, results: list[Completion]) -> None:
+        """Volumes of all ``results`` from the volume head, in one call (its time is the ``volume`` stage)."""
+        t = time.perf_counter()
+        volumes = self.volume_head.predict_ml(np.stack([r.latent for r in results]))
+        per_frame = (time.perf_counter() - t) * 1000 / len(results)
+        lo, hi = self.volume_head_manifest.get("volume_range_ml", (0.0, math.inf))
+        for r, v in zip(results, volumes):
+            r.timings_ms["volume"] = per_frame
+            if not math.isfinite(float(v)) or v <= 0:
+                r.reason = f"volume head returned {v}"
+                continue
+            r.volume_ml = r.volume_head_ml = float(v)
+            r.status = "ok"
+            if not lo <= v <= hi:
+                r.warnings.append(f"volume head extrapolates: {v:.0f} ml is outside the {lo:.0f}-{hi:.0f} ml it was "
+                                  "fitted on (--volume mesh measures it)")
 
     def _encode(self, results: list[Completion], pres: list, idx: list[int]) -> None:
         from corepp.models import encode
@@ -369,15 +487,25 @@ def cli_main(argv: list[str]) -> int:
                    help="default star (rays from the centre; adaptive grid fallback where not star-shaped)")
     p.add_argument("--dtype", choices=["float32", "bfloat16", "auto"], default="float32",
                    help="auto: bfloat16 only where this machine computes it natively")
-    p.add_argument("--out", type=Path, default=Path("."), help="folder for the meshes (PLY)")
+    p.add_argument("--volume", choices=VOLUME_SOURCES, default="mesh",
+                   help="mesh: the mesher's watertight mesh; head: the volume head fitted to the decoder (no mesh "
+                        "unless --out is given)")
+    p.add_argument("--out", type=Path, default=None,
+                   help="folder for the meshes (PLY; default: the current folder, or no meshes with --volume head)")
     p.add_argument("--belt-depth-mm", type=float, default=None,
                    help="belt depth for belt-relative depth normalisation where the frame shows no belt (default: estimated)")
     a = p.parse_args(argv)
     # Inputs and the output folder are checked before the models load, so a bad --out costs no computation.
     frames = _frames_for_cli(a, data)
-    check_output_dir(a.out)
-    completer = Completer(CompleterConfig(method=a.method, meshing=a.meshing, dtype=a.dtype, belt_depth_mm=a.belt_depth_mm))
-    a.out.mkdir(parents=True, exist_ok=True)
+    write_meshes = a.out is not None or a.volume == "mesh"
+    a.out = a.out or Path(".")
+    if write_meshes:
+        check_output_dir(a.out)
+    volume = "mesh" if a.method == "linear" else a.volume
+    completer = Completer(CompleterConfig(method=a.method, meshing=a.meshing, dtype=a.dtype, belt_depth_mm=a.belt_depth_mm,
+                                          volume=volume, build_mesh=write_meshes))
+    if write_meshes:
+        a.out.mkdir(parents=True, exist_ok=True)
     failed = 0
     for frame, r in zip(frames, completer.complete_batch(frames)):
         if not r.ok:
@@ -385,7 +513,9 @@ def cli_main(argv: list[str]) -> int:
             print(f"{frame.name}: FAILED ({r.reason})")
             continue
         line = f"{frame.name}: volume_ml {r.volume_ml:.1f}  ({r.timings_ms['total']:.0f} ms)"
-        if r.mesh is not None:
+        if r.volume_head_ml is not None and r.volume_mesh_ml is not None:
+            line += f"  (mesh {r.volume_mesh_ml:.1f} ml)"
+        if r.mesh is not None and write_meshes:
             path = a.out / f"{frame.name}_{a.method}.ply"
             r.mesh.export(path)
             line += f"  mesh {path}"

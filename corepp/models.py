@@ -9,6 +9,12 @@ Shapes and counts follow the paper (reference-facts §3): the CoRe++ encoder at 
   matters. Dividing by 0.1 brings xyz to ±0.8 and lets tanh cover ±0.1 m of signed distance.
 - Inference is deterministic: :func:`decoder_sdf` and :func:`encode` run the model in ``eval()`` (dropout
   off) under ``torch.inference_mode`` (the reference left dropout active at test time).
+- Inference does not pay for training machinery: :meth:`DeepSDFDecoder.sdf` runs on weights with the weight
+  norm folded in (``g * v / ||v||`` computed once, not per call) and, for bf16, on a bf16 copy of them kept
+  beside the fp32 one (autocast re-casts all 1.84 M weights on every call). Both copies are rebuilt only when
+  a parameter changes (its in-place version counter or storage). Why it matters: the ``star`` mesher makes
+  6-8 small calls of ~30-110 points per tuber, where that per-call overhead was 2-7 ms each (more than the
+  ~0.4 GFLOP of the queries themselves).
 
 The library never calls ``torch.set_num_threads``; that is the caller's choice.
 """
@@ -19,6 +25,7 @@ from typing import Literal
 
 import numpy as np
 import torch
+import torch.nn.functional as F
 from torch import nn
 from torch.nn.utils.parametrizations import weight_norm
 
@@ -34,6 +41,7 @@ __all__ = [
     "build_encoder",
     "check_latent_size",
     "decoder_sdf",
+    "decoder_batch_sdf",
     "encode",
     "default_device",
     "count_parameters",
@@ -247,6 +255,8 @@ class DeepSDFDecoder(nn.Module):
         self.relu = nn.ReLU()
         self.drop = nn.Dropout(self.dropout_p)
         self.query_count = 0
+        # Folded inference weights per (dtype, device): (key of the parameters they came from, [(W, b), ...]).
+        self._folded: dict[tuple[torch.dtype, torch.device], tuple[tuple, list[tuple[torch.Tensor, torch.Tensor]]]] = {}
 
     @property
     def model_kwargs(self) -> dict[str, float | int]:
@@ -288,6 +298,64 @@ class DeepSDFDecoder(nn.Module):
             x = self.drop(self.relu(layer(x)))
         return torch.tanh(self.out(x)).squeeze(1) * self.coord_scale_m
 
+    def _parameter_key(self) -> tuple:
+        return tuple((p.data_ptr(), p._version) for p in self.parameters())
+
+    def folded_weights(self, dtype: torch.dtype = torch.float32) -> list[tuple[torch.Tensor, torch.Tensor]]:
+        """``[(W, b)]`` of every layer (hidden ones, then the output) with the weight norm folded in, in ``dtype``.
+
+        Cached per dtype and device; rebuilt when any parameter is modified in place (optimizer step,
+        ``load_state_dict``) or replaced (``.to()``). The tensors carry no autograd history and are not
+        inference tensors, so they also serve a fit that differentiates through the frozen decoder.
+        """
+        key = self._parameter_key()
+        device = self.out.weight.device
+        hit = self._folded.get((dtype, device))
+        if hit is not None and hit[0] == key:
+            return hit[1]
+        with torch.inference_mode(False), torch.no_grad():
+            pairs = [(layer.weight.detach().to(dtype).contiguous(), layer.bias.detach().to(dtype).contiguous())
+                     for layer in (*self.layers, self.out)]
+        self._folded[(dtype, device)] = (key, pairs)
+        return pairs
+
+    def sdf(self, latents: torch.Tensor, xyz_m: torch.Tensor, *, dtype: Literal["float32", "bfloat16"] = "float32"
+            ) -> torch.Tensor:
+        """:meth:`forward` for inference and frozen-decoder fits: same function (dropout off), folded weights.
+
+        ``dtype="bfloat16"`` runs every layer's GEMM on bf16 weights and activations (what autocast does,
+        without re-casting the weights each call; use it only where bf16 is native, :mod:`corepp.accel`); the
+        output is float32. Cost: 2 x (35·512 + 6·512² + 512·477 + 512) ≈ 3.67 MFLOP per
+        point, so a call's time is points x 3.7 MFLOP / the GEMM peak plus a fixed ≈0.1 ms of launch overhead
+        (measured; it was 2-7 ms per call with the weight norm recomputed and the weights re-cast).
+
+        Args:
+            latents: ``[N, L]`` (or ``[1, L]``, broadcast to every point).
+            xyz_m: ``[N, 3]`` query points in metres.
+            dtype: ``"float32"`` or ``"bfloat16"``.
+
+        Returns:
+            ``[N]`` float32 signed distance in metres.
+        """
+        if dtype not in ("float32", "bfloat16"):
+            raise CoreppError(f"decoder sdf dtype must be 'float32' or 'bfloat16', got {dtype!r}")
+        if latents.ndim != 2 or latents.shape[1] != self.latent_size:
+            raise CoreppError(f"decoder latents must be [N, {self.latent_size}], got {list(latents.shape)}")
+        if xyz_m.ndim != 2 or xyz_m.shape[1] != 3 or latents.shape[0] not in (1, xyz_m.shape[0]):
+            raise CoreppError(f"decoder points must be [N, 3] with N = {latents.shape[0]}, got {list(xyz_m.shape)}")
+        torch_dtype = torch.bfloat16 if dtype == "bfloat16" else torch.float32
+        pairs = self.folded_weights(torch_dtype)
+        self.query_count += int(xyz_m.shape[0])
+        inp = torch.cat([latents.to(torch_dtype).expand(xyz_m.shape[0], -1),
+                         (xyz_m / self.coord_scale_m).to(torch_dtype)], dim=1)
+        x = inp
+        for i, (w, b) in enumerate(pairs[:-1]):
+            if i == self.skip_layer:
+                x = torch.cat([x, inp], dim=1)
+            x = torch.relu(F.linear(x, w, b))
+        w, b = pairs[-1]
+        return torch.tanh(F.linear(x, w, b).float()).squeeze(1) * self.coord_scale_m
+
 
 def _geometric_init_hidden(linear: nn.Linear, *, latent_size: int, takes_input: bool) -> None:
     """Geometric initialisation of a hidden layer: N(0, sqrt(2/out)) weights, zero bias; where the layer reads
@@ -325,16 +393,16 @@ def decoder_sdf(
 ) -> np.ndarray:
     """Deterministic signed distances of many points for one latent.
 
-    Runs the decoder in ``eval()`` (dropout off) under ``torch.inference_mode`` in chunks of ``batch``
-    points (a few thousand points per chunk are faster per point on CPU than huge chunks), then puts the
-    decoder back into the mode it was in. Each queried point is counted in ``decoder.query_count``.
+    Runs :meth:`DeepSDFDecoder.sdf` (dropout off, weight norm folded, bf16 weights kept where asked) under
+    ``torch.inference_mode`` in chunks of ``batch`` points (a few thousand points per chunk are faster per
+    point on CPU than huge chunks). Each queried point is counted in ``decoder.query_count``.
 
     Args:
         decoder: The decoder (any device).
         latent: ``[L]`` latent code.
         points_m: ``[N, 3]`` query points in metres.
         batch: Points per forward pass.
-        dtype: ``"bfloat16"`` runs under ``torch.autocast`` with bfloat16 (about 4x faster on CPUs with
+        dtype: ``"bfloat16"`` runs the GEMMs in bfloat16 (about 4x faster on CPUs with
             AMX/AVX-512-bf16, but slower than float32 on CPUs without them; sdf error of order 1e-4 m);
             ``"float32"`` is exact; ``"auto"`` is bf16 only where the device computes it natively
             (:func:`corepp.accel.resolve_dtype`).
@@ -354,20 +422,60 @@ def decoder_sdf(
     if z.shape[0] != decoder.latent_size:
         raise CoreppError(f"latent has size {z.shape[0]}, decoder expects {decoder.latent_size}")
     out = np.empty(pts.shape[0], dtype=np.float32)
-    was_training = decoder.training
-    decoder.eval()
-    try:
-        with torch.inference_mode(), torch.autocast(
-            device_type=device.type, dtype=torch.bfloat16, enabled=dtype == "bfloat16"
-        ):
-            for start in range(0, pts.shape[0], batch):
-                chunk = torch.from_numpy(np.ascontiguousarray(pts[start : start + batch], dtype=np.float32))
-                chunk = chunk.to(device)
-                sdf = decoder(z.expand(chunk.shape[0], -1), chunk)
-                out[start : start + chunk.shape[0]] = sdf.float().cpu().numpy()
-    finally:
-        decoder.train(was_training)
+    with torch.inference_mode():
+        zz = z[None]
+        for start in range(0, pts.shape[0], batch):
+            chunk = torch.from_numpy(np.ascontiguousarray(pts[start : start + batch], dtype=np.float32))
+            chunk = chunk.to(device)
+            out[start : start + chunk.shape[0]] = decoder.sdf(zz, chunk, dtype=dtype).cpu().numpy()
     return out
+
+
+def decoder_batch_sdf(
+    decoder: DeepSDFDecoder,
+    latents: np.ndarray | torch.Tensor,
+    *,
+    dtype: Dtype = "float32",
+    batch: int = 8192,
+    timer: dict[str, float] | None = None,
+):
+    """The decoder as a many-shape SDF for :func:`corepp.meshing.mesh_sdf_batch`: ``(points, shape_index)`` ->
+    signed distances, each point decoded with its own shape's latent, one forward pass per ``batch`` points.
+
+    Why: the ``star`` mesher of a batch of frames then runs one GEMM per layer and solver step for the rays of
+    all frames (thousands of rows, near the GEMM peak) instead of one small call per frame. Each query costs
+    ≈3.7 MFLOP like in :func:`decoder_sdf`. ``timer["decoder"]`` accumulates the wall time (ms) when given.
+
+    Args:
+        decoder: The decoder (any device).
+        latents: ``[K, L]`` latents of the shapes.
+        dtype: As in :func:`decoder_sdf`.
+        batch: Points per forward pass.
+        timer: Optional dict to add the decoder's time to.
+    """
+    if batch < 1:
+        raise CoreppError(f"batch must be positive, got {batch}")
+    device = _module_device(decoder)
+    resolved = resolve_dtype(dtype, device)
+    z_all = torch.as_tensor(np.asarray(latents, dtype=np.float32), device=device)
+    if z_all.ndim != 2 or z_all.shape[1] != decoder.latent_size:
+        raise CoreppError(f"latents must be [K, {decoder.latent_size}], got {list(z_all.shape)}")
+
+    def fn(points_m: np.ndarray, shape_index: np.ndarray) -> np.ndarray:
+        import time
+
+        t = time.perf_counter()
+        out = np.empty(len(points_m), dtype=np.float32)
+        idx = torch.as_tensor(np.asarray(shape_index, dtype=np.int64), device=device)
+        pts = torch.from_numpy(np.ascontiguousarray(points_m, dtype=np.float32)).to(device)
+        with torch.inference_mode():
+            for s in range(0, len(pts), batch):
+                out[s : s + batch] = decoder.sdf(z_all[idx[s : s + batch]], pts[s : s + batch], dtype=resolved).cpu().numpy()
+        if timer is not None:
+            timer["decoder"] = timer.get("decoder", 0.0) + (time.perf_counter() - t) * 1000
+        return out
+
+    return fn
 
 
 def encode(encoder: nn.Module, tensors: np.ndarray, *, batch: int = 16) -> np.ndarray:

@@ -52,9 +52,8 @@ def test_batched_decoder_sdf_and_star_batch_match_the_per_shape_path():
     import numpy as np
     import torch
 
-    from corepp.bench import decoder_batch_sdf
     from corepp.meshing import MeshingConfig, mesh_sdf, mesh_sdf_batch
-    from corepp.models import DeepSDFDecoder, decoder_sdf
+    from corepp.models import DeepSDFDecoder, decoder_batch_sdf, decoder_sdf
 
     torch.manual_seed(0)
     dec = DeepSDFDecoder(latent_size=8, hidden=64, n_layers=4)

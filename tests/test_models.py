@@ -145,3 +145,70 @@ def test_encode_is_deterministic_eval_mode() -> None:
 
 def test_default_device() -> None:
     assert default_device().type == ("cuda" if torch.cuda.is_available() else "cpu")
+
+
+# --- the inference path: folded weight norm, cached bf16 weights ---------------------------------------------
+
+
+def _decoder_with_latent_columns(seed: int = 0) -> DeepSDFDecoder:
+    torch.manual_seed(seed)
+    dec = DeepSDFDecoder(latent_size=8, hidden=64, n_layers=4, dropout=0.2)
+    with torch.no_grad():  # let the latent matter (geometric init zeroes its columns)
+        dec.layers[0].parametrizations.weight.original1[:, :8].normal_(0, 0.3)
+    return dec
+
+
+def test_folded_sdf_is_the_eval_forward_and_counts_queries() -> None:
+    dec = _decoder_with_latent_columns().eval()
+    z = torch.randn(1, 8) * 0.3
+    pts = torch.rand(300, 3) * 0.1 - 0.05
+    with torch.no_grad():
+        ref = dec(z.expand(300, -1), pts)
+    dec.reset_query_count()
+    fast = dec.sdf(z, pts)  # one latent broadcast to every point
+    assert dec.query_count == 300
+    torch.testing.assert_close(fast, ref, atol=1e-6, rtol=1e-5)
+    torch.testing.assert_close(dec.sdf(z.expand(300, -1), pts), ref, atol=1e-6, rtol=1e-5)
+    bf16 = dec.sdf(z, pts, dtype="bfloat16")
+    assert bf16.dtype == torch.float32 and float((bf16 - ref).abs().max()) < 3e-3
+
+
+def test_folded_weights_are_cached_and_follow_parameter_updates() -> None:
+    dec = _decoder_with_latent_columns()
+    first = dec.folded_weights(torch.float32)
+    assert dec.folded_weights(torch.float32) is first  # no recomputation between calls
+    assert dec.folded_weights(torch.bfloat16)[0][0].dtype == torch.bfloat16  # a separate bf16 copy
+    z, pts = torch.randn(1, 8) * 0.3, torch.rand(50, 3) * 0.1 - 0.05
+    before = dec.sdf(z, pts)
+    opt = torch.optim.SGD(dec.parameters(), lr=0.1)  # an optimizer step changes the weights in place
+    dec.train()
+    dec(z.expand(50, -1), pts).sum().backward()
+    opt.step()
+    dec.eval()
+    with torch.no_grad():
+        expected = dec(z.expand(50, -1), pts)
+    after = dec.sdf(z, pts)
+    assert not torch.allclose(after, before)
+    torch.testing.assert_close(after, expected, atol=1e-6, rtol=1e-5)
+    other = _decoder_with_latent_columns(seed=3)
+    dec.load_state_dict(other.state_dict())  # and so does loading other weights
+    torch.testing.assert_close(dec.sdf(z, pts), other.eval().sdf(z, pts), atol=1e-6, rtol=1e-5)
+
+
+def test_folded_sdf_differentiates_through_the_latent_only() -> None:
+    """A frozen-decoder fit (complete-cloud) takes gradients of the latent through the folded weights."""
+    dec = _decoder_with_latent_columns().eval()
+    z = torch.zeros(1, 8, requires_grad=True)
+    dec.sdf(z, torch.rand(20, 3) * 0.05).sum().backward()
+    assert z.grad is not None and float(z.grad.abs().sum()) > 0
+    assert all(p.grad is None for p in dec.parameters())
+
+
+def test_sdf_checks_its_inputs() -> None:
+    dec = _decoder_with_latent_columns()
+    with pytest.raises(CoreppError):
+        dec.sdf(torch.zeros(1, 9), torch.zeros(4, 3))
+    with pytest.raises(CoreppError):
+        dec.sdf(torch.zeros(2, 8), torch.zeros(4, 3))
+    with pytest.raises(CoreppError):
+        dec.sdf(torch.zeros(1, 8), torch.zeros(4, 3), dtype="float16")  # type: ignore[arg-type]
