@@ -238,5 +238,20 @@ def test_report_cli_prints_table(tiny: Path, capsys: pytest.CaptureFixture[str])
     main(["--report", str(tiny), "--quiet"])
     out = capsys.readouterr().out
     assert "volume_ml" in out and "cells within tolerance" in out
+    assert "q5 syn/real" in out and "q95 syn/real" in out and "max syn/real" in out
     with pytest.raises(CoreppError):
         main(["--report", str(tiny / "nope"), "--quiet"])
+
+
+def test_report_checks_tails_and_the_maximum() -> None:
+    from corepp.synth.report import MAX_LEVEL, REPORT_LEVELS, ShapeStats, compare
+
+    def stats(volume_ml: float) -> ShapeStats:
+        return ShapeStats(7.0, 6.0, 5.0, volume_ml, 1.4, 0.95, 0.98)
+
+    cells = compare({"Kitahime": [stats(v) for v in np.linspace(90, 250, 50)]})
+    volume = {c.level: c for c in cells if c.metric == "volume_ml"}
+    assert set(volume) == {*REPORT_LEVELS, MAX_LEVEL}
+    assert volume[MAX_LEVEL].real == 324.0 and volume[MAX_LEVEL].ok
+    too_big = compare({"Kitahime": [stats(v) for v in [*np.linspace(90, 250, 50), 360.0]]})
+    assert not next(c for c in too_big if c.metric == "volume_ml" and c.level == MAX_LEVEL).ok

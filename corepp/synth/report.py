@@ -1,4 +1,10 @@
-"""Compare synthetic tuber shapes with the real per-cultivar statistics (25/50/75 % quantiles).
+"""Compare synthetic tuber shapes with the real per-cultivar statistics: the 5/25/50/75/95 % quantiles and
+the largest volume.
+
+The tails matter as much as the quartiles: the 2023 test set spans 49-299 ml, and a generator whose
+largest tubers are far beyond any real one (or whose 95th percentile is short) teaches the completion
+network sizes it never meets, or never the ones it does. The largest volume may exceed the real
+maximum of the cultivar by at most :data:`corepp.synth.real_stats.MAX_VOLUME_MARGIN`.
 
 Metrics come from :mod:`corepp.metrics` (volume by signed tetrahedra, sphericity, convexity, principal-axis
 extents), so the synthetic data is judged by the same code that evaluates completions.
@@ -16,11 +22,14 @@ from tqdm import tqdm
 
 from corepp import layout, metrics
 from corepp.errors import CoreppError
-from corepp.synth.real_stats import ABSOLUTE_TOLERANCE, METRICS, QUANTILE_LEVELS, REAL_STATS, RELATIVE_TOLERANCE
+from corepp.synth.real_stats import (
+    ABSOLUTE_TOLERANCE, MAX_VOLUME_MARGIN, MAX_VOLUME_ML, METRICS, QUANTILE_LEVELS, REAL_STATS, RELATIVE_TOLERANCE,
+)
 
 __all__ = ["ShapeStats", "shape_stats", "compare", "dataset_stats", "sample_stats", "format_table", "ReportCell"]
 
-REPORT_LEVELS = (0.25, 0.50, 0.75)
+REPORT_LEVELS = (0.05, 0.25, 0.50, 0.75, 0.95)
+MAX_LEVEL = 1.0  # the ``level`` of a maximum cell
 
 
 @dataclass(frozen=True)
@@ -38,6 +47,9 @@ class ShapeStats:
 
 @dataclass(frozen=True)
 class ReportCell:
+    """One comparison: ``level`` is a quantile level, or :data:`MAX_LEVEL` for the maximum (where ``real`` is
+    the real maximum and ``ok`` means at most ``1 + MAX_VOLUME_MARGIN`` times it)."""
+
     cultivar: str
     metric: str
     level: float
@@ -57,7 +69,8 @@ def shape_stats(mesh: trimesh.Trimesh) -> ShapeStats:
 
 
 def compare(stats_by_cultivar: dict[str, list[ShapeStats]]) -> list[ReportCell]:
-    """Quantile cells (synthetic vs real) with pass/fail: ±10 % for sizes and aspect, ±0.01 for shape."""
+    """Quantile cells (synthetic vs real) with pass/fail: ±10 % for sizes and aspect, ±0.01 for shape; and
+    per cultivar the largest volume against the real maximum (+10 %)."""
     cells = []
     for cultivar, stats in stats_by_cultivar.items():
         if cultivar not in REAL_STATS or not stats:
@@ -72,6 +85,10 @@ def compare(stats_by_cultivar: dict[str, list[ShapeStats]]) -> list[ReportCell]:
                 else:
                     ok = abs(syn - real) <= ABSOLUTE_TOLERANCE[metric]
                 cells.append(ReportCell(cultivar, metric, level, syn, real, ok))
+            if metric == "volume_ml" and cultivar in MAX_VOLUME_ML:
+                syn_max, real_max = float(values.max()), MAX_VOLUME_ML[cultivar]
+                cells.append(ReportCell(cultivar, metric, MAX_LEVEL, syn_max, real_max,
+                                        syn_max <= real_max * (1.0 + MAX_VOLUME_MARGIN)))
     return cells
 
 
@@ -119,15 +136,21 @@ def sample_stats(
 
 
 def format_table(cells: list[ReportCell], counts: dict[str, int]) -> str:
-    """A plain-text table: per cultivar and metric, synthetic/real at 25/50/75 % with pass/fail marks."""
-    lines = [f"{'cultivar':9s} {'n':>4s} {'metric':11s} " + " ".join(f"{f'q{int(l*100)} syn/real':>22s}" for l in REPORT_LEVELS)]
-    by_key: dict[tuple[str, str], list[ReportCell]] = {}
+    """A plain-text table: per cultivar and metric, synthetic/real at 5/25/50/75/95 % and the maximum (volume
+    only: the real maxima are the only extremes published) with pass/fail marks."""
+    columns = [f"q{int(round(l * 100))}" for l in REPORT_LEVELS] + ["max"]
+    lines = [f"{'cultivar':9s} {'n':>4s} {'metric':11s} " + " ".join(f"{f'{c} syn/real':>19s}" for c in columns)]
+    by_key: dict[tuple[str, str], dict[float, ReportCell]] = {}
     for cell in cells:
-        by_key.setdefault((cell.cultivar, cell.metric), []).append(cell)
+        by_key.setdefault((cell.cultivar, cell.metric), {})[cell.level] = cell
     for (cultivar, metric), row in by_key.items():
         fmt = "{:.3f}" if metric in ABSOLUTE_TOLERANCE else "{:.2f}" if metric != "volume_ml" else "{:.1f}"
-        parts = [f"{fmt.format(c.synthetic)}/{fmt.format(c.real)} {'ok' if c.ok else 'FAIL'}" for c in row]
-        lines.append(f"{cultivar:9s} {counts.get(cultivar, 0):4d} {metric:11s} " + " ".join(f"{p:>22s}" for p in parts))
+        parts = []
+        for level in (*REPORT_LEVELS, MAX_LEVEL):
+            c = row.get(level)
+            parts.append("-" if c is None else f"{fmt.format(c.synthetic)}/{fmt.format(c.real)} {'ok' if c.ok else 'FAIL'}")
+        lines.append(f"{cultivar:9s} {counts.get(cultivar, 0):4d} {metric:11s} " + " ".join(f"{p:>19s}" for p in parts))
     n_ok = sum(c.ok for c in cells)
-    lines.append(f"{n_ok}/{len(cells)} cells within tolerance (±10 % sizes/aspect, ±0.01 sphericity/convexity)")
+    lines.append(f"{n_ok}/{len(cells)} cells within tolerance (±10 % sizes/aspect, ±0.01 sphericity/convexity; "
+                 f"max volume <= real max +{MAX_VOLUME_MARGIN:.0%})")
     return "\n".join(lines)

@@ -60,6 +60,12 @@ class CultivarShape:
         axis_scale: Multipliers on the (major, middle, minor) marginals, compensating the bias that sorting
             the middle and minor axis (which are nearly equal) puts into their quantiles.
         exponent_small_slope: The slope for smaller-than-median tubers (None = ``exponent_size_slope``).
+        irregularity_sd: Standard deviation of a per-tuber log factor on ``low_noise`` and ``bump_amp``
+            (0 = the same irregularity for all): smooth and lumpy tubers widen the sphericity tails.
+        volume_tail_gamma: Compression of the volume above the real 75th percentile, in log volume (1 = none):
+            a tuber whose volume exceeds the real q75 by a factor F is shrunk uniformly to F**gamma times it.
+            The real upper tails are shorter than a copula with the quartiles' correlations gives (Kitahime:
+            q75 213 ml, q95 246 ml, although its q75 -> q95 axes grow by 9-13 % each).
     """
 
     rho_major_middle: float
@@ -76,17 +82,22 @@ class CultivarShape:
     exponent_size_slope: float = 0.0
     axis_scale: tuple[float, float, float] = (1.0, 1.0, 1.0)
     exponent_small_slope: float | None = None
+    irregularity_sd: float = 0.0
+    volume_tail_gamma: float = 1.0
 
 
 CULTIVAR_SHAPES: dict[str, CultivarShape] = {
-    "Sayaka": CultivarShape(0.90, 0.85, 0.95, 2.00, 0.06, 0.20, (8, 16), 3.0, 0.12, 0.04, 0.06, 0.20,
-                            (1.0, 1.0, 1.0)),
-    "Kitahime": CultivarShape(0.93, 0.93, 0.95, 1.65, 0.05, 0.18, (8, 14), 3.0, 0.06, 0.02, 0.07, 0.95,
-                              (1.0, 1.0, 1.0), -0.35),
+    # Calibrated on the 5/25/50/75/95 % quantiles (``corepp synth --report -``). Fullness no longer grows
+    # below the median: the slimmer small tubers it gave put the volume q5 at 50 ml against the real 60.
+    "Sayaka": CultivarShape(0.90, 0.85, 0.95, 2.00, 0.06, 0.20, (8, 16), 3.0, 0.12, 0.04, 0.06, 0.05,
+                            (1.0, 1.0, 1.0), 0.0, irregularity_sd=0.25, volume_tail_gamma=0.85),
+    "Kitahime": CultivarShape(0.93, 0.93, 0.95, 1.65, 0.05, 0.18, (8, 14), 3.0, 0.06, 0.02, 0.07, 0.5,
+                              (1.0, 1.0, 1.0), -0.35, volume_tail_gamma=0.5),
     # Corolle's real volumes have a long lower tail (q25 65 ml against a 103 ml median): small Corolle
-    # tubers are slimmer-ended than large ones, hence the steeper slope below the median.
+    # tubers are slimmer-ended than large ones, hence the steeper slope below the median (no steeper, or
+    # the q5 falls to 43 ml against the real 52).
     "Corolle": CultivarShape(0.85, 0.85, 0.95, 1.95, 0.09, 0.18, (10, 18), 3.0, 0.10, 0.05, 0.075, 0.03,
-                             (1.0, 1.02, 0.98), 0.42),
+                             (1.0, 1.02, 0.98), 0.15, volume_tail_gamma=0.72),
 }
 
 
@@ -200,11 +211,12 @@ def _radius_table(
         + coef2[3] * (dx * dx - dy * dy) + coef2[4] * (2 * dz * dz - dx * dx - dy * dy) / 2 + coef2[5] * dx
         + coef3[0] * dx * dx * dx + coef3[1] * dx * dy * dy + coef3[2] * dx * dz * dz + coef3[3] * dy * dy * dy
     )
-    m = 1.0 + shape.low_noise * low / 2.0
+    irregular = float(np.exp(shape.irregularity_sd * rng.standard_normal())) if shape.irregularity_sd > 0 else 1.0
+    m = 1.0 + irregular * shape.low_noise * low / 2.0
     n_bumps = 40
     m = m + _bumps(
         dx, dy, dz, _random_directions(rng, n_bumps),
-        rng.normal(0.0, shape.bump_amp, n_bumps), rng.uniform(0.18, 0.35, n_bumps),
+        rng.normal(0.0, irregular * shape.bump_amp, n_bumps), rng.uniform(0.18, 0.35, n_bumps),
     )
     if rng.random() < shape.pinch_prob:
         depth = rng.uniform(0.08, 0.18)
@@ -328,7 +340,7 @@ def generate_tuber_mesh(
     shift = mesh.center_mass
     mesh.vertices = mesh.vertices - shift
     eye_points = eye_points - shift
-    eye_points = _cap_volume(mesh, eye_points, cultivar)
+    eye_points = _limit_volume(mesh, eye_points, cultivar, shape.volume_tail_gamma)
     idx = np.argmin(((mesh.vertices[None, :, :] - eye_points[:, None, :]) ** 2).sum(-1), axis=1)
     mesh.metadata["eye_points_m"] = mesh.vertices[idx].copy()
     mesh.metadata["cultivar"] = cultivar
@@ -351,19 +363,25 @@ def _surface(field: np.ndarray, origin_mm: np.ndarray, voxel_mm: float, clearanc
     return mesh
 
 
-def _cap_volume(mesh: trimesh.Trimesh, eye_points_m: np.ndarray, cultivar: str) -> np.ndarray:
-    """Shrink ``mesh`` (in place, about its centre of mass at the origin) to at most the cultivar's volume
-    cap; returns the eye points scaled alike.
+def _limit_volume(mesh: trimesh.Trimesh, eye_points_m: np.ndarray, cultivar: str, gamma: float) -> np.ndarray:
+    """Compress the upper volume tail (``gamma``, see :class:`CultivarShape`) and cap the volume at the
+    cultivar's real maximum + :data:`corepp.synth.real_stats.MAX_VOLUME_MARGIN`, shrinking ``mesh``
+    uniformly in place (about its centre of mass at the origin); returns the eye points scaled alike.
 
     The size copula's upper tail is extrapolated beyond the real 95th percentile, and irregularity adds
     volume on top of the axes, so without a cap a few tubers per thousand exceed the largest real tuber
     (Sayaka 458 ml) by far; no real tuber does.
     """
     cap_ml = real_stats.MAX_VOLUME_ML[cultivar] * (1.0 + real_stats.MAX_VOLUME_MARGIN)
+    knee_ml = float(real_stats.REAL_STATS[cultivar]["volume_ml"][real_stats.QUANTILE_LEVELS.index(0.75)])
     volume_ml = float(mesh.volume) * 1e6
-    if volume_ml <= cap_ml:
+    target_ml = volume_ml
+    if volume_ml > knee_ml and gamma != 1.0:
+        target_ml = knee_ml * (volume_ml / knee_ml) ** gamma
+    target_ml = min(target_ml, cap_ml * 0.999)
+    if target_ml >= volume_ml:
         return eye_points_m
-    factor = (cap_ml / volume_ml * 0.999) ** (1.0 / 3.0)
+    factor = (target_ml / volume_ml) ** (1.0 / 3.0)
     mesh.vertices = mesh.vertices * factor
     return eye_points_m * factor
 
