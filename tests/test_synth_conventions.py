@@ -155,10 +155,6 @@ def test_meshes_are_clean_manifold_bodies(tmp_path: Path) -> None:
         for process in (False, True):
             back = trimesh.load(path, force="mesh", process=process)
             assert not mesh_defects(back), (task.tuber_id, process, mesh_defects(back))
-    # Background tubers are meshed at 2 mm.
-    for i in range(12):
-        mesh = generate_tuber_mesh(sorted(CULTIVAR_SHAPES)[i % 3], np.random.default_rng(i), voxel_mm=2.0)
-        assert not mesh_defects(mesh)
 
 
 def test_non_empty_output_is_refused_unless_overwrite(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:

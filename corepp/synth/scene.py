@@ -199,7 +199,7 @@ def plan_recording(
     n_touch = min(int(rng.integers(1, 4)), n_neighbours)
     for i, kind in enumerate(kinds):
         if kind == "tuber":
-            obj_mesh = generate_tuber_mesh(cultivar, rng, voxel_mm=2.0)
+            obj_mesh = generate_tuber_mesh(cultivar, rng, voxel_mm=2.0, check=False)  # ray cast only
             albedo: SkinModel | TareModel = SkinModel.for_tuber(obj_mesh, cultivar, rng)
             if rng.random() < NEIGHBOUR_PIN_PROB:
                 obj_pin = generate_pin_mesh(obj_mesh, rng)

@@ -306,6 +306,7 @@ def generate_tuber_mesh(
     *,
     voxel_mm: float = _VOXEL_MM,
     size_normal: np.ndarray | None = None,
+    check: bool = True,
 ) -> trimesh.Trimesh:
     """One random tuber of ``cultivar``: watertight, metres, centred at its centroid, principal frame.
 
@@ -317,6 +318,9 @@ def generate_tuber_mesh(
         rng: The random generator; the same state gives the same mesh.
         voxel_mm: Marching-cubes cell size; 1 mm for ground truth, coarser is fine for background tubers.
         size_normal: Optional 3 standard-normal size scores (stratified sampling); None = drawn from ``rng``.
+        check: Require one clean manifold body (:func:`mesh_defects`, retried with a wider level clearance,
+            else :class:`CoreppError`). Ground truth needs it; a background tuber that is only ray cast does
+            not, and skipping the check saves a tenth of a second per mesh.
     """
     shape = _check_cultivar(cultivar)
     extents_mm, size_score = sample_extents_mm(cultivar, rng, size_normal=size_normal)
@@ -324,7 +328,7 @@ def generate_tuber_mesh(
     # A wider clearance is the (deterministic, draw-free) fallback should a surface still come out unclean.
     for clearance_voxels in (_LEVEL_CLEARANCE, 2.5 * _LEVEL_CLEARANCE, 6 * _LEVEL_CLEARANCE):
         mesh = _surface(field, origin, voxel_mm, clearance_voxels * voxel_mm)
-        defects = mesh_defects(mesh)
+        defects = mesh_defects(mesh) if check else []
         if not defects:
             break
     else:
@@ -394,7 +398,8 @@ def mesh_defects(mesh: trimesh.Trimesh) -> list[str]:
         out.append("not watertight")
     if not mesh.is_winding_consistent:
         out.append("inconsistent winding")
-    _, counts = np.unique(mesh.edges_sorted, axis=0, return_counts=True)
+    edges = np.asarray(mesh.edges_sorted, dtype=np.int64)
+    _, counts = np.unique(edges[:, 0] * (len(mesh.vertices) + 1) + edges[:, 1], return_counts=True)
     if (counts > 2).any():
         out.append(f"{int((counts > 2).sum())} edges shared by more than 2 faces")
     n_degenerate = int((~mesh.nondegenerate_faces()).sum())
@@ -403,7 +408,7 @@ def mesh_defects(mesh: trimesh.Trimesh) -> list[str]:
     n_zero = int((mesh.area_faces < _ZERO_AREA_M2).sum())
     if n_zero:
         out.append(f"{n_zero} zero-area faces")
-    n_bodies = len(mesh.split(only_watertight=False))
+    n_bodies = int(mesh.body_count)
     if n_bodies != 1:
         out.append(f"{n_bodies} bodies")
     if len(mesh.vertices) and len(np.unique(mesh.faces)) != len(mesh.vertices):
