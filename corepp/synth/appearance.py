@@ -3,9 +3,9 @@
 Colours are evaluated in each object's own frame, so texture sticks to the surface as the object moves and
 turns. Skin = cultivar base colour x smooth 3D value noise (blotches), plus dark lenticels (sub-mm dots),
 darker eyes and, for field-harvested cultivars, soil. The field cultivar (Sayaka) is darker than the barn
-ones and mottled with soil at two scales (README, "Data": field tubers are darker and soil-mottled), so
-colour alone does not separate it from the soil clods it travels with. The belt is dark rubber with
-transverse ribs and, on field rows, soil dust.
+ones and mottled with soil at two scales, as the real field tubers are, so colour alone does not separate
+it from the soil clods it travels with. The belt is dark rubber with transverse ribs and, on field rows,
+soil dust.
 """
 
 from __future__ import annotations

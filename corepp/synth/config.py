@@ -15,7 +15,7 @@ DEFAULT_CULTIVAR_WEIGHTS: dict[str, float] = {"Sayaka": 0.6, "Kitahime": 0.2, "C
 
 @dataclass(frozen=True)
 class SetupPreset:
-    """One real recording set-up (README, "Data"; paper, "Data acquisition").
+    """One real recording set-up: the 2023 recordings (those of the paper) or the 2025 ones (camera higher).
 
     Attributes:
         name: ``2023`` or ``2025``; also the year of ``measurement_day`` in ground_truth.csv, which is how an
