@@ -1,0 +1,128 @@
+"""The volume head: fitted to a decoder's exact mesher, tied to that decoder, used by the Completer."""
+
+from __future__ import annotations
+
+import json
+import shutil
+
+import numpy as np
+import pytest
+
+from corepp.complete import Completer, CompleterConfig
+from corepp.data import open_dataset
+from corepp.errors import CoreppError
+from corepp.volume_head import VolumeHeadConfig, fit_volume_head, load_volume_head, save_volume_head
+
+SMALL = VolumeHeadConfig(perturbed_per_latent=3, interpolated=30, steps=300, mesh_batch=16)
+
+
+@pytest.fixture(scope="module")
+def fitted(tiny_assets, tmp_path_factory):
+    """A head fitted on the tiny decoder's training latents, saved next to copies of the tiny assets."""
+    from corepp import weights
+
+    assets = tmp_path_factory.mktemp("head_assets")
+    for f in tiny_assets.assets.iterdir():
+        shutil.copy(f, assets / f.name)
+    decoder, manifest = weights.load_model(assets / "decoder")
+    tensors, _ = weights.load_tensors(tiny_assets.root.parent / "run" / "decoder" / "train_latents")
+    head, head_manifest = fit_volume_head(decoder, manifest, tensors["latents"].numpy(), config=SMALL)
+    save_volume_head(head, assets / "volume_head", head_manifest)
+    return assets, decoder, manifest, head, head_manifest
+
+
+def _paths(assets):
+    return {"decoder_path": assets / "decoder", "encoder_path": assets / "encoder_corepp",
+            "volume_head_path": assets / "volume_head"}
+
+
+def test_manifest_ties_the_head_to_its_decoder_and_records_its_error(fitted):
+    _, _, manifest, _, head_manifest = fitted
+    assert head_manifest["decoder_sha256"] == manifest["sha256"]
+    err = head_manifest["error_vs_mesher"]["holdout"]
+    assert err["n"] >= 1 and np.isfinite(err["rmse_ml"])
+    lo, hi = head_manifest["volume_range_ml"]
+    assert 0 < lo <= hi
+    assert head_manifest["targets"]["mesher"]["mode"] == "star"
+
+
+def test_head_tracks_the_mesher_on_latents_it_was_not_fitted_on(fitted):
+    from corepp.complete import decoder_clamp_m
+    from corepp.meshing import MeshingConfig, QueryCube
+    from corepp.volume_head import mesher_volumes_ml
+
+    _, decoder, manifest, head, _ = fitted
+    rng = np.random.default_rng(7)
+    train = head.z_mean.numpy()[None] + head.z_std.numpy()[None] * rng.normal(0, 0.3, size=(6, head.latent_size))
+    truth = mesher_volumes_ml(decoder, train.astype(np.float32), cube=QueryCube.from_dict(manifest["query_cube"]),
+                              meshing=MeshingConfig.for_learned_sdf("star", clamp_m=decoder_clamp_m(manifest)))
+    ok = np.isfinite(truth)
+    assert ok.sum() >= 3
+    pred = head.predict_ml(train[ok])
+    # A smoke-trained decoder's shapes vary little, so the head must at least be far closer than their spread.
+    assert np.median(np.abs(pred - truth[ok]) / truth[ok]) < 0.10
+
+
+def test_round_trip_and_decoder_mismatch_is_a_clear_error(fitted, tmp_path):
+    assets, _, manifest, head, _ = fitted
+    loaded, _ = load_volume_head(assets / "volume_head", decoder_manifest=manifest)
+    z = head.z_mean.numpy()[None]
+    assert loaded.predict_ml(z) == pytest.approx(head.predict_ml(z), rel=1e-6)
+    other = dict(manifest, sha256="0" * 64)
+    with pytest.raises(CoreppError, match="fitted to decoder .*fit-volume-head"):
+        load_volume_head(assets / "volume_head", decoder_manifest=other)
+    with pytest.raises(CoreppError, match="not a volume head"):
+        load_volume_head(assets / "decoder")
+
+
+def test_completer_with_the_head_builds_a_mesh_only_when_asked(fitted, tiny_assets):
+    assets = fitted[0]
+    frames = open_dataset(tiny_assets.root).frames()[:3]
+    head = Completer(CompleterConfig(volume="head"), **_paths(assets))
+    mesh = Completer(CompleterConfig(volume="mesh"), **_paths(assets))
+    fast = head.complete_batch(frames)
+    exact = mesh.complete_batch(frames)
+    for f, e in zip(fast, exact):
+        assert f.ok and f.mesh is None and f.n_queries == 0 and f.volume_mesh_ml is None
+        assert f.volume_ml == f.volume_head_ml and f.volume_ml > 0
+        assert f.timings_ms["decoder"] == 0.0
+        if e.ok:
+            assert e.volume_ml == e.volume_mesh_ml and e.volume_head_ml is None
+    looked_at = head.complete_batch(frames, mesh=True)  # e.g. the viewer, or --out
+    for f, m, e in zip(fast, looked_at, exact):
+        assert m.volume_ml == pytest.approx(f.volume_ml)
+        if e.ok:
+            assert m.mesh is not None and m.volume_mesh_ml == pytest.approx(e.volume_ml, rel=1e-4)
+
+
+def test_completer_refuses_a_head_of_another_decoder(fitted, tmp_path):
+    assets = fitted[0]
+    bad = tmp_path / "assets"
+    shutil.copytree(assets, bad)
+    doc = json.loads((bad / "volume_head.json").read_text())
+    doc["decoder_sha256"] = "f" * 64
+    (bad / "volume_head.json").write_text(json.dumps(doc))
+    with pytest.raises(CoreppError, match="refit"):
+        Completer(CompleterConfig(volume="head"), **_paths(bad))
+    Completer(CompleterConfig(volume="mesh"), **_paths(bad))  # the mesh path does not need the head
+
+
+def test_cli_fit_and_complete_with_the_head(fitted, tiny_assets, tmp_path, monkeypatch, capsys):
+    from corepp.cli import main
+
+    assets = fitted[0]
+    out = tmp_path / "head"
+    code = main(["fit-volume-head", "--decoder", str(assets / "decoder"), "--latents",
+                 str(tiny_assets.root.parent / "run" / "decoder" / "train_latents"), "--out", str(out), "--steps", "50"])
+    assert code == 0 and "held-out" in capsys.readouterr().out
+    assert (tmp_path / "head.safetensors").is_file() and (tmp_path / "head.json").is_file()
+    monkeypatch.setenv("COREPP_ASSETS", str(assets))
+    monkeypatch.chdir(tmp_path)
+    frame = open_dataset(tiny_assets.root).frames()[0]
+    code = main(["complete", str(frame.rgb_path), "--volume", "head"])
+    assert code == 0 and "volume_ml" in capsys.readouterr().out
+    assert not list(tmp_path.glob("*.ply"))  # no --out: no mesh written with the head
+    code = main(["complete", str(frame.rgb_path), "--volume", "head", "--out", str(tmp_path / "meshes")])
+    printed = capsys.readouterr().out
+    if code == 0:
+        assert list((tmp_path / "meshes").glob("*.ply")) and "mesh" in printed
