@@ -82,10 +82,12 @@ def test_synthetic_frames_are_typed_and_consistent(synthetic_root: Path) -> None
             assert colors is not None
             np.testing.assert_allclose(colors, expected_colors, atol=1.0 / 255 / 2)
 
-            # The pose puts the ground-truth surface where the camera saw it.
+            # The pose puts the ground-truth surface where the camera saw it: the file-frame pose with the file's
+            # points, and the canonical pose (what every consumer uses) with the canonical points.
             pose = f.pose_mesh_to_camera
             assert isinstance(pose, np.ndarray) and pose.shape == (4, 4) and pose.dtype == np.float64
             np.testing.assert_allclose(pose[:3, :3] @ pose[:3, :3].T, np.eye(3), atol=1e-6)  # rigid
-            surface_cam = gt_points @ pose[:3, :3].T + pose[:3, 3]
-            distance_m, _ = cKDTree(surface_cam).query(points)
-            assert np.median(distance_m) < 0.003, f"{f.name}: median {np.median(distance_m) * 1e3:.1f} mm"
+            for surface, p in ((t.load_gt_points(frame="file"), pose), (gt_points, t.pose_canonical_to_camera(f))):
+                surface_cam = surface @ p[:3, :3].T + p[:3, 3]
+                distance_m, _ = cKDTree(surface_cam).query(points)
+                assert np.median(distance_m) < 0.003, f"{f.name}: median {np.median(distance_m) * 1e3:.1f} mm"
