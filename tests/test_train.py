@@ -277,3 +277,13 @@ def test_train_encoder_cli_loss_flags_reach_the_config(tiny_assets, tmp_path, mo
                                "--out", str(tmp_path), *argv])
     assert code == 0
     assert (seen["config"].loss, seen["config"].w_contrastive) == expected
+
+
+def test_shortened_presets_keep_their_milestones_at_the_same_fractions():
+    # `--epochs N` alone must not leave the paper's milestones behind: the decoder's lr halving and code
+    # regulariser ramp scale with the epochs, the encoder's decay still ends at the preset's final lr.
+    full, short = decoder_preset("cpu"), decoder_preset("cpu", epochs=12)
+    assert short.lr_halve_every / short.epochs == pytest.approx(full.lr_halve_every / full.epochs, rel=0.15)
+    assert decoder_preset("cpu", epochs=12, lr_halve_every=7).lr_halve_every == 7
+    enc_full, enc_short = encoder_preset("cpu"), encoder_preset("cpu", epochs=8)
+    assert enc_short.lr_gamma ** 8 == pytest.approx(enc_full.lr_gamma ** enc_full.epochs, rel=1e-9)

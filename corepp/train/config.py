@@ -185,18 +185,36 @@ ENCODER_PRESETS: dict[str, EncoderTrainConfig] = {
 
 
 def decoder_preset(name: str, **overrides: Any) -> DecoderTrainConfig:
-    """A named decoder schedule with optional field overrides."""
+    """A named decoder schedule with optional field overrides.
+
+    Overriding ``epochs`` alone keeps the preset's milestones at the same fractions of training: the lr
+    halving period and the code regulariser's ramp are scaled with it (unless overridden too).
+    """
     from corepp.errors import CoreppError
 
     if name not in DECODER_PRESETS:
         raise CoreppError(f"unknown decoder preset {name!r}; choose one of {sorted(DECODER_PRESETS)}")
-    return replace(DECODER_PRESETS[name], **{k: v for k, v in overrides.items() if v is not None})
+    base = DECODER_PRESETS[name]
+    given = {k: v for k, v in overrides.items() if v is not None}
+    if "epochs" in given and given["epochs"] != base.epochs:
+        ratio = given["epochs"] / base.epochs
+        given.setdefault("lr_halve_every", max(1, round(base.lr_halve_every * ratio)))
+        given.setdefault("code_reg_ramp_epochs", max(1, round(base.code_reg_ramp_epochs * ratio)))
+    return replace(base, **given)
 
 
 def encoder_preset(name: str, **overrides: Any) -> EncoderTrainConfig:
-    """A named encoder schedule with optional field overrides."""
+    """A named encoder schedule with optional field overrides.
+
+    Overriding ``epochs`` alone keeps the preset's final learning rate: the per-epoch decay is rescaled so
+    ``lr_gamma ** epochs`` is unchanged (unless ``lr_gamma`` is overridden too).
+    """
     from corepp.errors import CoreppError
 
     if name not in ENCODER_PRESETS:
         raise CoreppError(f"unknown encoder preset {name!r}; choose one of {sorted(ENCODER_PRESETS)}")
-    return replace(ENCODER_PRESETS[name], **{k: v for k, v in overrides.items() if v is not None})
+    base = ENCODER_PRESETS[name]
+    given = {k: v for k, v in overrides.items() if v is not None}
+    if "epochs" in given and given["epochs"] != base.epochs:
+        given.setdefault("lr_gamma", base.lr_gamma ** (base.epochs / given["epochs"]))
+    return replace(base, **given)
