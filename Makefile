@@ -36,9 +36,15 @@ DATA ?= $(RUNS)/train
 DEVICE ?=
 DECODER_PRESET ?= cpu
 ENCODER_PRESET ?= cpu
+# The shipped weights ran the cpu presets shortened to these epochs (milestones scaled with them); empty = the
+# preset's own (cpu: 30 decoder and 14 encoder epochs).
+DECODER_EPOCHS ?= 12
+ENCODER_EPOCHS ?= 8
 WEIGHTS ?= corepp/assets
 DEVICE_FLAG = $(if $(DEVICE),--device $(DEVICE),)
 TRAIN = --threads $(THREADS) $(DEVICE_FLAG)
+DEC_EPOCHS_FLAG = $(if $(DECODER_EPOCHS),--epochs $(DECODER_EPOCHS),)
+ENC_EPOCHS_FLAG = $(if $(ENCODER_EPOCHS),--epochs $(ENCODER_EPOCHS),)
 
 .PHONY: weights evaluate-test
 $(RUNS)/train/ground_truth.csv:
@@ -49,12 +55,14 @@ $(RUNS)/test2025/ground_truth.csv:
 	corepp synth $(RUNS)/test2025 --tubers 40 --seed 7 --setup 2025 --split test --frames-per-tuber 8 10 --workers 2
 
 weights: $(DATA)/ground_truth.csv
-	corepp train-decoder --data $(DATA) --out $(RUNS)/decoder --preset $(DECODER_PRESET) $(TRAIN)
-	corepp train-encoder --data $(DATA) --arch corepp --decoder $(RUNS)/decoder/decoder \
-		--latents $(RUNS)/decoder/train_latents --out $(RUNS)/enc_corepp --preset $(ENCODER_PRESET) $(TRAIN)
-	corepp train-encoder --data $(DATA) --arch core --decoder $(RUNS)/decoder/decoder \
-		--latents $(RUNS)/decoder/train_latents --out $(RUNS)/enc_core --preset $(ENCODER_PRESET) $(TRAIN)
+	corepp train-decoder --data $(DATA) --out $(RUNS)/decoder --preset $(DECODER_PRESET) $(DEC_EPOCHS_FLAG) $(TRAIN)
 	mkdir -p $(WEIGHTS)
+	corepp fit-volume-head --decoder $(RUNS)/decoder/decoder --latents $(RUNS)/decoder/train_latents \
+		--out $(WEIGHTS)/volume_head --threads $(THREADS)
+	corepp train-encoder --data $(DATA) --arch corepp --decoder $(RUNS)/decoder/decoder \
+		--latents $(RUNS)/decoder/train_latents --out $(RUNS)/enc_corepp --preset $(ENCODER_PRESET) $(ENC_EPOCHS_FLAG) $(TRAIN)
+	corepp train-encoder --data $(DATA) --arch core --decoder $(RUNS)/decoder/decoder \
+		--latents $(RUNS)/decoder/train_latents --out $(RUNS)/enc_core --preset $(ENCODER_PRESET) $(ENC_EPOCHS_FLAG) $(TRAIN)
 	corepp fit-baseline --data $(DATA) --out $(WEIGHTS)/baseline.json
 	cp $(RUNS)/decoder/decoder.safetensors $(RUNS)/decoder/decoder.json $(WEIGHTS)/
 	cp $(RUNS)/enc_corepp/encoder_corepp.safetensors $(RUNS)/enc_corepp/encoder_corepp.json $(WEIGHTS)/

@@ -33,7 +33,8 @@ def test_make_weights_trains_every_model_on_a_public_layout_dataset(tiny_assets,
     env = {**os.environ, "PYTHONUNBUFFERED": "1"}
     proc = subprocess.run(
         ["make", "-C", str(REPO), "weights", f"DATA={data}", f"RUNS={tmp_path / 'runs'}", f"WEIGHTS={out}",
-         "DECODER_PRESET=smoke", "ENCODER_PRESET=smoke", "THREADS=1", "DEVICE=cpu"],
+         "DECODER_PRESET=smoke", "ENCODER_PRESET=smoke", "DECODER_EPOCHS=", "ENCODER_EPOCHS=",
+         "THREADS=1", "DEVICE=cpu"],
         capture_output=True, text=True, env=env, timeout=1800,
     )
     assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
