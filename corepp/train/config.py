@@ -46,7 +46,7 @@ class DecoderTrainConfig:
     val_shapes: int = 0  # 0 = all val shapes
     val_reconstruct_iters: int = 800
     val_samples_per_iter: int = 8192
-    val_meshing: Literal["hull", "mcubes", "adaptive"] = "adaptive"
+    val_meshing: Literal["hull", "mcubes", "adaptive", "star"] = "adaptive"
     bf16: bool = True  # where native (module docstring)
     seed: int = 0
 
@@ -103,7 +103,7 @@ class EncoderTrainConfig:
     hue: float = 0.1
     frames_per_tuber: int = 0  # 0 = all frames of each training tuber
     val_frames_per_tuber: int = 0  # 0 = all; validation frames per val tuber
-    val_meshing: Literal["hull", "mcubes", "adaptive"] = "hull"
+    val_meshing: Literal["hull", "mcubes", "adaptive", "star"] = "hull"
     val_metric: Literal["volume_rmse", "chamfer"] = "volume_rmse"  # CoRe validated with marching cubes + Chamfer
     bf16: bool = True  # where native (module docstring)
     seed: int = 0
@@ -168,18 +168,19 @@ ENCODER_PRESETS: dict[str, EncoderTrainConfig] = {
     "paper": EncoderTrainConfig(),
     # 14 epochs (about 40 minutes per encoder on one core for ~1,200 training frames); the decay per epoch is
     # chosen so training ends at the paper's 0.97**100.
-    # Best-epoch selection uses the mesher we ship (adaptive): selecting by the hull's volumes, which run ~30 %
-    # small, would favour epochs whose latents decode to oversized shapes.
+    # Best-epoch selection uses the mesher we ship (star): selecting by the hull's volumes, which run ~30 %
+    # small, would favour epochs whose latents decode to oversized shapes; star is as exact as the adaptive
+    # grid at about 1/60 of its decoder queries, which makes validation a small part of an epoch.
     # The contrastive term is averaged over pairs here (the weights shipped so far trained with it): summed,
     # at w 0.05 it outweighs the MSE on our small-norm latents (latents start at std 0.1/sqrt(L)).
     "cpu": EncoderTrainConfig(epochs=14, lr=3e-4, lr_gamma=0.97 ** (100 / 14), frames_per_tuber=12,
-                              val_frames_per_tuber=2, val_meshing="adaptive", contrastive_reduction="mean"),
+                              val_frames_per_tuber=2, val_meshing="star", contrastive_reduction="mean"),
     # The same at 30 epochs (decay 0.97**(100/30) per epoch, again ending at 0.97**100): about 1 h per encoder
     # on one AMX core (120 s/epoch CoRe++, 103 s CoRe, measured), many hours without native bf16. On 14 epochs
     # the MSE-trained CoRe++ encoder was still shrinking its volumes toward the mean (test slope 0.85 against
     # CoRe's 0.96) with the lr already down to 4 %; this gives both losses room. Not yet run to the end.
     "cpu-long": EncoderTrainConfig(epochs=30, lr=3e-4, lr_gamma=0.97 ** (100 / 30), frames_per_tuber=12,
-                                   val_frames_per_tuber=2, val_meshing="adaptive", contrastive_reduction="mean"),
+                                   val_frames_per_tuber=2, val_meshing="star", contrastive_reduction="mean"),
     "smoke": EncoderTrainConfig(epochs=2, batch_size=4, frames_per_tuber=2, val_frames_per_tuber=1),
 }
 
