@@ -121,7 +121,7 @@ def bench_config(frames: list[Frame], truth: dict[str, float], *, meshing: str, 
         wall += time.perf_counter() - t
         for f, r in zip(chunk, results):
             per_tuber.append({**{s: r.timings_ms[s] for s in (*STAGES, "total")}, "queries": r.n_queries,
-                              "volume": r.volume_ml if r.ok and r.volume_ml is not None else np.nan,
+                              "predicted_ml": r.volume_ml if r.ok and r.volume_ml is not None else np.nan,
                               "error": (r.volume_ml - truth[f.tuber_id]) if r.ok and r.volume_ml is not None else np.nan,
                               "ok": r.ok})
     df = pd.DataFrame(per_tuber)
@@ -137,7 +137,7 @@ def bench_config(frames: list[Frame], truth: dict[str, float], *, meshing: str, 
     out["decoder_mflop_per_query"] = decoder_flops_per_query(completer.decoder) / 1e6
     out["n_failed"] = int((~df["ok"]).sum())
     out["volume_rmse_ml"] = float(np.sqrt(np.nanmean(df["error"] ** 2))) if df["error"].notna().any() else float("nan")
-    out["volumes"] = df["volume"].to_numpy()
+    out["volumes"] = df["predicted_ml"].to_numpy()
     return out
 
 
@@ -207,8 +207,9 @@ def encoder_variants(encoder: torch.nn.Module, example: torch.Tensor) -> dict[st
     """
     import copy
 
-    base = copy.deepcopy(encoder).eval()
-    cl = copy.deepcopy(encoder).eval().to(memory_format=torch.channels_last)
+    encoder = copy.deepcopy(encoder).eval().to(memory_format=torch.contiguous_format)  # NCHW, as trained
+    base = copy.deepcopy(encoder)
+    cl = copy.deepcopy(encoder).to(memory_format=torch.channels_last)
 
     def autocast_bf16(model, to_cl=False):
         def fn(x):
@@ -224,9 +225,9 @@ def encoder_variants(encoder: torch.nn.Module, example: torch.Tensor) -> dict[st
         warnings.simplefilter("ignore")  # the eager quantisation API's deprecation notice
         int8 = torch.ao.quantization.quantize_dynamic(copy.deepcopy(encoder).eval(), {torch.nn.Linear}, dtype=torch.qint8)
     return {
-        "float32 (shipped)": base,
+        "float32 NCHW (as trained)": base,
         "bfloat16 autocast (dtype=bfloat16)": autocast_bf16(base),
-        "channels-last float32": lambda x: cl(x.contiguous(memory_format=torch.channels_last)),
+        "channels-last float32 (Completer default)": lambda x: cl(x.contiguous(memory_format=torch.channels_last)),
         "channels-last bfloat16": autocast_bf16(cl, to_cl=True),
         "oneDNN fusion (jit trace + freeze)": frozen,
         "int8 dynamic quantisation (Linear)": int8,

@@ -226,7 +226,8 @@ class Completer:
             self.encoder, enc_manifest = weights.load_model(
                 enc_path, expect_architecture=f"{config.method}-encoder", expect_latent_size=self.decoder.latent_size
             )
-            self.encoder.to(self.device).eval()
+            # NHWC convolutions (oneDNN): 1.65x (float32) and 3x (bf16) faster encoder here, same latents to 1e-7.
+            self.encoder.to(self.device).to(memory_format=torch.channels_last).eval()
             if "preprocess" in enc_manifest:
                 self.preprocess_config = PreprocessConfig.from_dict(enc_manifest["preprocess"])
 

@@ -85,6 +85,8 @@ class EvaluateConfig:
         reconstruct_points: DeepSDF observed points per iteration.
         workers: Parallel worker processes (each with one torch thread).
         belt_depth_mm: Belt depth for belt-relative normalisation where frames show no belt (None = estimated).
+        volume: ``mesh`` or ``head`` (the volume head; meshes are still built for Chamfer/F-score, and each row
+            keeps both ``volume_head_ml`` and ``volume_mesh_ml``).
     """
 
     methods: tuple[str, ...] = ("corepp", "core", "linear")
@@ -98,6 +100,7 @@ class EvaluateConfig:
     reconstruct_points: int = 8192
     workers: int = 1
     belt_depth_mm: float | None = None
+    volume: str = "mesh"
 
     def __post_init__(self) -> None:
         # Checked here, not only by the CLI: chamfer_points=0 used to fail every row's metrics one by one.
@@ -122,7 +125,8 @@ def _completer_config(method: str, config: EvaluateConfig) -> CompleterConfig:
         return CompleterConfig.paper(method)  # type: ignore[arg-type]
     return CompleterConfig(method=method, meshing=config.meshing, dtype=config.dtype,  # type: ignore[arg-type]
                            reconstruct_iterations=config.reconstruct_iterations,
-                           reconstruct_points=config.reconstruct_points, belt_depth_mm=config.belt_depth_mm)
+                           reconstruct_points=config.reconstruct_points, belt_depth_mm=config.belt_depth_mm,
+                           volume=config.volume if method != "linear" else "mesh", build_mesh=True)  # type: ignore[arg-type]
 
 
 class _Evaluator:
@@ -145,7 +149,8 @@ class _Evaluator:
         for method in methods:
             r = self.completers[method].complete(frame)
             row = {"frame": frame.name, "method": method, "status": r.status, "reason": r.reason,
-                   "volume_ml": r.volume_ml, "n_queries": r.n_queries}
+                   "volume_ml": r.volume_ml, "volume_mesh_ml": r.volume_mesh_ml, "volume_head_ml": r.volume_head_ml,
+                   "n_queries": r.n_queries}
             row.update({f"{s}_ms": r.timings_ms.get(s, 0.0) for s in (*STAGES, "total")})
             if r.ok and r.mesh is not None:
                 try:
@@ -538,6 +543,8 @@ def cli_main(argv: list[str]) -> int:
     p.add_argument("--belt-depth-mm", type=float, default=None,
                    help="belt depth for belt-relative depth normalisation where frames show no belt (default: estimated)")
     p.add_argument("--tubers", type=non_negative_int, default=0, help="evaluate only the first N tubers (0 = all)")
+    p.add_argument("--volume", choices=["mesh", "head"], default="mesh",
+                   help="volume from the mesh, or from the volume head (rows keep both)")
     p.add_argument("--restart", action="store_true",
                    help="discard results in --out made with other settings and start a new table")
     a = p.parse_args(argv)
@@ -546,7 +553,7 @@ def cli_main(argv: list[str]) -> int:
                             dtype=a.dtype, chamfer_points=a.chamfer_points,
                             deepsdf_frames_per_tuber=a.deepsdf_frames_per_tuber, deepsdf_max_tubers=a.deepsdf_max_tubers,
                             reconstruct_iterations=a.reconstruct_iterations, reconstruct_points=a.reconstruct_points,
-                            workers=a.workers, belt_depth_mm=a.belt_depth_mm)
+                            workers=a.workers, belt_depth_mm=a.belt_depth_mm, volume=a.volume)
     # Every evaluated tuber needs its mesh, GT points and mesh volume: one error lists all that lack them.
     tubers = open_dataset(a.data).tubers(split=a.split, require_ground_truth=True)
     if a.tubers:

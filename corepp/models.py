@@ -482,7 +482,10 @@ def encode(encoder: nn.Module, tensors: np.ndarray, *, batch: int = 16) -> np.nd
     """Deterministic latent codes for a batch of preprocessed frames.
 
     Runs the encoder in ``eval()`` under ``torch.inference_mode``, ``batch`` images at a time, and restores
-    its previous mode.
+    its previous mode. An encoder converted with ``.to(memory_format=torch.channels_last)`` (what the
+    :class:`~corepp.complete.Completer` does) gets channels-last input: oneDNN's NHWC convolutions ran the
+    ≈1.2 GFLOP-per-frame CoRe++ encoder 1.65x faster in float32 and 3x faster in bf16 than NCHW on this
+    2-core AMX Xeon (``corepp bench --encoder-options``).
 
     Args:
         encoder: A :class:`CoReppEncoder` or :class:`CoReEncoder` (any device).
@@ -498,6 +501,9 @@ def encode(encoder: nn.Module, tensors: np.ndarray, *, batch: int = 16) -> np.nd
     if arr.ndim != 4 or arr.shape[1:] != (4, INPUT_SIZE_PX, INPUT_SIZE_PX):
         raise CoreppError(f"encoder input must be [B, 4, {INPUT_SIZE_PX}, {INPUT_SIZE_PX}], got {arr.shape}")
     device = _module_device(encoder)
+    first_conv = next((m for m in encoder.modules() if isinstance(m, nn.Conv2d)), None)
+    channels_last = first_conv is not None and first_conv.weight.is_contiguous(memory_format=torch.channels_last) \
+        and not first_conv.weight.is_contiguous()
     outs: list[np.ndarray] = []
     was_training = encoder.training
     encoder.eval()
@@ -505,6 +511,8 @@ def encode(encoder: nn.Module, tensors: np.ndarray, *, batch: int = 16) -> np.nd
         with torch.inference_mode():
             for start in range(0, arr.shape[0], batch):
                 x = torch.from_numpy(np.ascontiguousarray(arr[start : start + batch])).to(device)
+                if channels_last:
+                    x = x.contiguous(memory_format=torch.channels_last)
                 outs.append(encoder(x).float().cpu().numpy())
     finally:
         encoder.train(was_training)

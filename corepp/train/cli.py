@@ -184,7 +184,9 @@ def complete_cloud_main(argv: list[str]) -> int:
     p.add_argument("cloud", type=Path, help="partial cloud PLY in camera coordinates (metres), e.g. <id>_pcd_NNN.ply")
     p.add_argument("--decoder", type=Path, default=None)
     p.add_argument("--out", type=Path, default=None, help="mesh to write (default: FILE_completed.ply)")
-    p.add_argument("--iterations", type=positive_int, default=800)
+    p.add_argument("--iterations", type=positive_int, default=None,
+                   help="run the paper's fixed schedule (800 = ~20 min on a 2-core CPU) instead of the fast fit "
+                        "(fixed subsample, early stopping; seconds; corepp.train.cloud_fit)")
     p.add_argument("--meshing", choices=["hull", "mcubes", "adaptive"], default="adaptive")
     p.add_argument("--camera-frame", action="store_true", help="write the mesh in camera coordinates (default: mesh frame)")
     _common(p)
@@ -195,8 +197,13 @@ def complete_cloud_main(argv: list[str]) -> int:
     points_m, _ = load_partial_cloud(a.cloud)
     check_partial_cloud(points_m, path=a.cloud)
     decoder, manifest = weights.load_model(a.decoder or weights.default_paths()["decoder"], expect_architecture="deepsdf-decoder")
-    fit = reconstruct_from_partial(decoder, points_m, config=ReconstructConfig(iterations=a.iterations, lr_decay_at=a.iterations // 2),
-                                   show_progress=True)
+    if a.iterations:
+        fit = reconstruct_from_partial(decoder, points_m, show_progress=True,
+                                       config=ReconstructConfig(iterations=a.iterations, lr_decay_at=a.iterations // 2))
+    else:
+        from corepp.train.cloud_fit import fit_partial_cloud, shipped_latent_prior
+
+        fit = fit_partial_cloud(decoder, points_m, latent_prior=shipped_latent_prior(manifest))
     cube = QueryCube.from_dict(manifest["query_cube"])
     import torch
 
