@@ -258,6 +258,57 @@ def bench_encoder_options(encoder: torch.nn.Module, images: np.ndarray, *, repea
     return table
 
 
+# ------------------------------------------------------------------------------------------------ clouds
+def bench_cloud_fits(tubers, *, n_clouds: int, paper: bool = False, paths: dict | None = None) -> pd.DataFrame:
+    """``corepp complete-cloud`` on the partial clouds of ``n_clouds`` tubers with known volume (one frame each):
+    the fast fit (:mod:`corepp.train.cloud_fit`) and, with ``paper``, the paper's 800-iteration fit (~20 min
+    per cloud on a 2-core CPU). Both mesh with ``adaptive`` (complete-cloud's default); one row per cloud."""
+    from corepp import weights
+    from corepp.complete import decoder_clamp_m
+    from corepp.data import load_partial_cloud
+    from corepp.meshing import MeshingConfig, QueryCube, mesh_sdf
+    from corepp.metrics import mesh_volume_ml
+    from corepp.models import decoder_sdf
+    from corepp.train.cloud_fit import fit_partial_cloud, shipped_latent_prior
+    from corepp.train.config import ReconstructConfig
+    from corepp.train.reconstruct import reconstruct_from_partial
+
+    paths = paths or {}
+    decoder, manifest = weights.load_model(paths.get("decoder_path") or weights.default_paths()["decoder"],
+                                           expect_architecture="deepsdf-decoder")
+    cube = QueryCube.from_dict(manifest["query_cube"])
+    meshing = MeshingConfig.for_learned_sdf("adaptive", clamp_m=decoder_clamp_m(manifest))
+    prior = shipped_latent_prior(manifest, paths.get("volume_head_path"))
+    with_clouds = [t for t in tubers if any(f.pcd_path is not None and f.pcd_path.is_file() for f in t.frames)]
+    if not with_clouds:
+        raise CoreppError("no tuber of this split has partial clouds (<id>_pcd_NNN.ply)")
+    chosen = [with_clouds[i] for i in np.unique(np.linspace(0, len(with_clouds) - 1, min(n_clouds, len(with_clouds))).astype(int))]
+
+    def volume(latent: np.ndarray) -> float:
+        res = mesh_sdf(lambda q: decoder_sdf(decoder, latent, q), cube=cube, config=meshing)
+        return mesh_volume_ml(res.mesh) if res.mesh is not None else float("nan")
+
+    rows = []
+    for k, t in enumerate(tqdm(chosen, desc="clouds", unit="cloud")):
+        frames = [f for f in t.frames if f.pcd_path is not None and f.pcd_path.is_file()]
+        f = frames[k % len(frames)]
+        pts, _ = load_partial_cloud(f.pcd_path)
+        row = {"cloud": f.pcd_path.name, "points": len(pts), "true_ml": t.volume_ml}
+        start = time.perf_counter()
+        fast = fit_partial_cloud(decoder, pts, latent_prior=prior)
+        row.update(fast_s=time.perf_counter() - start, fast_iterations=fast.iterations, fast_ml=volume(fast.latent))
+        if paper:
+            start = time.perf_counter()
+            old = reconstruct_from_partial(decoder, pts, config=ReconstructConfig(iterations=800, lr_decay_at=400))
+            row.update(paper_s=time.perf_counter() - start, paper_ml=volume(old.latent))
+        rows.append(row)
+    table = pd.DataFrame(rows)
+    for col in ("fast", "paper"):
+        if f"{col}_ml" in table:
+            table[f"{col}_err_ml"] = table[f"{col}_ml"] - table["true_ml"]
+    return table
+
+
 def _positive_int(value: int | None, option: str) -> None:
     if value is not None and value < 1:
         raise CoreppError(f"{option} must be a positive integer, got {value}")
@@ -296,15 +347,32 @@ def cli_main(argv: list[str]) -> int:
     p.add_argument("--volume-head", type=Path, default=None,
                    help="volume head for the head rows (default: the shipped one; rows skipped when there is none)")
     p.add_argument("--grid-meshers", action="store_true", help="also time the grid meshers (mcubes, adaptive)")
+    p.add_argument("--clouds", type=int, default=None,
+                   help="instead of the frame table: complete-cloud's fast fit on this many partial clouds with known volume")
+    p.add_argument("--paper-fit", action="store_true", help="with --clouds: also the paper's 800-iteration fit (slow)")
     p.add_argument("--encoder-options", action="store_true",
                    help="also time the encoder variants tried (channels-last, oneDNN freeze, int8 dynamic, bf16)")
     a = p.parse_args(argv)
     # Options first: a bad value costs no computation and gives one line (corepp's CLI prints CoreppError).
     _positive_int(a.frames, "--frames")
     _positive_int(a.threads, "--threads")
+    _positive_int(a.clouds, "--clouds")
     if a.threads:
         torch.set_num_threads(a.threads)
     tubers = open_dataset(a.data).tubers(split=a.split, require_ground_truth=True)
+    if a.clouds:
+        table = bench_cloud_fits(tubers, n_clouds=a.clouds, paper=a.paper_fit,
+                                 paths={"volume_head_path": a.volume_head} if a.volume_head else None)
+        with pd.option_context("display.width", 200, "display.float_format", "{:.1f}".format):
+            print(table.to_string(index=False))
+        for col in ("fast", "paper"):
+            if f"{col}_err_ml" in table:
+                e = table[f"{col}_err_ml"]
+                print(f"{col}: volume RMSE {np.sqrt(np.nanmean(e**2)):.1f} ml, mean abs {np.nanmean(np.abs(e)):.1f} ml, "
+                      f"median {table[f'{col}_s'].median():.1f} s per cloud (max {table[f'{col}_s'].max():.1f} s)")
+        if a.out:
+            table.to_csv(a.out, index=False)
+        return 0
     frames_all = [f for t in tubers for f in t.frames]
     if not frames_all:
         raise CoreppError(f"no frames with ground truth in split {a.split!r}", path=a.data)

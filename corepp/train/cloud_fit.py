@@ -74,7 +74,7 @@ class CloudFitConfig:
     clamp_m: float = 0.01
     code_reg_lambda: float = 1e-4
     free_space_weight: float = 0.5
-    prior_weight: float = 0.01
+    prior_weight: float = 0.003
     dtype: Dtype = "auto"
     seed: int = 0
 
