@@ -74,7 +74,7 @@ class EvaluateConfig:
 
     Attributes:
         methods: Methods to run (see :mod:`corepp.complete`).
-        meshing: Mesher for the neural methods; None = ``adaptive``; ``"paper"`` = each method's published one.
+        meshing: Mesher for the neural methods; None = ``star`` (the library default); ``"paper"`` = each method's published one.
         dtype: Network precision: ``float32``, ``bfloat16`` or ``auto`` (bf16 where it is native).
         chamfer_points: Points sampled on each predicted mesh for Chamfer/F-score (reference: 1,000,000).
         threshold_mm: F-score threshold (paper: 5 mm).
@@ -529,8 +529,8 @@ def cli_main(argv: list[str]) -> int:
     p.add_argument("--split", default="test")
     p.add_argument("--out", type=Path, required=True)
     p.add_argument("--methods", default="corepp,core,linear", help=f"comma-separated from {','.join(METHODS)}")
-    p.add_argument("--meshing", default=None, choices=["hull", "mcubes", "adaptive", "paper"],
-                   help="mesher of the neural methods (default adaptive; 'paper' = hull for CoRe++, mcubes for CoRe)")
+    p.add_argument("--meshing", default=None, choices=["hull", "mcubes", "adaptive", "star", "paper"],
+                   help="mesher of the neural methods (default star; 'paper' = hull for CoRe++, mcubes for CoRe)")
     p.add_argument("--dtype", default="float32", choices=["float32", "bfloat16", "auto"],
                    help="network precision; auto = bfloat16 only where this machine computes it natively")
     p.add_argument("--chamfer-points", type=positive_int, default=EvaluateConfig.chamfer_points)
