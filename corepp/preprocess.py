@@ -73,6 +73,13 @@ class PreprocessConfig:
         filter_min_share: Share of pixels a bin needs to be kept.
         depth_filter: Apply the histogram depth filter (CoRe++); False keeps every masked pixel with depth (the
             filter ablation: mask bleed onto the belt or a neighbour then reaches the network).
+        reference_depth_mm: Resample the crop so that a pixel spans what it would at this depth (the tuber's
+            median depth over this), giving the network the same pixels per millimetre whatever the camera
+            height; None = no resampling (the paper). Why: with a belt-relative depth window, the tuber's size
+            in pixels is the only size cue left, and it shrinks by a quarter when the camera is 0.12 m higher
+            (2025); measured, an encoder trained on both heights without it over-predicted 2023 tubers by
+            +38 ml and under-predicted 2025 ones by -56 ml. Manifests written before this setting existed
+            read as None.
     """
 
     variant: Literal["corepp", "core"] = "corepp"
@@ -87,6 +94,7 @@ class PreprocessConfig:
     filter_bins: int = 10
     filter_min_share: float = 0.05
     depth_filter: bool = True
+    reference_depth_mm: float | None = 300.0
 
     def __post_init__(self) -> None:
         if self.variant not in ("corepp", "core"):
@@ -101,6 +109,8 @@ class PreprocessConfig:
             raise CoreppError("filter window, step and bins must be positive")
         if not 0.0 <= self.filter_min_share < 1.0:
             raise CoreppError(f"filter_min_share must be in [0, 1), got {self.filter_min_share}")
+        if self.reference_depth_mm is not None and not 50.0 <= self.reference_depth_mm <= 5000.0:
+            raise CoreppError(f"reference_depth_mm must be in 50..5000 mm (or None), got {self.reference_depth_mm}")
 
     def to_dict(self) -> dict[str, Any]:
         """Plain JSON-able dict of all settings."""
@@ -113,7 +123,7 @@ class PreprocessConfig:
         unknown = sorted(set(data) - known)
         if unknown:
             raise CoreppError(f"unknown preprocessing settings {unknown}")
-        return cls(**data)
+        return cls(**{"reference_depth_mm": None, **data})  # older manifests: no metric resampling
 
 
 @dataclass
@@ -123,7 +133,8 @@ class Preprocessed:
     Attributes:
         tensor: ``[4, size_px, size_px]`` float32: RGB/255 and the depth channel.
         crop_box: ``(row0, row1, col0, col1)`` of the crop in the full image (end exclusive).
-        scale: Downscale factor applied to the crop (1.0 unless the crop exceeded ``size_px``).
+        scale: Resampling factor applied to the crop: the metric one (``reference_depth_mm``) times the
+            downscale of a crop that would exceed ``size_px``.
         filtered_depth_mm: Full-size HxW uint16 depth after filter and mask (0 elsewhere); the partial
             cloud of the linear-regression baseline and the viewer.
         valid_mask: Full-size HxW bool: tuber pixels with a kept depth.
@@ -347,16 +358,29 @@ def preprocess_frame(
     ch, cw = valid.shape
     scale = 1.0
     size = config.size_px
+    valid_t = valid  # the crop's valid pixels as resampled for the tensor
+    if config.reference_depth_mm is not None and np.any(valid):
+        metric = float(np.median(kept_mm[valid])) / config.reference_depth_mm
+        nw, nh = max(1, round(cw * metric)), max(1, round(ch * metric))
+        if (nw, nh) != (cw, ch):
+            rgb_c = cv2.resize(rgb_c, (nw, nh), interpolation=cv2.INTER_LINEAR if metric > 1 else cv2.INTER_AREA)
+            depth_ch = cv2.resize(depth_ch, (nw, nh), interpolation=cv2.INTER_NEAREST)
+            valid_t = cv2.resize(valid.astype(np.uint8), (nw, nh), interpolation=cv2.INTER_NEAREST) > 0
+            rgb_c[~valid_t] = 0
+            if config.variant == "corepp":
+                depth_ch[~valid_t] = 0
+            scale, ch, cw = metric, nh, nw
     if ch > size or cw > size:
-        scale = size / max(ch, cw)
-        nw, nh = min(size, max(1, round(cw * scale))), min(size, max(1, round(ch * scale)))
+        down = size / max(ch, cw)
+        nw, nh = min(size, max(1, round(cw * down))), min(size, max(1, round(ch * down)))
         rgb_c = cv2.resize(rgb_c, (nw, nh), interpolation=cv2.INTER_AREA)
         depth_ch = cv2.resize(depth_ch, (nw, nh), interpolation=cv2.INTER_NEAREST)
-        valid_s = cv2.resize(valid.astype(np.uint8), (nw, nh), interpolation=cv2.INTER_NEAREST) > 0
+        valid_s = cv2.resize(valid_t.astype(np.uint8), (nw, nh), interpolation=cv2.INTER_NEAREST) > 0
         rgb_c[~valid_s] = 0
         if config.variant == "corepp":
             depth_ch[~valid_s] = 0
-        warnings.append(f"crop {cw}x{ch} px exceeds {size} px: downscaled by {scale:.3f}")
+        warnings.append(f"crop {cw}x{ch} px exceeds {size} px: downscaled by {down:.3f}")
+        scale *= down
         ch, cw = nh, nw
 
     tensor = np.zeros((4, size, size), dtype=np.float32)

@@ -40,6 +40,10 @@ def _scene(
     return rgb, depth, inside
 
 
+# The paper's pixel geometry (no metric resampling of the crop): the layout tests check exact pixels.
+PIXELS = PreprocessConfig(reference_depth_mm=None)
+
+
 def test_filter_drops_outliers_and_keeps_the_tuber() -> None:
     rgb, depth, mask = _scene()
     # the mask leaks onto the belt on one side, and some pixels are far flying pixels
@@ -70,7 +74,7 @@ def test_filter_keeps_a_compact_range_unchanged_and_handles_empty_masks() -> Non
 
 def test_tensor_layout_values_and_crop() -> None:
     rgb, depth, mask = _scene()
-    res = preprocess_frame(rgb, depth, mask)
+    res = preprocess_frame(rgb, depth, mask, config=PIXELS)
     t = res.tensor
     assert t.shape == (4, 304, 304) and t.dtype == np.float32
     assert res.crop_box == (81 - 20, 159 + 1 + 20, 101 - 20, 219 + 1 + 20)
@@ -144,7 +148,7 @@ def test_tuber_touching_the_border_is_processed_with_a_warning() -> None:
 
 def test_large_crop_is_downscaled_not_cut() -> None:
     rgb, depth, mask = _scene(h=480, w=640, centre=(240, 320), axes=(150, 200))
-    res = preprocess_frame(rgb, depth, mask)
+    res = preprocess_frame(rgb, depth, mask, config=PIXELS)
     r0, r1, c0, c1 = res.crop_box
     width = np.flatnonzero(mask.any(axis=0)).size
     assert c1 - c0 == width + 40 and res.scale == pytest.approx(304 / (width + 40))
@@ -177,22 +181,23 @@ def test_belt_normalisation_follows_camera_height() -> None:
     rgb, depth, mask = _scene()
     rgb2, depth_high, mask2 = _scene(belt_mm=460.0)
     assert estimate_belt_depth_mm(depth_high, mask2) == pytest.approx(460.0, abs=1)
-    paper = PreprocessConfig(normalisation="fixed")
+    paper = PreprocessConfig(normalisation="fixed", reference_depth_mm=None)
     fixed = preprocess_frame(rgb, depth, mask, config=paper)
     high_fixed = preprocess_frame(rgb2, depth_high, mask2, config=paper)
     assert any("outside the normalisation window" in w for w in high_fixed.warnings)
     assert PreprocessConfig().normalisation == "belt"  # the default: 2025 frames work without configuration
-    belt = preprocess_frame(rgb2, depth_high, mask2)
+    belt = preprocess_frame(rgb2, depth_high, mask2, config=PIXELS)
     assert belt.belt_mm == pytest.approx(460.0, abs=1)
     assert belt.depth_window_mm == pytest.approx((345.0, 465.0), abs=1)
     np.testing.assert_allclose(belt.tensor[3], fixed.tensor[3], atol=0.01)
     assert belt.warnings == []
     # no belt in view (mask covers every valid pixel): fixed window with a warning
     only = np.where(mask, depth, 0).astype(np.uint16)
-    res = preprocess_frame(rgb, only, mask, config=PreprocessConfig(normalisation="belt"))
+    res = preprocess_frame(rgb, only, mask, config=PIXELS)
     assert res.depth_window_mm == (230.0, 350.0) and any("belt" in w for w in res.warnings)
     # ...unless the belt depth is given (the CLIs' --belt-depth-mm): then the window follows it
-    given = preprocess_frame(rgb2, np.where(mask2, depth_high, 0).astype(np.uint16), mask2, belt_depth_mm=460.0)
+    given = preprocess_frame(rgb2, np.where(mask2, depth_high, 0).astype(np.uint16), mask2, belt_depth_mm=460.0,
+                             config=PIXELS)
     assert given.depth_window_mm == pytest.approx((345.0, 465.0)) and given.warnings == []
     np.testing.assert_allclose(given.tensor[3], fixed.tensor[3], atol=0.01)
     with pytest.raises(CoreppError, match="belt depth"):
@@ -204,7 +209,7 @@ def test_core_variant_uses_metres_without_filter_or_depth_mask() -> None:
     d = depth.copy()
     fly = np.argwhere(mask)[::150]
     d[fly[:, 0], fly[:, 1]] = 600
-    res = preprocess_frame(rgb, d, mask, config=PreprocessConfig(variant="core"))
+    res = preprocess_frame(rgb, d, mask, config=PreprocessConfig(variant="core", reference_depth_mm=None))
     assert np.all(res.filtered_depth_mm[fly[:, 0], fly[:, 1]] == 600)  # no filter
     r0, r1, c0, c1 = res.crop_box
     ch, cw = r1 - r0, c1 - c0
@@ -246,3 +251,19 @@ def test_depth_filter_ablation_keeps_the_mask_bleed() -> None:
     without = preprocess_frame(rgb, depth, bleed, config=PreprocessConfig(depth_filter=False))
     assert without.valid_mask.sum() > with_filter.valid_mask.sum()
     assert without.filtered_depth_mm.max() > with_filter.filtered_depth_mm.max()  # the belt's depth reached it
+
+
+def test_metric_resampling_gives_the_same_pixels_per_mm_at_both_camera_heights() -> None:
+    # The same 80 x 120 mm tuber seen from 345 mm (belt) and from 460 mm: 0.75x as many pixels across there.
+    rgb, depth, mask = _scene(axes=(40, 60))
+    rgb2, depth2, mask2 = _scene(axes=(30, 45), belt_mm=460.0)
+    low, high = preprocess_frame(rgb, depth, mask), preprocess_frame(rgb2, depth2, mask2)
+    assert high.scale / low.scale == pytest.approx(np.median(depth2[mask2]) / np.median(depth[mask]), rel=0.01)
+    n_low, n_high = (np.count_nonzero(p.tensor[3]) for p in (low, high))
+    assert n_high == pytest.approx(n_low, rel=0.06)  # without resampling it would be 0.56x
+    assert np.count_nonzero(preprocess_frame(rgb2, depth2, mask2, config=PIXELS).tensor[3]) < 0.7 * n_low
+    # the full-size outputs (partial cloud, viewer) are not resampled
+    assert high.valid_mask.shape == mask2.shape and high.valid_mask.sum() <= mask2.sum()
+    # manifests written before the setting existed keep the paper's pixels
+    assert PreprocessConfig.from_dict({k: v for k, v in PreprocessConfig().to_dict().items()
+                                       if k != "reference_depth_mm"}).reference_depth_mm is None
