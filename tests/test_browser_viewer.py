@@ -45,6 +45,7 @@ def page(browser_app):
     with sync_api.sync_playwright() as p:
         browser = p.chromium.launch(executable_path=CHROMIUM, args=ARGS)
         pg = browser.new_page(viewport={"width": 1400, "height": 860})
+        pg.set_default_timeout(90_000)  # a loaded 2-core machine can take over 30 s to settle a click
         pg.goto(browser_app.url)
         pg.wait_for_function("() => !document.body.innerText.includes('Connecting...')", timeout=60_000)
         yield pg
