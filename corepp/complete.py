@@ -88,8 +88,9 @@ class CompleterConfig:
     def __post_init__(self) -> None:
         if self.volume not in VOLUME_SOURCES:
             raise CoreppError(f"unknown volume source {self.volume!r}; choose one of {', '.join(VOLUME_SOURCES)}")
-        if self.belt_depth_mm is not None and not (math.isfinite(self.belt_depth_mm) and 50.0 <= self.belt_depth_mm <= 5000.0):
-            raise CoreppError(f"--belt-depth-mm {self.belt_depth_mm} is implausible (expected 50..5000 mm)")
+        from corepp.preprocess import check_belt_depth_mm
+
+        check_belt_depth_mm(self.belt_depth_mm, name="--belt-depth-mm")
 
     @property
     def mesh_mode(self) -> str:

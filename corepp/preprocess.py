@@ -47,6 +47,7 @@ __all__ = [
     "PreprocessConfig",
     "Preprocessed",
     "filter_depth",
+    "check_belt_depth_mm",
     "estimate_belt_depth_mm",
     "crop_box",
     "preprocess_frame",
@@ -219,6 +220,12 @@ def filter_depth(
     return out
 
 
+def check_belt_depth_mm(belt_depth_mm: float | None, *, name: str = "belt depth") -> None:
+    """Raise for a given belt depth outside 50..5000 mm (None = estimate it from the frame; always fine)."""
+    if belt_depth_mm is not None and not (math.isfinite(belt_depth_mm) and 50.0 <= belt_depth_mm <= 5000.0):
+        raise CoreppError(f"{name} {belt_depth_mm} mm is implausible (expected 50..5000 mm)")
+
+
 def estimate_belt_depth_mm(depth_mm: np.ndarray, mask: np.ndarray | None = None, *, stride: int = 4) -> float | None:
     """Belt depth of a top-view frame: the mode (5 mm bins) of the farther half of the unmasked valid depth.
 
@@ -325,8 +332,7 @@ def preprocess_frame(
     if not np.any(d_c[m_c] > 0):
         raise CoreppError("no valid depth under the mask (all zero / NaN)")
     belt: float | None = None
-    if belt_depth_mm is not None and not (math.isfinite(belt_depth_mm) and 50.0 <= belt_depth_mm <= 5000.0):
-        raise CoreppError(f"belt depth {belt_depth_mm} mm is implausible (expected 50..5000 mm)")
+    check_belt_depth_mm(belt_depth_mm)
     if config.variant == "corepp":
         filt = filter_depth(d_c, m_c, config=config) if config.depth_filter else np.where(m_c, d_c, 0).astype(np.float32)
         valid = filt > 0

@@ -161,20 +161,25 @@ class Tuber:
         return self.canonical_frame().pose_canonical_to(frame.pose_mesh_to_camera)
 
     def _file_gt_points(self) -> np.ndarray:
-        from corepp.data import load_points
+        if self.gt_points_path is None and self.mesh_path is None:
+            from corepp.errors import CoreppError
 
-        if self.gt_points_path is None:
-            return _sample(self.load_mesh(frame="file"))
-        return load_points(self.gt_points_path)
+            raise CoreppError(f"tuber {self.tuber_id} has no ground-truth mesh or points")
+        return _read_file_gt_points(self.gt_points_path, self.mesh_path)
+
+
+def _read_file_gt_points(points_path: Path | None, mesh_path: Path | None) -> np.ndarray:
+    """The GT surface points in the file's frame: the GT cloud, or a fixed-seed sample of the mesh."""
+    from corepp.data.geometry import load_mesh, load_points
+
+    return load_points(points_path) if points_path is not None else _sample(load_mesh(mesh_path))
 
 
 @functools.lru_cache(maxsize=4096)
 def _canonical_frame_cached(points_path: Path | None, mesh_path: Path | None, version: tuple[int, int]) -> "CanonicalFrame":
     from corepp.data.canonical import canonical_frame
-    from corepp.data.geometry import load_mesh, load_points
 
-    points = load_points(points_path) if points_path is not None else _sample(load_mesh(mesh_path))
-    return canonical_frame(points)
+    return canonical_frame(_read_file_gt_points(points_path, mesh_path))
 
 
 def _sample(mesh: "trimesh.Trimesh") -> np.ndarray:
