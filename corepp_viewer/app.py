@@ -9,57 +9,33 @@ Usage::
 
     corepp-viewer                           # built-in synthetic demo (generated once into the cache)
     corepp-viewer --data DIR [--split test] [--results DIR] [--host 127.0.0.1] [--port 8080]
+    corepp-viewer --results PREDICT_OUT [--data DIR]   # a `corepp predict` output (no ground truth)
 """
 
 from __future__ import annotations
 
-import argparse
 import signal
 import sys
 import threading
 import time
-from dataclasses import dataclass
 from pathlib import Path
-from typing import NoReturn
 
+from corepp.data import open_dataset
 from corepp.errors import CoreppError
-from corepp_viewer.demo import DemoConfig, ensure_demo_dataset, results_dir_for
-from corepp_viewer.panels import ClientSession
-from corepp_viewer.state import SharedState, unexpected
-
-
-@dataclass(frozen=True)
-class ViewerConfig:
-    """How to run the viewer.
-
-    Attributes:
-        data: Dataset root; None = the built-in demo.
-        split: Split to browse.
-        results: Evaluation folder (written/resumed); None = a cache folder keyed by data and weights.
-        host: Interface to bind (loopback unless told otherwise: the page runs models on request).
-        port: Port, 0-65535 (0 = any free one; a busy one moves to the next free one, and says so).
-        evaluate: Compute the results table in the background.
-        chamfer_points: Points per predicted mesh for Chamfer/F-score in the background evaluation.
-        fast_meshing: Complete frames on demand with bf16 where native (the table keeps float32).
-        demo: Size and seed of the built-in demo set.
-    """
-
-    data: Path | None = None
-    split: str = "test"
-    results: Path | None = None
-    host: str = "127.0.0.1"
-    port: int = 8080
-    evaluate: bool = True
-    chamfer_points: int = 100_000
-    fast_meshing: bool = False
-    demo: DemoConfig = DemoConfig()
+from corepp_viewer.config import ViewerConfig, parse_args
+from corepp_viewer.demo import demo_dir, ensure_demo_dataset, results_dir_for
+from corepp_viewer.frames import unexpected
+from corepp_viewer.results import is_predict_output, predict_data_roots
+from corepp_viewer.serve import check_bind, port_problem, start_viser
+from corepp_viewer.session import COMPARE_VIEW, ClientSession
+from corepp_viewer.state import SharedState
 
 
 class ViewerApp:
     """The server, the shared state and one :class:`ClientSession` per connected browser.
 
     Args:
-        config: See :class:`ViewerConfig`.
+        config: See :class:`~corepp_viewer.config.ViewerConfig`.
     """
 
     def __init__(self, config: ViewerConfig = ViewerConfig()) -> None:
@@ -69,7 +45,6 @@ class ViewerApp:
         self.server = None
         self.state: SharedState | None = None
         self.loader: threading.Thread | None = None
-        self.started_at = 0.0
         self.data_ready_at: float | None = None
         self.port_note: str | None = None
 
@@ -78,25 +53,32 @@ class ViewerApp:
         host = self.config.host if self.config.host not in ("0.0.0.0", "::") else "localhost"
         return f"http://{host}:{self.server.get_port()}"
 
+    def data_root(self) -> Path | None:
+        """The dataset to open: ``--data``, else the data a predict output names, else None (the demo)."""
+        if self.config.data is not None:
+            return self.config.data
+        if self.config.results is not None and is_predict_output(self.config.results):
+            roots = predict_data_roots(self.config.results)
+            if not roots:
+                raise CoreppError(f"--results {self.config.results}: a corepp predict output whose predict.json "
+                                  "names no dataset folder; give --data DIR")
+            return roots[0]
+        return None
+
     def start(self) -> "ViewerApp":
         """Bind and serve now; load the data and evaluate in the background.
 
         Raises:
-            CoreppError: The host or port cannot be served (checked before anything else starts).
+            CoreppError: The host or port cannot be served (checked before anything else starts), or a
+                predict output names no dataset.
         """
-        from corepp_viewer.serve import check_bind, port_problem, start_viser
-
-        self.started_at = time.perf_counter()
+        data = self.data_root()
         results = self.config.results
-        # The results folder needs the data path; for the demo it is known before generation.
-        data_path = self.config.data if self.config.data is not None else _demo_path(self.config.demo)
-        if results is None:
-            results = results_dir_for(data_path, self.config.split)
+        if results is None:  # for the demo the folder is known before generation
+            results = results_dir_for(data if data is not None else demo_dir(self.config.demo), self.config.split)
         check_bind(self.config.host, self.config.port)
         self.port_note = port_problem(self.config.host, self.config.port)
-        self.state = SharedState(split=self.config.split, results_dir=results,
-                                 chamfer_points=self.config.chamfer_points, evaluate=self.config.evaluate,
-                                 fast_meshing=self.config.fast_meshing)
+        self.state = SharedState(self.config, results_dir=results)
         self.server = start_viser(self.config.host, self.config.port, label="corepp viewer", verbose=False)
         if self.config.port and self.server.get_port() != self.config.port:
             self.port_note = (f"port {self.config.port} is {self.port_note or 'not available'}; serving on "
@@ -104,12 +86,11 @@ class ViewerApp:
         else:
             self.port_note = None
         self.server.gui.configure_theme(titlebar_content=None, dark_mode=False)
-        # Looking slightly right of the middle keeps the side-by-side row clear of the control panel.
-        self.server.initial_camera.position = (0.06, -0.30, 0.17)
-        self.server.initial_camera.look_at = (0.06, 0.0, 0.0)
+        self.server.initial_camera.position = COMPARE_VIEW.position
+        self.server.initial_camera.look_at = COMPARE_VIEW.look_at
         self.server.on_client_connect(self._on_connect)
         self.server.on_client_disconnect(self._on_disconnect)
-        self.loader = threading.Thread(target=self._load, name="corepp-loader", daemon=True)
+        self.loader = threading.Thread(target=self._load, args=(data,), name="corepp-loader", daemon=True)
         self.loader.start()
         return self
 
@@ -124,36 +105,35 @@ class ViewerApp:
         if session is not None:
             session.close()
 
-    def _load(self) -> None:
-        from corepp.data import open_dataset
-
+    def _load(self, data: Path | None) -> None:
         st = self.state
         try:
-            if self.config.data is None:
+            if data is None:
                 st.set_progress(0, "preparing the built-in demo dataset")
-                root = ensure_demo_dataset(self.config.demo, progress=lambda p, text: st.set_progress(p, text))
-            else:
-                root = self.config.data
-            st.set_progress(0, f"opening {root}")
-            st.set_dataset(open_dataset(root))
+                data = ensure_demo_dataset(self.config.demo, progress=lambda p, text: st.set_progress(p, text))
+            st.set_progress(0, f"opening {data}")
+            st.set_dataset(open_dataset(data))
             self.data_ready_at = time.perf_counter()
         except CoreppError as err:
             st.error = str(err)
             st.set_progress(0, f"cannot open the data: {err}", done=True)
             return
         except Exception as err:  # noqa: BLE001 - the page must show the problem, not hang
-            st.error = unexpected(err, f"opening {self.config.data or 'the demo dataset'}")
+            st.error = unexpected(err, f"opening {data or 'the demo dataset'}")
             st.set_progress(0, st.error, done=True)
             return
-        if self.config.evaluate:
-            st.evaluate_in_background()
-        elif not st.table_complete:
-            n = st.frames_evaluated()
+        n = st.frames_evaluated()
+        if st.predict:
+            st.set_progress(100, f"corepp predict output {st.results_dir}: {n} of {len(st.frames_by_name)} frames "
+                            "predicted (no ground truth: nothing to evaluate)", done=True)
+        elif self.config.evaluate:
+            st.job.start()
+        elif not st.results_complete():
             st.set_progress(100 * n / max(1, len(st.frames_by_name)),
                             f"Evaluation off. {st.have_text()}" + (f" (rows from {st.results_dir})" if n else ""),
                             done=True)
-        if st.table is not None:
-            st._emit("table")
+        if st.results is not None:
+            st.bus.emit("table")
 
     def wait_ready(self, timeout_s: float = 120.0) -> bool:
         """Block until the dataset is open (True) or the timeout / a load error (False)."""
@@ -176,60 +156,6 @@ class ViewerApp:
             self.state.close()
         if self.server is not None:
             self.server.stop()
-
-
-def _demo_path(demo: DemoConfig) -> Path:
-    """The demo folder (not generated here: generation runs on the loader thread, after serving starts)."""
-    from corepp_viewer.demo import demo_dir
-
-    return demo_dir(demo)
-
-
-class _Parser(argparse.ArgumentParser):
-    """argparse with one-line errors (``corepp-viewer: error: ...``), as every other bad input gets."""
-
-    def error(self, message: str) -> NoReturn:  # type: ignore[override]
-        self.exit(2, f"{self.prog}: error: {message} (see --help)\n")
-
-
-def _port(text: str) -> int:
-    from corepp_viewer.serve import check_port
-
-    try:
-        port = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r} is not a whole number") from None
-    try:
-        check_port(port)
-    except CoreppError as err:
-        raise argparse.ArgumentTypeError(str(err).removeprefix("--port ")) from None
-    return port
-
-
-def _positive_int(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r} is not a whole number") from None
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"must be >= 1, got {value}")
-    return value
-
-
-def parse_args(argv: list[str] | None = None) -> ViewerConfig:
-    p = _Parser(prog="corepp-viewer", description="Inspect CoRe++ completions in the browser.")
-    p.add_argument("--data", type=Path, default=None, help="dataset root (default: the built-in synthetic demo)")
-    p.add_argument("--split", default="test")
-    p.add_argument("--results", type=Path, default=None,
-                   help="evaluation folder to load or compute into (default: a cache folder)")
-    p.add_argument("--host", default="127.0.0.1", help="interface to bind (default: loopback only)")
-    p.add_argument("--port", type=_port, default=8080, help="0-65535; 0 = any free port (default: 8080)")
-    p.add_argument("--no-evaluate", action="store_true", help="do not compute the results table in the background")
-    p.add_argument("--chamfer-points", type=_positive_int, default=100_000)
-    p.add_argument("--fast", action="store_true", help="complete frames on demand with bf16 where this machine computes it natively")
-    a = p.parse_args(argv)
-    return ViewerConfig(data=a.data, split=a.split, results=a.results, host=a.host, port=a.port,
-                        evaluate=not a.no_evaluate, chamfer_points=a.chamfer_points, fast_meshing=a.fast)
 
 
 def _interrupt(signum: int, frame: object) -> None:
@@ -255,8 +181,6 @@ def main(argv: list[str] | None = None) -> int:
     Everything that can be checked is checked before the server starts (exit 1, one line naming the
     option); a results folder that cannot be written is not fatal: the page says so and shows what it has.
     """
-    from corepp_viewer.serve import check_bind
-
     config = parse_args(sys.argv[1:] if argv is None else argv)
     problem = _check_paths(config)
     if problem is None:

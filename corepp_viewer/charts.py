@@ -1,7 +1,7 @@
-"""The viewer's charts and tables: the per-region RMSE bar chart (plotly) and markdown tables.
+"""The viewer's charts and tables: the per-band bar chart (plotly) and markdown tables.
 
-Everything here is computed from the evaluation's per-frame table with :func:`corepp.evaluate.summary_tables`,
-so the chart shows exactly the numbers of ``summary_bands.csv``.
+Each takes one of :meth:`corepp_viewer.results.ResultsTable.summary`'s long summaries (one row per group and
+method), so a chart shows exactly the numbers of the rows it was made from.
 """
 
 from __future__ import annotations
@@ -10,10 +10,14 @@ import math
 from typing import Any, Sequence
 
 import pandas as pd
+import plotly.graph_objects as go
 
-from corepp_viewer.state import METHOD_TITLES
+from corepp_viewer.results import METHOD_TITLES
 
 _COLORS = {"corepp": "#1f77b4", "core": "#ff7f0e", "linear": "#7f7f7f"}
+VALUE_TITLES = {"rmse_ml": "Volume RMSE per image band (ml)", "median_volume_ml": "Median predicted volume per "
+                "image band (ml)"}
+GT_METRICS = ("true", "error_ml", "chamfer_mm", "precision", "recall", "fscore")
 
 
 def _fmt(v: Any, digits: int = 1) -> str:
@@ -31,69 +35,79 @@ def markdown_table(df: pd.DataFrame, columns: Sequence[tuple[str, str]], *, digi
     return "\n".join(lines)
 
 
+def _of(summary: pd.DataFrame, method: str) -> pd.DataFrame:
+    return summary[summary["method"] == method]
+
+
 def best_band(bands: pd.DataFrame, method: str = "corepp") -> str | None:
     """The band with the lowest RMSE of ``method`` (None when no band has one)."""
-    col = f"{method}_rmse_ml"
-    if col not in bands or not bands[col].notna().any():
+    part = _of(bands, method)
+    if "rmse_ml" not in part or not part["rmse_ml"].notna().any():
         return None
-    return str(bands.loc[bands[col].idxmin(), "band"])
+    return str(part.loc[part["rmse_ml"].idxmin(), "band"])
 
 
-def band_counts(bands: pd.DataFrame, methods: Sequence[str]) -> list[str]:
-    """Per band "evaluated/all": frames with a result of any method so far, of the band's frames (a partial
-    table lists every frame, so the plain frame count would not move while the evaluation runs)."""
-    total = [int(n) for n in bands["n_frames"]]
-    done = [0] * len(total)
-    for m in methods:
-        col = f"{m}_n"
-        if col in bands:
-            done = [max(d, int(v)) for d, v in zip(done, bands[col].fillna(0))]
-    return [f"{d}/{t}" if t else "0" for d, t in zip(done, total)]
+def band_counts(bands: pd.DataFrame) -> list[str]:
+    """Per band (in order) "evaluated/all": frames with a row of any method so far, of the band's frames."""
+    per_band = bands.groupby("band", sort=False).agg(done=("n", "max"), total=("n_frames", "first"))
+    return [f"{int(r.done)}/{int(r.total)}" if r.total else "0" for r in per_band.itertuples()]
 
 
-def band_figure(bands: pd.DataFrame, methods: Sequence[str]):
-    """Grouped bars of volume RMSE per image band, frame counts as text, the best CoRe++ band marked."""
-    import plotly.graph_objects as go
-
+def band_figure(bands: pd.DataFrame, methods: Sequence[str], *, value: str = "rmse_ml") -> go.Figure:
+    """Grouped bars of ``value`` per image band, "evaluated/all" frame counts above, the best CoRe++ band
+    marked (for the RMSE)."""
     fig = go.Figure()
-    x = list(bands["band"])
+    x = list(dict.fromkeys(bands["band"]))
     for m in methods:
-        col = f"{m}_rmse_ml"
-        if col not in bands:
+        part = _of(bands, m)
+        if part.empty:
             continue
-        counts = [f"n={int(n)}" if n else "" for n in bands.get(f"{m}_n", [0] * len(bands))]
-        fig.add_bar(name=METHOD_TITLES.get(m, m), x=x, y=bands[col], marker_color=_COLORS.get(m),
-                    hovertext=counts, hovertemplate="%{x}: %{y:.1f} ml (%{hovertext})<extra></extra>")
+        counts = [f"n={int(n)}" if n else "" for n in part["n"]]
+        fig.add_bar(name=METHOD_TITLES.get(m, m), x=list(part["band"]), y=list(part[value]),
+                    marker_color=_COLORS.get(m), hovertext=counts,
+                    hovertemplate="%{x}: %{y:.1f} ml (%{hovertext})<extra></extra>")
     # The counts sit in a row above the plot (not on the bars, which they would hide); the invisible trace
     # carries them for tests and hover.
-    counts = band_counts(bands, methods)
+    counts = band_counts(bands)
     fig.add_scatter(name="frames", x=x, y=[0] * len(x), mode="markers", marker=dict(opacity=0), text=counts,
                     showlegend=False, hovertemplate="%{x}: %{text} frames<extra></extra>")
     for band, text in zip(x, counts):
         fig.add_annotation(x=band, y=1.0, yref="paper", yanchor="bottom", text=text, showarrow=False,
                            font=dict(size=9, color="#555"))
-    best = best_band(bands)
+    best = best_band(bands) if value == "rmse_ml" else None
     if best is not None:
-        y = float(bands.loc[bands["band"] == best, "corepp_rmse_ml"].iloc[0])
+        part = _of(bands, "corepp")
+        y = float(part.loc[part["band"] == best, "rmse_ml"].iloc[0])
         fig.layout.annotations = (dict(x=best, y=y, text="best", showarrow=True, arrowhead=2, ay=-30),
                                   *fig.layout.annotations)
+    title = VALUE_TITLES.get(value, value)
     fig.update_layout(barmode="group", height=380, margin=dict(l=40, r=10, t=48, b=120),
-                      title=dict(text="Volume RMSE per image band (ml)<br><sup>above the bars: frames evaluated / "
-                                      "frames in the band</sup>", font=dict(size=12), y=0.98),
-                      xaxis=dict(title="vertical position (px)", tickangle=-45), yaxis=dict(title="RMSE (ml)"),
+                      title=dict(text=f"{title}<br><sup>above the bars: frames evaluated / frames in the band</sup>",
+                                 font=dict(size=12), y=0.98),
+                      xaxis=dict(title="vertical position (px)", tickangle=-45), yaxis=dict(title="ml"),
                       legend=dict(orientation="h", y=-0.42, x=0))
     return fig
 
 
-def group_markdown(table: pd.DataFrame, key: str, methods: Sequence[str]) -> str:
-    """A summary table (``size_classes`` or ``cultivars``) as markdown: frames and RMSE per method."""
-    cols = [(key.rstrip("s") if key != "size_classes" else "size_class", "group"), ("n_frames", "frames")]
-    cols += [(f"{m}_rmse_ml", f"{METHOD_TITLES.get(m, m)} RMSE ml") for m in methods]
+def group_markdown(summary: pd.DataFrame, key: str, methods: Sequence[str], *, value: str = "rmse_ml") -> str:
+    """A long summary (size classes or cultivars) as markdown: one row per group, frames and ``value`` per
+    method."""
+    wide = summary.pivot_table(index=key, columns="method", values=value, aggfunc="first", dropna=False, sort=False)
+    frames = summary.groupby(key, sort=False)["n_frames"].first()
+    table = pd.DataFrame({"group": frames.index, "n_frames": frames.to_numpy()})
+    what = "RMSE ml" if value == "rmse_ml" else "median ml"
+    cols = [("group", "group"), ("n_frames", "frames")]
+    for m in methods:
+        if m in wide:
+            table[m] = wide[m].reindex(frames.index).to_numpy()
+            cols.append((m, f"{METHOD_TITLES.get(m, m)} {what}"))
     return markdown_table(table, cols)
 
 
-def metrics_markdown(rows: dict[str, dict[str, Any]], true_volume_ml: float | None) -> str:
-    """The selected frame's readout: one column per method, one row per metric."""
+def metrics_markdown(rows: dict[str, dict[str, Any]], true_volume_ml: float | None, *,
+                     ground_truth: bool = True) -> str:
+    """The selected frame's readout: one column per method, one row per metric (no ground-truth rows
+    without ground truth)."""
     methods = list(rows)
     header = "| | " + " | ".join(METHOD_TITLES.get(m, m) for m in methods) + " |"
     lines = [header, "|---|" + "---|" * len(methods)]
@@ -103,6 +117,8 @@ def metrics_markdown(rows: dict[str, dict[str, Any]], true_volume_ml: float | No
             ("decoder_ms", "decoder ms", 1), ("meshing_ms", "meshing ms", 1), ("total_ms", "total ms", 1),
             ("source", "source", 0)]
     for key, title, digits in spec:
+        if not ground_truth and key in GT_METRICS:
+            continue
         cells = []
         for m in methods:
             v = true_volume_ml if key == "true" else rows[m].get(key, math.nan)

@@ -11,11 +11,14 @@ import hashlib
 import json
 import os
 import shutil
+import threading
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Callable
 
+from corepp import __version__, layout, weights
 from corepp.errors import CoreppError
+from corepp.synth import SynthConfig, synthesize
 
 _DONE = ".complete"
 
@@ -37,8 +40,6 @@ def cache_root() -> Path:
 
 def demo_dir(config: DemoConfig = DemoConfig()) -> Path:
     """Where the demo set of ``config`` lives: ``<cache>/demo-<version>-<seed>`` (+ size when not default)."""
-    from corepp import __version__
-
     name = f"demo-{__version__}-{config.seed}"
     if (config.tubers, config.frames_per_tuber) != (DemoConfig.tubers, DemoConfig.frames_per_tuber):
         name += f"-{config.tubers}x{config.frames_per_tuber}"
@@ -59,10 +60,6 @@ def ensure_demo_dataset(config: DemoConfig = DemoConfig(), *,
     out = demo_dir(config)
     if (out / _DONE).is_file():
         return out
-    try:
-        from corepp.synth import SynthConfig, synthesize  # type: ignore[attr-defined]
-    except ImportError as err:
-        raise CoreppError(f"the synthetic generator (corepp.synth.synthesize) is not available: {err}") from err
     tmp = out.with_name(out.name + ".partial")
     shutil.rmtree(tmp, ignore_errors=True)
     tmp.mkdir(parents=True)
@@ -85,10 +82,6 @@ def ensure_demo_dataset(config: DemoConfig = DemoConfig(), *,
 
 def _watch(folder: Path, n_tubers: int, progress: Callable[[float, str], None]) -> Callable[[], None]:
     """Report generation progress by counting the tubers' image folders written so far."""
-    import threading
-
-    from corepp import layout
-
     event = threading.Event()
 
     def run() -> None:
@@ -108,8 +101,6 @@ def results_dir_for(data: Path, split: str) -> Path:
 
     Keyed by the dataset path, the split and the weights' checksums, so new weights never reuse old rows.
     """
-    from corepp import weights
-
     h = hashlib.sha256(f"{Path(data).resolve()}|{split}".encode())
     for name, path in sorted(weights.default_paths().items()):
         try:

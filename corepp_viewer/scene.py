@@ -17,6 +17,8 @@ from typing import Literal
 
 import cv2
 import numpy as np
+import open3d as o3d
+from scipy.spatial import cKDTree
 
 # Distances at or above this many millimetres get the colormap's last colour (the legend says so).
 DISTANCE_CMAP_MAX_MM = 10.0
@@ -90,8 +92,6 @@ def distance_colors(distances_mm: np.ndarray, *, max_mm: float = DISTANCE_CMAP_M
 
 def vertex_distances_mm(vertices_m: np.ndarray, gt_points_m: np.ndarray) -> np.ndarray:
     """Distance of each vertex to the nearest ground-truth surface point, in millimetres."""
-    from scipy.spatial import cKDTree
-
     dist, _ = cKDTree(np.asarray(gt_points_m, dtype=np.float64)).query(np.asarray(vertices_m, dtype=np.float64))
     return dist * 1000.0
 
@@ -136,8 +136,6 @@ def place_partial_cloud(points_cam_m: np.ndarray, *, pose_mesh_to_camera: np.nda
     init = np.eye(4)
     init[:3, 3] = target.mean(axis=0) - pts.mean(axis=0)
     try:
-        import open3d as o3d
-
         src = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts))
         dst = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(target))
         reg = o3d.pipelines.registration.registration_icp(
@@ -162,3 +160,95 @@ def subsample(points: np.ndarray, colors: np.ndarray | None, *, max_points: int,
         return points, colors
     idx = np.sort(np.random.default_rng(seed).choice(len(points), max_points, replace=False))
     return points[idx], (colors[idx] if colors is not None else None)
+
+
+def png_bytes(image: np.ndarray) -> bytes:
+    """An HxWx3 (RGB) or HxWx4 (RGBA) uint8 image as PNG bytes."""
+    img = np.ascontiguousarray(image, dtype=np.uint8)
+    code = cv2.COLOR_RGBA2BGRA if img.ndim == 3 and img.shape[2] == 4 else cv2.COLOR_RGB2BGR
+    ok, buf = cv2.imencode(".png", cv2.cvtColor(img, code))
+    if not ok:  # pragma: no cover - OpenCV encodes any uint8 image
+        raise ValueError("PNG encoding failed")
+    return buf.tobytes()
+
+
+# ---------------------------------------------------------------------------------------------- orientation
+def quat_to_z(up: np.ndarray) -> tuple[float, float, float, float]:
+    """The rotation (wxyz) that turns the unit vector ``up`` onto +z (the scene's up)."""
+    u = np.asarray(up, np.float64) / np.linalg.norm(up)
+    z = np.array([0.0, 0.0, 1.0])
+    d = float(u @ z)
+    if d > 1 - 1e-9:
+        return (1.0, 0.0, 0.0, 0.0)
+    if d < -1 + 1e-9:
+        return (0.0, 1.0, 0.0, 0.0)  # half a turn about x keeps the side-by-side axis (x) in place
+    axis = np.cross(u, z)
+    axis /= np.linalg.norm(axis)
+    half = np.arccos(d) / 2
+    return (float(np.cos(half)), *(float(v) for v in np.sin(half) * axis))
+
+
+def rotation_matrix(wxyz: tuple[float, float, float, float]) -> np.ndarray:
+    """The 3x3 matrix of a unit quaternion (w, x, y, z)."""
+    w, x, y, z = wxyz
+    return np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+                     [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+                     [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)]])
+
+
+def matrix_to_wxyz(r: np.ndarray) -> tuple[float, float, float, float]:
+    """The unit quaternion (w, x, y, z) of a 3x3 rotation matrix (Shepperd's method)."""
+    m = np.asarray(r, np.float64)
+    tr = float(np.trace(m))
+    if tr > 0:
+        s = 2.0 * np.sqrt(tr + 1.0)
+        q = (0.25 * s, (m[2, 1] - m[1, 2]) / s, (m[0, 2] - m[2, 0]) / s, (m[1, 0] - m[0, 1]) / s)
+    else:
+        i = int(np.argmax(np.diag(m)))
+        j, k = (i + 1) % 3, (i + 2) % 3
+        s = 2.0 * np.sqrt(1.0 + m[i, i] - m[j, j] - m[k, k])
+        q = [0.0, 0.0, 0.0, 0.0]
+        q[0] = (m[k, j] - m[j, k]) / s
+        q[1 + i] = 0.25 * s
+        q[1 + j] = (m[j, i] + m[i, j]) / s
+        q[1 + k] = (m[k, i] + m[i, k]) / s
+    q = np.asarray(q) / np.linalg.norm(q)
+    return tuple(float(v) for v in (q if q[0] >= 0 else -q))  # type: ignore[return-value]
+
+
+def look_at_wxyz(position: np.ndarray, target: np.ndarray, up: np.ndarray = (0.0, 0.0, 1.0)
+                 ) -> tuple[float, float, float, float]:
+    """The camera-to-world rotation (wxyz) of a viser camera at ``position`` looking at ``target``.
+
+    viser's cameras follow the OpenCV convention: the camera looks along its +z, +x is right, +y is down.
+    """
+    forward = np.asarray(target, np.float64) - np.asarray(position, np.float64)
+    forward /= np.linalg.norm(forward)
+    right = np.cross(forward, np.asarray(up, np.float64))
+    right /= np.linalg.norm(right)
+    down = np.cross(forward, right)
+    return matrix_to_wxyz(np.column_stack([right, down, forward]))
+
+
+@dataclass(frozen=True)
+class CameraView:
+    """Where a camera sits (``position``), what it looks at (``look_at``) and its vertical ``fov_rad``."""
+
+    position: tuple[float, float, float]
+    look_at: tuple[float, float, float]
+    fov_rad: float = 0.6
+
+    @property
+    def wxyz(self) -> tuple[float, float, float, float]:
+        return look_at_wxyz(np.array(self.position), np.array(self.look_at))
+
+
+def row_view(half_width_m: float, *, aspect: float, fov_rad: float = 0.6, elevation: float = 0.35,
+             centre: tuple[float, float, float] = (0.0, 0.0, 0.0), margin: float = 1.15) -> CameraView:
+    """A camera in front of (-y) and a little above a row of objects along x, far enough back that the row's
+    ``half_width_m`` (times ``margin``) fits the horizontal field of view of an image of ``aspect`` (w/h)."""
+    tan_half_h = aspect * np.tan(fov_rad / 2)
+    dist = margin * half_width_m / tan_half_h
+    c = np.asarray(centre, np.float64)
+    pos = c + dist * np.array([0.0, -1.0, elevation]) / np.linalg.norm([0.0, 1.0, elevation])
+    return CameraView(tuple(float(v) for v in pos), tuple(float(v) for v in c), fov_rad)  # type: ignore[arg-type]

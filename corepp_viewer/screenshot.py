@@ -12,6 +12,9 @@ import sys
 import time
 from pathlib import Path
 
+from corepp_viewer.app import ViewerApp
+from corepp_viewer.config import ViewerConfig
+
 CHROMIUM = "/usr/lib/chromium/chromium"
 CHROMIUM_ARGS = ("--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
                  "--disable-background-networking", "--disable-component-update", "--disable-sync",
@@ -21,9 +24,7 @@ CHROMIUM_ARGS = ("--headless", "--no-sandbox", "--disable-gpu", "--disable-quic"
 def save_screenshot(out: Path, *, data: Path | None = None, width_px: int = 1280, height_px: int = 760,
                     timeout_s: float = 600.0) -> Path:
     """Serve the viewer on ``data`` (None = the demo), wait for the first frame, and write ``out`` (PNG)."""
-    from playwright.sync_api import sync_playwright
-
-    from corepp_viewer.app import ViewerApp, ViewerConfig
+    from playwright.sync_api import sync_playwright  # optional extra (the test extra installs it)
 
     app = ViewerApp(ViewerConfig(data=data, port=0, evaluate=False)).start()
     try:

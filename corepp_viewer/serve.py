@@ -27,6 +27,13 @@ import socket
 import threading
 from dataclasses import dataclass
 from typing import Any, Callable
+from urllib.parse import unquote
+
+import viser
+import websockets.asyncio.server as ws_server
+import websockets.http11 as http11
+from websockets.datastructures import Headers
+from websockets.http11 import Response
 
 from corepp.errors import CoreppError
 
@@ -134,9 +141,6 @@ def check_bind(host: str, port: int) -> None:
 
 # ---------------------------------------------------------------------------------------------- oversized requests
 def _reject(status: http.HTTPStatus, text: str):
-    from websockets.datastructures import Headers
-    from websockets.http11 import Response
-
     body = f"{status.value} {status.phrase}: {text}\n".encode()
     return Response(status.value, status.phrase, Headers({"Content-Type": "text/plain; charset=utf-8",
                                                           "Content-Length": str(len(body)),
@@ -148,8 +152,6 @@ def request_problem(path: str, headers: Any, limits: HttpLimits = LIMITS):
     if len(path.encode("utf-8", "surrogateescape")) > limits.max_target_bytes:
         return _reject(http.HTTPStatus.REQUEST_URI_TOO_LONG, f"the request target is longer than "
                        f"{limits.max_target_bytes} bytes")
-    from urllib.parse import unquote
-
     for segment in unquote(path.partition("?")[0]).split("/"):
         if len(segment.encode("utf-8", "surrogateescape")) > limits.max_segment_bytes:
             return _reject(http.HTTPStatus.REQUEST_URI_TOO_LONG, f"a path segment is longer than "
@@ -198,9 +200,6 @@ _install_lock = threading.Lock()
 
 def install_http_guard(limits: HttpLimits = LIMITS) -> None:
     """Wrap viser's ``process_request`` hook and raise websockets' parser limits (idempotent)."""
-    import websockets.asyncio.server as ws_server
-    import websockets.http11 as http11
-
     with _install_lock:
         http11.MAX_LINE_LENGTH = max(http11.MAX_LINE_LENGTH, limits.parser_line_bytes)
         http11.MAX_NUM_HEADERS = max(http11.MAX_NUM_HEADERS, limits.parser_num_headers)
@@ -226,8 +225,6 @@ def start_viser(host: str, port: int, *, timeout_s: float = 30.0, **kwargs: Any)
     Raises:
         CoreppError: A bad host or port, or the server did not bind within ``timeout_s``.
     """
-    import viser
-
     check_bind(host, port)
     install_http_guard()
     out: dict[str, Any] = {}

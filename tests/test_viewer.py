@@ -188,9 +188,9 @@ def app(viewer_data, viewer_assets, tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def session(app):
-    from corepp_viewer.panels import ClientSession, HeadlessClient
+    from viewer_helpers import session_for
 
-    s = ClientSession(app.state, HeadlessClient(app.server))
+    s = session_for(app)
     assert s.wait_idle(180), s.frame_worker.errors
     yield s
     s.close()
@@ -200,28 +200,27 @@ _TABLES: dict[str, object] = {}
 
 
 def _results_table(app):
-    """The evaluation table of the test split built from the viewer's own live results (real numbers).
+    """The results table (long rows) of the test split built from the viewer's own live results (real numbers).
 
     CoRe++ and the linear regression only (CoRe shows as not evaluated): the sort and the charts need no more,
     and it halves the test's time.
     """
-    from corepp.evaluate import frame_table
+    from corepp_viewer.results import ResultsTable
 
     st = app.state
     key = str(st.dataset.root)
     if key in _TABLES:  # computed once per test session (the browser tests reuse it)
-        return _TABLES[key].copy()
+        return _TABLES[key]
     rows = []
     for t in st.tubers:
         for f in t.frames:
             for m in ("corepp", "linear"):
-                r = st.result(f, m)
+                r = st.frames.result(f, t, m)
                 rows.append({"frame": f.name, "method": m, "status": r.status, "reason": r.reason,
                              "volume_ml": r.volume_ml, "n_queries": 0, **{f"{k}_ms": v for k, v in r.timings_ms.items()},
                              **r.metrics})
-    _TABLES[key] = frame_table([f for t in st.tubers for f in t.frames], {t.tuber_id: t for t in st.tubers}, rows,
-                               ("corepp", "core", "linear"))
-    return _TABLES[key].copy()
+    _TABLES[key] = ResultsTable.from_rows(rows, st.frame_index)
+    return _TABLES[key]
 
 
 # ---------------------------------------------------------------------------------------------- pure helpers
@@ -278,7 +277,7 @@ def test_partial_cloud_placement_inverts_the_pose_and_registers_without_one():
 
 
 def test_latest_worker_drops_stale_requests():
-    from corepp_viewer.state import LatestWorker
+    from corepp_viewer.workers import LatestWorker
 
     seen = []
 
@@ -299,13 +298,14 @@ def test_band_chart_marks_the_best_band():
 
     from corepp_viewer import charts
 
-    bands = pd.DataFrame({"band": ["0-100", "100-150", "150-200"], "n_frames": [3, 4, 0],
-                          "corepp_rmse_ml": [9.0, 4.0, math.nan], "corepp_n": [3, 4, 0],
-                          "core_rmse_ml": [12.0, 8.0, math.nan], "core_n": [3, 4, 0]})
+    bands = pd.DataFrame({"band": ["0-100", "100-150", "150-200"] * 2, "method": ["corepp"] * 3 + ["core"] * 3,
+                          "n_frames": [3, 4, 0] * 2, "n": [3, 4, 0, 2, 4, 0],
+                          "rmse_ml": [9.0, 4.0, math.nan, 12.0, 8.0, math.nan]})
     assert charts.best_band(bands) == "100-150"
     fig = charts.band_figure(bands, ("corepp", "core"))
     assert [t.name for t in fig.data][:2] == ["CoRe++", "CoRe"]
     assert fig.layout.annotations[0].x == "100-150"
+    assert [t for t in fig.data if t.name == "frames"][0].text == ("3/3", "4/4", "0")
 
 
 # ---------------------------------------------------------------------------------------------- the app
@@ -332,108 +332,146 @@ def test_session_shows_the_frame_and_all_layers(session, app):
             "/compare/corepp_label"} <= visible
     tuber = st.tuber(session.tuber_id)
     assert session.labels["/compare/gt_label"] == f"ground truth {tuber.volume_ml:.1f} ml"
-    r = st.result(st.frames_by_name[session.frame_name], "corepp")
+    frame = st.frames_by_name[session.frame_name]
+    r = st.frames.result(frame, tuber, "corepp")
     expected = f"CoRe++ {r.volume_ml:.1f} ml" if r.volume_ml is not None else "CoRe++ failed"
     assert session.labels["/compare/corepp_label"].startswith(expected)
     if r.mesh is not None:
         assert "/compare/corepp" in visible
-    assert session.placement_method == "pose"  # synthetic frames carry their true pose
-    assert session.img_rgb.image.shape[2] == 3 and session.img_rgb.image.shape[1] <= 480
-    assert session.img_net_rgb.image.shape == (304, 304, 3)
-    assert "| volume ml |" in session.metrics.content and "computed now" in session.metrics.content
+    assert session.comparison.placement_method == "pose"  # synthetic frames carry their true pose
+    assert session.frame.img_rgb.image.shape[2] == 3 and session.frame.img_rgb.image.shape[1] <= 480
+    assert session.frame.img_net_rgb.image.shape == (304, 304, 3)
+    text = session.tubers.metrics.content
+    assert "| volume ml |" in text and "| true ml |" in text and "computed now" in text
 
 
 def test_layer_toggles_and_layout(session):
-    session.layer["core"].value = False
-    session.layer["partial"].value = False
+    cmp = session.comparison
+    cmp.layer["core"].value = False
+    cmp.layer["partial"].value = False
     assert session.wait_idle(60)
     visible = session.visible_nodes()
     assert "/compare/core" not in visible and "/compare/core_label" not in visible
     assert "/compare/partial" not in visible and "/compare/gt" in visible
-    session.layer["core"].value = True
-    session.layer["partial"].value = True
-    session.layout.value = "overlaid"
+    cmp.layer["core"].value = True
+    cmp.layer["partial"].value = True
+    cmp.layout.value = "overlaid"
     assert session.wait_idle(60)
     assert np.allclose(session.nodes["/compare/gt"].position, 0)
-    session.layout.value = "side by side"
-    session.wireframe.value = True
+    cmp.layout.value = "side by side"
+    cmp.wireframe.value = True
     assert session.wait_idle(60)
     assert session.nodes["/compare/gt"].position[0] < 0
     if "/compare/corepp" in session.nodes:
         assert session.nodes["/compare/corepp"].wireframe is True
-    session.wireframe.value = False
+    cmp.wireframe.value = False
     assert session.wait_idle(60)
 
 
 def test_frame_slider_and_worst_frame(session, app):
     tuber = app.state.tuber(session.tuber_id)
-    session.frame_slider.value = len(tuber.frames) - 1
+    session.tubers.frame_slider.value = len(tuber.frames) - 1
     assert session.wait_idle(120)
-    assert session.frame_name == tuber.frames[-1].name
-    assert f"frame **{tuber.frames[-1].frame_key}**" in session.frame_info.content
+    assert session.frame_name == tuber.frames[-1].name == session.frame.frame_name
+    assert f"frame **{tuber.frames[-1].frame_key}**" in session.tubers.frame_info.content
 
 
 def test_results_table_sorts_worst_first_and_fills_the_charts(session, app):
     st = app.state
-    st.table = _results_table(app)
-    st._emit("table")
-    st.progress.done = True
+    st.set_results(_results_table(app))
     session._refresh_tables()
-    per_tuber = st.table.assign(a=st.table["corepp_error_ml"].abs()).groupby("tuber_id")["a"].mean()
+    rows = st.results.rows[st.results.rows["method"] == "corepp"]
+    per_tuber = rows.groupby("tuber_id")["abs_error_ml"].mean()
     expected = list(per_tuber.sort_values(ascending=False).index)
-    assert session.tuber_order() == expected
-    session.sort_by.value = "volume"
+    tubers = session.tubers
+    assert tubers.tuber_order() == expected
+    tubers.sort_by.value = "volume"
     vols = {t.tuber_id: t.volume_ml for t in st.tubers}
-    assert session.tuber_order() == sorted(vols, key=lambda k: -vols[k])
-    session.cultivar.value = "Beta"
-    assert all(st.tuber(t).cultivar == "Beta" for t in session.tuber_order())
-    session.cultivar.value = "all"
-    session.sort_by.value = "error"
+    assert tubers.tuber_order() == sorted(vols, key=lambda k: -vols[k])
+    tubers.cultivar.value = "Beta"
+    assert all(st.tuber(t).cultivar == "Beta" for t in tubers.tuber_order())
+    tubers.cultivar.value = "all"
+    tubers.sort_by.value = "error"
     worst = expected[0]
-    session.select_tuber(worst)
-    session.select_worst_frame()
+    tubers.select_tuber(worst)
+    tubers.select_worst_frame()
     assert session.wait_idle(120)
-    frames = st.table[st.table["tuber_id"] == worst]
-    assert session.frame_name == frames.loc[frames["corepp_error_ml"].abs().idxmax(), "frame"]
-    assert "results table" in session.metrics.content
-    fig = session.band_plot.figure
+    frames = rows[rows["tuber_id"] == worst]
+    assert session.frame_name == frames.loc[frames["abs_error_ml"].idxmax(), "frame"]
+    assert "results table" in tubers.metrics.content
+    fig = session.regions.band_plot.figure
     assert {t.name for t in fig.data} >= {"CoRe++", "CoRe", "Linear regression"}
-    assert "Best CoRe++ band" in session.size_md.content and "Cultivars" in session.cultivar_md.content
+    assert "Best CoRe++ band" in session.regions.size_md.content
+    assert "Cultivars" in session.regions.cultivar_md.content
 
 
-def test_latent_slider_updates_mesh_and_volume(session, app):
-    session.scene_mode.value = "interpolation"
-    assert session.wait_idle(120)
+def test_latent_tab_shows_the_seven_stops_and_the_slider(session, app):
+    from corepp_viewer.interpolation import stop_positions
+
+    session.show_tab("Latent")  # the tab in front decides what the 3D view shows
+    assert session.wait_idle(180)
+    lat = session.latent
     visible = session.visible_nodes()
     assert not any(n.startswith("/compare/") for n in visible)
-    assert {"/latent/gt_a", "/latent/gt_b", "/latent/label"} <= visible
+    stops = {f"/latent/strip/stop_{k}_label" for k in range(7)}
+    assert {"/latent/gt_a", "/latent/gt_b", "/latent/label"} | stops <= visible
     by_vol = sorted(app.state.tubers, key=lambda t: t.volume_ml)
-    assert (session.end_a.value, session.end_b.value) == (by_vol[0].tuber_id, by_vol[-1].tuber_id)
+    assert (lat.end_a.value, lat.end_b.value) == (by_vol[0].tuber_id, by_vol[-1].tuber_id)
+    assert [s.t for s in lat.stops] == stop_positions(7)
+    for k, s in enumerate(lat.stops):  # each stop labelled with its own volume, side by side
+        expected = f"{s.volume_ml:.1f} ml" if s.volume_ml is not None else "failed"
+        assert session.labels[f"/latent/strip/stop_{k}_label"].endswith(expected)
+        assert expected.split()[0] in lat.strip_md.content
+    xs = [float(np.asarray(session.nodes[f"/latent/strip/stop_{k}_label"].position) @ lat.nodes.side)
+          for k in range(7)]
+    assert xs == sorted(xs) and xs[0] < 0 < xs[-1]
     labels = []
     for t in (0.0, 1.0):
-        session.t_slider.value = t
+        lat.t_slider.value = t
         assert session.wait_idle(120)
-        assert session.latent_t == t
+        assert lat.latent_t == t
         labels.append(session.labels["/latent/label"])
         assert labels[-1].startswith(f"t = {t:.2f}:")
     assert labels[0] != labels[1]
-    session.stop_slider.value = 1
-    assert session.wait_idle(60)
-    assert session.latent_t == 0.0
-    session.stop_slider.value = 7
-    assert session.wait_idle(60) and session.latent_t == 1.0
-    session.show_ends.value = False
+    if lat.stops[0].volume_ml is not None:  # the slider at t = 0 is the strip's first stop
+        assert labels[0].endswith(f"{lat.stops[0].volume_ml:.1f} ml")
+    lat.show_ends.value = False
     assert "/latent/gt_a" not in session.visible_nodes()
-    session.scene_mode.value = "comparison"
-    assert "/compare/gt" in session.visible_nodes()
+    lat.show_ends.value = True
+    session.show_tab("Comparison")
+    visible = session.visible_nodes()
+    assert "/compare/gt" in visible and not any(n.startswith("/latent/") for n in visible)
+
+
+def test_latent_play_sweeps_t_and_the_strip_png_downloads(session, app, monkeypatch):
+    from corepp_viewer.tabs import latent as latent_tab
+
+    monkeypatch.setattr(latent_tab, "PLAY_INTERVAL_S", 0.01)
+    session.show_tab("Latent")
+    lat = session.latent
+    lat.t_slider.value = 0.3
+    assert session.wait_idle(120)
+    seen = []
+    lat.t_slider.on_update(lambda _: seen.append(lat.t_slider.value))
+    lat.toggle_play()
+    assert lat.wait_play(120) and session.wait_idle(120)
+    assert lat.latent_t == 1.0 and lat.play_button.label == "Play"
+    assert seen[0] == 0.0 and seen[-1] == 1.0 and len(seen) > 10
+    lat.save_strip_png()
+    name, content = session.client.downloads[-1]
+    assert name == f"latent_strip_{lat.end_a.value}_to_{lat.end_b.value}.png" and content[:8] == b"\x89PNG\r\n\x1a\n"
+    render = session.client.renders[-1]
+    assert render["transport_format"] == "png" and render["width"] > render["height"]
+    assert "/latent/mesh" in session.visible_nodes()  # the slider row is back after the render
+    session.show_tab("Tubers")
 
 
 def test_exports_mesh_and_csv(session, app):
-    session.download_csv()
+    session.tubers.download_csv()
     name, content = session.client.downloads[-1]
     assert name == "corepp_results.csv" and content.decode().startswith("tuber_id,")
-    session.download_mesh()
-    r = app.state.results.peek((session.frame_name, "corepp"))
+    session.tubers.download_mesh()
+    r = app.state.frames.results.peek((session.frame_name, "corepp"))
     if r is not None and r.mesh is not None:
         name, content = session.client.downloads[-1]
         assert name == f"{session.frame_name}_corepp.ply" and content.startswith(b"ply")
@@ -442,15 +480,15 @@ def test_exports_mesh_and_csv(session, app):
 
 
 def test_two_clients_keep_their_own_selection(app, session):
-    from corepp_viewer.panels import ClientSession, HeadlessClient
+    from viewer_helpers import session_for
 
-    other = ClientSession(app.state, HeadlessClient(app.server))
+    other = session_for(app)
     try:
         assert other.wait_idle(120)
-        ids = other.tuber_order()
+        ids = other.tubers.tuber_order()
         target = next(t for t in ids if t != session.tuber_id)
         before = session.tuber_id
-        other.select_tuber(target)
+        other.tubers.select_tuber(target)
         assert other.wait_idle(120)
         assert other.tuber_id == target and session.tuber_id == before
     finally:
@@ -459,19 +497,20 @@ def test_two_clients_keep_their_own_selection(app, session):
 
 def test_failed_model_shows_reason_not_crash(viewer_data, tmp_path, monkeypatch):
     from corepp_viewer.app import ViewerApp, ViewerConfig
-    from corepp_viewer.panels import ClientSession, HeadlessClient
+    from viewer_helpers import session_for
 
     monkeypatch.setenv("COREPP_ASSETS", str(tmp_path / "no_weights"))
     application = ViewerApp(ViewerConfig(data=viewer_data, results=tmp_path / "r", port=0, evaluate=False)).start()
     try:
         assert application.wait_ready(30)
-        s = ClientSession(application.state, HeadlessClient(application.server))
+        s = session_for(application)
         assert s.wait_idle(60) and not s.frame_worker.errors
         assert s.labels["/compare/corepp_label"].startswith("CoRe++ failed: cannot load the corepp model")
         assert "/compare/gt" in s.visible_nodes() and "/compare/partial" in s.visible_nodes()
-        s.scene_mode.value = "interpolation"
-        assert s.wait_idle(60)
+        s.show_tab("Latent")
+        assert s.wait_idle(60) and not s.latent.worker.errors
         assert "failed" in s.labels["/latent/label"]
+        assert s.labels["/latent/strip/stop_0_label"] == "t = 0: failed"
         s.close()
     finally:
         application.stop()
@@ -494,8 +533,9 @@ def test_background_evaluation_fills_the_table(viewer_data, viewer_assets, tmp_p
         while not application.state.progress.done and time.monotonic() < deadline:
             time.sleep(0.5)
         st = application.state
-        assert st.progress.percent == 100 and st.table is not None and not st.error
-        assert len(st.table) == N_TEST * FRAMES and (tmp_path / "frames.parquet").is_file()
+        assert st.progress.percent == 100 and st.results is not None and not st.error
+        assert st.results.frames_evaluated() == N_TEST * FRAMES and st.results_complete()
+        assert (tmp_path / "frames.parquet").is_file()
     finally:
         application.stop()
 

@@ -1,0 +1,202 @@
+"""The background evaluation: ``corepp evaluate`` in a child process, followed through its ``rows.jsonl``.
+
+A child at ``nice 10`` with one torch thread keeps the page responsive: a frame a user asks for is completed
+in the viewer's process at normal priority while the table fills in behind it. A monitor re-reads the rows
+every second and publishes a new results table when they grew, so sorting by error and the region chart
+improve as results come in. The run is resumable: a restart (of the viewer, after a kill) continues from the
+rows on disk. Whatever goes wrong (a read-only folder, a child that dies) is said on the page in words and
+the page keeps serving what it has; raw library messages go to the console only.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import os
+import re
+import signal
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+import traceback
+from pathlib import Path
+from typing import TYPE_CHECKING
+
+from corepp_viewer.results import ROWS_FILE, TABLE_METHODS
+
+if TYPE_CHECKING:  # pragma: no cover
+    from corepp_viewer.state import SharedState
+
+POLL_S = 1.0
+
+
+def last_error_line(log_path: Path) -> str:
+    """The log's last line when it is one of corepp's one-line errors ("error: ..."), else "" (a traceback's
+    last line is a raw library message: the page points to the log instead)."""
+    try:
+        lines = [ln.strip() for ln in log_path.read_text(errors="replace").splitlines() if ln.strip()]
+    except OSError:
+        return ""
+    m = re.match(r"(?:corepp [\w-]+: )?error: (.+)", lines[-1]) if lines else None
+    return m.group(1)[:300] if m else ""
+
+
+def _die_with_parent() -> None:
+    """In the evaluation child (Linux): get SIGTERM when the viewer dies, even by SIGKILL (no orphans)."""
+    try:
+        ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG = 1
+    except (OSError, AttributeError):
+        pass
+
+
+def repair_rows_file(rows_path: Path) -> None:
+    """Cut a last line left incomplete by a killed run, so the resumed run appends on a fresh line (the cut
+    row is recomputed; the complete rows stay as they are)."""
+    try:
+        with rows_path.open("rb+") as fh:
+            fh.seek(0, 2)
+            size = fh.tell()
+            if size == 0:
+                return
+            fh.seek(max(0, size - 1))
+            if fh.read(1) == b"\n":
+                return
+            fh.seek(0)
+            data = fh.read()
+            fh.truncate(data.rfind(b"\n") + 1)
+    except FileNotFoundError:
+        return
+
+
+class EvaluationJob:
+    """Runs, follows and stops the background evaluation of ``state``'s dataset.
+
+    Attributes:
+        proc: The child process (None before it starts).
+    """
+
+    def __init__(self, state: "SharedState") -> None:
+        self.state = state
+        self.proc: subprocess.Popen | None = None
+        self._closing = False
+
+    @property
+    def results_dir(self) -> Path:
+        return self.state.results_dir
+
+    def command(self) -> list[str]:
+        """The child process that fills ``rows.jsonl`` (``corepp evaluate``, resumable; tests swap it)."""
+        st = self.state
+        return [sys.executable, "-m", "corepp.cli", "evaluate", "--data", str(st.dataset.root), "--split",
+                st.config.split, "--out", str(self.results_dir), "--methods", ",".join(TABLE_METHODS),
+                "--chamfer-points", str(st.config.chamfer_points)]
+
+    def writable_problem(self) -> str | None:
+        """Why the evaluation cannot write into the results folder (None when it can)."""
+        d = self.results_dir
+        try:
+            d.mkdir(parents=True, exist_ok=True)
+        except OSError as err:
+            return f"the results folder {d} cannot be created ({err.strerror or err})"
+        if not d.is_dir():
+            return f"the results folder {d} is not a folder"
+        try:
+            fd, probe = tempfile.mkstemp(prefix=".corepp-write-test-", dir=d)
+            os.close(fd)
+            os.unlink(probe)
+        except OSError as err:
+            return f"the results folder {d} is not writable ({err.strerror or err})"
+        return None
+
+    def start(self) -> threading.Thread:
+        """Start the evaluation and its monitor on a background thread."""
+        thread = threading.Thread(target=self._run_guarded, name="corepp-evaluate", daemon=True)
+        thread.start()
+        return thread
+
+    def close(self) -> None:
+        """Stop the child (its rows stay on disk: a restart resumes them)."""
+        self._closing = True
+        proc = self.proc
+        if proc is not None and proc.poll() is None:
+            proc.terminate()
+            try:
+                proc.wait(10)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+
+    def finished(self) -> bool:
+        return self.proc is not None and self.proc.poll() is not None
+
+    def _run_guarded(self) -> None:
+        try:
+            self._run()
+        except Exception as err:  # noqa: BLE001 - the page must show the problem and keep serving
+            traceback.print_exc()
+            self.state.stop_with(f"the background evaluation stopped unexpectedly ({type(err).__name__}); "
+                                 "see the console")
+
+    def _run(self) -> None:
+        st = self.state
+        if st.results is not None and st.results.covers(TABLE_METHODS):
+            st.set_progress(100, "results ready", done=True)
+            return
+        n_frames = len(st.frames_by_name)
+        total = n_frames * len(TABLE_METHODS)
+        problem = self.writable_problem()
+        if problem is not None:
+            st.stop_with(f"Not evaluating in the background: {problem}")
+            return
+        repair_rows_file(self.results_dir / ROWS_FILE)
+        log_path = self.results_dir / "evaluate.log"
+        env = {**os.environ, "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
+        st.set_progress(100 * min(st.rows_read, total) / total, f"evaluating {n_frames} frames in the background "
+                        "(pick any frame meanwhile: it is completed on demand)")
+        try:
+            log = log_path.open("a")
+        except OSError as err:
+            st.stop_with(f"Not evaluating in the background: cannot write {log_path} ({err.strerror or err})")
+            return
+        with log:
+            try:
+                self.proc = subprocess.Popen(self.command(), stdout=log, stderr=subprocess.STDOUT, env=env,
+                                             preexec_fn=_die_with_parent)
+            except OSError as err:
+                st.stop_with(f"the background evaluation could not start ({err.strerror or err})")
+                return
+            try:
+                os.setpriority(os.PRIO_PROCESS, self.proc.pid, 10)
+            except (OSError, AttributeError):
+                pass
+            self._follow(n_frames, total)
+        code = self.proc.returncode
+        if code != 0:
+            if self._closing:
+                return
+            how = f"was killed (signal {-code})" if code < 0 else f"failed (exit {code})"
+            last = last_error_line(log_path)
+            st.stop_with(f"The background evaluation {how}" + (f": {last}" if last else "") +
+                         f"; the rows so far are kept in {self.results_dir} and a restart resumes them "
+                         f"(log: {log_path})")
+            return
+        if st.results is None or not st.results.covers(TABLE_METHODS):
+            st.stop_with(f"the evaluation finished but {self.results_dir / ROWS_FILE} lacks rows (see {log_path})")
+            return
+        st.set_progress(100, f"results ready: {len(st.frames_by_name)} frames ({self.results_dir})", done=True)
+
+    def _follow(self, n_frames: int, total: int) -> None:
+        """Publish the rows every :data:`POLL_S` while they grow, until the child exits (then once more)."""
+        st = self.state
+        seen = st.rows_read
+        while True:
+            finished = self.proc.poll() is not None
+            table = st.read_evaluation_rows()
+            if table is not None and table.n_rows != seen:
+                seen = table.n_rows
+                st.set_results(table)
+                st.set_progress(100 * min(seen, total) / total, f"evaluating in the background: "
+                                f"{st.frames_evaluated()} of {n_frames} frames (results table: {self.results_dir})")
+            if finished:
+                return
+            time.sleep(POLL_S)

@@ -1,0 +1,115 @@
+"""The latent line between two tubers (the paper's interpolation figure), meshed and cached for all clients.
+
+The endpoints are the CoRe++ encoder's latents of each tuber's most central frame: the ground-truth latents
+of test tubers are not on disk (only training shapes have optimised latents). Meshes are cached by position
+on the line in 1/600 steps, a unit in which both the slider's 0.01 steps and the paper's seven stops
+(t = k/6) are whole numbers, so the strip shows the exact stops and every slider position is a cache hit once
+the line is prefilled.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Callable
+
+import numpy as np
+import trimesh
+
+from corepp.errors import CoreppError
+from corepp.interpolate import latent_at
+from corepp.models import encode
+from corepp.records import Tuber
+from corepp_viewer.frames import FrameCache
+from corepp_viewer.registry import ModelRegistry
+from corepp_viewer.workers import LatestWorker, LruCache
+
+N_STOPS = 7  # the paper's latent-interpolation figure
+T_UNITS = 600  # cache key unit: 1/600 holds both 0.01 and 1/6 exactly
+
+
+@dataclass(frozen=True)
+class LatentShape:
+    """One decoded point of the line: where (``t`` 0..1), its mesh and volume (None when meshing failed)."""
+
+    t: float
+    mesh: trimesh.Trimesh | None
+    volume_ml: float | None
+    reason: str = ""
+
+
+def stop_positions(n: int = N_STOPS) -> list[float]:
+    """The ``n`` evenly spaced stops 0, 1/(n-1), ..., 1 (the paper: 7)."""
+    return [k / (n - 1) for k in range(n)]
+
+
+class Interpolation:
+    """Endpoint latents and interpolation meshes, with a background prefill of the line.
+
+    Args:
+        models: The shared completers (CoRe++ encoder; the interactive decoder).
+        frames: The frame cache (the endpoints' preprocessed inputs).
+        tuber: Looks a tuber up by id.
+    """
+
+    def __init__(self, models: ModelRegistry, frames: FrameCache, tuber: Callable[[str], Tuber]) -> None:
+        self.models = models
+        self.frames = frames
+        self.tuber = tuber
+        self.latents: LruCache[str, np.ndarray] = LruCache(256)
+        self.meshes: LruCache[tuple[str, str, int], LatentShape] = LruCache(1024)
+        self._prefill_pair: tuple[str, str] | None = None
+        self._prefill = LatestWorker(self._prefill_line, name="latent-prefill")
+
+    def close(self) -> None:
+        self._prefill_pair = None
+        self._prefill.close(join_timeout_s=10.0)
+
+    def latent_of(self, tuber: Tuber) -> np.ndarray:
+        """The CoRe++ encoder's latent of the tuber's frame nearest the image centre."""
+
+        def compute() -> np.ndarray:
+            completer = self.models.completer("corepp")
+            centre = tuber.frames[0].intrinsics.height / 2
+            frame = min(tuber.frames, key=lambda f: abs(f.vertical_px - centre))
+            pre = self.frames.preprocess(frame, "corepp")
+            return np.asarray(encode(completer.encoder, pre.tensor[None].astype(np.float32), batch=1)[0], np.float32)
+
+        return self.latents.get(tuber.tuber_id, compute)
+
+    def shape_at(self, a: str, b: str, t: float) -> LatentShape:
+        """The shape at ``t`` (clipped to 0..1, rounded to 1/600) between tubers ``a`` and ``b``."""
+        units = int(round(float(np.clip(t, 0, 1)) * T_UNITS))
+
+        def compute() -> LatentShape:
+            za, zb = self.latent_of(self.tuber(a)), self.latent_of(self.tuber(b))
+            mesh, volume_ml, _, reason, _ = self.models.completer("corepp", interactive=True).decode(
+                latent_at(za, zb, units / T_UNITS))
+            return LatentShape(units / T_UNITS, mesh, volume_ml, reason)
+
+        return self.meshes.get((a, b, units), compute)
+
+    def stops(self, a: str, b: str, n: int = N_STOPS) -> list[LatentShape]:
+        """The paper's ``n`` stops between ``a`` and ``b``, both ends included (a stop that cannot be made is a
+        failed shape with the reason, e.g. missing weights)."""
+        out = []
+        for t in stop_positions(n):
+            try:
+                out.append(self.shape_at(a, b, t))
+            except CoreppError as err:
+                out.append(LatentShape(t, None, None, str(err)))
+        return out
+
+    def prefill(self, a: str, b: str) -> None:
+        """Mesh the line between ``a`` and ``b`` in the background: the stops first, then every 0.01 (a newer
+        pair interrupts an older one)."""
+        self._prefill_pair = (a, b)
+        self._prefill.submit((a, b))
+
+    def _prefill_line(self, pair: tuple[str, str]) -> None:
+        for t in stop_positions() + [s / 100 for s in range(101)]:
+            if self._prefill_pair != pair:
+                return
+            try:
+                self.shape_at(pair[0], pair[1], t)
+            except CoreppError:
+                return

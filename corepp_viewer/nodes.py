@@ -1,0 +1,105 @@
+"""One client's 3D nodes under one root frame: what was added, what is shown, and the label texts.
+
+Each scene (the comparison, the latent line) is a root frame of the client's scene; the tab in front shows
+its root and hides the others. The root turns the mesh frame's "up" (towards the camera) onto the scene's +z,
+so positions here are given in the mesh frame, with :attr:`SceneNodes.side` (the mesh-frame direction that is
+the screen's left-to-right) for side-by-side rows and :attr:`SceneNodes.up` for labels above shapes.
+"""
+
+from __future__ import annotations
+
+import threading
+from typing import Any
+
+import numpy as np
+import trimesh
+
+from corepp_viewer import scene as sc
+
+
+class SceneNodes:
+    """Nodes under the root ``name`` of ``client``'s scene.
+
+    Args:
+        client: The viser client (or a test stand-in with ``scene``).
+        name: The root's name, e.g. ``/compare``.
+        up: The mesh frame's up (towards the camera).
+        visible: Whether the root is shown at first.
+    """
+
+    def __init__(self, client: Any, name: str, *, up: np.ndarray, visible: bool) -> None:
+        self.client = client
+        self.name = name
+        self.up = np.asarray(up, np.float64)
+        wxyz = sc.quat_to_z(self.up)
+        self.side = sc.rotation_matrix(wxyz).T @ np.array([1.0, 0.0, 0.0])  # mesh-frame direction of screen x
+        self.root = client.scene.add_frame(name, show_axes=False, wxyz=wxyz, visible=visible)
+        self.nodes: dict[str, Any] = {}
+        self.labels: dict[str, str] = {}
+        self._lock = threading.RLock()
+
+    @property
+    def visible(self) -> bool:
+        return bool(self.root.visible)
+
+    @visible.setter
+    def visible(self, value: bool) -> None:
+        self.root.visible = value
+
+    def add_mesh(self, name: str, mesh: trimesh.Trimesh, *, color: tuple[int, int, int], position: np.ndarray,
+                 visible: bool = True, vertex_colors: np.ndarray | None = None, opacity: float | None = None,
+                 wireframe: bool = False) -> None:
+        """A mesh in one colour, or with per-vertex colours (``vertex_colors``, Nx3 uint8)."""
+        v = np.asarray(mesh.vertices, np.float32)
+        f = np.asarray(mesh.faces, np.uint32)
+        scene = self.client.scene
+        full = f"{self.name}/{name}"
+        if vertex_colors is None:
+            h = scene.add_mesh_simple(full, v, f, color=color, opacity=opacity, wireframe=wireframe,
+                                      position=position, visible=visible)
+        else:
+            rgba = np.column_stack([vertex_colors, np.full(len(vertex_colors), 255, np.uint8)])
+            h = scene.add_mesh_trimesh(full, trimesh.Trimesh(v, f, vertex_colors=rgba, process=False),
+                                       position=position, visible=visible)
+        with self._lock:
+            self.nodes[full] = h
+
+    def add_points(self, name: str, points_m: np.ndarray, colors: np.ndarray, *, position: np.ndarray,
+                   visible: bool = True, point_size_m: float = 0.001) -> None:
+        full = f"{self.name}/{name}"
+        h = self.client.scene.add_point_cloud(full, np.asarray(points_m, np.float32), colors, point_size=point_size_m,
+                                              precision="float32", position=position, visible=visible)
+        with self._lock:
+            self.nodes[full] = h
+
+    def add_label(self, name: str, text: str, *, position: np.ndarray, visible: bool = True) -> None:
+        full = f"{self.name}/{name}"
+        h = self.client.scene.add_label(full, text, position=position, visible=visible, anchor="bottom-center")
+        with self._lock:
+            self.nodes[full] = h
+            self.labels[full] = text
+
+    def remove(self, prefix: str = "") -> None:
+        """Remove the nodes whose name (below the root) starts with ``prefix`` (all by default)."""
+        start = f"{self.name}/{prefix}"
+        with self._lock:
+            names = [n for n in self.nodes if n.startswith(start)]
+            handles = [self.nodes.pop(n) for n in names]
+            for n in names:
+                self.labels.pop(n, None)
+        for h in handles:
+            h.remove()
+
+    def set_visible(self, prefix: str, visible: bool) -> None:
+        start = f"{self.name}/{prefix}"
+        with self._lock:
+            handles = [h for n, h in self.nodes.items() if n.startswith(start)]
+        for h in handles:
+            h.visible = visible
+
+    def visible_names(self) -> set[str]:
+        """Names of the nodes shown (their own flag and the root's)."""
+        if not self.visible:
+            return set()
+        with self._lock:
+            return {n for n, h in self.nodes.items() if h.visible}

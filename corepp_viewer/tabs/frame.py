@@ -1,0 +1,48 @@
+"""The Frame tab: the selected frame's RGB with the mask outline, its colourised depth and the network input.
+
+Images are downscaled before they go on the wire (a 1280x720 PNG per slider step would stall the page).
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+
+from corepp.errors import CoreppError
+from corepp.records import Frame
+from corepp_viewer import scene as sc
+
+
+class FrameTab:
+    """Args: ``client`` (its GUI is used), ``state`` (``state.frames`` reads and preprocesses)."""
+
+    def __init__(self, client: Any, state: Any) -> None:
+        self.state = state
+        gui = client.gui
+        blank = np.zeros((10, 10, 3), np.uint8)
+        self.img_rgb = gui.add_image(blank, label="RGB + mask outline", format="jpeg")
+        self.img_depth = gui.add_image(blank, label="depth (colourised)", format="jpeg")
+        self.img_net_rgb = gui.add_image(blank, label="network input: RGB", format="jpeg")
+        self.img_net_depth = gui.add_image(blank, label="network input: depth", format="jpeg")
+        self.notes = gui.add_markdown("")
+        self.frame_name = ""
+
+    def show(self, frame: Frame) -> None:
+        """Show ``frame``'s images (a frame that cannot be read says why instead)."""
+        self.frame_name = frame.name
+        try:
+            im = self.state.frames.frame_images(frame)
+        except CoreppError as err:
+            self.notes.content = f"**cannot read this frame:** {err}"
+            return
+        self.img_rgb.image = sc.downscale(sc.rgb_with_mask_outline(im.rgb, im.mask))
+        self.img_depth.image = sc.downscale(sc.colorize_depth(im.depth_mm))
+        try:
+            pre = self.state.frames.preprocess(frame, "corepp")
+            net_rgb, net_depth = sc.network_input_images(pre.tensor)
+            self.img_net_rgb.image, self.img_net_depth.image = net_rgb, net_depth
+            notes = "; ".join(pre.warnings)
+            self.notes.content = f"preprocess notes: {notes}" if notes else ""
+        except CoreppError as err:
+            self.notes.content = f"**preprocessing failed:** {err}"

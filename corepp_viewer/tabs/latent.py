@@ -1,0 +1,248 @@
+"""The Latent tab and its 3D scene: the latent line between two tubers, for stakeholders.
+
+- **The 7 stops** (the paper's interpolation figure): the shapes at t = 0, 1/6, ..., 1 side by side in a row,
+  each labelled with its volume, between the smallest and the largest tuber by default.
+- **The slider**: any t, one shape above the row between the two endpoints' ground truths; it is updated
+  while dragging (latest value wins) and **Play** sweeps it from 0 to 1.
+- **Save strip as PNG**: the browser renders the row alone (``client.get_render`` with a camera framed on it)
+  and the PNG is offered as a download (``client.send_file_download``).
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from typing import Any, Callable
+
+import numpy as np
+
+from corepp.errors import CoreppError
+from corepp_viewer import scene as sc
+from corepp_viewer.interpolation import N_STOPS, LatentShape
+from corepp_viewer.nodes import SceneNodes
+from corepp_viewer.tabs.comparison import SOLID_COLORS
+from corepp_viewer.workers import LatestWorker
+
+PLAY_STEP = 0.02
+PLAY_INTERVAL_S = 0.08
+STRIP_PNG_PX = (1600, 480)  # width, height of the strip's PNG (at most the browser window's size)
+SLIDER_NODES = ("mesh", "label", "gt_")  # the slider row, hidden while the strip is rendered alone
+
+
+class LatentTab:
+    """Args: ``client``, ``state`` (``tubers``, ``ground_truth``, ``interpolation``, ``frames``,
+    ``tuber_summary()``), ``nodes`` (the ``/latent`` root) and ``on_strip`` (called when a new strip is drawn).
+
+    Attributes:
+        latent_t, latent_volume_ml, latent_reason, latent_mesh_vertices: What the slider shape shows now.
+        stops: The strip's shapes (empty before it is drawn).
+        spacing_m: Distance between neighbouring stops.
+        latencies_ms: Request-to-mesh times of the newest slider requests (bounded).
+    """
+
+    def __init__(self, client: Any, state: Any, nodes: SceneNodes, *,
+                 on_strip: Callable[[], None] = lambda: None) -> None:
+        self.client, self.state, self.nodes, self.on_strip = client, state, nodes, on_strip
+        gui, gt = client.gui, state.ground_truth
+        ids = [t.tuber_id for t in state.tubers]
+        small, large = _extremes(state)
+        self.end_a = gui.add_dropdown("From tuber", ids, initial_value=small)
+        self.end_b = gui.add_dropdown("To tuber", ids, initial_value=large)
+        self.t_slider = gui.add_slider("t", min=0.0, max=1.0, step=0.01, initial_value=0.5)
+        self.play_button = gui.add_button("Play")
+        self.show_strip = gui.add_checkbox(f"Show the {N_STOPS} stops", initial_value=True)
+        self.show_ends = gui.add_checkbox("Show endpoint ground truths", initial_value=True, visible=gt)
+        self.save_png = gui.add_button("Save strip as PNG")
+        self.readout = gui.add_markdown("")
+        self.strip_md = gui.add_markdown("")
+        gui.add_markdown("Endpoints: the CoRe++ latent of each tuber's most central frame (test tubers have no "
+                         "optimised ground-truth latent). Meshes: the star mesher (about 550 decoder queries), "
+                         "bf16 decoder where this machine computes bf16 natively.")
+        self.latent_t: float | None = None
+        self.latent_volume_ml: float | None = None
+        self.latent_reason = ""
+        self.latent_mesh_vertices = 0
+        self.stops: list[LatentShape] = []
+        self.spacing_m = 0.1
+        self.latencies_ms: list[float] = []
+        self.last_download: tuple[str, int] | None = None
+        self._endpoints: tuple[str, str] | None = None
+        self._lock = threading.RLock()
+        self._stop_play = threading.Event()
+        self._player: threading.Thread | None = None
+        self.worker = LatestWorker(self._show, name=f"latent-{getattr(client, 'client_id', '?')}")
+        for handle in (self.end_a, self.end_b, self.t_slider):
+            handle.on_update(lambda _: self.request())
+        self.play_button.on_click(lambda _: self.toggle_play())
+        self.show_strip.on_update(lambda _: nodes.set_visible("strip", self.show_strip.value))
+        self.show_ends.on_update(lambda _: nodes.set_visible("gt_", self.show_ends.value))
+        self.save_png.on_click(lambda _: self.save_strip_png())
+
+    def close(self) -> None:
+        self._stop_play.set()
+        self.worker.close(join_timeout_s=10.0)
+
+    def request(self, t: float | None = None) -> None:
+        """Ask for the shape at ``t``, by default the slider's value *when the worker starts on it*.
+
+        viser runs update callbacks in a thread pool, so two callbacks of one fast drag can finish out of
+        order; reading the slider when the work starts makes the latest value win whatever the order (the
+        submit time is kept for the latency).
+        """
+        self.worker.submit((None if t is None else float(t), time.perf_counter()))
+
+    # ------------------------------------------------------------------ drawing
+    def _show(self, request: tuple[float | None, float]) -> None:
+        t, t_submit = request
+        t = float(self.t_slider.value) if t is None else t
+        try:
+            a, b = self._ensure_endpoints()
+            shape = self.state.interpolation.shape_at(a, b, t)
+        except CoreppError as err:
+            shape = LatentShape(t, None, None, str(err))
+        row = self._slider_row()
+        with self._lock, self.client.atomic():
+            if shape.mesh is not None:
+                self.nodes.add_mesh("mesh", shape.mesh, color=SOLID_COLORS["latent"], position=row)
+            else:
+                self.nodes.remove("mesh")
+            text = _label(t, shape)
+            self.nodes.add_label("label", text, position=row + 0.6 * self.spacing_m * self.nodes.up)
+        self.client.flush()
+        latency = (time.perf_counter() - t_submit) * 1000
+        self.latencies_ms = (self.latencies_ms + [latency])[-1000:]
+        self.latent_t, self.latent_volume_ml, self.latent_reason = t, shape.volume_ml, shape.reason
+        self.latent_mesh_vertices = 0 if shape.mesh is None else len(shape.mesh.vertices)
+        self.readout.content = f"**{text}** · {latency:.0f} ms from the request to the mesh"
+
+    def _slider_row(self) -> np.ndarray:
+        return 1.4 * self.spacing_m * self.nodes.up
+
+    def _ensure_endpoints(self) -> tuple[str, str]:
+        a, b = self.end_a.value, self.end_b.value
+        if self._endpoints != (a, b):
+            self._endpoints = (a, b)
+            self.state.interpolation.prefill(a, b)
+            self._draw_strip(a, b)
+            self._draw_endpoints(a, b)
+        return a, b
+
+    def _draw_strip(self, a: str, b: str) -> None:
+        """The paper's stops side by side, centred, each labelled with t and its volume."""
+        stops = self.state.interpolation.stops(a, b)
+        extents = [float(np.max(s.mesh.extents)) for s in stops if s.mesh is not None]
+        self.spacing_m = max(0.06, 1.3 * max(extents, default=0.08))
+        with self._lock, self.client.atomic():
+            self.nodes.remove("strip")
+            for k, s in enumerate(stops):
+                pos = (k - (len(stops) - 1) / 2) * self.spacing_m * self.nodes.side
+                if s.mesh is not None:
+                    self.nodes.add_mesh(f"strip/stop_{k}", s.mesh, color=SOLID_COLORS["latent"], position=pos,
+                                        visible=self.show_strip.value)
+                self.nodes.add_label(f"strip/stop_{k}_label", _label(s.t, s, short=True),
+                                     position=pos + 0.55 * self.spacing_m * self.nodes.up, visible=self.show_strip.value)
+        self.stops = stops
+        cells = [f"{s.volume_ml:.1f}" if s.volume_ml is not None else "failed" for s in stops]
+        self.strip_md.content = (f"**{N_STOPS} stops** from {a} to {b}\n\n| t | " +
+                                 " | ".join(_t_text(s.t) for s in stops) + " |\n|---|" + "---|" * len(stops) +
+                                 "\n| volume ml | " + " | ".join(cells) + " |")
+        self.on_strip()
+
+    def _draw_endpoints(self, a: str, b: str) -> None:
+        if not self.state.ground_truth:
+            return
+        row, visible = self._slider_row(), self.show_ends.value
+        for key, tid, sign in (("a", a, -1), ("b", b, 1)):
+            tuber = self.state.tuber(tid)
+            try:
+                mesh = self.state.frames.gt_mesh(tuber)
+            except CoreppError:
+                continue
+            pos = row + sign * 2.0 * self.spacing_m * self.nodes.side
+            vol = f" {tuber.volume_ml:.1f} ml" if tuber.volume_ml else ""
+            self.nodes.add_mesh(f"gt_{key}", mesh, color=SOLID_COLORS["gt"], position=pos, visible=visible)
+            self.nodes.add_label(f"gt_{key}_label", f"{tid}{vol}", position=pos + 0.6 * self.spacing_m * self.nodes.up,
+                                 visible=visible)
+
+    def home_view(self, aspect: float) -> sc.CameraView:
+        """A camera framing the strip and the slider row (world coordinates: the strip runs along x)."""
+        half = (N_STOPS / 2) * self.spacing_m
+        return sc.row_view(half, aspect=aspect, centre=(0.15 * half, 0.0, 0.7 * self.spacing_m), margin=1.3)
+
+    # ------------------------------------------------------------------ play and PNG
+    def toggle_play(self) -> None:
+        """Sweep t from 0 to 1 (a second click stops)."""
+        with self._lock:
+            if self._player is not None and self._player.is_alive():
+                self._stop_play.set()
+                return
+            self._stop_play.clear()
+            self._player = threading.Thread(target=self._play, name="latent-play", daemon=True)
+            self._player.start()
+
+    def _play(self) -> None:
+        self.play_button.label = "Stop"
+        try:
+            for t in np.linspace(0.0, 1.0, int(round(1 / PLAY_STEP)) + 1):
+                if self._stop_play.is_set():
+                    break
+                self.t_slider.value = round(float(t), 2)
+                time.sleep(PLAY_INTERVAL_S)
+        finally:
+            self.play_button.label = "Play"
+
+    def wait_play(self, timeout_s: float = 60.0) -> bool:
+        player = self._player
+        if player is not None:
+            player.join(timeout_s)
+        return player is None or not player.is_alive()
+
+    def save_strip_png(self) -> None:
+        """Render the strip alone in this client's browser and offer it as a PNG download."""
+        if not self.stops:
+            self.client.add_notification("No strip yet", "The stops are still being meshed.", color="red")
+            return
+        width = min(STRIP_PNG_PX[0], int(getattr(self.client.camera, "image_width", 0) or STRIP_PNG_PX[0]))
+        height = round(width * STRIP_PNG_PX[1] / STRIP_PNG_PX[0])
+        view = sc.row_view((N_STOPS / 2) * self.spacing_m, aspect=width / height,
+                           centre=(0.0, 0.0, 0.15 * self.spacing_m))
+        with self._lock:
+            for prefix in SLIDER_NODES:
+                self.nodes.set_visible(prefix, False)
+            try:
+                image = self.client.get_render(height, width, wxyz=view.wxyz, position=view.position,
+                                               fov=view.fov_rad, transport_format="png", timeout=60.0)
+            except (RuntimeError, TimeoutError) as err:
+                self.client.add_notification("Cannot render the strip", str(err), color="red")
+                return
+            finally:
+                self.nodes.set_visible("mesh", True)
+                self.nodes.set_visible("label", True)
+                self.nodes.set_visible("gt_", self.show_ends.value)
+        a, b = self._endpoints or ("a", "b")
+        data = sc.png_bytes(image)
+        name = f"latent_strip_{a}_to_{b}.png"
+        self.client.send_file_download(name, data)
+        self.last_download = (name, len(data))
+
+
+def _extremes(state: Any) -> tuple[str, str]:
+    """The smallest and largest tuber: by true volume, else by predicted volume, else the first and last id."""
+    summary = state.tuber_summary()
+    col = "true_volume_ml" if state.ground_truth else "predicted_volume_ml"
+    known = summary[summary[col].notna()].sort_values([col, "tuber_id"])
+    if len(known) >= 2:
+        return str(known["tuber_id"].iloc[0]), str(known["tuber_id"].iloc[-1])
+    ids = [t.tuber_id for t in state.tubers]
+    return ids[0], ids[-1]
+
+
+def _t_text(t: float) -> str:
+    return {0.0: "0", 1.0: "1"}.get(t, next((f"{k}/6" for k in range(1, 6) if abs(t - k / 6) < 1e-9), f"{t:.2f}"))
+
+
+def _label(t: float, shape: LatentShape, *, short: bool = False) -> str:
+    where = f"t = {_t_text(t)}" if short else f"t = {t:.2f}"
+    if shape.volume_ml is not None:
+        return f"{where}: {shape.volume_ml:.1f} ml"
+    return f"{where}: failed" + ("" if short else f" ({shape.reason})")

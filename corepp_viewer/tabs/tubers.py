@@ -1,0 +1,196 @@
+"""The Tubers tab: the tuber list, the frame slider, the selected frame's numbers and the downloads.
+
+With ground truth the list is worst-first by CoRe++ volume error (or by volume, cultivar, id) and the
+"Worst frame" button jumps to the tuber's frame with the largest error. For a ``corepp predict`` output (no
+ground truth) it is sorted by predicted volume and the ground-truth columns, filters and buttons are hidden.
+"""
+
+from __future__ import annotations
+
+import math
+import threading
+from typing import Any, Callable
+
+import numpy as np
+
+from corepp.evaluate import SIZE_LABELS
+from corepp.records import Frame
+from corepp_viewer import charts
+from corepp_viewer import scene as sc
+from corepp_viewer.frames import FrameResult
+from corepp_viewer.results import TABLE_METHODS
+
+SORT_GT = ("error", "volume", "cultivar", "id")
+SORT_PREDICTED = ("predicted volume", "cultivar", "id")
+_SORT_KEYS = {"error": (["abs_error_ml", "tuber_id"], [False, True]),
+              "volume": (["true_volume_ml", "tuber_id"], [False, True]),
+              "predicted volume": (["predicted_volume_ml", "tuber_id"], [False, True]),
+              "cultivar": (["cultivar", "tuber_id"], [True, True]), "id": (["tuber_id"], [True])}
+PLACEMENTS = {"pose": "by the recording's true pose", "icp": "registered to the CoRe++ completion (ICP)",
+              "centroid": "by centroid only"}
+
+
+class TubersTab:
+    """Args: ``client``, ``state`` and ``on_frame`` (called with the frame the user selects).
+
+    Attributes:
+        tuber_id, frame_name: The selection.
+        last_download: ``(file name, bytes)`` of the last download sent.
+    """
+
+    def __init__(self, client: Any, state: Any, *, on_frame: Callable[[Frame], None]) -> None:
+        self.client, self.state, self.on_frame = client, state, on_frame
+        gui, gt = client.gui, state.ground_truth
+        sorts = SORT_GT if gt else SORT_PREDICTED
+        self.sort_by = gui.add_dropdown("Sort by", sorts, initial_value=sorts[0])
+        self.cultivar = gui.add_dropdown("Cultivar", ("all", *state.cultivars()), initial_value="all")
+        self.size = gui.add_dropdown("Size class", ("all", *SIZE_LABELS), initial_value="all", visible=gt)
+        self.tuber = gui.add_dropdown("Tuber", ("(none)",), initial_value="(none)")
+        self.frame_slider = gui.add_slider("Frame", min=0, max=1, step=1, initial_value=0)
+        self.frame_info = gui.add_markdown("")
+        self.worst_button = gui.add_button("Worst frame", visible=gt)
+        self.metrics = gui.add_markdown("")
+        with gui.add_folder("Export"):
+            self.export_mesh = gui.add_button("Download CoRe++ mesh (PLY)")
+            self.export_csv = gui.add_button("Download results (CSV)")
+        self.tuber_id = ""
+        self.frame_name = ""
+        self.last_download: tuple[str, int] | None = None
+        self._options: dict[str, str] = {}
+        self._live_methods: set[str] = set()  # methods whose readout was computed now (no table row then)
+        self._lock = threading.RLock()
+        self._suspend = False
+        for handle in (self.sort_by, self.cultivar, self.size):
+            handle.on_update(lambda _: self.refresh())
+        self.tuber.on_update(lambda _: self._on_tuber())
+        self.frame_slider.on_update(lambda _: None if self._suspend else self.select_frame(int(self.frame_slider.value)))
+        self.worst_button.on_click(lambda _: self.select_worst_frame())
+        self.export_mesh.on_click(lambda _: self.download_mesh())
+        self.export_csv.on_click(lambda _: self.download_csv())
+
+    # ------------------------------------------------------------------ the list
+    def _labels(self) -> dict[str, str]:
+        summary = self.state.tuber_summary()
+        if self.cultivar.value != "all":
+            summary = summary[summary["cultivar"] == self.cultivar.value]
+        if self.size.value != "all":
+            summary = summary[summary["size_class"] == self.size.value]
+        by, ascending = _SORT_KEYS[self.sort_by.value]
+        summary = summary.sort_values(by, ascending=ascending, na_position="last")
+        labels = {}
+        for r in summary.itertuples(index=False):
+            if self.state.ground_truth:
+                vol = f"{r.true_volume_ml:.0f} ml" if math.isfinite(r.true_volume_ml) else "? ml"
+                err = f" · |err| {r.abs_error_ml:.1f} ml" if math.isfinite(r.abs_error_ml) else ""
+            else:
+                vol = f"{r.predicted_volume_ml:.0f} ml predicted" if math.isfinite(r.predicted_volume_ml) else "not predicted"
+                err = ""
+            labels[f"{r.tuber_id} · {r.cultivar or '-'} · {vol}{err}"] = r.tuber_id
+        return labels
+
+    def refresh(self) -> None:
+        """Re-sort and re-filter the list, keeping the selected tuber when it is still listed."""
+        with self._lock:  # GUI callbacks and the table monitor both re-sort
+            self._options = self._labels()
+            options = tuple(self._options) or ("(none)",)
+            keep = next((lab for lab, tid in self._options.items() if tid == self.tuber_id), None)
+            self._suspend = True
+            try:
+                self.tuber.options = options
+                self.tuber.value = keep or options[0]
+            finally:
+                self._suspend = False
+            if keep is None:
+                self._on_tuber()
+
+    def tuber_order(self) -> list[str]:
+        """The tuber ids in the dropdown, in order."""
+        return list(self._options.values())
+
+    def select_tuber(self, tuber_id: str) -> None:
+        """Select a tuber by id (as picking it in the dropdown does)."""
+        self.tuber.value = next(lab for lab, tid in self._options.items() if tid == tuber_id)
+
+    def _on_tuber(self) -> None:
+        with self._lock:
+            tid = None if self._suspend else self._options.get(self.tuber.value)
+            if tid is None:
+                return
+            tuber = self.state.tuber(tid)
+            self.tuber_id = tid
+            idx = self._worst_index()
+            self._suspend = True
+            try:
+                self.frame_slider.max = max(1, len(tuber.frames) - 1)
+                self.frame_slider.disabled = len(tuber.frames) < 2
+                self.frame_slider.value = idx
+            finally:
+                self._suspend = False
+        self.select_frame(idx)
+
+    def _worst_index(self) -> int:
+        worst = self.state.tuber_summary().set_index("tuber_id").loc[self.tuber_id, "worst_frame"]
+        names = [f.name for f in self.state.tuber(self.tuber_id).frames]
+        return names.index(worst) if worst in names else 0
+
+    def select_frame(self, idx: int) -> None:
+        """Select the selected tuber's frame number ``idx`` (0 = lowest in the image)."""
+        frames = self.state.tuber(self.tuber_id).frames
+        idx = int(np.clip(idx, 0, len(frames) - 1))
+        frame = frames[idx]
+        self.frame_info.content = (f"frame **{frame.frame_key}** ({idx + 1} of {len(frames)}), tuber centre at "
+                                   f"row {frame.vertical_px} px")
+        self.frame_name = frame.name
+        self.on_frame(frame)
+
+    def select_worst_frame(self) -> None:
+        """Jump to the selected tuber's frame with the largest CoRe++ volume error."""
+        self.frame_slider.value = self._worst_index()
+
+    # ------------------------------------------------------------------ the readout
+    def show_readout(self, frame: Frame, results: dict[str, FrameResult], placement: str) -> None:
+        """The frame's numbers per method: from the results table when it has the row, else computed now."""
+        st = self.state
+        tuber = st.tuber(frame.tuber_id)
+        true = tuber.volume_ml if st.ground_truth else None
+        rows: dict[str, dict[str, Any]] = {}
+        self._live_methods = set()
+        for m in TABLE_METHODS:
+            row = st.results.row(frame.name, m) if st.results is not None else None
+            if row is not None:
+                rows[m] = {**row, "source": "results table"}
+                continue
+            r = results[m]
+            self._live_methods.add(m)
+            err = (r.volume_ml - true) if (r.volume_ml is not None and true is not None) else math.nan
+            rows[m] = {"status": r.status, "reason": r.reason, "volume_ml": r.volume_ml, "error_ml": err,
+                       **r.metrics, **{f"{k}_ms": v for k, v in r.timings_ms.items()}, "source": "computed now"}
+        head = f"**{frame.name}**, true volume {true:.1f} ml\n\n" if true else f"**{frame.name}**\n\n"
+        self.metrics.content = (head + charts.metrics_markdown(rows, true, ground_truth=st.ground_truth) +
+                                f"\n\nPartial cloud placed {PLACEMENTS.get(placement, placement)}.")
+
+    def readout_stale(self) -> bool:
+        """Whether the results table now has a row the readout computed itself (then it is drawn again)."""
+        table = self.state.results
+        return table is not None and any(table.row(self.frame_name, m) is not None for m in self._live_methods)
+
+    # ------------------------------------------------------------------ downloads
+    def download_mesh(self) -> None:
+        """Send the selected frame's CoRe++ completion as PLY."""
+        r = self.state.frames.results.peek((self.frame_name, "corepp")) if self.frame_name else None
+        if r is None or r.mesh is None:
+            self.client.add_notification("No completion", "This frame has no CoRe++ mesh (yet).", color="red")
+            return
+        self._send(f"{self.frame_name}_corepp.ply", sc.mesh_ply_bytes(r.mesh))
+
+    def download_csv(self) -> None:
+        """Send the results rows (as far as they are computed) as CSV, one row per frame and method."""
+        table = self.state.results
+        if table is None:
+            self.client.add_notification("No results yet", "The evaluation has not written any rows yet.", color="red")
+            return
+        self._send("corepp_results.csv", table.to_csv())
+
+    def _send(self, name: str, data: bytes) -> None:
+        self.client.send_file_download(name, data)
+        self.last_download = (name, len(data))
