@@ -109,16 +109,20 @@ class ClientSession:
         if latent and self.latent.latent_t is None:
             self.latent.request()
         if latent != latent_before:
-            self._move_camera(self.latent.home_view(self._aspect()) if latent else COMPARE_VIEW)
+            self._move_camera(self.latent.home_view(*self._lens()) if latent else COMPARE_VIEW)
 
     def _on_strip(self) -> None:
         if self.front in LATENT_TABS:  # a new strip: frame it
-            self._move_camera(self.latent.home_view(self._aspect()))
+            self._move_camera(self.latent.home_view(*self._lens()))
 
-    def _aspect(self) -> float:
+    def _lens(self) -> tuple[float, float]:
+        """The browser's image aspect (w/h) and vertical field of view (radians), as far as it has said."""
         cam = self.client.camera
-        w, h = getattr(cam, "image_width", 0), getattr(cam, "image_height", 0)
-        return w / h if w and h else 16 / 9
+        try:
+            w, h, fov = cam.image_width, cam.image_height, cam.fov
+        except AssertionError:  # viser: no camera message from the browser yet
+            w, h, fov = 0, 0, 0.0
+        return (w / h if w and h else 16 / 9), (fov or 1.0)
 
     def _move_camera(self, view: sc.CameraView) -> None:
         try:

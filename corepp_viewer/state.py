@@ -103,11 +103,11 @@ class SharedState:
         if not tubers:
             raise CoreppError(f"no {what}", path=dataset.root)
         with self._lock:
-            self.dataset = dataset
             self.tubers = tubers
             self.frames_by_name = {f.name: f for t in tubers for f in t.frames}
             self.frame_index = rs.frame_index(tubers, ground_truth=not self.predict)
         self.results = self.read_predict_rows() if self.predict else self.read_evaluation_rows()
+        self.dataset = dataset  # last: ``ready`` means the rows on disk are read too
         self.bus.emit("dataset")
 
     @property

@@ -32,7 +32,7 @@ def browser_app(viewer_data, viewer_assets, tmp_path_factory):  # noqa: F811
     app = ViewerApp(ViewerConfig(data=viewer_data, results=tmp_path_factory.mktemp("browser_results"), port=0,
                                  evaluate=False, fast_meshing=True, chamfer_points=5000)).start()
     assert app.wait_ready(60)
-    app.state.table = _results_table(app)  # real results, computed by the viewer's own completer
+    app.state.set_results(_results_table(app))  # real results, computed by the viewer's own completer
     yield app
     app.stop()
 
@@ -61,6 +61,11 @@ def _session(app, timeout_s: float = 30):
     return session
 
 
+def _tab(page, name: str) -> None:
+    """Click the tab bar's button ``name`` (the viewer's tabs are buttons the server hears: see corepp_viewer.tabs)."""
+    page.get_by_role("button", name=name, exact=True).click()
+
+
 def _node(page, name: str, expr: str = "n.visible"):
     return page.evaluate(f"() => {{ const n = window.__viserMutable.nodeRefFromName[{name!r}]; "
                          f"return n == null ? null : {expr}; }}")
@@ -86,52 +91,101 @@ def test_pick_worst_tuber_and_toggle_layers(page, browser_app):
     assert session.tuber_id == worst and session.wait_idle(180)
     _wait_node(page, "/compare/gt", "n.visible", True)
     _wait_node(page, "/compare/partial", "n.visible", True)
+    _tab(page, "Comparison")
     page.get_by_label("Ground truth", exact=True).click()
     _wait_node(page, "/compare/gt", "n.visible", False)
     page.get_by_label("Ground truth", exact=True).click()
     _wait_node(page, "/compare/gt", "n.visible", True)
+    _tab(page, "Tubers")
     page.get_by_role("button", name="Worst frame").click()
     assert session.wait_idle(180)
-    frames = session.state.table[session.state.table["tuber_id"] == worst]
-    assert session.frame_name == frames.loc[frames["corepp_error_ml"].abs().idxmax(), "frame"]
+    rows = session.state.results.rows
+    frames = rows[(rows["tuber_id"] == worst) & (rows["method"] == "corepp")]
+    assert session.frame_name == frames.loc[frames["abs_error_ml"].idxmax(), "frame"]
 
 
 def test_drag_latent_slider_changes_the_mesh(page, browser_app):
     session = _session(browser_app)
-    page.get_by_label("Scene", exact=True).click()
-    page.get_by_role("option", name="interpolation").click()
-    page.get_by_role("tab", name="Latent").click()
+    _tab(page, "Latent")  # the tab alone switches the 3D view (no separate scene control)
+    lat = session.latent
     deadline = time.monotonic() + 60
-    while session.latent_t is None and time.monotonic() < deadline:
+    while lat.latent_t is None and time.monotonic() < deadline:
         time.sleep(0.1)
     assert session.wait_idle(120)
     _wait_node(page, "/latent", "n.visible", True)
     _wait_node(page, "/compare", "n.visible", False)
     before = _node(page, "/latent/mesh", GEOMETRY)
-    before_t = session.latent_t
+    before_t = lat.latent_t
     thumb = page.get_by_role("slider").first
     thumb.focus()
     for _ in range(10):
         page.keyboard.press("ArrowRight")
     page.keyboard.press("End")
     deadline = time.monotonic() + 60
-    while session.latent_t != 1.0 and time.monotonic() < deadline:
+    while lat.latent_t != 1.0 and time.monotonic() < deadline:
         time.sleep(0.1)
     assert session.wait_idle(120)
-    assert session.latent_t == 1.0 != before_t
+    assert lat.latent_t == 1.0 != before_t
     assert session.labels["/latent/label"].startswith("t = 1.00:")
     deadline = time.monotonic() + 30
     while _node(page, "/latent/mesh", GEOMETRY) == before and time.monotonic() < deadline:
         time.sleep(0.1)
-    if session.latent_mesh_vertices:
+    if lat.latent_mesh_vertices:
         after = _node(page, "/latent/mesh", GEOMETRY)
         assert after is not None and after != before
+
+
+def test_latent_strip_shows_seven_stops_and_saves_a_png(page, browser_app):
+    """The Latent tab shows the paper's 7 stops side by side with their volumes, in the browser; "Save strip as
+    PNG" renders the strip in this browser and offers it as a download. The page's screenshot goes to
+    ``$COREPP_SCREENSHOT_DIR`` when set (the README's ``assets/latent_strip.png`` is made by
+    ``python -m corepp_viewer.screenshot --tab Latent``)."""
+    from pathlib import Path
+
+    import numpy as np
+
+    from corepp_viewer import scene as sc
+
+    session = _session(browser_app)
+    _tab(page, "Latent")
+    lat = session.latent
+    deadline = time.monotonic() + 120
+    while len(lat.stops) != 7 and time.monotonic() < deadline:
+        time.sleep(0.1)
+    assert session.wait_idle(120) and len(lat.stops) == 7
+    xs = []
+    for k, stop in enumerate(lat.stops):
+        if stop.mesh is not None:  # each stop's mesh is in the page's scene, shown, left to right
+            _wait_node(page, f"/latent/strip/stop_{k}", "n.visible", True)
+            xs.append(_node(page, f"/latent/strip/stop_{k}", "(() => { const v = new n.position.constructor(); "
+                            "n.getWorldPosition(v); return v.x; })()"))
+    assert xs == sorted(xs) and len(set(xs)) == len(xs), xs
+    body = page.inner_text("body")
+    assert "7 stops" in body and "volume ml" in body
+    for stop in lat.stops:
+        if stop.volume_ml is not None:
+            assert f"{stop.volume_ml:.1f}" in body  # the stops' table in the panel
+    page.get_by_role("button", name="Save strip as PNG").click()
+    deadline = time.monotonic() + 120
+    while lat.last_download is None and time.monotonic() < deadline:
+        time.sleep(0.1)
+    assert lat.last_download is not None and lat.last_download[0].endswith(".png")
+    image = lat.last_render
+    assert image.ndim == 3 and image.shape[1] > image.shape[0]
+    if any(s.mesh is not None for s in lat.stops):
+        assert float(np.asarray(image[..., :3], np.float32).std()) > 2.0  # shapes, not a blank frame
+    shots = Path(os.environ.get("COREPP_SCREENSHOT_DIR") or browser_app.state.results_dir)
+    shots.mkdir(parents=True, exist_ok=True)
+    page.screenshot(path=str(shots / "latent_strip_page.png"))
+    (shots / lat.last_download[0]).write_bytes(sc.png_bytes(image))
+    _tab(page, "Tubers")
+    _wait_node(page, "/compare", "n.visible", True)
 
 
 def test_region_chart(page, browser_app):
     session = _session(browser_app)
     session._refresh_tables()
-    page.get_by_role("tab", name="Regions").click()
+    _tab(page, "Regions")
     page.wait_for_selector(".js-plotly-plot", timeout=30_000)
     assert "Volume RMSE per image band" in page.locator(".js-plotly-plot").first.inner_text()
     assert "Best CoRe++ band" in page.inner_text("body")
@@ -146,19 +200,20 @@ def test_regions_tab_fills_in_live_in_the_browser(page, viewer_data, viewer_asse
     import re
     from pathlib import Path
 
-    from corepp_viewer import panels
+    from corepp_viewer import session as session_module
     from corepp_viewer.app import ViewerApp, ViewerConfig
-    from corepp_viewer.state import SharedState
-    from test_viewer_robustness import RAW_MARKERS, dataset_state, fake_evaluator, fake_rows
+    from corepp_viewer.evaluation import EvaluationJob
+    from test_viewer_robustness import RAW_MARKERS, dataset_state
+    from viewer_helpers import fake_evaluator, fake_rows
 
-    monkeypatch.setattr(panels, "TABLE_REFRESH_S", 0.5)
+    monkeypatch.setattr(session_module, "TABLE_REFRESH_S", 0.5)
     probe = dataset_state(viewer_data, tmp_path)
     rows = fake_rows(probe, failed_tuber=probe.tubers[-1].tuber_id)  # the tuber that broke the old tables
     n_frames = len(probe.frames_by_name)
     res = tmp_path / "res"
     gate = tmp_path / "go"  # rows start once the browser shows the Regions tab
     cmd = fake_evaluator(tmp_path, rows, res / "rows.jsonl", delay_s=0.8, gate=gate)
-    monkeypatch.setattr(SharedState, "evaluation_command", lambda self: cmd)
+    monkeypatch.setattr(EvaluationJob, "command", lambda self: cmd)
     shots = Path(os.environ.get("COREPP_SCREENSHOT_DIR") or tmp_path)
     shots.mkdir(parents=True, exist_ok=True)
     app = ViewerApp(ViewerConfig(data=viewer_data, results=res, port=0, fast_meshing=True,
@@ -169,7 +224,7 @@ def test_regions_tab_fills_in_live_in_the_browser(page, viewer_data, viewer_asse
         try:
             pg.goto(app.url)
             pg.wait_for_function("() => !document.body.innerText.includes('Connecting...')", timeout=60_000)
-            pg.get_by_role("tab", name="Regions").click()
+            _tab(pg, "Regions")
             pg.wait_for_selector(".js-plotly-plot", timeout=30_000)
             gate.write_text("go")
             counts: list[int] = []

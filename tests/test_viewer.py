@@ -510,7 +510,7 @@ def test_failed_model_shows_reason_not_crash(viewer_data, tmp_path, monkeypatch)
         s.show_tab("Latent")
         assert s.wait_idle(60) and not s.latent.worker.errors
         assert "failed" in s.labels["/latent/label"]
-        assert s.labels["/latent/strip/stop_0_label"] == "t = 0: failed"
+        assert s.labels["/latent/strip/stop_0_label"] == "0: failed"
         s.close()
     finally:
         application.stop()

@@ -144,7 +144,7 @@ def test_eight_clients_drag_the_latent_slider(viewer_data, viewer_assets, tmp_pa
         finals = [round(0.05 + 0.12 * i, 2) for i in range(N_CLIENTS)]
 
         def drive(i: int, n_events: int, last: float | None) -> None:
-            uuid = sessions[i].t_slider._impl.uuid
+            uuid = sessions[i].latent.t_slider._impl.uuid
             rng = np.random.default_rng(1000 * i + n_events)
             t = int(rng.integers(0, 101))
             for k in range(n_events):
@@ -163,7 +163,7 @@ def test_eight_clients_drag_the_latent_slider(viewer_data, viewer_assets, tmp_pa
                 th.join(600)
             return time.perf_counter() - t0
 
-        clients[0].send_value(sessions[0].scene_mode._impl.uuid, "interpolation")
+        clients[0].send_value(sessions[0].tabs.buttons._impl.uuid, "Latent")  # a click on the Latent tab
         first_s = round_(N_EVENTS // 2, False)
         for s in sessions:
             assert s.wait_idle(600)
@@ -172,11 +172,12 @@ def test_eight_clients_drag_the_latent_slider(viewer_data, viewer_assets, tmp_pa
         for s in sessions:
             assert s.wait_idle(600)
         for i, s in enumerate(sessions):
-            assert _wait(lambda: s.latent_t == finals[i], 120), (i, s.latent_t, finals[i])
+            assert _wait(lambda: s.latent.latent_t == finals[i], 120), (i, s.latent.latent_t, finals[i])
         st = app.state
-        a, b = sessions[0].end_a.value, sessions[0].end_b.value
+        a, b = sessions[0].latent.end_a.value, sessions[0].latent.end_b.value
         for i, (s, c) in enumerate(zip(sessions, clients)):
-            mesh, volume, _ = st.interpolation_mesh(a, b, finals[i])
+            shape = st.interpolation.shape_at(a, b, finals[i])
+            mesh, volume = shape.mesh, shape.volume_ml
             expected_label = f"t = {finals[i]:.2f}: {volume:.1f} ml" if volume is not None else f"t = {finals[i]:.2f}:"
             assert s.labels["/latent/label"].startswith(expected_label)
             assert _wait(lambda: c.label is not None and c.label.startswith(expected_label), 60), (i, c.label)
@@ -184,19 +185,19 @@ def test_eight_clients_drag_the_latent_slider(viewer_data, viewer_assets, tmp_pa
                 assert np.allclose(np.asarray(s.nodes["/latent/mesh"].vertices), np.asarray(mesh.vertices, np.float32))
                 assert _wait(lambda: c.vertices is not None and c.vertices.shape == np.shape(mesh.vertices), 60)
                 assert np.allclose(c.vertices, np.asarray(mesh.vertices, np.float32))
-            assert not s.latent_worker.errors and not s.frame_worker.errors
+            assert not s.latent.worker.errors and not s.frame_worker.errors
             assert not c.errors
         rss_end = rss_mb()
         report = (f"load: {N_CLIENTS} clients x {N_EVENTS} slider events; RSS {rss_start:.0f} MB at start, "
               f"{rss_warm:.0f} MB with the clients connected, {rss_mid:.0f} MB after {N_EVENTS // 2} events each, {rss_end:.0f} MB at the end; "
               f"{N_CLIENTS * N_EVENTS / (first_s + second_s):.0f} events/s sent; "
-              f"{len(st.latent_meshes)} meshes cached; latencies kept per session: {len(sessions[0].latencies_ms)}; "
+              f"{len(st.interpolation.meshes)} meshes cached; latencies kept per session: {len(sessions[0].latent.latencies_ms)}; "
                   f"{sum(c.n_received for c in clients)} server batches decoded by the clients")
         with capfd.disabled():
             print("\n" + report)
         # bounded: the second half (same caches, all meshes of the line already made) adds next to nothing
         assert rss_end - rss_mid < 200, (rss_start, rss_mid, rss_end)
-        assert all(len(s.latencies_ms) <= 1000 for s in sessions)
+        assert all(len(s.latent.latencies_ms) <= 1000 for s in sessions)
     finally:
         for c in clients:
             c.close()
@@ -213,7 +214,7 @@ def _rows(path: Path) -> list[str]:
 
 def test_killed_evaluation_resumes_without_losing_or_duplicating_rows(viewer_data, viewer_assets, tmp_path):  # noqa: F811
     from corepp_viewer.app import ViewerApp, ViewerConfig
-    from corepp_viewer.state import TABLE_METHODS
+    from corepp_viewer.results import TABLE_METHODS
 
     total = N_TEST * FRAMES * len(TABLE_METHODS)
     rows_path = tmp_path / "rows.jsonl"
@@ -223,7 +224,7 @@ def test_killed_evaluation_resumes_without_losing_or_duplicating_rows(viewer_dat
         assert app.wait_ready(60)
         st = app.state
         assert _wait(lambda: rows_path.is_file() and len(_rows(rows_path)) >= len(TABLE_METHODS), 600)
-        os.kill(st._eval_proc.pid, signal.SIGKILL)  # mid-way, as the OOM killer or `kill -9` would
+        os.kill(st.job.proc.pid, signal.SIGKILL)  # mid-way, as the OOM killer or `kill -9` would
         assert _wait(lambda: st.progress.done, 60)
         before = _rows(rows_path)
         assert 0 < len(before) < total, len(before)
@@ -243,6 +244,6 @@ def test_killed_evaluation_resumes_without_losing_or_duplicating_rows(viewer_dat
         assert len(keys) == len(set(keys)) == total  # none lost, none duplicated
         complete_before = [ln for ln in before if ln.endswith("}")]
         assert after[:len(complete_before)] == complete_before  # the rows before the kill, unchanged
-        assert len(st.table) == N_TEST * FRAMES
+        assert st.results.frames_evaluated() == N_TEST * FRAMES and st.results_complete()
     finally:
         app.stop()

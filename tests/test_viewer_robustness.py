@@ -19,6 +19,7 @@ from pathlib import Path
 import pytest
 
 from test_viewer import viewer_assets, viewer_data  # noqa: F401  (session fixtures)
+from viewer_helpers import fake_evaluator, fake_rows, session_for
 
 RAW_MARKERS = ("idxmax", "Traceback", "Errno", "NaN values", "skipna")
 
@@ -26,56 +27,12 @@ RAW_MARKERS = ("idxmax", "Traceback", "Errno", "NaN values", "skipna")
 def dataset_state(data: Path, tmp: Path):
     """The viewer's shared state on ``data`` without a server (to know its frames)."""
     from corepp.data import open_dataset
+    from corepp_viewer.config import ViewerConfig
     from corepp_viewer.state import SharedState
 
-    st = SharedState(results_dir=tmp / "unused", evaluate=False)
+    st = SharedState(ViewerConfig(evaluate=False), results_dir=tmp / "unused")
     st.set_dataset(open_dataset(data))
     return st
-
-
-def fake_rows(state, *, failed_tuber: str | None = None) -> list[dict]:
-    """One row per (frame, method) of ``state``'s frames: plausible volumes; every CoRe++ row of
-    ``failed_tuber`` failed (a tuber without any CoRe++ error is what broke the library's worst table)."""
-    rows = []
-    for t in state.tubers:
-        for i, f in enumerate(t.frames):
-            for m in ("corepp", "core", "linear"):
-                failed = m == "corepp" and t.tuber_id == failed_tuber
-                rows.append({"frame": f.name, "method": m, "status": "failed" if failed else "ok",
-                             "reason": "no grid point is inside the shape" if failed else "",
-                             "volume_ml": None if failed else t.volume_ml * (1.05 + 0.02 * i),
-                             "chamfer_mm": 2.0, "precision": 90.0, "recall": 88.0, "fscore": 89.0,
-                             "total_ms": 100.0, "n_queries": 1000})
-    return rows
-
-
-FAKE_EVALUATOR = r"""
-import json, os, sys, time
-src, dest, delay, code = sys.argv[1], sys.argv[2], float(sys.argv[3]), int(sys.argv[4])
-gate = sys.argv[5] if len(sys.argv) > 5 else ""
-deadline = time.monotonic() + 300
-while gate and not os.path.exists(gate) and time.monotonic() < deadline:
-    time.sleep(0.1)
-rows = [json.loads(l) for l in open(src)]
-with open(dest, "a") as out:
-    for r in rows:
-        out.write(json.dumps(r) + "\n")
-        out.flush()
-        time.sleep(delay)
-if code < 0:
-    os.kill(os.getpid(), -code)  # as a kill -9 does
-sys.exit(code)
-"""
-
-
-def fake_evaluator(tmp_path: Path, rows: list[dict], dest: Path, *, delay_s: float, exit_code: int = 0,
-                   gate: Path | None = None) -> list[str]:
-    """A command that appends ``rows`` to ``dest`` one every ``delay_s`` and exits with ``exit_code`` (a negative
-    one: killed by that signal); with ``gate``, it starts once that file exists."""
-    script, src = tmp_path / "fake_evaluate.py", tmp_path / "fake_rows.jsonl"
-    script.write_text(FAKE_EVALUATOR)
-    src.write_text("".join(json.dumps(r) + "\n" for r in rows))
-    return [sys.executable, str(script), str(src), str(dest), str(delay_s), str(exit_code), str(gate or "")]
 
 
 def _wait(cond, timeout_s: float = 60.0, step_s: float = 0.1) -> bool:
@@ -88,8 +45,8 @@ def _wait(cond, timeout_s: float = 60.0, step_s: float = 0.1) -> bool:
 
 
 def _page_text(session) -> str:
-    return "\n".join([session.status.content, session.size_md.content, session.cultivar_md.content,
-                      session.metrics.content, *session.labels.values()])
+    return "\n".join([session.status.content, session.regions.size_md.content, session.regions.cultivar_md.content,
+                      session.tubers.metrics.content, *session.labels.values()])
 
 
 # ---------------------------------------------------------------------------------------------- host and port
@@ -191,9 +148,7 @@ def _app(data, results, **kw):
 
 
 def _session(app):
-    from corepp_viewer.panels import ClientSession, HeadlessClient
-
-    return ClientSession(app.state, HeadlessClient(app.server))
+    return session_for(app)
 
 
 def test_unwritable_results_folder_is_said_on_the_page_and_the_page_keeps_serving(viewer_data, viewer_assets,  # noqa: F811
@@ -218,7 +173,7 @@ def test_unwritable_results_folder_is_said_on_the_page_and_the_page_keeps_servin
 
 
 def test_read_only_results_with_rows_are_shown(viewer_data, viewer_assets, tmp_path, monkeypatch):  # noqa: F811
-    from corepp_viewer.state import SharedState
+    from corepp_viewer.evaluation import EvaluationJob
 
     probe = dataset_state(viewer_data, tmp_path)
     rows = fake_rows(probe)
@@ -226,7 +181,7 @@ def test_read_only_results_with_rows_are_shown(viewer_data, viewer_assets, tmp_p
     res.mkdir()
     n_frames = len(rows) // 3
     (res / "rows.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows[:12]))  # 4 frames
-    monkeypatch.setattr(SharedState, "results_writable",
+    monkeypatch.setattr(EvaluationJob, "writable_problem",
                         lambda self: f"the results folder {self.results_dir} is not writable (Read-only file system)")
     app = _app(viewer_data, res)
     try:
@@ -238,8 +193,8 @@ def test_read_only_results_with_rows_are_shown(viewer_data, viewer_assets, tmp_p
         try:
             assert s.wait_idle(180)
             assert "not writable" in s.status.content
-            assert f"4 of {n_frames} frames evaluated so far" in s.size_md.content
-            assert "Best CoRe++ band" in s.size_md.content
+            assert f"4 of {n_frames} frames evaluated so far" in s.regions.size_md.content
+            assert "Best CoRe++ band" in s.regions.size_md.content
         finally:
             s.close()
     finally:
@@ -258,22 +213,28 @@ def test_partial_results_folder_shows_its_rows_on_every_tab_with_evaluation_off(
     app = _app(viewer_data, res, evaluate=False)
     try:
         st = app.state
-        assert st.table is not None and st.frames_evaluated() == 5
+        assert st.results is not None and st.frames_evaluated() == 5
         assert "Evaluation off" in st.progress.text and f"5 of {len(names)} frames" in st.progress.text
         s = _session(app)
         try:
             assert s.wait_idle(180) and not s.frame_worker.errors
-            text = s.size_md.content
+            text = s.regions.size_md.content
             assert f"5 of {len(names)} frames evaluated so far" in text and "Best CoRe++ band" in text
             assert not any(k in _page_text(s) for k in RAW_MARKERS), _page_text(s)
-            counts = [t for t in s.band_plot.figure.data if t.name == "frames"][0].text
+            counts = [t for t in s.regions.band_plot.figure.data if t.name == "frames"][0].text
             assert sum(int(c.split("/")[0]) for c in counts) == 5
             # Tubers tab: evaluated tubers first (by error), the readout from the table
-            order = s.tuber_order()
+            order = s.tubers.tuber_order()
             assert order[0] == st.tubers[1].tuber_id
-            s.select_tuber(st.tubers[1].tuber_id)
+            s.tubers.select_tuber(st.tubers[1].tuber_id)
             assert s.wait_idle(180)
-            assert "results table" in s.metrics.content
+            assert "results table" in s.tubers.metrics.content
+            # Frame and Comparison tabs: an evaluated frame's images and its completions with volumes
+            assert s.frame.frame_name == s.frame_name and s.frame.img_rgb.image.shape[2] == 3
+            assert s.labels["/compare/corepp_label"].startswith("CoRe++ ")
+            # Latent tab: the endpoints come from the dataset; the strip is drawn
+            s.show_tab("Latent")
+            assert s.wait_idle(180) and len(s.latent.stops) == 7
         finally:
             s.close()
     finally:
@@ -281,15 +242,15 @@ def test_partial_results_folder_shows_its_rows_on_every_tab_with_evaluation_off(
 
 
 def test_regions_fill_in_live_as_rows_arrive(viewer_data, viewer_assets, tmp_path, monkeypatch):  # noqa: F811
-    from corepp_viewer import panels
-    from corepp_viewer.state import SharedState
+    from corepp_viewer import session as session_module
+    from corepp_viewer.evaluation import EvaluationJob
 
-    monkeypatch.setattr(panels, "TABLE_REFRESH_S", 0.2)
+    monkeypatch.setattr(session_module, "TABLE_REFRESH_S", 0.2)
     probe = dataset_state(viewer_data, tmp_path)
     rows = fake_rows(probe, failed_tuber=probe.tubers[-1].tuber_id)
     res = tmp_path / "res"
     cmd = fake_evaluator(tmp_path, rows, res / "rows.jsonl", delay_s=0.25, exit_code=0)
-    monkeypatch.setattr(SharedState, "evaluation_command", lambda self: cmd)
+    monkeypatch.setattr(EvaluationJob, "command", lambda self: cmd)
     app = _app(viewer_data, res)
     try:
         st = app.state
@@ -299,14 +260,14 @@ def test_regions_fill_in_live_as_rows_arrive(viewer_data, viewer_assets, tmp_pat
             texts: list[str] = []
 
             def sample() -> bool:
-                n = s.tables_shown_rows
+                n = s.regions.shown_rows
                 if n > 0 and (not seen or n != seen[-1]):
                     seen.append(n)
-                    texts.append(s.size_md.content + s.cultivar_md.content + s.status.content)
-                return st.progress.done or _eval_finished(st)
+                    texts.append(s.regions.size_md.content + s.regions.cultivar_md.content + s.status.content)
+                return st.progress.done or st.job.finished()
 
             _wait(sample, 120, 0.05)
-            assert _wait(lambda: s.tables_shown_rows == len(rows), 30)
+            assert _wait(lambda: s.regions.shown_rows == len(rows), 30)
             # several partial tables shown on the way, growing
             partial = [n for n in seen if 0 < n < len(rows)]
             assert len(partial) >= 2 and partial == sorted(partial)
@@ -318,25 +279,20 @@ def test_regions_fill_in_live_as_rows_arrive(viewer_data, viewer_assets, tmp_pat
         app.stop()
 
 
-def _eval_finished(st) -> bool:
-    proc = st._eval_proc
-    return proc is not None and proc.poll() is not None
-
-
 def test_a_killed_evaluation_is_said_in_words_and_the_rows_stay(viewer_data, viewer_assets, tmp_path,  # noqa: F811
                                                                 monkeypatch):
-    from corepp_viewer.state import SharedState
+    from corepp_viewer.evaluation import EvaluationJob
 
     probe = dataset_state(viewer_data, tmp_path)
     rows = fake_rows(probe)
     res = tmp_path / "res"
     cmd = fake_evaluator(tmp_path, rows[:6], res / "rows.jsonl", delay_s=0.05, exit_code=-9)
-    monkeypatch.setattr(SharedState, "evaluation_command", lambda self: cmd)
+    monkeypatch.setattr(EvaluationJob, "command", lambda self: cmd)
     app = _app(viewer_data, res)
     try:
         st = app.state
         assert _wait(lambda: st.progress.done, 60)
         assert "was killed (signal 9)" in st.results_problem and "a restart resumes" in st.results_problem
-        assert st.frames_evaluated() == 2 and st.table is not None
+        assert st.frames_evaluated() == 2 and st.results is not None
     finally:
         app.stop()

@@ -21,6 +21,7 @@ class HeadlessCamera:
 
     image_width = 1280
     image_height = 720
+    fov = 1.0
 
     def __init__(self) -> None:
         self.position = (0.0, 0.0, 1.0)

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import threading
 import time
+from collections import deque
 from typing import Any, Callable
 
 import numpy as np
@@ -64,8 +65,9 @@ class LatentTab:
         self.latent_mesh_vertices = 0
         self.stops: list[LatentShape] = []
         self.spacing_m = 0.1
-        self.latencies_ms: list[float] = []
+        self.latencies_ms: deque[float] = deque(maxlen=1000)  # the newest only: a long session stays bounded
         self.last_download: tuple[str, int] | None = None
+        self.last_render: np.ndarray | None = None  # the strip as the browser rendered it (tests check it)
         self._endpoints: tuple[str, str] | None = None
         self._lock = threading.RLock()
         self._stop_play = threading.Event()
@@ -110,7 +112,7 @@ class LatentTab:
             self.nodes.add_label("label", text, position=row + 0.6 * self.spacing_m * self.nodes.up)
         self.client.flush()
         latency = (time.perf_counter() - t_submit) * 1000
-        self.latencies_ms = (self.latencies_ms + [latency])[-1000:]
+        self.latencies_ms.append(latency)
         self.latent_t, self.latent_volume_ml, self.latent_reason = t, shape.volume_ml, shape.reason
         self.latent_mesh_vertices = 0 if shape.mesh is None else len(shape.mesh.vertices)
         self.readout.content = f"**{text}** · {latency:.0f} ms from the request to the mesh"
@@ -139,8 +141,9 @@ class LatentTab:
                 if s.mesh is not None:
                     self.nodes.add_mesh(f"strip/stop_{k}", s.mesh, color=SOLID_COLORS["latent"], position=pos,
                                         visible=self.show_strip.value)
+                lift = (0.5 if k % 2 == 0 else 0.8) * self.spacing_m  # staggered: neighbours' labels do not overlap
                 self.nodes.add_label(f"strip/stop_{k}_label", _label(s.t, s, short=True),
-                                     position=pos + 0.55 * self.spacing_m * self.nodes.up, visible=self.show_strip.value)
+                                     position=pos + lift * self.nodes.up, visible=self.show_strip.value)
         self.stops = stops
         cells = [f"{s.volume_ml:.1f}" if s.volume_ml is not None else "failed" for s in stops]
         self.strip_md.content = (f"**{N_STOPS} stops** from {a} to {b}\n\n| t | " +
@@ -164,10 +167,12 @@ class LatentTab:
             self.nodes.add_label(f"gt_{key}_label", f"{tid}{vol}", position=pos + 0.6 * self.spacing_m * self.nodes.up,
                                  visible=visible)
 
-    def home_view(self, aspect: float) -> sc.CameraView:
-        """A camera framing the strip and the slider row (world coordinates: the strip runs along x)."""
+    def home_view(self, aspect: float, fov_rad: float) -> sc.CameraView:
+        """A camera framing the strip and the slider row (world coordinates: the strip runs along x), in the
+        left three quarters of the window (the control panel floats over the right)."""
         half = (N_STOPS / 2) * self.spacing_m
-        return sc.row_view(half, aspect=aspect, centre=(0.15 * half, 0.0, 0.7 * self.spacing_m), margin=1.3)
+        return sc.row_view(half, aspect=aspect, fov_rad=fov_rad, centre=(0.3 * half, 0.0, 0.8 * self.spacing_m),
+                           margin=1.5)
 
     # ------------------------------------------------------------------ play and PNG
     def toggle_play(self) -> None:
@@ -220,6 +225,7 @@ class LatentTab:
                 self.nodes.set_visible("label", True)
                 self.nodes.set_visible("gt_", self.show_ends.value)
         a, b = self._endpoints or ("a", "b")
+        self.last_render = image
         data = sc.png_bytes(image)
         name = f"latent_strip_{a}_to_{b}.png"
         self.client.send_file_download(name, data)
@@ -242,7 +248,7 @@ def _t_text(t: float) -> str:
 
 
 def _label(t: float, shape: LatentShape, *, short: bool = False) -> str:
-    where = f"t = {_t_text(t)}" if short else f"t = {t:.2f}"
+    where = _t_text(t) if short else f"t = {t:.2f}"
     if shape.volume_ml is not None:
         return f"{where}: {shape.volume_ml:.1f} ml"
     return f"{where}: failed" + ("" if short else f" ({shape.reason})")
