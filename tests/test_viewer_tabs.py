@@ -1,0 +1,258 @@
+"""Each tab component of the viewer on its own: built from ``(client, state, ...)`` on a browserless client,
+driven through its handles, checked through what it shows. No model runs here: completions, interpolation
+shapes and result rows are made up (the whole app with the real models is tested in ``test_viewer``).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import numpy as np
+import pandas as pd
+import pytest
+import trimesh
+
+from corepp.data import open_dataset
+from corepp.errors import CoreppError
+from corepp_viewer import results as rs
+from corepp_viewer import scene as sc
+from corepp_viewer.config import ViewerConfig
+from corepp_viewer.frames import FrameResult
+from corepp_viewer.interpolation import LatentShape, stop_positions
+from corepp_viewer.nodes import SceneNodes
+from corepp_viewer.serve import start_viser
+from corepp_viewer.state import SharedState
+from corepp_viewer.tabs import TabBar
+from corepp_viewer.tabs.comparison import ComparisonTab
+from corepp_viewer.tabs.frame import FrameTab
+from corepp_viewer.tabs.latent import LatentTab
+from corepp_viewer.tabs.regions import RegionsTab
+from corepp_viewer.tabs.tubers import TubersTab
+from test_viewer import viewer_data  # noqa: F401  (session fixture)
+from test_viewer_results import _predict_output, _rows
+from viewer_helpers import HeadlessClient
+
+
+@pytest.fixture(scope="module")
+def server():
+    s = start_viser("127.0.0.1", 0, verbose=False)
+    yield s
+    s.stop()
+
+
+@pytest.fixture
+def client(server):
+    return HeadlessClient(server)
+
+
+def _no_models(*_, **__):
+    raise CoreppError("no models in these tests")
+
+
+def _state(data, results_dir, *, rows: bool = True) -> SharedState:
+    st = SharedState(ViewerConfig(evaluate=False), results_dir=results_dir)
+    st.models.completer = _no_models  # type: ignore[method-assign]
+    st.set_dataset(open_dataset(data))
+    if rows:
+        st.set_results(rs.ResultsTable.from_rows(_rows(st.tubers, failed_tuber=st.tubers[0].tuber_id),
+                                                 st.frame_index))
+    return st
+
+
+@pytest.fixture
+def state(viewer_data, tmp_path):  # noqa: F811
+    return _state(viewer_data, tmp_path / "res")
+
+
+@pytest.fixture
+def predict_state(viewer_data, tmp_path):  # noqa: F811
+    """A predict output over a dataset that has ground truth: the viewer must still show none."""
+    probe = [t for t in open_dataset(viewer_data).tubers(split="test") if t.frames]
+    return _state(viewer_data, _predict_output(tmp_path / "pred", probe), rows=False)
+
+
+def _sphere(radius_m: float) -> trimesh.Trimesh:
+    return trimesh.creation.icosphere(subdivisions=2, radius=radius_m)
+
+
+# ---------------------------------------------------------------------------------------------- tab bar
+def test_tab_bar_shows_one_folder_and_says_which(client):
+    seen = []
+    bar = TabBar(client.gui, ("A", "B", "C"), seen.append)
+    assert [f.visible for f in bar.folders.values()] == [True, False, False] and bar.current == "A"
+    bar.show("C")
+    assert [f.visible for f in bar.folders.values()] == [False, False, True] and seen == ["C"]
+    with pytest.raises(ValueError, match="no tab 'D'"):
+        bar.show("D")
+
+
+# ---------------------------------------------------------------------------------------------- Tubers
+def test_tubers_tab_lists_worst_first_and_selects_the_worst_frame(client, state):
+    picked = []
+    tab = TubersTab(client, state, on_frame=picked.append)
+    tab.refresh()
+    table = state.results.rows
+    corepp = table[table["method"] == "corepp"]
+    errs = corepp.groupby("tuber_id")["abs_error_ml"].mean()
+    assert tab.tuber_order() == list(errs.sort_values(ascending=False).index)
+    assert tab.tuber_order()[-1] == state.tubers[0].tuber_id  # every CoRe++ row failed: no error, listed last
+    worst = tab.tuber_order()[0]
+    frames = corepp[corepp["tuber_id"] == worst]
+    assert picked[-1].name == frames.loc[frames["abs_error_ml"].idxmax(), "frame"] == tab.frame_name
+    tab.frame_slider.value = 0
+    assert picked[-1].name == state.tuber(worst).frames[0].name
+    tab.select_worst_frame()
+    assert picked[-1].name == frames.loc[frames["abs_error_ml"].idxmax(), "frame"]
+    tab.size.value = state.tuber_summary()["size_class"].iloc[0]
+    assert all(state.tuber_summary().set_index("tuber_id").loc[t, "size_class"] == tab.size.value
+               for t in tab.tuber_order())
+    tab.download_csv()
+    assert client.downloads[-1][0] == "corepp_results.csv"
+
+
+def test_tubers_tab_of_a_prediction_sorts_by_predicted_volume_and_hides_ground_truth(client, predict_state):
+    picked = []
+    tab = TubersTab(client, predict_state, on_frame=picked.append)
+    tab.refresh()
+    assert tab.sort_by.options == ("predicted volume", "cultivar", "id")
+    assert not tab.size.visible and not tab.worst_button.visible
+    volumes = predict_state.tuber_summary().set_index("tuber_id")["predicted_volume_ml"]
+    assert tab.tuber_order() == list(volumes.sort_values(ascending=False).index)
+    assert all("ml predicted" in label and "|err|" not in label for label in tab.tuber.options)
+    frame = picked[-1]
+    results = {m: FrameResult(m, "ok", "", 101.0) for m in rs.TABLE_METHODS}
+    tab.show_readout(frame, results, "pose")
+    text = tab.metrics.content
+    assert "| volume ml |" in text and "results table" in text
+    assert not any(k in text for k in ("true ml", "error ml", "Chamfer", "F-score", "true volume"))
+
+
+# ---------------------------------------------------------------------------------------------- Frame
+def test_frame_tab_shows_the_images_and_says_why_not(client, state, tmp_path):
+    tab = FrameTab(client, state)
+    frame = state.tubers[0].frames[0]
+    tab.show(frame)
+    assert tab.img_rgb.image.shape[1] <= 480 and tab.img_net_rgb.image.shape == (304, 304, 3)
+    assert tab.frame_name == frame.name and "failed" not in tab.notes.content
+    broken = dataclasses.replace(frame, frame_key="999", rgb_path=tmp_path / "missing_rgb_999.png")
+    tab.show(broken)
+    assert tab.notes.content.startswith("**cannot read this frame:**")
+
+
+# ---------------------------------------------------------------------------------------------- Comparison
+def test_comparison_tab_draws_side_by_side_or_overlaid(client, state):
+    nodes = SceneNodes(client, "/cmp_test", up=state.up_vector(), visible=True)
+    changes = []
+    tab = ComparisonTab(client, state, nodes, on_change=lambda: changes.append(1))
+    frame = state.tubers[0].frames[0]
+    results = {"core": FrameResult("core", "ok", "", 80.0, mesh=_sphere(0.03)),
+               "corepp": FrameResult("corepp", "failed", "no grid point is inside the shape")}
+    tab.draw(frame, results)
+    assert {"/cmp_test/gt", "/cmp_test/core", "/cmp_test/partial", "/cmp_test/corepp_label"} <= nodes.visible_names()
+    assert nodes.labels["/cmp_test/core_label"] == "CoRe 80.0 ml"
+    assert nodes.labels["/cmp_test/corepp_label"].startswith("CoRe++ failed: no grid point")
+    x = {k: float(np.asarray(nodes.nodes[f"/cmp_test/{k}"].position) @ nodes.side) for k in ("gt", "core")}
+    assert x["gt"] < x["core"] == 0.0
+    assert tab.placement_method == "pose"
+    tab.layer["gt"].value = False
+    tab.layout.value = "overlaid"
+    assert len(changes) == 2
+    tab.draw(frame, results)
+    assert "/cmp_test/gt" not in nodes.visible_names()
+    assert np.allclose(nodes.nodes["/cmp_test/gt"].position, 0)
+
+
+def test_comparison_tab_of_a_prediction_has_no_ground_truth(client, predict_state):
+    nodes = SceneNodes(client, "/cmp_pred", up=predict_state.up_vector(), visible=True)
+    tab = ComparisonTab(client, predict_state, nodes, on_change=lambda: None)
+    assert not tab.layer["gt"].visible and not tab.color_mode.visible
+    frame = predict_state.tubers[0].frames[0]
+    tab.draw(frame, {"corepp": FrameResult("corepp", "ok", "", 90.0, mesh=_sphere(0.03))})
+    assert not any("gt" in n for n in nodes.nodes) and "/cmp_pred/corepp" in nodes.visible_names()
+
+
+# ---------------------------------------------------------------------------------------------- Latent
+class FakeInterpolation:
+    """Spheres that grow along the line (volume = the sphere's), instantly."""
+
+    def __init__(self):
+        self.prefilled = []
+
+    def shape_at(self, a, b, t):
+        mesh = _sphere(0.02 + 0.01 * t)
+        return LatentShape(t, mesh, float(mesh.volume * 1e6))
+
+    def stops(self, a, b, n=7):
+        return [self.shape_at(a, b, t) for t in stop_positions(n)]
+
+    def prefill(self, a, b):
+        self.prefilled.append((a, b))
+
+
+def _project(view_wxyz, position, fov, width, height, point):
+    r = sc.rotation_matrix(view_wxyz)
+    p = r.T @ (np.asarray(point) - np.asarray(position))
+    f = (height / 2) / math.tan(fov / 2)
+    return p[2], f * p[0] / p[2] + width / 2, f * p[1] / p[2] + height / 2
+
+
+def test_latent_tab_strip_slider_play_and_png(client, state, monkeypatch):
+    from corepp_viewer.tabs import latent as latent_module
+
+    monkeypatch.setattr(latent_module, "PLAY_INTERVAL_S", 0.0)
+    state.interpolation = FakeInterpolation()
+    nodes = SceneNodes(client, "/lat_test", up=state.up_vector(), visible=True)
+    strips = []
+    tab = LatentTab(client, state, nodes, on_strip=lambda: strips.append(1))
+    by_vol = sorted(state.tubers, key=lambda t: t.volume_ml)
+    assert (tab.end_a.value, tab.end_b.value) == (by_vol[0].tuber_id, by_vol[-1].tuber_id)
+    tab.request(0.25)
+    assert tab.worker.wait_idle(30) and not tab.worker.errors
+    assert strips == [1] and state.interpolation.prefilled == [(tab.end_a.value, tab.end_b.value)]
+    assert [s.t for s in tab.stops] == stop_positions(7)
+    volumes = [s.volume_ml for s in tab.stops]
+    assert volumes == sorted(volumes)
+    labels = [nodes.labels[f"/lat_test/strip/stop_{k}_label"] for k in range(7)]
+    assert labels[0] == f"0: {volumes[0]:.1f} ml" and labels[1] == f"1/6: {volumes[1]:.1f} ml"
+    assert labels[-1] == f"1: {volumes[-1]:.1f} ml"
+    xs = [float(np.asarray(nodes.nodes[f"/lat_test/strip/stop_{k}"].position) @ nodes.side) for k in range(7)]
+    assert np.allclose(np.diff(xs), tab.spacing_m) and abs(sum(xs)) < 1e-9  # evenly spaced, centred
+    assert nodes.labels["/lat_test/label"] == f"t = 0.25: {FakeInterpolation().shape_at('', '', 0.25).volume_ml:.1f} ml"
+    assert all(f"{v:.1f}" in tab.strip_md.content for v in volumes)
+    # play: the slider sweeps 0 -> 1
+    seen = []
+    tab.t_slider.on_update(lambda _: seen.append(tab.t_slider.value))
+    tab.toggle_play()
+    assert tab.wait_play(30) and tab.worker.wait_idle(30)
+    assert seen[0] == 0.0 and seen[-1] == 1.0 and seen == sorted(seen) and tab.latent_t == 1.0
+    # the PNG: rendered by the client with a camera on which every stop lies inside the picture
+    tab.save_strip_png()
+    name, data = client.downloads[-1]
+    assert name == f"latent_strip_{tab.end_a.value}_to_{tab.end_b.value}.png" and data[:4] == b"\x89PNG"
+    render = client.renders[-1]
+    world = sc.rotation_matrix(sc.quat_to_z(nodes.up))
+    for k in range(7):
+        local = np.asarray(nodes.nodes[f"/lat_test/strip/stop_{k}"].position)
+        z, u, v = _project(render["wxyz"], render["position"], render["fov"], render["width"], render["height"],
+                           world @ local)
+        assert z > 0 and 0 < u < render["width"] and 0 < v < render["height"], (k, u, v)
+    assert "/lat_test/mesh" in nodes.visible_names()  # the slider row is shown again after the render
+    tab.show_strip.value = False
+    assert not any("strip" in n for n in nodes.visible_names())
+    tab.close()
+
+
+# ---------------------------------------------------------------------------------------------- Regions
+def test_regions_tab_with_and_without_ground_truth(client, state, predict_state):
+    tab = RegionsTab(client, state)
+    tab.refresh()
+    assert "Best CoRe++ band" in tab.size_md.content and "Size classes" in tab.size_md.content
+    assert "Cultivars" in tab.cultivar_md.content and tab.shown_rows == state.results.n_rows
+    counts = [t for t in tab.band_plot.figure.data if t.name == "frames"][0].text
+    assert sum(int(c.split("/")[0]) for c in counts) == len(state.frames_by_name)
+    pred = RegionsTab(client, predict_state)
+    pred.refresh()
+    assert "No ground truth" in pred.size_md.content and "Best" not in pred.size_md.content
+    assert "Median predicted volume" in pred.band_plot.figure.layout.title.text
+    assert "median predicted ml" in pred.cultivar_md.content
