@@ -1,8 +1,10 @@
-"""Save a screenshot of the viewer (the README's ``assets/viewer.png``) with headless Chromium.
+"""Save a screenshot of the viewer (the README's ``assets/viewer.png``, ``assets/latent_strip.png``) with
+headless Chromium.
 
-``python -m corepp_viewer.screenshot [--data DIR] [--out assets/viewer.png]`` serves the viewer in-process
-(without the background evaluation), opens it in Debian's Chromium through playwright, waits for the first
-frame's completions and writes a PNG. Needs ``playwright`` (Python) and ``/usr/lib/chromium/chromium``.
+``python -m corepp_viewer.screenshot [--data DIR] [--tab Latent] [--out assets/viewer.png]`` serves the
+viewer in-process (without the background evaluation), opens it in Debian's Chromium through playwright,
+waits for the first frame's completions (and, with ``--tab``, clicks that tab and waits for it: the Latent
+tab's seven stops), and writes a PNG. Needs ``playwright`` (Python) and ``/usr/lib/chromium/chromium``.
 """
 
 from __future__ import annotations
@@ -21,9 +23,10 @@ CHROMIUM_ARGS = ("--headless", "--no-sandbox", "--disable-gpu", "--disable-quic"
                  "--use-gl=angle", "--use-angle=swiftshader", "--enable-unsafe-swiftshader")
 
 
-def save_screenshot(out: Path, *, data: Path | None = None, width_px: int = 1280, height_px: int = 760,
-                    timeout_s: float = 600.0) -> Path:
-    """Serve the viewer on ``data`` (None = the demo), wait for the first frame, and write ``out`` (PNG)."""
+def save_screenshot(out: Path, *, data: Path | None = None, tab: str | None = None, width_px: int = 1280,
+                    height_px: int = 760, timeout_s: float = 600.0) -> Path:
+    """Serve the viewer on ``data`` (None = the demo), wait for the first frame (and tab ``tab``), and write
+    ``out`` (PNG)."""
     from playwright.sync_api import sync_playwright  # optional extra (the test extra installs it)
 
     app = ViewerApp(ViewerConfig(data=data, port=0, evaluate=False)).start()
@@ -40,6 +43,14 @@ def save_screenshot(out: Path, *, data: Path | None = None, width_px: int = 1280
                 time.sleep(0.05)
             session = next(iter(app.sessions.values()))
             session.wait_idle(timeout_s)
+            if tab is not None:
+                page.get_by_role("button", name=tab, exact=True).click()
+                deadline = time.monotonic() + timeout_s
+                while session.front != tab and time.monotonic() < deadline:
+                    time.sleep(0.05)
+                session.wait_idle(timeout_s)
+                while tab == "Latent" and len(session.latent.stops) < 7 and time.monotonic() < deadline:
+                    time.sleep(0.1)
             for close in page.locator(".mantine-Notification-closeButton").all():
                 close.click()
             time.sleep(2.0)  # let the renderer settle
@@ -54,9 +65,10 @@ def save_screenshot(out: Path, *, data: Path | None = None, width_px: int = 1280
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="python -m corepp_viewer.screenshot", description=__doc__)
     p.add_argument("--data", type=Path, default=None, help="dataset root (default: the built-in demo)")
+    p.add_argument("--tab", default=None, help="click this tab first (e.g. Latent)")
     p.add_argument("--out", type=Path, default=Path("assets/viewer.png"))
     a = p.parse_args(sys.argv[1:] if argv is None else argv)
-    print(save_screenshot(a.out, data=a.data))
+    print(save_screenshot(a.out, data=a.data, tab=a.tab))
     return 0
 
 

@@ -168,11 +168,12 @@ class LatentTab:
                                  visible=visible)
 
     def home_view(self, aspect: float, fov_rad: float) -> sc.CameraView:
-        """A camera framing the strip and the slider row (world coordinates: the strip runs along x), in the
-        left three quarters of the window (the control panel floats over the right)."""
+        """A camera framing the strip and the slider row (world coordinates: the strip runs along x) in the
+        window's left 5-65 % (the control panel floats over the right): a visible half-width of 1.7 strip
+        half-widths, looking half a strip half-width right of its centre."""
         half = (N_STOPS / 2) * self.spacing_m
-        return sc.row_view(half, aspect=aspect, fov_rad=fov_rad, centre=(0.3 * half, 0.0, 0.8 * self.spacing_m),
-                           margin=1.5)
+        return sc.row_view(half, aspect=aspect, fov_rad=fov_rad, centre=(0.5 * half, 0.0, 0.8 * self.spacing_m),
+                           margin=1.7)
 
     # ------------------------------------------------------------------ play and PNG
     def toggle_play(self) -> None:
