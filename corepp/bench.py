@@ -26,9 +26,10 @@ import torch
 from tqdm import tqdm
 
 from corepp.accel import native_bf16
-from corepp.complete import STAGES, Completer, CompleterConfig
+from corepp.complete import LOAD_THREADS, STAGES, Completer, CompleterConfig, load_frame
 from corepp.errors import CoreppError
 from corepp.records import Frame
+from corepp.stream import prefetch_batches
 
 PAPER = ("hull", "float32", 1)
 MESH_STAGES = ("decoder", "meshing", "volume")
@@ -54,19 +55,21 @@ class BenchPath:
     batch: int
     label: str = ""
     volume: Literal["mesh", "head"] = "mesh"
+    stream: bool = False  # frames decoded a batch ahead in threads while the current batch computes
 
 
 #: The rows of one ``corepp bench`` run, paper-faithful first.
 DEFAULT_PATHS: tuple[BenchPath, ...] = (
     BenchPath("hull", "float32", 1, "paper-faithful"),
+    BenchPath("hull", "float32", 1, "paper-faithful, streamed", stream=True),
     BenchPath("star", "float32", 1, "exact fast path"),
     BenchPath("star", "bfloat16", 1, "exact fast path"),
-    BenchPath("star", "float32", 16, "batched throughput"),
-    BenchPath("star", "bfloat16", 16, "batched throughput"),
+    BenchPath("star", "float32", 16, "batched throughput", stream=True),
+    BenchPath("star", "bfloat16", 16, "batched throughput", stream=True),
     BenchPath("star", "float32", 1, "volume head", "head"),
     BenchPath("star", "bfloat16", 1, "volume head", "head"),
-    BenchPath("star", "float32", 16, "volume head, batched", "head"),
-    BenchPath("star", "bfloat16", 16, "volume head, batched", "head"),
+    BenchPath("star", "float32", 16, "volume head, batched", "head", stream=True),
+    BenchPath("star", "bfloat16", 16, "volume head, batched", "head", stream=True),
 )
 
 #: Grid meshers for context (``corepp bench --grid-meshers``): CoRe's marching cubes and the adaptive grid.
@@ -105,25 +108,33 @@ def gemm_peak_gflops(dtype: Literal["float32", "bfloat16"], *, rows: int = 8192,
 
 # ------------------------------------------------------------------------------------------------ timing
 def bench_config(frames: list[Frame], truth: dict[str, float], *, meshing: str, dtype: str, batch: int,
-                 volume: str = "mesh", warmup: int = 2, paths: dict | None = None) -> dict:
-    """Per-tuber timings and accuracy of one configuration on ``frames`` (``volumes`` holds each frame's)."""
+                 volume: str = "mesh", warmup: int = 2, paths: dict | None = None, stream: bool = False) -> dict:
+    """Per-tuber timings and accuracy of one configuration on ``frames`` (``volumes`` holds each frame's).
+
+    ``stream``: the frames are decoded a batch ahead (:func:`corepp.stream.prefetch_batches`), as
+    ``corepp evaluate`` and ``corepp predict`` read them; the wall time then includes the overlap, and the
+    ``load`` column is each frame's own decoding time (spent on another core while the networks ran).
+    """
     mode, resolution = MESHERS[meshing]
     config = CompleterConfig(method="corepp", meshing=mode, dtype=dtype, mesh_resolution=resolution,  # type: ignore[arg-type]
                              volume=volume)  # type: ignore[arg-type]
     completer = Completer(config, **(paths or {}))
     completer.complete_batch(frames[: max(warmup, 1)])  # warm caches and kernels, untimed
     per_tuber: list[dict] = []
-    wall = 0.0
-    for i in range(0, len(frames), batch):
-        chunk = frames[i : i + batch]
-        t = time.perf_counter()
-        results = completer.complete_batch(chunk)
-        wall += time.perf_counter() - t
+    t = time.perf_counter()
+    if stream:
+        batches = ((chunk, completer.complete_batch(loaded))
+                   for chunk, loaded in prefetch_batches(frames, load_frame, batch=batch, threads=LOAD_THREADS))
+    else:
+        batches = ((frames[i : i + batch], completer.complete_batch(frames[i : i + batch]))
+                   for i in range(0, len(frames), batch))
+    for chunk, results in batches:
         for f, r in zip(chunk, results):
             per_tuber.append({**{s: r.timings_ms[s] for s in (*STAGES, "total")}, "queries": r.n_queries,
                               "predicted_ml": r.volume_ml if r.ok and r.volume_ml is not None else np.nan,
                               "error": (r.volume_ml - truth[f.tuber_id]) if r.ok and r.volume_ml is not None else np.nan,
                               "ok": r.ok})
+    wall = time.perf_counter() - t  # the bookkeeping above is negligible beside a frame's milliseconds
     df = pd.DataFrame(per_tuber)
     out: dict = {f"{s}_median_ms": float(df[s].median()) for s in (*STAGES, "total")}
     out["mesher_median_ms"] = float(df[list(MESH_STAGES)].sum(axis=1).median())
@@ -148,9 +159,10 @@ def run_bench(frames: list[Frame], truth: dict[str, float], *, paths_to_run: tup
     volumes: list[np.ndarray] = []
     for p in tqdm(paths_to_run, desc="bench", unit="path"):
         stats = bench_config(frames, truth, meshing=p.meshing, dtype=p.dtype, batch=p.batch, volume=p.volume,
-                             paths=paths)
+                             paths=paths, stream=p.stream)
         volumes.append(stats.pop("volumes"))
-        row = {"path": p.label, "meshing": p.meshing, "volume": p.volume, "dtype": p.dtype, "batch": p.batch, **stats}
+        row = {"path": p.label, "meshing": p.meshing, "volume": p.volume, "dtype": p.dtype, "batch": p.batch,
+               "stream": p.stream, **stats}
         if peaks and p.dtype in peaks and p.volume == "mesh":
             row["gemm_peak_gflops"] = peaks[p.dtype]
             row["pct_of_peak"] = 100.0 * stats["decoder_gflops"] / peaks[p.dtype]
@@ -175,10 +187,12 @@ def run_bench(frames: list[Frame], truth: dict[str, float], *, paths_to_run: tup
     return table
 
 
-def _paper_rows(table: pd.DataFrame) -> pd.DataFrame:
+def _paper_rows(table: pd.DataFrame, *, stream: bool = False) -> pd.DataFrame:
     rows = (table.meshing == PAPER[0]) & (table.dtype == PAPER[1]) & (table.batch == PAPER[2])
     if "volume" in table.columns:
         rows &= table["volume"] == "mesh"
+    if "stream" in table.columns:
+        rows &= table["stream"] == stream
     return table[rows]
 
 
@@ -314,7 +328,7 @@ def _positive_int(value: int | None, option: str) -> None:
         raise CoreppError(f"{option} must be a positive integer, got {value}")
 
 
-_COLUMNS = ["path", "meshing", "volume", "dtype", "batch", "load_median_ms", "preprocess_median_ms", "encoder_median_ms", "decoder_median_ms",
+_COLUMNS = ["path", "meshing", "volume", "dtype", "batch", "stream", "load_median_ms", "preprocess_median_ms", "encoder_median_ms", "decoder_median_ms",
             "meshing_median_ms", "mesher_median_ms", "total_median_ms", "total_p90_ms", "wall_ms_per_tuber",
             "tubers_per_s", "queries_per_tuber", "decoder_gflops", "pct_of_peak", "n_failed", "volume_rmse_ml",
             "vs_mesher_rmse_ml", "mesher_speedup", "speedup"]
@@ -414,6 +428,12 @@ def cli_main(argv: list[str]) -> int:
           f"{fastest['dtype']}, batch {fastest['batch']}): "
           f"{fastest['wall_ms_per_tuber']:.1f} ms/tuber, RMSE {fastest['volume_rmse_ml']:.1f} ml")
     print(f"speed-up: {ratio:.2f}x on {threads} threads, {len(frames)} frames")
+    streamed = _paper_rows(table, stream=True)
+    if len(streamed) and bool(fastest.get("stream", False)):
+        ps = streamed.iloc[0]
+        print(f"  of which streaming (the next frames decoded while this batch computes) alone gives the paper path "
+              f"{paper['wall_ms_per_tuber'] / ps['wall_ms_per_tuber']:.2f}x; against the paper path streamed the "
+              f"same way: {ps['wall_ms_per_tuber'] / fastest['wall_ms_per_tuber']:.2f}x")
     native = "native" if native_bf16("cpu") else "emulated (slower than float32 here; dtype=auto picks float32)"
     print(f"bf16 on this CPU: {native}")
     if a.encoder_options:

@@ -158,11 +158,33 @@ class Completion:
 
 
 @dataclass
-class _Input:
+class LoadedFrame:
+    """A frame's decoded images, or why they could not be read (``error``), and the time it took.
+
+    Loading (PNG decoding, ≈36 ms of one core per 1280x720 RGBA + 16-bit depth frame) is done apart from
+    completion so that a stream of frames can decode the next batch while the networks run on this one
+    (:func:`corepp.stream.prefetch_batches`); :meth:`Completer.complete_batch` takes these as they are.
+    """
+
     name: str
     images: FrameImages | None
     intrinsics: Intrinsics | None
     error: str = ""
+    load_ms: float = 0.0
+
+
+def load_frame(item: "Frame | tuple[FrameImages, Intrinsics] | LoadedFrame") -> LoadedFrame:
+    """Read and check one frame's files; a bad file becomes ``error`` (naming it), never an exception."""
+    if isinstance(item, LoadedFrame):
+        return item
+    t = time.perf_counter()
+    if isinstance(item, Frame):
+        try:
+            return LoadedFrame(item.name, item.load(), item.intrinsics, load_ms=(time.perf_counter() - t) * 1000)
+        except CoreppError as err:
+            return LoadedFrame(item.name, None, item.intrinsics, str(err), load_ms=(time.perf_counter() - t) * 1000)
+    images, intrinsics = item
+    return LoadedFrame("", images, intrinsics)
 
 
 class Completer:
@@ -273,28 +295,21 @@ class Completer:
         return res.mesh, volume, timer, res.reason, res.n_queries  # on success: the mesher's notes (warnings)
 
     # ------------------------------------------------------------------ frames
-    @staticmethod
-    def _load(item: Frame | tuple[FrameImages, Intrinsics]) -> _Input:
-        if isinstance(item, Frame):
-            try:
-                return _Input(item.name, item.load(), item.intrinsics)
-            except CoreppError as err:
-                return _Input(item.name, None, item.intrinsics, str(err))
-        images, intrinsics = item
-        return _Input("", images, intrinsics)
-
-    def complete(self, item: Frame | tuple[FrameImages, Intrinsics], *, mesh: bool | None = None) -> Completion:
-        """Complete one frame (a :class:`Frame` or ``(FrameImages, Intrinsics)``); ``mesh`` as in :meth:`complete_batch`."""
+    def complete(self, item: Frame | tuple[FrameImages, Intrinsics] | LoadedFrame, *,
+                 mesh: bool | None = None) -> Completion:
+        """Complete one frame (a :class:`Frame`, ``(FrameImages, Intrinsics)`` or :class:`LoadedFrame`);
+        ``mesh`` as in :meth:`complete_batch`."""
         return self.complete_batch([item], mesh=mesh)[0]
 
-    def complete_batch(self, items: Sequence[Frame | tuple[FrameImages, Intrinsics]], *,
+    def complete_batch(self, items: Sequence[Frame | tuple[FrameImages, Intrinsics] | LoadedFrame], *,
                        mesh: bool | None = None) -> list[Completion]:
         """Complete many frames: the encoder runs once on the whole batch; with ``star`` the mesher solves all
         frames' rays together (one decoder call per solver step, :func:`corepp.meshing.mesh_sdf_batch`);
         with ``volume="head"`` the head answers all frames in one call.
 
         Args:
-            items: Frames, or ``(FrameImages, Intrinsics)`` pairs.
+            items: Frames, ``(FrameImages, Intrinsics)`` pairs, or frames loaded already (:func:`load_frame`;
+                their own load time is reported, e.g. when a stream decoded them ahead).
             mesh: Build meshes; None = :attr:`CompleterConfig.meshes` (with the head: only when asked).
         """
         from corepp.checks import implausible_frame
@@ -302,13 +317,16 @@ class Completer:
 
         method = self.config.method
         t = time.perf_counter()
-        if len(items) > 1 and LOAD_THREADS > 1:
-            with ThreadPoolExecutor(min(LOAD_THREADS, len(items))) as pool:
-                inputs = list(pool.map(self._load, items))
+        to_load = sum(not isinstance(item, LoadedFrame) for item in items)
+        if to_load > 1 and LOAD_THREADS > 1:
+            with ThreadPoolExecutor(min(LOAD_THREADS, to_load)) as pool:
+                inputs = list(pool.map(load_frame, items))
         else:
-            inputs = [self._load(item) for item in items]
-        load_ms = (time.perf_counter() - t) * 1000 / max(1, len(items))
-        results = [Completion(name=inp.name, method=method, timings_ms={"load": load_ms}) for inp in inputs]
+            inputs = [load_frame(item) for item in items]
+        share_ms = (time.perf_counter() - t) * 1000 / max(1, to_load)  # wall time of the threaded reads, shared
+        results = [Completion(name=inp.name, method=method,
+                              timings_ms={"load": inp.load_ms if isinstance(item, LoadedFrame) else share_ms})
+                   for item, inp in zip(items, inputs)]
         pre = [None] * len(inputs)
         for i, inp in enumerate(inputs):
             if inp.error:

@@ -33,10 +33,11 @@ from tqdm import tqdm
 
 from corepp.accel import resolve_dtype
 from corepp.checks import ArgumentParser, check_output_dir, non_negative_int, positive_int
-from corepp.complete import METHODS, STAGES, Completer, CompleterConfig
+from corepp.complete import LOAD_THREADS, METHODS, STAGES, Completer, CompleterConfig, Completion, LoadedFrame, load_frame
 from corepp.errors import CoreppError
 from corepp.models import default_device
 from corepp.records import Frame, Tuber
+from corepp.stream import prefetch_batches
 
 # The paper's 13 horizontal image bands (vertical pixel position of the tuber's centre) and size classes.
 BAND_EDGES_PX: tuple[int, ...] = (0, 100, 150, 200, 250, 300, 350, 400, 450, 500, 550, 600, 650, 720)
@@ -87,6 +88,9 @@ class EvaluateConfig:
         belt_depth_mm: Belt depth for belt-relative normalisation where frames show no belt (None = estimated).
         volume: ``mesh`` or ``head`` (the volume head; meshes are still built for Chamfer/F-score, and each row
             keeps both ``volume_head_ml`` and ``volume_mesh_ml``).
+        batch: Frames completed together (encoder batched, the ``star`` rays of all of them solved in one
+            decoder call per step); the next batch is decoded while one runs. Rows depend on it only in float
+            rounding (batched GEMMs; ~1e-4 ml).
     """
 
     methods: tuple[str, ...] = ("corepp", "core", "linear")
@@ -101,10 +105,11 @@ class EvaluateConfig:
     workers: int = 1
     belt_depth_mm: float | None = None
     volume: str = "mesh"
+    batch: int = 8
 
     def __post_init__(self) -> None:
         # Checked here, not only by the CLI: chamfer_points=0 used to fail every row's metrics one by one.
-        at_least = {"chamfer_points": 1, "reconstruct_iterations": 1, "reconstruct_points": 1, "workers": 1,
+        at_least = {"chamfer_points": 1, "reconstruct_iterations": 1, "reconstruct_points": 1, "workers": 1, "batch": 1,
                     "deepsdf_frames_per_tuber": 0, "deepsdf_max_tubers": 0}
         for name, low in at_least.items():
             value = getattr(self, name)
@@ -142,24 +147,37 @@ class _Evaluator:
             self._gt_points[tuber.tuber_id] = tuber.load_gt_points()
         return self._gt_points[tuber.tuber_id]
 
-    def rows(self, frame: Frame, tuber: Tuber, methods: Iterable[str]) -> list[dict]:
+    def rows(self, jobs: Sequence[_Job], loaded: Sequence[LoadedFrame], tubers: dict[str, Tuber]) -> list[dict]:
+        """The rows of a batch of frames (each read once, :func:`corepp.complete.load_frame`), frame by frame
+        and in each frame its methods' order. Each method completes the whole batch in one
+        :meth:`Completer.complete_batch` (encoder batched, ``star`` rays of all frames solved together)."""
         from corepp.metrics import surface_metrics
 
+        done: dict[tuple[int, str], Completion] = {}
+        for method in self.config.methods:
+            idx = [i for i, job in enumerate(jobs) if method in job.methods]
+            if idx:
+                for i, r in zip(idx, self.completers[method].complete_batch([loaded[i] for i in idx])):
+                    done[i, method] = r
         out = []
-        for method in methods:
-            r = self.completers[method].complete(frame)
-            row = {"frame": frame.name, "method": method, "status": r.status, "reason": r.reason,
-                   "volume_ml": r.volume_ml, "volume_mesh_ml": r.volume_mesh_ml, "volume_head_ml": r.volume_head_ml,
-                   "n_queries": r.n_queries}
-            row.update({f"{s}_ms": r.timings_ms.get(s, 0.0) for s in (*STAGES, "total")})
-            if r.ok and r.mesh is not None:
-                try:
-                    sm = surface_metrics(r.mesh, self.gt_points(tuber), n_pred_points=self.config.chamfer_points,
-                                         threshold_mm=self.config.threshold_mm, seed=0)
-                    row.update(chamfer_mm=sm.chamfer_mm, precision=sm.precision, recall=sm.recall, fscore=sm.fscore)
-                except CoreppError as err:
-                    row["reason"] = (row["reason"] + "; " if row["reason"] else "") + f"metrics: {err}"
-            out.append(row)
+        for i, job in enumerate(jobs):
+            frame = job.frame
+            for method in job.methods:
+                r = done[i, method]
+                row = {"frame": frame.name, "method": method, "status": r.status, "reason": r.reason,
+                       "volume_ml": r.volume_ml, "volume_mesh_ml": r.volume_mesh_ml,
+                       "volume_head_ml": r.volume_head_ml, "n_queries": r.n_queries}
+                row.update({f"{s}_ms": r.timings_ms.get(s, 0.0) for s in (*STAGES, "total")})
+                if r.ok and r.mesh is not None:
+                    try:
+                        sm = surface_metrics(r.mesh, self.gt_points(tubers[frame.tuber_id]),
+                                             n_pred_points=self.config.chamfer_points,
+                                             threshold_mm=self.config.threshold_mm, seed=0)
+                        row.update(chamfer_mm=sm.chamfer_mm, precision=sm.precision, recall=sm.recall,
+                                   fscore=sm.fscore)
+                    except CoreppError as err:
+                        row["reason"] = (row["reason"] + "; " if row["reason"] else "") + f"metrics: {err}"
+                out.append(row)
         return out
 
 
@@ -178,9 +196,9 @@ def _init_worker(config: EvaluateConfig, paths: dict, tubers: dict[str, Tuber]) 
     _WORKER_TUBERS = tubers
 
 
-def _run_job(job: _Job) -> list[dict]:
+def _run_jobs(jobs: list[_Job]) -> list[dict]:
     assert _WORKER is not None
-    return _WORKER.rows(job.frame, _WORKER_TUBERS[job.frame.tuber_id], job.methods)
+    return _WORKER.rows(jobs, [load_frame(job.frame) for job in jobs], _WORKER_TUBERS)
 
 
 def _deepsdf_frames(frames: Sequence[Frame], per_tuber: int, image_height: int, max_tubers: int = 0) -> set[str]:
@@ -264,24 +282,29 @@ def evaluate(
     bar = tqdm(total=len(jobs), desc="evaluating", unit="frame", disable=not progress)
     try:
         with rows_path.open("a") as sink:
-            def emit(rows: list[dict]) -> None:
-                # One write per frame: an interrupt lands between frames, never inside a row.
+            def emit(rows: list[dict], n_frames: int) -> None:
+                # One write per batch of whole frames: an interrupt lands between frames, never inside a row.
                 sink.write("".join(json.dumps(row) + "\n" for row in rows))
                 sink.flush()
                 done.extend(rows)
-                bar.update(1)
+                bar.update(n_frames)
 
             if config.workers > 1 and len(jobs) > 1:
                 import multiprocessing as mp
 
+                # Batches small enough that every worker gets several.
+                size = max(1, min(config.batch, len(jobs) // (2 * config.workers)))
+                chunks = [jobs[i : i + size] for i in range(0, len(jobs), size)]
                 ctx = mp.get_context("spawn")
                 with ctx.Pool(config.workers, initializer=_init_worker, initargs=(config, paths, tuber_by_id)) as pool:
-                    for rows in pool.imap(_run_job, jobs, chunksize=1):
-                        emit(rows)
+                    for chunk, rows in zip(chunks, pool.imap(_run_jobs, chunks, chunksize=1)):
+                        emit(rows, len(chunk))
             elif jobs:
                 ev = _Evaluator(config, paths)
-                for job in jobs:
-                    emit(ev.rows(job.frame, tuber_by_id[job.frame.tuber_id], job.methods))
+                # Each frame is read once for all methods, and the next batch is decoded while this one runs.
+                for chunk, loaded in prefetch_batches(jobs, lambda job: load_frame(job.frame), batch=config.batch,
+                                                      threads=LOAD_THREADS):
+                    emit(ev.rows(chunk, loaded, tuber_by_id), len(chunk))
     finally:
         bar.close()
     shape = {t.tuber_id: tuber_shape_factors(t) for t in tubers}
@@ -293,8 +316,9 @@ def evaluate(
 
 
 CONFIG_JSON = "config.json"
-# Settings that do not change a row: the methods (rows are per method) and the number of workers.
-_RESUME_IGNORES = ("methods", "workers")
+# Settings that do not change a row: the methods (rows are per method), the number of workers and the batch
+# size (batched GEMMs may round differently in the last float32 bits, nothing more).
+_RESUME_IGNORES = ("methods", "workers", "batch")
 
 
 def weights_identity(methods: Sequence[str], model_paths: dict) -> dict[str, dict[str, str]]:
@@ -540,6 +564,8 @@ def cli_main(argv: list[str]) -> int:
     p.add_argument("--reconstruct-iterations", type=positive_int, default=EvaluateConfig.reconstruct_iterations)
     p.add_argument("--reconstruct-points", type=positive_int, default=EvaluateConfig.reconstruct_points)
     p.add_argument("--workers", type=positive_int, default=EvaluateConfig.workers)
+    p.add_argument("--batch", type=positive_int, default=EvaluateConfig.batch,
+                   help="frames completed together (the next batch is decoded meanwhile)")
     p.add_argument("--belt-depth-mm", type=float, default=None,
                    help="belt depth for belt-relative depth normalisation where frames show no belt (default: estimated)")
     p.add_argument("--tubers", type=non_negative_int, default=0, help="evaluate only the first N tubers (0 = all)")
@@ -553,7 +579,7 @@ def cli_main(argv: list[str]) -> int:
                             dtype=a.dtype, chamfer_points=a.chamfer_points,
                             deepsdf_frames_per_tuber=a.deepsdf_frames_per_tuber, deepsdf_max_tubers=a.deepsdf_max_tubers,
                             reconstruct_iterations=a.reconstruct_iterations, reconstruct_points=a.reconstruct_points,
-                            workers=a.workers, belt_depth_mm=a.belt_depth_mm, volume=a.volume)
+                            workers=a.workers, batch=a.batch, belt_depth_mm=a.belt_depth_mm, volume=a.volume)
     # Every evaluated tuber needs its mesh, GT points and mesh volume: one error lists all that lack them.
     tubers = open_dataset(a.data).tubers(split=a.split, require_ground_truth=True)
     if a.tubers:

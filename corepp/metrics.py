@@ -162,8 +162,10 @@ def nearest_distances_m(pred_points_m: np.ndarray, gt_points_m: np.ndarray) -> t
     """
     pred = _as_points(pred_points_m, "predicted points")
     gt = _as_points(gt_points_m, "ground-truth points")
-    pred_to_gt, _ = cKDTree(gt).query(pred, k=1, workers=-1)
-    gt_to_pred, _ = cKDTree(pred).query(gt, k=1, workers=-1)
+    # Unbalanced trees (sliding-midpoint splits) build twice as fast on 1M surface samples; the distances
+    # are the same, exact nearest neighbours either way.
+    pred_to_gt, _ = cKDTree(gt, balanced_tree=False).query(pred, k=1, workers=-1)
+    gt_to_pred, _ = cKDTree(pred, balanced_tree=False).query(gt, k=1, workers=-1)
     return np.asarray(pred_to_gt), np.asarray(gt_to_pred)
 
 

@@ -131,3 +131,29 @@ def test_star_batch_equals_frame_by_frame_and_mesher_notes_become_warnings(corep
         for r in results:
             if r.ok:
                 assert any("doubtful" in w for w in r.warnings) and "doubtful" in r.reason
+
+
+def test_frames_loaded_ahead_complete_as_frames_do(corepp_completer, frames, tmp_path):
+    """A stream decodes frames ahead (load_frame); the completer must treat them exactly like frames,
+    including a file that cannot be read, which stays a failed row naming the file."""
+    import shutil
+
+    from corepp.complete import load_frame
+    from corepp.data import open_dataset
+
+    direct = corepp_completer.complete_batch(frames[:2])
+    loaded = [load_frame(f) for f in frames[:2]]
+    assert all(x.load_ms > 0 and x.error == "" for x in loaded)
+    ahead = corepp_completer.complete_batch(loaded)
+    for a, b, x in zip(direct, ahead, loaded):
+        assert (a.name, a.status, a.volume_ml) == (b.name, b.status, b.volume_ml)
+        assert b.timings_ms["load"] == x.load_ms  # its own decoding time, not the batch's wall share
+
+    root = tmp_path / "data"
+    shutil.copytree(frames[0].rgb_path.parents[3], root)
+    bad = open_dataset(root).frames(split="test")[0]
+    bad.depth_path.write_bytes(b"\x89PNG\r\n\x1a\n truncated")
+    x = load_frame(bad)
+    assert x.images is None and bad.depth_path.name in x.error
+    r = corepp_completer.complete_batch([x])[0]
+    assert r.status == "failed" and bad.depth_path.name in r.reason

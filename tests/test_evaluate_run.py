@@ -46,13 +46,13 @@ def test_evaluate_records_failures_and_resumes(tiny_assets, broken_copy, tmp_pat
     assert pd.read_parquet(out / "frames.parquet").shape == table.shape
 
     calls = {"n": 0}
-    real = complete.Completer.complete
+    real = complete.Completer.complete_batch
 
-    def counting(self, item):
-        calls["n"] += 1
-        return real(self, item)
+    def counting(self, items, **kwargs):
+        calls["n"] += len(items)
+        return real(self, items, **kwargs)
 
-    monkeypatch.setattr(complete.Completer, "complete", counting)
+    monkeypatch.setattr(complete.Completer, "complete_batch", counting)
     again = evaluate(tubers, out, config=config, model_paths=_paths(tiny_assets), progress=False)
     assert calls["n"] == 0  # every (frame, method) row was reused
     pd.testing.assert_frame_equal(again, table)
