@@ -434,6 +434,11 @@ def cli_main(argv: list[str]) -> int:
         print(f"  of which streaming (the next frames decoded while this batch computes) alone gives the paper path "
               f"{paper['wall_ms_per_tuber'] / ps['wall_ms_per_tuber']:.2f}x; against the paper path streamed the "
               f"same way: {ps['wall_ms_per_tuber'] / fastest['wall_ms_per_tuber']:.2f}x")
+    if native_bf16("cpu"):  # what a CPU without native bf16 gets: the float32 rows only
+        _, fastest32, ratio32 = compare(table[table["dtype"] == "float32"].reset_index(drop=True))
+        print(f"float32 only (as on a CPU without native bf16): {fastest32['path']} ({fastest32['meshing']}, volume "
+              f"from {fastest32['volume']}, batch {fastest32['batch']}) {fastest32['wall_ms_per_tuber']:.1f} ms/tuber, "
+              f"{ratio32:.2f}x")
     native = "native" if native_bf16("cpu") else "emulated (slower than float32 here; dtype=auto picks float32)"
     print(f"bf16 on this CPU: {native}")
     if a.encoder_options:

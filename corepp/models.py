@@ -133,7 +133,16 @@ class _ConvEncoder(nn.Module):
             raise CoreppError(
                 f"encoder input must be [B, 4, {INPUT_SIZE_PX}, {INPUT_SIZE_PX}], got {list(images.shape)}"
             )
-        return self.head(torch.flatten(self.features(images), 1))
+        if torch.is_grad_enabled():
+            return self.head(torch.flatten(self.features(images), 1))
+        # Inference: every block as Conv → MaxPool → LeakyReLU (in place). LeakyReLU is monotonic, so
+        # it commutes with the max of a pool bit for bit; applied after the stride-2 pool it touches a
+        # quarter of the values (CoRe++'s activation was 20 % of its encoder time in float32).
+        x = images
+        for conv, second, third in self.features:  # type: ignore[misc]
+            pool, act = (second, third) if isinstance(second, nn.MaxPool2d) else (third, second)
+            x = torch.nn.functional.leaky_relu(pool(conv(x)), act.negative_slope, inplace=True)
+        return self.head(torch.flatten(x, 1))
 
 
 class CoReppEncoder(_ConvEncoder):

@@ -212,3 +212,19 @@ def test_sdf_checks_its_inputs() -> None:
         dec.sdf(torch.zeros(2, 8), torch.zeros(4, 3))
     with pytest.raises(CoreppError):
         dec.sdf(torch.zeros(1, 8), torch.zeros(4, 3), dtype="float16")  # type: ignore[arg-type]
+
+
+@pytest.mark.parametrize("arch", ["corepp", "core"])
+def test_inference_block_order_gives_the_trained_networks_output(arch):
+    """Inference runs each block as Conv → MaxPool → LeakyReLU (the activation on a quarter of the values);
+    it must give exactly what the trained block order gives."""
+    from corepp.models import CoReEncoder, CoReppEncoder
+
+    torch.manual_seed(0)
+    enc = (CoReppEncoder if arch == "corepp" else CoReEncoder)(32).eval()
+    x = torch.rand(2, 4, 304, 304) - 0.3  # negative inputs too, so the activation's slope matters
+    with torch.enable_grad():
+        trained_order = enc(x).detach()
+    with torch.inference_mode():
+        fast = enc(x)
+    assert torch.equal(fast, trained_order)
