@@ -70,8 +70,7 @@ class LatentTab:
         self.last_render: np.ndarray | None = None  # the strip as the browser rendered it (tests check it)
         self._endpoints: tuple[str, str] | None = None
         self._lock = threading.RLock()
-        self._stop_play = threading.Event()
-        self._player: threading.Thread | None = None
+        self.sweep = Sweep(self.t_slider, self.play_button)
         self.worker = LatestWorker(self._show, name=f"latent-{getattr(client, 'client_id', '?')}")
         for handle in (self.end_a, self.end_b, self.t_slider):
             handle.on_update(lambda _: self.request())
@@ -81,7 +80,7 @@ class LatentTab:
         self.save_png.on_click(lambda _: self.save_strip_png())
 
     def close(self) -> None:
-        self._stop_play.set()
+        self.sweep.stop()
         self.worker.close(join_timeout_s=10.0)
 
     def request(self, t: float | None = None) -> None:
@@ -178,30 +177,10 @@ class LatentTab:
     # ------------------------------------------------------------------ play and PNG
     def toggle_play(self) -> None:
         """Sweep t from 0 to 1 (a second click stops)."""
-        with self._lock:
-            if self._player is not None and self._player.is_alive():
-                self._stop_play.set()
-                return
-            self._stop_play.clear()
-            self._player = threading.Thread(target=self._play, name="latent-play", daemon=True)
-            self._player.start()
-
-    def _play(self) -> None:
-        self.play_button.label = "Stop"
-        try:
-            for t in np.linspace(0.0, 1.0, int(round(1 / PLAY_STEP)) + 1):
-                if self._stop_play.is_set():
-                    break
-                self.t_slider.value = round(float(t), 2)
-                time.sleep(PLAY_INTERVAL_S)
-        finally:
-            self.play_button.label = "Play"
+        self.sweep.toggle()
 
     def wait_play(self, timeout_s: float = 60.0) -> bool:
-        player = self._player
-        if player is not None:
-            player.join(timeout_s)
-        return player is None or not player.is_alive()
+        return self.sweep.wait(timeout_s)
 
     def save_strip_png(self) -> None:
         """Render the strip alone in this client's browser and offer it as a PNG download."""
@@ -231,6 +210,46 @@ class LatentTab:
         name = f"latent_strip_{a}_to_{b}.png"
         self.client.send_file_download(name, data)
         self.last_download = (name, len(data))
+
+
+class Sweep:
+    """Moves a slider from 0 to 1 in steps of :data:`PLAY_STEP` on a thread (the slider's own callback does the
+    drawing); the button reads "Stop" while it runs."""
+
+    def __init__(self, slider: Any, button: Any) -> None:
+        self.slider, self.button = slider, button
+        self._stop = threading.Event()
+        self._lock = threading.Lock()
+        self._thread: threading.Thread | None = None
+
+    def toggle(self) -> None:
+        with self._lock:
+            if self._thread is not None and self._thread.is_alive():
+                self._stop.set()
+                return
+            self._stop.clear()
+            self._thread = threading.Thread(target=self._run, name="latent-play", daemon=True)
+            self._thread.start()
+
+    def stop(self) -> None:
+        self._stop.set()
+
+    def wait(self, timeout_s: float) -> bool:
+        thread = self._thread
+        if thread is not None:
+            thread.join(timeout_s)
+        return thread is None or not thread.is_alive()
+
+    def _run(self) -> None:
+        self.button.label = "Stop"
+        try:
+            for t in np.linspace(0.0, 1.0, int(round(1 / PLAY_STEP)) + 1):
+                if self._stop.is_set():
+                    break
+                self.slider.value = round(float(t), 2)
+                time.sleep(PLAY_INTERVAL_S)
+        finally:
+            self.button.label = "Play"
 
 
 def _extremes(state: Any) -> tuple[str, str]:
