@@ -1,4 +1,8 @@
-"""The latent line between two tubers (the paper's interpolation figure), meshed and cached for all clients.
+"""The latent line between two tubers, meshed and cached for all clients.
+
+The paper (sections "Experiments" and "The effect of the latent size on the 3D shape completion result",
+with its figure of the seven interpolated shapes per latent size) interpolates between the latents of the
+smallest and the largest test tuber: a smooth build-up in size and shape means a well-structured latent space.
 
 The endpoints are the CoRe++ encoder's latents of each tuber's most central frame: the ground-truth latents
 of test tubers are not on disk (only training shapes have optimised latents). Meshes are cached by position

@@ -1,6 +1,7 @@
 """The Latent tab and its 3D scene: the latent line between two tubers, for stakeholders.
 
-- **The 7 stops** (the paper's interpolation figure): the shapes at t = 0, 1/6, ..., 1 side by side in a row,
+- **The 7 stops** (the paper's latent-space interpolation figure, section "The effect of the latent size on
+  the 3D shape completion result"): the shapes at t = 0, 1/6, ..., 1 side by side in a row,
   each labelled with its volume, between the smallest and the largest tuber by default.
 - **The slider**: any t, one shape above the row between the two endpoints' ground truths; it is updated
   while dragging (latest value wins) and **Play** sweeps it from 0 to 1.
