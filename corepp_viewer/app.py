@@ -65,7 +65,7 @@ class ViewerApp:
             return roots[0]
         return None
 
-    def start(self) -> "ViewerApp":
+    def start(self) -> ViewerApp:
         """Bind and serve now; load the data and evaluate in the background.
 
         Raises:

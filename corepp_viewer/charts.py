@@ -7,7 +7,8 @@ method), so a chart shows exactly the numbers of the rows it was made from.
 from __future__ import annotations
 
 import math
-from typing import Any, Sequence
+from collections.abc import Sequence
+from typing import Any
 
 import pandas as pd
 import plotly.graph_objects as go

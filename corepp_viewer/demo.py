@@ -12,9 +12,9 @@ import json
 import os
 import shutil
 import threading
+from collections.abc import Callable
 from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import Callable
 
 from corepp import __version__, layout, weights
 from corepp.errors import CoreppError

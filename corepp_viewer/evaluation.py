@@ -76,7 +76,7 @@ class EvaluationJob:
         proc: The child process (None before it starts).
     """
 
-    def __init__(self, state: "SharedState") -> None:
+    def __init__(self, state: SharedState) -> None:
         self.state = state
         self.proc: subprocess.Popen | None = None
         self._closing = False

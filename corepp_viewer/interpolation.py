@@ -13,8 +13,8 @@ the line is prefilled.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Callable
 
 import numpy as np
 import trimesh
@@ -82,7 +82,7 @@ class Interpolation:
 
     def shape_at(self, a: str, b: str, t: float) -> LatentShape:
         """The shape at ``t`` (clipped to 0..1, rounded to 1/600) between tubers ``a`` and ``b``."""
-        units = int(round(float(np.clip(t, 0, 1)) * T_UNITS))
+        units = round(float(np.clip(t, 0, 1)) * T_UNITS)
 
         def compute() -> LatentShape:
             za, zb = self.latent_of(self.tuber(a)), self.latent_of(self.tuber(b))

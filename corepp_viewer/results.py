@@ -17,10 +17,11 @@ from __future__ import annotations
 
 import json
 import math
+from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 from functools import cached_property
 from pathlib import Path
-from typing import Any, Iterable, Literal, Sequence
+from typing import Any, Literal
 
 import numpy as np
 import pandas as pd
@@ -92,7 +93,7 @@ class ResultsTable:
 
     @classmethod
     def from_rows(cls, rows: Iterable[dict[str, Any]] | pd.DataFrame, frames: pd.DataFrame, *,
-                  kind: Kind = "evaluation", tuber_volumes: pd.DataFrame | None = None) -> "ResultsTable | None":
+                  kind: Kind = "evaluation", tuber_volumes: pd.DataFrame | None = None) -> ResultsTable | None:
         """The table of ``rows`` on the frames of ``frames`` (rows of other frames are left out; the last row
         of a (frame, method) pair wins, as in a resumed run). None when no row is left."""
         raw = rows.copy() if isinstance(rows, pd.DataFrame) else pd.DataFrame.from_records(list(rows))

@@ -27,7 +27,8 @@ def save_screenshot(out: Path, *, data: Path | None = None, tab: str | None = No
                     height_px: int = 760, timeout_s: float = 600.0) -> Path:
     """Serve the viewer on ``data`` (None = the demo), wait for the first frame (and tab ``tab``), and write
     ``out`` (PNG)."""
-    from playwright.sync_api import sync_playwright  # optional extra (the test extra installs it)
+    # playwright is an optional extra (the test extra installs it): imported only when a screenshot is made.
+    from playwright.sync_api import sync_playwright
 
     app = ViewerApp(ViewerConfig(data=data, port=0, evaluate=False)).start()
     try:

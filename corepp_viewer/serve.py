@@ -25,13 +25,14 @@ import logging
 import re
 import socket
 import threading
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Any, Callable
+from typing import Any
 from urllib.parse import unquote
 
 import viser
 import websockets.asyncio.server as ws_server
-import websockets.http11 as http11
+from websockets import http11
 from websockets.datastructures import Headers
 from websockets.http11 import Response
 

@@ -24,13 +24,13 @@ import pandas as pd
 from corepp.data import Dataset
 from corepp.errors import CoreppError
 from corepp.records import Tuber
+from corepp_viewer import results as rs
 from corepp_viewer.config import ViewerConfig
 from corepp_viewer.evaluation import EvaluationJob
 from corepp_viewer.events import EventBus, Progress
 from corepp_viewer.frames import FrameCache
 from corepp_viewer.interpolation import Interpolation
 from corepp_viewer.registry import ModelRegistry
-from corepp_viewer import results as rs
 
 
 class SharedState:

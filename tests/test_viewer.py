@@ -496,8 +496,9 @@ def test_two_clients_keep_their_own_selection(app, session):
 
 
 def test_failed_model_shows_reason_not_crash(viewer_data, tmp_path, monkeypatch):
-    from corepp_viewer.app import ViewerApp, ViewerConfig
     from viewer_helpers import session_for
+
+    from corepp_viewer.app import ViewerApp, ViewerConfig
 
     monkeypatch.setenv("COREPP_ASSETS", str(tmp_path / "no_weights"))
     application = ViewerApp(ViewerConfig(data=viewer_data, results=tmp_path / "r", port=0, evaluate=False)).start()

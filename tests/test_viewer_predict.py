@@ -10,13 +10,12 @@ from __future__ import annotations
 
 import shutil
 
-import pytest
-
-from corepp import layout
-from corepp.data import open_dataset
 from test_viewer import viewer_assets, viewer_data  # noqa: F401  (session fixtures)
 from test_viewer_results import _predict_output
 from viewer_helpers import session_for
+
+from corepp import layout
+from corepp.data import open_dataset
 
 GT_WORDS = ("ground truth", "true ml", "error ml", "Chamfer", "F-score", "|err|", "true volume")
 

@@ -11,13 +11,13 @@ import math
 import numpy as np
 import pandas as pd
 import pytest
+from test_viewer import viewer_data  # noqa: F401  (session fixture)
+from viewer_helpers import fake_rows
 
 from corepp.data import open_dataset
 from corepp.evaluate import frame_table, summary_tables
 from corepp_viewer import results as rs
 from corepp_viewer.config import ViewerConfig, build_parser, parse_args
-from test_viewer import viewer_data  # noqa: F401  (session fixture)
-from viewer_helpers import fake_rows
 
 
 @pytest.fixture(scope="module")

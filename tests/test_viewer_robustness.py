@@ -12,12 +12,10 @@ from __future__ import annotations
 import contextlib
 import json
 import socket
-import sys
 import time
 from pathlib import Path
 
 import pytest
-
 from test_viewer import viewer_assets, viewer_data  # noqa: F401  (session fixtures)
 from viewer_helpers import fake_evaluator, fake_rows, session_for
 

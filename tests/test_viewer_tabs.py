@@ -9,9 +9,11 @@ import dataclasses
 import math
 
 import numpy as np
-import pandas as pd
 import pytest
 import trimesh
+from test_viewer import viewer_data  # noqa: F401  (session fixture)
+from test_viewer_results import _predict_output, _rows
+from viewer_helpers import HeadlessClient
 
 from corepp.data import open_dataset
 from corepp.errors import CoreppError
@@ -29,9 +31,6 @@ from corepp_viewer.tabs.frame import FrameTab
 from corepp_viewer.tabs.latent import LatentTab
 from corepp_viewer.tabs.regions import RegionsTab
 from corepp_viewer.tabs.tubers import TubersTab
-from test_viewer import viewer_data  # noqa: F401  (session fixture)
-from test_viewer_results import _predict_output, _rows
-from viewer_helpers import HeadlessClient
 
 
 @pytest.fixture(scope="module")

@@ -12,7 +12,8 @@ it shows the chosen tab's folder and hides the others, and the session shows tha
 
 from __future__ import annotations
 
-from typing import Any, Callable, Sequence
+from collections.abc import Callable, Sequence
+from typing import Any
 
 TAB_NAMES: tuple[str, ...] = ("Tubers", "Frame", "Comparison", "Latent", "Regions")
 LATENT_TABS = frozenset({"Latent"})  # tabs whose 3D view is the latent line; the others show the comparison

@@ -8,7 +8,8 @@ pose when it has one, else registered to the CoRe++ completion (so it comes with
 
 from __future__ import annotations
 
-from typing import Any, Callable
+from collections.abc import Callable
+from typing import Any
 
 import numpy as np
 

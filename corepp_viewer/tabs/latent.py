@@ -14,7 +14,8 @@ from __future__ import annotations
 import threading
 import time
 from collections import deque
-from typing import Any, Callable
+from collections.abc import Callable
+from typing import Any
 
 import numpy as np
 
@@ -244,7 +245,7 @@ class Sweep:
     def _run(self) -> None:
         self.button.label = "Stop"
         try:
-            for t in np.linspace(0.0, 1.0, int(round(1 / PLAY_STEP)) + 1):
+            for t in np.linspace(0.0, 1.0, round(1 / PLAY_STEP) + 1):
                 if self._stop.is_set():
                     break
                 self.slider.value = round(float(t), 2)
