@@ -15,7 +15,9 @@ The bench measures; it asserts nothing.
 from __future__ import annotations
 
 import argparse
+import copy
 import time
+import warnings
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable, Literal
@@ -25,10 +27,16 @@ import pandas as pd
 import torch
 from tqdm import tqdm
 
+from corepp import weights
 from corepp.accel import native_bf16
 from corepp.complete import STAGES, Completer, CompleterConfig
+from corepp.data import load_partial_cloud, open_dataset
 from corepp.errors import CoreppError
+from corepp.preprocess import preprocess_frame
 from corepp.records import Frame
+from corepp.train.cloud_fit import decode_fit, fit_partial_cloud, shipped_latent_prior
+from corepp.train.config import ReconstructConfig
+from corepp.train.reconstruct import reconstruct_from_partial
 
 PAPER = ("hull", "float32", 1)
 MESH_STAGES = ("decoder", "meshing", "volume")
@@ -205,8 +213,6 @@ def encoder_variants(encoder: torch.nn.Module, example: torch.Tensor) -> dict[st
     AMX, more than doubles the convolution throughput. ``torch.compile`` was tried outside the bench (its
     compile time, minutes here, does not fit a short run).
     """
-    import copy
-
     encoder = copy.deepcopy(encoder).eval().to(memory_format=torch.contiguous_format)  # NCHW, as trained
     base = copy.deepcopy(encoder)
     cl = copy.deepcopy(encoder).to(memory_format=torch.channels_last)
@@ -219,8 +225,6 @@ def encoder_variants(encoder: torch.nn.Module, example: torch.Tensor) -> dict[st
 
     with torch.inference_mode():
         frozen = torch.jit.freeze(torch.jit.trace(copy.deepcopy(encoder).eval(), example[:1], check_trace=False))
-    import warnings
-
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")  # the eager quantisation API's deprecation notice
         int8 = torch.ao.quantization.quantize_dynamic(copy.deepcopy(encoder).eval(), {torch.nn.Linear}, dtype=torch.qint8)
@@ -263,30 +267,18 @@ def bench_cloud_fits(tubers, *, n_clouds: int, paper: bool = False, paths: dict 
     """``corepp complete-cloud`` on the partial clouds of ``n_clouds`` tubers with known volume (one frame each):
     the fast fit (:mod:`corepp.train.cloud_fit`) and, with ``paper``, the paper's 800-iteration fit (~20 min
     per cloud on a 2-core CPU). Both mesh with ``adaptive`` (complete-cloud's default); one row per cloud."""
-    from corepp import weights
-    from corepp.complete import decoder_clamp_m
-    from corepp.data import load_partial_cloud
-    from corepp.meshing import MeshingConfig, QueryCube, mesh_sdf
-    from corepp.metrics import mesh_volume_ml
-    from corepp.models import decoder_sdf
-    from corepp.train.cloud_fit import fit_partial_cloud, shipped_latent_prior
-    from corepp.train.config import ReconstructConfig
-    from corepp.train.reconstruct import reconstruct_from_partial
-
     paths = paths or {}
     decoder, manifest = weights.load_model(paths.get("decoder_path") or weights.default_paths()["decoder"],
                                            expect_architecture="deepsdf-decoder")
-    cube = QueryCube.from_dict(manifest["query_cube"])
-    meshing = MeshingConfig.for_learned_sdf("adaptive", clamp_m=decoder_clamp_m(manifest))
     prior = shipped_latent_prior(manifest, paths.get("volume_head_path"))
     with_clouds = [t for t in tubers if any(f.pcd_path is not None and f.pcd_path.is_file() for f in t.frames)]
     if not with_clouds:
         raise CoreppError("no tuber of this split has partial clouds (<id>_pcd_NNN.ply)")
     chosen = [with_clouds[i] for i in np.unique(np.linspace(0, len(with_clouds) - 1, min(n_clouds, len(with_clouds))).astype(int))]
 
-    def volume(latent: np.ndarray) -> float:
-        res = mesh_sdf(lambda q: decoder_sdf(decoder, latent, q), cube=cube, config=meshing)
-        return mesh_volume_ml(res.mesh) if res.mesh is not None else float("nan")
+    def volume(fit) -> float:  # complete-cloud's decode of the fit (adaptive mesher); NaN where it fails
+        decoded = decode_fit(decoder, manifest, fit)
+        return decoded.volume_ml if decoded.ok else float("nan")
 
     rows = []
     for k, t in enumerate(tqdm(chosen, desc="clouds", unit="cloud")):
@@ -296,11 +288,11 @@ def bench_cloud_fits(tubers, *, n_clouds: int, paper: bool = False, paths: dict 
         row = {"cloud": f.pcd_path.name, "points": len(pts), "true_ml": t.volume_ml}
         start = time.perf_counter()
         fast = fit_partial_cloud(decoder, pts, latent_prior=prior)
-        row.update(fast_s=time.perf_counter() - start, fast_iterations=fast.iterations, fast_ml=volume(fast.latent))
+        row.update(fast_s=time.perf_counter() - start, fast_iterations=fast.iterations, fast_ml=volume(fast))
         if paper:
             start = time.perf_counter()
             old = reconstruct_from_partial(decoder, pts, config=ReconstructConfig(iterations=800, lr_decay_at=400))
-            row.update(paper_s=time.perf_counter() - start, paper_ml=volume(old.latent))
+            row.update(paper_s=time.perf_counter() - start, paper_ml=volume(old))
         rows.append(row)
     table = pd.DataFrame(rows)
     for col in ("fast", "paper"):
@@ -322,8 +314,6 @@ _COLUMNS = ["path", "meshing", "volume", "dtype", "batch", "load_median_ms", "pr
 
 def _print_encoder_options(frames: list[Frame], paths: dict) -> None:
     completer = Completer(CompleterConfig(method="corepp", volume="mesh", build_mesh=False))
-    from corepp.preprocess import preprocess_frame
-
     images = []
     for f in frames:
         img = f.load()
@@ -336,8 +326,6 @@ def _print_encoder_options(frames: list[Frame], paths: dict) -> None:
 
 def cli_main(argv: list[str]) -> int:
     """``corepp bench --data DIR [--frames N] [--threads N]``: one table, paper-faithful vs the fast paths."""
-    from corepp.data import open_dataset
-
     p = argparse.ArgumentParser(prog="corepp bench", description=cli_main.__doc__)
     p.add_argument("--data", type=Path, required=True, help="a dataset (e.g. a synthetic test set)")
     p.add_argument("--split", default="test")
@@ -380,8 +368,6 @@ def cli_main(argv: list[str]) -> int:
     frames = [frames_all[i] for i in idx]
     truth = {t.tuber_id: t.volume_ml for t in tubers}
     peaks = {dt: gemm_peak_gflops(dt) for dt in ("float32", "bfloat16")}
-    from corepp import weights
-
     head_path = a.volume_head or weights.assets_dir() / "volume_head"
     to_run = DEFAULT_PATHS + (GRID_PATHS if a.grid_meshers else ())
     paths: dict = {"volume_head_path": head_path}

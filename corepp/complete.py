@@ -1,7 +1,8 @@
 """The one inference entry point: frame(s) in, latent + watertight mesh + volume + timings out.
 
-Training validation, ``corepp evaluate``, ``corepp complete``, the benchmark and the viewer all go through
-:class:`Completer`, so a number in a table and a mesh in the browser come from the same code path.
+``corepp evaluate``, ``corepp complete``, the benchmark and the viewer go through :class:`Completer`; it decodes
+with :func:`corepp.decode.decode_latents`, the decode path the training stages validate with, so a number in a
+table, a training log and a mesh in the browser come from the same code.
 
 Methods:
     ``corepp``   CoRe++ encoder -> latent -> decoder -> mesh (paper: ``hull`` meshing).
@@ -28,13 +29,23 @@ from typing import Literal, Sequence
 import numpy as np
 import torch
 
+from corepp import data, layout, models, weights
 from corepp.accel import Dtype, resolve_dtype
-from corepp.camera import Intrinsics
+from corepp.baseline import VolumeRegression, partial_cloud_dims_mm
+from corepp.camera import Intrinsics, depth_to_points
+from corepp.checks import ArgumentParser, check_output_dir, implausible_frame
+from corepp.decode import Decoded, decode_latents, manifest_cube, manifest_meshing
 from corepp.errors import CoreppError
+from corepp.meshing import MeshingConfig, MeshMode, QueryCube
+from corepp.models import encode
+from corepp.preprocess import PreprocessConfig, check_belt_depth_mm, preprocess_frame
 from corepp.records import Frame, FrameImages
+from corepp.train.config import ReconstructConfig
+from corepp.train.reconstruct import reconstruct_from_partial
+from corepp.volume_head import load_volume_head
+from corepp.weights import decoder_clamp_m
 
 Method = Literal["corepp", "core", "deepsdf", "linear"]
-MeshMode = Literal["hull", "mcubes", "adaptive", "star"]
 VolumeSource = Literal["mesh", "head"]
 VOLUME_SOURCES: tuple[str, ...] = ("mesh", "head")
 METHODS: tuple[str, ...] = ("corepp", "core", "deepsdf", "linear")
@@ -88,8 +99,6 @@ class CompleterConfig:
     def __post_init__(self) -> None:
         if self.volume not in VOLUME_SOURCES:
             raise CoreppError(f"unknown volume source {self.volume!r}; choose one of {', '.join(VOLUME_SOURCES)}")
-        from corepp.preprocess import check_belt_depth_mm
-
         check_belt_depth_mm(self.belt_depth_mm, name="--belt-depth-mm")
 
     @property
@@ -185,10 +194,6 @@ class Completer:
         baseline_path: str | Path | None = None,
         volume_head_path: str | Path | None = None,
     ) -> None:
-        from corepp import models, weights
-        from corepp.meshing import MeshingConfig, QueryCube
-        from corepp.preprocess import PreprocessConfig
-
         if config.method not in METHODS:
             raise CoreppError(f"unknown method {config.method!r}; choose one of {', '.join(METHODS)}")
         self.config = config
@@ -200,26 +205,21 @@ class Completer:
         self.baseline = None
         self.volume_head = None
         self.volume_head_manifest: dict = {}
+        self.decoder_manifest: dict = {}
         self.cube = QueryCube()
         self.clamp_m: float | None = None
         self.meshing = MeshingConfig(mode=config.mesh_mode, **config.mesh_overrides)  # type: ignore[arg-type]
         self.preprocess_config = PreprocessConfig(variant="core" if config.method == "core" else "corepp")
         if config.method == "linear":
-            from corepp.baseline import VolumeRegression
-
             self.baseline = VolumeRegression.load(Path(baseline_path or weights.assets_dir() / "baseline.json"))
             return
         self.decoder, manifest = weights.load_model(decoder_path or paths["decoder"], expect_architecture="deepsdf-decoder")
         self.decoder.to(self.device).eval()
         self.decoder_manifest = manifest
-        if "query_cube" in manifest:
-            self.cube = QueryCube.from_dict(manifest["query_cube"])
+        self.cube = manifest_cube(manifest)
         self.clamp_m = decoder_clamp_m(manifest)
-        self.meshing = MeshingConfig.for_learned_sdf(config.mesh_mode, clamp_m=self.clamp_m,  # type: ignore[arg-type]
-                                                     **config.mesh_overrides)
+        self.meshing = manifest_meshing(manifest, config.mesh_mode, **config.mesh_overrides)  # type: ignore[arg-type]
         if config.volume == "head":
-            from corepp.volume_head import load_volume_head
-
             self.volume_head, self.volume_head_manifest = load_volume_head(
                 volume_head_path or weights.assets_dir() / "volume_head", decoder_manifest=manifest)
         if config.method in ("corepp", "core"):
@@ -233,44 +233,16 @@ class Completer:
                 self.preprocess_config = PreprocessConfig.from_dict(enc_manifest["preprocess"])
 
     # ------------------------------------------------------------------ decoding (shared with the viewer)
-    def sdf_fn(self, latent: np.ndarray, *, timer: dict[str, float] | None = None):
-        """The decoder as an ``Nx3 metres -> N metres`` function for one latent (adds its time to ``timer``)."""
-        from corepp.models import decoder_sdf
+    def decode(self, latent: np.ndarray, *, meshing: MeshMode | None = None) -> Decoded:
+        """Mesh one latent and measure its volume (:func:`corepp.decode.decode_latents`); ``meshing`` picks
+        another mesher than the completer's (set up for this decoder's clamp, at its default resolution)."""
+        cfg = self.meshing if meshing is None else manifest_meshing(self.decoder_manifest, meshing)
+        return self._decode([latent], cfg)[0]
 
+    def _decode(self, latents: Sequence[np.ndarray], meshing: MeshingConfig) -> list[Decoded]:
         if self.decoder is None:
             raise CoreppError(f"method {self.config.method!r} has no decoder")
-        lat = torch.from_numpy(np.asarray(latent, dtype=np.float32))
-
-        def fn(points_m: np.ndarray) -> np.ndarray:
-            t = time.perf_counter()
-            out = decoder_sdf(self.decoder, lat, points_m, dtype=self.dtype)
-            if timer is not None:
-                timer["decoder"] = timer.get("decoder", 0.0) + (time.perf_counter() - t) * 1000
-            return out
-
-        return fn
-
-    def decode(self, latent: np.ndarray, *, meshing: MeshMode | None = None) -> tuple[object | None, float | None, dict, str, int]:
-        """Mesh one latent: ``(mesh, volume_ml, timings_ms, reason, n_queries)``; ``reason`` is why it failed
-        (volume None) or the mesher's warnings on success (e.g. ``star``: doubtful rays, grid fallback)."""
-        from corepp.meshing import MeshingConfig, mesh_sdf
-        from corepp.metrics import mesh_volume_ml
-
-        cfg = self.meshing if meshing is None else MeshingConfig.for_learned_sdf(meshing, clamp_m=self.clamp_m)
-        timer: dict[str, float] = {"decoder": 0.0}
-        t = time.perf_counter()
-        res = mesh_sdf(self.sdf_fn(latent, timer=timer), cube=self.cube, config=cfg)
-        timer["meshing"] = (time.perf_counter() - t) * 1000 - timer["decoder"]
-        if not res.ok or res.mesh is None:
-            return None, None, timer, res.reason or "meshing failed", res.n_queries
-        t = time.perf_counter()
-        try:
-            volume = mesh_volume_ml(res.mesh)
-        except CoreppError as err:
-            timer["volume"] = (time.perf_counter() - t) * 1000
-            return res.mesh, None, timer, str(err), res.n_queries
-        timer["volume"] = (time.perf_counter() - t) * 1000
-        return res.mesh, volume, timer, res.reason, res.n_queries  # on success: the mesher's notes (warnings)
+        return decode_latents(self.decoder, np.stack(latents), cube=self.cube, meshing=meshing, dtype=self.dtype)
 
     # ------------------------------------------------------------------ frames
     @staticmethod
@@ -297,9 +269,6 @@ class Completer:
             items: Frames, or ``(FrameImages, Intrinsics)`` pairs.
             mesh: Build meshes; None = :attr:`CompleterConfig.meshes` (with the head: only when asked).
         """
-        from corepp.checks import implausible_frame
-        from corepp.preprocess import preprocess_frame
-
         method = self.config.method
         t = time.perf_counter()
         if len(items) > 1 and LOAD_THREADS > 1:
@@ -354,51 +323,22 @@ class Completer:
         """Mesh the latents of ``results``: all together for ``star`` (one decoder call per solver step for
         the rays of all frames), one after another for the grid meshers. Decoder and meshing times of a
         batch are shared equally among its frames."""
-        if self.meshing.mode == "star" and len(results) > 1:
-            decoded = self._decode_batch([r.latent for r in results])
-        else:
-            decoded = [self.decode(r.latent) for r in results]
-        for r, (mesh, volume, timer, reason, n) in zip(results, decoded):
+        for r, d in zip(results, self._decode([r.latent for r in results], self.meshing)):
+            timer = d.timings_ms
             if self.config.volume == "head":
-                timer = {k: v for k, v in timer.items() if k != "volume"}  # the volume stage is the head's
+                del timer["volume"]  # the volume stage is the head's
             r.timings_ms.update(timer)
-            r.mesh, r.volume_mesh_ml, r.n_queries = mesh, volume, n
+            r.mesh, r.volume_mesh_ml, r.n_queries = d.mesh, d.volume_ml, d.n_queries
             if self.config.volume == "mesh":
-                r.volume_ml = volume
-                if volume is None:
-                    r.reason = reason
+                r.volume_ml = d.volume_ml
+                if not d.ok:
+                    r.reason = d.reason
                     continue
                 r.status = "ok"
-            if reason and volume is not None:
-                r.warnings.append(reason)
-            elif reason:  # the head gave the volume; the mesh for looking at failed
-                r.warnings.append(f"mesh: {reason}")
-
-    def _decode_batch(self, latents: list[np.ndarray]) -> list[tuple[object | None, float | None, dict, str, int]]:
-        """:meth:`decode` for many latents at once with :func:`corepp.meshing.mesh_sdf_batch`."""
-        from corepp.meshing import mesh_sdf_batch
-        from corepp.metrics import mesh_volume_ml
-        from corepp.models import decoder_batch_sdf
-
-        timer: dict[str, float] = {"decoder": 0.0}
-        t = time.perf_counter()
-        fn = decoder_batch_sdf(self.decoder, np.stack(latents), dtype=self.dtype, timer=timer)
-        meshes = mesh_sdf_batch(fn, len(latents), cube=self.cube, config=self.meshing)
-        per = len(latents)
-        share = {"decoder": timer["decoder"] / per,
-                 "meshing": ((time.perf_counter() - t) * 1000 - timer["decoder"]) / per}
-        out = []
-        for res in meshes:
-            t_v = time.perf_counter()
-            volume, reason = None, res.reason or ("" if res.ok else "meshing failed")
-            if res.ok and res.mesh is not None:
-                try:
-                    volume = mesh_volume_ml(res.mesh)
-                except CoreppError as err:
-                    reason = str(err)
-            out.append((res.mesh if res.ok else None, volume, {**share, "volume": (time.perf_counter() - t_v) * 1000},
-                        reason, res.n_queries))
-        return out
+            if d.reason and d.ok:
+                r.warnings.append(d.reason)
+            elif d.reason:  # the head gave the volume; the mesh for looking at failed
+                r.warnings.append(f"mesh: {d.reason}")
 
     def _head_volumes(self, results: list[Completion]) -> None:
         """Volumes of all ``results`` from the volume head, in one call (its time is the ``volume`` stage)."""
@@ -418,8 +358,6 @@ class Completer:
                                   "fitted on (--volume mesh measures it)")
 
     def _encode(self, results: list[Completion], pres: list, idx: list[int]) -> None:
-        from corepp.models import encode
-
         batch = np.stack([p.tensor for p in pres]).astype(np.float32)
         t = time.perf_counter()
         with torch.autocast(self.device.type, dtype=torch.bfloat16, enabled=self.dtype == "bfloat16"):
@@ -430,14 +368,10 @@ class Completer:
             results[i].timings_ms["encoder"] = per_frame
 
     def _partial_cloud(self, pre, intrinsics: Intrinsics) -> np.ndarray:
-        from corepp.camera import depth_to_points
-
         points_m, _ = depth_to_points(pre.filtered_depth_mm, intrinsics)
         return points_m
 
     def _linear(self, r: Completion, pre, intrinsics: Intrinsics) -> None:
-        from corepp.baseline import partial_cloud_dims_mm
-
         t = time.perf_counter()
         try:
             dims = partial_cloud_dims_mm(pre.filtered_depth_mm, intrinsics)
@@ -448,9 +382,6 @@ class Completer:
         r.timings_ms["volume"] = (time.perf_counter() - t) * 1000
 
     def _deepsdf(self, r: Completion, pre, intrinsics: Intrinsics) -> None:
-        from corepp.train.config import ReconstructConfig
-        from corepp.train.reconstruct import reconstruct_from_partial
-
         t = time.perf_counter()
         iters = self.config.reconstruct_iterations
         n = self.config.reconstruct_points
@@ -464,12 +395,6 @@ class Completer:
         r.timings_ms["encoder"] = (time.perf_counter() - t) * 1000  # the optimisation stands in for the encoder
 
 
-def decoder_clamp_m(manifest: dict) -> float | None:
-    """The loss clamp a decoder was trained with (from its manifest), or None when not recorded."""
-    value = manifest.get("training", {}).get("schedule", {}).get("clamp_m")
-    return float(value) if value is not None else None
-
-
 def with_method(config: CompleterConfig, method: Method) -> CompleterConfig:
     """``config`` with another method (keeping mesher, precision and device)."""
     return replace(config, method=method)
@@ -477,9 +402,6 @@ def with_method(config: CompleterConfig, method: Method) -> CompleterConfig:
 
 def cli_main(argv: list[str]) -> int:
     """``corepp complete FRAME_RGB.png | --data DIR --tuber ID``: print the volume and write the mesh."""
-    from corepp import data
-    from corepp.checks import ArgumentParser, check_output_dir
-
     p = ArgumentParser(prog="corepp complete", description=cli_main.__doc__)
     p.add_argument("rgb", nargs="?", type=Path, help="an <id>_rgb_<NNN>.png of a dataset in the public layout")
     p.add_argument("--data", type=Path, help="dataset root (with --tuber)")
@@ -528,8 +450,6 @@ def cli_main(argv: list[str]) -> int:
 
 
 def _frames_for_cli(a, data) -> list[Frame]:
-    from corepp import layout
-
     if a.rgb is not None:
         m = layout.RGB_PATTERN.match(a.rgb.name)
         if not m:

@@ -47,6 +47,6 @@ def interpolate(completer: Completer, z_start: np.ndarray, z_end: np.ndarray, n:
     """Decode ``n`` evenly spaced latents between two tubers into meshes with volumes."""
     stops = []
     for t, z in zip(np.linspace(0.0, 1.0, n), interpolate_latents(z_start, z_end, n)):
-        mesh, volume, _, reason, _ = completer.decode(z)
-        stops.append(InterpolationStop(t=float(t), latent=z, mesh=mesh, volume_ml=volume, reason=reason))
+        d = completer.decode(z)
+        stops.append(InterpolationStop(t=float(t), latent=z, mesh=d.mesh, volume_ml=d.volume_ml, reason=d.reason))
     return stops

@@ -45,8 +45,11 @@ from typing import Literal
 
 import numpy as np
 import trimesh
+from scipy.integrate import lebedev_rule
+from scipy.ndimage import binary_dilation
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
+from scipy.special import sph_harm_y
 from skimage.measure import marching_cubes
 
 from corepp.errors import CoreppError
@@ -63,6 +66,7 @@ __all__ = [
     "StarReport",
     "BatchSdfFn",
     "MESH_MODES",
+    "MeshMode",
     "config_to_dict",
 ]
 
@@ -70,6 +74,7 @@ __all__ = [
 SdfFn = Callable[[np.ndarray], np.ndarray]
 
 MESH_MODES: tuple[str, ...] = ("hull", "mcubes", "adaptive", "star")
+MeshMode = Literal["hull", "mcubes", "adaptive", "star"]
 
 
 @dataclass(frozen=True)
@@ -184,7 +189,7 @@ class MeshingConfig:
         star_fallback: Grid mesher used when the star mesh is not trusted (``"none"``: keep it with a note).
     """
 
-    mode: Literal["hull", "mcubes", "adaptive", "star"] = "adaptive"
+    mode: MeshMode = "adaptive"
     grid_resolution: int = 20
     coarse_resolution: int = 16
     target_resolution: int = 64
@@ -260,7 +265,7 @@ class MeshingConfig:
 
     @classmethod
     def for_learned_sdf(
-        cls, mode: Literal["hull", "mcubes", "adaptive", "star"], *, clamp_m: float | None, **overrides: object
+        cls, mode: MeshMode, *, clamp_m: float | None, **overrides: object
     ) -> "MeshingConfig":
         """The mesher for a decoder trained with its loss clamped at ``±clamp_m`` (None: treat as a true SDF).
 
@@ -556,8 +561,6 @@ def _dilate(cells: np.ndarray, rings: int) -> np.ndarray:
     """Add ``rings`` layers of face/edge/corner neighbours to a boolean cell grid."""
     if rings <= 0:
         return cells
-    from scipy.ndimage import binary_dilation
-
     return binary_dilation(cells, structure=np.ones((3, 3, 3), dtype=bool), iterations=rings)
 
 
@@ -619,8 +622,6 @@ BatchSdfFn = Callable[[np.ndarray, np.ndarray], np.ndarray]
 def _lebedev(order: int) -> tuple[np.ndarray, np.ndarray]:
     """Unit directions (N, 3) and weights (N,) summing to 4π of the Lebedev rule of ``order``: exact for
     polynomials of degree ≤ ``order`` on the sphere."""
-    from scipy.integrate import lebedev_rule
-
     x, w = lebedev_rule(order)
     d = np.ascontiguousarray(x.T, dtype=np.float64)
     return d / np.linalg.norm(d, axis=1, keepdims=True), np.asarray(w, dtype=np.float64)
@@ -628,8 +629,6 @@ def _lebedev(order: int) -> tuple[np.ndarray, np.ndarray]:
 
 def _real_sh(dirs: np.ndarray, degree: int) -> np.ndarray:
     """Orthonormal real spherical harmonics up to ``degree`` at unit ``dirs``: (N, (degree + 1)²)."""
-    from scipy.special import sph_harm_y
-
     theta = np.arccos(np.clip(dirs[:, 2], -1.0, 1.0))
     phi = np.arctan2(dirs[:, 1], dirs[:, 0])
     cols = []

@@ -27,9 +27,14 @@ from typing import Any, Mapping
 import numpy as np
 import torch
 from torch import nn
+from tqdm import tqdm
 
+from corepp import weights
 from corepp.accel import Dtype
+from corepp.checks import ArgumentParser, check_output_file, positive_int
+from corepp.decode import decode_latents, manifest_cube, manifest_meshing
 from corepp.errors import CoreppError
+from corepp.meshing import config_to_dict
 
 __all__ = ["VolumeHeadConfig", "VolumeHead", "fit_volume_head", "save_volume_head", "load_volume_head",
            "mesher_volumes_ml", "KIND"]
@@ -116,27 +121,16 @@ def mesher_volumes_ml(decoder, latents: np.ndarray, *, cube, meshing, dtype: Dty
     """The completer's mesh volume (ml) of each latent; NaN where the mesher fails.
 
     Meshes ``batch`` latents per :func:`corepp.meshing.mesh_sdf_batch` call (one decoder GEMM per solver step
-    for all their rays), then measures each watertight mesh by signed tetrahedra, exactly as
-    :meth:`corepp.complete.Completer.decode` does.
+    for all their rays) with :func:`corepp.decode.decode_latents`, the completer's decode path.
     """
-    from tqdm import tqdm
-
-    from corepp.meshing import mesh_sdf_batch
-    from corepp.metrics import mesh_volume_ml
-    from corepp.models import decoder_batch_sdf
-
     z = np.asarray(latents, dtype=np.float32)
     out = np.full(len(z), np.nan)
     starts = range(0, len(z), batch)
     for s in tqdm(starts, desc="mesh latents", unit="batch", disable=not progress):
-        chunk = z[s : s + batch]
-        results = mesh_sdf_batch(decoder_batch_sdf(decoder, chunk, dtype=dtype), len(chunk), cube=cube, config=meshing)
-        for i, res in enumerate(results):
-            if res.ok and res.mesh is not None:
-                try:
-                    out[s + i] = mesh_volume_ml(res.mesh)
-                except CoreppError:
-                    pass
+        decoded = decode_latents(decoder, z[s : s + batch], cube=cube, meshing=meshing, dtype=dtype, together=True)
+        for i, d in enumerate(decoded):
+            if d.ok:
+                out[s + i] = d.volume_ml
     return out
 
 
@@ -193,9 +187,6 @@ def fit_volume_head(decoder, decoder_manifest: Mapping[str, Any], train_latents:
         ``(head, manifest)``: the manifest holds the decoder's sha256, the mesher that made the targets, the
         config, the volume range seen and the head's error against the mesher on the held-out latents.
     """
-    from corepp.complete import decoder_clamp_m
-    from corepp.meshing import MeshingConfig, QueryCube, config_to_dict
-
     train = np.asarray(train_latents, dtype=np.float32)
     if train.ndim != 2 or train.shape[1] != decoder.latent_size or len(train) < 2:
         raise CoreppError(f"need at least 2 training latents of size {decoder.latent_size}, got {list(train.shape)}")
@@ -203,8 +194,8 @@ def fit_volume_head(decoder, decoder_manifest: Mapping[str, Any], train_latents:
         raise CoreppError("training latents hold NaN or infinite values")
     rng = np.random.default_rng(config.seed)
     z = _augmented_latents(train, config, rng)
-    cube = QueryCube.from_dict(decoder_manifest["query_cube"]) if "query_cube" in decoder_manifest else QueryCube()
-    meshing = MeshingConfig.for_learned_sdf("star", clamp_m=decoder_clamp_m(dict(decoder_manifest)))
+    cube = manifest_cube(decoder_manifest)
+    meshing = manifest_meshing(decoder_manifest, "star")
     t0 = time.perf_counter()
     v = mesher_volumes_ml(decoder, z, cube=cube, meshing=meshing, dtype=dtype, batch=config.mesh_batch,
                           progress=progress)
@@ -241,7 +232,6 @@ def fit_volume_head(decoder, decoder_manifest: Mapping[str, Any], train_latents:
 # ------------------------------------------------------------------------------------------------ files
 def save_volume_head(head: VolumeHead, path: str | Path, manifest: Mapping[str, Any]) -> Path:
     """``<path>.safetensors`` + ``<path>.json`` (float32: the head is 21k parameters)."""
-    from corepp import weights
 
     return weights.save_tensors(path, dict(head.state_dict()), {**dict(manifest), "kind": KIND})
 
@@ -254,8 +244,6 @@ def load_volume_head(path: str | Path, *, decoder_manifest: Mapping[str, Any] | 
         CoreppError: Naming the file, for a missing/corrupt head, a file that is not a volume head, or a
             decoder mismatch.
     """
-    from corepp import weights
-
     tensors, manifest = weights.load_tensors(path)
     _, json_path = weights.model_paths(path)
     if manifest.get("kind") != KIND:
@@ -277,9 +265,6 @@ def load_volume_head(path: str | Path, *, decoder_manifest: Mapping[str, Any] | 
 # ------------------------------------------------------------------------------------------------ CLI
 def cli_main(argv: list[str]) -> int:
     """``corepp fit-volume-head --decoder D --latents L --out HEAD``: fit latent -> volume to D's exact mesher."""
-    from corepp import weights
-    from corepp.checks import ArgumentParser, check_output_file, positive_int
-
     p = ArgumentParser(prog="corepp fit-volume-head", description=cli_main.__doc__)
     p.add_argument("--decoder", type=Path, required=True, help="decoder weights (path without .safetensors)")
     p.add_argument("--latents", type=Path, required=True, help="its training latents (train-decoder's train_latents)")

@@ -30,6 +30,7 @@ from safetensors import SafetensorError
 from safetensors.torch import load_file, save_file
 from torch import nn
 
+from corepp import models
 from corepp.errors import CoreppError
 
 __all__ = [
@@ -43,6 +44,7 @@ __all__ = [
     "save_tensors",
     "load_tensors",
     "read_manifest",
+    "decoder_clamp_m",
 ]
 
 MANIFEST_VERSION = 1
@@ -216,6 +218,17 @@ def _read_checked(path: str | Path) -> tuple[dict[str, torch.Tensor], dict[str, 
     return tensors, manifest
 
 
+def decoder_clamp_m(manifest: Mapping[str, Any]) -> float | None:
+    """The loss clamp (metres) a decoder was trained with, from its manifest; None when not recorded.
+
+    A decoder trained with its loss clamped at ``±clamp_m`` reports "at least that far" beyond the clamp, so
+    the meshers need it (:meth:`corepp.meshing.MeshingConfig.for_learned_sdf`). ``corepp train-decoder`` writes
+    it with the rest of its schedule (``training.schedule.clamp_m``); the manifest is its one home.
+    """
+    value = manifest.get("training", {}).get("schedule", {}).get("clamp_m")
+    return float(value) if value is not None else None
+
+
 def _shape_diff(expected: Mapping[str, list[int]], got: Mapping[str, list[int]]) -> str:
     missing = sorted(set(expected) - set(got))
     extra = sorted(set(got) - set(expected))
@@ -231,8 +244,6 @@ def _shape_diff(expected: Mapping[str, list[int]], got: Mapping[str, list[int]])
 
 
 def _build(manifest: Mapping[str, Any], path: Path) -> nn.Module:
-    from corepp import models  # local import: keeps this module light for manifest-only users
-
     arch = manifest.get("architecture")
     kwargs = dict(manifest.get("model_kwargs") or {"latent_size": manifest.get("latent_size")})
     classes: dict[str, type[nn.Module]] = {

@@ -464,8 +464,8 @@ class SharedState:
 
     def decode_interactive(self, latent: np.ndarray) -> tuple[object | None, float | None, str]:
         """Mesh a latent fast (the default star mesher; bf16 where native) for the interpolation slider."""
-        mesh, volume_ml, _, reason, _ = self.completer("corepp", interactive=True).decode(latent)
-        return mesh, volume_ml, reason
+        decoded = self.completer("corepp", interactive=True).decode(latent)
+        return decoded.mesh, decoded.volume_ml, decoded.reason
 
     def interpolation_mesh(self, a: str, b: str, t: float) -> tuple[object | None, float | None, str]:
         """The mesh, volume and failure reason at ``t`` (rounded to 0.01) between tubers ``a`` and ``b``."""

@@ -7,15 +7,26 @@ import json
 from pathlib import Path
 
 import numpy as np
+import torch
+from tqdm import tqdm
 
-from corepp.checks import ArgumentParser, non_negative_float, non_negative_int, positive_int
+from corepp import models, sdf, weights
+from corepp.baseline import VolumeRegression, partial_cloud_dims_mm
+from corepp.checks import ArgumentParser, check_output_file, non_negative_float, non_negative_int, positive_int
+from corepp.data import load_partial_cloud, open_dataset
 from corepp.errors import CoreppError
+from corepp.meshing import QueryCube
+from corepp.preprocess import PreprocessConfig, preprocess_frame
+from corepp.train.cloud_fit import decode_fit, fit_partial_cloud, shipped_latent_prior
+from corepp.train.config import DECODER_PRESETS, ENCODER_PRESETS, ReconstructConfig, decoder_preset, encoder_preset
+from corepp.train.decoder import train_decoder
+from corepp.train.encoder import train_encoder
+from corepp.train.reconstruct import check_partial_cloud, reconstruct_from_partial, reconstruct_from_samples
+from corepp.train.shapes import cached_samples, sample_config, training_meshes
 
 
 def _threads(n: int | None) -> None:
     if n:
-        import torch
-
         torch.set_num_threads(n)
 
 
@@ -26,10 +37,6 @@ def _common(p: argparse.ArgumentParser) -> None:
 
 def _device(name: str | None):
     """The training device: ``--device cpu|cuda|cuda:N``; None = CUDA when present, else the CPU."""
-    import torch
-
-    from corepp import models
-
     if name is None:
         return models.default_device()
     if name.startswith("cuda") and not torch.cuda.is_available():
@@ -47,10 +54,6 @@ def _training(p: argparse.ArgumentParser) -> None:
 
 def train_decoder_main(argv: list[str]) -> int:
     """``corepp train-decoder --data DIR --out RUN [--preset cpu]``: stage 1 on the train split's meshes."""
-    from corepp.data import open_dataset
-    from corepp.train.config import DECODER_PRESETS, decoder_preset
-    from corepp.train.decoder import train_decoder
-
     p = ArgumentParser(prog="corepp train-decoder", description=train_decoder_main.__doc__)
     p.add_argument("--data", type=Path, required=True, help="dataset root (public or re-organised layout)")
     p.add_argument("--out", type=Path, required=True, help="run folder (checkpoint, history, exported weights); rerun to resume")
@@ -76,11 +79,6 @@ def train_decoder_main(argv: list[str]) -> int:
 
 def train_encoder_main(argv: list[str]) -> int:
     """``corepp train-encoder --data DIR --arch corepp|core --decoder D --latents L --out RUN``: stage 2."""
-    from corepp.data import open_dataset
-    from corepp.train.config import ENCODER_PRESETS, encoder_preset
-    from corepp.preprocess import PreprocessConfig
-    from corepp.train.encoder import train_encoder
-
     p = ArgumentParser(prog="corepp train-encoder", description=train_encoder_main.__doc__)
     p.add_argument("--data", type=Path, required=True)
     p.add_argument("--arch", choices=["corepp", "core"], default="corepp")
@@ -128,13 +126,6 @@ def train_encoder_main(argv: list[str]) -> int:
 
 def reconstruct_main(argv: list[str]) -> int:
     """``corepp reconstruct --data DIR --split val --decoder D --out LATENTS``: latents of complete GT shapes."""
-    from corepp import sdf, weights
-    from corepp.data import open_dataset
-    from corepp.train.config import ReconstructConfig
-    from corepp.train.reconstruct import reconstruct_from_samples
-    from corepp.meshing import QueryCube
-    from corepp.train.shapes import cached_samples, sample_config, training_meshes
-
     p = ArgumentParser(prog="corepp reconstruct", description=reconstruct_main.__doc__)
     p.add_argument("--data", type=Path, required=True)
     p.add_argument("--split", default="val")
@@ -156,8 +147,6 @@ def reconstruct_main(argv: list[str]) -> int:
                                                sample=sample)]
     config = ReconstructConfig(iterations=a.iterations, lr_decay_at=a.iterations // 2, seed=a.seed or 0)
     latents, losses = reconstruct_from_samples(decoder, samples, config=config)
-    import torch
-
     weights.save_tensors(a.out, {"latents": torch.from_numpy(latents)},
                          manifest={"tuber_ids": [t.tuber_id for t in tubers], "latent_size": int(latents.shape[1]),
                                    "kind": "reconstructed-latents", "iterations": a.iterations,
@@ -168,18 +157,6 @@ def reconstruct_main(argv: list[str]) -> int:
 
 def complete_cloud_main(argv: list[str]) -> int:
     """``corepp complete-cloud FILE.ply [--out MESH.ply]``: complete a partial cloud by latent + pose optimisation."""
-    import trimesh
-
-    from corepp import weights
-    from corepp.checks import check_output_file
-    from corepp.data import load_partial_cloud
-    from corepp.complete import decoder_clamp_m
-    from corepp.meshing import MeshingConfig, QueryCube, mesh_sdf
-    from corepp.metrics import mesh_volume_ml
-    from corepp.models import decoder_sdf
-    from corepp.train.config import ReconstructConfig
-    from corepp.train.reconstruct import check_partial_cloud, reconstruct_from_partial
-
     p = ArgumentParser(prog="corepp complete-cloud", description=complete_cloud_main.__doc__)
     p.add_argument("cloud", type=Path, help="partial cloud PLY in camera coordinates (metres), e.g. <id>_pcd_NNN.ply")
     p.add_argument("--decoder", type=Path, default=None)
@@ -201,22 +178,15 @@ def complete_cloud_main(argv: list[str]) -> int:
         fit = reconstruct_from_partial(decoder, points_m, show_progress=True,
                                        config=ReconstructConfig(iterations=a.iterations, lr_decay_at=a.iterations // 2))
     else:
-        from corepp.train.cloud_fit import fit_partial_cloud, shipped_latent_prior
-
         fit = fit_partial_cloud(decoder, points_m, latent_prior=shipped_latent_prior(manifest))
-    cube = QueryCube.from_dict(manifest["query_cube"])
-    import torch
-
-    lat = torch.from_numpy(fit.latent)
-    res = mesh_sdf(lambda q: decoder_sdf(decoder, lat, q), cube=cube,
-                   config=MeshingConfig.for_learned_sdf(a.meshing, clamp_m=decoder_clamp_m(manifest)))
-    if res.mesh is None:
-        raise CoreppError(f"completion failed: {res.reason}", path=a.cloud)
-    mesh: trimesh.Trimesh = res.mesh.copy()
+    completed = decode_fit(decoder, manifest, fit, meshing=a.meshing)
+    if completed.mesh is None or completed.volume_ml is None:
+        raise CoreppError(f"completion failed: {completed.reason}", path=a.cloud)
+    mesh = completed.mesh.copy()
     if a.camera_frame:
         mesh.apply_transform(fit.pose_mesh_to_camera)
     mesh.export(out)
-    print(f"volume_ml {mesh_volume_ml(res.mesh):.1f}  mesh {out}")
+    print(f"volume_ml {completed.volume_ml:.1f}  mesh {out}")
     return 0
 
 
@@ -227,10 +197,6 @@ def fit_baseline_main(argv: list[str]) -> int:
     (histogram depth filter + mask) the networks see. Frames that fail preprocessing are listed, not dropped
     silently.
     """
-    from corepp.baseline import VolumeRegression, partial_cloud_dims_mm
-    from corepp.data import open_dataset
-    from corepp.preprocess import PreprocessConfig, preprocess_frame
-    from tqdm import tqdm
 
     p = ArgumentParser(prog="corepp fit-baseline", description=fit_baseline_main.__doc__)
     p.add_argument("--data", type=Path, required=True)

@@ -34,10 +34,16 @@ from typing import Any
 import numpy as np
 import torch
 
+from corepp import weights
 from corepp.accel import Dtype, resolve_dtype
+from corepp.decode import Decoded, decode_latents, manifest_cube, manifest_meshing
+from corepp.errors import CoreppError
+from corepp.meshing import MeshMode
+from corepp.models import DeepSDFDecoder
 from corepp.train.reconstruct import FLIP_MESH_TO_CAMERA, PartialFit, _yaw_matrix, check_partial_cloud, initial_pose
+from corepp.volume_head import load_volume_head
 
-__all__ = ["CloudFitConfig", "CloudFit", "fit_partial_cloud", "shipped_latent_prior"]
+__all__ = ["CloudFitConfig", "CloudFit", "fit_partial_cloud", "shipped_latent_prior", "decode_fit"]
 
 
 @dataclass(frozen=True)
@@ -122,8 +128,6 @@ def fit_partial_cloud(decoder, points_m: np.ndarray, *, config: CloudFitConfig =
         latent_prior: ``(mean, std)`` of the decoder's latents (e.g. a volume head's ``z_mean``/``z_std``):
             the fit starts at the mean (instead of 0) and, with ``prior_weight``, is pulled towards it.
     """
-    from corepp.errors import CoreppError
-
     if config.max_iterations < 1 or config.surface_points < 1 or config.trial_iterations < 0:
         raise CoreppError("cloud fit needs max_iterations >= 1, surface_points >= 1 and trial_iterations >= 0")
     start = time.perf_counter()
@@ -202,10 +206,6 @@ def fit_partial_cloud(decoder, points_m: np.ndarray, *, config: CloudFitConfig =
 def shipped_latent_prior(decoder_manifest: dict, head_path=None) -> tuple[np.ndarray, np.ndarray] | None:
     """``(mean, std)`` of the latents the decoder's volume head was fitted on (the training latents and their
     perturbations), when a head for this decoder exists (default: the shipped one); else None (start at 0)."""
-    from corepp import weights
-    from corepp.errors import CoreppError
-    from corepp.volume_head import load_volume_head
-
     path = head_path or weights.assets_dir() / "volume_head"
     if not weights.model_paths(path)[1].is_file():
         return None
@@ -214,3 +214,11 @@ def shipped_latent_prior(decoder_manifest: dict, head_path=None) -> tuple[np.nda
     except CoreppError:
         return None
     return head.z_mean.numpy().copy(), head.z_std.numpy().copy()
+
+
+def decode_fit(decoder: DeepSDFDecoder, decoder_manifest: dict, fit: PartialFit, *,
+               meshing: MeshMode = "adaptive") -> Decoded:
+    """The completed shape of a cloud fit (mesh in the decoder's frame, volume): :func:`corepp.decode.decode_latents`
+    on the fitted latent with the decoder's cube and clamp (``meshing``: ``corepp complete-cloud``'s default)."""
+    return decode_latents(decoder, fit.latent, cube=manifest_cube(decoder_manifest),
+                          meshing=manifest_meshing(decoder_manifest, meshing))[0]

@@ -7,27 +7,34 @@ learning rates, halved every ``lr_halve_every`` epochs.
 
 Every epoch ends with a checkpoint (resume by running the same command again); every ``val_every`` epochs
 the validation shapes are reconstructed with the decoder frozen, meshed and compared with their ground-truth
-points by Chamfer distance; the snapshot with the lowest validation Chamfer distance is exported as the
-decoder weights (``decoder.safetensors``) with the training latents (``train_latents.safetensors``).
+points by Chamfer distance (decoded by :func:`corepp.decode.decode_latents`, like every completion); the
+snapshot with the lowest validation Chamfer distance is exported as the decoder weights
+(``decoder.safetensors``) with the training latents (``train_latents.safetensors``). Resume, validation cadence
+and best-epoch tracking are :mod:`corepp.train.loop`'s, shared with the encoder stage.
 """
 
 from __future__ import annotations
 
-import json
 import math
 import time
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import torch
 from tqdm import tqdm
 
-from corepp import accel
+from corepp import accel, models, weights
+from corepp.decode import decode_latents
 from corepp.errors import CoreppError
+from corepp.meshing import MeshingConfig, QueryCube
+from corepp.metrics import surface_metrics
 from corepp.records import Tuber
-from corepp.train.checkpoint import load_checkpoint, save_checkpoint
+from corepp.sdf import SdfSampleConfig
 from corepp.train.config import DecoderTrainConfig, ReconstructConfig
+from corepp.train.loop import Stage, run_epochs
+from corepp.train.reconstruct import reconstruct_from_samples
 from corepp.train.shapes import ShapeBank, cached_samples, fits_cube, pack_samples, sample_config, training_meshes
 
 
@@ -77,9 +84,6 @@ def train_decoder(
         data_note: A description of the training data for the weights manifest.
         device: Default: CUDA when present, else CPU.
     """
-    from corepp import models, weights
-    from corepp.meshing import QueryCube
-
     t0 = time.perf_counter()
     if not train_tubers:
         raise CoreppError("no training tubers: the decoder needs at least one ground-truth mesh")
@@ -106,28 +110,10 @@ def train_decoder(
     optimiser = torch.optim.Adam(
         [{"params": decoder.parameters(), "lr": config.lr_decoder}, {"params": latents.parameters(), "lr": config.lr_latent}]
     )
-    history: list[dict] = []
-    start_epoch = 0
-    best = {"epoch": -1, "chamfer_mm": math.inf}
-    ckpt_path = out_dir / "checkpoint.pt"
-    state = load_checkpoint(ckpt_path)
-    if state is not None:
-        if state["names"] != bank.names or state["config"] != config.to_dict():
-            raise CoreppError(
-                "checkpoint was written for other shapes or another config; use a new --out folder or delete it",
-                path=ckpt_path,
-            )
-        decoder.load_state_dict(state["decoder"])
-        latents.load_state_dict(state["latents"])
-        optimiser.load_state_dict(state["optimiser"])
-        start_epoch, history, best = int(state["epoch"]) + 1, list(state["history"]), dict(state["best"])
-        torch.set_rng_state(state["torch_rng"])
-        tqdm.write(f"resuming decoder training at epoch {start_epoch}")
-
     generator = torch.Generator()
     steps_per_epoch = max(1, math.ceil(len(bank) / config.shapes_per_batch))
-    bar = tqdm(range(start_epoch, config.epochs), desc="decoder", unit="epoch", initial=start_epoch, total=config.epochs)
-    for epoch in bar:
+
+    def train_epoch(epoch: int) -> dict[str, Any]:
         # One random stream per epoch: a resumed run draws exactly what an uninterrupted one would have.
         generator.manual_seed(config.seed * 100_003 + epoch)
         factor = 0.5 ** (epoch // config.lr_halve_every)
@@ -150,36 +136,30 @@ def train_decoder(
             (loss + reg).backward()
             optimiser.step()
             losses.append(float(loss.detach()))
-        record = {"epoch": epoch, "loss": float(np.mean(losses)), "lr_decoder": optimiser.param_groups[0]["lr"]}
-        last = epoch == config.epochs - 1
-        if val.tubers and ((epoch + 1) % config.val_every == 0 or last):
-            record.update(val.evaluate(decoder, cube, config=config))
-            if record["val_chamfer_mm"] < best["chamfer_mm"]:
-                best = {"epoch": epoch, "chamfer_mm": record["val_chamfer_mm"]}
-                _save_snapshot(out_dir / "best", decoder, latents, bank)
-        elif not val.tubers and last:
-            best = {"epoch": epoch, "chamfer_mm": math.nan}
-            _save_snapshot(out_dir / "best", decoder, latents, bank)
         if (epoch + 1) % config.snapshot_every == 0:
             _save_snapshot(out_dir / "snapshots" / f"epoch_{epoch:04d}", decoder, latents, bank)
-        history.append(record)
-        bar.set_postfix(loss=f"{record['loss']:.4f}", **({"val_cd_mm": f"{record['val_chamfer_mm']:.2f}"} if "val_chamfer_mm" in record else {}))
-        save_checkpoint(
-            ckpt_path,
-            {
-                "epoch": epoch,
-                "names": bank.names,
-                "config": config.to_dict(),
-                "decoder": decoder.state_dict(),
-                "latents": latents.state_dict(),
-                "optimiser": optimiser.state_dict(),
-                "history": history,
-                "best": best,
-                "torch_rng": torch.get_rng_state(),  # dropout draws from it: resume must continue the stream
-            },
-        )
-        (out_dir / "history.json").write_text(json.dumps(history, indent=1))
-    bar.close()
+        return {"loss": float(np.mean(losses)), "lr_decoder": optimiser.param_groups[0]["lr"]}
+
+    def restore(state: dict[str, Any], start: int) -> None:
+        decoder.load_state_dict(state["decoder"])
+        latents.load_state_dict(state["latents"])
+        optimiser.load_state_dict(state["optimiser"])
+        torch.set_rng_state(state["torch_rng"])
+
+    run = run_epochs(Stage(
+        name="decoder",
+        identity={"config": config.to_dict(), "names": bank.names},
+        train_epoch=train_epoch,
+        validate=(lambda: val.evaluate(decoder, cube, config=config)) if val.tubers else None,
+        score_key="val_chamfer_mm",
+        save_best=lambda epoch: _save_snapshot(out_dir / "best", decoder, latents, bank),
+        state=lambda: {"decoder": decoder.state_dict(), "latents": latents.state_dict(),
+                       "optimiser": optimiser.state_dict(),
+                       "torch_rng": torch.get_rng_state()},  # dropout draws from it: resume must continue the stream
+        restore=restore,
+        validate_every=config.val_every,
+    ), out_dir=out_dir, epochs=config.epochs)
+    history, best = run.history, run.best
 
     # Export the best snapshot as shipped-format weights.
     best_state = weights.load_tensors(out_dir / "best" / "state")[0]
@@ -198,7 +178,7 @@ def train_decoder(
             "precision": accel.precision(device, bf16=config.bf16),
             "best_epoch": best["epoch"],
         },
-        "validation": {"chamfer_mm": best["chamfer_mm"]},
+        "validation": {"chamfer_mm": best["score"]},
         "query_cube": cube.to_dict(),
     }
     decoder_path = out_dir / "decoder"
@@ -214,15 +194,13 @@ def train_decoder(
         decoder_path=decoder_path,
         latents_path=latents_path,
         best_epoch=int(best["epoch"]),
-        best_val_chamfer_mm=float(best["chamfer_mm"]),
+        best_val_chamfer_mm=float(best["score"]),
         history=history,
         seconds=time.perf_counter() - t0,
     )
 
 
 def _save_snapshot(path: Path, decoder: torch.nn.Module, latents: torch.nn.Embedding, bank: ShapeBank) -> None:
-    from corepp import weights
-
     tensors = {f"decoder.{k}": v.detach().float().cpu().contiguous() for k, v in decoder.state_dict().items()}
     tensors["latents"] = latents.weight.detach().float().cpu().contiguous()
     path.mkdir(parents=True, exist_ok=True)
@@ -239,7 +217,8 @@ class _ValidationSet:
     outside_cube: list[str]
 
     @classmethod
-    def build(cls, tubers: list[Tuber], cache_dir: Path, *, config: DecoderTrainConfig, sample) -> "_ValidationSet":
+    def build(cls, tubers: list[Tuber], cache_dir: Path, *, config: DecoderTrainConfig,
+              sample: SdfSampleConfig) -> "_ValidationSet":
         """The first ``val_shapes`` val tubers; one larger than the training cube is reported and left out."""
         chosen = tubers[: config.val_shapes] if config.val_shapes else list(tubers)
         meshes = training_meshes(chosen)
@@ -253,27 +232,27 @@ class _ValidationSet:
         samples = [s for _, _, s in cached_samples(used, cache_dir, augment_copies=0, seed=config.seed, sample=sample)]
         return cls([t for t, _ in keep], samples, [t.load_gt_points() for t, _ in keep], outside)
 
-    def evaluate(self, decoder: torch.nn.Module, cube, *, config: DecoderTrainConfig) -> dict:
+    def evaluate(self, decoder: torch.nn.Module, cube: QueryCube, *, config: DecoderTrainConfig) -> dict:
         """Reconstruct each val shape's latent with the decoder frozen, mesh it, Chamfer against GT points."""
-        from corepp.meshing import MeshingConfig, mesh_sdf
-        from corepp.metrics import surface_metrics
-        from corepp.models import decoder_sdf
-        from corepp.train.reconstruct import reconstruct_from_samples
-
         recon = ReconstructConfig(iterations=config.val_reconstruct_iters, lr_decay_at=config.val_reconstruct_iters // 2,
                                   samples_per_iter=config.val_samples_per_iter, bf16=config.bf16, seed=config.seed)
         z, _ = reconstruct_from_samples(decoder, self.samples, config=recon, show_progress=False)
         chamfers, failures = [], 0
-        dtype = "auto" if config.bf16 else "float32"  # decoder_sdf resolves "auto" on the decoder's device
-        for latent, gt in zip(z, self.gt_points):
-            lat = torch.from_numpy(latent)
-            result = mesh_sdf(lambda p: decoder_sdf(decoder, lat, p, dtype=dtype),
-                              cube=cube, config=MeshingConfig.for_learned_sdf(config.val_meshing, clamp_m=config.clamp_m))
-            if result.mesh is None or not result.mesh.is_watertight:
+        for decoded, gt in zip(decode_val_latents(decoder, z, cube, config), self.gt_points):
+            if decoded.mesh is None or not decoded.mesh.is_watertight:
                 failures += 1  # an open surface's Chamfer would flatter it: scored as a failure instead
                 continue
-            chamfers.append(surface_metrics(result.mesh, gt, n_pred_points=100_000).chamfer_mm)
+            chamfers.append(surface_metrics(decoded.mesh, gt, n_pred_points=100_000).chamfer_mm)
         decoder.train()
         # A failed reconstruction counts as a bad one (not dropped): it gets the cube size as its distance.
         penalty = [float(cube.half_extent_m * 1000.0)] * failures
         return {"val_chamfer_mm": float(np.mean(chamfers + penalty)), "val_failures": failures}
+
+
+def decode_val_latents(decoder: torch.nn.Module, latents: np.ndarray, cube: QueryCube, config: DecoderTrainConfig):
+    """The validation's decode of reconstructed latents: :func:`corepp.decode.decode_latents` with the mesher
+    ``val_meshing`` at the training clamp, one latent after another (what a :class:`corepp.complete.Completer`
+    with this decoder and mesher gives for one latent)."""
+    meshing = MeshingConfig.for_learned_sdf(config.val_meshing, clamp_m=config.clamp_m)
+    dtype = "auto" if config.bf16 else "float32"  # decoder_sdf resolves "auto" on the decoder's device
+    return decode_latents(decoder, latents, cube=cube, meshing=meshing, dtype=dtype, together=False)

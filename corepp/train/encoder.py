@@ -9,8 +9,9 @@ reference's hinge-embedding loss do (``contrastive_reduction="sum"``), or each t
 drawn as pairs of frames of the same tuber so the "same tuber" term is never empty.
 
 Each epoch ends with validation on the val split — decode each val frame's latent, mesh it, volume RMSE
-against the ground-truth mesh volume (CoRe: marching cubes + Chamfer distance) — and a checkpoint; the best
-epoch is exported as ``encoder_<arch>.safetensors``.
+against the ground-truth mesh volume (CoRe: marching cubes + Chamfer distance), decoded by
+:func:`corepp.decode.decode_latents` like every completion — and a checkpoint; the best epoch is exported as
+``encoder_<arch>.safetensors`` (resume, cadence and best epoch: :mod:`corepp.train.loop`).
 """
 
 from __future__ import annotations
@@ -20,18 +21,22 @@ import math
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Literal
+from typing import Any, Literal
 
 import numpy as np
 import torch
 from tqdm import tqdm
 
-from corepp import accel
+from corepp import accel, models, weights
+from corepp.decode import Decoded, decode_latents, manifest_cube, manifest_meshing
 from corepp.errors import CoreppError
+from corepp.metrics import surface_metrics
+from corepp.models import encode
+from corepp.preprocess import PreprocessConfig, preprocess_frame
 from corepp.records import Frame, Tuber
 from corepp.train.augment import augment_batch
-from corepp.train.checkpoint import load_checkpoint, save_checkpoint
 from corepp.train.config import EncoderTrainConfig
+from corepp.train.loop import Stage, run_epochs
 
 
 @dataclass
@@ -58,10 +63,9 @@ def select_frames(frames: list[Frame], per_tuber: int) -> list[Frame]:
     return out
 
 
-def prepare_frames(frames: list[Frame], preprocess_config, *, desc: str = "preprocessing") -> PreparedFrames:
+def prepare_frames(frames: list[Frame], preprocess_config: PreprocessConfig, *,
+                   desc: str = "preprocessing") -> PreparedFrames:
     """Read and preprocess frames with the one preprocessing function; failures are kept with their reason."""
-    from corepp.preprocess import preprocess_frame
-
     kept, tensors, failures = [], [], []
     for frame in tqdm(frames, desc=desc, unit="frame", leave=False):
         try:
@@ -123,14 +127,11 @@ def train_encoder(
     out_dir: Path,
     *,
     config: EncoderTrainConfig = EncoderTrainConfig(),
-    preprocess_config=None,
+    preprocess_config: PreprocessConfig | None = None,
     data_note: str = "",
     device: torch.device | None = None,
 ) -> dict:
     """Train (or resume) an encoder; returns a summary with the best epoch and its validation metrics."""
-    from corepp import models, weights
-    from corepp.preprocess import PreprocessConfig
-
     t_start = time.perf_counter()
     device = device or models.default_device()
     out_dir = Path(out_dir)
@@ -165,25 +166,9 @@ def train_encoder(
         encoder.head.bias.copy_(targets.mean(dim=0))
     opt = torch.optim.Adam(encoder.parameters(), lr=config.lr, weight_decay=config.weight_decay)
     sched = torch.optim.lr_scheduler.ExponentialLR(opt, gamma=config.lr_gamma)
-    history: list[dict] = []
-    best = {"epoch": -1, "score": math.inf}
-    start = 0
-    ckpt_path = out_dir / "checkpoint.pt"
-    state = load_checkpoint(ckpt_path)
-    if state is not None:
-        if state["config"] != config.to_dict() or state["frames"] != [f.name for f in train.frames]:
-            raise CoreppError("checkpoint belongs to another config or frame set; use a new --out folder", path=ckpt_path)
-        encoder.load_state_dict(state["encoder"])
-        opt.load_state_dict(state["optimiser"])
-        sched.load_state_dict(state["scheduler"])
-        start, history, best = int(state["epoch"]) + 1, list(state["history"]), dict(state["best"])
-        tqdm.write(f"resuming encoder training at epoch {start}")
-
     gen = torch.Generator().manual_seed(config.seed)
-    for _ in range(start):  # keep the random streams identical to an uninterrupted run
-        _pair_batches(tuber_index, config.batch_size, rng)
-    bar = tqdm(range(start, config.epochs), desc=f"encoder {config.arch}", unit="epoch", initial=start, total=config.epochs)
-    for epoch in bar:
+
+    def train_epoch(epoch: int) -> dict[str, Any]:
         gen.manual_seed(config.seed * 1000 + epoch)
         encoder.train()
         losses = []
@@ -207,25 +192,31 @@ def train_encoder(
             opt.step()
             losses.append(float(loss.detach()))
         sched.step()
-        record = {"epoch": epoch, "loss": float(np.mean(losses)), "lr": opt.param_groups[0]["lr"]}
-        record.update(_validate(encoder, decoder, dec_manifest, val, volumes, gt_points, config=config))
-        score = record["val_chamfer_mm"] if config.val_metric == "chamfer" else record["val_volume_rmse_ml"]
-        # Without a usable validation score (no val split, or every val frame failed) the latest epoch wins.
-        best_ok = math.isfinite(best["score"])
-        better = (not best_ok or score < best["score"]) if math.isfinite(score) else not best_ok
-        if better:
-            best = {"epoch": epoch, "score": score, **{k: v for k, v in record.items() if k.startswith("val_")}}
-            (out_dir / "best").mkdir(exist_ok=True)
-            weights.save_model(encoder, out_dir / "best" / f"encoder_{config.arch}", manifest={"training": {"epoch": epoch}}, half=False)
-        history.append(record)
-        bar.set_postfix(loss=f"{record['loss']:.4f}", val=f"{score:.2f}")
-        save_checkpoint(ckpt_path, {
-            "epoch": epoch, "config": config.to_dict(), "frames": [f.name for f in train.frames],
-            "encoder": encoder.state_dict(), "optimiser": opt.state_dict(), "scheduler": sched.state_dict(),
-            "history": history, "best": best,
-        })
-        (out_dir / "history.json").write_text(json.dumps(history, indent=1))
-    bar.close()
+        return {"loss": float(np.mean(losses)), "lr": opt.param_groups[0]["lr"]}
+
+    def save_best(epoch: int) -> None:
+        (out_dir / "best").mkdir(exist_ok=True)
+        weights.save_model(encoder, out_dir / "best" / f"encoder_{config.arch}", manifest={"training": {"epoch": epoch}},
+                           half=False)
+
+    def restore(state: dict[str, Any], start: int) -> None:
+        encoder.load_state_dict(state["encoder"])
+        opt.load_state_dict(state["optimiser"])
+        sched.load_state_dict(state["scheduler"])
+        for _ in range(start):  # keep the random streams identical to an uninterrupted run
+            _pair_batches(tuber_index, config.batch_size, rng)
+
+    run = run_epochs(Stage(
+        name=f"encoder {config.arch}",
+        identity={"config": config.to_dict(), "frames": [f.name for f in train.frames]},
+        train_epoch=train_epoch,
+        validate=lambda: _validate(encoder, decoder, dec_manifest, val, volumes, gt_points, config=config),
+        score_key="val_chamfer_mm" if config.val_metric == "chamfer" else "val_volume_rmse_ml",
+        save_best=save_best,
+        state=lambda: {"encoder": encoder.state_dict(), "optimiser": opt.state_dict(), "scheduler": sched.state_dict()},
+        restore=restore,
+    ), out_dir=out_dir, epochs=config.epochs)
+    history, best = run.history, run.best
 
     best_encoder, _ = weights.load_model(out_dir / "best" / f"encoder_{config.arch}")
     manifest = {
@@ -250,39 +241,35 @@ def train_encoder(
 def _validate(encoder, decoder, dec_manifest: dict, val: PreparedFrames, volumes: dict, gt_points: dict, *,
               config: EncoderTrainConfig) -> dict:
     """Volume RMSE (and Chamfer for CoRe-style validation) of the val frames' decoded latents."""
-    from corepp.complete import decoder_clamp_m
-    from corepp.meshing import MeshingConfig, QueryCube, mesh_sdf
-    from corepp.metrics import mesh_volume_ml, surface_metrics
-    from corepp.models import decoder_sdf, encode
-
     if not val.frames:
         return {"val_volume_rmse_ml": math.nan}
-    cube = QueryCube.from_dict(dec_manifest["query_cube"])
-    meshing = MeshingConfig.for_learned_sdf(config.val_meshing, clamp_m=decoder_clamp_m(dec_manifest))
-    latents = encode(encoder, val.tensors.astype(np.float32))
-    errors, chamfers, failures, no_truth = [], [], 0, 0
-    dtype = "auto" if config.bf16 else "float32"  # decoder_sdf resolves "auto" on the decoder's device
-    for frame, z in zip(val.frames, latents):
-        true = volumes.get(frame.tuber_id)
-        if true is None:
-            no_truth += 1  # nothing to score against: counted, never scored as a perfect 0 ml error
-            continue
-        lat = torch.from_numpy(z)
-        res = mesh_sdf(lambda p: decoder_sdf(decoder, lat, p, dtype=dtype), cube=cube, config=meshing)
-        try:
-            if res.mesh is None:
-                raise CoreppError(res.reason or "no mesh")
-            volume = mesh_volume_ml(res.mesh)  # an open mesh has no volume: a failure, never a number
-        except CoreppError:
+    scored = [i for i, f in enumerate(val.frames) if volumes.get(f.tuber_id) is not None]
+    # Frames of tubers without a volume have nothing to score against: counted, never scored as a 0 ml error.
+    no_truth = len(val.frames) - len(scored)
+    latents = encode(encoder, val.tensors.astype(np.float32))[scored]
+    errors, chamfers, failures = [], [], 0
+    for i, decoded in zip(scored, decode_val_latents(decoder, dec_manifest, latents, config)):
+        frame = val.frames[i]
+        true = volumes[frame.tuber_id]
+        if not decoded.ok:  # no mesh, or an open one (no volume): a failure, never a number
             failures += 1
             errors.append(true)  # a failed completion counts as predicting 0 ml: never dropped
             continue
-        errors.append(volume - true)
+        errors.append(decoded.volume_ml - true)
         if frame.tuber_id in gt_points:
-            chamfers.append(surface_metrics(res.mesh, gt_points[frame.tuber_id], n_pred_points=50_000).chamfer_mm)
+            chamfers.append(surface_metrics(decoded.mesh, gt_points[frame.tuber_id], n_pred_points=50_000).chamfer_mm)
     rmse = float(np.sqrt(np.mean(np.square(errors)))) if errors else math.nan
     out = {"val_volume_rmse_ml": rmse, "val_failures": failures, "val_frames_without_volume": no_truth}
     if gt_points:
         out["val_chamfer_mm"] = float(np.mean(chamfers)) if chamfers else math.inf
     encoder.train()
     return out
+
+
+def decode_val_latents(decoder, dec_manifest: dict, latents: np.ndarray, config: EncoderTrainConfig) -> list[Decoded]:
+    """The validation's decode of the val frames' latents: :func:`corepp.decode.decode_latents` with the decoder's
+    cube and clamp and the mesher ``val_meshing``, one latent after another (what a
+    :class:`corepp.complete.Completer` with this decoder and mesher gives for one latent)."""
+    dtype = "auto" if config.bf16 else "float32"  # decoder_sdf resolves "auto" on the decoder's device
+    return decode_latents(decoder, latents, cube=manifest_cube(dec_manifest),
+                          meshing=manifest_meshing(dec_manifest, config.val_meshing), dtype=dtype, together=False)
