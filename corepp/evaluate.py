@@ -18,8 +18,10 @@ reference implementation records before silently dropping such frames).
 
 from __future__ import annotations
 
+import hashlib
 import json
 import math
+import multiprocessing as mp
 import os
 import signal
 import time
@@ -29,12 +31,16 @@ from typing import Iterable, Sequence
 
 import numpy as np
 import pandas as pd
+import torch
 from tqdm import tqdm
 
+from corepp import weights
 from corepp.accel import resolve_dtype
 from corepp.checks import ArgumentParser, check_output_dir, non_negative_int, positive_int
 from corepp.complete import METHODS, STAGES, Completer, CompleterConfig
+from corepp.data import open_dataset
 from corepp.errors import CoreppError
+from corepp.metrics import concavity_factor_mm, elongation_factor, surface_metrics
 from corepp.models import default_device
 from corepp.records import Frame, Tuber
 
@@ -143,8 +149,6 @@ class _Evaluator:
         return self._gt_points[tuber.tuber_id]
 
     def rows(self, frame: Frame, tuber: Tuber, methods: Iterable[str]) -> list[dict]:
-        from corepp.metrics import surface_metrics
-
         out = []
         for method in methods:
             r = self.completers[method].complete(frame)
@@ -168,8 +172,6 @@ _WORKER_TUBERS: dict[str, Tuber] = {}
 
 
 def _init_worker(config: EvaluateConfig, paths: dict, tubers: dict[str, Tuber]) -> None:
-    import torch
-
     global _WORKER, _WORKER_TUBERS
     # Ctrl-C reaches the whole process group: the parent stops the pool; workers must not print tracebacks.
     signal.signal(signal.SIGINT, signal.SIG_IGN)
@@ -200,8 +202,6 @@ def _deepsdf_frames(frames: Sequence[Frame], per_tuber: int, image_height: int, 
 
 def tuber_shape_factors(tuber: Tuber) -> dict[str, float]:
     """Elongation (longest / shortest side of the GT's bounding box) and concavity (GT vs its hull, mm)."""
-    from corepp.metrics import concavity_factor_mm, elongation_factor
-
     try:
         mesh = tuber.load_mesh()
         return {"elongation": float(elongation_factor(mesh)), "concavity_mm": float(concavity_factor_mm(mesh))}
@@ -272,8 +272,6 @@ def evaluate(
                 bar.update(1)
 
             if config.workers > 1 and len(jobs) > 1:
-                import multiprocessing as mp
-
                 ctx = mp.get_context("spawn")
                 with ctx.Pool(config.workers, initializer=_init_worker, initargs=(config, paths, tuber_by_id)) as pool:
                     for rows in pool.imap(_run_job, jobs, chunksize=1):
@@ -303,10 +301,6 @@ def weights_identity(methods: Sequence[str], model_paths: dict) -> dict[str, dic
     Stored in config.json so a rerun with other weights (``COREPP_ASSETS``, retrained assets) does not
     silently reuse rows of the old ones. An unreadable file is recorded as such; loading it reports why.
     """
-    import hashlib
-
-    from corepp import weights
-
     defaults = weights.default_paths()
     out: dict[str, dict[str, str]] = {}
     for m in methods:
@@ -522,8 +516,6 @@ def write_summaries(table: pd.DataFrame, methods: Sequence[str], out_dir: Path) 
 
 def cli_main(argv: list[str]) -> int:
     """``corepp evaluate --data DIR --split test --out RESULTS``."""
-    from corepp.data import open_dataset
-
     p = ArgumentParser(prog="corepp evaluate", description=cli_main.__doc__)
     p.add_argument("--data", type=Path, required=True)
     p.add_argument("--split", default="test")

@@ -21,6 +21,7 @@ The library never calls ``torch.set_num_threads``; that is the caller's choice.
 
 from __future__ import annotations
 
+import time
 from typing import Literal
 
 import numpy as np
@@ -462,8 +463,6 @@ def decoder_batch_sdf(
         raise CoreppError(f"latents must be [K, {decoder.latent_size}], got {list(z_all.shape)}")
 
     def fn(points_m: np.ndarray, shape_index: np.ndarray) -> np.ndarray:
-        import time
-
         t = time.perf_counter()
         out = np.empty(len(points_m), dtype=np.float32)
         idx = torch.as_tensor(np.asarray(shape_index, dtype=np.int64), device=device)

@@ -2,25 +2,30 @@
 
 Records are cheap handles: they hold paths and metadata, and read pixels or meshes only when asked
 (``frame.load()``, ``tuber.load_mesh()``), so that listing the frames of a 150 GB dataset reads no image.
+
+Records sit below the data layer: :mod:`corepp.data` lists folders into records and reads files given their
+paths, so this module imports none of it. Reading is delegated to the :class:`Readers` that
+:mod:`corepp.data` registers when it is imported (every record a dataset yields comes from there; a record
+built by hand needs ``import corepp.data`` before it can read).
 """
 
 from __future__ import annotations
 
 import functools
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import TYPE_CHECKING, Literal
+from typing import Literal
 
 import numpy as np
+import trimesh
 
 from corepp.camera import Intrinsics
+from corepp.canonical import GT_SAMPLE_POINTS, CanonicalFrame, canonical_frame
+from corepp.errors import CoreppError
+from corepp.metrics import sample_surface_points_m
 
-if TYPE_CHECKING:  # pragma: no cover
-    import trimesh
-
-    from corepp.data.canonical import CanonicalFrame
-
-#: Which frame GT geometry is returned in: the canonical frame (:mod:`corepp.data.canonical`) or the file's.
+#: Which frame GT geometry is returned in: the canonical frame (:mod:`corepp.canonical`) or the file's.
 GtFrame = Literal["canonical", "file"]
 
 
@@ -76,10 +81,9 @@ class Frame:
         return f"{self.tuber_id}_{self.frame_key}"
 
     def load(self) -> FrameImages:
-        """Read and check the frame's images (see :func:`corepp.data.load_frame_images`)."""
-        from corepp.data import load_frame_images
-
-        return load_frame_images(self)
+        """Read and check the frame's images (:func:`corepp.data.load_frame_images`)."""
+        return _readers().frame_images(self.rgb_path, self.depth_path, mask_path=self.mask_path,
+                                       intrinsics=self.intrinsics)
 
 
 @dataclass(frozen=True)
@@ -114,25 +118,21 @@ class Tuber:
     frames: tuple[Frame, ...] = ()
     sdf_samples_path: Path | None = None
 
-    def load_mesh(self, *, frame: GtFrame = "canonical") -> "trimesh.Trimesh":
-        """Read the ground-truth mesh (metres), checked to be non-empty (see :func:`corepp.data.load_mesh`).
+    def load_mesh(self, *, frame: GtFrame = "canonical") -> trimesh.Trimesh:
+        """Read the ground-truth mesh (metres), checked to be non-empty (:func:`corepp.data.load_mesh`).
 
         Args:
             frame: ``"canonical"`` (default): in the one canonical frame of ground truth
-                (:mod:`corepp.data.canonical`), where the decoder, the metrics and the viewer work.
+                (:mod:`corepp.canonical`), where the decoder, the metrics and the viewer work.
                 ``"file"``: as stored (real files: the structure-from-motion frame).
         """
-        from corepp.data import load_mesh
-
         if self.mesh_path is None:
-            from corepp.errors import CoreppError
-
             raise CoreppError(f"tuber {self.tuber_id} has no ground-truth mesh")
-        mesh = load_mesh(self.mesh_path)
+        mesh = _readers().mesh(self.mesh_path)
         return mesh if frame == "file" else self.canonical_frame().mesh_to_canonical(mesh)
 
     def load_gt_points(self, *, frame: GtFrame = "canonical") -> np.ndarray:
-        """Read the ground-truth surface points (Nx3 metres) (see :func:`corepp.data.load_points`).
+        """Read the ground-truth surface points (Nx3 metres) (:func:`corepp.data.load_points`).
 
         Without a GT cloud on disk, a fixed-seed sample of the mesh stands in for it. ``frame`` as in
         :meth:`load_mesh`.
@@ -140,12 +140,10 @@ class Tuber:
         points = self._file_gt_points()
         return points if frame == "file" else self.canonical_frame().to_canonical(points)
 
-    def canonical_frame(self) -> "CanonicalFrame":
+    def canonical_frame(self) -> CanonicalFrame:
         """The transform from this tuber's GT file frame into the canonical frame (cached per file version)."""
         source = self.gt_points_path if self.gt_points_path is not None else self.mesh_path
         if source is None:
-            from corepp.errors import CoreppError
-
             raise CoreppError(f"tuber {self.tuber_id} has no ground-truth mesh or points")
         try:
             st = Path(source).stat()
@@ -162,32 +160,50 @@ class Tuber:
 
     def _file_gt_points(self) -> np.ndarray:
         if self.gt_points_path is None and self.mesh_path is None:
-            from corepp.errors import CoreppError
-
             raise CoreppError(f"tuber {self.tuber_id} has no ground-truth mesh or points")
         return _read_file_gt_points(self.gt_points_path, self.mesh_path)
 
 
-def _read_file_gt_points(points_path: Path | None, mesh_path: Path | None) -> np.ndarray:
-    """The GT surface points in the file's frame: the GT cloud, or a fixed-seed sample of the mesh."""
-    from corepp.data.geometry import load_mesh, load_points
+# ------------------------------------------------------------------------------------------------ readers
+@dataclass(frozen=True)
+class Readers:
+    """The file readers records delegate to; they take paths (:mod:`corepp.data` registers its own).
 
-    return load_points(points_path) if points_path is not None else _sample(load_mesh(mesh_path))
+    Attributes:
+        frame_images: ``(rgb_path, depth_path, *, mask_path, intrinsics) -> FrameImages``, checked.
+        mesh: ``path -> trimesh.Trimesh`` in metres, as stored.
+        points: ``path -> (N, 3) float64`` metres, as stored.
+    """
+
+    frame_images: Callable[..., FrameImages]
+    mesh: Callable[[Path], trimesh.Trimesh]
+    points: Callable[[Path], np.ndarray]
+
+
+_registered: Readers | None = None
+
+
+def register_readers(readers: Readers) -> None:
+    """Make ``readers`` the ones records read with (:mod:`corepp.data` calls this once, on import)."""
+    global _registered
+    _registered = readers
+    _canonical_frame_cached.cache_clear()
+
+
+def _readers() -> Readers:
+    if _registered is None:
+        raise CoreppError("no file readers registered: import corepp.data (it reads the files records point to)")
+    return _registered
+
+
+def _read_file_gt_points(points_path: Path | None, mesh_path: Path | None) -> np.ndarray:
+    """The GT surface points in the file's frame: the GT cloud, or a fixed-seed sample of the mesh (the same
+    area-uniform sampler as the metrics, :func:`corepp.metrics.sample_surface_points_m`)."""
+    if points_path is not None:
+        return _readers().points(points_path)
+    return sample_surface_points_m(_readers().mesh(mesh_path), GT_SAMPLE_POINTS, seed=0)
 
 
 @functools.lru_cache(maxsize=4096)
-def _canonical_frame_cached(points_path: Path | None, mesh_path: Path | None, version: tuple[int, int]) -> "CanonicalFrame":
-    from corepp.data.canonical import canonical_frame
-
+def _canonical_frame_cached(points_path: Path | None, mesh_path: Path | None, version: tuple[int, int]) -> CanonicalFrame:
     return canonical_frame(_read_file_gt_points(points_path, mesh_path))
-
-
-def _sample(mesh: "trimesh.Trimesh") -> np.ndarray:
-    """Deterministic surface sample used when a layout ships no GT points file."""
-    import trimesh
-
-    from corepp.data.canonical import GT_SAMPLE_POINTS
-
-    points, _ = trimesh.sample.sample_surface(mesh, GT_SAMPLE_POINTS, seed=0)
-    return np.asarray(points)
-

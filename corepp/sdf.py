@@ -12,7 +12,7 @@ a uniform share (10 %) in the fixed query cube (±80 mm, the cube the inference 
 also learns "far outside" everywhere it will be queried.
 
 Frames: samples are drawn in the frame the mesh is given in, which for ground truth is the canonical frame
-(:mod:`corepp.data.canonical`: ``Tuber.load_mesh()``); this module centres nothing itself. Augmented
+(:mod:`corepp.canonical`: ``Tuber.load_mesh()``); this module centres nothing itself. Augmented
 copies are re-centred on their surface centroid, the canonical frame's definition of the origin.
 """
 
@@ -31,7 +31,7 @@ import numpy as np
 import trimesh
 from tqdm import tqdm
 
-from corepp.data.canonical import surface_centroid_m
+from corepp.canonical import surface_centroid_m
 from corepp.errors import CoreppError
 
 __all__ = [
@@ -262,7 +262,7 @@ def augment_mesh(
     """A randomly scaled, rotated (about z) and sheared copy of ``mesh``, centred at its surface centroid.
 
     Applied about the origin (the canonical frame's centre) as ``shear @ rot_z @ scale`` (scale first, in the
-    mesh's own axes), then re-centred with :func:`corepp.data.canonical.surface_centroid_m`, with
+    mesh's own axes), then re-centred with :func:`corepp.canonical.surface_centroid_m`, with
     the limits described in :class:`AugmentConfig`. A linear map keeps the mesh watertight; a negative
     determinant cannot occur (all scales positive, shear/rotation have determinant 1).
     """

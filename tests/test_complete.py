@@ -110,7 +110,7 @@ def test_mesh_resolution_sets_the_adaptive_grid_and_keeps_the_clamp_band(tiny_as
 
 
 def test_star_batch_equals_frame_by_frame_and_mesher_notes_become_warnings(corepp_completer, frames, monkeypatch):
-    import corepp.meshing as meshing
+    import corepp.decode as decode
 
     batch = corepp_completer.complete_batch(frames[:3])  # star: all rays of the 3 frames per decoder call
     for f, b in zip(frames[:3], batch):
@@ -118,15 +118,15 @@ def test_star_batch_equals_frame_by_frame_and_mesher_notes_become_warnings(corep
         assert one.status == b.status and one.n_queries == b.n_queries
         if one.ok:
             assert b.volume_ml == pytest.approx(one.volume_ml, rel=1e-5)
-    real_one, real_batch = meshing.mesh_sdf, meshing.mesh_sdf_batch
+    real_one, real_batch = decode.mesh_sdf, decode.mesh_sdf_batch
 
     def noted(res):
         res.notes.append("12 doubtful rays")
         res.reason = "; ".join(res.notes)
         return res
 
-    monkeypatch.setattr(meshing, "mesh_sdf", lambda *a, **k: noted(real_one(*a, **k)))
-    monkeypatch.setattr(meshing, "mesh_sdf_batch", lambda *a, **k: [noted(r) for r in real_batch(*a, **k)])
+    monkeypatch.setattr(decode, "mesh_sdf", lambda *a, **k: noted(real_one(*a, **k)))
+    monkeypatch.setattr(decode, "mesh_sdf_batch", lambda *a, **k: [noted(r) for r in real_batch(*a, **k)])
     for results in (corepp_completer.complete_batch(frames[:1]), corepp_completer.complete_batch(frames[:2])):
         for r in results:
             if r.ok:

@@ -275,7 +275,7 @@ def test_split_json_wins_and_csv_split_is_the_fallback(tiny_reorganised: Path) -
 
 def test_public_frame_loads_as_rgb_uint16_and_bool(tiny_public: Path) -> None:
     frame = open_dataset(tiny_public).frames(tuber_id="R1-1")[0]
-    images = load_frame_images(frame)
+    images = load_frame_images(frame.rgb_path, frame.depth_path, mask_path=frame.mask_path, intrinsics=frame.intrinsics)
     rgb, depth, mask = frame_pixels(seed=1)  # "045" is R1-1's second key in PUBLIC_TUBERS
     assert images.rgb.dtype == np.uint8 and images.rgb.shape == (48, 64, 3)
     assert tuple(images.rgb[0, 0]) == (255, 0, 0)  # RGB, not OpenCV's BGR

@@ -159,7 +159,7 @@ def test_load_samples_errors(tmp_path: Path) -> None:
 
 
 def test_samples_stay_in_the_given_frame_and_an_uncentred_mesh_is_refused() -> None:
-    # Centring is the data layer's job (corepp.data.canonical); a mesh left in its file frame (real GT sits
+    # Centring is the data layer's job (corepp.canonical); a mesh left in its file frame (real GT sits
     # ~0.11 m above the origin) must be refused with a clear message, not silently re-centred.
     with pytest.raises(CoreppError, match="canonical frame"):
         sample_sdf(_sphere(0.03, offset=(0.004, -0.003, 0.11)), config=SMALL, seed=0)

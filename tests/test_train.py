@@ -13,6 +13,7 @@ import trimesh
 from corepp import accel, weights
 from corepp.records import Tuber
 from corepp.train import decoder as dec
+from corepp.train import loop
 from corepp.train.augment import colour, geometric
 from corepp.train.config import ENCODER_PRESETS, ReconstructConfig, decoder_preset, encoder_preset
 from corepp.train.encoder import contrastive_loss, _pair_batches
@@ -65,7 +66,7 @@ def test_decoder_resume_matches_uninterrupted_run(shapes, tmp_path, monkeypatch)
     full = dec.train_decoder(train, [], tmp_path / "full", config=config, cache_dir=tmp_path / "cache")
 
     calls = {"n": 0}
-    real_save = dec.save_checkpoint
+    real_save = loop.save_checkpoint
 
     def interrupting_save(path, state):
         real_save(path, state)
@@ -73,10 +74,10 @@ def test_decoder_resume_matches_uninterrupted_run(shapes, tmp_path, monkeypatch)
         if calls["n"] == 2:
             raise KeyboardInterrupt  # the machine went away after epoch 2's checkpoint
 
-    monkeypatch.setattr(dec, "save_checkpoint", interrupting_save)
+    monkeypatch.setattr(loop, "save_checkpoint", interrupting_save)
     with pytest.raises(KeyboardInterrupt):
         dec.train_decoder(train, [], tmp_path / "resumed", config=config, cache_dir=tmp_path / "cache")
-    monkeypatch.setattr(dec, "save_checkpoint", real_save)
+    monkeypatch.setattr(loop, "save_checkpoint", real_save)
     resumed = dec.train_decoder(train, [], tmp_path / "resumed", config=config, cache_dir=tmp_path / "cache")
     assert [h["loss"] for h in resumed.history] == pytest.approx([h["loss"] for h in full.history], rel=1e-6)
     a, _ = weights.load_tensors(full.latents_path)
@@ -262,7 +263,7 @@ def test_scaled_encoder_presets_end_at_the_paper_learning_rate(name):
     ],
 )
 def test_train_encoder_cli_loss_flags_reach_the_config(tiny_assets, tmp_path, monkeypatch, argv, expected):
-    import corepp.train.encoder as enc
+    import corepp.train.cli as cli
     from corepp.train.cli import train_encoder_main
 
     seen = {}
@@ -272,7 +273,7 @@ def test_train_encoder_cli_loss_flags_reach_the_config(tiny_assets, tmp_path, mo
         seen["config"] = config
         return {"path": out_dir / "x", "best": {}, "seconds": 0.0, "failures": 0}
 
-    monkeypatch.setattr(enc, "train_encoder", fake_train_encoder)
+    monkeypatch.setattr(cli, "train_encoder", fake_train_encoder)
     code = train_encoder_main(["--data", str(tiny_assets.root), "--decoder", "d", "--latents", "l",
                                "--out", str(tmp_path), *argv])
     assert code == 0

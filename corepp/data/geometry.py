@@ -10,15 +10,12 @@ from __future__ import annotations
 import json
 import logging
 from pathlib import Path
-from typing import TYPE_CHECKING
 
 import numpy as np
+import trimesh
 
 from corepp.data.ply import read_ply_vertices
 from corepp.errors import CoreppError
-
-if TYPE_CHECKING:  # pragma: no cover
-    import trimesh
 
 __all__ = ["load_mesh", "load_points", "load_partial_cloud", "load_poses", "load_sdf_samples"]
 
@@ -28,7 +25,7 @@ log = logging.getLogger(__name__)
 _MAX_PLAUSIBLE_EXTENT_M = 1.0
 
 
-def load_mesh(path: str | Path) -> "trimesh.Trimesh":
+def load_mesh(path: str | Path) -> trimesh.Trimesh:
     """Read a ground-truth mesh (OBJ, PLY, STL, ... in metres) as one :class:`trimesh.Trimesh`.
 
     Geometry only: materials and texture coordinates are dropped. The connectivity is kept as stored, since
@@ -40,8 +37,6 @@ def load_mesh(path: str | Path) -> "trimesh.Trimesh":
     Raises:
         CoreppError: Missing or unreadable file, no faces, or non-finite vertices.
     """
-    import trimesh
-
     path = Path(path)
     if not path.is_file():
         raise CoreppError("ground-truth mesh file is missing", path=path)

@@ -16,10 +16,12 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import cv2
 import numpy as np
 
+from corepp.camera import Intrinsics
 from corepp.errors import CoreppError
-from corepp.records import Frame, FrameImages
+from corepp.records import FrameImages
 
 __all__ = ["load_frame_images", "read_rgb", "read_depth_mm", "read_mask"]
 
@@ -41,8 +43,6 @@ def _read_bytes(path: Path, what: str) -> bytes:
 
 def _decode(path: Path, what: str) -> np.ndarray:
     """Decode an image file unchanged (bit depth and channels as stored), or raise naming the file."""
-    import cv2
-
     data = _read_bytes(path, what)
     if data.startswith(_PNG_SIGNATURE) and not data.rstrip(b"\x00").endswith(_PNG_IEND):
         raise CoreppError(f"{what} PNG is truncated (no IEND chunk at the end; incomplete copy?)", path=path)
@@ -57,8 +57,6 @@ def _decode(path: Path, what: str) -> np.ndarray:
 
 def read_rgb(path: str | Path) -> tuple[np.ndarray, np.ndarray | None]:
     """Read an 8-bit colour image: ``(rgb HxWx3 uint8, alpha HxW uint8 or None)``."""
-    import cv2
-
     path = Path(path)
     image = _decode(path, "rgb")
     if image.dtype != np.uint8:
@@ -145,37 +143,40 @@ def _size(a: np.ndarray) -> str:
     return f"{a.shape[1]}x{a.shape[0]}"
 
 
-def load_frame_images(frame: Frame) -> FrameImages:
+def load_frame_images(rgb_path: str | Path, depth_path: str | Path, *, mask_path: str | Path | None = None,
+                      intrinsics: Intrinsics | None = None) -> FrameImages:
     """Read a frame's RGB, depth and mask, and check them against each other and the camera.
 
-    The mask is the separate mask file when the frame has one (``frame.mask_path``), else the RGBA alpha.
+    The mask is the separate mask file when there is one (``mask_path``), else the RGBA alpha.
+    (:meth:`corepp.records.Frame.load` calls this with the frame's paths and camera.)
+
+    Args:
+        rgb_path, depth_path, mask_path: The frame's files.
+        intrinsics: The camera; when given, the images must be its width x height.
 
     Raises:
         CoreppError: Naming the file, for any of: missing file, corrupt or truncated image, RGB without alpha
             and no mask file, depth not 16-bit single-channel, depth ``.npy`` with NaN or negative values,
             rgb/depth/mask size mismatch, or image size different from the intrinsics' width x height.
     """
-    rgb, alpha = read_rgb(frame.rgb_path)
-    depth_mm = read_depth_mm(frame.depth_path)
-    if frame.mask_path is not None:
-        mask = read_mask(frame.mask_path)
-        mask_source = frame.mask_path
+    rgb_path, depth_path = Path(rgb_path), Path(depth_path)
+    rgb, alpha = read_rgb(rgb_path)
+    depth_mm = read_depth_mm(depth_path)
+    if mask_path is not None:
+        mask_source = Path(mask_path)
+        mask = read_mask(mask_source)
     elif alpha is not None:
         mask = _binary(alpha)
-        mask_source = frame.rgb_path
+        mask_source = rgb_path
     else:
-        raise CoreppError(
-            "rgb image has no alpha channel (the tuber mask) and the frame has no mask file", path=frame.rgb_path
-        )
+        raise CoreppError("rgb image has no alpha channel (the tuber mask) and the frame has no mask file",
+                          path=rgb_path)
     if depth_mm.shape != rgb.shape[:2]:
-        raise CoreppError(
-            f"depth is {_size(depth_mm)} but rgb {frame.rgb_path.name} is {_size(rgb)}", path=frame.depth_path
-        )
+        raise CoreppError(f"depth is {_size(depth_mm)} but rgb {rgb_path.name} is {_size(rgb)}", path=depth_path)
     if mask.shape != rgb.shape[:2]:
-        raise CoreppError(f"mask is {_size(mask)} but rgb {frame.rgb_path.name} is {_size(rgb)}", path=mask_source)
-    k = frame.intrinsics
-    if rgb.shape[:2] != (k.height, k.width):
-        raise CoreppError(
-            f"image is {_size(rgb)} but the camera intrinsics are for {k.width}x{k.height}", path=frame.rgb_path
-        )
+        raise CoreppError(f"mask is {_size(mask)} but rgb {rgb_path.name} is {_size(rgb)}", path=mask_source)
+    k = intrinsics
+    if k is not None and rgb.shape[:2] != (k.height, k.width):
+        raise CoreppError(f"image is {_size(rgb)} but the camera intrinsics are for {k.width}x{k.height}",
+                          path=rgb_path)
     return FrameImages(rgb=rgb, depth_mm=depth_mm, mask=mask)

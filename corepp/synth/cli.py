@@ -5,6 +5,10 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from corepp.synth.config import SETUPS, SynthConfig
+from corepp.synth.pipeline import synthesize
+from corepp.synth.report import compare, dataset_stats, format_table, sample_stats
+
 __all__ = ["main", "DEFAULT_REPORT_SAMPLE"]
 
 # Shapes per cultivar of ``--report -``: at 150 the sampling noise of a quartile is a few per cent, well
@@ -13,8 +17,6 @@ DEFAULT_REPORT_SAMPLE = 150
 
 
 def _parser() -> argparse.ArgumentParser:
-    from corepp.synth.config import SETUPS, SynthConfig
-
     d = SynthConfig()  # defaults are written once, in the config
     p = argparse.ArgumentParser(prog="corepp synth", description=__doc__)
     p.add_argument("out", nargs="?", type=Path, help="dataset root to write")
@@ -50,8 +52,6 @@ def main(argv: list[str]) -> int:
     """Entry point (``corepp synth ...``); returns the exit code (1 when a report cell fails)."""
     args = _parser().parse_args(argv)
     if args.report is not None:
-        from corepp.synth.report import compare, dataset_stats, format_table, sample_stats
-
         ok = True
         if str(args.report) != "-":
             stats = dataset_stats(args.report, progress=not args.quiet)
@@ -70,8 +70,6 @@ def main(argv: list[str]) -> int:
         return 0 if ok else 1
     if args.out is None:
         _parser().error("OUT is required (or use --report DIR)")
-    from corepp.synth import SynthConfig, synthesize
-
     config = SynthConfig(
         tubers=args.tubers, seed=args.seed, cultivars=tuple(args.cultivars), split=args.split,
         frames_per_tuber=tuple(args.frames_per_tuber), setup=args.setup, camera_height_mm=args.camera_height_mm,

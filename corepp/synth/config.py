@@ -6,6 +6,7 @@ from dataclasses import dataclass, field
 from typing import Literal
 
 from corepp.errors import CoreppError
+from corepp.synth.shapes import CULTIVAR_SHAPES
 
 __all__ = ["SynthConfig", "SynthSummary", "DEFAULT_CULTIVAR_WEIGHTS", "SetupPreset", "SETUPS"]
 
@@ -81,8 +82,6 @@ class SynthConfig:
     progress: bool = True
 
     def __post_init__(self) -> None:
-        from corepp.synth.shapes import CULTIVAR_SHAPES
-
         if self.tubers < 1:
             raise CoreppError(f"tubers must be >= 1, got {self.tubers}")
         if not self.cultivars:

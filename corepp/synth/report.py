@@ -22,6 +22,7 @@ from tqdm import tqdm
 
 from corepp import layout, metrics
 from corepp.errors import CoreppError
+from corepp.synth.shapes import generate_tuber_mesh, stratified_size_normals
 from corepp.synth.real_stats import (
     ABSOLUTE_TOLERANCE, MAX_VOLUME_MARGIN, MAX_VOLUME_ML, METRICS, QUANTILE_LEVELS, REAL_STATS, RELATIVE_TOLERANCE,
 )
@@ -122,8 +123,6 @@ def sample_stats(
 ) -> dict[str, list[ShapeStats]]:
     """Statistics of ``n_per_cultivar`` freshly generated shapes per cultivar (no rendering; sizes from a
     Latin hypercube, as :func:`corepp.synth.synthesize` draws them)."""
-    from corepp.synth.shapes import generate_tuber_mesh, stratified_size_normals
-
     out: dict[str, list[ShapeStats]] = {}
     for i, cultivar in enumerate(cultivars):
         rng = np.random.default_rng(np.random.SeedSequence(seed).spawn(len(cultivars))[i])

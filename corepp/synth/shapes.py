@@ -19,7 +19,9 @@ from dataclasses import dataclass
 
 import numpy as np
 import trimesh
+from scipy.ndimage import map_coordinates
 from scipy.special import erfinv, ndtr
+from scipy.stats import qmc
 from skimage.measure import marching_cubes
 
 from corepp.errors import CoreppError
@@ -124,8 +126,6 @@ def stratified_size_normals(n: int, rng: np.random.Generator) -> np.ndarray:
     """``n`` x 3 standard-normal size scores from a Latin hypercube: every marginal is stratified, so the
     size quantiles of a modest sample (a dataset's tubers of one cultivar, a calibration sample) sit close
     to the target ones instead of wandering by +-10 % as independent draws do at n = 60."""
-    from scipy.stats import qmc
-
     u = qmc.LatinHypercube(d=3, seed=rng).random(n)
     return np.sqrt(2.0) * erfinv(np.clip(2.0 * u - 1.0, -0.9999, 0.9999))
 
@@ -250,8 +250,6 @@ def _implicit(
     shape: CultivarShape, semi_mm: np.ndarray, size_score: float, rng: np.random.Generator, voxel_mm: float
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """The field |p| - R(p/|p|) on a 1 mm grid (negative inside), its grid origin (mm) and eye points (mm)."""
-    from scipy.ndimage import map_coordinates
-
     table, eyes = _radius_table(shape, semi_mm, size_score, rng)
     dirs = np.stack(_table_directions(), axis=-1)
     half = (np.abs(dirs) * table[..., None]).reshape(-1, 3).max(axis=0) + 3.0 * voxel_mm

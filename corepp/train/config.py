@@ -17,6 +17,8 @@ from __future__ import annotations
 from dataclasses import asdict, dataclass, fields, replace
 from typing import Any, Literal
 
+from corepp.errors import CoreppError
+
 
 def _from_dict(cls, data: dict[str, Any]):
     names = {f.name for f in fields(cls)}
@@ -191,8 +193,6 @@ def decoder_preset(name: str, **overrides: Any) -> DecoderTrainConfig:
     Overriding ``epochs`` alone keeps the preset's milestones at the same fractions of training: the lr
     halving period and the code regulariser's ramp are scaled with it (unless overridden too).
     """
-    from corepp.errors import CoreppError
-
     if name not in DECODER_PRESETS:
         raise CoreppError(f"unknown decoder preset {name!r}; choose one of {sorted(DECODER_PRESETS)}")
     base = DECODER_PRESETS[name]
@@ -210,8 +210,6 @@ def encoder_preset(name: str, **overrides: Any) -> EncoderTrainConfig:
     Overriding ``epochs`` alone keeps the preset's final learning rate: the per-epoch decay is rescaled so
     ``lr_gamma ** epochs`` is unchanged (unless ``lr_gamma`` is overridden too).
     """
-    from corepp.errors import CoreppError
-
     if name not in ENCODER_PRESETS:
         raise CoreppError(f"unknown encoder preset {name!r}; choose one of {sorted(ENCODER_PRESETS)}")
     base = ENCODER_PRESETS[name]

@@ -25,14 +25,11 @@ canonical geometry by default.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import TYPE_CHECKING
 
 import numpy as np
+import trimesh
 
 from corepp.errors import CoreppError
-
-if TYPE_CHECKING:  # pragma: no cover
-    import trimesh
 
 __all__ = ["CanonicalFrame", "canonical_frame", "surface_centroid_m", "GT_SAMPLE_POINTS"]
 
@@ -68,10 +65,8 @@ class CanonicalFrame:
         """Canonical-frame points (Nx3 metres) back in the file frame."""
         return np.asarray(points_m, dtype=np.float64) @ self.rotation + self.centroid_m
 
-    def mesh_to_canonical(self, mesh: "trimesh.Trimesh") -> "trimesh.Trimesh":
+    def mesh_to_canonical(self, mesh: trimesh.Trimesh) -> trimesh.Trimesh:
         """A copy of ``mesh`` (file frame) in the canonical frame; faces and their orientation unchanged."""
-        import trimesh
-
         return trimesh.Trimesh(vertices=self.to_canonical(mesh.vertices), faces=np.asarray(mesh.faces), process=False)
 
     def pose_canonical_to(self, pose_file_to_target: np.ndarray) -> np.ndarray:
@@ -107,7 +102,7 @@ def canonical_frame(gt_points_m: np.ndarray) -> CanonicalFrame:
     return CanonicalFrame(centroid_m=centroid, rotation=np.stack([x, y, z]))
 
 
-def surface_centroid_m(mesh: "trimesh.Trimesh") -> np.ndarray:
+def surface_centroid_m(mesh: trimesh.Trimesh) -> np.ndarray:
     """The area-weighted surface centroid of ``mesh``: the expectation of :func:`canonical_frame`'s origin.
 
     Used where no GT cloud exists, for the decoder's augmented training shapes.
