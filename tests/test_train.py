@@ -108,6 +108,33 @@ def test_reconstruction_fits_better_than_the_mean_shape(trained, shapes):
     assert fitted[0] < mean_shape[0]
 
 
+def test_decoder_validation_and_the_completer_give_identical_volumes(trained, shapes, monkeypatch):
+    """The decoder stage validates with the Completer's decode path: the same latent gives the same mesh volume
+    and query count from both (the exported decoder's manifest carries the training cube and clamp)."""
+    from corepp.complete import Completer, CompleterConfig
+    from corepp.decode import manifest_cube
+    from corepp.train.shapes import sample_config
+
+    result, config = trained
+    model, manifest = weights.load_model(result.decoder_path, expect_architecture="deepsdf-decoder")
+    cube = manifest_cube(manifest)
+    val = dec._ValidationSet.build(shapes[1], result.out_dir / "cache", config=config,
+                                   sample=sample_config(samples_per_shape=config.samples_kept_per_shape,
+                                                        cube_half_m=cube.half_extent_m))
+    seen = []
+    real = dec.decode_val_latents
+    monkeypatch.setattr(dec, "decode_val_latents", lambda *a: seen.append((a[1], real(*a))) or seen[-1][1])
+    val.evaluate(model, cube, config=config)
+    (latents, decoded), = seen
+    dtype = "auto" if config.bf16 else "float32"
+    completer = Completer(CompleterConfig(method="deepsdf", meshing=config.val_meshing, dtype=dtype),
+                          decoder_path=result.decoder_path)
+    assert len(decoded) == len(shapes[1])
+    for z, d in zip(latents, decoded):
+        c = completer.decode(z)
+        assert (c.status, c.volume_ml, c.n_queries) == (d.status, d.volume_ml, d.n_queries)
+
+
 def test_partial_reconstruction_rejects_bad_clouds(trained):
     from corepp.errors import CoreppError
 
