@@ -86,9 +86,8 @@ class Interpolation:
 
         def compute() -> LatentShape:
             za, zb = self.latent_of(self.tuber(a)), self.latent_of(self.tuber(b))
-            mesh, volume_ml, _, reason, _ = self.models.completer("corepp", interactive=True).decode(
-                latent_at(za, zb, units / T_UNITS))
-            return LatentShape(units / T_UNITS, mesh, volume_ml, reason)
+            decoded = self.models.completer("corepp", interactive=True).decode(latent_at(za, zb, units / T_UNITS))
+            return LatentShape(units / T_UNITS, decoded.mesh, decoded.volume_ml, decoded.reason)
 
         return self.meshes.get((a, b, units), compute)
 
