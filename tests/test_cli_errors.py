@@ -324,7 +324,8 @@ def test_case49_interrupt_keeps_rows_and_a_rerun_resumes(tiny_copy, tmp_path, ca
         return real(self, *args, **kwargs)
 
     monkeypatch.setattr(ev._Evaluator, "rows", interrupted_after_one)
-    assert main(_eval_argv(tiny_copy, out)) == 130
+    # One frame per batch, so the interrupt lands after exactly one frame's rows were written.
+    assert main(_eval_argv(tiny_copy, out) + ["--batch", "1"]) == 130
     err = capsys.readouterr().err
     assert "Traceback" not in err
     assert err.strip().splitlines()[-1] == "corepp evaluate: interrupted; rerun to resume"
