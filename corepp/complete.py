@@ -165,6 +165,79 @@ class _Input:
     error: str = ""
 
 
+@dataclass
+class Prepared:
+    """A frame read and preprocessed for one method: what a CPU worker hands to a model worker.
+
+    Splitting :meth:`Completer.complete_batch` here lets a distributed engine (:mod:`corepp.engine`) decode
+    images and preprocess on CPU workers and keep the models on a pool of model workers, with the same code
+    and numbers as the in-process path.
+
+    Attributes:
+        completion: The result so far: the ``load`` and ``preprocess`` timings, and the failure reason when
+            the frame cannot reach the networks (unreadable, implausible, preprocessing failed).
+        preprocessed: The networks' input (:class:`corepp.preprocess.Preprocessed`), None on failure.
+        intrinsics: The frame's camera (the linear baseline measures the partial cloud with it).
+    """
+
+    completion: Completion
+    preprocessed: object | None
+    intrinsics: Intrinsics | None
+
+
+def load_inputs(items: Sequence[Frame | tuple[FrameImages, Intrinsics]]) -> tuple[list[_Input], float]:
+    """Read and decode the frames of a batch (threaded): ``(inputs, load_ms per frame)``."""
+    t = time.perf_counter()
+    if len(items) > 1 and LOAD_THREADS > 1:
+        with ThreadPoolExecutor(min(LOAD_THREADS, len(items))) as pool:
+            inputs = list(pool.map(Completer._load, items))
+    else:
+        inputs = [Completer._load(item) for item in items]
+    return inputs, (time.perf_counter() - t) * 1000 / max(1, len(items))
+
+
+def prepare_inputs(inputs: Sequence[_Input], load_ms: float, *, method: str, preprocess_config,
+                   belt_depth_mm: float | None) -> list[Prepared]:
+    """Check and preprocess loaded frames for ``method`` (no model needed: a CPU worker can run it)."""
+    from corepp.checks import implausible_frame
+    from corepp.preprocess import preprocess_frame
+
+    out = []
+    for inp in inputs:
+        r = Completion(name=inp.name, method=method, timings_ms={"load": load_ms})
+        prepared = Prepared(r, None, inp.intrinsics)
+        out.append(prepared)
+        if inp.error:
+            r.reason = inp.error
+            continue
+        implausible = implausible_frame(inp.images.mask, inp.images.depth_mm)
+        if implausible:  # preprocessing would accept it and every method return a confident wrong volume
+            r.reason = implausible
+            continue
+        t = time.perf_counter()
+        try:
+            prepared.preprocessed = preprocess_frame(inp.images.rgb, inp.images.depth_mm, inp.images.mask,
+                                                     config=preprocess_config, belt_depth_mm=belt_depth_mm)
+            r.warnings += list(prepared.preprocessed.warnings)
+        except CoreppError as err:
+            r.reason = f"preprocess: {err}"
+        r.timings_ms["preprocess"] = (time.perf_counter() - t) * 1000
+    return out
+
+
+def preprocess_config_for(config: CompleterConfig, *, encoder_path: str | Path | None = None):
+    """The :class:`corepp.preprocess.PreprocessConfig` a completer of ``config`` applies: the one its encoder was
+    trained with (from the encoder's manifest; no model is loaded), else the method's default variant."""
+    from corepp import weights
+    from corepp.preprocess import PreprocessConfig
+
+    default = PreprocessConfig(variant="core" if config.method == "core" else "corepp")
+    if config.method not in ("corepp", "core"):
+        return default
+    manifest = weights.read_manifest(encoder_path or weights.default_paths()[f"encoder_{config.method}"])
+    return PreprocessConfig.from_dict(manifest["preprocess"]) if "preprocess" in manifest else default
+
+
 class Completer:
     """Completes frames with one method; models are loaded once and shared (thread-safe for inference).
 
@@ -229,8 +302,7 @@ class Completer:
             )
             # NHWC convolutions (oneDNN): 1.65x (float32) and 3x (bf16) faster encoder here, same latents to 1e-7.
             self.encoder.to(self.device).to(memory_format=torch.channels_last).eval()
-            if "preprocess" in enc_manifest:
-                self.preprocess_config = PreprocessConfig.from_dict(enc_manifest["preprocess"])
+            self.preprocess_config = preprocess_config_for(config, encoder_path=enc_path)
 
     # ------------------------------------------------------------------ decoding (shared with the viewer)
     def sdf_fn(self, latent: np.ndarray, *, timer: dict[str, float] | None = None):
@@ -297,44 +369,29 @@ class Completer:
             items: Frames, or ``(FrameImages, Intrinsics)`` pairs.
             mesh: Build meshes; None = :attr:`CompleterConfig.meshes` (with the head: only when asked).
         """
-        from corepp.checks import implausible_frame
-        from corepp.preprocess import preprocess_frame
+        return self.complete_prepared(self.prepare(items), mesh=mesh)
 
+    def prepare(self, items: Sequence[Frame | tuple[FrameImages, Intrinsics]]) -> list[Prepared]:
+        """The CPU half of :meth:`complete_batch`: read, check and preprocess (see :class:`Prepared`)."""
+        inputs, load_ms = load_inputs(items)
+        return prepare_inputs(inputs, load_ms, method=self.config.method, preprocess_config=self.preprocess_config,
+                              belt_depth_mm=self.config.belt_depth_mm)
+
+    def complete_prepared(self, prepared: Sequence[Prepared], *, mesh: bool | None = None) -> list[Completion]:
+        """The model half of :meth:`complete_batch`: encoder, decoder, mesher or head on prepared frames."""
         method = self.config.method
-        t = time.perf_counter()
-        if len(items) > 1 and LOAD_THREADS > 1:
-            with ThreadPoolExecutor(min(LOAD_THREADS, len(items))) as pool:
-                inputs = list(pool.map(self._load, items))
-        else:
-            inputs = [self._load(item) for item in items]
-        load_ms = (time.perf_counter() - t) * 1000 / max(1, len(items))
-        results = [Completion(name=inp.name, method=method, timings_ms={"load": load_ms}) for inp in inputs]
-        pre = [None] * len(inputs)
-        for i, inp in enumerate(inputs):
-            if inp.error:
-                results[i].reason = inp.error
-                continue
-            implausible = implausible_frame(inp.images.mask, inp.images.depth_mm)
-            if implausible:  # preprocessing would accept it and every method return a confident wrong volume
-                results[i].reason = implausible
-                continue
-            t = time.perf_counter()
-            try:
-                pre[i] = preprocess_frame(inp.images.rgb, inp.images.depth_mm, inp.images.mask,
-                                          config=self.preprocess_config, belt_depth_mm=self.config.belt_depth_mm)
-                results[i].warnings += list(pre[i].warnings)
-            except CoreppError as err:
-                results[i].reason = f"preprocess: {err}"
-            results[i].timings_ms["preprocess"] = (time.perf_counter() - t) * 1000
+        results = [p.completion for p in prepared]
+        pre = [p.preprocessed for p in prepared]
+        intrinsics = [p.intrinsics for p in prepared]
         ready = [i for i, p in enumerate(pre) if p is not None]
         if method in ("corepp", "core") and ready:
             self._encode(results, [pre[i] for i in ready], ready)
         for i in ready:
             r = results[i]
             if method == "linear":
-                self._linear(r, pre[i], inputs[i].intrinsics)
+                self._linear(r, pre[i], intrinsics[i])
             elif method == "deepsdf":
-                self._deepsdf(r, pre[i], inputs[i].intrinsics)
+                self._deepsdf(r, pre[i], intrinsics[i])
         if method != "linear":
             decoded = [results[i] for i in ready if results[i].latent is not None]
             build = self.config.meshes if mesh is None else bool(mesh)

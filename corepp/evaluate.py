@@ -33,7 +33,8 @@ from tqdm import tqdm
 
 from corepp.accel import resolve_dtype
 from corepp.checks import ArgumentParser, check_output_dir, non_negative_int, positive_int
-from corepp.complete import METHODS, STAGES, Completer, CompleterConfig
+from corepp.complete import METHODS, STAGES, Completer, CompleterConfig, Completion
+from corepp.engine import ENGINES, check_engine, run as run_engine
 from corepp.errors import CoreppError
 from corepp.models import default_device
 from corepp.records import Frame, Tuber
@@ -87,6 +88,9 @@ class EvaluateConfig:
         belt_depth_mm: Belt depth for belt-relative normalisation where frames show no belt (None = estimated).
         volume: ``mesh`` or ``head`` (the volume head; meshes are still built for Chamfer/F-score, and each row
             keeps both ``volume_head_ml`` and ``volume_mesh_ml``).
+        engine: ``local`` (this process, or ``workers`` processes) or ``ray`` (``workers`` Ray actors; see
+            :mod:`corepp.engine`); the rows are the same, only the time differs.
+        address: ``ray`` only: an existing cluster's address (None = a local cluster).
     """
 
     methods: tuple[str, ...] = ("corepp", "core", "linear")
@@ -101,8 +105,11 @@ class EvaluateConfig:
     workers: int = 1
     belt_depth_mm: float | None = None
     volume: str = "mesh"
+    engine: str = "local"
+    address: str | None = None
 
     def __post_init__(self) -> None:
+        check_engine(self.engine)
         # Checked here, not only by the CLI: chamfer_points=0 used to fail every row's metrics one by one.
         at_least = {"chamfer_points": 1, "reconstruct_iterations": 1, "reconstruct_points": 1, "workers": 1,
                     "deepsdf_frames_per_tuber": 0, "deepsdf_max_tubers": 0}
@@ -120,13 +127,26 @@ class _Job:
     methods: list[str]
 
 
-def _completer_config(method: str, config: EvaluateConfig) -> CompleterConfig:
+def _completer_config(method: str, config, *, build_mesh: bool | None = True) -> CompleterConfig:
+    """The completer of ``method`` under ``config`` (an :class:`EvaluateConfig`, or ``corepp predict``'s config
+    with the same fields); evaluation builds meshes for Chamfer/F-score, prediction only where the volume needs one."""
     if config.meshing == "paper":
         return CompleterConfig.paper(method)  # type: ignore[arg-type]
     return CompleterConfig(method=method, meshing=config.meshing, dtype=config.dtype,  # type: ignore[arg-type]
                            reconstruct_iterations=config.reconstruct_iterations,
                            reconstruct_points=config.reconstruct_points, belt_depth_mm=config.belt_depth_mm,
-                           volume=config.volume if method != "linear" else "mesh", build_mesh=True)  # type: ignore[arg-type]
+                           volume=config.volume if method != "linear" else "mesh", build_mesh=build_mesh)  # type: ignore[arg-type]
+
+
+def completion_row(r: Completion) -> dict:
+    """The per-(frame, method) columns of one completion: ``frame, method, status, reason, volume_ml,
+    volume_mesh_ml, volume_head_ml, n_queries`` and ``<stage>_ms`` for every stage and ``total``. One function
+    for ``corepp evaluate``'s rows.jsonl and ``corepp predict``'s frames.parquet, so their numbers agree."""
+    row = {"frame": r.name, "method": r.method, "status": r.status, "reason": r.reason,
+           "volume_ml": r.volume_ml, "volume_mesh_ml": r.volume_mesh_ml, "volume_head_ml": r.volume_head_ml,
+           "n_queries": r.n_queries}
+    row.update({f"{s}_ms": r.timings_ms.get(s, 0.0) for s in (*STAGES, "total")})
+    return row
 
 
 class _Evaluator:
@@ -148,10 +168,7 @@ class _Evaluator:
         out = []
         for method in methods:
             r = self.completers[method].complete(frame)
-            row = {"frame": frame.name, "method": method, "status": r.status, "reason": r.reason,
-                   "volume_ml": r.volume_ml, "volume_mesh_ml": r.volume_mesh_ml, "volume_head_ml": r.volume_head_ml,
-                   "n_queries": r.n_queries}
-            row.update({f"{s}_ms": r.timings_ms.get(s, 0.0) for s in (*STAGES, "total")})
+            row = completion_row(r)
             if r.ok and r.mesh is not None:
                 try:
                     sm = surface_metrics(r.mesh, self.gt_points(tuber), n_pred_points=self.config.chamfer_points,
@@ -181,6 +198,24 @@ def _init_worker(config: EvaluateConfig, paths: dict, tubers: dict[str, Tuber]) 
 def _run_job(job: _Job) -> list[dict]:
     assert _WORKER is not None
     return _WORKER.rows(job.frame, _WORKER_TUBERS[job.frame.tuber_id], job.methods)
+
+
+@dataclass
+class _EvaluatePipeline:
+    """:func:`evaluate` on a :mod:`corepp.engine`: a unit is one frame's job; each model worker holds one
+    :class:`_Evaluator` (its completers and the ground-truth cache) with one torch thread, as a pool worker."""
+
+    config: EvaluateConfig
+    paths: dict
+    tubers: dict[str, Tuber]
+    threads: int = 1
+
+    def prepare(self, job: _Job) -> _Job:
+        return job  # the evaluator reads the frame itself: evaluation is not the throughput path
+
+    def load(self):
+        ev = _Evaluator(self.config, self.paths)
+        return lambda job: ev.rows(job.frame, self.tubers[job.frame.tuber_id], job.methods)
 
 
 def _deepsdf_frames(frames: Sequence[Frame], per_tuber: int, image_height: int, max_tubers: int = 0) -> set[str]:
@@ -271,7 +306,12 @@ def evaluate(
                 done.extend(rows)
                 bar.update(1)
 
-            if config.workers > 1 and len(jobs) > 1:
+            if config.engine != "local":
+                pipeline = _EvaluatePipeline(config, paths, tuber_by_id)
+                for _, rows in run_engine(config.engine, jobs, pipeline, workers=config.workers,
+                                          address=config.address):
+                    emit(rows)
+            elif config.workers > 1 and len(jobs) > 1:
                 import multiprocessing as mp
 
                 ctx = mp.get_context("spawn")
@@ -294,7 +334,7 @@ def evaluate(
 
 CONFIG_JSON = "config.json"
 # Settings that do not change a row: the methods (rows are per method) and the number of workers.
-_RESUME_IGNORES = ("methods", "workers")
+_RESUME_IGNORES = ("methods", "workers", "engine", "address")
 
 
 def weights_identity(methods: Sequence[str], model_paths: dict) -> dict[str, dict[str, str]]:
@@ -547,13 +587,17 @@ def cli_main(argv: list[str]) -> int:
                    help="volume from the mesh, or from the volume head (rows keep both)")
     p.add_argument("--restart", action="store_true",
                    help="discard results in --out made with other settings and start a new table")
+    p.add_argument("--engine", choices=ENGINES, default="local",
+                   help="local: this process (--workers processes); ray: --workers Ray actors (pip install 'corepp[ray]')")
+    p.add_argument("--address", default=None, help="with --engine ray: an existing cluster (default: start a local one)")
     a = p.parse_args(argv)
     check_output_dir(a.out)  # before the dataset is listed or any model loads
     config = EvaluateConfig(methods=tuple(m.strip() for m in a.methods.split(",") if m.strip()), meshing=a.meshing,
                             dtype=a.dtype, chamfer_points=a.chamfer_points,
                             deepsdf_frames_per_tuber=a.deepsdf_frames_per_tuber, deepsdf_max_tubers=a.deepsdf_max_tubers,
                             reconstruct_iterations=a.reconstruct_iterations, reconstruct_points=a.reconstruct_points,
-                            workers=a.workers, belt_depth_mm=a.belt_depth_mm, volume=a.volume)
+                            workers=a.workers, belt_depth_mm=a.belt_depth_mm, volume=a.volume,
+                            engine=a.engine, address=a.address)
     # Every evaluated tuber needs its mesh, GT points and mesh volume: one error lists all that lack them.
     tubers = open_dataset(a.data).tubers(split=a.split, require_ground_truth=True)
     if a.tubers:

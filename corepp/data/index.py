@@ -288,7 +288,9 @@ def scan_public(root: Path) -> Index:
     if csv_path.is_file():
         lookup = _RowLookup(read_ground_truth(csv_path))
     else:
-        log.warning("%s: no %s; tubers get no split, cultivar or volume", root, layout.GROUND_TRUTH_CSV)
+        # Normal for harvester recordings (``corepp predict``); what needs ground truth (evaluate, training)
+        # says so itself, naming the missing file (Dataset.check_ground_truth).
+        log.info("%s: no %s; tubers get no split, cultivar or volume", root, layout.GROUND_TRUTH_CSV)
         lookup = _RowLookup({})
     intrinsics_path: Path | None = layout.intrinsics_path(root)
     if intrinsics_path.is_file():
