@@ -27,6 +27,7 @@ from tqdm import tqdm
 
 from corepp.accel import native_bf16
 from corepp.complete import STAGES, Completer, CompleterConfig
+from corepp.engine import ENGINES, check_engine
 from corepp.errors import CoreppError
 from corepp.records import Frame
 
@@ -352,6 +353,8 @@ def cli_main(argv: list[str]) -> int:
     p.add_argument("--paper-fit", action="store_true", help="with --clouds: also the paper's 800-iteration fit (slow)")
     p.add_argument("--encoder-options", action="store_true",
                    help="also time the encoder variants tried (channels-last, oneDNN freeze, int8 dynamic, bf16)")
+    p.add_argument("--engine", choices=ENGINES, default="local",
+                   help="ray: instead, corepp predict's frames/s on the local engine and on Ray with 1 and 2 workers")
     a = p.parse_args(argv)
     # Options first: a bad value costs no computation and gives one line (corepp's CLI prints CoreppError).
     _positive_int(a.frames, "--frames")
@@ -359,6 +362,8 @@ def cli_main(argv: list[str]) -> int:
     _positive_int(a.clouds, "--clouds")
     if a.threads:
         torch.set_num_threads(a.threads)
+    if a.engine != "local":
+        return _engine_bench(a)
     tubers = open_dataset(a.data).tubers(split=a.split, require_ground_truth=True)
     if a.clouds:
         table = bench_cloud_fits(tubers, n_clouds=a.clouds, paper=a.paper_fit,
@@ -418,6 +423,31 @@ def cli_main(argv: list[str]) -> int:
     print(f"bf16 on this CPU: {native}")
     if a.encoder_options:
         _print_encoder_options(frames, paths)
+    if a.out:
+        table.to_csv(a.out, index=False)
+    return 0
+
+
+def _engine_bench(a: argparse.Namespace) -> int:
+    """``corepp bench --engine ray``: :func:`corepp.predict.bench_engines` on ``--frames`` frames of ``--data``
+    (no ground truth needed), with the harvester's path: CoRe++, volume head where shipped, bf16 where native."""
+    from corepp import weights
+    from corepp.predict import PredictConfig, bench_engines, list_frames
+
+    check_engine(a.engine)
+    refs = list_frames([a.data])
+    idx = np.unique(np.linspace(0, len(refs) - 1, min(a.frames, len(refs))).astype(int))
+    head = a.volume_head or weights.assets_dir() / "volume_head"
+    volume = "head" if weights.model_paths(head)[1].is_file() else "mesh"
+    config = PredictConfig(methods=("corepp",), volume=volume, dtype="auto", threads=a.threads or 1)
+    table, cost = bench_engines([refs[i] for i in idx], config=config,
+                                model_paths={"corepp": {"volume_head_path": head}} if volume == "head" else None)
+    with pd.option_context("display.width", 200, "display.float_format", "{:.3g}".format):
+        print(table.to_string(index=False))
+    native = "native" if native_bf16("cpu") else "emulated"
+    print(f"path: corepp, star, volume from {volume}, dtype auto (bf16 {native} here), batch {config.batch_size}, "
+          f"{config.threads} thread(s) per worker; frames_per_s includes worker start and model loads")
+    print("per-frame cost (local engine, median): " + ", ".join(f"{k} {v:.3g}" for k, v in cost.items()))
     if a.out:
         table.to_csv(a.out, index=False)
     return 0

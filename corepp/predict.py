@@ -559,3 +559,68 @@ def cli_main(argv: list[str]) -> int:
           f"{res.n_frames_run} frames in {res.wall_s:.1f} s")
     print(f"tables in {a.out}: {FRAMES_PARQUET}, {TUBERS_PARQUET}")
     return 0
+
+
+# ------------------------------------------------------------------------------------------------ throughput
+def encoder_flops_per_frame(encoder) -> float:
+    """Floating-point operations of one frame through an encoder (torch's FLOP counter on a 4x304x304 input)."""
+    import torch
+    from torch.utils.flop_counter import FlopCounterMode
+
+    x = torch.zeros(1, 4, 304, 304)
+    counter = FlopCounterMode(display=False)
+    with torch.inference_mode(), counter:
+        encoder(x.contiguous(memory_format=torch.channels_last))
+    return float(counter.get_total_flops())
+
+
+def bench_engines(frames: Sequence[FrameRef], *, config: PredictConfig, model_paths: dict | None = None,
+                  workers: Sequence[int] = (1, 2)) -> tuple[pd.DataFrame, dict]:
+    """frames/s of :func:`predict`'s pipeline on the local engine (one worker) and on a local Ray cluster with
+    each of ``workers`` actors, on the same units; the volumes of every run are checked against the local one.
+
+    ``frames_per_s`` is the whole run (worker start and model loads included); ``steady_frames_per_s`` counts
+    from the first unit's result to the last (the rate a long job runs at). Also returns the per-frame cost
+    (``ms_per_frame`` of the local run, FLOPs of encoder and decoder) for the season estimate of the README.
+    """
+    from corepp.bench import decoder_flops_per_query
+    from corepp.engine.ray_engine import start_local_cluster
+
+    paths = model_paths or {}
+    config = replace(config, dtype=resolve_dtype(config.dtype, default_device()))
+    units = [Unit(0, tuple(frames[i : i + config.batch_size])) for i in range(0, len(frames), config.batch_size)]
+    pipeline = PredictPipeline(config, paths, {
+        m: preprocess_config_for(CompleterConfig(method=m), encoder_path=paths.get(m, {}).get("encoder_path"))  # type: ignore[arg-type]
+        for m in config.methods})
+
+    def timed(engine: str, n_workers: int) -> tuple[dict, pd.DataFrame]:
+        t0 = time.perf_counter()
+        stamps, rows = [], []
+        for i, result in run_engine(engine, units, pipeline, workers=n_workers):
+            stamps.append((time.perf_counter(), len(units[i].frames)))
+            rows += result
+        wall = time.perf_counter() - t0
+        first_t, first_n = stamps[0]
+        steady = (len(frames) - first_n) / (stamps[-1][0] - first_t) if len(stamps) > 1 else math.nan
+        table = frame_rows_table(rows).sort_values(["frame", "method"]).reset_index(drop=True)
+        return {"engine": engine, "workers": n_workers, "threads": config.threads, "frames": len(frames),
+                "wall_s": wall, "frames_per_s": len(frames) / wall, "steady_frames_per_s": steady}, table
+
+    out, reference = timed("local", 1)
+    records = [{**out, "max_abs_diff_ml": 0.0}]
+    start_local_cluster(max(workers) * config.threads + 1)
+    for n in workers:
+        rec, table = timed("ray", n)
+        diff = (table["volume_ml"] - reference["volume_ml"]).abs().max()
+        records.append({**rec, "max_abs_diff_ml": float(diff) if pd.notna(diff) else 0.0})
+    ok = reference[reference["status"] == "ok"]
+    worker = pipeline.load()
+    cost = {"ms_per_frame": float(ok["total_ms"].median()), "queries_per_frame": float(ok["n_queries"].median()),
+            "load_ms": float(ok["load_ms"].median()), "preprocess_ms": float(ok["preprocess_ms"].median()),
+            "encoder_ms": float(ok["encoder_ms"].median())}
+    neural = next((m for m in config.methods if m in ("corepp", "core")), None)
+    if neural is not None:
+        c = worker.completers[neural]
+        cost["encoder_gflop_per_frame"] = encoder_flops_per_frame(c.encoder) / 1e9
+        cost["decoder_gflop_per_frame"] = decoder_flops_per_query(c.decoder) * cost["queries_per_frame"] / 1e9
+    return pd.DataFrame(records), cost
