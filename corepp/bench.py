@@ -16,7 +16,7 @@ from __future__ import annotations
 
 import argparse
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Callable, Literal
 
@@ -430,24 +430,29 @@ def cli_main(argv: list[str]) -> int:
 
 def _engine_bench(a: argparse.Namespace) -> int:
     """``corepp bench --engine ray``: :func:`corepp.predict.bench_engines` on ``--frames`` frames of ``--data``
-    (no ground truth needed), with the harvester's path: CoRe++, volume head where shipped, bf16 where native."""
+    (all of its frames, cycled; no ground truth needed), with the harvester's path: CoRe++, volume head where
+    shipped, bf16 where native."""
     from corepp import weights
-    from corepp.predict import PredictConfig, bench_engines, list_frames
+    from corepp.predict import PredictConfig, bench_engines, frame_cost, list_frames
 
     check_engine(a.engine)
     refs = list_frames([a.data])
-    idx = np.unique(np.linspace(0, len(refs) - 1, min(a.frames, len(refs))).astype(int))
+    chosen = [refs[i % len(refs)] for i in range(a.frames)]  # cycled: a long run from a small set
     head = a.volume_head or weights.assets_dir() / "volume_head"
     volume = "head" if weights.model_paths(head)[1].is_file() else "mesh"
     config = PredictConfig(methods=("corepp",), volume=volume, dtype="auto", threads=a.threads or 1)
-    table, cost = bench_engines([refs[i] for i in idx], config=config,
-                                model_paths={"corepp": {"volume_head_path": head}} if volume == "head" else None)
+    paths = {"corepp": {"volume_head_path": head}} if volume == "head" else None
+    table = bench_engines(chosen, config=config, model_paths=paths)
     with pd.option_context("display.width", 200, "display.float_format", "{:.3g}".format):
         print(table.to_string(index=False))
     native = "native" if native_bf16("cpu") else "emulated"
     print(f"path: corepp, star, volume from {volume}, dtype auto (bf16 {native} here), batch {config.batch_size}, "
-          f"{config.threads} thread(s) per worker; frames_per_s includes worker start and model loads")
-    print("per-frame cost (local engine, median): " + ", ".join(f"{k} {v:.3g}" for k, v in cost.items()))
+          f"{config.threads} thread(s) per worker; frames_per_s includes worker start and model loads, "
+          "marginal_frames_per_s leaves them out (a run of one batch measures them)")
+    sample = chosen[: 3 * config.batch_size]
+    for v in dict.fromkeys((volume, "mesh")):
+        cost = frame_cost(sample, config=replace(config, volume=v), model_paths=paths)
+        print(f"per-frame cost, volume from {v} ({len(sample)} frames): " + ", ".join(f"{k} {x:.3g}" for k, x in cost.items()))
     if a.out:
         table.to_csv(a.out, index=False)
     return 0

@@ -575,36 +575,39 @@ def encoder_flops_per_frame(encoder) -> float:
 
 
 def bench_engines(frames: Sequence[FrameRef], *, config: PredictConfig, model_paths: dict | None = None,
-                  workers: Sequence[int] = (1, 2)) -> tuple[pd.DataFrame, dict]:
+                  workers: Sequence[int] = (1, 2)) -> pd.DataFrame:
     """frames/s of :func:`predict`'s pipeline on the local engine (one worker) and on a local Ray cluster with
     each of ``workers`` actors, on the same units; the volumes of every run are checked against the local one.
 
-    ``frames_per_s`` is the whole run (worker start and model loads included); ``steady_frames_per_s`` counts
-    from the first unit's result to the last (the rate a long job runs at). Also returns the per-frame cost
-    (``ms_per_frame`` of the local run, FLOPs of encoder and decoder) for the season estimate of the README.
+    ``frames_per_s`` is the whole run (worker start and model loads included). ``marginal_frames_per_s`` is what
+    a long job runs at: a second run of only the first batch measures the start (plus one batch), and the
+    other frames over the rest of the time are the rate (give at least ~8 batches; Ray hands results back in
+    bursts, so a rate from result time stamps would be wrong).
     """
-    from corepp.bench import decoder_flops_per_query
     from corepp.engine.ray_engine import start_local_cluster
 
     paths = model_paths or {}
     config = replace(config, dtype=resolve_dtype(config.dtype, default_device()))
-    units = [Unit(0, tuple(frames[i : i + config.batch_size])) for i in range(0, len(frames), config.batch_size)]
     pipeline = PredictPipeline(config, paths, {
         m: preprocess_config_for(CompleterConfig(method=m), encoder_path=paths.get(m, {}).get("encoder_path"))  # type: ignore[arg-type]
         for m in config.methods})
+    units = [Unit(0, tuple(frames[i : i + config.batch_size])) for i in range(0, len(frames), config.batch_size)]
+
+    def run_units(engine: str, n_workers: int, todo: list[Unit]) -> tuple[float, list[dict]]:
+        rows = []
+        t0 = time.perf_counter()
+        for _, result in run_engine(engine, todo, pipeline, workers=n_workers):
+            rows += result
+        return time.perf_counter() - t0, rows
 
     def timed(engine: str, n_workers: int) -> tuple[dict, pd.DataFrame]:
-        t0 = time.perf_counter()
-        stamps, rows = [], []
-        for i, result in run_engine(engine, units, pipeline, workers=n_workers):
-            stamps.append((time.perf_counter(), len(units[i].frames)))
-            rows += result
-        wall = time.perf_counter() - t0
-        first_t, first_n = stamps[0]
-        steady = (len(frames) - first_n) / (stamps[-1][0] - first_t) if len(stamps) > 1 else math.nan
+        wall, rows = run_units(engine, n_workers, units)
+        start, _ = run_units(engine, n_workers, units[:1])
+        rest = len(frames) - len(units[0].frames)
         table = frame_rows_table(rows).sort_values(["frame", "method"]).reset_index(drop=True)
         return {"engine": engine, "workers": n_workers, "threads": config.threads, "frames": len(frames),
-                "wall_s": wall, "frames_per_s": len(frames) / wall, "steady_frames_per_s": steady}, table
+                "wall_s": wall, "start_and_one_batch_s": start, "frames_per_s": len(frames) / wall,
+                "marginal_frames_per_s": rest / (wall - start) if wall > start and rest else math.nan}, table
 
     out, reference = timed("local", 1)
     records = [{**out, "max_abs_diff_ml": 0.0}]
@@ -613,14 +616,45 @@ def bench_engines(frames: Sequence[FrameRef], *, config: PredictConfig, model_pa
         rec, table = timed("ray", n)
         diff = (table["volume_ml"] - reference["volume_ml"]).abs().max()
         records.append({**rec, "max_abs_diff_ml": float(diff) if pd.notna(diff) else 0.0})
-    ok = reference[reference["status"] == "ok"]
-    worker = pipeline.load()
-    cost = {"ms_per_frame": float(ok["total_ms"].median()), "queries_per_frame": float(ok["n_queries"].median()),
-            "load_ms": float(ok["load_ms"].median()), "preprocess_ms": float(ok["preprocess_ms"].median()),
-            "encoder_ms": float(ok["encoder_ms"].median())}
+    return pd.DataFrame(records)
+
+
+def frame_cost(frames: Sequence[FrameRef], *, config: PredictConfig, model_paths: dict | None = None) -> dict:
+    """What one frame costs on this machine, for sizing a cluster: CPU milliseconds (``time.process_time``,
+    every thread of this process, after one warm-up batch) of the CPU half (read, decode, preprocess) and of
+    the model half, with ``config.threads`` torch threads; and the FLOPs of the encoder and the decoder
+    (queries x FLOPs per query) of the first neural method, the numbers a GPU's throughput divides."""
+    import torch
+
+    from corepp.bench import decoder_flops_per_query
+
+    paths = model_paths or {}
+    config = replace(config, dtype=resolve_dtype(config.dtype, default_device()))
+    pipeline = PredictPipeline(config, paths, {
+        m: preprocess_config_for(CompleterConfig(method=m), encoder_path=paths.get(m, {}).get("encoder_path"))  # type: ignore[arg-type]
+        for m in config.methods})
+    units = [Unit(0, tuple(frames[i : i + config.batch_size])) for i in range(0, len(frames), config.batch_size)]
+    before = torch.get_num_threads()
+    torch.set_num_threads(config.threads)
+    try:
+        worker = pipeline.load()
+        worker(pipeline.prepare(units[0]))  # warm-up
+        t = time.process_time()
+        prepared = [pipeline.prepare(u) for u in units]
+        prepare_s = time.process_time() - t
+        t = time.process_time()
+        rows = [r for p in prepared for r in worker(p)]
+        model_s = time.process_time() - t
+    finally:
+        torch.set_num_threads(before)
+    table = frame_rows_table(rows)
+    ok = table[table["status"] == "ok"]
+    cost = {"prepare_cpu_ms": 1000 * prepare_s / len(frames), "model_cpu_ms": 1000 * model_s / len(frames),
+            "queries_per_frame": float(ok["n_queries"].median()) if len(ok) else math.nan}
     neural = next((m for m in config.methods if m in ("corepp", "core")), None)
     if neural is not None:
         c = worker.completers[neural]
         cost["encoder_gflop_per_frame"] = encoder_flops_per_frame(c.encoder) / 1e9
         cost["decoder_gflop_per_frame"] = decoder_flops_per_query(c.decoder) * cost["queries_per_frame"] / 1e9
-    return pd.DataFrame(records), cost
+    return cost
+

@@ -229,3 +229,5 @@ def test_engine_ray_without_ray_is_one_line(monkeypatch, tmp_path, capsys, tiny_
     assert "pip install 'corepp[ray]'" in _one_line(capsys)
     assert main(["evaluate", "--data", str(no_gt), "--out", str(tmp_path / "ev"), "--engine", "ray"]) == 1
     assert "pip install 'corepp[ray]'" in _one_line(capsys)
+    assert main(["bench", "--data", str(no_gt), "--engine", "ray"]) == 1
+    assert "pip install 'corepp[ray]'" in _one_line(capsys)

@@ -18,6 +18,7 @@ import logging
 import math
 import os
 import pickle
+import warnings
 from typing import Any, Callable, Iterator, Sequence
 
 from corepp.errors import CoreppError
@@ -67,6 +68,8 @@ def start_local_cluster(num_cpus: int) -> None:
 
 def _connect(ray, address: str | None, need_cpus: float) -> None:
     logging.getLogger("ray.data").setLevel(logging.ERROR)  # its notes (plans, disabled bars) are not ours
+    # A job of fewer units than actors is fine (the others idle); Ray's advice to repartition is not for it.
+    warnings.filterwarnings("ignore", message="The minimum number of concurrent actors")
     if not ray.is_initialized():
         if address is not None:
             ray.init(address=address, log_to_driver=False, logging_level=logging.WARNING)
