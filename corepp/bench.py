@@ -15,21 +15,34 @@ The bench measures; it asserts nothing.
 from __future__ import annotations
 
 import argparse
+import copy
+import math
 import time
+import warnings
 from dataclasses import dataclass, replace
 from pathlib import Path
-from typing import Callable, Literal
+from typing import Callable, Literal, Sequence
 
 import numpy as np
 import pandas as pd
 import torch
+from torch.utils.flop_counter import FlopCounterMode
 from tqdm import tqdm
 
+from corepp import weights
 from corepp.accel import native_bf16
-from corepp.complete import STAGES, Completer, CompleterConfig
-from corepp.engine import ENGINES, check_engine
+from corepp.complete import LOAD_THREADS, STAGES, Completer, CompleterConfig, load_frame
+from corepp.data import load_partial_cloud, open_dataset
+from corepp.engine import ENGINES, check_engine, run as run_engine
+from corepp.engine.ray_engine import start_local_cluster
 from corepp.errors import CoreppError
+from corepp.predict import FrameRef, PredictConfig, PredictPipeline, Unit, batches, frame_rows_table, list_frames
+from corepp.preprocess import preprocess_frame
 from corepp.records import Frame
+from corepp.stream import prefetch_batches
+from corepp.train.cloud_fit import decode_fit, fit_partial_cloud, shipped_latent_prior
+from corepp.train.config import ReconstructConfig
+from corepp.train.reconstruct import reconstruct_from_partial
 
 PAPER = ("hull", "float32", 1)
 MESH_STAGES = ("decoder", "meshing", "volume")
@@ -55,19 +68,21 @@ class BenchPath:
     batch: int
     label: str = ""
     volume: Literal["mesh", "head"] = "mesh"
+    stream: bool = False  # frames decoded a batch ahead in threads while the current batch computes
 
 
 #: The rows of one ``corepp bench`` run, paper-faithful first.
 DEFAULT_PATHS: tuple[BenchPath, ...] = (
     BenchPath("hull", "float32", 1, "paper-faithful"),
+    BenchPath("hull", "float32", 1, "paper-faithful, streamed", stream=True),
     BenchPath("star", "float32", 1, "exact fast path"),
     BenchPath("star", "bfloat16", 1, "exact fast path"),
-    BenchPath("star", "float32", 16, "batched throughput"),
-    BenchPath("star", "bfloat16", 16, "batched throughput"),
+    BenchPath("star", "float32", 16, "batched throughput", stream=True),
+    BenchPath("star", "bfloat16", 16, "batched throughput", stream=True),
     BenchPath("star", "float32", 1, "volume head", "head"),
     BenchPath("star", "bfloat16", 1, "volume head", "head"),
-    BenchPath("star", "float32", 16, "volume head, batched", "head"),
-    BenchPath("star", "bfloat16", 16, "volume head, batched", "head"),
+    BenchPath("star", "float32", 16, "volume head, batched", "head", stream=True),
+    BenchPath("star", "bfloat16", 16, "volume head, batched", "head", stream=True),
 )
 
 #: Grid meshers for context (``corepp bench --grid-meshers``): CoRe's marching cubes and the adaptive grid.
@@ -106,25 +121,33 @@ def gemm_peak_gflops(dtype: Literal["float32", "bfloat16"], *, rows: int = 8192,
 
 # ------------------------------------------------------------------------------------------------ timing
 def bench_config(frames: list[Frame], truth: dict[str, float], *, meshing: str, dtype: str, batch: int,
-                 volume: str = "mesh", warmup: int = 2, paths: dict | None = None) -> dict:
-    """Per-tuber timings and accuracy of one configuration on ``frames`` (``volumes`` holds each frame's)."""
+                 volume: str = "mesh", warmup: int = 2, paths: dict | None = None, stream: bool = False) -> dict:
+    """Per-tuber timings and accuracy of one configuration on ``frames`` (``volumes`` holds each frame's).
+
+    ``stream``: the frames are decoded a batch ahead (:func:`corepp.stream.prefetch_batches`), as
+    ``corepp evaluate`` and ``corepp predict`` read them; the wall time then includes the overlap, and the
+    ``load`` column is each frame's own decoding time (spent on another core while the networks ran).
+    """
     mode, resolution = MESHERS[meshing]
     config = CompleterConfig(method="corepp", meshing=mode, dtype=dtype, mesh_resolution=resolution,  # type: ignore[arg-type]
                              volume=volume)  # type: ignore[arg-type]
     completer = Completer(config, **(paths or {}))
     completer.complete_batch(frames[: max(warmup, 1)])  # warm caches and kernels, untimed
     per_tuber: list[dict] = []
-    wall = 0.0
-    for i in range(0, len(frames), batch):
-        chunk = frames[i : i + batch]
-        t = time.perf_counter()
-        results = completer.complete_batch(chunk)
-        wall += time.perf_counter() - t
+    t = time.perf_counter()
+    if stream:
+        batches = ((chunk, completer.complete_batch(loaded))
+                   for chunk, loaded in prefetch_batches(frames, load_frame, batch=batch, threads=LOAD_THREADS))
+    else:
+        batches = ((frames[i : i + batch], completer.complete_batch(frames[i : i + batch]))
+                   for i in range(0, len(frames), batch))
+    for chunk, results in batches:
         for f, r in zip(chunk, results):
             per_tuber.append({**{s: r.timings_ms[s] for s in (*STAGES, "total")}, "queries": r.n_queries,
                               "predicted_ml": r.volume_ml if r.ok and r.volume_ml is not None else np.nan,
                               "error": (r.volume_ml - truth[f.tuber_id]) if r.ok and r.volume_ml is not None else np.nan,
                               "ok": r.ok})
+    wall = time.perf_counter() - t  # the bookkeeping above is negligible beside a frame's milliseconds
     df = pd.DataFrame(per_tuber)
     out: dict = {f"{s}_median_ms": float(df[s].median()) for s in (*STAGES, "total")}
     out["mesher_median_ms"] = float(df[list(MESH_STAGES)].sum(axis=1).median())
@@ -149,9 +172,10 @@ def run_bench(frames: list[Frame], truth: dict[str, float], *, paths_to_run: tup
     volumes: list[np.ndarray] = []
     for p in tqdm(paths_to_run, desc="bench", unit="path"):
         stats = bench_config(frames, truth, meshing=p.meshing, dtype=p.dtype, batch=p.batch, volume=p.volume,
-                             paths=paths)
+                             paths=paths, stream=p.stream)
         volumes.append(stats.pop("volumes"))
-        row = {"path": p.label, "meshing": p.meshing, "volume": p.volume, "dtype": p.dtype, "batch": p.batch, **stats}
+        row = {"path": p.label, "meshing": p.meshing, "volume": p.volume, "dtype": p.dtype, "batch": p.batch,
+               "stream": p.stream, **stats}
         if peaks and p.dtype in peaks and p.volume == "mesh":
             row["gemm_peak_gflops"] = peaks[p.dtype]
             row["pct_of_peak"] = 100.0 * stats["decoder_gflops"] / peaks[p.dtype]
@@ -176,10 +200,12 @@ def run_bench(frames: list[Frame], truth: dict[str, float], *, paths_to_run: tup
     return table
 
 
-def _paper_rows(table: pd.DataFrame) -> pd.DataFrame:
+def _paper_rows(table: pd.DataFrame, *, stream: bool = False) -> pd.DataFrame:
     rows = (table.meshing == PAPER[0]) & (table.dtype == PAPER[1]) & (table.batch == PAPER[2])
     if "volume" in table.columns:
         rows &= table["volume"] == "mesh"
+    if "stream" in table.columns:
+        rows &= table["stream"] == stream
     return table[rows]
 
 
@@ -206,8 +232,6 @@ def encoder_variants(encoder: torch.nn.Module, example: torch.Tensor) -> dict[st
     AMX, more than doubles the convolution throughput. ``torch.compile`` was tried outside the bench (its
     compile time, minutes here, does not fit a short run).
     """
-    import copy
-
     encoder = copy.deepcopy(encoder).eval().to(memory_format=torch.contiguous_format)  # NCHW, as trained
     base = copy.deepcopy(encoder)
     cl = copy.deepcopy(encoder).to(memory_format=torch.channels_last)
@@ -220,8 +244,6 @@ def encoder_variants(encoder: torch.nn.Module, example: torch.Tensor) -> dict[st
 
     with torch.inference_mode():
         frozen = torch.jit.freeze(torch.jit.trace(copy.deepcopy(encoder).eval(), example[:1], check_trace=False))
-    import warnings
-
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")  # the eager quantisation API's deprecation notice
         int8 = torch.ao.quantization.quantize_dynamic(copy.deepcopy(encoder).eval(), {torch.nn.Linear}, dtype=torch.qint8)
@@ -264,30 +286,18 @@ def bench_cloud_fits(tubers, *, n_clouds: int, paper: bool = False, paths: dict 
     """``corepp complete-cloud`` on the partial clouds of ``n_clouds`` tubers with known volume (one frame each):
     the fast fit (:mod:`corepp.train.cloud_fit`) and, with ``paper``, the paper's 800-iteration fit (~20 min
     per cloud on a 2-core CPU). Both mesh with ``adaptive`` (complete-cloud's default); one row per cloud."""
-    from corepp import weights
-    from corepp.complete import decoder_clamp_m
-    from corepp.data import load_partial_cloud
-    from corepp.meshing import MeshingConfig, QueryCube, mesh_sdf
-    from corepp.metrics import mesh_volume_ml
-    from corepp.models import decoder_sdf
-    from corepp.train.cloud_fit import fit_partial_cloud, shipped_latent_prior
-    from corepp.train.config import ReconstructConfig
-    from corepp.train.reconstruct import reconstruct_from_partial
-
     paths = paths or {}
     decoder, manifest = weights.load_model(paths.get("decoder_path") or weights.default_paths()["decoder"],
                                            expect_architecture="deepsdf-decoder")
-    cube = QueryCube.from_dict(manifest["query_cube"])
-    meshing = MeshingConfig.for_learned_sdf("adaptive", clamp_m=decoder_clamp_m(manifest))
     prior = shipped_latent_prior(manifest, paths.get("volume_head_path"))
     with_clouds = [t for t in tubers if any(f.pcd_path is not None and f.pcd_path.is_file() for f in t.frames)]
     if not with_clouds:
         raise CoreppError("no tuber of this split has partial clouds (<id>_pcd_NNN.ply)")
     chosen = [with_clouds[i] for i in np.unique(np.linspace(0, len(with_clouds) - 1, min(n_clouds, len(with_clouds))).astype(int))]
 
-    def volume(latent: np.ndarray) -> float:
-        res = mesh_sdf(lambda q: decoder_sdf(decoder, latent, q), cube=cube, config=meshing)
-        return mesh_volume_ml(res.mesh) if res.mesh is not None else float("nan")
+    def volume(fit) -> float:  # complete-cloud's decode of the fit (adaptive mesher); NaN where it fails
+        decoded = decode_fit(decoder, manifest, fit)
+        return decoded.volume_ml if decoded.ok else float("nan")
 
     rows = []
     for k, t in enumerate(tqdm(chosen, desc="clouds", unit="cloud")):
@@ -297,11 +307,11 @@ def bench_cloud_fits(tubers, *, n_clouds: int, paper: bool = False, paths: dict 
         row = {"cloud": f.pcd_path.name, "points": len(pts), "true_ml": t.volume_ml}
         start = time.perf_counter()
         fast = fit_partial_cloud(decoder, pts, latent_prior=prior)
-        row.update(fast_s=time.perf_counter() - start, fast_iterations=fast.iterations, fast_ml=volume(fast.latent))
+        row.update(fast_s=time.perf_counter() - start, fast_iterations=fast.iterations, fast_ml=volume(fast))
         if paper:
             start = time.perf_counter()
             old = reconstruct_from_partial(decoder, pts, config=ReconstructConfig(iterations=800, lr_decay_at=400))
-            row.update(paper_s=time.perf_counter() - start, paper_ml=volume(old.latent))
+            row.update(paper_s=time.perf_counter() - start, paper_ml=volume(old))
         rows.append(row)
     table = pd.DataFrame(rows)
     for col in ("fast", "paper"):
@@ -315,7 +325,7 @@ def _positive_int(value: int | None, option: str) -> None:
         raise CoreppError(f"{option} must be a positive integer, got {value}")
 
 
-_COLUMNS = ["path", "meshing", "volume", "dtype", "batch", "load_median_ms", "preprocess_median_ms", "encoder_median_ms", "decoder_median_ms",
+_COLUMNS = ["path", "meshing", "volume", "dtype", "batch", "stream", "load_median_ms", "preprocess_median_ms", "encoder_median_ms", "decoder_median_ms",
             "meshing_median_ms", "mesher_median_ms", "total_median_ms", "total_p90_ms", "wall_ms_per_tuber",
             "tubers_per_s", "queries_per_tuber", "decoder_gflops", "pct_of_peak", "n_failed", "volume_rmse_ml",
             "vs_mesher_rmse_ml", "mesher_speedup", "speedup"]
@@ -323,8 +333,6 @@ _COLUMNS = ["path", "meshing", "volume", "dtype", "batch", "load_median_ms", "pr
 
 def _print_encoder_options(frames: list[Frame], paths: dict) -> None:
     completer = Completer(CompleterConfig(method="corepp", volume="mesh", build_mesh=False))
-    from corepp.preprocess import preprocess_frame
-
     images = []
     for f in frames:
         img = f.load()
@@ -337,8 +345,6 @@ def _print_encoder_options(frames: list[Frame], paths: dict) -> None:
 
 def cli_main(argv: list[str]) -> int:
     """``corepp bench --data DIR [--frames N] [--threads N]``: one table, paper-faithful vs the fast paths."""
-    from corepp.data import open_dataset
-
     p = argparse.ArgumentParser(prog="corepp bench", description=cli_main.__doc__)
     p.add_argument("--data", type=Path, required=True, help="a dataset (e.g. a synthetic test set)")
     p.add_argument("--split", default="test")
@@ -385,8 +391,6 @@ def cli_main(argv: list[str]) -> int:
     frames = [frames_all[i] for i in idx]
     truth = {t.tuber_id: t.volume_ml for t in tubers}
     peaks = {dt: gemm_peak_gflops(dt) for dt in ("float32", "bfloat16")}
-    from corepp import weights
-
     head_path = a.volume_head or weights.assets_dir() / "volume_head"
     to_run = DEFAULT_PATHS + (GRID_PATHS if a.grid_meshers else ())
     paths: dict = {"volume_head_path": head_path}
@@ -419,6 +423,17 @@ def cli_main(argv: list[str]) -> int:
           f"{fastest['dtype']}, batch {fastest['batch']}): "
           f"{fastest['wall_ms_per_tuber']:.1f} ms/tuber, RMSE {fastest['volume_rmse_ml']:.1f} ml")
     print(f"speed-up: {ratio:.2f}x on {threads} threads, {len(frames)} frames")
+    streamed = _paper_rows(table, stream=True)
+    if len(streamed) and bool(fastest.get("stream", False)):
+        ps = streamed.iloc[0]
+        print(f"  of which streaming (the next frames decoded while this batch computes) alone gives the paper path "
+              f"{paper['wall_ms_per_tuber'] / ps['wall_ms_per_tuber']:.2f}x; against the paper path streamed the "
+              f"same way: {ps['wall_ms_per_tuber'] / fastest['wall_ms_per_tuber']:.2f}x")
+    if native_bf16("cpu"):  # what a CPU without native bf16 gets: the float32 rows only
+        _, fastest32, ratio32 = compare(table[table["dtype"] == "float32"].reset_index(drop=True))
+        print(f"float32 only (as on a CPU without native bf16): {fastest32['path']} ({fastest32['meshing']}, volume "
+              f"from {fastest32['volume']}, batch {fastest32['batch']}) {fastest32['wall_ms_per_tuber']:.1f} ms/tuber, "
+              f"{ratio32:.2f}x")
     native = "native" if native_bf16("cpu") else "emulated (slower than float32 here; dtype=auto picks float32)"
     print(f"bf16 on this CPU: {native}")
     if a.encoder_options:
@@ -428,13 +443,94 @@ def cli_main(argv: list[str]) -> int:
     return 0
 
 
+# ------------------------------------------------------------------------------------------------ engines
+# `corepp bench --engine ray`: corepp predict's pipeline on each engine, and what one frame costs.
+def encoder_flops_per_frame(encoder: torch.nn.Module) -> float:
+    """Floating-point operations of one frame through an encoder (torch's FLOP counter on a 4x304x304 input)."""
+    x = torch.zeros(1, 4, 304, 304)
+    counter = FlopCounterMode(display=False)
+    with torch.inference_mode(), counter:
+        encoder(x.contiguous(memory_format=torch.channels_last))
+    return float(counter.get_total_flops())
+
+
+def bench_engines(frames: Sequence[FrameRef], *, config: PredictConfig, model_paths: dict | None = None,
+                  workers: Sequence[int] = (1, 2)) -> pd.DataFrame:
+    """frames/s of :func:`predict`'s pipeline on the local engine (one worker) and on a local Ray cluster with
+    each of ``workers`` actors, on the same units; the volumes of every run are checked against the local one.
+
+    ``frames_per_s`` is the whole run (worker start and model loads included). ``marginal_frames_per_s`` is what
+    a long job runs at: a second run of only the first batch measures the start (plus one batch), and the
+    other frames over the rest of the time are the rate (give at least ~8 batches; Ray hands results back in
+    bursts, so a rate from result time stamps would be wrong).
+    """
+    pipeline = PredictPipeline.build(config, model_paths)
+    config = pipeline.config
+    units = batches(frames, config.batch_size)
+
+    def run_units(engine: str, n_workers: int, todo: list[Unit]) -> tuple[float, list[dict]]:
+        rows = []
+        t0 = time.perf_counter()
+        for _, result in run_engine(engine, todo, pipeline, workers=n_workers):
+            rows += result
+        return time.perf_counter() - t0, rows
+
+    def timed(engine: str, n_workers: int) -> tuple[dict, pd.DataFrame]:
+        wall, rows = run_units(engine, n_workers, units)
+        start, _ = run_units(engine, n_workers, units[:1])
+        rest = len(frames) - len(units[0].frames)
+        table = frame_rows_table(rows).sort_values(["frame", "method"]).reset_index(drop=True)
+        return {"engine": engine, "workers": n_workers, "threads": config.threads, "frames": len(frames),
+                "wall_s": wall, "start_and_one_batch_s": start, "frames_per_s": len(frames) / wall,
+                "marginal_frames_per_s": rest / (wall - start) if wall > start and rest else math.nan}, table
+
+    out, reference = timed("local", 1)
+    records = [{**out, "max_abs_diff_ml": 0.0}]
+    start_local_cluster(max(workers) * config.threads + 1)
+    for n in workers:
+        rec, table = timed("ray", n)
+        diff = (table["volume_ml"] - reference["volume_ml"]).abs().max()
+        records.append({**rec, "max_abs_diff_ml": float(diff) if pd.notna(diff) else 0.0})
+    return pd.DataFrame(records)
+
+
+def frame_cost(frames: Sequence[FrameRef], *, config: PredictConfig, model_paths: dict | None = None) -> dict:
+    """What one frame costs on this machine, for sizing a cluster: CPU milliseconds (``time.process_time``,
+    every thread of this process, after one warm-up batch) of the CPU half (read, decode, preprocess) and of
+    the model half, with ``config.threads`` torch threads; and the FLOPs of the encoder and the decoder
+    (queries x FLOPs per query) of the first neural method, the numbers a GPU's throughput divides."""
+    pipeline = PredictPipeline.build(config, model_paths)
+    config = pipeline.config
+    units = batches(frames, config.batch_size)
+    before = torch.get_num_threads()
+    torch.set_num_threads(config.threads)
+    try:
+        worker = pipeline.load()
+        worker(pipeline.prepare(units[0]))  # warm-up
+        t = time.process_time()
+        prepared = [pipeline.prepare(u) for u in units]
+        prepare_s = time.process_time() - t
+        t = time.process_time()
+        rows = [r for p in prepared for r in worker(p)]
+        model_s = time.process_time() - t
+    finally:
+        torch.set_num_threads(before)
+    table = frame_rows_table(rows)
+    ok = table[table["status"] == "ok"]
+    cost = {"prepare_cpu_ms": 1000 * prepare_s / len(frames), "model_cpu_ms": 1000 * model_s / len(frames),
+            "queries_per_frame": float(ok["n_queries"].median()) if len(ok) else math.nan}
+    neural = next((m for m in config.methods if m in ("corepp", "core")), None)
+    if neural is not None:
+        c = worker.completers[neural]
+        cost["encoder_gflop_per_frame"] = encoder_flops_per_frame(c.encoder) / 1e9
+        cost["decoder_gflop_per_frame"] = decoder_flops_per_query(c.decoder) * cost["queries_per_frame"] / 1e9
+    return cost
+
+
 def _engine_bench(a: argparse.Namespace) -> int:
     """``corepp bench --engine ray``: :func:`corepp.predict.bench_engines` on ``--frames`` frames of ``--data``
     (all of its frames, cycled; no ground truth needed), with the harvester's path: CoRe++, volume head where
     shipped, bf16 where native."""
-    from corepp import weights
-    from corepp.predict import PredictConfig, bench_engines, frame_cost, list_frames
-
     check_engine(a.engine)
     refs = list_frames([a.data])
     chosen = [refs[i % len(refs)] for i in range(a.frames)]  # cycled: a long run from a small set

@@ -39,10 +39,10 @@ import numpy as np
 import pandas as pd
 from tqdm import tqdm
 
-from corepp import layout
+from corepp import layout, weights
 from corepp.accel import resolve_dtype
 from corepp.checks import ArgumentParser, check_output_dir, int_at_least
-from corepp.complete import (METHODS, STAGES, VOLUME_SOURCES, Completer, CompleterConfig, Prepared, load_inputs,
+from corepp.complete import (METHODS, STAGES, VOLUME_SOURCES, Completer, CompleterConfig, Prepared, load_batch,
                              prepare_inputs, preprocess_config_for)
 from corepp.data import open_dataset
 from corepp.engine import ENGINES, check_engine, run as run_engine
@@ -228,8 +228,13 @@ def plan_shards(frames: Sequence[FrameRef], shard_frames: int) -> list[Shard]:
     return shards
 
 
+def batches(frames: Sequence[FrameRef], batch_size: int, *, shard: int = 0) -> list[Unit]:
+    """``frames`` cut into units of ``batch_size`` (the last may be smaller)."""
+    return [Unit(shard, tuple(frames[i : i + batch_size])) for i in range(0, len(frames), batch_size)]
+
+
 def units_of(shard: Shard, batch_size: int) -> list[Unit]:
-    return [Unit(shard.index, shard.frames[i : i + batch_size]) for i in range(0, len(shard.frames), batch_size)]
+    return batches(shard.frames, batch_size, shard=shard.index)
 
 
 # ------------------------------------------------------------------------------------------------ the job
@@ -253,12 +258,22 @@ class PredictPipeline:
     model_paths: dict
     preprocess: dict  # method -> PreprocessConfig (read from the encoders' manifests on the driver)
 
+    @classmethod
+    def build(cls, config: PredictConfig, model_paths: dict | None = None) -> "PredictPipeline":
+        """The pipeline of ``config`` with ``dtype="auto"`` resolved (recorded as what ran) and each method's
+        preprocessing read from its encoder's manifest; no model is loaded here."""
+        paths = model_paths or {}
+        config = replace(config, dtype=resolve_dtype(config.dtype, default_device()))
+        return cls(config, paths, {m: preprocess_config_for(CompleterConfig(method=m),  # type: ignore[arg-type]
+                                                            encoder_path=paths.get(m, {}).get("encoder_path"))
+                                   for m in config.methods})
+
     @property
     def threads(self) -> int:
         return self.config.threads
 
     def prepare(self, unit: Unit) -> tuple[Unit, dict[str, list[Prepared]]]:
-        inputs, load_ms = load_inputs([r.frame for r in unit.frames])
+        inputs, load_ms = load_batch([r.frame for r in unit.frames])
         prepared = {m: [_slim(p, m) for p in prepare_inputs(inputs, load_ms, method=m, preprocess_config=self.preprocess[m],
                                                                belt_depth_mm=self.config.belt_depth_mm)]
                     for m in self.config.methods}
@@ -415,8 +430,6 @@ def _discard(out_dir: Path) -> None:
 
 def _weights(config: PredictConfig, model_paths: dict) -> dict:
     """:func:`corepp.evaluate.weights_identity`, plus the volume head's sha256 when the volume comes from it."""
-    from corepp import weights
-
     ids = weights_identity(config.methods, model_paths)
     if config.volume == "head":
         for m in config.methods:
@@ -466,8 +479,8 @@ def predict(
     out_dir = Path(out_dir)
     check_output_dir(out_dir)
     frames = list_frames(data)
-    config = replace(config, dtype=resolve_dtype(config.dtype, default_device()))  # "auto" recorded as what ran
-    paths = model_paths or {}
+    pipeline = PredictPipeline.build(config, model_paths)
+    config, paths = pipeline.config, pipeline.model_paths
     data_ids = [text if glob.has_magic(text) else str(Path(text).absolute()) for text in map(str, data)]
     settings = _manifest_settings(config, _weights(config, paths), data_ids)
     if restart:
@@ -486,9 +499,6 @@ def predict(
     pending: dict[int, list[tuple[int, list[dict]]]] = {}
     t0 = time.perf_counter()
     if units:
-        pipeline = PredictPipeline(config, paths, {
-            m: preprocess_config_for(CompleterConfig(method=m), encoder_path=paths.get(m, {}).get("encoder_path"))  # type: ignore[arg-type]
-            for m in config.methods})
         bar = tqdm(total=sum(len(s.frames) for s in todo), desc="predicting", unit="frame", disable=not progress)
         try:
             for i, rows in run_engine(config.engine, units, pipeline, workers=config.workers, address=config.address):
@@ -559,102 +569,3 @@ def cli_main(argv: list[str]) -> int:
           f"{res.n_frames_run} frames in {res.wall_s:.1f} s")
     print(f"tables in {a.out}: {FRAMES_PARQUET}, {TUBERS_PARQUET}")
     return 0
-
-
-# ------------------------------------------------------------------------------------------------ throughput
-def encoder_flops_per_frame(encoder) -> float:
-    """Floating-point operations of one frame through an encoder (torch's FLOP counter on a 4x304x304 input)."""
-    import torch
-    from torch.utils.flop_counter import FlopCounterMode
-
-    x = torch.zeros(1, 4, 304, 304)
-    counter = FlopCounterMode(display=False)
-    with torch.inference_mode(), counter:
-        encoder(x.contiguous(memory_format=torch.channels_last))
-    return float(counter.get_total_flops())
-
-
-def bench_engines(frames: Sequence[FrameRef], *, config: PredictConfig, model_paths: dict | None = None,
-                  workers: Sequence[int] = (1, 2)) -> pd.DataFrame:
-    """frames/s of :func:`predict`'s pipeline on the local engine (one worker) and on a local Ray cluster with
-    each of ``workers`` actors, on the same units; the volumes of every run are checked against the local one.
-
-    ``frames_per_s`` is the whole run (worker start and model loads included). ``marginal_frames_per_s`` is what
-    a long job runs at: a second run of only the first batch measures the start (plus one batch), and the
-    other frames over the rest of the time are the rate (give at least ~8 batches; Ray hands results back in
-    bursts, so a rate from result time stamps would be wrong).
-    """
-    from corepp.engine.ray_engine import start_local_cluster
-
-    paths = model_paths or {}
-    config = replace(config, dtype=resolve_dtype(config.dtype, default_device()))
-    pipeline = PredictPipeline(config, paths, {
-        m: preprocess_config_for(CompleterConfig(method=m), encoder_path=paths.get(m, {}).get("encoder_path"))  # type: ignore[arg-type]
-        for m in config.methods})
-    units = [Unit(0, tuple(frames[i : i + config.batch_size])) for i in range(0, len(frames), config.batch_size)]
-
-    def run_units(engine: str, n_workers: int, todo: list[Unit]) -> tuple[float, list[dict]]:
-        rows = []
-        t0 = time.perf_counter()
-        for _, result in run_engine(engine, todo, pipeline, workers=n_workers):
-            rows += result
-        return time.perf_counter() - t0, rows
-
-    def timed(engine: str, n_workers: int) -> tuple[dict, pd.DataFrame]:
-        wall, rows = run_units(engine, n_workers, units)
-        start, _ = run_units(engine, n_workers, units[:1])
-        rest = len(frames) - len(units[0].frames)
-        table = frame_rows_table(rows).sort_values(["frame", "method"]).reset_index(drop=True)
-        return {"engine": engine, "workers": n_workers, "threads": config.threads, "frames": len(frames),
-                "wall_s": wall, "start_and_one_batch_s": start, "frames_per_s": len(frames) / wall,
-                "marginal_frames_per_s": rest / (wall - start) if wall > start and rest else math.nan}, table
-
-    out, reference = timed("local", 1)
-    records = [{**out, "max_abs_diff_ml": 0.0}]
-    start_local_cluster(max(workers) * config.threads + 1)
-    for n in workers:
-        rec, table = timed("ray", n)
-        diff = (table["volume_ml"] - reference["volume_ml"]).abs().max()
-        records.append({**rec, "max_abs_diff_ml": float(diff) if pd.notna(diff) else 0.0})
-    return pd.DataFrame(records)
-
-
-def frame_cost(frames: Sequence[FrameRef], *, config: PredictConfig, model_paths: dict | None = None) -> dict:
-    """What one frame costs on this machine, for sizing a cluster: CPU milliseconds (``time.process_time``,
-    every thread of this process, after one warm-up batch) of the CPU half (read, decode, preprocess) and of
-    the model half, with ``config.threads`` torch threads; and the FLOPs of the encoder and the decoder
-    (queries x FLOPs per query) of the first neural method, the numbers a GPU's throughput divides."""
-    import torch
-
-    from corepp.bench import decoder_flops_per_query
-
-    paths = model_paths or {}
-    config = replace(config, dtype=resolve_dtype(config.dtype, default_device()))
-    pipeline = PredictPipeline(config, paths, {
-        m: preprocess_config_for(CompleterConfig(method=m), encoder_path=paths.get(m, {}).get("encoder_path"))  # type: ignore[arg-type]
-        for m in config.methods})
-    units = [Unit(0, tuple(frames[i : i + config.batch_size])) for i in range(0, len(frames), config.batch_size)]
-    before = torch.get_num_threads()
-    torch.set_num_threads(config.threads)
-    try:
-        worker = pipeline.load()
-        worker(pipeline.prepare(units[0]))  # warm-up
-        t = time.process_time()
-        prepared = [pipeline.prepare(u) for u in units]
-        prepare_s = time.process_time() - t
-        t = time.process_time()
-        rows = [r for p in prepared for r in worker(p)]
-        model_s = time.process_time() - t
-    finally:
-        torch.set_num_threads(before)
-    table = frame_rows_table(rows)
-    ok = table[table["status"] == "ok"]
-    cost = {"prepare_cpu_ms": 1000 * prepare_s / len(frames), "model_cpu_ms": 1000 * model_s / len(frames),
-            "queries_per_frame": float(ok["n_queries"].median()) if len(ok) else math.nan}
-    neural = next((m for m in config.methods if m in ("corepp", "core")), None)
-    if neural is not None:
-        c = worker.completers[neural]
-        cost["encoder_gflop_per_frame"] = encoder_flops_per_frame(c.encoder) / 1e9
-        cost["decoder_gflop_per_frame"] = decoder_flops_per_query(c.decoder) * cost["queries_per_frame"] / 1e9
-    return cost
-

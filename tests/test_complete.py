@@ -110,7 +110,7 @@ def test_mesh_resolution_sets_the_adaptive_grid_and_keeps_the_clamp_band(tiny_as
 
 
 def test_star_batch_equals_frame_by_frame_and_mesher_notes_become_warnings(corepp_completer, frames, monkeypatch):
-    import corepp.meshing as meshing
+    import corepp.decode as decode
 
     batch = corepp_completer.complete_batch(frames[:3])  # star: all rays of the 3 frames per decoder call
     for f, b in zip(frames[:3], batch):
@@ -118,16 +118,42 @@ def test_star_batch_equals_frame_by_frame_and_mesher_notes_become_warnings(corep
         assert one.status == b.status and one.n_queries == b.n_queries
         if one.ok:
             assert b.volume_ml == pytest.approx(one.volume_ml, rel=1e-5)
-    real_one, real_batch = meshing.mesh_sdf, meshing.mesh_sdf_batch
+    real_one, real_batch = decode.mesh_sdf, decode.mesh_sdf_batch
 
     def noted(res):
         res.notes.append("12 doubtful rays")
         res.reason = "; ".join(res.notes)
         return res
 
-    monkeypatch.setattr(meshing, "mesh_sdf", lambda *a, **k: noted(real_one(*a, **k)))
-    monkeypatch.setattr(meshing, "mesh_sdf_batch", lambda *a, **k: [noted(r) for r in real_batch(*a, **k)])
+    monkeypatch.setattr(decode, "mesh_sdf", lambda *a, **k: noted(real_one(*a, **k)))
+    monkeypatch.setattr(decode, "mesh_sdf_batch", lambda *a, **k: [noted(r) for r in real_batch(*a, **k)])
     for results in (corepp_completer.complete_batch(frames[:1]), corepp_completer.complete_batch(frames[:2])):
         for r in results:
             if r.ok:
                 assert any("doubtful" in w for w in r.warnings) and "doubtful" in r.reason
+
+
+def test_frames_loaded_ahead_complete_as_frames_do(corepp_completer, frames, tmp_path):
+    """A stream decodes frames ahead (load_frame); the completer must treat them exactly like frames,
+    including a file that cannot be read, which stays a failed row naming the file."""
+    import shutil
+
+    from corepp.complete import load_frame
+    from corepp.data import open_dataset
+
+    direct = corepp_completer.complete_batch(frames[:2])
+    loaded = [load_frame(f) for f in frames[:2]]
+    assert all(x.load_ms > 0 and x.error == "" for x in loaded)
+    ahead = corepp_completer.complete_batch(loaded)
+    for a, b, x in zip(direct, ahead, loaded):
+        assert (a.name, a.status, a.volume_ml) == (b.name, b.status, b.volume_ml)
+        assert b.timings_ms["load"] == x.load_ms  # its own decoding time, not the batch's wall share
+
+    root = tmp_path / "data"
+    shutil.copytree(frames[0].rgb_path.parents[3], root)
+    bad = open_dataset(root).frames(split="test")[0]
+    bad.depth_path.write_bytes(b"\x89PNG\r\n\x1a\n truncated")
+    x = load_frame(bad)
+    assert x.images is None and bad.depth_path.name in x.error
+    r = corepp_completer.complete_batch([x])[0]
+    assert r.status == "failed" and bad.depth_path.name in r.reason

@@ -57,18 +57,22 @@ def test_predict_without_ground_truth_gives_evaluates_volumes(tiny_assets, no_gt
     tubers = open_dataset(tiny_assets.root).tubers(split="test")
     ev = evaluate(tubers, tmp_path / "eval", config=EvaluateConfig(methods=methods, chamfer_points=2_000),
                   model_paths=_paths(tiny_assets), progress=False)
-    exact = predict([no_gt], tmp_path / "pred1", config=PredictConfig(methods=methods, batch_size=1),
+    # The same frames in the same batches as evaluate's: the very same numbers.
+    globs = [str(no_gt / "1_rgbd" / "1_image" / t.tuber_id / "*_rgb_*.png") for t in tubers]
+    exact = predict(globs, tmp_path / "pred", config=PredictConfig(methods=methods, batch_size=EvaluateConfig.batch),
                     model_paths=_paths(tiny_assets), progress=False)
     frames = exact.frames.set_index(["frame", "method"])
-    assert len(exact.frames) == 2 * len(open_dataset(no_gt))  # every frame, every method
     for m in methods:
         want = ev.set_index("frame")[f"{m}_volume_ml"]
         got = frames.xs(m, level="method").loc[want.index, "volume_ml"]
-        np.testing.assert_array_equal(got.to_numpy(), want.to_numpy())  # batch 1: the very same numbers
-    # Batched (the default) shares the encoder and the mesher's decoder calls across frames: equal to rounding.
+        assert got.notna().all()
+        np.testing.assert_array_equal(got.to_numpy(), want.to_numpy())
+    # The whole recording in the default batches of 16: float32 products batched otherwise round otherwise.
     batched = predict([no_gt], tmp_path / "pred16", config=PredictConfig(methods=methods),
                       model_paths=_paths(tiny_assets), progress=False)
-    np.testing.assert_allclose(batched.frames["volume_ml"], exact.frames["volume_ml"], rtol=1e-5)
+    assert len(batched.frames) == 2 * len(open_dataset(no_gt))  # every frame, every method
+    same = batched.frames.set_index(["frame", "method"]).loc[frames.index, "volume_ml"]
+    np.testing.assert_allclose(same.to_numpy(), frames["volume_ml"].to_numpy(), rtol=1e-5)
     assert set(batched.frames.columns) >= {"tuber_id", "frame", "vertical_px", "band", "method", "status", "reason",
                                            "volume_ml", "volume_mesh_ml", "volume_head_ml", "n_queries", *TIMING}
     assert not any(c.startswith(("true_", "chamfer", "fscore")) for c in batched.frames.columns)

@@ -13,6 +13,7 @@ import trimesh
 from corepp import accel, weights
 from corepp.records import Tuber
 from corepp.train import decoder as dec
+from corepp.train import loop
 from corepp.train.augment import colour, geometric
 from corepp.train.config import ENCODER_PRESETS, ReconstructConfig, decoder_preset, encoder_preset
 from corepp.train.encoder import contrastive_loss, _pair_batches
@@ -65,7 +66,7 @@ def test_decoder_resume_matches_uninterrupted_run(shapes, tmp_path, monkeypatch)
     full = dec.train_decoder(train, [], tmp_path / "full", config=config, cache_dir=tmp_path / "cache")
 
     calls = {"n": 0}
-    real_save = dec.save_checkpoint
+    real_save = loop.save_checkpoint
 
     def interrupting_save(path, state):
         real_save(path, state)
@@ -73,10 +74,10 @@ def test_decoder_resume_matches_uninterrupted_run(shapes, tmp_path, monkeypatch)
         if calls["n"] == 2:
             raise KeyboardInterrupt  # the machine went away after epoch 2's checkpoint
 
-    monkeypatch.setattr(dec, "save_checkpoint", interrupting_save)
+    monkeypatch.setattr(loop, "save_checkpoint", interrupting_save)
     with pytest.raises(KeyboardInterrupt):
         dec.train_decoder(train, [], tmp_path / "resumed", config=config, cache_dir=tmp_path / "cache")
-    monkeypatch.setattr(dec, "save_checkpoint", real_save)
+    monkeypatch.setattr(loop, "save_checkpoint", real_save)
     resumed = dec.train_decoder(train, [], tmp_path / "resumed", config=config, cache_dir=tmp_path / "cache")
     assert [h["loss"] for h in resumed.history] == pytest.approx([h["loss"] for h in full.history], rel=1e-6)
     a, _ = weights.load_tensors(full.latents_path)
@@ -105,6 +106,33 @@ def test_reconstruction_fits_better_than_the_mean_shape(trained, shapes):
     _, fitted = reconstruct_from_samples(model, samples, config=cfg, show_progress=False)
     _, mean_shape = reconstruct_from_samples(model, samples, config=replace(cfg, iterations=1, lr=0.0), show_progress=False)
     assert fitted[0] < mean_shape[0]
+
+
+def test_decoder_validation_and_the_completer_give_identical_volumes(trained, shapes, monkeypatch):
+    """The decoder stage validates with the Completer's decode path: the same latent gives the same mesh volume
+    and query count from both (the exported decoder's manifest carries the training cube and clamp)."""
+    from corepp.complete import Completer, CompleterConfig
+    from corepp.decode import manifest_cube
+    from corepp.train.shapes import sample_config
+
+    result, config = trained
+    model, manifest = weights.load_model(result.decoder_path, expect_architecture="deepsdf-decoder")
+    cube = manifest_cube(manifest)
+    val = dec._ValidationSet.build(shapes[1], result.out_dir / "cache", config=config,
+                                   sample=sample_config(samples_per_shape=config.samples_kept_per_shape,
+                                                        cube_half_m=cube.half_extent_m))
+    seen = []
+    real = dec.decode_val_latents
+    monkeypatch.setattr(dec, "decode_val_latents", lambda *a: seen.append((a[1], real(*a))) or seen[-1][1])
+    val.evaluate(model, cube, config=config)
+    (latents, decoded), = seen
+    dtype = "auto" if config.bf16 else "float32"
+    completer = Completer(CompleterConfig(method="deepsdf", meshing=config.val_meshing, dtype=dtype),
+                          decoder_path=result.decoder_path)
+    assert len(decoded) == len(shapes[1])
+    for z, d in zip(latents, decoded):
+        c = completer.decode(z)
+        assert (c.status, c.volume_ml, c.n_queries) == (d.status, d.volume_ml, d.n_queries)
 
 
 def test_partial_reconstruction_rejects_bad_clouds(trained):
@@ -262,7 +290,7 @@ def test_scaled_encoder_presets_end_at_the_paper_learning_rate(name):
     ],
 )
 def test_train_encoder_cli_loss_flags_reach_the_config(tiny_assets, tmp_path, monkeypatch, argv, expected):
-    import corepp.train.encoder as enc
+    import corepp.train.cli as cli
     from corepp.train.cli import train_encoder_main
 
     seen = {}
@@ -272,7 +300,7 @@ def test_train_encoder_cli_loss_flags_reach_the_config(tiny_assets, tmp_path, mo
         seen["config"] = config
         return {"path": out_dir / "x", "best": {}, "seconds": 0.0, "failures": 0}
 
-    monkeypatch.setattr(enc, "train_encoder", fake_train_encoder)
+    monkeypatch.setattr(cli, "train_encoder", fake_train_encoder)
     code = train_encoder_main(["--data", str(tiny_assets.root), "--decoder", "d", "--latents", "l",
                                "--out", str(tmp_path), *argv])
     assert code == 0

@@ -17,7 +17,9 @@ from __future__ import annotations
 
 from typing import Any, Callable, Iterator, Protocol, Sequence
 
+from corepp.engine import ray_engine
 from corepp.engine.local import run_local
+from corepp.errors import CoreppError
 
 ENGINES: tuple[str, ...] = ("local", "ray")
 
@@ -39,14 +41,10 @@ class Pipeline(Protocol):
 
 def check_engine(engine: str) -> None:
     """Raise one clear line for an unknown engine, or for ``ray`` when Ray is not installed."""
-    from corepp.errors import CoreppError
-
     if engine not in ENGINES:
         raise CoreppError(f"--engine {engine!r}: choose one of {', '.join(ENGINES)}")
     if engine == "ray":
-        from corepp.engine.ray_engine import require_ray
-
-        require_ray()
+        ray_engine.require_ray()
 
 
 def run(
@@ -68,9 +66,7 @@ def run(
     check_engine(engine)
     if engine == "local":
         return run_local(units, pipeline, workers=workers)
-    from corepp.engine.ray_engine import run_ray
-
-    return run_ray(units, pipeline, workers=workers, address=address)
+    return ray_engine.run_ray(units, pipeline, workers=workers, address=address)
 
 
 __all__ = ["ENGINES", "Pipeline", "check_engine", "run", "run_local"]

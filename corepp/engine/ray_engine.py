@@ -21,6 +21,8 @@ import pickle
 import warnings
 from typing import Any, Callable, Iterator, Sequence
 
+import torch
+
 from corepp.errors import CoreppError
 
 INSTALL_HINT = "pip install 'corepp[ray]'"
@@ -49,8 +51,6 @@ class _ModelActor:
     """One model worker of the actor pool: ``pipeline.load()`` once, then one prepared unit per row."""
 
     def __init__(self, pipeline: Any) -> None:
-        import torch
-
         torch.set_num_threads(pipeline.threads)
         self.work: Callable[[Any], Any] = pipeline.load()
 
