@@ -16,22 +16,27 @@ from __future__ import annotations
 
 import argparse
 import copy
+import math
 import time
 import warnings
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
-from typing import Callable, Literal
+from typing import Callable, Literal, Sequence
 
 import numpy as np
 import pandas as pd
 import torch
+from torch.utils.flop_counter import FlopCounterMode
 from tqdm import tqdm
 
 from corepp import weights
 from corepp.accel import native_bf16
 from corepp.complete import LOAD_THREADS, STAGES, Completer, CompleterConfig, load_frame
 from corepp.data import load_partial_cloud, open_dataset
+from corepp.engine import ENGINES, check_engine, run as run_engine
+from corepp.engine.ray_engine import start_local_cluster
 from corepp.errors import CoreppError
+from corepp.predict import FrameRef, PredictConfig, PredictPipeline, Unit, batches, frame_rows_table, list_frames
 from corepp.preprocess import preprocess_frame
 from corepp.records import Frame
 from corepp.stream import prefetch_batches
@@ -354,6 +359,8 @@ def cli_main(argv: list[str]) -> int:
     p.add_argument("--paper-fit", action="store_true", help="with --clouds: also the paper's 800-iteration fit (slow)")
     p.add_argument("--encoder-options", action="store_true",
                    help="also time the encoder variants tried (channels-last, oneDNN freeze, int8 dynamic, bf16)")
+    p.add_argument("--engine", choices=ENGINES, default="local",
+                   help="ray: instead, corepp predict's frames/s on the local engine and on Ray with 1 and 2 workers")
     a = p.parse_args(argv)
     # Options first: a bad value costs no computation and gives one line (corepp's CLI prints CoreppError).
     _positive_int(a.frames, "--frames")
@@ -361,6 +368,8 @@ def cli_main(argv: list[str]) -> int:
     _positive_int(a.clouds, "--clouds")
     if a.threads:
         torch.set_num_threads(a.threads)
+    if a.engine != "local":
+        return _engine_bench(a)
     tubers = open_dataset(a.data).tubers(split=a.split, require_ground_truth=True)
     if a.clouds:
         table = bench_cloud_fits(tubers, n_clouds=a.clouds, paper=a.paper_fit,
@@ -429,6 +438,117 @@ def cli_main(argv: list[str]) -> int:
     print(f"bf16 on this CPU: {native}")
     if a.encoder_options:
         _print_encoder_options(frames, paths)
+    if a.out:
+        table.to_csv(a.out, index=False)
+    return 0
+
+
+# ------------------------------------------------------------------------------------------------ engines
+# `corepp bench --engine ray`: corepp predict's pipeline on each engine, and what one frame costs.
+def encoder_flops_per_frame(encoder: torch.nn.Module) -> float:
+    """Floating-point operations of one frame through an encoder (torch's FLOP counter on a 4x304x304 input)."""
+    x = torch.zeros(1, 4, 304, 304)
+    counter = FlopCounterMode(display=False)
+    with torch.inference_mode(), counter:
+        encoder(x.contiguous(memory_format=torch.channels_last))
+    return float(counter.get_total_flops())
+
+
+def bench_engines(frames: Sequence[FrameRef], *, config: PredictConfig, model_paths: dict | None = None,
+                  workers: Sequence[int] = (1, 2)) -> pd.DataFrame:
+    """frames/s of :func:`predict`'s pipeline on the local engine (one worker) and on a local Ray cluster with
+    each of ``workers`` actors, on the same units; the volumes of every run are checked against the local one.
+
+    ``frames_per_s`` is the whole run (worker start and model loads included). ``marginal_frames_per_s`` is what
+    a long job runs at: a second run of only the first batch measures the start (plus one batch), and the
+    other frames over the rest of the time are the rate (give at least ~8 batches; Ray hands results back in
+    bursts, so a rate from result time stamps would be wrong).
+    """
+    pipeline = PredictPipeline.build(config, model_paths)
+    config = pipeline.config
+    units = batches(frames, config.batch_size)
+
+    def run_units(engine: str, n_workers: int, todo: list[Unit]) -> tuple[float, list[dict]]:
+        rows = []
+        t0 = time.perf_counter()
+        for _, result in run_engine(engine, todo, pipeline, workers=n_workers):
+            rows += result
+        return time.perf_counter() - t0, rows
+
+    def timed(engine: str, n_workers: int) -> tuple[dict, pd.DataFrame]:
+        wall, rows = run_units(engine, n_workers, units)
+        start, _ = run_units(engine, n_workers, units[:1])
+        rest = len(frames) - len(units[0].frames)
+        table = frame_rows_table(rows).sort_values(["frame", "method"]).reset_index(drop=True)
+        return {"engine": engine, "workers": n_workers, "threads": config.threads, "frames": len(frames),
+                "wall_s": wall, "start_and_one_batch_s": start, "frames_per_s": len(frames) / wall,
+                "marginal_frames_per_s": rest / (wall - start) if wall > start and rest else math.nan}, table
+
+    out, reference = timed("local", 1)
+    records = [{**out, "max_abs_diff_ml": 0.0}]
+    start_local_cluster(max(workers) * config.threads + 1)
+    for n in workers:
+        rec, table = timed("ray", n)
+        diff = (table["volume_ml"] - reference["volume_ml"]).abs().max()
+        records.append({**rec, "max_abs_diff_ml": float(diff) if pd.notna(diff) else 0.0})
+    return pd.DataFrame(records)
+
+
+def frame_cost(frames: Sequence[FrameRef], *, config: PredictConfig, model_paths: dict | None = None) -> dict:
+    """What one frame costs on this machine, for sizing a cluster: CPU milliseconds (``time.process_time``,
+    every thread of this process, after one warm-up batch) of the CPU half (read, decode, preprocess) and of
+    the model half, with ``config.threads`` torch threads; and the FLOPs of the encoder and the decoder
+    (queries x FLOPs per query) of the first neural method, the numbers a GPU's throughput divides."""
+    pipeline = PredictPipeline.build(config, model_paths)
+    config = pipeline.config
+    units = batches(frames, config.batch_size)
+    before = torch.get_num_threads()
+    torch.set_num_threads(config.threads)
+    try:
+        worker = pipeline.load()
+        worker(pipeline.prepare(units[0]))  # warm-up
+        t = time.process_time()
+        prepared = [pipeline.prepare(u) for u in units]
+        prepare_s = time.process_time() - t
+        t = time.process_time()
+        rows = [r for p in prepared for r in worker(p)]
+        model_s = time.process_time() - t
+    finally:
+        torch.set_num_threads(before)
+    table = frame_rows_table(rows)
+    ok = table[table["status"] == "ok"]
+    cost = {"prepare_cpu_ms": 1000 * prepare_s / len(frames), "model_cpu_ms": 1000 * model_s / len(frames),
+            "queries_per_frame": float(ok["n_queries"].median()) if len(ok) else math.nan}
+    neural = next((m for m in config.methods if m in ("corepp", "core")), None)
+    if neural is not None:
+        c = worker.completers[neural]
+        cost["encoder_gflop_per_frame"] = encoder_flops_per_frame(c.encoder) / 1e9
+        cost["decoder_gflop_per_frame"] = decoder_flops_per_query(c.decoder) * cost["queries_per_frame"] / 1e9
+    return cost
+
+
+def _engine_bench(a: argparse.Namespace) -> int:
+    """``corepp bench --engine ray``: :func:`corepp.predict.bench_engines` on ``--frames`` frames of ``--data``
+    (all of its frames, cycled; no ground truth needed), with the harvester's path: CoRe++, volume head where
+    shipped, bf16 where native."""
+    check_engine(a.engine)
+    refs = list_frames([a.data])
+    chosen = [refs[i % len(refs)] for i in range(a.frames)]  # cycled: a long run from a small set
+    head = a.volume_head or weights.assets_dir() / "volume_head"
+    volume = "head" if weights.model_paths(head)[1].is_file() else "mesh"
+    config = PredictConfig(methods=("corepp",), volume=volume, dtype="auto", threads=a.threads or 1)
+    paths = {"corepp": {"volume_head_path": head}} if volume == "head" else None
+    table = bench_engines(chosen, config=config, model_paths=paths)
+    with pd.option_context("display.width", 200, "display.float_format", "{:.3g}".format):
+        print(table.to_string(index=False))
+    native = "native" if native_bf16("cpu") else "emulated"
+    print(f"path: corepp, star, volume from {volume}, dtype auto (bf16 {native} here), batch {config.batch_size}, "
+          f"{config.threads} thread(s) per worker; frames_per_s includes worker start and model loads, "
+          "marginal_frames_per_s leaves them out (a run of one batch measures them)")
+    sample = chosen[: 3 * config.batch_size]
+    for v in dict.fromkeys((volume, "mesh")):
+        cost = frame_cost(sample, config=replace(config, volume=v), model_paths=paths)
+        print(f"per-frame cost, volume from {v} ({len(sample)} frames): " + ", ".join(f"{k} {x:.3g}" for k, x in cost.items()))
     if a.out:
         table.to_csv(a.out, index=False)
     return 0

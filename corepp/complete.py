@@ -38,7 +38,7 @@ from corepp.decode import Decoded, decode_latents, manifest_cube, manifest_meshi
 from corepp.errors import CoreppError
 from corepp.meshing import MeshingConfig, MeshMode, QueryCube
 from corepp.models import encode
-from corepp.preprocess import PreprocessConfig, check_belt_depth_mm, preprocess_frame
+from corepp.preprocess import PreprocessConfig, Preprocessed, check_belt_depth_mm, preprocess_frame
 from corepp.records import Frame, FrameImages
 from corepp.train.config import ReconstructConfig
 from corepp.train.reconstruct import reconstruct_from_partial
@@ -196,6 +196,76 @@ def load_frame(item: "Frame | tuple[FrameImages, Intrinsics] | LoadedFrame") -> 
     return LoadedFrame("", images, intrinsics)
 
 
+@dataclass
+class Prepared:
+    """A frame read and preprocessed for one method: what a CPU worker hands to a model worker.
+
+    Splitting :meth:`Completer.complete_batch` here lets a distributed engine (:mod:`corepp.engine`) decode
+    images and preprocess on CPU workers and keep the models on a pool of model workers, with the same code
+    and numbers as the in-process path.
+
+    Attributes:
+        completion: The result so far: the ``load`` and ``preprocess`` timings, and the failure reason when
+            the frame cannot reach the networks (unreadable, implausible, preprocessing failed).
+        preprocessed: The networks' input (:class:`corepp.preprocess.Preprocessed`), None on failure.
+        intrinsics: The frame's camera (the linear baseline measures the partial cloud with it).
+    """
+
+    completion: Completion
+    preprocessed: Preprocessed | None
+    intrinsics: Intrinsics | None
+
+
+def load_batch(items: Sequence[Frame | tuple[FrameImages, Intrinsics] | LoadedFrame]) -> tuple[list[LoadedFrame], list[float]]:
+    """Read the frames of a batch (in threads; frames loaded already are taken as they are): the loaded frames
+    and the load time each completion reports (a loaded frame's own, else a share of the threaded reads)."""
+    t = time.perf_counter()
+    to_load = sum(not isinstance(item, LoadedFrame) for item in items)
+    if to_load > 1 and LOAD_THREADS > 1:
+        with ThreadPoolExecutor(min(LOAD_THREADS, to_load)) as pool:
+            inputs = list(pool.map(load_frame, items))
+    else:
+        inputs = [load_frame(item) for item in items]
+    share_ms = (time.perf_counter() - t) * 1000 / max(1, to_load)  # wall time of the threaded reads, shared
+    return inputs, [inp.load_ms if isinstance(item, LoadedFrame) else share_ms for item, inp in zip(items, inputs)]
+
+
+def prepare_inputs(inputs: Sequence[LoadedFrame], load_ms: Sequence[float], *, method: str,
+                   preprocess_config: PreprocessConfig, belt_depth_mm: float | None) -> list[Prepared]:
+    """Check and preprocess loaded frames for ``method`` (no model needed: a CPU worker can run it)."""
+    out = []
+    for inp, ms in zip(inputs, load_ms):
+        r = Completion(name=inp.name, method=method, timings_ms={"load": ms})
+        prepared = Prepared(r, None, inp.intrinsics)
+        out.append(prepared)
+        if inp.error:
+            r.reason = inp.error
+            continue
+        implausible = implausible_frame(inp.images.mask, inp.images.depth_mm)
+        if implausible:  # preprocessing would accept it and every method return a confident wrong volume
+            r.reason = implausible
+            continue
+        t = time.perf_counter()
+        try:
+            prepared.preprocessed = preprocess_frame(inp.images.rgb, inp.images.depth_mm, inp.images.mask,
+                                                     config=preprocess_config, belt_depth_mm=belt_depth_mm)
+            r.warnings += list(prepared.preprocessed.warnings)
+        except CoreppError as err:
+            r.reason = f"preprocess: {err}"
+        r.timings_ms["preprocess"] = (time.perf_counter() - t) * 1000
+    return out
+
+
+def preprocess_config_for(config: CompleterConfig, *, encoder_path: str | Path | None = None) -> PreprocessConfig:
+    """The preprocessing a completer of ``config`` applies: the one its encoder was trained with (from the
+    encoder's manifest; no model is loaded), else the method's default variant."""
+    default = PreprocessConfig(variant="core" if config.method == "core" else "corepp")
+    if config.method not in ("corepp", "core"):
+        return default
+    manifest = weights.read_manifest(encoder_path or weights.default_paths()[f"encoder_{config.method}"])
+    return PreprocessConfig.from_dict(manifest["preprocess"]) if "preprocess" in manifest else default
+
+
 class Completer:
     """Completes frames with one method; models are loaded once and shared (thread-safe for inference).
 
@@ -251,8 +321,7 @@ class Completer:
             )
             # NHWC convolutions (oneDNN): 1.65x (float32) and 3x (bf16) faster encoder here, same latents to 1e-7.
             self.encoder.to(self.device).to(memory_format=torch.channels_last).eval()
-            if "preprocess" in enc_manifest:
-                self.preprocess_config = PreprocessConfig.from_dict(enc_manifest["preprocess"])
+            self.preprocess_config = preprocess_config_for(config, encoder_path=enc_path)
 
     # ------------------------------------------------------------------ decoding (shared with the viewer)
     def decode(self, latent: np.ndarray, *, meshing: MeshMode | None = None) -> Decoded:
@@ -284,44 +353,29 @@ class Completer:
                 their own load time is reported, e.g. when a stream decoded them ahead).
             mesh: Build meshes; None = :attr:`CompleterConfig.meshes` (with the head: only when asked).
         """
+        return self.complete_prepared(self.prepare(items), mesh=mesh)
+
+    def prepare(self, items: Sequence[Frame | tuple[FrameImages, Intrinsics] | LoadedFrame]) -> list[Prepared]:
+        """The CPU half of :meth:`complete_batch`: read, check and preprocess (see :class:`Prepared`)."""
+        inputs, load_ms = load_batch(items)
+        return prepare_inputs(inputs, load_ms, method=self.config.method, preprocess_config=self.preprocess_config,
+                              belt_depth_mm=self.config.belt_depth_mm)
+
+    def complete_prepared(self, prepared: Sequence[Prepared], *, mesh: bool | None = None) -> list[Completion]:
+        """The model half of :meth:`complete_batch`: encoder, decoder, mesher or head on prepared frames."""
         method = self.config.method
-        t = time.perf_counter()
-        to_load = sum(not isinstance(item, LoadedFrame) for item in items)
-        if to_load > 1 and LOAD_THREADS > 1:
-            with ThreadPoolExecutor(min(LOAD_THREADS, to_load)) as pool:
-                inputs = list(pool.map(load_frame, items))
-        else:
-            inputs = [load_frame(item) for item in items]
-        share_ms = (time.perf_counter() - t) * 1000 / max(1, to_load)  # wall time of the threaded reads, shared
-        results = [Completion(name=inp.name, method=method,
-                              timings_ms={"load": inp.load_ms if isinstance(item, LoadedFrame) else share_ms})
-                   for item, inp in zip(items, inputs)]
-        pre = [None] * len(inputs)
-        for i, inp in enumerate(inputs):
-            if inp.error:
-                results[i].reason = inp.error
-                continue
-            implausible = implausible_frame(inp.images.mask, inp.images.depth_mm)
-            if implausible:  # preprocessing would accept it and every method return a confident wrong volume
-                results[i].reason = implausible
-                continue
-            t = time.perf_counter()
-            try:
-                pre[i] = preprocess_frame(inp.images.rgb, inp.images.depth_mm, inp.images.mask,
-                                          config=self.preprocess_config, belt_depth_mm=self.config.belt_depth_mm)
-                results[i].warnings += list(pre[i].warnings)
-            except CoreppError as err:
-                results[i].reason = f"preprocess: {err}"
-            results[i].timings_ms["preprocess"] = (time.perf_counter() - t) * 1000
+        results = [p.completion for p in prepared]
+        pre = [p.preprocessed for p in prepared]
+        intrinsics = [p.intrinsics for p in prepared]
         ready = [i for i, p in enumerate(pre) if p is not None]
         if method in ("corepp", "core") and ready:
             self._encode(results, [pre[i] for i in ready], ready)
         for i in ready:
             r = results[i]
             if method == "linear":
-                self._linear(r, pre[i], inputs[i].intrinsics)
+                self._linear(r, pre[i], intrinsics[i])
             elif method == "deepsdf":
-                self._deepsdf(r, pre[i], inputs[i].intrinsics)
+                self._deepsdf(r, pre[i], intrinsics[i])
         if method != "linear":
             decoded = [results[i] for i in ready if results[i].latent is not None]
             build = self.config.meshes if mesh is None else bool(mesh)

@@ -27,7 +27,7 @@ import signal
 import time
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
-from typing import Iterable, Sequence
+from typing import Callable, Iterable, Sequence
 
 import numpy as np
 import pandas as pd
@@ -39,6 +39,7 @@ from corepp.accel import resolve_dtype
 from corepp.checks import ArgumentParser, check_output_dir, non_negative_int, positive_int
 from corepp.complete import LOAD_THREADS, METHODS, STAGES, Completer, CompleterConfig, Completion, LoadedFrame, load_frame
 from corepp.data import open_dataset
+from corepp.engine import ENGINES, check_engine, run as run_engine
 from corepp.errors import CoreppError
 from corepp.metrics import concavity_factor_mm, elongation_factor, surface_metrics
 from corepp.models import default_device
@@ -97,6 +98,9 @@ class EvaluateConfig:
         batch: Frames completed together (encoder batched, the ``star`` rays of all of them solved in one
             decoder call per step); the next batch is decoded while one runs. Rows depend on it only in float
             rounding (batched GEMMs; ~1e-4 ml).
+        engine: ``local`` (this process, or ``workers`` processes) or ``ray`` (``workers`` Ray actors; see
+            :mod:`corepp.engine`); the rows are the same, only the time differs.
+        address: ``ray`` only: an existing cluster's address (None = a local cluster).
     """
 
     methods: tuple[str, ...] = ("corepp", "core", "linear")
@@ -112,8 +116,11 @@ class EvaluateConfig:
     belt_depth_mm: float | None = None
     volume: str = "mesh"
     batch: int = 8
+    engine: str = "local"
+    address: str | None = None
 
     def __post_init__(self) -> None:
+        check_engine(self.engine)
         # Checked here, not only by the CLI: chamfer_points=0 used to fail every row's metrics one by one.
         at_least = {"chamfer_points": 1, "reconstruct_iterations": 1, "reconstruct_points": 1, "workers": 1, "batch": 1,
                     "deepsdf_frames_per_tuber": 0, "deepsdf_max_tubers": 0}
@@ -131,13 +138,26 @@ class _Job:
     methods: list[str]
 
 
-def _completer_config(method: str, config: EvaluateConfig) -> CompleterConfig:
+def _completer_config(method: str, config, *, build_mesh: bool | None = True) -> CompleterConfig:
+    """The completer of ``method`` under ``config`` (an :class:`EvaluateConfig`, or ``corepp predict``'s config
+    with the same fields); evaluation builds meshes for Chamfer/F-score, prediction only where the volume needs one."""
     if config.meshing == "paper":
         return CompleterConfig.paper(method)  # type: ignore[arg-type]
     return CompleterConfig(method=method, meshing=config.meshing, dtype=config.dtype,  # type: ignore[arg-type]
                            reconstruct_iterations=config.reconstruct_iterations,
                            reconstruct_points=config.reconstruct_points, belt_depth_mm=config.belt_depth_mm,
-                           volume=config.volume if method != "linear" else "mesh", build_mesh=True)  # type: ignore[arg-type]
+                           volume=config.volume if method != "linear" else "mesh", build_mesh=build_mesh)  # type: ignore[arg-type]
+
+
+def completion_row(r: Completion) -> dict:
+    """The per-(frame, method) columns of one completion: ``frame, method, status, reason, volume_ml,
+    volume_mesh_ml, volume_head_ml, n_queries`` and ``<stage>_ms`` for every stage and ``total``. One function
+    for ``corepp evaluate``'s rows.jsonl and ``corepp predict``'s frames.parquet, so their numbers agree."""
+    row = {"frame": r.name, "method": r.method, "status": r.status, "reason": r.reason,
+           "volume_ml": r.volume_ml, "volume_mesh_ml": r.volume_mesh_ml, "volume_head_ml": r.volume_head_ml,
+           "n_queries": r.n_queries}
+    row.update({f"{s}_ms": r.timings_ms.get(s, 0.0) for s in (*STAGES, "total")})
+    return row
 
 
 class _Evaluator:
@@ -168,10 +188,7 @@ class _Evaluator:
             frame = job.frame
             for method in job.methods:
                 r = done[i, method]
-                row = {"frame": frame.name, "method": method, "status": r.status, "reason": r.reason,
-                       "volume_ml": r.volume_ml, "volume_mesh_ml": r.volume_mesh_ml,
-                       "volume_head_ml": r.volume_head_ml, "n_queries": r.n_queries}
-                row.update({f"{s}_ms": r.timings_ms.get(s, 0.0) for s in (*STAGES, "total")})
+                row = completion_row(r)
                 if r.ok and r.mesh is not None:
                     try:
                         sm = surface_metrics(r.mesh, self.gt_points(tubers[frame.tuber_id]),
@@ -201,6 +218,25 @@ def _init_worker(config: EvaluateConfig, paths: dict, tubers: dict[str, Tuber]) 
 def _run_jobs(jobs: list[_Job]) -> list[dict]:
     assert _WORKER is not None
     return _WORKER.rows(jobs, [load_frame(job.frame) for job in jobs], _WORKER_TUBERS)
+
+
+@dataclass
+class _EvaluatePipeline:
+    """:func:`evaluate` on a :mod:`corepp.engine`: a unit is a batch of frames' jobs, read (once for all
+    methods) by a CPU worker; each model worker holds one :class:`_Evaluator` (its completers and the
+    ground-truth cache) with one torch thread, as a pool worker."""
+
+    config: EvaluateConfig
+    paths: dict
+    tubers: dict[str, Tuber]
+    threads: int = 1
+
+    def prepare(self, jobs: list[_Job]) -> tuple[list[_Job], list[LoadedFrame]]:
+        return jobs, [load_frame(job.frame) for job in jobs]
+
+    def load(self) -> Callable[[tuple[list[_Job], list[LoadedFrame]]], list[dict]]:
+        ev = _Evaluator(self.config, self.paths)
+        return lambda item: ev.rows(item[0], item[1], self.tubers)
 
 
 def _deepsdf_frames(frames: Sequence[Frame], per_tuber: int, image_height: int, max_tubers: int = 0) -> set[str]:
@@ -289,7 +325,13 @@ def evaluate(
                 done.extend(rows)
                 bar.update(n_frames)
 
-            if config.workers > 1 and len(jobs) > 1:
+            if config.engine != "local":
+                chunks = [jobs[i : i + config.batch] for i in range(0, len(jobs), config.batch)]
+                pipeline = _EvaluatePipeline(config, paths, tuber_by_id)
+                for k, rows in run_engine(config.engine, chunks, pipeline, workers=config.workers,
+                                          address=config.address):
+                    emit(rows, len(chunks[k]))
+            elif config.workers > 1 and len(jobs) > 1:
                 # Batches small enough that every worker gets several.
                 size = max(1, min(config.batch, len(jobs) // (2 * config.workers)))
                 chunks = [jobs[i : i + size] for i in range(0, len(jobs), size)]
@@ -314,9 +356,9 @@ def evaluate(
 
 
 CONFIG_JSON = "config.json"
-# Settings that do not change a row: the methods (rows are per method), the number of workers and the batch
-# size (batched GEMMs may round differently in the last float32 bits, nothing more).
-_RESUME_IGNORES = ("methods", "workers", "batch")
+# Settings that do not change a row: the methods (rows are per method), the number of workers, the batch
+# size (batched GEMMs may round differently in the last float32 bits, nothing more) and the engine.
+_RESUME_IGNORES = ("methods", "workers", "batch", "engine", "address")
 
 
 def weights_identity(methods: Sequence[str], model_paths: dict) -> dict[str, dict[str, str]]:
@@ -565,13 +607,17 @@ def cli_main(argv: list[str]) -> int:
                    help="volume from the mesh, or from the volume head (rows keep both)")
     p.add_argument("--restart", action="store_true",
                    help="discard results in --out made with other settings and start a new table")
+    p.add_argument("--engine", choices=ENGINES, default="local",
+                   help="local: this process (--workers processes); ray: --workers Ray actors (pip install 'corepp[ray]')")
+    p.add_argument("--address", default=None, help="with --engine ray: an existing cluster (default: start a local one)")
     a = p.parse_args(argv)
     check_output_dir(a.out)  # before the dataset is listed or any model loads
     config = EvaluateConfig(methods=tuple(m.strip() for m in a.methods.split(",") if m.strip()), meshing=a.meshing,
                             dtype=a.dtype, chamfer_points=a.chamfer_points,
                             deepsdf_frames_per_tuber=a.deepsdf_frames_per_tuber, deepsdf_max_tubers=a.deepsdf_max_tubers,
                             reconstruct_iterations=a.reconstruct_iterations, reconstruct_points=a.reconstruct_points,
-                            workers=a.workers, batch=a.batch, belt_depth_mm=a.belt_depth_mm, volume=a.volume)
+                            workers=a.workers, batch=a.batch, belt_depth_mm=a.belt_depth_mm, volume=a.volume,
+                            engine=a.engine, address=a.address)
     # Every evaluated tuber needs its mesh, GT points and mesh volume: one error lists all that lack them.
     tubers = open_dataset(a.data).tubers(split=a.split, require_ground_truth=True)
     if a.tubers:
