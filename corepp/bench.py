@@ -299,7 +299,7 @@ def bench_cloud_fits(tubers, *, n_clouds: int, paper: bool = False, paths: dict 
         row.update(fast_s=time.perf_counter() - start, fast_iterations=fast.iterations, fast_ml=volume(fast.latent))
         if paper:
             start = time.perf_counter()
-            old = reconstruct_from_partial(decoder, pts, config=ReconstructConfig(iterations=800, lr_decay_at=400))
+            old = reconstruct_from_partial(decoder, pts, config=ReconstructConfig())
             row.update(paper_s=time.perf_counter() - start, paper_ml=volume(old.latent))
         rows.append(row)
     table = pd.DataFrame(rows)

@@ -30,6 +30,7 @@ import torch
 
 from corepp.accel import Dtype, resolve_dtype
 from corepp.camera import Intrinsics
+from corepp.cli_config import add_config_arguments, cli, config_kwargs
 from corepp.errors import CoreppError
 from corepp.records import Frame, FrameImages
 
@@ -74,15 +75,20 @@ class CompleterConfig:
             :attr:`Completion.volume_mesh_ml` holds the mesher's volume beside the head's.
     """
 
-    method: Method = "corepp"
-    meshing: MeshMode | None = None
-    dtype: Dtype = "float32"
+    method: Method = field(default="corepp", metadata=cli(
+        "corepp (CoRe++), core (CoRe), deepsdf (latent optimisation, slow) or linear (box regression)"))
+    meshing: MeshMode | None = field(default=None, metadata=cli(
+        "default star (rays from the centre; adaptive grid fallback where not star-shaped)"))
+    dtype: Dtype = field(default="float32", metadata=cli("auto: bfloat16 only where this machine computes it natively"))
     mesh_resolution: tuple[int, int] | None = None
     reconstruct_iterations: int = 800
     reconstruct_points: int = 8192
     device: str | None = None
-    belt_depth_mm: float | None = None
-    volume: VolumeSource = "mesh"
+    belt_depth_mm: float | None = field(default=None, metadata=cli(
+        "belt depth for belt-relative depth normalisation where the frame shows no belt (default: estimated)"))
+    volume: VolumeSource = field(default="mesh", metadata=cli(
+        "mesh: the mesher's watertight mesh; head: the volume head fitted to the decoder (no mesh unless --out "
+        "is given)"))
     build_mesh: bool | None = None
 
     def __post_init__(self) -> None:
@@ -213,7 +219,7 @@ class Completer:
         self.decoder.to(self.device).eval()
         self.decoder_manifest = manifest
         if "query_cube" in manifest:
-            self.cube = QueryCube.from_dict(manifest["query_cube"])
+            self.cube = QueryCube.from_dict(manifest["query_cube"], path=weights.model_paths(decoder_path or paths["decoder"])[1])
         self.clamp_m = decoder_clamp_m(manifest)
         self.meshing = MeshingConfig.for_learned_sdf(config.mesh_mode, clamp_m=self.clamp_m,  # type: ignore[arg-type]
                                                      **config.mesh_overrides)
@@ -230,7 +236,8 @@ class Completer:
             # NHWC convolutions (oneDNN): 1.65x (float32) and 3x (bf16) faster encoder here, same latents to 1e-7.
             self.encoder.to(self.device).to(memory_format=torch.channels_last).eval()
             if "preprocess" in enc_manifest:
-                self.preprocess_config = PreprocessConfig.from_dict(enc_manifest["preprocess"])
+                self.preprocess_config = PreprocessConfig.from_dict(enc_manifest["preprocess"],
+                                                                    path=weights.model_paths(enc_path)[1])
 
     # ------------------------------------------------------------------ decoding (shared with the viewer)
     def sdf_fn(self, latent: np.ndarray, *, timer: dict[str, float] | None = None):
@@ -484,18 +491,10 @@ def cli_main(argv: list[str]) -> int:
     p.add_argument("rgb", nargs="?", type=Path, help="an <id>_rgb_<NNN>.png of a dataset in the public layout")
     p.add_argument("--data", type=Path, help="dataset root (with --tuber)")
     p.add_argument("--tuber", help="complete every frame of this tuber")
-    p.add_argument("--method", choices=METHODS, default="corepp")
-    p.add_argument("--meshing", choices=["hull", "mcubes", "adaptive", "star"], default=None,
-                   help="default star (rays from the centre; adaptive grid fallback where not star-shaped)")
-    p.add_argument("--dtype", choices=["float32", "bfloat16", "auto"], default="float32",
-                   help="auto: bfloat16 only where this machine computes it natively")
-    p.add_argument("--volume", choices=VOLUME_SOURCES, default="mesh",
-                   help="mesh: the mesher's watertight mesh; head: the volume head fitted to the decoder (no mesh "
-                        "unless --out is given)")
+    names = add_config_arguments(p, CompleterConfig, only=("method", "meshing", "dtype", "volume"))
     p.add_argument("--out", type=Path, default=None,
                    help="folder for the meshes (PLY; default: the current folder, or no meshes with --volume head)")
-    p.add_argument("--belt-depth-mm", type=float, default=None,
-                   help="belt depth for belt-relative depth normalisation where the frame shows no belt (default: estimated)")
+    names += add_config_arguments(p, CompleterConfig, only=("belt_depth_mm",))
     a = p.parse_args(argv)
     # Inputs and the output folder are checked before the models load, so a bad --out costs no computation.
     frames = _frames_for_cli(a, data)
@@ -504,8 +503,8 @@ def cli_main(argv: list[str]) -> int:
     if write_meshes:
         check_output_dir(a.out)
     volume = "mesh" if a.method == "linear" else a.volume
-    completer = Completer(CompleterConfig(method=a.method, meshing=a.meshing, dtype=a.dtype, belt_depth_mm=a.belt_depth_mm,
-                                          volume=volume, build_mesh=write_meshes))
+    given = {**config_kwargs(a, names), "volume": volume, "build_mesh": write_meshes}
+    completer = Completer(CompleterConfig(**given))
     if write_meshes:
         a.out.mkdir(parents=True, exist_ok=True)
     failed = 0

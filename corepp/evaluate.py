@@ -23,17 +23,19 @@ import math
 import os
 import signal
 import time
-from dataclasses import asdict, dataclass, field, replace
+from dataclasses import dataclass, field, replace
 from pathlib import Path
-from typing import Iterable, Sequence
+from typing import Iterable, Literal, Sequence
 
 import numpy as np
 import pandas as pd
 from tqdm import tqdm
 
-from corepp.accel import resolve_dtype
-from corepp.checks import ArgumentParser, check_output_dir, non_negative_int, positive_int
-from corepp.complete import METHODS, STAGES, Completer, CompleterConfig
+from corepp.accel import Dtype, resolve_dtype
+from corepp.checks import ArgumentParser, check_output_dir, non_negative_int
+from corepp.cli_config import add_config_arguments, check_ranges, cli, config_kwargs
+from corepp.complete import METHODS, STAGES, Completer, CompleterConfig, Method, VolumeSource
+from corepp.config_io import DictConfig
 from corepp.errors import CoreppError
 from corepp.models import default_device
 from corepp.records import Frame, Tuber
@@ -68,15 +70,20 @@ def size_class(volume_ml: float | None) -> str:
 SIZE_LABELS: tuple[str, ...] = tuple(f"{lo:g}-{hi:g}" for lo, hi in zip(SIZE_EDGES_ML[:-1], SIZE_EDGES_ML[1:]))
 
 
+EvalMeshing = Literal["hull", "mcubes", "adaptive", "star", "paper"]
+
+
 @dataclass(frozen=True)
-class EvaluateConfig:
-    """What to evaluate.
+class EvaluateConfig(DictConfig):
+    """What to evaluate (each field is also a ``corepp evaluate`` option; its help is in the metadata).
 
     Attributes:
         methods: Methods to run (see :mod:`corepp.complete`).
-        meshing: Mesher for the neural methods; None = ``star`` (the library default); ``"paper"`` = each method's published one.
+        meshing: Mesher for the neural methods; None = ``star`` (the library default); ``"paper"`` = each
+            method's published one.
         dtype: Network precision: ``float32``, ``bfloat16`` or ``auto`` (bf16 where it is native).
-        chamfer_points: Points sampled on each predicted mesh for Chamfer/F-score (reference: 1,000,000).
+        chamfer_points: Points sampled on each predicted mesh for Chamfer/F-score (the paper's evaluation
+            code samples 1,000,000).
         threshold_mm: F-score threshold (paper: 5 mm).
         deepsdf_frames_per_tuber: The DeepSDF row costs ~800 decoder passes per frame; it runs on this many
             frames per tuber (the ones nearest the image centre; 0 = all frames).
@@ -89,27 +96,29 @@ class EvaluateConfig:
             keeps both ``volume_head_ml`` and ``volume_mesh_ml``).
     """
 
-    methods: tuple[str, ...] = ("corepp", "core", "linear")
-    meshing: str | None = None
-    dtype: str = "float32"
-    chamfer_points: int = 1_000_000
-    threshold_mm: float = 5.0
-    deepsdf_frames_per_tuber: int = 1
-    deepsdf_max_tubers: int = 0
-    reconstruct_iterations: int = 800
-    reconstruct_points: int = 8192
-    workers: int = 1
-    belt_depth_mm: float | None = None
-    volume: str = "mesh"
+    methods: tuple[Method, ...] = field(default=("corepp", "core", "linear"),
+                                        metadata=cli("comma-separated methods", sep=","))
+    meshing: EvalMeshing | None = field(default=None, metadata=cli(
+        "mesher of the neural methods (default star; 'paper' = hull for CoRe++, mcubes for CoRe)"))
+    dtype: Dtype = field(default="float32", metadata=cli(
+        "network precision; auto = bfloat16 only where this machine computes it natively"))
+    chamfer_points: int = field(default=1_000_000, metadata=cli("points sampled per predicted mesh for "
+                                                                "Chamfer/F-score", min=1))
+    threshold_mm: float = field(default=5.0, metadata=cli("F-score distance threshold (> 0)"))
+    deepsdf_frames_per_tuber: int = field(default=1, metadata=cli(
+        "DeepSDF frames per tuber, those nearest the image centre (0 = all)", min=0))
+    deepsdf_max_tubers: int = field(default=0, metadata=cli("run DeepSDF on at most N tubers (0 = all)", min=0))
+    reconstruct_iterations: int = field(default=800, metadata=cli("DeepSDF iterations", min=1))
+    reconstruct_points: int = field(default=8192, metadata=cli("DeepSDF observed points per iteration", min=1))
+    workers: int = field(default=1, metadata=cli("parallel worker processes (one torch thread each)", min=1))
+    belt_depth_mm: float | None = field(default=None, metadata=cli(
+        "belt depth for belt-relative depth normalisation where frames show no belt (default: estimated)"))
+    volume: VolumeSource = field(default="mesh", metadata=cli(
+        "volume from the mesh, or from the volume head (rows keep both)"))
 
     def __post_init__(self) -> None:
         # Checked here, not only by the CLI: chamfer_points=0 used to fail every row's metrics one by one.
-        at_least = {"chamfer_points": 1, "reconstruct_iterations": 1, "reconstruct_points": 1, "workers": 1,
-                    "deepsdf_frames_per_tuber": 0, "deepsdf_max_tubers": 0}
-        for name, low in at_least.items():
-            value = getattr(self, name)
-            if not isinstance(value, int) or value < low:
-                raise CoreppError(f"{name} must be an integer >= {low}, got {value!r}")
+        check_ranges(self)
         if not (math.isfinite(self.threshold_mm) and self.threshold_mm > 0):
             raise CoreppError(f"threshold_mm must be > 0, got {self.threshold_mm}")
 
@@ -243,7 +252,7 @@ def evaluate(
     # "auto" is resolved here, once, so config.json says which precision ran and every worker uses it.
     config = replace(config, dtype=resolve_dtype(config.dtype, default_device()))
     paths = model_paths or {}
-    stored = {**asdict(config), "weights": weights_identity(config.methods, paths)}
+    stored = {**config.to_dict(), "weights": weights_identity(config.methods, paths)}
     rows_path = out_dir / "rows.jsonl"
     if restart:
         _discard_results(out_dir)
@@ -528,32 +537,13 @@ def cli_main(argv: list[str]) -> int:
     p.add_argument("--data", type=Path, required=True)
     p.add_argument("--split", default="test")
     p.add_argument("--out", type=Path, required=True)
-    p.add_argument("--methods", default="corepp,core,linear", help=f"comma-separated from {','.join(METHODS)}")
-    p.add_argument("--meshing", default=None, choices=["hull", "mcubes", "adaptive", "star", "paper"],
-                   help="mesher of the neural methods (default star; 'paper' = hull for CoRe++, mcubes for CoRe)")
-    p.add_argument("--dtype", default="float32", choices=["float32", "bfloat16", "auto"],
-                   help="network precision; auto = bfloat16 only where this machine computes it natively")
-    p.add_argument("--chamfer-points", type=positive_int, default=EvaluateConfig.chamfer_points)
-    p.add_argument("--deepsdf-frames-per-tuber", type=non_negative_int, default=EvaluateConfig.deepsdf_frames_per_tuber)
-    p.add_argument("--deepsdf-max-tubers", type=non_negative_int, default=EvaluateConfig.deepsdf_max_tubers,
-                   help="run DeepSDF on at most N tubers (0 = all)")
-    p.add_argument("--reconstruct-iterations", type=positive_int, default=EvaluateConfig.reconstruct_iterations)
-    p.add_argument("--reconstruct-points", type=positive_int, default=EvaluateConfig.reconstruct_points)
-    p.add_argument("--workers", type=positive_int, default=EvaluateConfig.workers)
-    p.add_argument("--belt-depth-mm", type=float, default=None,
-                   help="belt depth for belt-relative depth normalisation where frames show no belt (default: estimated)")
+    names = add_config_arguments(p, EvaluateConfig)
     p.add_argument("--tubers", type=non_negative_int, default=0, help="evaluate only the first N tubers (0 = all)")
-    p.add_argument("--volume", choices=["mesh", "head"], default="mesh",
-                   help="volume from the mesh, or from the volume head (rows keep both)")
     p.add_argument("--restart", action="store_true",
                    help="discard results in --out made with other settings and start a new table")
     a = p.parse_args(argv)
     check_output_dir(a.out)  # before the dataset is listed or any model loads
-    config = EvaluateConfig(methods=tuple(m.strip() for m in a.methods.split(",") if m.strip()), meshing=a.meshing,
-                            dtype=a.dtype, chamfer_points=a.chamfer_points,
-                            deepsdf_frames_per_tuber=a.deepsdf_frames_per_tuber, deepsdf_max_tubers=a.deepsdf_max_tubers,
-                            reconstruct_iterations=a.reconstruct_iterations, reconstruct_points=a.reconstruct_points,
-                            workers=a.workers, belt_depth_mm=a.belt_depth_mm, volume=a.volume)
+    config = EvaluateConfig(**config_kwargs(a, names))
     # Every evaluated tuber needs its mesh, GT points and mesh volume: one error lists all that lack them.
     tubers = open_dataset(a.data).tubers(split=a.split, require_ground_truth=True)
     if a.tubers:

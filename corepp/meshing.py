@@ -36,11 +36,10 @@ distances in metres, negative inside. Meshes come out in the same metric frame.
 from __future__ import annotations
 
 import functools
-import json
 import math
 import time
 from collections.abc import Callable, Sequence
-from dataclasses import asdict, dataclass, field, replace
+from dataclasses import dataclass, field, replace
 from typing import Literal
 
 import numpy as np
@@ -49,6 +48,7 @@ from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 from skimage.measure import marching_cubes
 
+from corepp.config_io import DictConfig
 from corepp.errors import CoreppError
 from corepp.metrics import MeshLike, as_vertices_faces, is_watertight, open_edge_count
 
@@ -63,7 +63,6 @@ __all__ = [
     "StarReport",
     "BatchSdfFn",
     "MESH_MODES",
-    "config_to_dict",
 ]
 
 #: Nx3 float32 points (metres) -> N signed distances (metres, negative inside).
@@ -73,8 +72,9 @@ MESH_MODES: tuple[str, ...] = ("hull", "mcubes", "adaptive", "star")
 
 
 @dataclass(frozen=True)
-class QueryCube:
-    """The axis-aligned cube in which an SDF is queried (metres).
+class QueryCube(DictConfig):
+    """The axis-aligned cube in which an SDF is queried (metres); stored in the decoder's manifest
+    (``to_dict``/``from_dict``: :mod:`corepp.config_io`).
 
     The default (centred at the origin, ±77 mm) is the published one. The cube must be derived from the
     *training* shapes (:meth:`from_meshes`) and stored with the model — deriving it from the test ground
@@ -124,22 +124,11 @@ class QueryCube:
             half = max(half, float(np.abs(v - centre).max()))
         return cls(centre_m=tuple(centre.tolist()), half_extent_m=half * (1.0 + margin))
 
-    def to_dict(self) -> dict[str, object]:
-        """JSON-serialisable form (stored beside the model weights)."""
-        return {"centre_m": list(self.centre_m), "half_extent_m": self.half_extent_m}
-
-    @classmethod
-    def from_dict(cls, doc: dict[str, object]) -> "QueryCube":
-        """Inverse of :meth:`to_dict`."""
-        try:
-            return cls(centre_m=tuple(float(c) for c in doc["centre_m"]), half_extent_m=float(doc["half_extent_m"]))
-        except (KeyError, TypeError, ValueError) as err:
-            raise CoreppError(f"not a query cube description: {json.dumps(doc, default=str)[:200]}") from err
 
 
 @dataclass(frozen=True)
-class MeshingConfig:
-    """How to turn an SDF into a mesh.
+class MeshingConfig(DictConfig):
+    """How to turn an SDF into a mesh (``to_dict`` for manifests and result tables: :mod:`corepp.config_io`).
 
     Measured on 40 random ellipsoids (±77 mm cube; volume error mean / worst, median queries): ``hull`` 20³
     −28 % / −50 %, 8,000; ``mcubes`` 20³ −3.5 % / −8 %, 8,000; ``adaptive`` 16→64 −0.3 % / 0.5 %, ≈29k
@@ -1072,10 +1061,3 @@ def mesh_sdf_batch(
         result.n_queries = int(sdf.n_queries[i])
         result.seconds = seconds
     return results
-
-
-def config_to_dict(config: MeshingConfig) -> dict[str, object]:
-    """JSON-serialisable form of a :class:`MeshingConfig` (for manifests and result tables)."""
-    doc = asdict(config)
-    doc["hull_voxel_sizes_m"] = list(config.hull_voxel_sizes_m)
-    return doc

@@ -35,12 +35,13 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
-from dataclasses import asdict, dataclass, field, fields
-from typing import Any, Literal
+from dataclasses import dataclass, field
+from typing import ClassVar, Literal
 
 import cv2
 import numpy as np
 
+from corepp.config_io import Added, DictConfig, Migration
 from corepp.errors import CoreppError
 
 __all__ = [
@@ -58,8 +59,9 @@ BORDER_WARNING = "tuber touches the image border: partly out of view"
 
 
 @dataclass(frozen=True)
-class PreprocessConfig:
-    """Preprocessing settings; stored in every encoder's weights manifest (``to_dict``/``from_dict``).
+class PreprocessConfig(DictConfig):
+    """Preprocessing settings; stored in every encoder's weights manifest (``to_dict``/``from_dict``, strict:
+    :mod:`corepp.config_io`).
 
     Attributes:
         variant: ``"corepp"`` (CoRe++) or ``"core"`` (CoRe); see the module docstring.
@@ -80,8 +82,14 @@ class PreprocessConfig:
             in pixels is the only size cue left, and it shrinks by a quarter when the camera is 0.12 m higher
             (2025); measured, an encoder trained on both heights without it over-predicted 2023 tubers by
             +38 ml and under-predicted 2025 ones by -56 ml. Manifests written before this setting existed
-            read as None.
+            read as None (the migration in ``MIGRATIONS``).
     """
+
+    WHAT: ClassVar[str] = "preprocessing"
+    MIGRATIONS: ClassVar[tuple[Migration, ...]] = (
+        Added("reference_depth_mm", None, why="encoders trained before metric resampling existed saw the crop at "
+              "the camera's own pixels (the paper's preprocessing)"),
+    )
 
     variant: Literal["corepp", "core"] = "corepp"
     depth_min_mm: float = 230.0
@@ -112,19 +120,6 @@ class PreprocessConfig:
             raise CoreppError(f"filter_min_share must be in [0, 1), got {self.filter_min_share}")
         if self.reference_depth_mm is not None and not 50.0 <= self.reference_depth_mm <= 5000.0:
             raise CoreppError(f"reference_depth_mm must be in 50..5000 mm (or None), got {self.reference_depth_mm}")
-
-    def to_dict(self) -> dict[str, Any]:
-        """Plain JSON-able dict of all settings."""
-        return asdict(self)
-
-    @classmethod
-    def from_dict(cls, data: dict[str, Any]) -> PreprocessConfig:
-        """Inverse of :meth:`to_dict`; unknown keys are an error (a manifest from another version)."""
-        known = {f.name for f in fields(cls)}
-        unknown = sorted(set(data) - known)
-        if unknown:
-            raise CoreppError(f"unknown preprocessing settings {unknown}")
-        return cls(**{"reference_depth_mm": None, **data})  # older manifests: no metric resampling
 
 
 @dataclass

@@ -24,13 +24,14 @@ import os
 import zipfile
 import zlib
 from collections.abc import Sequence
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 import trimesh
 from tqdm import tqdm
 
+from corepp.config_io import DictConfig
 from corepp.data.canonical import surface_centroid_m
 from corepp.errors import CoreppError
 
@@ -50,7 +51,7 @@ CACHE_FORMAT = 2  # 2: samples in the given (canonical) frame, no centroid offse
 
 
 @dataclass(frozen=True)
-class SdfSampleConfig:
+class SdfSampleConfig(DictConfig):
     """How many SDF samples to draw per shape, and where.
 
     Attributes:
@@ -82,14 +83,10 @@ class SdfSampleConfig:
         if self.n_rays < 1 or self.n_rays % 2 == 0:
             raise CoreppError(f"n_rays must be a positive odd number, got {self.n_rays}")
 
-    def to_dict(self) -> dict:
-        d = asdict(self)
-        d["sigmas_m"] = list(self.sigmas_m)
-        return d
 
 
 @dataclass(frozen=True)
-class AugmentConfig:
+class AugmentConfig(DictConfig):
     """Shape augmentation of the decoder's training shapes (paper: 10 copies per tuber).
 
     The paper's ranges (per-axis scale U(0.5, 2), rotation about z U(±30°), shear of x by y and z
@@ -116,10 +113,6 @@ class AugmentConfig:
     max_half_extent_m: float = 0.07
     max_tries: int = 20
 
-    def to_dict(self) -> dict:
-        d = asdict(self)
-        d["scale_range"] = list(self.scale_range)
-        return d
 
 
 @dataclass

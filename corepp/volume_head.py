@@ -20,7 +20,7 @@ sha256: loading it for another decoder is a :class:`~corepp.errors.CoreppError` 
 from __future__ import annotations
 
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Mapping
 
@@ -29,6 +29,7 @@ import torch
 from torch import nn
 
 from corepp.accel import Dtype
+from corepp.config_io import DictConfig
 from corepp.errors import CoreppError
 
 __all__ = ["VolumeHeadConfig", "VolumeHead", "fit_volume_head", "save_volume_head", "load_volume_head",
@@ -38,7 +39,7 @@ KIND = "volume-head"
 
 
 @dataclass(frozen=True)
-class VolumeHeadConfig:
+class VolumeHeadConfig(DictConfig):
     """How to fit a head (defaults are the shipped ones).
 
     Attributes:
@@ -66,12 +67,6 @@ class VolumeHeadConfig:
     weight_decay: float = 1e-4
     mesh_batch: int = 64
     seed: int = 0
-
-    def to_dict(self) -> dict[str, Any]:
-        doc = asdict(self)
-        doc["perturb_scales"] = list(self.perturb_scales)
-        doc["interpolate_range"] = list(self.interpolate_range)
-        return doc
 
 
 class VolumeHead(nn.Module):
@@ -194,7 +189,7 @@ def fit_volume_head(decoder, decoder_manifest: Mapping[str, Any], train_latents:
         config, the volume range seen and the head's error against the mesher on the held-out latents.
     """
     from corepp.complete import decoder_clamp_m
-    from corepp.meshing import MeshingConfig, QueryCube, config_to_dict
+    from corepp.meshing import MeshingConfig, QueryCube
 
     train = np.asarray(train_latents, dtype=np.float32)
     if train.ndim != 2 or train.shape[1] != decoder.latent_size or len(train) < 2:
@@ -227,7 +222,7 @@ def fit_volume_head(decoder, decoder_manifest: Mapping[str, Any], train_latents:
         "hidden": head.hidden,
         "decoder_sha256": str(decoder_manifest["sha256"]),
         "decoder_file": str(decoder_manifest.get("file", "")),
-        "targets": {"mesher": config_to_dict(meshing), "volume": "signed tetrahedra of the star mesh",
+        "targets": {"mesher": meshing.to_dict(), "volume": "signed tetrahedra of the star mesh",
                     "dtype": dtype, "n_train_latents": int(len(train)), "n_meshed": int(len(keep)),
                     "n_failed": int((~keep).sum()), "mesh_seconds": round(mesh_s, 1)},
         "volume_range_ml": [float(v.min()), float(v.max())],

@@ -7,7 +7,7 @@ import pytest
 import trimesh
 
 from corepp.errors import CoreppError
-from corepp.meshing import MeshingConfig, QueryCube, config_to_dict, grid_points_m, mesh_sdf, mesh_sdf_batch
+from corepp.meshing import MeshingConfig, QueryCube, grid_points_m, mesh_sdf, mesh_sdf_batch
 from corepp.metrics import is_watertight, mesh_volume_ml
 
 # --- analytic shapes (metres; every SDF below is 1-Lipschitz with the exact zero set) -------------------
@@ -104,7 +104,7 @@ def test_config_validation():
     with pytest.raises(CoreppError, match="mode"):
         MeshingConfig(mode="poisson")  # type: ignore[arg-type]
     assert MeshingConfig(target_resolution=128).levels == 3
-    assert config_to_dict(MeshingConfig())["mode"] == "adaptive"
+    assert MeshingConfig().to_dict()["mode"] == "adaptive"
 
 
 # --- the reference-facts §5 observation on the 141 ml ellipsoid -------------------------------------------
@@ -404,4 +404,4 @@ def test_star_config_validation_and_learned_sdf_defaults():
     with pytest.raises(CoreppError, match="star_fallback"):
         MeshingConfig(mode="star", star_fallback="hull")  # type: ignore[arg-type]
     assert STAR.sdf_clamp_m == 0.01 and STAR.max_band_m == 0.005 and STAR.dilate_cells == 1
-    assert config_to_dict(STAR)["mode"] == "star"
+    assert STAR.to_dict()["mode"] == "star"

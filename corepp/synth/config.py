@@ -5,6 +5,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from typing import Literal
 
+from corepp.cli_config import check_ranges, cli
 from corepp.errors import CoreppError
 
 __all__ = ["SynthConfig", "SynthSummary", "DEFAULT_CULTIVAR_WEIGHTS", "SetupPreset", "SETUPS"]
@@ -65,26 +66,37 @@ class SynthConfig:
         progress: Show a tqdm progress bar.
     """
 
-    tubers: int = 12
-    seed: int = 0
-    cultivars: tuple[str, ...] = ("Sayaka", "Kitahime", "Corolle")
-    cultivar_weights: tuple[float, ...] | None = None
-    split: Literal["auto", "train", "val", "test"] = "auto"
-    frames_per_tuber: tuple[int, int] = (20, 30)
-    setup: Literal["2023", "2025", "mixed"] = "2023"
-    camera_height_mm: float | None = None
-    mask: Literal["polygon", "exact"] = "polygon"
-    overwrite: bool = False
-    tare: bool = True
-    neighbours: tuple[int, int] = (6, 14)
-    workers: int = 1
-    progress: bool = True
+    tubers: int = field(default=12, metadata=cli("marked tubers (one recording each)", min=1))
+    seed: int = field(default=0, metadata=cli("master seed (tuber ids are syn<seed>-<i>)"))
+    cultivars: tuple[str, ...] = field(default=("Sayaka", "Kitahime", "Corolle"), metadata=cli("cultivars to draw from"))
+    cultivar_weights: tuple[float, ...] | None = field(default=None, metadata=cli(
+        "mixing weights, one per cultivar (default: the real mix, renormalised over the chosen cultivars)", min=0.0))
+    split: Literal["auto", "train", "val", "test"] = field(default="auto", metadata=cli(
+        "auto = deterministic 70/15/15 train/val/test; otherwise every tuber gets that split"))
+    frames_per_tuber: tuple[int, int] = field(default=(20, 30), metadata=cli(
+        "inclusive range of frames per recording", metavar=("MIN", "MAX"), min=1))
+    setup: Literal["2023", "2025", "mixed"] = field(default="2023", metadata=cli(
+        "recording set-up: 2023 (camera ~330 mm above the belt), 2025 (belt at ~460-470 mm), or mixed (each "
+        "recording one of the two, half each, fixed by the seed); written to ground_truth.csv as the "
+        "measurement_day's year"))
+    camera_height_mm: float | None = field(default=None, metadata=cli(
+        "camera height above the belt for every recording, overriding the set-up's"))
+    mask: Literal["polygon", "exact"] = field(default="polygon", metadata=cli(
+        "polygon: annotator-like polygons that cut in and bleed out like the real LabelMe masks; exact: the "
+        "visible pixels"))
+    overwrite: bool = field(default=False, metadata=cli(
+        "write into a non-empty OUT, first removing the dataset there (its ground_truth.csv and the files of "
+        "every tuber it lists)"))
+    tare: bool = field(default=True, metadata=cli("soil clods and stones on field-harvested (Sayaka) recordings"))
+    neighbours: tuple[int, int] = field(default=(6, 14), metadata=cli(
+        "inclusive range of other tubers on the belt", metavar=("MIN", "MAX"), min=0))
+    workers: int = field(default=1, metadata=cli("processes (results do not depend on it)", min=1))
+    progress: bool = field(default=True, metadata=cli("progress bar", negative_flag="--quiet"))
 
     def __post_init__(self) -> None:
         from corepp.synth.shapes import CULTIVAR_SHAPES
 
-        if self.tubers < 1:
-            raise CoreppError(f"tubers must be >= 1, got {self.tubers}")
+        check_ranges(self)
         if not self.cultivars:
             raise CoreppError("at least one cultivar is needed")
         unknown = [c for c in self.cultivars if c not in CULTIVAR_SHAPES]
@@ -108,8 +120,6 @@ class SynthConfig:
             raise CoreppError(f"camera_height_mm {self.camera_height_mm} is outside 150..1000")
         if not 0 <= self.neighbours[0] <= self.neighbours[1] <= 60:
             raise CoreppError(f"neighbours must satisfy 0 <= lo <= hi <= 60, got {self.neighbours}")
-        if self.workers < 1:
-            raise CoreppError(f"workers must be >= 1, got {self.workers}")
 
     def weights(self) -> list[float]:
         if self.cultivar_weights is not None:

@@ -1,4 +1,8 @@
-"""Command-line entry points of the training stages (registered in :mod:`corepp.cli`)."""
+"""Command-line entry points of the training stages (registered in :mod:`corepp.cli`).
+
+The options that set a training config are derived from its dataclass (:mod:`corepp.cli_config`); unset,
+they take the ``--preset``'s value, so the numbers live in :mod:`corepp.train.config` only.
+"""
 
 from __future__ import annotations
 
@@ -7,29 +11,51 @@ import json
 from pathlib import Path
 
 import numpy as np
+import torch
+import trimesh
+from tqdm import tqdm
 
-from corepp.checks import ArgumentParser, non_negative_float, non_negative_int, positive_int
+from corepp import models, sdf, weights
+from corepp.baseline import VolumeRegression, partial_cloud_dims_mm
+from corepp.checks import ArgumentParser, check_output_file, positive_int
+from corepp.cli_config import add_config_arguments, config_kwargs
+from corepp.complete import decoder_clamp_m
+from corepp.data import load_partial_cloud, open_dataset
 from corepp.errors import CoreppError
+from corepp.meshing import MeshingConfig, QueryCube, mesh_sdf
+from corepp.metrics import mesh_volume_ml
+from corepp.preprocess import PreprocessConfig, preprocess_frame
+from corepp.train.cloud_fit import CloudFitConfig, fit_partial_cloud, shipped_latent_prior
+from corepp.train.config import (
+    ARCH_DEFAULTS,
+    DECODER_PRESETS,
+    DEFAULT_PRESET,
+    ENCODER_PRESETS,
+    DecoderTrainConfig,
+    EncoderTrainConfig,
+    ReconstructConfig,
+    decoder_preset,
+    encoder_preset,
+)
+from corepp.train import decoder as decoder_stage
+from corepp.train import encoder as encoder_stage  # called through the module: the tests stub train_encoder
+from corepp.train.reconstruct import check_partial_cloud, reconstruct_from_partial, reconstruct_from_samples
+from corepp.train.shapes import cached_samples, sample_config, training_meshes
+
+PRESET_MEANS = "the preset's"
 
 
 def _threads(n: int | None) -> None:
     if n:
-        import torch
-
         torch.set_num_threads(n)
 
 
-def _common(p: argparse.ArgumentParser) -> None:
+def _threads_option(p: argparse.ArgumentParser) -> None:
     p.add_argument("--threads", type=positive_int, default=None, help="torch CPU threads (default: torch's choice)")
-    p.add_argument("--seed", type=int, default=None, help="override the preset's seed")
 
 
-def _device(name: str | None):
+def _device(name: str | None) -> torch.device:
     """The training device: ``--device cpu|cuda|cuda:N``; None = CUDA when present, else the CPU."""
-    import torch
-
-    from corepp import models
-
     if name is None:
         return models.default_device()
     if name.startswith("cuda") and not torch.cuda.is_available():
@@ -41,82 +67,75 @@ def _device(name: str | None):
 
 
 def _training(p: argparse.ArgumentParser) -> None:
-    _common(p)
+    _threads_option(p)
     p.add_argument("--device", default=None, help="cpu, cuda or cuda:N (default: CUDA when present, else the CPU)")
+
+
+def _decoder_manifest_path(path: Path | None) -> tuple[Path, Path]:
+    """The decoder to load (``--decoder`` or the shipped one) and its manifest file (named in errors)."""
+    decoder = path or weights.default_paths()["decoder"]
+    return decoder, weights.model_paths(decoder)[1]
 
 
 def train_decoder_main(argv: list[str]) -> int:
     """``corepp train-decoder --data DIR --out RUN [--preset cpu]``: stage 1 on the train split's meshes."""
-    from corepp.data import open_dataset
-    from corepp.train.config import DECODER_PRESETS, decoder_preset
-    from corepp.train.decoder import train_decoder
-
     p = ArgumentParser(prog="corepp train-decoder", description=train_decoder_main.__doc__)
     p.add_argument("--data", type=Path, required=True, help="dataset root (public or re-organised layout)")
-    p.add_argument("--out", type=Path, required=True, help="run folder (checkpoint, history, exported weights); rerun to resume")
-    p.add_argument("--preset", default="cpu", choices=sorted(DECODER_PRESETS), help="schedule (default: cpu; 'paper' = 1001 epochs)")
-    p.add_argument("--epochs", type=positive_int, default=None)
-    p.add_argument("--latent-size", type=positive_int, default=None)
-    p.add_argument("--augment-copies", type=non_negative_int, default=None)
+    p.add_argument("--out", type=Path, required=True,
+                   help="run folder (checkpoint, history, exported weights); rerun to resume")
+    p.add_argument("--preset", default=DEFAULT_PRESET, choices=sorted(DECODER_PRESETS),
+                   help=f"schedule (default: {DEFAULT_PRESET}; 'paper' = {DECODER_PRESETS['paper'].epochs} epochs)")
+    names = add_config_arguments(p, DecoderTrainConfig, only=("epochs", "latent_size", "augment_copies", "seed"),
+                                 unset_means=PRESET_MEANS)
     p.add_argument("--cache", type=Path, default=None, help="SDF sample cache folder (default RUN/sdf_cache)")
     _training(p)
     a = p.parse_args(argv)
     _threads(a.threads)
     device = _device(a.device)
-    config = decoder_preset(a.preset, epochs=a.epochs, latent_size=a.latent_size, augment_copies=a.augment_copies, seed=a.seed)
+    config = decoder_preset(a.preset, **config_kwargs(a, names, drop_none=True))
     ds = open_dataset(a.data)
-    result = train_decoder(
+    result = decoder_stage.train_decoder(
         ds.tubers(split="train"), ds.tubers(split="val"), a.out, config=config, cache_dir=a.cache,
         data_note=f"{ds.root.name} ({ds.layout} layout), preset {a.preset}", device=device,
     )
-    print(json.dumps({"decoder": str(result.decoder_path), "latents": str(result.latents_path), "best_epoch": result.best_epoch,
-                      "val_chamfer_mm": result.best_val_chamfer_mm, "seconds": round(result.seconds, 1)}, indent=1))
+    print(json.dumps({"decoder": str(result.decoder_path), "latents": str(result.latents_path),
+                      "best_epoch": result.best_epoch, "val_chamfer_mm": result.best_val_chamfer_mm,
+                      "seconds": round(result.seconds, 1)}, indent=1))
     return 0
+
+
+def _by_arch(name: str) -> str:
+    """``"the preset's; 0 for core"``: what an unset encoder option means, from :data:`ARCH_DEFAULTS`."""
+    parts = [f"{value} for {arch}" for arch, changes in ARCH_DEFAULTS.items() for key, value in changes.items()
+             if key == name]
+    return PRESET_MEANS + (f"; {', '.join(parts)}" if parts else "")
 
 
 def train_encoder_main(argv: list[str]) -> int:
     """``corepp train-encoder --data DIR --arch corepp|core --decoder D --latents L --out RUN``: stage 2."""
-    from corepp.data import open_dataset
-    from corepp.train.config import ENCODER_PRESETS, encoder_preset
-    from corepp.preprocess import PreprocessConfig
-    from corepp.train.encoder import train_encoder
-
     p = ArgumentParser(prog="corepp train-encoder", description=train_encoder_main.__doc__)
     p.add_argument("--data", type=Path, required=True)
-    p.add_argument("--arch", choices=["corepp", "core"], default="corepp")
     p.add_argument("--decoder", type=Path, required=True, help="decoder weights (path without .safetensors)")
     p.add_argument("--latents", type=Path, required=True, help="training latents written by train-decoder")
     p.add_argument("--out", type=Path, required=True)
-    p.add_argument("--preset", default="cpu", choices=sorted(ENCODER_PRESETS))
-    p.add_argument("--epochs", type=positive_int, default=None)
-    p.add_argument("--frames-per-tuber", type=positive_int, default=None)
-    p.add_argument("--loss", choices=["mse", "l1"], default=None,
-                   help="ablation: latent loss (default: MSE for corepp, L1 for core)")
-    p.add_argument("--w-contrastive", type=non_negative_float, default=None,
-                   help="ablation: weight of the contrastive term (default: 0.05 for corepp, 0 for core)")
+    p.add_argument("--preset", default=DEFAULT_PRESET, choices=sorted(ENCODER_PRESETS),
+                   help=f"schedule (default: {DEFAULT_PRESET})")
+    fields = ("arch", "epochs", "frames_per_tuber", "loss", "w_contrastive", "contrastive_reduction", "seed")
+    names = add_config_arguments(p, EncoderTrainConfig, only=fields, unset_means={f: _by_arch(f) for f in fields})
     p.add_argument("--no-depth-filter", action="store_true",
                    help="ablation: CoRe++ preprocessing without the histogram depth filter")
-    p.add_argument("--contrastive", choices=["sum", "mean"], default=None,
-                   help="contrastive term summed over the batch's pairs (the paper) or averaged (default: the preset's)")
     _training(p)
     a = p.parse_args(argv)
     _threads(a.threads)
     device = _device(a.device)
-    core = a.arch == "core"
-    config = encoder_preset(
-        a.preset, arch=a.arch, epochs=a.epochs, seed=a.seed, frames_per_tuber=a.frames_per_tuber,
-        loss=a.loss or ("l1" if core else None),
-        w_contrastive=a.w_contrastive if a.w_contrastive is not None else (0.0 if core else None),
-        contrastive_reduction=a.contrastive,
-        val_meshing="mcubes" if core else None, val_metric="chamfer" if core else None,
-    )
+    config = encoder_preset(a.preset, **config_kwargs(a, names, drop_none=True))
     ds = open_dataset(a.data)
     preprocess = None
     if a.no_depth_filter:
-        if core:
+        if config.arch == "core":
             raise CoreppError("--no-depth-filter is a CoRe++ ablation; CoRe has no depth filter")
         preprocess = PreprocessConfig(variant="corepp", depth_filter=False)
-    summary = train_encoder(
+    summary = encoder_stage.train_encoder(
         ds.frames(split="train"), ds.tubers(split="val"), a.decoder, a.latents, a.out, config=config,
         data_note=f"{ds.root.name} ({ds.layout} layout), preset {a.preset}", device=device,
         preprocess_config=preprocess,
@@ -128,39 +147,32 @@ def train_encoder_main(argv: list[str]) -> int:
 
 def reconstruct_main(argv: list[str]) -> int:
     """``corepp reconstruct --data DIR --split val --decoder D --out LATENTS``: latents of complete GT shapes."""
-    from corepp import sdf, weights
-    from corepp.data import open_dataset
-    from corepp.train.config import ReconstructConfig
-    from corepp.train.reconstruct import reconstruct_from_samples
-    from corepp.meshing import QueryCube
-    from corepp.train.shapes import cached_samples, sample_config, training_meshes
-
     p = ArgumentParser(prog="corepp reconstruct", description=reconstruct_main.__doc__)
     p.add_argument("--data", type=Path, required=True)
     p.add_argument("--split", default="val")
     p.add_argument("--decoder", type=Path, default=None, help="default: the shipped decoder")
     p.add_argument("--out", type=Path, required=True, help="latents file to write (safetensors + manifest)")
-    p.add_argument("--iterations", type=positive_int, default=800)
+    names = add_config_arguments(p, ReconstructConfig, only=("iterations", "seed"))
     p.add_argument("--cache", type=Path, default=None)
-    _common(p)
+    _threads_option(p)
     a = p.parse_args(argv)
     _threads(a.threads)
-    decoder, manifest = weights.load_model(a.decoder or weights.default_paths()["decoder"], expect_architecture="deepsdf-decoder")
+    decoder_path, manifest_path = _decoder_manifest_path(a.decoder)
+    decoder, manifest = weights.load_model(decoder_path, expect_architecture="deepsdf-decoder")
     tubers = open_dataset(a.data).tubers(split=a.split)
     if not tubers:
         raise CoreppError(f"split {a.split!r} has no tubers", path=a.data)
     cache = a.cache or a.out.parent / "sdf_cache"
     sample = sample_config(samples_per_shape=sdf.SdfSampleConfig().n_samples,
-                           cube_half_m=QueryCube.from_dict(manifest["query_cube"]).half_extent_m)
-    samples = [s for _, _, s in cached_samples(training_meshes(tubers), cache, augment_copies=0, seed=a.seed or 0,
+                           cube_half_m=QueryCube.from_dict(manifest["query_cube"], path=manifest_path).half_extent_m)
+    samples = [s for _, _, s in cached_samples(training_meshes(tubers), cache, augment_copies=0, seed=a.seed,
                                                sample=sample)]
-    config = ReconstructConfig(iterations=a.iterations, lr_decay_at=a.iterations // 2, seed=a.seed or 0)
+    given = config_kwargs(a, names)
+    config = ReconstructConfig().with_iterations(given.pop("iterations"), **given)
     latents, losses = reconstruct_from_samples(decoder, samples, config=config)
-    import torch
-
     weights.save_tensors(a.out, {"latents": torch.from_numpy(latents)},
                          manifest={"tuber_ids": [t.tuber_id for t in tubers], "latent_size": int(latents.shape[1]),
-                                   "kind": "reconstructed-latents", "iterations": a.iterations,
+                                   "kind": "reconstructed-latents", "iterations": config.iterations,
                                    "final_loss_mean": float(np.mean(losses))})
     print(f"wrote {len(tubers)} latents to {a.out} (mean final loss {np.mean(losses):.4f})")
     return 0
@@ -168,47 +180,36 @@ def reconstruct_main(argv: list[str]) -> int:
 
 def complete_cloud_main(argv: list[str]) -> int:
     """``corepp complete-cloud FILE.ply [--out MESH.ply]``: complete a partial cloud by latent + pose optimisation."""
-    import trimesh
-
-    from corepp import weights
-    from corepp.checks import check_output_file
-    from corepp.data import load_partial_cloud
-    from corepp.complete import decoder_clamp_m
-    from corepp.meshing import MeshingConfig, QueryCube, mesh_sdf
-    from corepp.metrics import mesh_volume_ml
-    from corepp.models import decoder_sdf
-    from corepp.train.config import ReconstructConfig
-    from corepp.train.reconstruct import check_partial_cloud, reconstruct_from_partial
-
     p = ArgumentParser(prog="corepp complete-cloud", description=complete_cloud_main.__doc__)
     p.add_argument("cloud", type=Path, help="partial cloud PLY in camera coordinates (metres), e.g. <id>_pcd_NNN.ply")
     p.add_argument("--decoder", type=Path, default=None)
     p.add_argument("--out", type=Path, default=None, help="mesh to write (default: FILE_completed.ply)")
     p.add_argument("--iterations", type=positive_int, default=None,
-                   help="run the paper's fixed schedule (800 = ~20 min on a 2-core CPU) instead of the fast fit "
-                        "(fixed subsample, early stopping; seconds; corepp.train.cloud_fit)")
+                   help=f"run the paper's fixed schedule ({ReconstructConfig().iterations} = ~20 min on a 2-core "
+                        "CPU) instead of the fast fit (fixed subsample, early stopping; seconds; "
+                        "corepp.train.cloud_fit)")
     p.add_argument("--meshing", choices=["hull", "mcubes", "adaptive"], default="adaptive")
-    p.add_argument("--camera-frame", action="store_true", help="write the mesh in camera coordinates (default: mesh frame)")
-    _common(p)
+    p.add_argument("--camera-frame", action="store_true",
+                   help="write the mesh in camera coordinates (default: mesh frame)")
+    add_config_arguments(p, CloudFitConfig, only=("seed",))
+    _threads_option(p)
     a = p.parse_args(argv)
     _threads(a.threads)
     # Output path and cloud first: a bad one must fail before the decoder loads and the fit runs.
     out = check_output_file(a.out or a.cloud.with_name(a.cloud.stem + "_completed.ply"))
     points_m, _ = load_partial_cloud(a.cloud)
     check_partial_cloud(points_m, path=a.cloud)
-    decoder, manifest = weights.load_model(a.decoder or weights.default_paths()["decoder"], expect_architecture="deepsdf-decoder")
+    decoder_path, manifest_path = _decoder_manifest_path(a.decoder)
+    decoder, manifest = weights.load_model(decoder_path, expect_architecture="deepsdf-decoder")
     if a.iterations:
         fit = reconstruct_from_partial(decoder, points_m, show_progress=True,
-                                       config=ReconstructConfig(iterations=a.iterations, lr_decay_at=a.iterations // 2))
+                                       config=ReconstructConfig().with_iterations(a.iterations, seed=a.seed))
     else:
-        from corepp.train.cloud_fit import fit_partial_cloud, shipped_latent_prior
-
-        fit = fit_partial_cloud(decoder, points_m, latent_prior=shipped_latent_prior(manifest))
-    cube = QueryCube.from_dict(manifest["query_cube"])
-    import torch
-
+        fit = fit_partial_cloud(decoder, points_m, config=CloudFitConfig(seed=a.seed),
+                                latent_prior=shipped_latent_prior(manifest))
+    cube = QueryCube.from_dict(manifest["query_cube"], path=manifest_path)
     lat = torch.from_numpy(fit.latent)
-    res = mesh_sdf(lambda q: decoder_sdf(decoder, lat, q), cube=cube,
+    res = mesh_sdf(lambda q: models.decoder_sdf(decoder, lat, q), cube=cube,
                    config=MeshingConfig.for_learned_sdf(a.meshing, clamp_m=decoder_clamp_m(manifest)))
     if res.mesh is None:
         raise CoreppError(f"completion failed: {res.reason}", path=a.cloud)
@@ -227,11 +228,6 @@ def fit_baseline_main(argv: list[str]) -> int:
     (histogram depth filter + mask) the networks see. Frames that fail preprocessing are listed, not dropped
     silently.
     """
-    from corepp.baseline import VolumeRegression, partial_cloud_dims_mm
-    from corepp.data import open_dataset
-    from corepp.preprocess import PreprocessConfig, preprocess_frame
-    from tqdm import tqdm
-
     p = ArgumentParser(prog="corepp fit-baseline", description=fit_baseline_main.__doc__)
     p.add_argument("--data", type=Path, required=True)
     p.add_argument("--out", type=Path, required=True)

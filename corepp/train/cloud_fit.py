@@ -28,20 +28,21 @@ from __future__ import annotations
 
 import math
 import time
-from dataclasses import asdict, dataclass
-from typing import Any
+from dataclasses import dataclass, field
 
 import numpy as np
 import torch
 
 from corepp.accel import Dtype, resolve_dtype
+from corepp.cli_config import cli
+from corepp.config_io import DictConfig
 from corepp.train.reconstruct import FLIP_MESH_TO_CAMERA, PartialFit, _yaw_matrix, check_partial_cloud, initial_pose
 
 __all__ = ["CloudFitConfig", "CloudFit", "fit_partial_cloud", "shipped_latent_prior"]
 
 
 @dataclass(frozen=True)
-class CloudFitConfig:
+class CloudFitConfig(DictConfig):
     """The fast partial-cloud fit (defaults are ``corepp complete-cloud``'s).
 
     Attributes:
@@ -76,10 +77,7 @@ class CloudFitConfig:
     free_space_weight: float = 0.5
     prior_weight: float = 0.003
     dtype: Dtype = "auto"
-    seed: int = 0
-
-    def to_dict(self) -> dict[str, Any]:
-        return asdict(self)
+    seed: int = field(default=0, metadata=cli("seed of the point subsample"))
 
 
 @dataclass

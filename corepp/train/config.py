@@ -1,6 +1,7 @@
 """Training configs and named schedules.
 
-The defaults are the paper's schedule (reference-facts §4). The paper's 1001-epoch decoder run on 2,607 shapes
+The defaults are the paper's schedule (paper, "Training procedure" and "Data input, preprocessing,
+augmentation, and postprocessing" in section 2.2). The paper's 1001-epoch decoder run on 2,607 shapes
 takes weeks on a 2-core CPU, so scaled schedules are offered as named presets. They are scaled by *samples
 seen*, not by shrinking the networks: the architectures stay exactly the paper's, only the number of shapes,
 augmented copies, samples per step and epochs change, and learning-rate milestones sit at the same fractions
@@ -14,25 +15,26 @@ manifests record the precision that ran.
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass, fields, replace
+from dataclasses import dataclass, field, replace
 from typing import Any, Literal
 
-
-def _from_dict(cls, data: dict[str, Any]):
-    names = {f.name for f in fields(cls)}
-    return cls(**{k: v for k, v in data.items() if k in names})
+from corepp.cli_config import cli
+from corepp.config_io import DictConfig
+from corepp.errors import CoreppError
 
 
 @dataclass(frozen=True)
-class DecoderTrainConfig:
+class DecoderTrainConfig(DictConfig):
     """Stage 1: the DeepSDF auto-decoder (decoder + one latent per training shape)."""
 
-    latent_size: int = 32
-    epochs: int = 1001
+    latent_size: int = field(default=32, metadata=cli("latent size (the paper's is 32)", min=1))
+    epochs: int = field(default=1001, metadata=cli(
+        "epochs; alone it keeps the preset's lr milestones at the same fractions of training", min=1))
     shapes_per_batch: int = 16
     samples_per_shape: int = 16384  # per shape per step, half positive, half negative
     samples_kept_per_shape: int = 200_000  # SDF samples cached per shape (the paper keeps 100k pos + 100k neg)
-    augment_copies: int = 10  # augmented copies per training tuber (paper: 10)
+    augment_copies: int = field(default=10, metadata=cli(  # augmented copies per training tuber (paper: 10)
+        "augmented copies of each training shape", min=0))
     lr_decoder: float = 5e-4
     lr_latent: float = 1e-3
     latent_init_std: float = 1.0  # latents start as N(0, (latent_init_std / sqrt(L))^2) (DeepSDF's CodeInitStdDev)
@@ -48,72 +50,81 @@ class DecoderTrainConfig:
     val_samples_per_iter: int = 8192
     val_meshing: Literal["hull", "mcubes", "adaptive", "star"] = "adaptive"
     bf16: bool = True  # where native (module docstring)
-    seed: int = 0
-
-    def to_dict(self) -> dict[str, Any]:
-        return asdict(self)
-
-    @classmethod
-    def from_dict(cls, data: dict[str, Any]) -> "DecoderTrainConfig":
-        return _from_dict(cls, data)
+    seed: int = field(default=0, metadata=cli("seed"))
 
 
 @dataclass(frozen=True)
-class ReconstructConfig:
-    """Latent optimisation with the decoder frozen (DeepSDF's inference; paper: 800 iterations)."""
+class ReconstructConfig(DictConfig):
+    """Latent optimisation with the decoder frozen (DeepSDF's inference; paper: 800 iterations).
 
-    iterations: int = 800
+    Use :meth:`with_iterations` to change the number of iterations: it keeps the lr decay at the same
+    fraction of the run.
+    """
+
+    iterations: int = field(default=800, metadata=cli("latent optimisation iterations", min=1))
     lr: float = 0.1
     lr_decay_at: int = 400  # multiply lr by 0.1 here
     samples_per_iter: int = 8192
     clamp_m: float = 0.01
     code_reg_lambda: float = 1e-4
     bf16: bool = True  # where native (module docstring)
-    seed: int = 0
+    seed: int = field(default=0, metadata=cli("seed of the sampled points"))
     # partial-cloud reconstruction only:
     free_space_samples: int = 2048  # points on camera rays in front of the observed surface (sdf > 0 there)
     free_space_weight: float = 0.5
     pose_lr: float = 0.01
 
-    def to_dict(self) -> dict[str, Any]:
-        return asdict(self)
+    def with_iterations(self, iterations: int, **overrides: Any) -> ReconstructConfig:
+        """This schedule run for ``iterations``, the lr decay at the same fraction of it (half, by default)."""
+        decay_at = self.lr_decay_at * iterations // self.iterations
+        return replace(self, iterations=iterations, lr_decay_at=decay_at, **overrides)
+
+
+Arch = Literal["corepp", "core"]
 
 
 @dataclass(frozen=True)
-class EncoderTrainConfig:
-    """Stage 2: an image encoder trained onto the frozen decoder's latents."""
+class EncoderTrainConfig(DictConfig):
+    """Stage 2: an image encoder trained onto the frozen decoder's latents.
 
-    arch: Literal["corepp", "core"] = "corepp"
-    epochs: int = 100
+    The defaults are CoRe++'s; :data:`ARCH_DEFAULTS` says what CoRe trains differently.
+    """
+
+    arch: Arch = field(default="corepp", metadata=cli("encoder: CoRe++ or its predecessor CoRe"))
+    epochs: int = field(default=100, metadata=cli(
+        "epochs; alone it keeps the preset's final learning rate", min=1))
     batch_size: int = 12
     lr: float = 1e-4
     weight_decay: float = 1e-6
     lr_gamma: float = 0.97  # exponential decay per epoch
     w_mse: float = 1.0
-    w_contrastive: float = 0.05
+    w_contrastive: float = field(default=0.05, metadata=cli("ablation: weight of the contrastive term", min=0.0))
     contrastive_margin: float = 0.5
     # "sum" over the batch's pairs is the paper's (and the reference's hinge-embedding loss, 12 x 12 pairs at
     # batch 12); "mean" averages each term over its pairs, about 100x weaker at batch 12 (the cpu presets).
-    contrastive_reduction: Literal["sum", "mean"] = "sum"
-    loss: Literal["mse", "l1"] = "mse"  # CoRe used L1
+    contrastive_reduction: Literal["sum", "mean"] = field(default="sum", metadata=cli(
+        "contrastive term summed over the batch's pairs (the paper) or averaged", flag="--contrastive"))
+    loss: Literal["mse", "l1"] = field(default="mse", metadata=cli("ablation: latent loss"))  # CoRe used L1
     rotate_deg: float = 45.0
     flip: bool = True
     brightness: float = 0.5
     saturation: float = 0.5
     hue: float = 0.1
-    frames_per_tuber: int = 0  # 0 = all frames of each training tuber
+    frames_per_tuber: int = field(default=0, metadata=cli("frames of each training tuber per epoch (0 = all)", min=0))
     val_frames_per_tuber: int = 0  # 0 = all; validation frames per val tuber
     val_meshing: Literal["hull", "mcubes", "adaptive", "star"] = "hull"
     val_metric: Literal["volume_rmse", "chamfer"] = "volume_rmse"  # CoRe validated with marching cubes + Chamfer
     bf16: bool = True  # where native (module docstring)
-    seed: int = 0
+    seed: int = field(default=0, metadata=cli("seed"))
 
-    def to_dict(self) -> dict[str, Any]:
-        return asdict(self)
 
-    @classmethod
-    def from_dict(cls, data: dict[str, Any]) -> "EncoderTrainConfig":
-        return _from_dict(cls, data)
+#: What CoRe (the predecessor the paper compares with) trains differently from CoRe++: the L1 latent loss, no
+#: contrastive term, and validation by marching cubes and Chamfer distance (paper, "Training procedure" in
+#: section 2.2). :func:`encoder_preset` applies them under any explicit override.
+ARCH_DEFAULTS: dict[Arch, dict[str, Any]] = {
+    "corepp": {},
+    "core": {"loss": "l1", "w_contrastive": 0.0, "val_meshing": "mcubes", "val_metric": "chamfer"},
+}
 
 
 DECODER_PRESETS: dict[str, DecoderTrainConfig] = {
@@ -164,35 +175,46 @@ DECODER_PRESETS: dict[str, DecoderTrainConfig] = {
     ),
 }
 
+_PAPER_ENCODER = EncoderTrainConfig()
+
+
+def _encoder_schedule(base: EncoderTrainConfig, epochs: int, **changes: Any) -> EncoderTrainConfig:
+    """``base`` run for ``epochs`` with the per-epoch decay that ends at the paper's final factor (0.97**100)."""
+    gamma = _PAPER_ENCODER.lr_gamma ** (_PAPER_ENCODER.epochs / epochs)
+    return replace(base, epochs=epochs, lr_gamma=gamma, **changes)
+
+
+# 14 epochs (about 40 minutes per encoder on one core for ~1,200 training frames); the decay per epoch is
+# chosen so training ends at the paper's 0.97**100.
+# Best-epoch selection uses the mesher we ship (star): selecting by the hull's volumes, which run ~30 %
+# small, would favour epochs whose latents decode to oversized shapes; star is as exact as the adaptive
+# grid at about 1/60 of its decoder queries, which makes validation a small part of an epoch.
+# The contrastive term is averaged over pairs here (the weights shipped so far trained with it): summed,
+# at w 0.05 it outweighs the MSE on our small-norm latents (latents start at std 0.1/sqrt(L)).
+_CPU_ENCODER = _encoder_schedule(_PAPER_ENCODER, 14, lr=3e-4, frames_per_tuber=12, val_frames_per_tuber=2,
+                                 val_meshing="star", contrastive_reduction="mean")
+
 ENCODER_PRESETS: dict[str, EncoderTrainConfig] = {
-    "paper": EncoderTrainConfig(),
-    # 14 epochs (about 40 minutes per encoder on one core for ~1,200 training frames); the decay per epoch is
-    # chosen so training ends at the paper's 0.97**100.
-    # Best-epoch selection uses the mesher we ship (star): selecting by the hull's volumes, which run ~30 %
-    # small, would favour epochs whose latents decode to oversized shapes; star is as exact as the adaptive
-    # grid at about 1/60 of its decoder queries, which makes validation a small part of an epoch.
-    # The contrastive term is averaged over pairs here (the weights shipped so far trained with it): summed,
-    # at w 0.05 it outweighs the MSE on our small-norm latents (latents start at std 0.1/sqrt(L)).
-    "cpu": EncoderTrainConfig(epochs=14, lr=3e-4, lr_gamma=0.97 ** (100 / 14), frames_per_tuber=12,
-                              val_frames_per_tuber=2, val_meshing="star", contrastive_reduction="mean"),
+    "paper": _PAPER_ENCODER,
+    "cpu": _CPU_ENCODER,
     # The same at 30 epochs (decay 0.97**(100/30) per epoch, again ending at 0.97**100): about 1 h per encoder
     # on one AMX core (120 s/epoch CoRe++, 103 s CoRe, measured), many hours without native bf16. On 14 epochs
     # the MSE-trained CoRe++ encoder was still shrinking its volumes toward the mean (test slope 0.85 against
     # CoRe's 0.96) with the lr already down to 4 %; this gives both losses room. Not yet run to the end.
-    "cpu-long": EncoderTrainConfig(epochs=30, lr=3e-4, lr_gamma=0.97 ** (100 / 30), frames_per_tuber=12,
-                                   val_frames_per_tuber=2, val_meshing="star", contrastive_reduction="mean"),
-    "smoke": EncoderTrainConfig(epochs=2, batch_size=4, frames_per_tuber=2, val_frames_per_tuber=1),
+    "cpu-long": _encoder_schedule(_CPU_ENCODER, 30),
+    "smoke": replace(_PAPER_ENCODER, epochs=2, batch_size=4, frames_per_tuber=2, val_frames_per_tuber=1),
 }
+
+#: The schedule ``corepp train-decoder`` / ``train-encoder`` run without ``--preset`` (and the Makefile's).
+DEFAULT_PRESET = "cpu"
 
 
 def decoder_preset(name: str, **overrides: Any) -> DecoderTrainConfig:
-    """A named decoder schedule with optional field overrides.
+    """A named decoder schedule with optional field overrides (None = the preset's value).
 
     Overriding ``epochs`` alone keeps the preset's milestones at the same fractions of training: the lr
     halving period and the code regulariser's ramp are scaled with it (unless overridden too).
     """
-    from corepp.errors import CoreppError
-
     if name not in DECODER_PRESETS:
         raise CoreppError(f"unknown decoder preset {name!r}; choose one of {sorted(DECODER_PRESETS)}")
     base = DECODER_PRESETS[name]
@@ -205,17 +227,20 @@ def decoder_preset(name: str, **overrides: Any) -> DecoderTrainConfig:
 
 
 def encoder_preset(name: str, **overrides: Any) -> EncoderTrainConfig:
-    """A named encoder schedule with optional field overrides.
+    """A named encoder schedule with optional field overrides (None = the preset's value).
 
-    Overriding ``epochs`` alone keeps the preset's final learning rate: the per-epoch decay is rescaled so
-    ``lr_gamma ** epochs`` is unchanged (unless ``lr_gamma`` is overridden too).
+    The architecture's :data:`ARCH_DEFAULTS` apply first (``arch="core"``: CoRe's loss and validation), the
+    explicit overrides over them. Overriding ``epochs`` alone keeps the preset's final learning rate: the
+    per-epoch decay is rescaled so ``lr_gamma ** epochs`` is unchanged (unless ``lr_gamma`` is overridden too).
     """
-    from corepp.errors import CoreppError
-
     if name not in ENCODER_PRESETS:
         raise CoreppError(f"unknown encoder preset {name!r}; choose one of {sorted(ENCODER_PRESETS)}")
     base = ENCODER_PRESETS[name]
     given = {k: v for k, v in overrides.items() if v is not None}
+    arch = given.get("arch", base.arch)
+    if arch not in ARCH_DEFAULTS:
+        raise CoreppError(f"unknown encoder architecture {arch!r}; choose one of {sorted(ARCH_DEFAULTS)}")
+    given = {**ARCH_DEFAULTS[arch], **given}
     if "epochs" in given and given["epochs"] != base.epochs:
         given.setdefault("lr_gamma", base.lr_gamma ** (base.epochs / given["epochs"]))
     return replace(base, **given)

@@ -1,0 +1,292 @@
+"""Command-line options derived from a config dataclass, so that each default is written once: in the dataclass.
+
+A CLI adds the options of the fields it exposes with :func:`add_config_arguments` and builds its config from
+the parsed values with :func:`config_kwargs`; help text, flag names, choices and lower bounds sit in the
+fields' metadata (:func:`cli`), next to the defaults. The viewer (``corepp_viewer``) uses it the same way.
+
+API:
+    :func:`cli` ``(help="", *, flag=None, negative_flag=None, choices=None, type=None, metavar=None,
+    sep=None, min=None, skip=False) -> dict``
+        Field metadata: ``chamfer_points: int = field(default=1_000_000, metadata=cli("points per mesh", min=1))``.
+    :func:`add_config_arguments` ``(parser, cls, *, only=None, exclude=(), unset_means=None) -> list[str]``
+        Adds one option per field of ``cls`` (those in ``only``, in its order, or every field not in
+        ``exclude`` and not ``skip``); returns the field names added.
+        With ``unset_means`` (e.g. ``"the preset's"``; a str, or a dict field -> str) every option defaults
+        to None and the help says what an unset option means: for configs built from presets, whose values
+        are not the dataclass defaults.
+    :func:`config_kwargs` ``(args, names) -> dict``
+        The parsed values of those fields, keyed by field name (None values dropped with ``unset_means``:
+        pass ``drop_none=True``).
+    :func:`check_ranges` ``(config) -> None``
+        For ``__post_init__``: raises CoreppError for a field below its ``min`` (the same bound the option
+        checks at parse time, so the library and the CLI cannot disagree).
+
+How a field's type becomes an option (``--field-name``, underscores as dashes; ``flag`` renames it):
+    ``bool``                     ``--name`` / ``--no-name`` (``negative_flag`` renames the second, e.g.
+                                 ``progress``: ``--progress`` / ``--quiet``)
+    ``int``, ``float``, ``str``, ``Path``
+                                 one value (``min`` checked by the parser: ``argument --n: must be >= 1, got 0``)
+    ``Literal[...]``             ``choices`` (``choices=`` in the metadata for plain ``str`` fields)
+    ``X | None``                 as ``X``, default None (the help must say what None means)
+    ``tuple[X, ...]``            ``nargs="+"``; with ``sep=","`` one comma-separated value instead
+    ``tuple[X, Y]``              ``nargs=2`` (``metavar=("MIN", "MAX")``)
+    anything else                (a nested dataclass, a dict) must be skipped: ``cli(skip=True)`` or ``exclude``
+
+The default is appended to the help (``(default: 5.0)``; for a bool, the flag in effect); a None default is
+not, the help text says what it means.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import math
+import types
+import typing
+from collections.abc import Callable, Iterable, Mapping, Sequence
+from pathlib import Path
+from typing import Any, Union
+
+from corepp.checks import int_at_least
+from corepp.errors import CoreppError
+
+__all__ = ["cli", "add_config_arguments", "config_kwargs", "check_ranges", "option_name"]
+
+_KEY = "corepp.cli"
+
+
+def cli(
+    help: str = "",
+    *,
+    flag: str | None = None,
+    negative_flag: str | None = None,
+    choices: Sequence[Any] | None = None,
+    type: Callable[[str], Any] | None = None,
+    metavar: str | tuple[str, ...] | None = None,
+    sep: str | None = None,
+    min: float | None = None,
+    skip: bool = False,
+) -> dict[str, Any]:
+    """Field metadata describing the field's command-line option (see the module docstring).
+
+    Args:
+        help: The option's help (the default is appended).
+        flag: The option's name, e.g. ``"--fast"`` (default ``--field-name``).
+        negative_flag: For a bool, the option that sets it False (default ``--no-<flag>``).
+        choices: Allowed values where the type does not say them (a plain ``str`` field).
+        type: The argparse ``type`` (str -> value) where the field's type is not enough (a port range).
+        metavar: argparse's metavar.
+        sep: For a tuple field: one value split at ``sep`` instead of several values.
+        min: Lower bound, checked by the parser and by :func:`check_ranges`.
+        skip: Never an option (nested configs, values only code sets).
+    """
+    spec = {"help": help, "flag": flag, "negative_flag": negative_flag, "choices": choices, "type": type,
+            "metavar": metavar, "sep": sep, "min": min, "skip": skip}
+    return {_KEY: spec}
+
+
+def _spec(f: dataclasses.Field[Any]) -> dict[str, Any]:
+    return dict(f.metadata.get(_KEY, cli()[_KEY]))
+
+
+def option_name(f: dataclasses.Field[Any]) -> str:
+    """The option of a field: its ``flag``, or ``--`` and its name with dashes."""
+    return _spec(f)["flag"] or "--" + f.name.replace("_", "-")
+
+
+class _BoolAction(argparse.Action):
+    """``--x`` sets True, its negative flag sets False (argparse's BooleanOptionalAction with a free name)."""
+
+    def __init__(self, option_strings: Sequence[str], dest: str, negative: str, default: Any = None,
+                 help: str | None = None) -> None:
+        super().__init__(option_strings, dest, nargs=0, default=default, help=help)
+        self.negative = negative
+
+    def __call__(self, parser: argparse.ArgumentParser, namespace: argparse.Namespace, values: Any,
+                 option_string: str | None = None) -> None:
+        setattr(namespace, self.dest, option_string != self.negative)
+
+    def format_usage(self) -> str:
+        return " | ".join(self.option_strings)
+
+
+def _unwrap_optional(tp: Any) -> tuple[Any, bool]:
+    origin = typing.get_origin(tp)
+    if origin is Union or (hasattr(types, "UnionType") and isinstance(tp, types.UnionType)):
+        args = [a for a in typing.get_args(tp) if a is not type(None)]
+        if len(args) == 1:
+            return args[0], len(args) < len(typing.get_args(tp))
+        raise TypeError(f"cannot make an option of the union {tp!r}")
+    return tp, False
+
+
+def _scalar(tp: Any, name: str, minimum: float | None) -> tuple[Callable[[str], Any], tuple[Any, ...] | None]:
+    """The argparse type of one value of type ``tp``, and its choices (for ``Literal``)."""
+    if typing.get_origin(tp) is typing.Literal:
+        values = typing.get_args(tp)
+        kinds = {_kind(v) for v in values}
+        return (kinds.pop() if len(kinds) == 1 else str), values
+    if tp is int:
+        return (int_at_least(int(minimum)) if minimum is not None else int), None
+    if tp is float:
+        return (_float_at_least(minimum) if minimum is not None else float), None
+    if tp is str:
+        return str, None
+    if tp is Path:
+        return Path, None
+    raise TypeError(f"cannot make an option of field {name!r} of type {tp!r}: give it cli(skip=True)")
+
+
+def _kind(value: Any) -> Callable[[str], Any]:
+    return type(value)  # type: ignore[no-any-return]
+
+
+def _float_at_least(minimum: float) -> Callable[[str], float]:
+    def parse(text: str) -> float:
+        try:
+            value = float(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"invalid float value: {text!r}") from None
+        if not math.isfinite(value) or value < minimum:
+            raise argparse.ArgumentTypeError(f"must be a finite number >= {minimum:g}, got {text}")
+        return value
+
+    parse.__name__ = f"float>={minimum:g}"
+    return parse
+
+
+def _split(sep: str, item: Callable[[str], Any], choices: tuple[Any, ...] | None) -> Callable[[str], tuple[Any, ...]]:
+    def parse(text: str) -> tuple[Any, ...]:
+        values = tuple(item(part.strip()) for part in text.split(sep) if part.strip())
+        if not values:
+            raise argparse.ArgumentTypeError("needs at least one value")
+        bad = [v for v in values if choices is not None and v not in choices]
+        if bad:
+            raise argparse.ArgumentTypeError(f"invalid choice {bad[0]!r} (choose from {', '.join(map(str, choices))})")
+        return values
+
+    parse.__name__ = f"{sep}-separated list"
+    return parse
+
+
+def _shown(value: Any, sep: str | None) -> str:
+    if isinstance(value, (tuple, list)):
+        return (sep or " ").join(str(v) for v in value)
+    return f"{value:g}" if isinstance(value, float) else str(value)
+
+
+def _fields(cls: type, only: Iterable[str] | None, exclude: Iterable[str]) -> list[dataclasses.Field[Any]]:
+    by_name = {f.name: f for f in dataclasses.fields(cls)}  # type: ignore[arg-type]
+    if only is not None:
+        missing = [n for n in only if n not in by_name]
+        if missing:
+            raise TypeError(f"{cls.__name__} has no field(s) {missing}")
+        return [by_name[n] for n in only]
+    skip = set(exclude)
+    return [f for f in by_name.values() if f.name not in skip and not _spec(f)["skip"] and f.init]
+
+
+def add_config_arguments(
+    parser: argparse.ArgumentParser | argparse._ArgumentGroup,
+    cls: type,
+    *,
+    only: Iterable[str] | None = None,
+    exclude: Iterable[str] = (),
+    unset_means: str | Mapping[str, str] | None = None,
+) -> list[str]:
+    """Add an option per field of the dataclass ``cls`` to ``parser`` (see the module docstring).
+
+    Returns:
+        The names of the fields added (pass them to :func:`config_kwargs`).
+    """
+    hints = typing.get_type_hints(cls)
+    names = []
+    for f in _fields(cls, only, exclude):
+        spec = _spec(f)
+        tp, optional = _unwrap_optional(hints[f.name])
+        flag = option_name(f)
+        default = f.default if f.default is not dataclasses.MISSING else (
+            f.default_factory() if f.default_factory is not dataclasses.MISSING else None)
+        if unset_means is not None:
+            means = unset_means if isinstance(unset_means, str) else unset_means.get(f.name, "")
+            default, suffix = None, f" (default: {means})" if means else ""
+        elif default is None:
+            suffix = ""
+        elif tp is bool:
+            suffix = f" (default: {flag if default else spec['negative_flag'] or '--no-' + flag[2:]})"
+        else:
+            suffix = f" (default: {_shown(default, spec['sep'])})"
+        text = (spec["help"] + suffix).strip() or None
+        kwargs: dict[str, Any] = {"dest": f.name, "default": default, "help": text}
+        if spec["metavar"] is not None:
+            kwargs["metavar"] = spec["metavar"]
+        if tp is bool:
+            negative = spec["negative_flag"] or "--no-" + flag[2:]
+            parser.add_argument(flag, negative, action=_BoolAction, negative=negative, **kwargs)
+            names.append(f.name)
+            continue
+        origin, args = typing.get_origin(tp), typing.get_args(tp)
+        if origin in (tuple, list):
+            item_type, choices = _scalar(args[0] if args else str, f.name, spec["min"])
+            if spec["type"] is not None:
+                item_type = spec["type"]
+            choices = tuple(spec["choices"]) if spec["choices"] is not None else choices
+            if spec["sep"] is not None:
+                kwargs["type"] = _split(spec["sep"], item_type, choices)
+            else:
+                kwargs["type"] = item_type
+                kwargs["nargs"] = len(args) if (origin is tuple and args and args[-1] is not Ellipsis) else "+"
+                if choices is not None:
+                    kwargs["choices"] = choices
+        else:
+            value_type, choices = _scalar(tp, f.name, spec["min"])
+            kwargs["type"] = spec["type"] or value_type
+            choices = tuple(spec["choices"]) if spec["choices"] is not None else choices
+            if choices is not None:
+                kwargs["choices"] = choices
+        del optional  # None is the default; argparse never produces it from a value
+        parser.add_argument(flag, **kwargs)
+        names.append(f.name)
+    return names
+
+
+def config_kwargs(args: argparse.Namespace, names: Iterable[str], *, drop_none: bool = False) -> dict[str, Any]:
+    """The parsed values of the fields ``names`` (tuple fields as tuples), keyed by field name."""
+    out = {}
+    for name in names:
+        value = getattr(args, name)
+        if isinstance(value, list):
+            value = tuple(value)
+        if value is None and drop_none:
+            continue
+        out[name] = value
+    return out
+
+
+def check_ranges(config: Any) -> None:
+    """Raise CoreppError for the first field of ``config`` below its ``min`` (ints must be ints).
+
+    Meant for ``__post_init__``: the message names the field (``chamfer_points must be an integer >= 1,
+    got 0``), the way the parser names the option.
+    """
+    hints = typing.get_type_hints(type(config))
+    for f in dataclasses.fields(config):
+        minimum = _spec(f)["min"]
+        if minimum is None:
+            continue
+        value = getattr(config, f.name)
+        tp, optional = _unwrap_optional(hints[f.name])
+        if value is None and optional:
+            continue
+        if typing.get_origin(tp) in (tuple, list):
+            args = [a for a in typing.get_args(tp) if a is not Ellipsis]
+            kinds, values = args or [float], list(value)
+            kinds = kinds * len(values) if len(kinds) == 1 else kinds
+        else:
+            kinds, values = [tp], [value]
+        for kind, v in zip(kinds, values):
+            if kind is int:
+                if isinstance(v, bool) or not isinstance(v, int) or v < minimum:
+                    raise CoreppError(f"{f.name} must be an integer >= {minimum:g}, got {value!r}")
+            elif isinstance(v, bool) or not isinstance(v, (int, float)) or not (math.isfinite(v) and v >= minimum):
+                raise CoreppError(f"{f.name} must be a finite number >= {minimum:g}, got {value!r}")
