@@ -3,7 +3,8 @@
 From one frame's filtered partial cloud (the mask and the histogram depth filter already applied by
 :func:`corepp.preprocess.preprocess_frame`, ``.filtered_depth_mm``), fit an oriented bounding box and
 regress the water/mesh volume on its three sides (length ≥ width ≥ depth, mm). The paper reports RMSE
-31.1 ml for this baseline on the 2023 test set (reference-facts §7).
+31.1 ml for this baseline on the 2023 test set (section 2.3.1, "The effect of the latent size on the 3D shape
+completion result").
 
 Box: the paper used Open3D's oriented bounding box, which is the PCA box of the cloud's convex hull
 (``method="open3d"``, the default). ``"minimal"`` is Open3D's minimum-volume box (Jylänki), ``"pca"`` a

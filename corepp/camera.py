@@ -59,7 +59,8 @@ class Intrinsics:
         )
 
 
-# The RealSense D405 of the 2023 3DPotatoTwin recordings (reference-facts §1).
+# The Intel RealSense D405 of the 2023 3DPotatoTwin recordings (paper, section 2.1.1 "Imaging system"), as its
+# intrinsics file in the public layout (1_rgbd/0_camera_intrinsics/) gives it.
 D405_1280x720 = Intrinsics(width=1280, height=720, fx=653.763, fy=652.116, cx=643.484, cy=366.065)
 
 

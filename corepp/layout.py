@@ -1,4 +1,5 @@
-"""Where every file of the public 3DPotatoTwin layout lives (reference-facts §1).
+"""Where every file of the public 3DPotatoTwin layout lives (the dataset of the paper's section 2.1; the README's
+"Synthetic harvester recordings" section lists the files corepp writes in it).
 
 The reader (:mod:`corepp.data`) and the writer (:mod:`corepp.synth`) both build paths here, so what we write
 is what we read. ``NNN`` in a frame's file names is the tuber's vertical pixel position (row of its centre);

@@ -2,12 +2,13 @@
 
 Three meshers share one interface, :func:`mesh_sdf`:
 
-- ``"hull"`` — the published CoRe++ mesher (reference-facts §5): query a 20³ grid over the query cube, keep
+- ``"hull"`` — the published CoRe++ mesher (paper, section 2.2.2, its postprocessing paragraph): query a 20³ grid
+  over the query cube, keep
   the points with sdf ≤ 0, take their convex hull, apply one Loop subdivision, drop degenerate/duplicate
   faces and, when the result is not watertight, voxel-downsample the inside points (1 cm, 2 cm, …) and
   retry. It is kept for faithful comparisons: it cannot represent concavities, and because every inside
-  grid point lies up to one grid step *inside* the surface it shrinks volumes (≈ −34 % on a 141 ml
-  ellipsoid with the 8 mm grid).
+  grid point lies up to one grid step *inside* the surface it shrinks volumes (≈ −28 % on a 141 ml
+  ellipsoid with the 8 mm grid, measured by tests/test_meshing.py).
 - ``"mcubes"`` — CoRe's mesher: marching cubes (level 0) on the same grid. The grid is padded with a
   positive border so that a surface cut by the cube still closes (watertight).
 - ``"adaptive"`` — ours: a coarse grid everywhere, then only the cells near the zero level set are split

@@ -1,6 +1,7 @@
 """The networks of CoRe++: two image encoders (CoRe++ and CoRe) and the DeepSDF decoder.
 
-Shapes and counts follow the paper (reference-facts §3): the CoRe++ encoder at latent size 32 has exactly
+Shapes and counts follow the paper's encoder table (section 2.2.1, "Encoder and decoder architecture"): the
+CoRe++ encoder at latent size 32 has exactly
 6,423,632 trainable parameters; the decoder about 1.84 M. Two deliberate departures from the reference code:
 
 - The decoder works in metres on both ends (``xyz_m`` in, signed distance in metres out) but scales

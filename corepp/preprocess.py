@@ -1,7 +1,8 @@
 """One frame → the encoder's 4x304x304 input tensor. The ONE preprocessing used by training, evaluation,
 the CLI and the viewer.
 
-CoRe++ (``variant="corepp"``, reference-facts §2), in this order:
+CoRe++ (``variant="corepp"``; paper, section 2.2.2 "Data input, preprocessing, augmentation, and
+postprocessing"), in this order:
 
 1. **Depth filter** (:func:`filter_depth`) on the depth under the mask: drop background and flying pixels
    that the mask lets through (histogram window, then histogram bins holding >= 5 % of the pixels).
@@ -188,7 +189,7 @@ def _filter_values(z: np.ndarray, config: PreprocessConfig) -> tuple[float, floa
 def filter_depth(
     depth_mm: np.ndarray, mask: np.ndarray, *, config: PreprocessConfig = PreprocessConfig()
 ) -> np.ndarray:
-    """The CoRe++ histogram depth filter (reference-facts §2 step 1), on the whole frame.
+    """The CoRe++ histogram depth filter (step 1 of the module docstring; paper, section 2.2.2), on the whole frame.
 
     Of the valid depths z under the mask: if ``max − min > filter_window_mm``, take the 10-bin histogram's
     peak bin and slide a ``filter_window_mm`` window in ``filter_step_mm`` steps over every position that

@@ -13,7 +13,7 @@ from corepp.metrics import is_watertight, mesh_volume_ml
 # --- analytic shapes (metres; every SDF below is 1-Lipschitz with the exact zero set) -------------------
 
 ELLIPSOID_AXES_M = np.array([0.050, 0.030, 0.0225])
-ELLIPSOID_ML = 4 / 3 * np.pi * ELLIPSOID_AXES_M.prod() * 1e6  # 141.37 ml, the reference-facts §5 shape
+ELLIPSOID_ML = 4 / 3 * np.pi * ELLIPSOID_AXES_M.prod() * 1e6  # 141.37 ml
 
 
 def ellipsoid(p: np.ndarray) -> np.ndarray:
@@ -107,7 +107,7 @@ def test_config_validation():
     assert MeshingConfig().to_dict()["mode"] == "adaptive"
 
 
-# --- the reference-facts §5 observation on the 141 ml ellipsoid -------------------------------------------
+# --- the hull mesher shrinks a 141 ml ellipsoid (corepp.meshing's docstring) ------------------------------
 
 
 def test_ellipsoid_hull_shrinks_and_interpolating_meshers_do_not():
@@ -116,7 +116,7 @@ def test_ellipsoid_hull_shrinks_and_interpolating_meshers_do_not():
         assert res.ok and res.watertight and is_watertight(res.mesh), mode
         assert res.seconds > 0
     vol = {m: mesh_volume_ml(r.mesh) for m, r in results.items()}
-    assert -0.40 < rel_err(vol["hull"], ELLIPSOID_ML) < -0.20  # measured −28 % (reference-facts: −34 %)
+    assert -0.40 < rel_err(vol["hull"], ELLIPSOID_ML) < -0.20  # measured −28 %
     assert abs(rel_err(vol["mcubes"], ELLIPSOID_ML)) < 0.06  # measured −4.4 %
     assert abs(rel_err(vol["adaptive"], ELLIPSOID_ML)) < 0.01  # measured −0.4 %
     # Independent volume: trimesh agrees.
