@@ -1,7 +1,7 @@
 # The two set-up commands of the README. Both work on a fresh Debian machine as root.
 PY ?= python3
 
-.PHONY: deps demo test test-fast
+.PHONY: deps demo lint test test-fast
 
 # System libraries: open3d needs libusb-1.0-0; the browser tests need Debian's chromium.
 deps:
@@ -12,10 +12,17 @@ demo: deps
 	$(PY) -m pip install -q -e .
 	corepp-viewer
 
-# Install everything (with the test extras and chromium) and run the whole test suite, slow and browser tests included.
+# Lint (ruff) and type-check (mypy) with the versions pinned in the `lint` extra; settings in pyproject.toml.
+lint:
+	$(PY) -m ruff check corepp corepp_viewer tests
+	$(PY) -m mypy
+
+# Install everything (with the test extras and chromium), lint, and run the whole test suite, slow and browser
+# tests included.
 test: deps
 	apt-get install -y -qq chromium >/dev/null
 	$(PY) -m pip install -q -e '.[test]'
+	$(MAKE) lint PY=$(PY)
 	$(PY) -m pytest -q
 
 # The quick loop while developing: no slow or browser tests.

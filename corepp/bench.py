@@ -132,6 +132,7 @@ def bench_config(frames: list[Frame], truth: dict[str, float], *, meshing: str, 
     out["wall_ms_per_tuber"] = 1000 * wall / len(frames)
     out["queries_per_tuber"] = float(df["queries"].median())
     decoder_s = float(df["decoder"].sum()) / 1000
+    assert completer.decoder is not None  # every bench path is a neural one
     flops = decoder_flops_per_query(completer.decoder) * float(df["queries"].sum())
     out["decoder_gflops"] = flops / decoder_s / 1e9 if decoder_s > 0 else float("nan")
     out["decoder_mflop_per_query"] = decoder_flops_per_query(completer.decoder) / 1e6
@@ -207,9 +208,10 @@ def encoder_variants(encoder: torch.nn.Module, example: torch.Tensor) -> dict[st
     """
     import copy
 
-    encoder = copy.deepcopy(encoder).eval().to(memory_format=torch.contiguous_format)  # NCHW, as trained
+    # (torch's stubs lack Module.to(memory_format=...), which exists)
+    encoder = copy.deepcopy(encoder).eval().to(memory_format=torch.contiguous_format)  # type: ignore[call-overload]
     base = copy.deepcopy(encoder)
-    cl = copy.deepcopy(encoder).to(memory_format=torch.channels_last)
+    cl = copy.deepcopy(encoder).to(memory_format=torch.channels_last)  # type: ignore[call-overload]
 
     def autocast_bf16(model, to_cl=False):
         def fn(x):
@@ -328,6 +330,7 @@ def _print_encoder_options(frames: list[Frame], paths: dict) -> None:
     for f in frames:
         img = f.load()
         images.append(preprocess_frame(img.rgb, img.depth_mm, img.mask, config=completer.preprocess_config).tensor)
+    assert completer.encoder is not None  # a CoRe++ completer always has one
     table = bench_encoder_options(completer.encoder, np.stack(images))
     print(f"\nencoder options (CoRe++ encoder, batch {len(images)}, {torch.get_num_threads()} threads; kept = >= 10 % faster):")
     with pd.option_context("display.width", 200, "display.float_format", "{:.3g}".format):
@@ -378,7 +381,7 @@ def cli_main(argv: list[str]) -> int:
         raise CoreppError(f"no frames with ground truth in split {a.split!r}", path=a.data)
     idx = np.unique(np.linspace(0, len(frames_all) - 1, min(a.frames, len(frames_all))).astype(int))
     frames = [frames_all[i] for i in idx]
-    truth = {t.tuber_id: t.volume_ml for t in tubers}
+    truth = {t.tuber_id: float(t.volume_ml) for t in tubers if t.volume_ml is not None}
     peaks = {dt: gemm_peak_gflops(dt) for dt in ("float32", "bfloat16")}
     from corepp import weights
 

@@ -12,7 +12,7 @@ import argparse
 import os
 import tempfile
 from pathlib import Path
-from typing import Callable
+from typing import Callable, NoReturn
 
 import numpy as np
 
@@ -45,7 +45,7 @@ class ArgumentParser(argparse.ArgumentParser):
     The stock parser prints the whole usage block first, which buries the one line that matters.
     """
 
-    def error(self, message: str):  # type: ignore[override]
+    def error(self, message: str) -> NoReturn:
         self.exit(2, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
 
 

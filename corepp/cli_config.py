@@ -138,7 +138,7 @@ def _scalar(tp: Any, name: str, minimum: float | None) -> tuple[Callable[[str], 
 
 
 def _kind(value: Any) -> Callable[[str], Any]:
-    return type(value)  # type: ignore[no-any-return]
+    return type(value)
 
 
 def _float_at_least(minimum: float) -> Callable[[str], float]:
@@ -160,8 +160,8 @@ def _split(sep: str, item: Callable[[str], Any], choices: tuple[Any, ...] | None
         values = tuple(item(part.strip()) for part in text.split(sep) if part.strip())
         if not values:
             raise argparse.ArgumentTypeError("needs at least one value")
-        bad = [v for v in values if choices is not None and v not in choices]
-        if bad:
+        bad = [v for v in values if v not in choices] if choices is not None else []
+        if bad and choices is not None:
             raise argparse.ArgumentTypeError(f"invalid choice {bad[0]!r} (choose from {', '.join(map(str, choices))})")
         return values
 
@@ -176,7 +176,7 @@ def _shown(value: Any, sep: str | None) -> str:
 
 
 def _fields(cls: type, only: Iterable[str] | None, exclude: Iterable[str]) -> list[dataclasses.Field[Any]]:
-    by_name = {f.name: f for f in dataclasses.fields(cls)}  # type: ignore[arg-type]
+    by_name = {f.name: f for f in dataclasses.fields(cls)}
     if only is not None:
         missing = [n for n in only if n not in by_name]
         if missing:

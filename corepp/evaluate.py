@@ -25,10 +25,11 @@ import signal
 import time
 from dataclasses import dataclass, field, replace
 from pathlib import Path
-from typing import Iterable, Literal, Sequence
+from typing import Any, Iterable, Literal, Sequence
 
 import numpy as np
 import pandas as pd
+import trimesh
 from tqdm import tqdm
 
 from corepp.accel import Dtype, resolve_dtype
@@ -126,7 +127,7 @@ class EvaluateConfig(DictConfig):
 @dataclass
 class _Job:
     frame: Frame
-    methods: list[str]
+    methods: list[Method]
 
 
 def _completer_config(method: str, config: EvaluateConfig) -> CompleterConfig:
@@ -135,7 +136,7 @@ def _completer_config(method: str, config: EvaluateConfig) -> CompleterConfig:
     return CompleterConfig(method=method, meshing=config.meshing, dtype=config.dtype,  # type: ignore[arg-type]
                            reconstruct_iterations=config.reconstruct_iterations,
                            reconstruct_points=config.reconstruct_points, belt_depth_mm=config.belt_depth_mm,
-                           volume=config.volume if method != "linear" else "mesh", build_mesh=True)  # type: ignore[arg-type]
+                           volume=config.volume if method != "linear" else "mesh", build_mesh=True)
 
 
 class _Evaluator:
@@ -151,17 +152,17 @@ class _Evaluator:
             self._gt_points[tuber.tuber_id] = tuber.load_gt_points()
         return self._gt_points[tuber.tuber_id]
 
-    def rows(self, frame: Frame, tuber: Tuber, methods: Iterable[str]) -> list[dict]:
+    def rows(self, frame: Frame, tuber: Tuber, methods: Iterable[Method]) -> list[dict[str, Any]]:
         from corepp.metrics import surface_metrics
 
         out = []
         for method in methods:
             r = self.completers[method].complete(frame)
-            row = {"frame": frame.name, "method": method, "status": r.status, "reason": r.reason,
+            row: dict[str, Any] = {"frame": frame.name, "method": method, "status": r.status, "reason": r.reason,
                    "volume_ml": r.volume_ml, "volume_mesh_ml": r.volume_mesh_ml, "volume_head_ml": r.volume_head_ml,
                    "n_queries": r.n_queries}
             row.update({f"{s}_ms": r.timings_ms.get(s, 0.0) for s in (*STAGES, "total")})
-            if r.ok and r.mesh is not None:
+            if r.ok and isinstance(r.mesh, trimesh.Trimesh):
                 try:
                     sm = surface_metrics(r.mesh, self.gt_points(tuber), n_pred_points=self.config.chamfer_points,
                                          threshold_mm=self.config.threshold_mm, seed=0)

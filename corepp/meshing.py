@@ -41,7 +41,7 @@ import math
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field, replace
-from typing import Literal
+from typing import Any, Literal
 
 import numpy as np
 import trimesh
@@ -250,7 +250,7 @@ class MeshingConfig(DictConfig):
 
     @classmethod
     def for_learned_sdf(
-        cls, mode: Literal["hull", "mcubes", "adaptive", "star"], *, clamp_m: float | None, **overrides: object
+        cls, mode: Literal["hull", "mcubes", "adaptive", "star"], *, clamp_m: float | None, **overrides: Any
     ) -> "MeshingConfig":
         """The mesher for a decoder trained with its loss clamped at ``±clamp_m`` (None: treat as a true SDF).
 
@@ -259,9 +259,8 @@ class MeshingConfig(DictConfig):
         (e.g. ``coarse_resolution=8, target_resolution=32``).
         """
         if mode not in ("adaptive", "star") or clamp_m is None:
-            return cls(mode=mode, **overrides)  # type: ignore[arg-type]
-        return cls(mode=mode, max_band_m=0.5 * float(clamp_m), dilate_cells=1,  # type: ignore[arg-type]
-                   sdf_clamp_m=float(clamp_m), **overrides)
+            return cls(mode=mode, **overrides)
+        return cls(mode=mode, max_band_m=0.5 * float(clamp_m), dilate_cells=1, sdf_clamp_m=float(clamp_m), **overrides)
 
     @property
     def levels(self) -> int:
@@ -1047,7 +1046,7 @@ def mesh_sdf_batch(
             if i in sdf.failed:
                 raise _Failed(sdf.failed[i])
             if config.mode == "star":
-                _star_finish(result, radii[i], reports[i], lambda i=i: sdf.for_shape(i), cube, config)
+                _star_finish(result, radii[i], reports[i], functools.partial(sdf.for_shape, i), cube, config)
             else:
                 _MESHERS[config.mode](sdf.for_shape(i), cube, config, result)
             if i in sdf.failed:  # NaN in a fallback's queries

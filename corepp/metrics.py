@@ -76,6 +76,8 @@ def as_vertices_faces(mesh: MeshLike) -> tuple[np.ndarray, np.ndarray]:
         CoreppError: when the input is not a triangle mesh, is empty, has non-finite vertices or face
             indices out of range.
     """
+    vertices: np.ndarray
+    faces: np.ndarray
     if isinstance(mesh, trimesh.Trimesh):
         vertices, faces = mesh.vertices, mesh.faces
     elif isinstance(mesh, (tuple, list)) and len(mesh) == 2:
@@ -386,7 +388,7 @@ def convex_hull_volume_ml(mesh_or_points: MeshLike | np.ndarray) -> float:
 # ----------------------------------------------------------------------------------------------------------
 
 
-def _paired(pred: np.ndarray, true: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def _paired(pred: np.ndarray | float, true: np.ndarray | float) -> tuple[np.ndarray, np.ndarray]:
     p = np.asarray(pred, dtype=np.float64).reshape(-1)
     t = np.asarray(true, dtype=np.float64).reshape(-1)
     if p.shape != t.shape:

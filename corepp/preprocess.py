@@ -342,7 +342,7 @@ def preprocess_frame(
                 hi = belt + (config.depth_max_mm - config.belt_ref_mm)
         else:
             lo, hi = config.depth_min_mm, config.depth_max_mm
-        depth_ch = np.where(valid, (filt - lo) / (hi - lo), 0).astype(np.float32)
+        depth_ch: np.ndarray = np.where(valid, (filt - lo) / (hi - lo), 0).astype(np.float32)
         zv = filt[valid]
         if zv.size and (zv.min() < lo or zv.max() > hi):
             warnings.append(
@@ -356,7 +356,7 @@ def preprocess_frame(
         lo, hi = 0.0, 1000.0
         kept_mm = np.where(valid, d_c, 0)
 
-    rgb_c = np.where(valid[..., None], rgb[r0:r1, c0:c1], 0).astype(np.uint8)
+    rgb_c: np.ndarray = np.where(valid[..., None], rgb[r0:r1, c0:c1], 0).astype(np.uint8)
     ch, cw = valid.shape
     scale = 1.0
     size = config.size_px

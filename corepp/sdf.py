@@ -26,6 +26,7 @@ import zlib
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import trimesh
@@ -308,12 +309,9 @@ def _safe_name(name: str) -> str:
 def _save_npz(path: Path, samples: SdfSamples, **extra: object) -> None:
     tmp = path.with_name(path.name + ".tmp")
     with tmp.open("wb") as fh:
-        np.savez(
-            fh,
-            points_m=samples.points_m,
-            sdf_m=samples.sdf_m,
-            **{k: np.asarray(v) for k, v in extra.items()},
-        )
+        arrays: dict[str, Any] = {"points_m": samples.points_m, "sdf_m": samples.sdf_m,
+                                  **{k: np.asarray(v) for k, v in extra.items()}}
+        np.savez(fh, **arrays)
     os.replace(tmp, path)
 
 

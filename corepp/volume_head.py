@@ -77,6 +77,12 @@ class VolumeHead(nn.Module):
         hidden: Hidden width.
     """
 
+    # Buffers (saved with the weights), declared so that they type as tensors.
+    z_mean: torch.Tensor
+    z_std: torch.Tensor
+    log_v_mean: torch.Tensor
+    log_v_std: torch.Tensor
+
     def __init__(self, latent_size: int, hidden: int = 128) -> None:
         super().__init__()
         self.latent_size = int(latent_size)

@@ -22,7 +22,7 @@ import json
 import os
 from importlib import resources
 from pathlib import Path
-from typing import Any, Mapping
+from typing import TYPE_CHECKING, Any, Literal, Mapping, overload
 
 import numpy as np
 import torch
@@ -31,6 +31,9 @@ from safetensors.torch import load_file, save_file
 from torch import nn
 
 from corepp.errors import CoreppError
+
+if TYPE_CHECKING:  # for the return types of load_model only; corepp.models is imported when a model is built
+    from corepp.models import CoReEncoder, CoReppEncoder, DeepSDFDecoder
 
 __all__ = [
     "ARCHITECTURES",
@@ -161,7 +164,7 @@ def save_model(module: nn.Module, path: str | Path, *, manifest: Mapping[str, An
         {
             "architecture": arch,
             "latent_size": int(module.latent_size),  # type: ignore[arg-type]
-            "model_kwargs": dict(module.model_kwargs),  # type: ignore[attr-defined]
+            "model_kwargs": dict(module.model_kwargs),  # type: ignore[arg-type]
         }
     )
     return _write(dict(module.state_dict()), path, meta, half=half)
@@ -248,6 +251,22 @@ def _build(manifest: Mapping[str, Any], path: Path) -> nn.Module:
         raise CoreppError(f"model_kwargs {kwargs} do not fit {arch} ({err})", path=path) from err
 
 
+@overload
+def load_model(path: str | Path, *, expect_architecture: Literal["deepsdf-decoder"],
+               expect_latent_size: int | None = None, device: str | torch.device = "cpu",
+               ) -> tuple[DeepSDFDecoder, dict[str, Any]]: ...
+@overload
+def load_model(path: str | Path, *, expect_architecture: Literal["corepp-encoder"],
+               expect_latent_size: int | None = None, device: str | torch.device = "cpu",
+               ) -> tuple[CoReppEncoder, dict[str, Any]]: ...
+@overload
+def load_model(path: str | Path, *, expect_architecture: Literal["core-encoder"],
+               expect_latent_size: int | None = None, device: str | torch.device = "cpu",
+               ) -> tuple[CoReEncoder, dict[str, Any]]: ...
+@overload
+def load_model(path: str | Path, *, expect_architecture: str | None = None,
+               expect_latent_size: int | None = None, device: str | torch.device = "cpu",
+               ) -> tuple[nn.Module, dict[str, Any]]: ...
 def load_model(
     path: str | Path,
     *,

@@ -20,6 +20,7 @@ import shutil
 import time
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 from tqdm import tqdm
@@ -86,7 +87,7 @@ def _ellipse_perimeter(a: float, b: float) -> float:
     return float(np.pi * (a + b) * (1 + 3 * h / (10 + np.sqrt(4 - 3 * h))))
 
 
-def _render_tuber(task: _Task) -> dict[str, object]:
+def _render_tuber(task: _Task) -> dict[str, Any]:
     """Generate, render and write one tuber; return its ground-truth row and frame count."""
     cfg = task.config
     root = Path(task.out_dir)
@@ -225,7 +226,7 @@ def _plan_tasks(out_dir: Path, config: SynthConfig) -> list[_Task]:
         setups = [config.setup] * config.tubers
     return [
         _Task(i, tuber_id_for(config.seed, i), config.cultivars[cultivar_idx[i]], splits[i], streams[i + 1],
-              tuple(float(x) for x in sizes[i]), setups[i], str(out_dir), config)
+              (float(sizes[i][0]), float(sizes[i][1]), float(sizes[i][2])), setups[i], str(out_dir), config)
         for i in range(config.tubers)
     ]
 
@@ -247,15 +248,15 @@ def synthesize(out_dir: Path, config: SynthConfig = SynthConfig()) -> SynthSumma
     tasks = _plan_tasks(out_dir, config)
     camera.save_intrinsics(camera.D405_1280x720, layout.intrinsics_path(out_dir))
     bar = tqdm(total=len(tasks), desc="synth tubers", unit="tuber", disable=not config.progress)
-    results: list[dict[str, object]] = []
+    results: list[dict[str, Any]] = []
     if config.workers == 1:
         for task in tasks:
             results.append(_render_tuber(task))
             bar.update()
     else:
         with mp.get_context("spawn").Pool(config.workers) as pool:
-            for res in pool.imap(_render_tuber, tasks):
-                results.append(res)
+            for done in pool.imap(_render_tuber, tasks):
+                results.append(done)
                 bar.update()
     bar.close()
 

@@ -110,6 +110,8 @@ def dataset_stats(root: Path, *, progress: bool = True) -> dict[str, list[ShapeS
             mesh = trimesh.load(path, force="mesh", process=False)
         except Exception as err:  # trimesh raises many kinds
             raise CoreppError(f"cannot read mesh ({err})", path=path) from err
+        if not isinstance(mesh, trimesh.Trimesh):
+            raise CoreppError(f"not a triangle mesh ({type(mesh).__name__})", path=path)
         out.setdefault(row["cultivar"], []).append(shape_stats(mesh))
     if not out:
         raise CoreppError("no ground-truth meshes found", path=Path(root))

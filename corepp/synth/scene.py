@@ -13,6 +13,7 @@ depths give clean depth, to which :mod:`corepp.synth.noise` adds the D405-like n
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import Literal
 
 import cv2
 import numpy as np
@@ -193,9 +194,10 @@ def plan_recording(
     y_top = (0 - intrinsics.cy) * z_mid / intrinsics.fy
     y_bottom = (intrinsics.height - intrinsics.cy) * z_mid / intrinsics.fy - shift[-1]
     is_field = cultivar in FIELD_CULTIVARS
-    kinds = ["tuber"] * n_neighbours
+    kinds: list[Literal["tuber", "clod", "stone"]] = ["tuber"] * n_neighbours
     if tare and is_field:
-        kinds += ["clod"] * int(rng.integers(3, 10)) + ["stone"] * int(rng.integers(0, 4))
+        kinds += ["clod"] * int(rng.integers(3, 10))
+        kinds += ["stone"] * int(rng.integers(0, 4))
     n_touch = min(int(rng.integers(1, 4)), n_neighbours)
     for i, kind in enumerate(kinds):
         if kind == "tuber":
@@ -395,7 +397,7 @@ def render_frame(
             continue
         cover[r0:r1, c0:c1] = True
         ids.append(scene.add_triangles(o3d.core.Tensor(verts), o3d.core.Tensor(obj.faces_u32)))
-        if pin_verts is not None:
+        if pin_verts is not None and obj.pin is not None:
             pin_ids.append(scene.add_triangles(o3d.core.Tensor(pin_verts),
                                                o3d.core.Tensor(np.asarray(obj.pin.faces, dtype=np.uint32))))
         else:

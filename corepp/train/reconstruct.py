@@ -26,6 +26,7 @@ from tqdm import tqdm
 
 from corepp import accel
 from corepp.errors import CoreppError
+from corepp.models import DeepSDFDecoder
 from corepp.train.config import ReconstructConfig
 
 # Mesh frame -> camera frame for a tuber lying on the belt: the mesh's z (its shortest principal axis,
@@ -84,7 +85,7 @@ def _lr_at(config: ReconstructConfig, it: int) -> float:
 
 
 def reconstruct_from_samples(
-    decoder: torch.nn.Module,
+    decoder: DeepSDFDecoder,
     samples: list,
     *,
     config: ReconstructConfig = ReconstructConfig(),

@@ -12,7 +12,9 @@ from pathlib import Path
 
 import numpy as np
 import torch
+import trimesh
 
+from corepp import sdf
 from corepp.errors import CoreppError
 from corepp.records import Tuber
 
@@ -48,7 +50,7 @@ class ShapeBank:
         return batch.reshape(-1, 4)
 
 
-def pack_samples(named_samples: list[tuple[str, str, "object"]], *, kept_per_shape: int, seed: int) -> ShapeBank:
+def pack_samples(named_samples: list[tuple[str, str, sdf.SdfSamples]], *, kept_per_shape: int, seed: int) -> ShapeBank:
     """Pack ``(name, tuber_id, SdfSamples)`` triples into a :class:`ShapeBank` of equal-sized halves.
 
     Each shape keeps ``kept_per_shape // 2`` positive and negative samples (drawn with a fixed seed; with
@@ -71,7 +73,7 @@ def pack_samples(named_samples: list[tuple[str, str, "object"]], *, kept_per_sha
     return ShapeBank(names=names, tuber_ids=ids, pos=torch.from_numpy(np.stack(pos)), neg=torch.from_numpy(np.stack(neg)))
 
 
-def training_meshes(tubers: list[Tuber]) -> list[tuple[str, "object"]]:
+def training_meshes(tubers: list[Tuber]) -> list[tuple[str, trimesh.Trimesh]]:
     """Load the ground-truth meshes of ``tubers`` in the canonical frame (clear error for any that lacks one)."""
     from tqdm import tqdm
 
@@ -83,31 +85,28 @@ def training_meshes(tubers: list[Tuber]) -> list[tuple[str, "object"]]:
     return out
 
 
-def sample_config(*, samples_per_shape: int, cube_half_m: float) -> "object":
+def sample_config(*, samples_per_shape: int, cube_half_m: float) -> sdf.SdfSampleConfig:
     """The SDF sampling of stage 1: ``samples_per_shape`` samples per shape (``samples_kept_per_shape`` of
     the schedule), uniform ones filling the decoder's query cube (or the default cube when that is larger).
     """
-    from corepp import sdf
-
     default = sdf.SdfSampleConfig()
     return sdf.SdfSampleConfig(n_samples=samples_per_shape, cube_half_m=max(default.cube_half_m, cube_half_m))
 
 
-def fits_cube(mesh: "object", sample: "object") -> bool:
+def fits_cube(mesh: trimesh.Trimesh, sample: sdf.SdfSampleConfig) -> bool:
     """Whether ``mesh`` (canonical frame) lies inside the sampling cube of ``sample``."""
     return float(np.abs(np.asarray(mesh.vertices)).max()) < sample.cube_half_m
 
 
 def cached_samples(
-    meshes: list[tuple[str, "object"]], cache_dir: Path, *, augment_copies: int, seed: int, sample: "object" = None
-) -> list[tuple[str, str, "object"]]:
+    meshes: list[tuple[str, trimesh.Trimesh]], cache_dir: Path, *, augment_copies: int, seed: int,
+    sample: sdf.SdfSampleConfig | None = None,
+) -> list[tuple[str, str, sdf.SdfSamples]]:
     """SDF samples of every mesh and its augmented copies, through the on-disk cache of :mod:`corepp.sdf`.
 
     Args:
         sample: The :class:`corepp.sdf.SdfSampleConfig` (from :func:`sample_config`); None = its defaults.
     """
-    from corepp import sdf
-
     sample = sample or sdf.SdfSampleConfig()
     paths = sdf.build_sample_cache(meshes, cache_dir, config=sample, seed=seed, augment_copies=augment_copies)
     per_mesh = 1 + augment_copies
