@@ -22,7 +22,7 @@ The library never calls ``torch.set_num_threads``; that is the caller's choice.
 
 from __future__ import annotations
 
-from typing import Literal
+from typing import Literal, cast
 
 import numpy as np
 import torch
@@ -135,7 +135,17 @@ class _ConvEncoder(nn.Module):
             raise CoreppError(
                 f"encoder input must be [B, 4, {INPUT_SIZE_PX}, {INPUT_SIZE_PX}], got {list(images.shape)}"
             )
-        return self.head(torch.flatten(self.features(images), 1))
+        if torch.is_grad_enabled():
+            return self.head(torch.flatten(self.features(images), 1))
+        # Inference: every block as Conv → MaxPool → LeakyReLU (in place). LeakyReLU is monotonic, so
+        # it commutes with the max of a pool bit for bit; applied after the stride-2 pool it touches a
+        # quarter of the values (CoRe++'s activation was 20 % of its encoder time in float32).
+        x = images
+        for block in self.features:
+            conv, second, third = tuple(cast(nn.Sequential, block))
+            pool, act = (second, third) if isinstance(second, nn.MaxPool2d) else (third, second)
+            x = torch.nn.functional.leaky_relu(pool(conv(x)), cast(nn.LeakyReLU, act).negative_slope, inplace=True)
+        return self.head(torch.flatten(x, 1))
 
 
 class CoReppEncoder(_ConvEncoder):
