@@ -324,13 +324,14 @@ def test_case49_interrupt_keeps_rows_and_a_rerun_resumes(tiny_copy, tmp_path, ca
         return real(self, *args, **kwargs)
 
     monkeypatch.setattr(ev._Evaluator, "rows", interrupted_after_one)
-    assert main(_eval_argv(tiny_copy, out)) == 130
+    # --batch 1: one frame per call, so the interrupt lands after the first frame (batches are written whole)
+    assert main(_eval_argv(tiny_copy, out, "--batch", "1")) == 130
     err = capsys.readouterr().err
     assert "Traceback" not in err
     assert err.strip().splitlines()[-1] == "corepp evaluate: interrupted; rerun to resume"
     assert len(_rows(out)) == 1
     monkeypatch.setattr(ev._Evaluator, "rows", real)
-    assert main(_eval_argv(tiny_copy, out)) == 0
+    assert main(_eval_argv(tiny_copy, out, "--batch", "1")) == 0
     keys = [(r["frame"], r["method"]) for r in _rows(out)]
     assert len(keys) == len(set(keys)) == n_frames
 
