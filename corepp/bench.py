@@ -130,10 +130,15 @@ def bench_config(frames: list[Frame], truth: dict[str, float], *, meshing: str, 
                    for i in range(0, len(frames), batch))
     for chunk, results in batches:
         for f, r in zip(chunk, results):
-            per_tuber.append({**{s: r.timings_ms[s] for s in (*STAGES, "total")}, "queries": r.n_queries,
-                              "predicted_ml": r.volume_ml if r.ok and r.volume_ml is not None else np.nan,
-                              "error": (r.volume_ml - truth[f.tuber_id]) if r.ok and r.volume_ml is not None else np.nan,
-                              "ok": r.ok})
+            per_tuber.append(
+                {
+                    **{s: r.timings_ms[s] for s in (*STAGES, "total")},
+                    "queries": r.n_queries,
+                    "predicted_ml": r.volume_ml if r.ok and r.volume_ml is not None else np.nan,
+                    "error": (r.volume_ml - truth[f.tuber_id]) if r.ok and r.volume_ml is not None else np.nan,
+                    "ok": r.ok,
+                }
+            )
     wall = time.perf_counter() - t  # the bookkeeping above is negligible beside a frame's milliseconds
     df = pd.DataFrame(per_tuber)
     out: dict = {f"{s}_median_ms": float(df[s].median()) for s in (*STAGES, "total")}
@@ -212,7 +217,9 @@ def compare(table: pd.DataFrame) -> tuple[pd.Series, pd.Series, float]:
 
 
 # ------------------------------------------------------------------------------------------------ encoder
-def encoder_variants(encoder: torch.nn.Module, example: torch.Tensor) -> dict[str, Callable[[torch.Tensor], torch.Tensor]]:
+def encoder_variants(
+    encoder: torch.nn.Module, example: torch.Tensor
+) -> dict[str, Callable[[torch.Tensor], torch.Tensor]]:
     """The encoder implementations tried, as ``name -> images -> latents`` (each on its own copy).
 
     The CoRe++ encoder is ≈1.2 GFLOP per 304x304 frame (its 3x3 convolutions; 2 x MACs), so at this CPU's
@@ -239,7 +246,9 @@ def encoder_variants(encoder: torch.nn.Module, example: torch.Tensor) -> dict[st
 
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")  # the eager quantisation API's deprecation notice
-        int8 = torch.ao.quantization.quantize_dynamic(copy.deepcopy(encoder).eval(), {torch.nn.Linear}, dtype=torch.qint8)
+        int8 = torch.ao.quantization.quantize_dynamic(
+            copy.deepcopy(encoder).eval(), {torch.nn.Linear}, dtype=torch.qint8
+        )
     return {
         "float32 NCHW (as trained)": base,
         "bfloat16 autocast (dtype=bfloat16)": autocast_bf16(base),
@@ -298,7 +307,10 @@ def bench_cloud_fits(tubers, *, n_clouds: int, paper: bool = False, paths: dict 
     with_clouds = [t for t in tubers if any(f.pcd_path is not None and f.pcd_path.is_file() for f in t.frames)]
     if not with_clouds:
         raise CoreppError("no tuber of this split has partial clouds (<id>_pcd_NNN.ply)")
-    chosen = [with_clouds[i] for i in np.unique(np.linspace(0, len(with_clouds) - 1, min(n_clouds, len(with_clouds))).astype(int))]
+    chosen = [
+        with_clouds[i]
+        for i in np.unique(np.linspace(0, len(with_clouds) - 1, min(n_clouds, len(with_clouds))).astype(int))
+    ]
 
     def volume(latent: np.ndarray) -> float:
         res = mesh_sdf(lambda q: decoder_sdf(decoder, latent, q), cube=cube, config=meshing)
@@ -330,10 +342,32 @@ def _positive_int(value: int | None, option: str) -> None:
         raise CoreppError(f"{option} must be a positive integer, got {value}")
 
 
-_COLUMNS = ["path", "meshing", "volume", "dtype", "batch", "stream", "load_median_ms", "preprocess_median_ms", "encoder_median_ms", "decoder_median_ms",
-            "meshing_median_ms", "mesher_median_ms", "total_median_ms", "total_p90_ms", "wall_ms_per_tuber",
-            "tubers_per_s", "queries_per_tuber", "decoder_gflops", "pct_of_peak", "n_failed", "volume_rmse_ml",
-            "vs_mesher_rmse_ml", "mesher_speedup", "speedup"]
+_COLUMNS = [
+    "path",
+    "meshing",
+    "volume",
+    "dtype",
+    "batch",
+    "stream",
+    "load_median_ms",
+    "preprocess_median_ms",
+    "encoder_median_ms",
+    "decoder_median_ms",
+    "meshing_median_ms",
+    "mesher_median_ms",
+    "total_median_ms",
+    "total_p90_ms",
+    "wall_ms_per_tuber",
+    "tubers_per_s",
+    "queries_per_tuber",
+    "decoder_gflops",
+    "pct_of_peak",
+    "n_failed",
+    "volume_rmse_ml",
+    "vs_mesher_rmse_ml",
+    "mesher_speedup",
+    "speedup",
+]
 
 
 def _print_encoder_options(frames: list[Frame], paths: dict) -> None:
@@ -346,7 +380,10 @@ def _print_encoder_options(frames: list[Frame], paths: dict) -> None:
         images.append(preprocess_frame(img.rgb, img.depth_mm, img.mask, config=completer.preprocess_config).tensor)
     assert completer.encoder is not None  # a CoRe++ completer always has one
     table = bench_encoder_options(completer.encoder, np.stack(images))
-    print(f"\nencoder options (CoRe++ encoder, batch {len(images)}, {torch.get_num_threads()} threads; kept = >= 10 % faster):")
+    print(
+        f"\nencoder options (CoRe++ encoder, batch {len(images)}, {torch.get_num_threads()} threads; "
+        "kept = >= 10 % faster):"
+    )
     with pd.option_context("display.width", 200, "display.float_format", "{:.3g}".format):
         print(table.to_string(index=False))
 
@@ -364,8 +401,12 @@ def cli_main(argv: list[str]) -> int:
     p.add_argument("--volume-head", type=Path, default=None,
                    help="volume head for the head rows (default: the shipped one; rows skipped when there is none)")
     p.add_argument("--grid-meshers", action="store_true", help="also time the grid meshers (mcubes, adaptive)")
-    p.add_argument("--clouds", type=int, default=None,
-                   help="instead of the frame table: complete-cloud's fast fit on this many partial clouds with known volume")
+    p.add_argument(
+        "--clouds",
+        type=int,
+        default=None,
+        help="instead of the frame table: complete-cloud's fast fit on this many partial clouds with known volume",
+    )
     p.add_argument("--paper-fit", action="store_true", help="with --clouds: also the paper's 800-iteration fit (slow)")
     p.add_argument("--encoder-options", action="store_true",
                    help="also time the encoder variants tried (channels-last, oneDNN freeze, int8 dynamic, bf16)")
@@ -385,8 +426,10 @@ def cli_main(argv: list[str]) -> int:
         for col in ("fast", "paper"):
             if f"{col}_err_ml" in table:
                 e = table[f"{col}_err_ml"]
-                print(f"{col}: volume RMSE {np.sqrt(np.nanmean(e**2)):.1f} ml, mean abs {np.nanmean(np.abs(e)):.1f} ml, "
-                      f"median {table[f'{col}_s'].median():.1f} s per cloud (max {table[f'{col}_s'].max():.1f} s)")
+                print(
+                    f"{col}: volume RMSE {np.sqrt(np.nanmean(e**2)):.1f} ml, mean abs {np.nanmean(np.abs(e)):.1f} ml, "
+                    f"median {table[f'{col}_s'].median():.1f} s per cloud (max {table[f'{col}_s'].max():.1f} s)"
+                )
         if a.out:
             table.to_csv(a.out, index=False)
         return 0
@@ -411,8 +454,11 @@ def cli_main(argv: list[str]) -> int:
     with pd.option_context("display.width", 320, "display.max_columns", 40, "display.float_format", "{:.1f}".format):
         print(table[cols].to_string(index=False))
     threads = torch.get_num_threads()
-    print(f"\nGEMM peak (8192x512x512 matmul, {threads} threads): float32 {peaks['float32']:.0f} GFLOPS, "
-          f"bfloat16 {peaks['bfloat16']:.0f} GFLOPS; decoder {table['decoder_mflop_per_query'].iloc[0]:.2f} MFLOP per query")
+    print(
+        f"\nGEMM peak (8192x512x512 matmul, {threads} threads): float32 {peaks['float32']:.0f} GFLOPS, "
+        f"bfloat16 {peaks['bfloat16']:.0f} GFLOPS; "
+        f"decoder {table['decoder_mflop_per_query'].iloc[0]:.2f} MFLOP per query"
+    )
     print(f"paper-faithful (CoRe++, hull, float32, batch 1): {paper['wall_ms_per_tuber']:.1f} ms/tuber "
           f"(mesher {paper['mesher_median_ms']:.1f} ms), RMSE {paper['volume_rmse_ml']:.1f} ml")
     star = table[(table.meshing == "star") & (table.batch == 1) & (table.dtype == "float32") & (table.volume == "mesh")]

@@ -241,7 +241,8 @@ class Completer:
         self.decoder.to(self.device).eval()
         self.decoder_manifest = manifest
         if "query_cube" in manifest:
-            self.cube = QueryCube.from_dict(manifest["query_cube"], path=weights.model_paths(decoder_path or paths["decoder"])[1])
+            manifest_path = weights.model_paths(decoder_path or paths["decoder"])[1]
+            self.cube = QueryCube.from_dict(manifest["query_cube"], path=manifest_path)
         self.clamp_m = decoder_clamp_m(manifest)
         self.meshing = MeshingConfig.for_learned_sdf(config.mesh_mode, clamp_m=self.clamp_m,  # type: ignore[arg-type]
                                                      **config.mesh_overrides)

@@ -298,7 +298,9 @@ def evaluate(
                      if "deepsdf" in config.methods else set())
     jobs = []
     for f in frames:
-        todo = [m for m in config.methods if (f.name, m) not in done_keys and (m != "deepsdf" or f.name in deepsdf_names)]
+        todo = [
+            m for m in config.methods if (f.name, m) not in done_keys and (m != "deepsdf" or f.name in deepsdf_names)
+        ]
         if todo:
             jobs.append(_Job(f, todo))
     bar = tqdm(total=len(jobs), desc="evaluating", unit="frame", disable=not progress)
@@ -480,7 +482,11 @@ def _group_stats(df: pd.DataFrame, m: str) -> dict:
     ok = scored[scored[f"{m}_status"] == "ok"] if len(scored) else scored
     n, n_ok = len(ran), len(ok)
     err = ok[f"{m}_error_ml"].to_numpy(dtype=float) if n_ok else np.zeros(0)
-    failed_true = scored.loc[scored[f"{m}_status"] != "ok", "true_volume_ml"].to_numpy(dtype=float) if len(scored) else np.zeros(0)
+    failed_true = (
+        scored.loc[scored[f"{m}_status"] != "ok", "true_volume_ml"].to_numpy(dtype=float)
+        if len(scored)
+        else np.zeros(0)
+    )
     err_zero = np.concatenate([err, -failed_true])
     def mean(col: str) -> float:  # surface metrics and times: every successful frame (no volume needed)
         return (float(np.nanmean(ok_all[col].to_numpy(dtype=float)))
@@ -525,7 +531,9 @@ def summary_tables(table: pd.DataFrame, methods: Sequence[str]) -> dict[str, pd.
                        n_frames=("frame", "size"), mean_abs_error_ml=("_abs", "mean"),
                        mean_error_ml=(f"{primary}_error_ml", "mean"), worst_frame=("_abs", "idxmax"))
                   .reset_index())
-        worst["worst_frame"] = [table.loc[i, "frame"] if isinstance(i, (int, np.integer)) else "" for i in worst["worst_frame"]]
+        worst["worst_frame"] = [
+            table.loc[i, "frame"] if isinstance(i, (int, np.integer)) else "" for i in worst["worst_frame"]
+        ]
         worst = worst.sort_values("mean_abs_error_ml", ascending=False, na_position="first").head(10)
         worst.insert(0, "method", primary)
         out["worst"] = worst.reset_index(drop=True)

@@ -482,7 +482,9 @@ def decoder_batch_sdf(
         pts = torch.from_numpy(np.ascontiguousarray(points_m, dtype=np.float32)).to(device)
         with torch.inference_mode():
             for s in range(0, len(pts), batch):
-                out[s : s + batch] = decoder.sdf(z_all[idx[s : s + batch]], pts[s : s + batch], dtype=resolved).cpu().numpy()
+                out[s : s + batch] = (
+                    decoder.sdf(z_all[idx[s : s + batch]], pts[s : s + batch], dtype=resolved).cpu().numpy()
+                )
         if timer is not None:
             timer["decoder"] = timer.get("decoder", 0.0) + (time.perf_counter() - t) * 1000
         return out

@@ -330,7 +330,9 @@ def preprocess_frame(
     belt: float | None = None
     check_belt_depth_mm(belt_depth_mm)
     if config.variant == "corepp":
-        filt = filter_depth(d_c, m_c, config=config) if config.depth_filter else np.where(m_c, d_c, 0).astype(np.float32)
+        filt = (
+            filter_depth(d_c, m_c, config=config) if config.depth_filter else np.where(m_c, d_c, 0).astype(np.float32)
+        )
         valid = filt > 0
         if config.normalisation == "belt":
             belt = belt_depth_mm if belt_depth_mm is not None else estimate_belt_depth_mm(depth_raw, m)

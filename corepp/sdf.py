@@ -337,10 +337,10 @@ def build_sample_cache(
 
     Copy 0 is the shape itself; copies 1..``augment_copies`` are :func:`augment_mesh` variants. Files
     go to ``cache_dir/<cache_key>/<name>__<copy:02d>.npz`` (unsafe characters of the name become ``_``);
-    the key hashes ``config``, ``augment`` and ``seed`` (see :func:`cache_key`), and each file records a digest of its source mesh, so a file is
-    reused only when everything that made it is unchanged (else it is rebuilt). Each (name, copy) has
-    its own random stream derived from (seed, name, copy): the output does not depend on the order of
-    ``meshes`` or on which files already existed. Files are written atomically.
+    the key hashes ``config``, ``augment`` and ``seed`` (see :func:`cache_key`), and each file records a digest
+    of its source mesh, so a file is reused only when everything that made it is unchanged (else it is rebuilt).
+    Each (name, copy) has its own random stream derived from (seed, name, copy): the output does not depend on
+    the order of ``meshes`` or on which files already existed. Files are written atomically.
 
     Args:
         meshes: ``(name, mesh)`` pairs; names must be unique.

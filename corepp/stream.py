@@ -30,7 +30,9 @@ def prefetch_batches(items: Sequence[T], load: Callable[[T], U], *, batch: int, 
     Stopping the iteration early (break, error) cancels the loads not yet started.
     """
     if batch < 1 or threads < 1 or ahead < 0:
-        raise CoreppError(f"prefetch_batches needs batch >= 1, threads >= 1, ahead >= 0 (got {batch}, {threads}, {ahead})")
+        raise CoreppError(
+            f"prefetch_batches needs batch >= 1, threads >= 1, ahead >= 0 (got {batch}, {threads}, {ahead})"
+        )
     chunks = [list(items[i : i + batch]) for i in range(0, len(items), batch)]
     if not chunks:
         return

@@ -270,7 +270,9 @@ def load_volume_head(path: str | Path, *, decoder_manifest: Mapping[str, Any] | 
     try:
         head.load_state_dict(tensors, strict=True)
     except RuntimeError as err:
-        raise CoreppError(f"volume head tensors do not fit its manifest ({str(err).splitlines()[0]})", path=json_path) from err
+        raise CoreppError(
+            f"volume head tensors do not fit its manifest ({str(err).splitlines()[0]})", path=json_path
+        ) from err
     head.eval()
     return head, manifest
 

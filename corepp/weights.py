@@ -311,7 +311,11 @@ def load_model(
 
 
 def save_tensors(
-    path: str | Path, tensors: Mapping[str, torch.Tensor | np.ndarray], manifest: Mapping[str, Any], *, half: bool = False
+    path: str | Path,
+    tensors: Mapping[str, torch.Tensor | np.ndarray],
+    manifest: Mapping[str, Any],
+    *,
+    half: bool = False,
 ) -> Path:
     """Save named tensors (e.g. the trained latents) with a manifest, like :func:`save_model`.
 

@@ -39,7 +39,11 @@ def _err_line(capsys) -> str:
 
 def _paths(tiny, method: str = "linear") -> dict:
     a = tiny.assets
-    return {"decoder_path": a / "decoder", "encoder_path": a / f"encoder_{method}", "baseline_path": a / "baseline.json"}
+    return {
+        "decoder_path": a / "decoder",
+        "encoder_path": a / f"encoder_{method}",
+        "baseline_path": a / "baseline.json",
+    }
 
 
 @pytest.fixture()
@@ -63,7 +67,9 @@ def _rewrite_frame(frame, *, rgba: np.ndarray | None = None, depth: np.ndarray |
 
 
 def _read_frame(frame) -> tuple[np.ndarray, np.ndarray]:
-    return cv2.imread(str(frame.rgb_path), cv2.IMREAD_UNCHANGED), cv2.imread(str(frame.depth_path), cv2.IMREAD_UNCHANGED)
+    return cv2.imread(str(frame.rgb_path), cv2.IMREAD_UNCHANGED), cv2.imread(
+        str(frame.depth_path), cv2.IMREAD_UNCHANGED
+    )
 
 
 @contextmanager
@@ -172,7 +178,11 @@ def clouds(tiny_assets, tmp_path) -> dict[str, Path]:
 
     pcd = next(f.pcd_path for f in open_dataset(tiny_assets.root).frames() if f.pcd_path is not None)
     pts, _ = load_partial_cloud(pcd)
-    out = {"ok": tmp_path / "ok_pcd_001.ply", "mm": tmp_path / "mm_pcd_001.ply", "three": tmp_path / "three_pcd_001.ply"}
+    out = {
+        "ok": tmp_path / "ok_pcd_001.ply",
+        "mm": tmp_path / "mm_pcd_001.ply",
+        "three": tmp_path / "three_pcd_001.ply",
+    }
     write_points_ply(out["ok"], pts)
     write_points_ply(out["mm"], pts * 1000.0)
     write_points_ply(out["three"], pts[:3])

@@ -23,7 +23,11 @@ def corepp_completer(tiny_assets):
 
 def _paths(tiny, method):
     a = tiny.assets
-    return {"decoder_path": a / "decoder", "encoder_path": a / f"encoder_{method}", "baseline_path": a / "baseline.json"}
+    return {
+        "decoder_path": a / "decoder",
+        "encoder_path": a / f"encoder_{method}",
+        "baseline_path": a / "baseline.json",
+    }
 
 
 def test_completion_has_latent_mesh_volume_and_timings(corepp_completer, frames):

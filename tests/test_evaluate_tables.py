@@ -69,9 +69,13 @@ def test_method_table_matches_an_independent_computation():
         assert methods.loc[m, "n_failed"] == int((df[f"{m}_status"] != "ok").sum()) > 0
         assert methods.loc[m, "rmse_ml"] == pytest.approx(_rmse(ok[f"{m}_volume_ml"] - ok["true_volume_ml"]))
         # a failure counts as predicting 0 ml in the second RMSE: never dropped silently
-        with_zero = np.where(df[f"{m}_status"] == "ok", df[f"{m}_volume_ml"] - df["true_volume_ml"], -df["true_volume_ml"])
+        with_zero = np.where(
+            df[f"{m}_status"] == "ok", df[f"{m}_volume_ml"] - df["true_volume_ml"], -df["true_volume_ml"]
+        )
         assert methods.loc[m, "rmse_failed_as_zero_ml"] == pytest.approx(_rmse(with_zero))
-    assert methods.loc["corepp", "chamfer_mm"] == pytest.approx(df.loc[df.corepp_status == "ok", "corepp_chamfer_mm"].mean())
+    assert methods.loc["corepp", "chamfer_mm"] == pytest.approx(
+        df.loc[df.corepp_status == "ok", "corepp_chamfer_mm"].mean()
+    )
 
 
 def test_band_size_and_cultivar_tables_match_groupby():

@@ -305,7 +305,9 @@ def test_star_is_exact_on_the_ellipsoid_with_a_tenth_of_the_grid_queries():
         # The mesh encloses exactly the Lebedev quadrature volume that is reported.
         assert mesh_volume_ml(res.mesh) == pytest.approx(res.star.volume_quadrature_ml, rel=1e-9)
     adaptive = mesh_sdf(clamped(ellipsoid), config=MeshingConfig.for_learned_sdf("adaptive", clamp_m=0.01))
-    assert abs(rel_err(mesh_volume_ml(res.mesh), ELLIPSOID_ML)) < abs(rel_err(mesh_volume_ml(adaptive.mesh), ELLIPSOID_ML))
+    assert abs(rel_err(mesh_volume_ml(res.mesh), ELLIPSOID_ML)) < abs(
+        rel_err(mesh_volume_ml(adaptive.mesh), ELLIPSOID_ML)
+    )
 
 
 def test_star_rotated_off_centre_ellipsoid():
@@ -313,7 +315,9 @@ def test_star_rotated_off_centre_ellipsoid():
     shift = np.array([0.006, -0.004, 0.003])
 
     def fn(p):
-        return ELLIPSOID_AXES_M.min() * (np.linalg.norm(((p.astype(np.float64) - shift) @ rot) / ELLIPSOID_AXES_M, axis=1) - 1)
+        return ELLIPSOID_AXES_M.min() * (
+            np.linalg.norm(((p.astype(np.float64) - shift) @ rot) / ELLIPSOID_AXES_M, axis=1) - 1
+        )
 
     res = mesh_sdf(clamped(fn), config=STAR)
     assert res.ok and res.star.star_shaped

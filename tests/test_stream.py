@@ -47,7 +47,7 @@ def test_a_load_that_raises_is_reraised_in_order() -> None:
 
     seen = []
     with pytest.raises(ValueError, match="bad item 3"):
-        for chunk, loaded in prefetch_batches(list(range(8)), load, batch=2, threads=2):
+        for _, loaded in prefetch_batches(list(range(8)), load, batch=2, threads=2):
             seen.append(loaded)
     assert seen == [[0, 1]]  # the batches before the bad one were delivered
 

@@ -199,7 +199,9 @@ def test_csv_is_byte_deterministic(tmp_path: Path) -> None:
     assert (tmp_path / "a/ground_truth.csv").read_bytes() == (tmp_path / "b/ground_truth.csv").read_bytes()
     tid = tuber_id_for(11, 0)
     key = next(iter(_frames(tmp_path / "a", tid)))
-    assert layout.rgb_path(tmp_path / "a", tid, key).read_bytes() == layout.rgb_path(tmp_path / "b", tid, key).read_bytes()
+    assert (
+        layout.rgb_path(tmp_path / "a", tid, key).read_bytes() == layout.rgb_path(tmp_path / "b", tid, key).read_bytes()
+    )
 
 
 @pytest.mark.parametrize("cultivar", sorted(CULTIVAR_SHAPES))

@@ -82,7 +82,10 @@ def test_setup_2025_and_camera_height_override(tmp_path: Path) -> None:
     synthesize(tmp_path / "a", SynthConfig(**base, setup="2025"))
     synthesize(tmp_path / "b", SynthConfig(**base, setup="2025", camera_height_mm=400.0))
     tid = tuber_id_for(4, 0)
-    for root, check in ((tmp_path / "a", lambda z: 460.0 <= z <= 470.0), (tmp_path / "b", lambda z: abs(z - 415.0) < 0.01)):
+    for root, check in (
+        (tmp_path / "a", lambda z: 460.0 <= z <= 470.0),
+        (tmp_path / "b", lambda z: abs(z - 415.0) < 0.01),
+    ):
         assert _rows(root)[0]["measurement_day"].startswith("2025-")
         mesh = trimesh.load(layout.mesh_path(root, tid), force="mesh", process=False)
         frames, _ = _sidecar(root, tid)

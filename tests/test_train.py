@@ -32,7 +32,10 @@ def _tuber(tmp: Path, name: str, radii_m: tuple[float, float, float], split: str
 @pytest.fixture(scope="module")
 def shapes(tmp_path_factory):
     tmp = tmp_path_factory.mktemp("shapes")
-    train = [_tuber(tmp, f"t{i}", r, "train") for i, r in enumerate([(0.045, 0.03, 0.025), (0.035, 0.032, 0.03), (0.05, 0.025, 0.022)])]
+    train = [
+        _tuber(tmp, f"t{i}", r, "train")
+        for i, r in enumerate([(0.045, 0.03, 0.025), (0.035, 0.032, 0.03), (0.05, 0.025, 0.022)])
+    ]
     val = [_tuber(tmp, "v0", (0.04, 0.03, 0.026), "val")]
     return train, val
 
@@ -100,10 +103,14 @@ def test_reconstruction_fits_better_than_the_mean_shape(trained, shapes):
 
     result, config = trained
     model, _ = weights.load_model(result.decoder_path)
-    samples = [s for _, _, s in cached_samples(training_meshes(shapes[1]), result.out_dir / "cache", augment_copies=0, seed=0)]
+    samples = [
+        s for _, _, s in cached_samples(training_meshes(shapes[1]), result.out_dir / "cache", augment_copies=0, seed=0)
+    ]
     cfg = ReconstructConfig(iterations=40, lr_decay_at=30, samples_per_iter=2048)
     _, fitted = reconstruct_from_samples(model, samples, config=cfg, show_progress=False)
-    _, mean_shape = reconstruct_from_samples(model, samples, config=replace(cfg, iterations=1, lr=0.0), show_progress=False)
+    _, mean_shape = reconstruct_from_samples(
+        model, samples, config=replace(cfg, iterations=1, lr=0.0), show_progress=False
+    )
     assert fitted[0] < mean_shape[0]
 
 
@@ -214,8 +221,11 @@ def test_partial_reconstruction_recovers_size_and_position_from_the_top_view():
     d = d[d[:, 2] < -0.2]  # the side facing the camera (camera looks along +z)
     centre = np.array([0.01, -0.02, 0.30])
     cloud = centre + 0.035 * d
-    fit = reconstruct_from_partial(_SphereDecoder(), cloud, config=ReconstructConfig(iterations=300, lr_decay_at=200,
-                                                                                       samples_per_iter=1024, bf16=False))
+    fit = reconstruct_from_partial(
+        _SphereDecoder(),
+        cloud,
+        config=ReconstructConfig(iterations=300, lr_decay_at=200, samples_per_iter=1024, bf16=False),
+    )
     assert 0.03 + 0.01 * fit.latent[0] == pytest.approx(0.035, abs=0.002)
     assert np.allclose(fit.pose_mesh_to_camera[:3, 3], centre, atol=0.003)
 

@@ -112,8 +112,19 @@ def test_cli_fit_and_complete_with_the_head(fitted, tiny_assets, tmp_path, monke
 
     assets = fitted[0]
     out = tmp_path / "head"
-    code = main(["fit-volume-head", "--decoder", str(assets / "decoder"), "--latents",
-                 str(tiny_assets.root.parent / "run" / "decoder" / "train_latents"), "--out", str(out), "--steps", "50"])
+    code = main(
+        [
+            "fit-volume-head",
+            "--decoder",
+            str(assets / "decoder"),
+            "--latents",
+            str(tiny_assets.root.parent / "run" / "decoder" / "train_latents"),
+            "--out",
+            str(out),
+            "--steps",
+            "50",
+        ]
+    )
     assert code == 0 and "held-out" in capsys.readouterr().out
     assert (tmp_path / "head.safetensors").is_file() and (tmp_path / "head.json").is_file()
     monkeypatch.setenv("COREPP_ASSETS", str(assets))

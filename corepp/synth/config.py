@@ -68,7 +68,9 @@ class SynthConfig:
 
     tubers: int = field(default=12, metadata=cli("marked tubers (one recording each)", min=1))
     seed: int = field(default=0, metadata=cli("master seed (tuber ids are syn<seed>-<i>)"))
-    cultivars: tuple[str, ...] = field(default=("Sayaka", "Kitahime", "Corolle"), metadata=cli("cultivars to draw from"))
+    cultivars: tuple[str, ...] = field(
+        default=("Sayaka", "Kitahime", "Corolle"), metadata=cli("cultivars to draw from")
+    )
     cultivar_weights: tuple[float, ...] | None = field(default=None, metadata=cli(
         "mixing weights, one per cultivar (default: the real mix, renormalised over the chosen cultivars)", min=0.0))
     split: Literal["auto", "train", "val", "test"] = field(default="auto", metadata=cli(

@@ -139,7 +139,11 @@ def apply_depth_noise(
     holes = rng.random((h, w), dtype=np.float32) < model.dropout_prob
     holes |= (luma < model.dark_luma) & (rng.random((h, w), dtype=np.float32) < model.dark_dropout_prob)
     spec_blob = _low_res_noise((h, w), 4, rng) > 0.0
-    holes |= (facing_cos > model.specular_cos) & spec_blob & (rng.random((h, w), dtype=np.float32) < model.specular_dropout_prob)
+    holes |= (
+        (facing_cos > model.specular_cos)
+        & spec_blob
+        & (rng.random((h, w), dtype=np.float32) < model.specular_dropout_prob)
+    )
     # Lost flanks and silhouette band (see the module docstring), inside the active window.
     dist = cv2.distanceTransform(np.where(edge, 0, 255).astype(np.uint8), cv2.DIST_L2, 3)
     graze = (np.float32(model.grazing_cos) - facing_cos[win]) / np.float32(model.grazing_width)

@@ -140,7 +140,7 @@ def sample_stats(
 def format_table(cells: list[ReportCell], counts: dict[str, int]) -> str:
     """A plain-text table: per cultivar and metric, synthetic/real at 5/25/50/75/95 % and the maximum (volume
     only: the real maxima are the only extremes published) with pass/fail marks."""
-    columns = [f"q{int(round(l * 100))}" for l in REPORT_LEVELS] + ["max"]
+    columns = [f"q{int(round(level * 100))}" for level in REPORT_LEVELS] + ["max"]
     lines = [f"{'cultivar':9s} {'n':>4s} {'metric':11s} " + " ".join(f"{f'{c} syn/real':>19s}" for c in columns)]
     by_key: dict[tuple[str, str], dict[float, ReportCell]] = {}
     for cell in cells:
@@ -150,7 +150,9 @@ def format_table(cells: list[ReportCell], counts: dict[str, int]) -> str:
         parts = []
         for level in (*REPORT_LEVELS, MAX_LEVEL):
             c = row.get(level)
-            parts.append("-" if c is None else f"{fmt.format(c.synthetic)}/{fmt.format(c.real)} {'ok' if c.ok else 'FAIL'}")
+            parts.append(
+                "-" if c is None else f"{fmt.format(c.synthetic)}/{fmt.format(c.real)} {'ok' if c.ok else 'FAIL'}"
+            )
         lines.append(f"{cultivar:9s} {counts.get(cultivar, 0):4d} {metric:11s} " + " ".join(f"{p:>19s}" for p in parts))
     n_ok = sum(c.ok for c in cells)
     lines.append(f"{n_ok}/{len(cells)} cells within tolerance (±10 % sizes/aspect, ±0.01 sphericity/convexity; "

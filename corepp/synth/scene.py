@@ -344,7 +344,9 @@ def _noise_window(rec: Recording, intrinsics: Intrinsics, rng: np.random.Generat
     return window[..., :3] if channels == 3 else window[..., 3]
 
 
-_TONE_LUT_255 = (np.linspace(0.0, 1.0, 4096, dtype=np.float32) ** np.float32(1 / 1.6) * np.float32(255.0)).astype(np.float32)
+_TONE_LUT_255 = (np.linspace(0.0, 1.0, 4096, dtype=np.float32) ** np.float32(1 / 1.6) * np.float32(255.0)).astype(
+    np.float32
+)
 _VIGNETTE: dict[tuple[int, int], np.ndarray] = {}
 
 

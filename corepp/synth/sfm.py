@@ -1,10 +1,10 @@
 """The structure-from-motion-like frame the ground-truth files are written in.
 
 Real ground truth is not centred: the SfM meshes and their 20k clouds sit where the tuber stood on the
-photographing bolt, about 0.11 m above the origin, with the long axis near vertical and an arbitrary turn
-about it (measured on real 2023 and 2025 clouds). Code that assumes centred ground truth (a metric, a cube, an overlay) must fail
-on synthetic data exactly as it would on real data, so the generator writes that frame too: the shape is
-made in its principal frame (x longest, z shortest, centre of mass at the origin) and moved by
+photographing bolt, about 0.11 m above the origin, with the long axis near vertical and an arbitrary turn about
+it (measured on real 2023 and 2025 clouds). Code that assumes centred ground truth (a metric, a cube, an
+overlay) must fail on synthetic data exactly as it would on real data, so the generator writes that frame too:
+the shape is made in its principal frame (x longest, z shortest, centre of mass at the origin) and moved by
 :func:`sfm_transform` before it is written. The pose sidecar stores the transform (key
 ``principal_to_sfm``) next to the per-frame file -> camera poses.
 """

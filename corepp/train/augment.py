@@ -34,7 +34,9 @@ def geometric(x: torch.Tensor, generator: torch.Generator, *, rotate_deg: float,
     return F.grid_sample(x, grid.to(x.device), mode="nearest", padding_mode="zeros", align_corners=False)
 
 
-def colour(x: torch.Tensor, generator: torch.Generator, *, brightness: float, saturation: float, hue: float) -> torch.Tensor:
+def colour(
+    x: torch.Tensor, generator: torch.Generator, *, brightness: float, saturation: float, hue: float
+) -> torch.Tensor:
     """Jitter brightness, saturation and hue of the RGB channels (0..2) of ``x``; depth (3) is untouched."""
     b = x.shape[0]
     rgb = x[:, :3]

@@ -101,7 +101,9 @@ def reconstruct_from_samples(
         return np.zeros((0, decoder.latent_size), np.float32), np.zeros(0)
     gen = torch.Generator().manual_seed(config.seed)
     k, n = len(samples), config.samples_per_iter
-    pools = [torch.from_numpy(np.concatenate([s.points_m, s.sdf_m[:, None]], axis=1).astype(np.float32)) for s in samples]
+    pools = [
+        torch.from_numpy(np.concatenate([s.points_m, s.sdf_m[:, None]], axis=1).astype(np.float32)) for s in samples
+    ]
     scale = float(decoder.coord_scale_m)
     per_shape = torch.zeros(k)
     with frozen(decoder) as device:

@@ -70,7 +70,9 @@ def pack_samples(named_samples: list[tuple[str, str, sdf.SdfSamples]], *, kept_p
         neg.append(n[rng.choice(len(n), half, replace=len(n) < half)])
         names.append(name)
         ids.append(tuber_id)
-    return ShapeBank(names=names, tuber_ids=ids, pos=torch.from_numpy(np.stack(pos)), neg=torch.from_numpy(np.stack(neg)))
+    return ShapeBank(
+        names=names, tuber_ids=ids, pos=torch.from_numpy(np.stack(pos)), neg=torch.from_numpy(np.stack(neg))
+    )
 
 
 def training_meshes(tubers: list[Tuber]) -> list[tuple[str, trimesh.Trimesh]]:
@@ -111,7 +113,9 @@ def cached_samples(
     paths = sdf.build_sample_cache(meshes, cache_dir, config=sample, seed=seed, augment_copies=augment_copies)
     per_mesh = 1 + augment_copies
     if len(paths) != len(meshes) * per_mesh:
-        raise CoreppError(f"SDF cache returned {len(paths)} files for {len(meshes)} meshes x {per_mesh} copies", path=cache_dir)
+        raise CoreppError(
+            f"SDF cache returned {len(paths)} files for {len(meshes)} meshes x {per_mesh} copies", path=cache_dir
+        )
     out = []
     for i, path in enumerate(paths):
         tuber_id = meshes[i // per_mesh][0]
