@@ -45,8 +45,11 @@ from typing import Any, Literal
 
 import numpy as np
 import trimesh
+from scipy.integrate import lebedev_rule
+from scipy.ndimage import binary_dilation
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
+from scipy.special import sph_harm_y
 from skimage.measure import marching_cubes
 
 from corepp.config_io import DictConfig
@@ -64,12 +67,14 @@ __all__ = [
     "StarReport",
     "BatchSdfFn",
     "MESH_MODES",
+    "MeshMode",
 ]
 
 #: Nx3 float32 points (metres) -> N signed distances (metres, negative inside).
 SdfFn = Callable[[np.ndarray], np.ndarray]
 
 MESH_MODES: tuple[str, ...] = ("hull", "mcubes", "adaptive", "star")
+MeshMode = Literal["hull", "mcubes", "adaptive", "star"]
 
 
 @dataclass(frozen=True)
@@ -174,7 +179,7 @@ class MeshingConfig(DictConfig):
         star_fallback: Grid mesher used when the star mesh is not trusted (``"none"``: keep it with a note).
     """
 
-    mode: Literal["hull", "mcubes", "adaptive", "star"] = "adaptive"
+    mode: MeshMode = "adaptive"
     grid_resolution: int = 20
     coarse_resolution: int = 16
     target_resolution: int = 64
@@ -250,7 +255,7 @@ class MeshingConfig(DictConfig):
 
     @classmethod
     def for_learned_sdf(
-        cls, mode: Literal["hull", "mcubes", "adaptive", "star"], *, clamp_m: float | None, **overrides: Any
+        cls, mode: MeshMode, *, clamp_m: float | None, **overrides: Any
     ) -> "MeshingConfig":
         """The mesher for a decoder trained with its loss clamped at ``±clamp_m`` (None: treat as a true SDF).
 
@@ -545,8 +550,6 @@ def _dilate(cells: np.ndarray, rings: int) -> np.ndarray:
     """Add ``rings`` layers of face/edge/corner neighbours to a boolean cell grid."""
     if rings <= 0:
         return cells
-    from scipy.ndimage import binary_dilation
-
     return binary_dilation(cells, structure=np.ones((3, 3, 3), dtype=bool), iterations=rings)
 
 
@@ -608,8 +611,6 @@ BatchSdfFn = Callable[[np.ndarray, np.ndarray], np.ndarray]
 def _lebedev(order: int) -> tuple[np.ndarray, np.ndarray]:
     """Unit directions (N, 3) and weights (N,) summing to 4π of the Lebedev rule of ``order``: exact for
     polynomials of degree ≤ ``order`` on the sphere."""
-    from scipy.integrate import lebedev_rule
-
     x, w = lebedev_rule(order)
     d = np.ascontiguousarray(x.T, dtype=np.float64)
     return d / np.linalg.norm(d, axis=1, keepdims=True), np.asarray(w, dtype=np.float64)
@@ -617,8 +618,6 @@ def _lebedev(order: int) -> tuple[np.ndarray, np.ndarray]:
 
 def _real_sh(dirs: np.ndarray, degree: int) -> np.ndarray:
     """Orthonormal real spherical harmonics up to ``degree`` at unit ``dirs``: (N, (degree + 1)²)."""
-    from scipy.special import sph_harm_y
-
     theta = np.arccos(np.clip(dirs[:, 2], -1.0, 1.0))
     phi = np.arctan2(dirs[:, 1], dirs[:, 0])
     cols = []

@@ -7,6 +7,7 @@ from typing import Literal
 
 from corepp.cli_config import check_ranges, cli
 from corepp.errors import CoreppError
+from corepp.synth.shapes import CULTIVAR_SHAPES
 
 __all__ = ["SynthConfig", "SynthSummary", "DEFAULT_CULTIVAR_WEIGHTS", "SetupPreset", "SETUPS"]
 
@@ -96,8 +97,6 @@ class SynthConfig:
     progress: bool = field(default=True, metadata=cli("progress bar", negative_flag="--quiet"))
 
     def __post_init__(self) -> None:
-        from corepp.synth.shapes import CULTIVAR_SHAPES
-
         check_ranges(self)
         if not self.cultivars:
             raise CoreppError("at least one cultivar is needed")

@@ -12,20 +12,19 @@ from pathlib import Path
 
 import numpy as np
 import torch
-import trimesh
 from tqdm import tqdm
 
 from corepp import models, sdf, weights
 from corepp.baseline import VolumeRegression, partial_cloud_dims_mm
 from corepp.checks import ArgumentParser, check_output_file, positive_int
 from corepp.cli_config import add_config_arguments, config_kwargs
-from corepp.complete import decoder_clamp_m
 from corepp.data import load_partial_cloud, open_dataset
 from corepp.errors import CoreppError
-from corepp.meshing import MeshingConfig, QueryCube, mesh_sdf
-from corepp.metrics import mesh_volume_ml
+from corepp.meshing import QueryCube
 from corepp.preprocess import PreprocessConfig, preprocess_frame
-from corepp.train.cloud_fit import CloudFitConfig, fit_partial_cloud, shipped_latent_prior
+from corepp.train import decoder as decoder_stage
+from corepp.train import encoder as encoder_stage  # called through the module: the tests stub train_encoder
+from corepp.train.cloud_fit import CloudFitConfig, decode_fit, fit_partial_cloud, shipped_latent_prior
 from corepp.train.config import (
     ARCH_DEFAULTS,
     DECODER_PRESETS,
@@ -37,8 +36,6 @@ from corepp.train.config import (
     decoder_preset,
     encoder_preset,
 )
-from corepp.train import decoder as decoder_stage
-from corepp.train import encoder as encoder_stage  # called through the module: the tests stub train_encoder
 from corepp.train.reconstruct import check_partial_cloud, reconstruct_from_partial, reconstruct_from_samples
 from corepp.train.shapes import cached_samples, sample_config, training_meshes
 
@@ -199,7 +196,7 @@ def complete_cloud_main(argv: list[str]) -> int:
     out = check_output_file(a.out or a.cloud.with_name(a.cloud.stem + "_completed.ply"))
     points_m, _ = load_partial_cloud(a.cloud)
     check_partial_cloud(points_m, path=a.cloud)
-    decoder_path, manifest_path = _decoder_manifest_path(a.decoder)
+    decoder_path, _ = _decoder_manifest_path(a.decoder)
     decoder, manifest = weights.load_model(decoder_path, expect_architecture="deepsdf-decoder")
     if a.iterations:
         fit = reconstruct_from_partial(decoder, points_m, show_progress=True,
@@ -207,17 +204,14 @@ def complete_cloud_main(argv: list[str]) -> int:
     else:
         fit = fit_partial_cloud(decoder, points_m, config=CloudFitConfig(seed=a.seed),
                                 latent_prior=shipped_latent_prior(manifest))
-    cube = QueryCube.from_dict(manifest["query_cube"], path=manifest_path)
-    lat = torch.from_numpy(fit.latent)
-    res = mesh_sdf(lambda q: models.decoder_sdf(decoder, lat, q), cube=cube,
-                   config=MeshingConfig.for_learned_sdf(a.meshing, clamp_m=decoder_clamp_m(manifest)))
-    if res.mesh is None:
-        raise CoreppError(f"completion failed: {res.reason}", path=a.cloud)
-    mesh: trimesh.Trimesh = res.mesh.copy()
+    completed = decode_fit(decoder, manifest, fit, meshing=a.meshing)
+    if completed.mesh is None or completed.volume_ml is None:
+        raise CoreppError(f"completion failed: {completed.reason}", path=a.cloud)
+    mesh = completed.mesh.copy()
     if a.camera_frame:
         mesh.apply_transform(fit.pose_mesh_to_camera)
     mesh.export(out)
-    print(f"volume_ml {mesh_volume_ml(res.mesh):.1f}  mesh {out}")
+    print(f"volume_ml {completed.volume_ml:.1f}  mesh {out}")
     return 0
 
 
@@ -228,6 +222,7 @@ def fit_baseline_main(argv: list[str]) -> int:
     (histogram depth filter + mask) the networks see. Frames that fail preprocessing are listed, not dropped
     silently.
     """
+
     p = ArgumentParser(prog="corepp fit-baseline", description=fit_baseline_main.__doc__)
     p.add_argument("--data", type=Path, required=True)
     p.add_argument("--out", type=Path, required=True)

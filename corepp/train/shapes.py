@@ -13,6 +13,7 @@ from pathlib import Path
 import numpy as np
 import torch
 import trimesh
+from tqdm import tqdm
 
 from corepp import sdf
 from corepp.errors import CoreppError
@@ -77,8 +78,6 @@ def pack_samples(named_samples: list[tuple[str, str, sdf.SdfSamples]], *, kept_p
 
 def training_meshes(tubers: list[Tuber]) -> list[tuple[str, trimesh.Trimesh]]:
     """Load the ground-truth meshes of ``tubers`` in the canonical frame (clear error for any that lacks one)."""
-    from tqdm import tqdm
-
     out = []
     for tuber in tqdm(tubers, desc="loading meshes", unit="mesh", leave=False):
         if tuber.mesh_path is None:
