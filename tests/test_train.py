@@ -10,7 +10,7 @@ import pytest
 import torch
 import trimesh
 
-from corepp import accel, weights
+from corepp import accel, data, weights  # noqa: F401  (corepp.data registers the readers Tuber records use)
 from corepp.records import Tuber
 from corepp.train import decoder as dec
 from corepp.train import loop

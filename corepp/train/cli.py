@@ -22,8 +22,6 @@ from corepp.data import load_partial_cloud, open_dataset
 from corepp.errors import CoreppError
 from corepp.meshing import QueryCube
 from corepp.preprocess import PreprocessConfig, preprocess_frame
-from corepp.train import decoder as decoder_stage
-from corepp.train import encoder as encoder_stage  # called through the module: the tests stub train_encoder
 from corepp.train.cloud_fit import CloudFitConfig, decode_fit, fit_partial_cloud, shipped_latent_prior
 from corepp.train.config import (
     ARCH_DEFAULTS,
@@ -36,6 +34,8 @@ from corepp.train.config import (
     decoder_preset,
     encoder_preset,
 )
+from corepp.train.decoder import train_decoder
+from corepp.train.encoder import train_encoder
 from corepp.train.reconstruct import check_partial_cloud, reconstruct_from_partial, reconstruct_from_samples
 from corepp.train.shapes import cached_samples, sample_config, training_meshes
 
@@ -91,7 +91,7 @@ def train_decoder_main(argv: list[str]) -> int:
     device = _device(a.device)
     config = decoder_preset(a.preset, **config_kwargs(a, names, drop_none=True))
     ds = open_dataset(a.data)
-    result = decoder_stage.train_decoder(
+    result = train_decoder(
         ds.tubers(split="train"), ds.tubers(split="val"), a.out, config=config, cache_dir=a.cache,
         data_note=f"{ds.root.name} ({ds.layout} layout), preset {a.preset}", device=device,
     )
@@ -132,7 +132,7 @@ def train_encoder_main(argv: list[str]) -> int:
         if config.arch == "core":
             raise CoreppError("--no-depth-filter is a CoRe++ ablation; CoRe has no depth filter")
         preprocess = PreprocessConfig(variant="corepp", depth_filter=False)
-    summary = encoder_stage.train_encoder(
+    summary = train_encoder(
         ds.frames(split="train"), ds.tubers(split="val"), a.decoder, a.latents, a.out, config=config,
         data_note=f"{ds.root.name} ({ds.layout} layout), preset {a.preset}", device=device,
         preprocess_config=preprocess,
