@@ -159,7 +159,7 @@ class VolumeRegression:
         """True once coefficients are set."""
         return len(self.coef) == _N_FEATURES[self.features]
 
-    def fit(self, dims_mm: np.ndarray, volume_ml: np.ndarray) -> "VolumeRegression":
+    def fit(self, dims_mm: np.ndarray, volume_ml: np.ndarray) -> VolumeRegression:
         """Least-squares fit with an intercept; returns self.
 
         Args:
@@ -207,7 +207,7 @@ class VolumeRegression:
         }
 
     @classmethod
-    def from_dict(cls, doc: object, *, path: str | Path | None = None) -> "VolumeRegression":
+    def from_dict(cls, doc: object, *, path: str | Path | None = None) -> VolumeRegression:
         """Inverse of :meth:`to_dict`; raises CoreppError (naming ``path``) on anything malformed."""
         if not isinstance(doc, dict):
             raise CoreppError("volume regression file is not a JSON object", path=path)
@@ -248,7 +248,7 @@ class VolumeRegression:
         return path
 
     @classmethod
-    def load(cls, path: str | Path) -> "VolumeRegression":
+    def load(cls, path: str | Path) -> VolumeRegression:
         """Read a model written by :meth:`save`."""
         path = Path(path)
         if not path.is_file():

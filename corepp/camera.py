@@ -46,7 +46,7 @@ class Intrinsics:
         """The 3x3 camera matrix K (row-major numpy array)."""
         return np.array([[self.fx, 0.0, self.cx], [0.0, self.fy, self.cy], [0.0, 0.0, 1.0]])
 
-    def scaled(self, factor: float) -> "Intrinsics":
+    def scaled(self, factor: float) -> Intrinsics:
         """Intrinsics of the same camera after resizing its images by ``factor``."""
         return Intrinsics(
             width=int(round(self.width * factor)),

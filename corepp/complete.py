@@ -21,10 +21,11 @@ from __future__ import annotations
 import math
 import os
 import time
+from collections.abc import Sequence
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field, replace
 from pathlib import Path
-from typing import Literal, Sequence
+from typing import Literal
 
 import numpy as np
 import torch
@@ -125,7 +126,7 @@ class CompleterConfig:
         return {"coarse_resolution": int(coarse), "target_resolution": int(target)}
 
     @classmethod
-    def paper(cls, method: Method = "corepp") -> "CompleterConfig":
+    def paper(cls, method: Method = "corepp") -> CompleterConfig:
         """The published pipeline of ``method`` (its paper mesher, float32)."""
         return cls(method=method, meshing=PAPER_MESHING.get(method, "adaptive"), dtype="float32")  # type: ignore[arg-type]
 
@@ -188,7 +189,7 @@ class LoadedFrame:
     load_ms: float = 0.0
 
 
-def load_frame(item: "Frame | tuple[FrameImages, Intrinsics] | LoadedFrame") -> LoadedFrame:
+def load_frame(item: Frame | tuple[FrameImages, Intrinsics] | LoadedFrame) -> LoadedFrame:
     """Read and check one frame's files; a bad file becomes ``error`` (naming it), never an exception."""
     if isinstance(item, LoadedFrame):
         return item

@@ -14,9 +14,10 @@ The query cube and the mesher come from the decoder's manifest (:func:`manifest_
 from __future__ import annotations
 
 import time
-from pathlib import Path
+from collections.abc import Mapping
 from dataclasses import dataclass
-from typing import Any, Literal, Mapping
+from pathlib import Path
+from typing import Any, Literal
 
 import numpy as np
 import torch

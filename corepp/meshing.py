@@ -110,7 +110,7 @@ class QueryCube(DictConfig):
         *,
         margin: float = 0.05,
         centre_m: tuple[float, float, float] = (0.0, 0.0, 0.0),
-    ) -> "QueryCube":
+    ) -> QueryCube:
         """The smallest cube around ``centre_m`` that holds every training mesh, enlarged by ``margin``.
 
         Args:
@@ -256,7 +256,7 @@ class MeshingConfig(DictConfig):
     @classmethod
     def for_learned_sdf(
         cls, mode: MeshMode, *, clamp_m: float | None, **overrides: Any
-    ) -> "MeshingConfig":
+    ) -> MeshingConfig:
         """The mesher for a decoder trained with its loss clamped at ``±clamp_m`` (None: treat as a true SDF).
 
         ``adaptive`` (and ``star``, for its grid fallback) cap the band at half the clamp, with one ring of
@@ -302,7 +302,7 @@ class MeshResult:
     dense_queries: int = 0
     n_components: int = 0
     notes: list[str] = field(default_factory=list, repr=False)
-    star: "StarReport | None" = None
+    star: StarReport | None = None
 
     @property
     def ok(self) -> bool:
@@ -607,7 +607,7 @@ LEBEDEV_DIRECTIONS: dict[int, int] = {
 BatchSdfFn = Callable[[np.ndarray, np.ndarray], np.ndarray]
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def _lebedev(order: int) -> tuple[np.ndarray, np.ndarray]:
     """Unit directions (N, 3) and weights (N,) summing to 4π of the Lebedev rule of ``order``: exact for
     polynomials of degree ≤ ``order`` on the sphere."""
@@ -628,7 +628,7 @@ def _real_sh(dirs: np.ndarray, degree: int) -> np.ndarray:
     return np.stack(cols, axis=1)
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def _hyperinterpolation(order: int, targets_key: tuple[str, int]) -> np.ndarray:
     """The linear map from values at the Lebedev nodes of ``order`` to values at other directions, through
     the spherical-harmonic expansion of degree ⌊order/2⌋ that the rule integrates exactly (hyperinterpolation:
@@ -640,7 +640,7 @@ def _hyperinterpolation(order: int, targets_key: tuple[str, int]) -> np.ndarray:
     return _real_sh(targets, degree) @ (_real_sh(nodes, degree).T * weights[None, :])
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def _icosphere(subdivisions: int) -> tuple[np.ndarray, np.ndarray]:
     """Unit vertices and outward faces of the icosphere with ``subdivisions`` (10·4^s + 2 vertices)."""
     ico = trimesh.creation.icosphere(subdivisions=subdivisions)
@@ -675,7 +675,7 @@ class _Rays:
     min_separation_m: float
 
     @classmethod
-    def start(cls, r: np.ndarray, f: np.ndarray, *, min_separation_m: float) -> "_Rays":
+    def start(cls, r: np.ndarray, f: np.ndarray, *, min_separation_m: float) -> _Rays:
         nan = np.full_like(r, np.nan)
         rays = cls(r=r, f=f, lo=nan.copy(), hi=nan.copy(), s=nan.copy(), min_separation_m=min_separation_m)
         rays._bracket(r, f)
@@ -883,7 +883,7 @@ def _star_finish(
     result: MeshResult,
     radii: np.ndarray,
     report: StarReport,
-    shape_sdf: Callable[[], "_CountingSdf"],
+    shape_sdf: Callable[[], _CountingSdf],
     cube: QueryCube,
     config: MeshingConfig,
 ) -> None:

@@ -20,9 +20,10 @@ sha256: loading it for another decoder is a :class:`~corepp.errors.CoreppError` 
 from __future__ import annotations
 
 import time
+from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Mapping
+from typing import Any
 
 import numpy as np
 import torch

@@ -11,7 +11,6 @@ import os
 import time
 
 import pytest
-
 from test_viewer import _results_table, viewer_assets, viewer_data  # noqa: F401  (session fixtures)
 
 pytestmark = pytest.mark.browser
@@ -200,11 +199,12 @@ def test_regions_tab_fills_in_live_in_the_browser(page, viewer_data, viewer_asse
     import re
     from pathlib import Path
 
+    from test_viewer_robustness import RAW_MARKERS, dataset_state
+    from viewer_helpers import fake_evaluator, fake_rows
+
     from corepp_viewer import session as session_module
     from corepp_viewer.app import ViewerApp, ViewerConfig
     from corepp_viewer.evaluation import EvaluationJob
-    from test_viewer_robustness import RAW_MARKERS, dataset_state
-    from viewer_helpers import fake_evaluator, fake_rows
 
     monkeypatch.setattr(session_module, "TABLE_REFRESH_S", 0.5)
     probe = dataset_state(viewer_data, tmp_path)

@@ -15,8 +15,8 @@ import pytest
 import trimesh
 
 from corepp import layout
-from corepp.data import open_dataset
 from corepp.canonical import canonical_frame, surface_centroid_m
+from corepp.data import open_dataset
 from corepp.data.ply import read_ply_vertices
 from corepp.errors import CoreppError
 from corepp.evaluate import EvaluateConfig, evaluate

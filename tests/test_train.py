@@ -16,7 +16,7 @@ from corepp.train import decoder as dec
 from corepp.train import loop
 from corepp.train.augment import colour, geometric
 from corepp.train.config import ENCODER_PRESETS, ReconstructConfig, decoder_preset, encoder_preset
-from corepp.train.encoder import contrastive_loss, _pair_batches
+from corepp.train.encoder import _pair_batches, contrastive_loss
 from corepp.train.reconstruct import reconstruct_from_partial, reconstruct_from_samples
 
 
@@ -99,7 +99,6 @@ def test_checkpoint_of_other_config_is_refused(shapes, tmp_path):
 
 
 def test_reconstruction_fits_better_than_the_mean_shape(trained, shapes):
-    from corepp import sdf
     from corepp.train.shapes import cached_samples, training_meshes
 
     result, config = trained

@@ -22,7 +22,6 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-
 from test_viewer import FRAMES, N_TEST, viewer_assets, viewer_data  # noqa: F401  (session fixtures)
 
 pytestmark = pytest.mark.slow

@@ -47,9 +47,9 @@ def test_manifest_ties_the_head_to_its_decoder_and_records_its_error(fitted):
 
 
 def test_head_tracks_the_mesher_on_latents_it_was_not_fitted_on(fitted):
-    from corepp.weights import decoder_clamp_m
     from corepp.meshing import MeshingConfig, QueryCube
     from corepp.volume_head import mesher_volumes_ml
+    from corepp.weights import decoder_clamp_m
 
     _, decoder, manifest, head, _ = fitted
     rng = np.random.default_rng(7)

@@ -61,7 +61,7 @@ class SkinModel:
     eyes: cKDTree | None
 
     @classmethod
-    def for_tuber(cls, mesh: trimesh.Trimesh, cultivar: str, rng: np.random.Generator) -> "SkinModel":
+    def for_tuber(cls, mesh: trimesh.Trimesh, cultivar: str, rng: np.random.Generator) -> SkinModel:
         lo, hi = mesh.bounds
         base = np.array(SKIN_RGB.get(cultivar, SKIN_RGB["Sayaka"])) * rng.uniform(0.92, 1.06)
         base = base * np.exp(rng.normal(0.0, 0.03, 3))
@@ -111,7 +111,7 @@ class TareModel:
     noise: _ValueNoise3D
 
     @classmethod
-    def for_object(cls, mesh: trimesh.Trimesh, rng: np.random.Generator) -> "TareModel":
+    def for_object(cls, mesh: trimesh.Trimesh, rng: np.random.Generator) -> TareModel:
         kind = mesh.metadata.get("kind", "clod")
         if kind == "stone":
             base = rng.uniform(0.35, 0.6) * np.array([1.0, 0.96, 0.88]) * np.exp(rng.normal(0, 0.03, 3))
@@ -137,7 +137,7 @@ class BeltModel:
     cell_fine_m: float = 0.0015
 
     @classmethod
-    def random(cls, rng: np.random.Generator, *, field: bool, extent_m: float = 1.6) -> "BeltModel":
+    def random(cls, rng: np.random.Generator, *, field: bool, extent_m: float = 1.6) -> BeltModel:
         n_c = int(extent_m / 0.02) + 4
         n_f = int(extent_m / 0.0015) + 4
         return cls(

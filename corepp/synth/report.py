@@ -22,10 +22,16 @@ from tqdm import tqdm
 
 from corepp import layout, metrics
 from corepp.errors import CoreppError
-from corepp.synth.shapes import generate_tuber_mesh, stratified_size_normals
 from corepp.synth.real_stats import (
-    ABSOLUTE_TOLERANCE, MAX_VOLUME_MARGIN, MAX_VOLUME_ML, METRICS, QUANTILE_LEVELS, REAL_STATS, RELATIVE_TOLERANCE,
+    ABSOLUTE_TOLERANCE,
+    MAX_VOLUME_MARGIN,
+    MAX_VOLUME_ML,
+    METRICS,
+    QUANTILE_LEVELS,
+    REAL_STATS,
+    RELATIVE_TOLERANCE,
 )
+from corepp.synth.shapes import generate_tuber_mesh, stratified_size_normals
 
 __all__ = ["ShapeStats", "shape_stats", "compare", "dataset_stats", "sample_stats", "format_table", "ReportCell"]
 

@@ -77,7 +77,7 @@ class Recording:
     belt_shift_m: np.ndarray
     belt_depth_m: float
     belt: BeltModel
-    light: "Lighting"
+    light: Lighting
     frame_seeds: list[np.random.SeedSequence]
     belt_cache: tuple[np.ndarray, np.ndarray, float] | None = None
     noise_field: np.ndarray | None = None

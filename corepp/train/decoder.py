@@ -218,7 +218,7 @@ class _ValidationSet:
 
     @classmethod
     def build(cls, tubers: list[Tuber], cache_dir: Path, *, config: DecoderTrainConfig,
-              sample: SdfSampleConfig) -> "_ValidationSet":
+              sample: SdfSampleConfig) -> _ValidationSet:
         """The first ``val_shapes`` val tubers; one larger than the training cube is reported and left out."""
         chosen = tubers[: config.val_shapes] if config.val_shapes else list(tubers)
         meshes = training_meshes(chosen)
