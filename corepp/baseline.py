@@ -3,7 +3,8 @@
 From one frame's filtered partial cloud (the mask and the histogram depth filter already applied by
 :func:`corepp.preprocess.preprocess_frame`, ``.filtered_depth_mm``), fit an oriented bounding box and
 regress the water/mesh volume on its three sides (length ≥ width ≥ depth, mm). The paper reports RMSE
-31.1 ml for this baseline on the 2023 test set (reference-facts §7).
+31.1 ml for this baseline on the 2023 test set (section 2.3.1, "The effect of the latent size on the 3D shape
+completion result").
 
 Box: the paper used Open3D's oriented bounding box, which is the PCA box of the cloud's convex hull
 (``method="open3d"``, the default). ``"minimal"`` is Open3D's minimum-volume box (Jylänki), ``"pca"`` a
@@ -158,7 +159,7 @@ class VolumeRegression:
         """True once coefficients are set."""
         return len(self.coef) == _N_FEATURES[self.features]
 
-    def fit(self, dims_mm: np.ndarray, volume_ml: np.ndarray) -> "VolumeRegression":
+    def fit(self, dims_mm: np.ndarray, volume_ml: np.ndarray) -> VolumeRegression:
         """Least-squares fit with an intercept; returns self.
 
         Args:
@@ -206,7 +207,7 @@ class VolumeRegression:
         }
 
     @classmethod
-    def from_dict(cls, doc: object, *, path: str | Path | None = None) -> "VolumeRegression":
+    def from_dict(cls, doc: object, *, path: str | Path | None = None) -> VolumeRegression:
         """Inverse of :meth:`to_dict`; raises CoreppError (naming ``path``) on anything malformed."""
         if not isinstance(doc, dict):
             raise CoreppError("volume regression file is not a JSON object", path=path)
@@ -247,7 +248,7 @@ class VolumeRegression:
         return path
 
     @classmethod
-    def load(cls, path: str | Path) -> "VolumeRegression":
+    def load(cls, path: str | Path) -> VolumeRegression:
         """Read a model written by :meth:`save`."""
         path = Path(path)
         if not path.is_file():

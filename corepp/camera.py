@@ -46,7 +46,7 @@ class Intrinsics:
         """The 3x3 camera matrix K (row-major numpy array)."""
         return np.array([[self.fx, 0.0, self.cx], [0.0, self.fy, self.cy], [0.0, 0.0, 1.0]])
 
-    def scaled(self, factor: float) -> "Intrinsics":
+    def scaled(self, factor: float) -> Intrinsics:
         """Intrinsics of the same camera after resizing its images by ``factor``."""
         return Intrinsics(
             width=int(round(self.width * factor)),
@@ -59,7 +59,8 @@ class Intrinsics:
         )
 
 
-# The RealSense D405 of the 2023 3DPotatoTwin recordings (reference-facts §1).
+# The Intel RealSense D405 of the 2023 3DPotatoTwin recordings (paper, section 2.1.1 "Imaging system"), as its
+# intrinsics file in the public layout (1_rgbd/0_camera_intrinsics/) gives it.
 D405_1280x720 = Intrinsics(width=1280, height=720, fx=653.763, fy=652.116, cx=643.484, cy=366.065)
 
 

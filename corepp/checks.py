@@ -11,8 +11,9 @@ from __future__ import annotations
 import argparse
 import os
 import tempfile
+from collections.abc import Callable
 from pathlib import Path
-from typing import Callable
+from typing import NoReturn
 
 import numpy as np
 
@@ -45,7 +46,7 @@ class ArgumentParser(argparse.ArgumentParser):
     The stock parser prints the whole usage block first, which buries the one line that matters.
     """
 
-    def error(self, message: str):  # type: ignore[override]
+    def error(self, message: str) -> NoReturn:
         self.exit(2, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
 
 

@@ -21,10 +21,11 @@ from __future__ import annotations
 import math
 import os
 import time
+from collections.abc import Sequence
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field, replace
 from pathlib import Path
-from typing import Literal, Sequence
+from typing import Literal
 
 import numpy as np
 import torch
@@ -34,6 +35,7 @@ from corepp.accel import Dtype, resolve_dtype
 from corepp.baseline import VolumeRegression, partial_cloud_dims_mm
 from corepp.camera import Intrinsics, depth_to_points
 from corepp.checks import ArgumentParser, check_output_dir, implausible_frame
+from corepp.cli_config import add_config_arguments, cli, config_kwargs
 from corepp.decode import Decoded, decode_latents, manifest_cube, manifest_meshing
 from corepp.errors import CoreppError
 from corepp.meshing import MeshingConfig, MeshMode, QueryCube
@@ -85,15 +87,20 @@ class CompleterConfig:
             :attr:`Completion.volume_mesh_ml` holds the mesher's volume beside the head's.
     """
 
-    method: Method = "corepp"
-    meshing: MeshMode | None = None
-    dtype: Dtype = "float32"
+    method: Method = field(default="corepp", metadata=cli(
+        "corepp (CoRe++), core (CoRe), deepsdf (latent optimisation, slow) or linear (box regression)"))
+    meshing: MeshMode | None = field(default=None, metadata=cli(
+        "default star (rays from the centre; adaptive grid fallback where not star-shaped)"))
+    dtype: Dtype = field(default="float32", metadata=cli("auto: bfloat16 only where this machine computes it natively"))
     mesh_resolution: tuple[int, int] | None = None
     reconstruct_iterations: int = 800
     reconstruct_points: int = 8192
     device: str | None = None
-    belt_depth_mm: float | None = None
-    volume: VolumeSource = "mesh"
+    belt_depth_mm: float | None = field(default=None, metadata=cli(
+        "belt depth for belt-relative depth normalisation where the frame shows no belt (default: estimated)"))
+    volume: VolumeSource = field(default="mesh", metadata=cli(
+        "mesh: the mesher's watertight mesh; head: the volume head fitted to the decoder (no mesh unless --out "
+        "is given)"))
     build_mesh: bool | None = None
 
     def __post_init__(self) -> None:
@@ -119,7 +126,7 @@ class CompleterConfig:
         return {"coarse_resolution": int(coarse), "target_resolution": int(target)}
 
     @classmethod
-    def paper(cls, method: Method = "corepp") -> "CompleterConfig":
+    def paper(cls, method: Method = "corepp") -> CompleterConfig:
         """The published pipeline of ``method`` (its paper mesher, float32)."""
         return cls(method=method, meshing=PAPER_MESHING.get(method, "adaptive"), dtype="float32")  # type: ignore[arg-type]
 
@@ -182,7 +189,7 @@ class LoadedFrame:
     load_ms: float = 0.0
 
 
-def load_frame(item: "Frame | tuple[FrameImages, Intrinsics] | LoadedFrame") -> LoadedFrame:
+def load_frame(item: Frame | tuple[FrameImages, Intrinsics] | LoadedFrame) -> LoadedFrame:
     """Read and check one frame's files; a bad file becomes ``error`` (naming it), never an exception."""
     if isinstance(item, LoadedFrame):
         return item
@@ -262,8 +269,11 @@ def preprocess_config_for(config: CompleterConfig, *, encoder_path: str | Path |
     default = PreprocessConfig(variant="core" if config.method == "core" else "corepp")
     if config.method not in ("corepp", "core"):
         return default
-    manifest = weights.read_manifest(encoder_path or weights.default_paths()[f"encoder_{config.method}"])
-    return PreprocessConfig.from_dict(manifest["preprocess"]) if "preprocess" in manifest else default
+    path = encoder_path or weights.default_paths()[f"encoder_{config.method}"]
+    manifest = weights.read_manifest(path)
+    if "preprocess" not in manifest:
+        return default
+    return PreprocessConfig.from_dict(manifest["preprocess"], path=weights.model_paths(path)[1])
 
 
 class Completer:
@@ -308,7 +318,7 @@ class Completer:
         self.decoder, manifest = weights.load_model(decoder_path or paths["decoder"], expect_architecture="deepsdf-decoder")
         self.decoder.to(self.device).eval()
         self.decoder_manifest = manifest
-        self.cube = manifest_cube(manifest)
+        self.cube = manifest_cube(manifest, path=weights.model_paths(decoder_path or paths["decoder"])[1])
         self.clamp_m = decoder_clamp_m(manifest)
         self.meshing = manifest_meshing(manifest, config.mesh_mode, **config.mesh_overrides)  # type: ignore[arg-type]
         if config.volume == "head":
@@ -478,18 +488,10 @@ def cli_main(argv: list[str]) -> int:
     p.add_argument("rgb", nargs="?", type=Path, help="an <id>_rgb_<NNN>.png of a dataset in the public layout")
     p.add_argument("--data", type=Path, help="dataset root (with --tuber)")
     p.add_argument("--tuber", help="complete every frame of this tuber")
-    p.add_argument("--method", choices=METHODS, default="corepp")
-    p.add_argument("--meshing", choices=["hull", "mcubes", "adaptive", "star"], default=None,
-                   help="default star (rays from the centre; adaptive grid fallback where not star-shaped)")
-    p.add_argument("--dtype", choices=["float32", "bfloat16", "auto"], default="float32",
-                   help="auto: bfloat16 only where this machine computes it natively")
-    p.add_argument("--volume", choices=VOLUME_SOURCES, default="mesh",
-                   help="mesh: the mesher's watertight mesh; head: the volume head fitted to the decoder (no mesh "
-                        "unless --out is given)")
+    names = add_config_arguments(p, CompleterConfig, only=("method", "meshing", "dtype", "volume"))
     p.add_argument("--out", type=Path, default=None,
                    help="folder for the meshes (PLY; default: the current folder, or no meshes with --volume head)")
-    p.add_argument("--belt-depth-mm", type=float, default=None,
-                   help="belt depth for belt-relative depth normalisation where the frame shows no belt (default: estimated)")
+    names += add_config_arguments(p, CompleterConfig, only=("belt_depth_mm",))
     a = p.parse_args(argv)
     # Inputs and the output folder are checked before the models load, so a bad --out costs no computation.
     frames = _frames_for_cli(a, data)
@@ -498,8 +500,8 @@ def cli_main(argv: list[str]) -> int:
     if write_meshes:
         check_output_dir(a.out)
     volume = "mesh" if a.method == "linear" else a.volume
-    completer = Completer(CompleterConfig(method=a.method, meshing=a.meshing, dtype=a.dtype, belt_depth_mm=a.belt_depth_mm,
-                                          volume=volume, build_mesh=write_meshes))
+    given = {**config_kwargs(a, names), "volume": volume, "build_mesh": write_meshes}
+    completer = Completer(CompleterConfig(**given))
     if write_meshes:
         a.out.mkdir(parents=True, exist_ok=True)
     failed = 0

@@ -14,8 +14,10 @@ The query cube and the mesher come from the decoder's manifest (:func:`manifest_
 from __future__ import annotations
 
 import time
+from collections.abc import Mapping
 from dataclasses import dataclass
-from typing import Any, Literal, Mapping
+from pathlib import Path
+from typing import Any, Literal
 
 import numpy as np
 import torch
@@ -65,9 +67,12 @@ class Decoded:
         return {"decoder": self.decoder_ms, "meshing": self.meshing_ms, "volume": self.volume_ms}
 
 
-def manifest_cube(manifest: Mapping[str, Any]) -> QueryCube:
-    """The query cube a decoder was trained in (its manifest's ``query_cube``; the published cube if absent)."""
-    return QueryCube.from_dict(manifest["query_cube"]) if "query_cube" in manifest else QueryCube()
+def manifest_cube(manifest: Mapping[str, Any], *, path: str | Path | None = None) -> QueryCube:
+    """The query cube a decoder was trained in (its manifest's ``query_cube``; the published cube if absent).
+
+    ``path`` (the manifest file) is named in the error of a malformed cube.
+    """
+    return QueryCube.from_dict(manifest["query_cube"], path=path) if "query_cube" in manifest else QueryCube()
 
 
 def manifest_meshing(manifest: Mapping[str, Any], mode: MeshMode, **overrides: Any) -> MeshingConfig:

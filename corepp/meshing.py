@@ -2,12 +2,13 @@
 
 Three meshers share one interface, :func:`mesh_sdf`:
 
-- ``"hull"`` — the published CoRe++ mesher (reference-facts §5): query a 20³ grid over the query cube, keep
+- ``"hull"`` — the published CoRe++ mesher (paper, section 2.2.2, its postprocessing paragraph): query a 20³ grid
+  over the query cube, keep
   the points with sdf ≤ 0, take their convex hull, apply one Loop subdivision, drop degenerate/duplicate
   faces and, when the result is not watertight, voxel-downsample the inside points (1 cm, 2 cm, …) and
   retry. It is kept for faithful comparisons: it cannot represent concavities, and because every inside
-  grid point lies up to one grid step *inside* the surface it shrinks volumes (≈ −34 % on a 141 ml
-  ellipsoid with the 8 mm grid).
+  grid point lies up to one grid step *inside* the surface it shrinks volumes (≈ −28 % on a 141 ml
+  ellipsoid with the 8 mm grid, measured by tests/test_meshing.py).
 - ``"mcubes"`` — CoRe's mesher: marching cubes (level 0) on the same grid. The grid is padded with a
   positive border so that a surface cut by the cube still closes (watertight).
 - ``"adaptive"`` — ours: a coarse grid everywhere, then only the cells near the zero level set are split
@@ -36,12 +37,11 @@ distances in metres, negative inside. Meshes come out in the same metric frame.
 from __future__ import annotations
 
 import functools
-import json
 import math
 import time
 from collections.abc import Callable, Sequence
-from dataclasses import asdict, dataclass, field, replace
-from typing import Literal
+from dataclasses import dataclass, field, replace
+from typing import Any, Literal
 
 import numpy as np
 import trimesh
@@ -52,6 +52,7 @@ from scipy.sparse.csgraph import connected_components
 from scipy.special import sph_harm_y
 from skimage.measure import marching_cubes
 
+from corepp.config_io import DictConfig
 from corepp.errors import CoreppError
 from corepp.metrics import MeshLike, as_vertices_faces, is_watertight, open_edge_count
 
@@ -67,7 +68,6 @@ __all__ = [
     "BatchSdfFn",
     "MESH_MODES",
     "MeshMode",
-    "config_to_dict",
 ]
 
 #: Nx3 float32 points (metres) -> N signed distances (metres, negative inside).
@@ -78,8 +78,9 @@ MeshMode = Literal["hull", "mcubes", "adaptive", "star"]
 
 
 @dataclass(frozen=True)
-class QueryCube:
-    """The axis-aligned cube in which an SDF is queried (metres).
+class QueryCube(DictConfig):
+    """The axis-aligned cube in which an SDF is queried (metres); stored in the decoder's manifest
+    (``to_dict``/``from_dict``: :mod:`corepp.config_io`).
 
     The default (centred at the origin, ±77 mm) is the published one. The cube must be derived from the
     *training* shapes (:meth:`from_meshes`) and stored with the model — deriving it from the test ground
@@ -109,7 +110,7 @@ class QueryCube:
         *,
         margin: float = 0.05,
         centre_m: tuple[float, float, float] = (0.0, 0.0, 0.0),
-    ) -> "QueryCube":
+    ) -> QueryCube:
         """The smallest cube around ``centre_m`` that holds every training mesh, enlarged by ``margin``.
 
         Args:
@@ -129,22 +130,11 @@ class QueryCube:
             half = max(half, float(np.abs(v - centre).max()))
         return cls(centre_m=tuple(centre.tolist()), half_extent_m=half * (1.0 + margin))
 
-    def to_dict(self) -> dict[str, object]:
-        """JSON-serialisable form (stored beside the model weights)."""
-        return {"centre_m": list(self.centre_m), "half_extent_m": self.half_extent_m}
-
-    @classmethod
-    def from_dict(cls, doc: dict[str, object]) -> "QueryCube":
-        """Inverse of :meth:`to_dict`."""
-        try:
-            return cls(centre_m=tuple(float(c) for c in doc["centre_m"]), half_extent_m=float(doc["half_extent_m"]))
-        except (KeyError, TypeError, ValueError) as err:
-            raise CoreppError(f"not a query cube description: {json.dumps(doc, default=str)[:200]}") from err
 
 
 @dataclass(frozen=True)
-class MeshingConfig:
-    """How to turn an SDF into a mesh.
+class MeshingConfig(DictConfig):
+    """How to turn an SDF into a mesh (``to_dict`` for manifests and result tables: :mod:`corepp.config_io`).
 
     Measured on 40 random ellipsoids (±77 mm cube; volume error mean / worst, median queries): ``hull`` 20³
     −28 % / −50 %, 8,000; ``mcubes`` 20³ −3.5 % / −8 %, 8,000; ``adaptive`` 16→64 −0.3 % / 0.5 %, ≈29k
@@ -265,8 +255,8 @@ class MeshingConfig:
 
     @classmethod
     def for_learned_sdf(
-        cls, mode: MeshMode, *, clamp_m: float | None, **overrides: object
-    ) -> "MeshingConfig":
+        cls, mode: MeshMode, *, clamp_m: float | None, **overrides: Any
+    ) -> MeshingConfig:
         """The mesher for a decoder trained with its loss clamped at ``±clamp_m`` (None: treat as a true SDF).
 
         ``adaptive`` (and ``star``, for its grid fallback) cap the band at half the clamp, with one ring of
@@ -274,9 +264,8 @@ class MeshingConfig:
         (e.g. ``coarse_resolution=8, target_resolution=32``).
         """
         if mode not in ("adaptive", "star") or clamp_m is None:
-            return cls(mode=mode, **overrides)  # type: ignore[arg-type]
-        return cls(mode=mode, max_band_m=0.5 * float(clamp_m), dilate_cells=1,  # type: ignore[arg-type]
-                   sdf_clamp_m=float(clamp_m), **overrides)
+            return cls(mode=mode, **overrides)
+        return cls(mode=mode, max_band_m=0.5 * float(clamp_m), dilate_cells=1, sdf_clamp_m=float(clamp_m), **overrides)
 
     @property
     def levels(self) -> int:
@@ -313,7 +302,7 @@ class MeshResult:
     dense_queries: int = 0
     n_components: int = 0
     notes: list[str] = field(default_factory=list, repr=False)
-    star: "StarReport | None" = None
+    star: StarReport | None = None
 
     @property
     def ok(self) -> bool:
@@ -618,7 +607,7 @@ LEBEDEV_DIRECTIONS: dict[int, int] = {
 BatchSdfFn = Callable[[np.ndarray, np.ndarray], np.ndarray]
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def _lebedev(order: int) -> tuple[np.ndarray, np.ndarray]:
     """Unit directions (N, 3) and weights (N,) summing to 4π of the Lebedev rule of ``order``: exact for
     polynomials of degree ≤ ``order`` on the sphere."""
@@ -639,7 +628,7 @@ def _real_sh(dirs: np.ndarray, degree: int) -> np.ndarray:
     return np.stack(cols, axis=1)
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def _hyperinterpolation(order: int, targets_key: tuple[str, int]) -> np.ndarray:
     """The linear map from values at the Lebedev nodes of ``order`` to values at other directions, through
     the spherical-harmonic expansion of degree ⌊order/2⌋ that the rule integrates exactly (hyperinterpolation:
@@ -651,7 +640,7 @@ def _hyperinterpolation(order: int, targets_key: tuple[str, int]) -> np.ndarray:
     return _real_sh(targets, degree) @ (_real_sh(nodes, degree).T * weights[None, :])
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def _icosphere(subdivisions: int) -> tuple[np.ndarray, np.ndarray]:
     """Unit vertices and outward faces of the icosphere with ``subdivisions`` (10·4^s + 2 vertices)."""
     ico = trimesh.creation.icosphere(subdivisions=subdivisions)
@@ -686,7 +675,7 @@ class _Rays:
     min_separation_m: float
 
     @classmethod
-    def start(cls, r: np.ndarray, f: np.ndarray, *, min_separation_m: float) -> "_Rays":
+    def start(cls, r: np.ndarray, f: np.ndarray, *, min_separation_m: float) -> _Rays:
         nan = np.full_like(r, np.nan)
         rays = cls(r=r, f=f, lo=nan.copy(), hi=nan.copy(), s=nan.copy(), min_separation_m=min_separation_m)
         rays._bracket(r, f)
@@ -894,7 +883,7 @@ def _star_finish(
     result: MeshResult,
     radii: np.ndarray,
     report: StarReport,
-    shape_sdf: Callable[[], "_CountingSdf"],
+    shape_sdf: Callable[[], _CountingSdf],
     cube: QueryCube,
     config: MeshingConfig,
 ) -> None:
@@ -1056,7 +1045,7 @@ def mesh_sdf_batch(
             if i in sdf.failed:
                 raise _Failed(sdf.failed[i])
             if config.mode == "star":
-                _star_finish(result, radii[i], reports[i], lambda i=i: sdf.for_shape(i), cube, config)
+                _star_finish(result, radii[i], reports[i], functools.partial(sdf.for_shape, i), cube, config)
             else:
                 _MESHERS[config.mode](sdf.for_shape(i), cube, config, result)
             if i in sdf.failed:  # NaN in a fallback's queries
@@ -1071,10 +1060,3 @@ def mesh_sdf_batch(
         result.n_queries = int(sdf.n_queries[i])
         result.seconds = seconds
     return results
-
-
-def config_to_dict(config: MeshingConfig) -> dict[str, object]:
-    """JSON-serialisable form of a :class:`MeshingConfig` (for manifests and result tables)."""
-    doc = asdict(config)
-    doc["hull_voxel_sizes_m"] = list(config.hull_voxel_sizes_m)
-    return doc

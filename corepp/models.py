@@ -1,6 +1,7 @@
 """The networks of CoRe++: two image encoders (CoRe++ and CoRe) and the DeepSDF decoder.
 
-Shapes and counts follow the paper (reference-facts §3): the CoRe++ encoder at latent size 32 has exactly
+Shapes and counts follow the paper's encoder table (section 2.2.1, "Encoder and decoder architecture"): the
+CoRe++ encoder at latent size 32 has exactly
 6,423,632 trainable parameters; the decoder about 1.84 M. Two deliberate departures from the reference code:
 
 - The decoder works in metres on both ends (``xyz_m`` in, signed distance in metres out) but scales
@@ -22,7 +23,7 @@ The library never calls ``torch.set_num_threads``; that is the caller's choice.
 from __future__ import annotations
 
 import time
-from typing import Literal
+from typing import Literal, cast
 
 import numpy as np
 import torch
@@ -111,7 +112,8 @@ class _ConvEncoder(nn.Module):
         for module in self.features.modules():
             if isinstance(module, nn.Conv2d):
                 nn.init.kaiming_normal_(module.weight, a=0.2, mode="fan_in", nonlinearity="leaky_relu")
-                nn.init.zeros_(module.bias)
+                if module.bias is not None:
+                    nn.init.zeros_(module.bias)
         with torch.no_grad():
             self.head.weight.mul_(0.25)
             self.head.bias.zero_()
@@ -140,9 +142,10 @@ class _ConvEncoder(nn.Module):
         # it commutes with the max of a pool bit for bit; applied after the stride-2 pool it touches a
         # quarter of the values (CoRe++'s activation was 20 % of its encoder time in float32).
         x = images
-        for conv, second, third in self.features:  # type: ignore[misc]
+        for block in self.features:
+            conv, second, third = tuple(cast(nn.Sequential, block))
             pool, act = (second, third) if isinstance(second, nn.MaxPool2d) else (third, second)
-            x = torch.nn.functional.leaky_relu(pool(conv(x)), act.negative_slope, inplace=True)
+            x = torch.nn.functional.leaky_relu(pool(conv(x)), cast(nn.LeakyReLU, act).negative_slope, inplace=True)
         return self.head(torch.flatten(x, 1))
 
 
@@ -478,7 +481,9 @@ def decoder_batch_sdf(
         pts = torch.from_numpy(np.ascontiguousarray(points_m, dtype=np.float32)).to(device)
         with torch.inference_mode():
             for s in range(0, len(pts), batch):
-                out[s : s + batch] = decoder.sdf(z_all[idx[s : s + batch]], pts[s : s + batch], dtype=resolved).cpu().numpy()
+                out[s : s + batch] = (
+                    decoder.sdf(z_all[idx[s : s + batch]], pts[s : s + batch], dtype=resolved).cpu().numpy()
+                )
         if timer is not None:
             timer["decoder"] = timer.get("decoder", 0.0) + (time.perf_counter() - t) * 1000
         return out

@@ -1,7 +1,8 @@
 """One frame → the encoder's 4x304x304 input tensor. The ONE preprocessing used by training, evaluation,
 the CLI and the viewer.
 
-CoRe++ (``variant="corepp"``, reference-facts §2), in this order:
+CoRe++ (``variant="corepp"``; paper, section 2.2.2 "Data input, preprocessing, augmentation, and
+postprocessing"), in this order:
 
 1. **Depth filter** (:func:`filter_depth`) on the depth under the mask: drop background and flying pixels
    that the mask lets through (histogram window, then histogram bins holding >= 5 % of the pixels).
@@ -35,12 +36,13 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
-from dataclasses import asdict, dataclass, field, fields
-from typing import Any, Literal
+from dataclasses import dataclass, field
+from typing import ClassVar, Literal
 
 import cv2
 import numpy as np
 
+from corepp.config_io import Added, DictConfig, Migration
 from corepp.errors import CoreppError
 
 __all__ = [
@@ -58,8 +60,9 @@ BORDER_WARNING = "tuber touches the image border: partly out of view"
 
 
 @dataclass(frozen=True)
-class PreprocessConfig:
-    """Preprocessing settings; stored in every encoder's weights manifest (``to_dict``/``from_dict``).
+class PreprocessConfig(DictConfig):
+    """Preprocessing settings; stored in every encoder's weights manifest (``to_dict``/``from_dict``, strict:
+    :mod:`corepp.config_io`).
 
     Attributes:
         variant: ``"corepp"`` (CoRe++) or ``"core"`` (CoRe); see the module docstring.
@@ -80,8 +83,14 @@ class PreprocessConfig:
             in pixels is the only size cue left, and it shrinks by a quarter when the camera is 0.12 m higher
             (2025); measured, an encoder trained on both heights without it over-predicted 2023 tubers by
             +38 ml and under-predicted 2025 ones by -56 ml. Manifests written before this setting existed
-            read as None.
+            read as None (the migration in ``MIGRATIONS``).
     """
+
+    WHAT: ClassVar[str] = "preprocessing"
+    MIGRATIONS: ClassVar[tuple[Migration, ...]] = (
+        Added("reference_depth_mm", None, why="encoders trained before metric resampling existed saw the crop at "
+              "the camera's own pixels (the paper's preprocessing)"),
+    )
 
     variant: Literal["corepp", "core"] = "corepp"
     depth_min_mm: float = 230.0
@@ -112,19 +121,6 @@ class PreprocessConfig:
             raise CoreppError(f"filter_min_share must be in [0, 1), got {self.filter_min_share}")
         if self.reference_depth_mm is not None and not 50.0 <= self.reference_depth_mm <= 5000.0:
             raise CoreppError(f"reference_depth_mm must be in 50..5000 mm (or None), got {self.reference_depth_mm}")
-
-    def to_dict(self) -> dict[str, Any]:
-        """Plain JSON-able dict of all settings."""
-        return asdict(self)
-
-    @classmethod
-    def from_dict(cls, data: dict[str, Any]) -> PreprocessConfig:
-        """Inverse of :meth:`to_dict`; unknown keys are an error (a manifest from another version)."""
-        known = {f.name for f in fields(cls)}
-        unknown = sorted(set(data) - known)
-        if unknown:
-            raise CoreppError(f"unknown preprocessing settings {unknown}")
-        return cls(**{"reference_depth_mm": None, **data})  # older manifests: no metric resampling
 
 
 @dataclass
@@ -193,7 +189,7 @@ def _filter_values(z: np.ndarray, config: PreprocessConfig) -> tuple[float, floa
 def filter_depth(
     depth_mm: np.ndarray, mask: np.ndarray, *, config: PreprocessConfig = PreprocessConfig()
 ) -> np.ndarray:
-    """The CoRe++ histogram depth filter (reference-facts §2 step 1), on the whole frame.
+    """The CoRe++ histogram depth filter (step 1 of the module docstring; paper, section 2.2.2), on the whole frame.
 
     Of the valid depths z under the mask: if ``max − min > filter_window_mm``, take the 10-bin histogram's
     peak bin and slide a ``filter_window_mm`` window in ``filter_step_mm`` steps over every position that
@@ -334,7 +330,9 @@ def preprocess_frame(
     belt: float | None = None
     check_belt_depth_mm(belt_depth_mm)
     if config.variant == "corepp":
-        filt = filter_depth(d_c, m_c, config=config) if config.depth_filter else np.where(m_c, d_c, 0).astype(np.float32)
+        filt = (
+            filter_depth(d_c, m_c, config=config) if config.depth_filter else np.where(m_c, d_c, 0).astype(np.float32)
+        )
         valid = filt > 0
         if config.normalisation == "belt":
             belt = belt_depth_mm if belt_depth_mm is not None else estimate_belt_depth_mm(depth_raw, m)
@@ -346,7 +344,7 @@ def preprocess_frame(
                 hi = belt + (config.depth_max_mm - config.belt_ref_mm)
         else:
             lo, hi = config.depth_min_mm, config.depth_max_mm
-        depth_ch = np.where(valid, (filt - lo) / (hi - lo), 0).astype(np.float32)
+        depth_ch: np.ndarray = np.where(valid, (filt - lo) / (hi - lo), 0).astype(np.float32)
         zv = filt[valid]
         if zv.size and (zv.min() < lo or zv.max() > hi):
             warnings.append(
@@ -360,7 +358,7 @@ def preprocess_frame(
         lo, hi = 0.0, 1000.0
         kept_mm = np.where(valid, d_c, 0)
 
-    rgb_c = np.where(valid[..., None], rgb[r0:r1, c0:c1], 0).astype(np.uint8)
+    rgb_c: np.ndarray = np.where(valid[..., None], rgb[r0:r1, c0:c1], 0).astype(np.uint8)
     ch, cw = valid.shape
     scale = 1.0
     size = config.size_px

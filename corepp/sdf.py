@@ -24,14 +24,16 @@ import os
 import zipfile
 import zlib
 from collections.abc import Sequence
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import trimesh
 from tqdm import tqdm
 
 from corepp.canonical import surface_centroid_m
+from corepp.config_io import DictConfig
 from corepp.errors import CoreppError
 
 __all__ = [
@@ -50,7 +52,7 @@ CACHE_FORMAT = 2  # 2: samples in the given (canonical) frame, no centroid offse
 
 
 @dataclass(frozen=True)
-class SdfSampleConfig:
+class SdfSampleConfig(DictConfig):
     """How many SDF samples to draw per shape, and where.
 
     Attributes:
@@ -82,14 +84,10 @@ class SdfSampleConfig:
         if self.n_rays < 1 or self.n_rays % 2 == 0:
             raise CoreppError(f"n_rays must be a positive odd number, got {self.n_rays}")
 
-    def to_dict(self) -> dict:
-        d = asdict(self)
-        d["sigmas_m"] = list(self.sigmas_m)
-        return d
 
 
 @dataclass(frozen=True)
-class AugmentConfig:
+class AugmentConfig(DictConfig):
     """Shape augmentation of the decoder's training shapes (paper: 10 copies per tuber).
 
     The paper's ranges (per-axis scale U(0.5, 2), rotation about z U(±30°), shear of x by y and z
@@ -116,10 +114,6 @@ class AugmentConfig:
     max_half_extent_m: float = 0.07
     max_tries: int = 20
 
-    def to_dict(self) -> dict:
-        d = asdict(self)
-        d["scale_range"] = list(self.scale_range)
-        return d
 
 
 @dataclass
@@ -315,12 +309,9 @@ def _safe_name(name: str) -> str:
 def _save_npz(path: Path, samples: SdfSamples, **extra: object) -> None:
     tmp = path.with_name(path.name + ".tmp")
     with tmp.open("wb") as fh:
-        np.savez(
-            fh,
-            points_m=samples.points_m,
-            sdf_m=samples.sdf_m,
-            **{k: np.asarray(v) for k, v in extra.items()},
-        )
+        arrays: dict[str, Any] = {"points_m": samples.points_m, "sdf_m": samples.sdf_m,
+                                  **{k: np.asarray(v) for k, v in extra.items()}}
+        np.savez(fh, **arrays)
     os.replace(tmp, path)
 
 
@@ -346,10 +337,10 @@ def build_sample_cache(
 
     Copy 0 is the shape itself; copies 1..``augment_copies`` are :func:`augment_mesh` variants. Files
     go to ``cache_dir/<cache_key>/<name>__<copy:02d>.npz`` (unsafe characters of the name become ``_``);
-    the key hashes ``config``, ``augment`` and ``seed`` (see :func:`cache_key`), and each file records a digest of its source mesh, so a file is
-    reused only when everything that made it is unchanged (else it is rebuilt). Each (name, copy) has
-    its own random stream derived from (seed, name, copy): the output does not depend on the order of
-    ``meshes`` or on which files already existed. Files are written atomically.
+    the key hashes ``config``, ``augment`` and ``seed`` (see :func:`cache_key`), and each file records a digest
+    of its source mesh, so a file is reused only when everything that made it is unchanged (else it is rebuilt).
+    Each (name, copy) has its own random stream derived from (seed, name, copy): the output does not depend on
+    the order of ``meshes`` or on which files already existed. Files are written atomically.
 
     Args:
         meshes: ``(name, mesh)`` pairs; names must be unique.

@@ -20,9 +20,10 @@ sha256: loading it for another decoder is a :class:`~corepp.errors.CoreppError` 
 from __future__ import annotations
 
 import time
-from dataclasses import asdict, dataclass
+from collections.abc import Mapping
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Mapping
+from typing import Any
 
 import numpy as np
 import torch
@@ -32,9 +33,9 @@ from tqdm import tqdm
 from corepp import weights
 from corepp.accel import Dtype
 from corepp.checks import ArgumentParser, check_output_file, positive_int
+from corepp.config_io import DictConfig
 from corepp.decode import decode_latents, manifest_cube, manifest_meshing
 from corepp.errors import CoreppError
-from corepp.meshing import config_to_dict
 
 __all__ = ["VolumeHeadConfig", "VolumeHead", "fit_volume_head", "save_volume_head", "load_volume_head",
            "mesher_volumes_ml", "KIND"]
@@ -43,7 +44,7 @@ KIND = "volume-head"
 
 
 @dataclass(frozen=True)
-class VolumeHeadConfig:
+class VolumeHeadConfig(DictConfig):
     """How to fit a head (defaults are the shipped ones).
 
     Attributes:
@@ -72,12 +73,6 @@ class VolumeHeadConfig:
     mesh_batch: int = 64
     seed: int = 0
 
-    def to_dict(self) -> dict[str, Any]:
-        doc = asdict(self)
-        doc["perturb_scales"] = list(self.perturb_scales)
-        doc["interpolate_range"] = list(self.interpolate_range)
-        return doc
-
 
 class VolumeHead(nn.Module):
     """Latent -> volume (ml): standardise, MLP (SiLU), log volume out.
@@ -86,6 +81,12 @@ class VolumeHead(nn.Module):
         latent_size: L of the decoder's latents.
         hidden: Hidden width.
     """
+
+    # Buffers (saved with the weights), declared so that they type as tensors.
+    z_mean: torch.Tensor
+    z_std: torch.Tensor
+    log_v_mean: torch.Tensor
+    log_v_std: torch.Tensor
 
     def __init__(self, latent_size: int, hidden: int = 128) -> None:
         super().__init__()
@@ -218,7 +219,7 @@ def fit_volume_head(decoder, decoder_manifest: Mapping[str, Any], train_latents:
         "hidden": head.hidden,
         "decoder_sha256": str(decoder_manifest["sha256"]),
         "decoder_file": str(decoder_manifest.get("file", "")),
-        "targets": {"mesher": config_to_dict(meshing), "volume": "signed tetrahedra of the star mesh",
+        "targets": {"mesher": meshing.to_dict(), "volume": "signed tetrahedra of the star mesh",
                     "dtype": dtype, "n_train_latents": int(len(train)), "n_meshed": int(len(keep)),
                     "n_failed": int((~keep).sum()), "mesh_seconds": round(mesh_s, 1)},
         "volume_range_ml": [float(v.min()), float(v.max())],
@@ -257,7 +258,9 @@ def load_volume_head(path: str | Path, *, decoder_manifest: Mapping[str, Any] | 
     try:
         head.load_state_dict(tensors, strict=True)
     except RuntimeError as err:
-        raise CoreppError(f"volume head tensors do not fit its manifest ({str(err).splitlines()[0]})", path=json_path) from err
+        raise CoreppError(
+            f"volume head tensors do not fit its manifest ({str(err).splitlines()[0]})", path=json_path
+        ) from err
     head.eval()
     return head, manifest
 

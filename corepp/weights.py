@@ -20,9 +20,10 @@ from __future__ import annotations
 import hashlib
 import json
 import os
+from collections.abc import Mapping
 from importlib import resources
 from pathlib import Path
-from typing import Any, Mapping
+from typing import TYPE_CHECKING, Any, Literal, overload
 
 import numpy as np
 import torch
@@ -32,6 +33,9 @@ from torch import nn
 
 from corepp import models
 from corepp.errors import CoreppError
+
+if TYPE_CHECKING:  # for the return types of load_model only; corepp.models is imported when a model is built
+    from corepp.models import CoReEncoder, CoReppEncoder, DeepSDFDecoder
 
 __all__ = [
     "ARCHITECTURES",
@@ -163,7 +167,7 @@ def save_model(module: nn.Module, path: str | Path, *, manifest: Mapping[str, An
         {
             "architecture": arch,
             "latent_size": int(module.latent_size),  # type: ignore[arg-type]
-            "model_kwargs": dict(module.model_kwargs),  # type: ignore[attr-defined]
+            "model_kwargs": dict(module.model_kwargs),  # type: ignore[arg-type]
         }
     )
     return _write(dict(module.state_dict()), path, meta, half=half)
@@ -259,6 +263,22 @@ def _build(manifest: Mapping[str, Any], path: Path) -> nn.Module:
         raise CoreppError(f"model_kwargs {kwargs} do not fit {arch} ({err})", path=path) from err
 
 
+@overload
+def load_model(path: str | Path, *, expect_architecture: Literal["deepsdf-decoder"],
+               expect_latent_size: int | None = None, device: str | torch.device = "cpu",
+               ) -> tuple[DeepSDFDecoder, dict[str, Any]]: ...
+@overload
+def load_model(path: str | Path, *, expect_architecture: Literal["corepp-encoder"],
+               expect_latent_size: int | None = None, device: str | torch.device = "cpu",
+               ) -> tuple[CoReppEncoder, dict[str, Any]]: ...
+@overload
+def load_model(path: str | Path, *, expect_architecture: Literal["core-encoder"],
+               expect_latent_size: int | None = None, device: str | torch.device = "cpu",
+               ) -> tuple[CoReEncoder, dict[str, Any]]: ...
+@overload
+def load_model(path: str | Path, *, expect_architecture: str | None = None,
+               expect_latent_size: int | None = None, device: str | torch.device = "cpu",
+               ) -> tuple[nn.Module, dict[str, Any]]: ...
 def load_model(
     path: str | Path,
     *,
@@ -303,7 +323,11 @@ def load_model(
 
 
 def save_tensors(
-    path: str | Path, tensors: Mapping[str, torch.Tensor | np.ndarray], manifest: Mapping[str, Any], *, half: bool = False
+    path: str | Path,
+    tensors: Mapping[str, torch.Tensor | np.ndarray],
+    manifest: Mapping[str, Any],
+    *,
+    half: bool = False,
 ) -> Path:
     """Save named tensors (e.g. the trained latents) with a manifest, like :func:`save_model`.
 

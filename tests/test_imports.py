@@ -155,8 +155,13 @@ def imported_names(package_dir: Path) -> set[tuple[str, str]]:
                 out |= {(str(path), alias.name) for alias in node.names}
             elif isinstance(node, ast.ImportFrom) and node.level == 0 and node.module:
                 out.add((str(path), node.module))
-            elif (isinstance(node, ast.Call) and getattr(node.func, "attr", getattr(node.func, "id", "")) == "import_module"
-                  and node.args and isinstance(node.args[0], ast.Constant) and isinstance(node.args[0].value, str)):
+            elif (
+                isinstance(node, ast.Call)
+                and getattr(node.func, "attr", getattr(node.func, "id", "")) == "import_module"
+                and node.args
+                and isinstance(node.args[0], ast.Constant)
+                and isinstance(node.args[0].value, str)
+            ):
                 out.add((str(path), node.args[0].value))
     return out
 
@@ -192,7 +197,9 @@ def test_records_sit_below_the_data_layer_and_training_below_nothing_it_feeds():
 
 def test_corepp_imports_at_module_level_only():
     lazy = function_level_imports(ROOT / "corepp")
-    assert not lazy, "imports inside functions (move them to the top, or allow-list an optional extra):\n" + "\n".join(lazy)
+    assert not lazy, "imports inside functions (move them to the top, or allow-list an optional extra):\n" + "\n".join(
+        lazy
+    )
 
 
 def test_the_library_never_imports_the_viewer():

@@ -7,13 +7,13 @@ import pytest
 import trimesh
 
 from corepp.errors import CoreppError
-from corepp.meshing import MeshingConfig, QueryCube, config_to_dict, grid_points_m, mesh_sdf, mesh_sdf_batch
+from corepp.meshing import MeshingConfig, QueryCube, grid_points_m, mesh_sdf, mesh_sdf_batch
 from corepp.metrics import is_watertight, mesh_volume_ml
 
 # --- analytic shapes (metres; every SDF below is 1-Lipschitz with the exact zero set) -------------------
 
 ELLIPSOID_AXES_M = np.array([0.050, 0.030, 0.0225])
-ELLIPSOID_ML = 4 / 3 * np.pi * ELLIPSOID_AXES_M.prod() * 1e6  # 141.37 ml, the reference-facts §5 shape
+ELLIPSOID_ML = 4 / 3 * np.pi * ELLIPSOID_AXES_M.prod() * 1e6  # 141.37 ml
 
 
 def ellipsoid(p: np.ndarray) -> np.ndarray:
@@ -104,10 +104,10 @@ def test_config_validation():
     with pytest.raises(CoreppError, match="mode"):
         MeshingConfig(mode="poisson")  # type: ignore[arg-type]
     assert MeshingConfig(target_resolution=128).levels == 3
-    assert config_to_dict(MeshingConfig())["mode"] == "adaptive"
+    assert MeshingConfig().to_dict()["mode"] == "adaptive"
 
 
-# --- the reference-facts §5 observation on the 141 ml ellipsoid -------------------------------------------
+# --- the hull mesher shrinks a 141 ml ellipsoid (corepp.meshing's docstring) ------------------------------
 
 
 def test_ellipsoid_hull_shrinks_and_interpolating_meshers_do_not():
@@ -116,7 +116,7 @@ def test_ellipsoid_hull_shrinks_and_interpolating_meshers_do_not():
         assert res.ok and res.watertight and is_watertight(res.mesh), mode
         assert res.seconds > 0
     vol = {m: mesh_volume_ml(r.mesh) for m, r in results.items()}
-    assert -0.40 < rel_err(vol["hull"], ELLIPSOID_ML) < -0.20  # measured −28 % (reference-facts: −34 %)
+    assert -0.40 < rel_err(vol["hull"], ELLIPSOID_ML) < -0.20  # measured −28 %
     assert abs(rel_err(vol["mcubes"], ELLIPSOID_ML)) < 0.06  # measured −4.4 %
     assert abs(rel_err(vol["adaptive"], ELLIPSOID_ML)) < 0.01  # measured −0.4 %
     # Independent volume: trimesh agrees.
@@ -305,7 +305,9 @@ def test_star_is_exact_on_the_ellipsoid_with_a_tenth_of_the_grid_queries():
         # The mesh encloses exactly the Lebedev quadrature volume that is reported.
         assert mesh_volume_ml(res.mesh) == pytest.approx(res.star.volume_quadrature_ml, rel=1e-9)
     adaptive = mesh_sdf(clamped(ellipsoid), config=MeshingConfig.for_learned_sdf("adaptive", clamp_m=0.01))
-    assert abs(rel_err(mesh_volume_ml(res.mesh), ELLIPSOID_ML)) < abs(rel_err(mesh_volume_ml(adaptive.mesh), ELLIPSOID_ML))
+    assert abs(rel_err(mesh_volume_ml(res.mesh), ELLIPSOID_ML)) < abs(
+        rel_err(mesh_volume_ml(adaptive.mesh), ELLIPSOID_ML)
+    )
 
 
 def test_star_rotated_off_centre_ellipsoid():
@@ -313,7 +315,9 @@ def test_star_rotated_off_centre_ellipsoid():
     shift = np.array([0.006, -0.004, 0.003])
 
     def fn(p):
-        return ELLIPSOID_AXES_M.min() * (np.linalg.norm(((p.astype(np.float64) - shift) @ rot) / ELLIPSOID_AXES_M, axis=1) - 1)
+        return ELLIPSOID_AXES_M.min() * (
+            np.linalg.norm(((p.astype(np.float64) - shift) @ rot) / ELLIPSOID_AXES_M, axis=1) - 1
+        )
 
     res = mesh_sdf(clamped(fn), config=STAR)
     assert res.ok and res.star.star_shaped
@@ -404,4 +408,4 @@ def test_star_config_validation_and_learned_sdf_defaults():
     with pytest.raises(CoreppError, match="star_fallback"):
         MeshingConfig(mode="star", star_fallback="hull")  # type: ignore[arg-type]
     assert STAR.sdf_clamp_m == 0.01 and STAR.max_band_m == 0.005 and STAR.dilate_cells == 1
-    assert config_to_dict(STAR)["mode"] == "star"
+    assert STAR.to_dict()["mode"] == "star"

@@ -22,10 +22,16 @@ from tqdm import tqdm
 
 from corepp import layout, metrics
 from corepp.errors import CoreppError
-from corepp.synth.shapes import generate_tuber_mesh, stratified_size_normals
 from corepp.synth.real_stats import (
-    ABSOLUTE_TOLERANCE, MAX_VOLUME_MARGIN, MAX_VOLUME_ML, METRICS, QUANTILE_LEVELS, REAL_STATS, RELATIVE_TOLERANCE,
+    ABSOLUTE_TOLERANCE,
+    MAX_VOLUME_MARGIN,
+    MAX_VOLUME_ML,
+    METRICS,
+    QUANTILE_LEVELS,
+    REAL_STATS,
+    RELATIVE_TOLERANCE,
 )
+from corepp.synth.shapes import generate_tuber_mesh, stratified_size_normals
 
 __all__ = ["ShapeStats", "shape_stats", "compare", "dataset_stats", "sample_stats", "format_table", "ReportCell"]
 
@@ -111,6 +117,8 @@ def dataset_stats(root: Path, *, progress: bool = True) -> dict[str, list[ShapeS
             mesh = trimesh.load(path, force="mesh", process=False)
         except Exception as err:  # trimesh raises many kinds
             raise CoreppError(f"cannot read mesh ({err})", path=path) from err
+        if not isinstance(mesh, trimesh.Trimesh):
+            raise CoreppError(f"not a triangle mesh ({type(mesh).__name__})", path=path)
         out.setdefault(row["cultivar"], []).append(shape_stats(mesh))
     if not out:
         raise CoreppError("no ground-truth meshes found", path=Path(root))
@@ -137,7 +145,7 @@ def sample_stats(
 def format_table(cells: list[ReportCell], counts: dict[str, int]) -> str:
     """A plain-text table: per cultivar and metric, synthetic/real at 5/25/50/75/95 % and the maximum (volume
     only: the real maxima are the only extremes published) with pass/fail marks."""
-    columns = [f"q{int(round(l * 100))}" for l in REPORT_LEVELS] + ["max"]
+    columns = [f"q{int(round(level * 100))}" for level in REPORT_LEVELS] + ["max"]
     lines = [f"{'cultivar':9s} {'n':>4s} {'metric':11s} " + " ".join(f"{f'{c} syn/real':>19s}" for c in columns)]
     by_key: dict[tuple[str, str], dict[float, ReportCell]] = {}
     for cell in cells:
@@ -147,7 +155,9 @@ def format_table(cells: list[ReportCell], counts: dict[str, int]) -> str:
         parts = []
         for level in (*REPORT_LEVELS, MAX_LEVEL):
             c = row.get(level)
-            parts.append("-" if c is None else f"{fmt.format(c.synthetic)}/{fmt.format(c.real)} {'ok' if c.ok else 'FAIL'}")
+            parts.append(
+                "-" if c is None else f"{fmt.format(c.synthetic)}/{fmt.format(c.real)} {'ok' if c.ok else 'FAIL'}"
+            )
         lines.append(f"{cultivar:9s} {counts.get(cultivar, 0):4d} {metric:11s} " + " ".join(f"{p:>19s}" for p in parts))
     n_ok = sum(c.ok for c in cells)
     lines.append(f"{n_ok}/{len(cells)} cells within tolerance (±10 % sizes/aspect, ±0.01 sphericity/convexity; "

@@ -28,14 +28,15 @@ from __future__ import annotations
 
 import math
 import time
-from dataclasses import asdict, dataclass
-from typing import Any
+from dataclasses import dataclass, field
 
 import numpy as np
 import torch
 
 from corepp import weights
 from corepp.accel import Dtype, resolve_dtype
+from corepp.cli_config import cli
+from corepp.config_io import DictConfig
 from corepp.decode import Decoded, decode_latents, manifest_cube, manifest_meshing
 from corepp.errors import CoreppError
 from corepp.meshing import MeshMode
@@ -47,7 +48,7 @@ __all__ = ["CloudFitConfig", "CloudFit", "fit_partial_cloud", "shipped_latent_pr
 
 
 @dataclass(frozen=True)
-class CloudFitConfig:
+class CloudFitConfig(DictConfig):
     """The fast partial-cloud fit (defaults are ``corepp complete-cloud``'s).
 
     Attributes:
@@ -82,10 +83,7 @@ class CloudFitConfig:
     free_space_weight: float = 0.5
     prior_weight: float = 0.003
     dtype: Dtype = "auto"
-    seed: int = 0
-
-    def to_dict(self) -> dict[str, Any]:
-        return asdict(self)
+    seed: int = field(default=0, metadata=cli("seed of the point subsample"))
 
 
 @dataclass

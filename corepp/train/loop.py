@@ -91,7 +91,7 @@ def run_epochs(stage: Stage, *, out_dir: Path, epochs: int) -> LoopResult:
         last = epoch == epochs - 1
         if stage.validate is not None and ((epoch + 1) % stage.validate_every == 0 or last):
             record.update(stage.validate())
-            candidate = float(record[stage.score_key])
+            candidate: float | None = float(record[stage.score_key])
         else:
             candidate = math.nan if stage.validate is None and last else None
         if candidate is not None and _better(candidate, best):

@@ -15,10 +15,10 @@ shapes are optimised at once as one batch of independent latents.
 from __future__ import annotations
 
 import math
+from collections.abc import Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Iterator
 
 import numpy as np
 import torch
@@ -26,6 +26,7 @@ from tqdm import tqdm
 
 from corepp import accel
 from corepp.errors import CoreppError
+from corepp.models import DeepSDFDecoder
 from corepp.train.config import ReconstructConfig
 
 # Mesh frame -> camera frame for a tuber lying on the belt: the mesh's z (its shortest principal axis,
@@ -84,7 +85,7 @@ def _lr_at(config: ReconstructConfig, it: int) -> float:
 
 
 def reconstruct_from_samples(
-    decoder: torch.nn.Module,
+    decoder: DeepSDFDecoder,
     samples: list,
     *,
     config: ReconstructConfig = ReconstructConfig(),
@@ -100,7 +101,9 @@ def reconstruct_from_samples(
         return np.zeros((0, decoder.latent_size), np.float32), np.zeros(0)
     gen = torch.Generator().manual_seed(config.seed)
     k, n = len(samples), config.samples_per_iter
-    pools = [torch.from_numpy(np.concatenate([s.points_m, s.sdf_m[:, None]], axis=1).astype(np.float32)) for s in samples]
+    pools = [
+        torch.from_numpy(np.concatenate([s.points_m, s.sdf_m[:, None]], axis=1).astype(np.float32)) for s in samples
+    ]
     scale = float(decoder.coord_scale_m)
     per_shape = torch.zeros(k)
     with frozen(decoder) as device:

@@ -51,7 +51,7 @@ class ShapeBank:
         return batch.reshape(-1, 4)
 
 
-def pack_samples(named_samples: list[tuple[str, str, "object"]], *, kept_per_shape: int, seed: int) -> ShapeBank:
+def pack_samples(named_samples: list[tuple[str, str, sdf.SdfSamples]], *, kept_per_shape: int, seed: int) -> ShapeBank:
     """Pack ``(name, tuber_id, SdfSamples)`` triples into a :class:`ShapeBank` of equal-sized halves.
 
     Each shape keeps ``kept_per_shape // 2`` positive and negative samples (drawn with a fixed seed; with
@@ -71,7 +71,9 @@ def pack_samples(named_samples: list[tuple[str, str, "object"]], *, kept_per_sha
         neg.append(n[rng.choice(len(n), half, replace=len(n) < half)])
         names.append(name)
         ids.append(tuber_id)
-    return ShapeBank(names=names, tuber_ids=ids, pos=torch.from_numpy(np.stack(pos)), neg=torch.from_numpy(np.stack(neg)))
+    return ShapeBank(
+        names=names, tuber_ids=ids, pos=torch.from_numpy(np.stack(pos)), neg=torch.from_numpy(np.stack(neg))
+    )
 
 
 def training_meshes(tubers: list[Tuber]) -> list[tuple[str, trimesh.Trimesh]]:
@@ -110,7 +112,9 @@ def cached_samples(
     paths = sdf.build_sample_cache(meshes, cache_dir, config=sample, seed=seed, augment_copies=augment_copies)
     per_mesh = 1 + augment_copies
     if len(paths) != len(meshes) * per_mesh:
-        raise CoreppError(f"SDF cache returned {len(paths)} files for {len(meshes)} meshes x {per_mesh} copies", path=cache_dir)
+        raise CoreppError(
+            f"SDF cache returned {len(paths)} files for {len(meshes)} meshes x {per_mesh} copies", path=cache_dir
+        )
     out = []
     for i, path in enumerate(paths):
         tuber_id = meshes[i // per_mesh][0]
