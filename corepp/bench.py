@@ -34,7 +34,8 @@ from corepp import weights
 from corepp.accel import native_bf16
 from corepp.complete import LOAD_THREADS, STAGES, Completer, CompleterConfig, load_frame
 from corepp.data import load_partial_cloud, open_dataset
-from corepp.engine import ENGINES, check_engine, run as run_engine
+from corepp.engine import ENGINES, check_engine
+from corepp.engine import run as run_engine
 from corepp.engine.ray_engine import start_local_cluster
 from corepp.errors import CoreppError
 from corepp.predict import FrameRef, PredictConfig, PredictPipeline, Unit, batches, frame_rows_table, list_frames

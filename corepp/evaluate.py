@@ -28,7 +28,7 @@ import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field, replace
 from pathlib import Path
-from typing import Any, Literal
+from typing import Literal
 
 import numpy as np
 import pandas as pd
@@ -54,7 +54,8 @@ from corepp.complete import (
 )
 from corepp.config_io import DictConfig
 from corepp.data import open_dataset
-from corepp.engine import check_engine, run as run_engine
+from corepp.engine import check_engine
+from corepp.engine import run as run_engine
 from corepp.errors import CoreppError
 from corepp.metrics import concavity_factor_mm, elongation_factor, surface_metrics
 from corepp.models import default_device

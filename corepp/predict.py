@@ -31,9 +31,9 @@ import json
 import math
 import os
 import time
+from collections.abc import Sequence
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
-from typing import Sequence
 
 import numpy as np
 import pandas as pd
@@ -42,10 +42,20 @@ from tqdm import tqdm
 from corepp import layout, weights
 from corepp.accel import resolve_dtype
 from corepp.checks import ArgumentParser, check_output_dir, int_at_least
-from corepp.complete import (METHODS, STAGES, VOLUME_SOURCES, Completer, CompleterConfig, Prepared, load_batch,
-                             prepare_inputs, preprocess_config_for)
+from corepp.complete import (
+    METHODS,
+    STAGES,
+    VOLUME_SOURCES,
+    Completer,
+    CompleterConfig,
+    Prepared,
+    load_batch,
+    prepare_inputs,
+    preprocess_config_for,
+)
 from corepp.data import open_dataset
-from corepp.engine import ENGINES, check_engine, run as run_engine
+from corepp.engine import ENGINES, check_engine
+from corepp.engine import run as run_engine
 from corepp.errors import CoreppError
 from corepp.evaluate import BAND_EDGES_PX, _completer_config, band_label, completion_row, weights_identity
 from corepp.models import default_device
@@ -259,7 +269,7 @@ class PredictPipeline:
     preprocess: dict  # method -> PreprocessConfig (read from the encoders' manifests on the driver)
 
     @classmethod
-    def build(cls, config: PredictConfig, model_paths: dict | None = None) -> "PredictPipeline":
+    def build(cls, config: PredictConfig, model_paths: dict | None = None) -> PredictPipeline:
         """The pipeline of ``config`` with ``dtype="auto"`` resolved (recorded as what ran) and each method's
         preprocessing read from its encoder's manifest; no model is loaded here."""
         paths = model_paths or {}
@@ -279,7 +289,7 @@ class PredictPipeline:
                     for m in self.config.methods}
         return unit, prepared
 
-    def load(self) -> "PredictWorker":
+    def load(self) -> PredictWorker:
         return PredictWorker(self.config, self.model_paths)
 
 

@@ -15,7 +15,8 @@ engine; only the time does. Results come back as ``(unit index, result)`` in com
 
 from __future__ import annotations
 
-from typing import Any, Callable, Iterator, Protocol, Sequence
+from collections.abc import Callable, Iterator, Sequence
+from typing import Any, Protocol
 
 from corepp.engine import ray_engine
 from corepp.engine.local import run_local

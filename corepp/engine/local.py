@@ -5,7 +5,8 @@ from __future__ import annotations
 
 import multiprocessing as mp
 import signal
-from typing import Any, Callable, Iterator, Sequence
+from collections.abc import Callable, Iterator, Sequence
+from typing import Any
 
 import torch
 
