@@ -14,7 +14,7 @@ demo: deps
 
 # Lint (ruff) and type-check (mypy) with the versions pinned in the `lint` extra; settings in pyproject.toml.
 lint:
-	$(PY) -m ruff check corepp corepp_viewer tests
+	$(PY) -m ruff check corepp corepp_viewer tests benchmarks
 	$(PY) -m mypy
 
 # Install everything (with the test extras and chromium), lint, and run the whole test suite, slow and browser

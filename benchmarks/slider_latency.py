@@ -113,7 +113,8 @@ def main() -> None:
     if to_server_ms:
         print(f"  of which key press -> the server has the new value: median {statistics.median(to_server_ms):.0f} ms")
     if server_ms:
-        print(f"  server: request -> mesh sent: median {statistics.median(server_ms):.0f} ms over {len(server_ms)} requests")
+        print(f"  server: request -> mesh sent: median {statistics.median(server_ms):.0f} ms "
+              f"over {len(server_ms)} requests")
     if long_ms:
         print(f"  the rest: the websocket and the browser drawing the new mesh; {len(long_ms)} long main-thread tasks "
               f"(median {statistics.median(long_ms):.0f} ms), i.e. the scene drawn by software GL (headless Chromium "

@@ -599,7 +599,8 @@ def _engine_bench(a: argparse.Namespace) -> int:
     sample = chosen[: 3 * config.batch_size]
     for v in dict.fromkeys((volume, "mesh")):
         cost = frame_cost(sample, config=replace(config, volume=v), model_paths=paths)
-        print(f"per-frame cost, volume from {v} ({len(sample)} frames): " + ", ".join(f"{k} {x:.3g}" for k, x in cost.items()))
+        print(f"per-frame cost, volume from {v} ({len(sample)} frames): "
+              + ", ".join(f"{k} {x:.3g}" for k, x in cost.items()))
     if a.out:
         table.to_csv(a.out, index=False)
     return 0

@@ -32,32 +32,37 @@ import math
 import os
 import time
 from collections.abc import Sequence
-from dataclasses import asdict, dataclass, replace
+from dataclasses import asdict, dataclass, field, replace
+from functools import partial
 from pathlib import Path
+from typing import Literal
 
 import numpy as np
 import pandas as pd
 from tqdm import tqdm
 
 from corepp import layout, weights
-from corepp.accel import resolve_dtype
-from corepp.checks import ArgumentParser, check_output_dir, int_at_least
+from corepp.accel import Dtype, resolve_dtype
+from corepp.checks import ArgumentParser, check_output_dir
+from corepp.cli_config import add_config_arguments, check_ranges, cli, config_kwargs
 from corepp.complete import (
     METHODS,
     STAGES,
     VOLUME_SOURCES,
     Completer,
     CompleterConfig,
+    Method,
     Prepared,
+    VolumeSource,
     load_batch,
     prepare_inputs,
     preprocess_config_for,
 )
 from corepp.data import open_dataset
-from corepp.engine import ENGINES, check_engine
+from corepp.engine import check_engine
 from corepp.engine import run as run_engine
 from corepp.errors import CoreppError
-from corepp.evaluate import BAND_EDGES_PX, _completer_config, band_label, completion_row, weights_identity
+from corepp.evaluate import BAND_EDGES_PX, EvalMeshing, _completer_config, band_label, completion_row, weights_identity
 from corepp.models import default_device
 from corepp.preprocess import BORDER_WARNING, check_belt_depth_mm
 from corepp.records import Frame
@@ -70,7 +75,8 @@ KIND, VERSION = "corepp-predict", 1
 # The paper's best image region (Sec. 3.3, Fig. 8): the lowest volume RMSE (18.2 ml against 22.6 ml over all
 # frames) was in the central horizontal band 350-400 px of the 720-px-high image.
 BEST_BAND = "350-400"
-BAND_POLICIES = ("central", "all")
+BandPolicy = Literal["central", "all"]
+BAND_POLICIES: tuple[str, ...] = ("central", "all")
 # Settings that change no frame row: where and how wide it runs, and the per-tuber policy (tubers.parquet is
 # recomputed from the frame rows on every run).
 _RESUME_IGNORES = ("threads", "workers", "engine", "address", "band_policy", "min_frames")
@@ -79,6 +85,9 @@ _RESUME_IGNORES = ("threads", "workers", "engine", "address", "band_policy", "mi
 @dataclass(frozen=True)
 class PredictConfig:
     """What to predict and how (defaults: the fast exact path, CoRe++ with the star mesher).
+
+    Each field but ``reconstruct_*`` is also a ``corepp predict`` option (:mod:`corepp.cli_config`; its help is
+    in the metadata), so each default is written once, here.
 
     Attributes:
         methods: Methods to run (:data:`corepp.complete.METHODS`).
@@ -99,23 +108,33 @@ class PredictConfig:
         address: ``ray``: an existing cluster (None = a local one).
     """
 
-    methods: tuple[str, ...] = ("corepp",)
-    meshing: str | None = None
-    dtype: str = "float32"
-    volume: str = "mesh"
-    batch_size: int = 16
-    shard_frames: int = 256
-    belt_depth_mm: float | None = None
-    reconstruct_iterations: int = 800
-    reconstruct_points: int = 8192
-    band_policy: str = "central"
-    min_frames: int = 3
-    threads: int = 1
-    workers: int = 1
-    engine: str = "local"
-    address: str | None = None
+    methods: tuple[Method, ...] = field(default=("corepp",), metadata=cli(
+        f"comma-separated, from {','.join(METHODS)}", sep=","))
+    meshing: EvalMeshing | None = field(default=None, metadata=cli(
+        "mesher of the neural methods (default star; 'paper' = each method's published one)"))
+    dtype: Dtype = field(default="float32", metadata=cli(
+        "network precision; auto = bfloat16 only where this machine computes it natively"))
+    volume: VolumeSource = field(default="mesh", metadata=cli(
+        "mesh: the mesher's watertight mesh; head: the volume head (fast, no mesh)"))
+    batch_size: int = field(default=16, metadata=cli("frames completed together", min=1))
+    shard_frames: int = field(default=256, metadata=cli("frames per resumable shard", min=1))
+    belt_depth_mm: float | None = field(default=None, metadata=cli(
+        "belt depth for belt-relative normalisation where frames show no belt (default: estimated)"))
+    reconstruct_iterations: int = field(default=800, metadata=cli(min=1, skip=True))
+    reconstruct_points: int = field(default=8192, metadata=cli(min=1, skip=True))
+    band_policy: BandPolicy = field(default="central", metadata=cli(
+        "frames of a tuber's volume: central (the bands nearest 350-400 px, paper Fig. 8) or all"))
+    min_frames: int = field(default=3, metadata=cli(
+        "central: widen from the best band until this many successful frames are used", min=1))
+    threads: int = field(default=1, metadata=cli("torch threads per model worker", min=1))
+    workers: int = field(default=1, metadata=cli("model workers (processes or actors)", min=1))
+    engine: Literal["local", "ray"] = field(default="local", metadata=cli(
+        "local: this process (--workers processes); ray: --workers Ray actors (pip install 'corepp[ray]')"))
+    address: str | None = field(default=None, metadata=cli(
+        "with --engine ray: an existing cluster (default: a local one)"))
 
     def __post_init__(self) -> None:
+        # The CLI's parser checks these too; here for library callers (a config built in code).
         if not self.methods:
             raise CoreppError(f"--methods: give at least one of {', '.join(METHODS)}")
         for m in self.methods:
@@ -127,11 +146,7 @@ class PredictConfig:
             raise CoreppError(f"--volume {self.volume!r}: choose one of {', '.join(VOLUME_SOURCES)}")
         if self.band_policy not in BAND_POLICIES:
             raise CoreppError(f"--band-policy {self.band_policy!r}: choose one of {', '.join(BAND_POLICIES)}")
-        for name in ("batch_size", "shard_frames", "min_frames", "threads", "workers", "reconstruct_iterations",
-                     "reconstruct_points"):
-            value = getattr(self, name)
-            if not isinstance(value, int) or value < 1:
-                raise CoreppError(f"--{name.replace('_', '-')} must be an integer >= 1, got {value!r}")
+        check_ranges(self)
         check_belt_depth_mm(self.belt_depth_mm, name="--belt-depth-mm")
         check_engine(self.engine)
 
@@ -194,7 +209,10 @@ def list_frames(data: Sequence[str | Path]) -> list[FrameRef]:
                 raise CoreppError(f"no frames found (expected {layout.IMAGE_DIR}/<id>/<id>_rgb_<NNN>.png)", path=text)
             picked = [FrameRef(str(root), f) for f in frames]
         else:
-            matches = sorted(glob.glob(text, recursive=True)) if glob.has_magic(text) else [text] if path.is_file() else []
+            if glob.has_magic(text):
+                matches = sorted(glob.glob(text, recursive=True))
+            else:
+                matches = [text] if path.is_file() else []
             if not matches:
                 what = "matches no file" if glob.has_magic(text) else "does not exist"
                 raise CoreppError(what, path=text)
@@ -284,7 +302,8 @@ class PredictPipeline:
 
     def prepare(self, unit: Unit) -> tuple[Unit, dict[str, list[Prepared]]]:
         inputs, load_ms = load_batch([r.frame for r in unit.frames])
-        prepared = {m: [_slim(p, m) for p in prepare_inputs(inputs, load_ms, method=m, preprocess_config=self.preprocess[m],
+        prepared = {m: [_slim(p, m) for p in prepare_inputs(inputs, load_ms, method=m,
+                                                               preprocess_config=self.preprocess[m],
                                                                belt_depth_mm=self.config.belt_depth_mm)]
                     for m in self.config.methods}
         return unit, prepared
@@ -323,7 +342,8 @@ FRAME_COLUMNS = ("source", "tuber_id", "frame", "frame_key", "vertical_px", "ban
 def frame_rows_table(rows: list[dict]) -> pd.DataFrame:
     """The long per-(frame, method) table with fixed columns and types (None volumes become NaN)."""
     df = pd.DataFrame.from_records(rows, columns=list(FRAME_COLUMNS))
-    for col in ("volume_ml", "volume_mesh_ml", "volume_head_ml", "vertical_px", *(f"{s}_ms" for s in (*STAGES, "total"))):
+    for col in ("volume_ml", "volume_mesh_ml", "volume_head_ml", "vertical_px",
+                *(f"{s}_ms" for s in (*STAGES, "total"))):
         df[col] = pd.to_numeric(df[col], errors="coerce").astype("float64")
     df["n_queries"] = df["n_queries"].fillna(0).astype("int64")
     df["shard"] = df["shard"].astype("int64")
@@ -518,7 +538,8 @@ def predict(
                 if len(pending[unit.shard]) == n_units[unit.shard]:
                     shard_rows = [r for _, rs in sorted(pending.pop(unit.shard), key=lambda x: x[0]) for r in rs]
                     table = frame_rows_table(shard_rows)
-                    _write_atomic(shard_dir / by_index[unit.shard].name, lambda p: table.to_parquet(p, index=False))
+                    # partial binds this shard's table now (a lambda would see the loop's last one).
+                    _write_atomic(shard_dir / by_index[unit.shard].name, partial(table.to_parquet, index=False))
         finally:
             bar.close()
     wall = time.perf_counter() - t0
@@ -535,42 +556,17 @@ def predict(
     return PredictResult(table, tubers, len(shards), len(shards) - len(todo), wall, sum(len(s.frames) for s in todo))
 
 
-def _methods(text: str) -> tuple[str, ...]:
-    return tuple(m.strip() for m in text.split(",") if m.strip())
-
-
 def cli_main(argv: list[str]) -> int:
     """``corepp predict DATA... --out VOLUMES``: per-frame and per-tuber volumes of recordings without ground truth."""
-    d = PredictConfig()
     p = ArgumentParser(prog="corepp predict", description=cli_main.__doc__)
-    p.add_argument("data", nargs="+", help="dataset roots (public layout), or globs of <id>_rgb_<NNN>.png frames in them")
-    p.add_argument("--out", type=Path, required=True, help="output folder (predict.json, frames.parquet, tubers.parquet)")
-    p.add_argument("--methods", default=",".join(d.methods), help=f"comma-separated from {','.join(METHODS)}")
-    p.add_argument("--meshing", default=None, choices=["hull", "mcubes", "adaptive", "star", "paper"],
-                   help="mesher of the neural methods (default star; 'paper' = each method's published one)")
-    p.add_argument("--dtype", default=d.dtype, choices=["float32", "bfloat16", "auto"],
-                   help="network precision; auto = bfloat16 only where this machine computes it natively")
-    p.add_argument("--volume", choices=VOLUME_SOURCES, default=d.volume,
-                   help="mesh: the mesher's watertight mesh; head: the volume head (fast, no mesh)")
-    p.add_argument("--batch-size", type=int_at_least(1), default=d.batch_size, help="frames completed together")
-    p.add_argument("--shard-frames", type=int_at_least(1), default=d.shard_frames, help="frames per resumable shard")
-    p.add_argument("--belt-depth-mm", type=float, default=None,
-                   help="belt depth for belt-relative normalisation where frames show no belt (default: estimated)")
-    p.add_argument("--band-policy", choices=BAND_POLICIES, default=d.band_policy,
-                   help="frames of a tuber's volume: central (the bands nearest 350-400 px, paper Fig. 8) or all")
-    p.add_argument("--min-frames", type=int_at_least(1), default=d.min_frames,
-                   help="central: widen from the best band until this many successful frames are used")
-    p.add_argument("--engine", choices=ENGINES, default=d.engine,
-                   help="local: this process (--workers processes); ray: --workers Ray actors (pip install 'corepp[ray]')")
-    p.add_argument("--address", default=None, help="with --engine ray: an existing cluster (default: a local one)")
-    p.add_argument("--workers", type=int_at_least(1), default=d.workers, help="model workers (processes or actors)")
-    p.add_argument("--threads", type=int_at_least(1), default=d.threads, help="torch threads per model worker")
+    p.add_argument("data", nargs="+",
+                   help="dataset roots (public layout), or globs of <id>_rgb_<NNN>.png frames in them")
+    p.add_argument("--out", type=Path, required=True,
+                   help="output folder (predict.json, frames.parquet, tubers.parquet)")
+    names = add_config_arguments(p, PredictConfig)
     p.add_argument("--restart", action="store_true", help="discard results in --out made with other settings")
     a = p.parse_args(argv)
-    config = PredictConfig(methods=_methods(a.methods), meshing=a.meshing, dtype=a.dtype, volume=a.volume,
-                           batch_size=a.batch_size, shard_frames=a.shard_frames, belt_depth_mm=a.belt_depth_mm,
-                           band_policy=a.band_policy, min_frames=a.min_frames, threads=a.threads, workers=a.workers,
-                           engine=a.engine, address=a.address)
+    config = PredictConfig(**config_kwargs(a, names))
     res = predict(a.data, a.out, config=config, restart=a.restart)
     n_failed = int((res.frames["status"] != "ok").sum())
     skipped = f", {res.n_shards_skipped} already done" if res.n_shards_skipped else ""

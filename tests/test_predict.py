@@ -79,7 +79,8 @@ def test_predict_without_ground_truth_gives_evaluates_volumes(tiny_assets, no_gt
     t = batched.tubers
     assert len(t) == 2 * len(open_dataset(no_gt).tubers()) and (t["status"] == "ok").all()
     one = t[(t.tuber_id == tubers[0].tuber_id) & (t.method == "corepp")].iloc[0]
-    used = batched.frames[batched.frames["frame"].isin(one["frames_used"].split(";")) & (batched.frames.method == "corepp")]
+    rows = batched.frames
+    used = rows[rows["frame"].isin(one["frames_used"].split(";")) & (rows.method == "corepp")]
     assert one["volume_ml"] == pytest.approx(float(np.median(used["volume_ml"])))
     manifest = (tmp_path / "pred16" / "predict.json").read_text()
     assert '"kind": "corepp-predict"' in manifest and '"complete": true' in manifest
@@ -156,9 +157,10 @@ def test_frame_globs_select_frames_inside_a_root(tiny_assets, no_gt, tmp_path):
     assert set(res.frames["source"]) == {str(no_gt.absolute())}
 
 
-def _rows(tuber: str, bands: dict[str, float], *, failed: tuple[str, ...] = (), border: tuple[str, ...] = ()) -> list[dict]:
+def _rows(tuber: str, bands: dict[str, float], *, failed: tuple[str, ...] = (),
+          border: tuple[str, ...] = ()) -> list[dict]:
     rows = []
-    for i, (band, volume) in enumerate(bands.items()):
+    for band, volume in bands.items():
         lo = int(band.split("-")[0])
         ok = band not in failed
         rows.append({"source": "/d", "tuber_id": tuber, "frame": f"{tuber}_{lo:03d}", "vertical_px": lo + 1.0,
@@ -216,10 +218,12 @@ def test_bad_inputs_are_one_line_and_a_nonzero_exit(tmp_path, capsys, tiny_publi
     blocker.write_text("x")
     assert main(["predict", str(no_gt), "--out", str(blocker / "sub")]) == 1
     assert "is a file" in _one_line(capsys)
-    assert main(["predict", str(no_gt), "--out", out, "--methods", "corepp,magic"]) == 1
-    assert "unknown method 'magic'" in _one_line(capsys)
-    assert main(["predict", str(no_gt), "--out", out, "--methods", ","]) == 1
-    assert "--methods" in _one_line(capsys)
+    for methods, problem in (("corepp,magic", "invalid choice 'magic'"), (",", "needs at least one value")):
+        with pytest.raises(SystemExit) as exit_:  # the parser checks the methods (choices from PredictConfig)
+            main(["predict", str(no_gt), "--out", out, "--methods", methods])
+        assert exit_.value.code == 2 and f"argument --methods: {problem}" in _one_line(capsys)
+    assert main(["predict", str(no_gt), "--out", out, "--methods", "corepp,corepp"]) == 1
+    assert "names a method twice" in _one_line(capsys)
     with pytest.raises(SystemExit) as exit_:  # argparse's own check of the number
         main(["predict", str(no_gt), "--out", out, "--batch-size", "0"])
     assert exit_.value.code == 2 and "--batch-size" in _one_line(capsys)

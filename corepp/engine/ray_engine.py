@@ -38,7 +38,8 @@ def require_ray():
         import ray
         import ray.data  # noqa: F401  (the Data library ships in the ray[data] extra)
     except ImportError as err:
-        raise CoreppError(f"--engine ray needs Ray with Ray Data, which is not installed ({err}): {INSTALL_HINT}") from None
+        raise CoreppError(f"--engine ray needs Ray with Ray Data, which is not installed ({err}): "
+                          f"{INSTALL_HINT}") from None
     return ray
 
 
