@@ -32,7 +32,7 @@ from tqdm import tqdm
 
 from corepp import weights
 from corepp.accel import native_bf16
-from corepp.complete import LOAD_THREADS, STAGES, Completer, CompleterConfig, load_frame
+from corepp.complete import LOAD_THREADS, STAGES, Completer, CompleterConfig, VolumeSource, load_frame
 from corepp.data import load_partial_cloud, open_dataset
 from corepp.engine import ENGINES, check_engine
 from corepp.engine import run as run_engine
@@ -573,6 +573,7 @@ def frame_cost(frames: Sequence[FrameRef], *, config: PredictConfig, model_paths
     neural = next((m for m in config.methods if m in ("corepp", "core")), None)
     if neural is not None:
         c = worker.completers[neural]
+        assert c.encoder is not None and c.decoder is not None  # the neural methods load both
         cost["encoder_gflop_per_frame"] = encoder_flops_per_frame(c.encoder) / 1e9
         cost["decoder_gflop_per_frame"] = decoder_flops_per_query(c.decoder) * cost["queries_per_frame"] / 1e9
     return cost
@@ -586,7 +587,7 @@ def _engine_bench(a: argparse.Namespace) -> int:
     refs = list_frames([a.data])
     chosen = [refs[i % len(refs)] for i in range(a.frames)]  # cycled: a long run from a small set
     head = a.volume_head or weights.assets_dir() / "volume_head"
-    volume = "head" if weights.model_paths(head)[1].is_file() else "mesh"
+    volume: VolumeSource = "head" if weights.model_paths(head)[1].is_file() else "mesh"
     config = PredictConfig(methods=("corepp",), volume=volume, dtype="auto", threads=a.threads or 1)
     paths = {"corepp": {"volume_head_path": head}} if volume == "head" else None
     table = bench_engines(chosen, config=config, model_paths=paths)
@@ -597,7 +598,8 @@ def _engine_bench(a: argparse.Namespace) -> int:
           f"{config.threads} thread(s) per worker; frames_per_s includes worker start and model loads, "
           "marginal_frames_per_s leaves them out (a run of one batch measures them)")
     sample = chosen[: 3 * config.batch_size]
-    for v in dict.fromkeys((volume, "mesh")):
+    sources: list[VolumeSource] = [volume] if volume == "mesh" else [volume, "mesh"]
+    for v in sources:
         cost = frame_cost(sample, config=replace(config, volume=v), model_paths=paths)
         print(f"per-frame cost, volume from {v} ({len(sample)} frames): "
               + ", ".join(f"{k} {x:.3g}" for k, x in cost.items()))

@@ -172,7 +172,7 @@ def _completer_config(method: str, config, *, build_mesh: bool | None = True) ->
     return CompleterConfig(method=method, meshing=config.meshing, dtype=config.dtype,  # type: ignore[arg-type]
                            reconstruct_iterations=config.reconstruct_iterations,
                            reconstruct_points=config.reconstruct_points, belt_depth_mm=config.belt_depth_mm,
-                           volume=config.volume if method != "linear" else "mesh", build_mesh=build_mesh)  # type: ignore[arg-type]
+                           volume=config.volume if method != "linear" else "mesh", build_mesh=build_mesh)
 
 
 def completion_row(r: Completion) -> dict:

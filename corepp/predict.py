@@ -292,7 +292,7 @@ class PredictPipeline:
         preprocessing read from its encoder's manifest; no model is loaded here."""
         paths = model_paths or {}
         config = replace(config, dtype=resolve_dtype(config.dtype, default_device()))
-        return cls(config, paths, {m: preprocess_config_for(CompleterConfig(method=m),  # type: ignore[arg-type]
+        return cls(config, paths, {m: preprocess_config_for(CompleterConfig(method=m),
                                                             encoder_path=paths.get(m, {}).get("encoder_path"))
                                    for m in config.methods})
 
@@ -302,7 +302,7 @@ class PredictPipeline:
 
     def prepare(self, unit: Unit) -> tuple[Unit, dict[str, list[Prepared]]]:
         inputs, load_ms = load_batch([r.frame for r in unit.frames])
-        prepared = {m: [_slim(p, m) for p in prepare_inputs(inputs, load_ms, method=m,
+        prepared: dict[str, list[Prepared]] = {m: [_slim(p, m) for p in prepare_inputs(inputs, load_ms, method=m,
                                                                preprocess_config=self.preprocess[m],
                                                                belt_depth_mm=self.config.belt_depth_mm)]
                     for m in self.config.methods}

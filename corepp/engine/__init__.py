@@ -33,7 +33,8 @@ class Pipeline(Protocol):
             same thread count: matrix products split their sums by thread).
     """
 
-    threads: int
+    @property
+    def threads(self) -> int: ...  # read-only here: a plain attribute or a property both satisfy it
 
     def prepare(self, unit: Any) -> Any: ...
 
