@@ -180,7 +180,7 @@ class CoReEncoder(_ConvEncoder):
         super().__init__(latent_size, pool_first=True)
 
 
-def build_encoder(arch: Literal["corepp", "core"], latent_size: int) -> nn.Module:
+def build_encoder(arch: Literal["corepp", "core"], latent_size: int) -> _ConvEncoder:
     """Build an untrained encoder of the given flavour.
 
     Args:

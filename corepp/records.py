@@ -201,6 +201,7 @@ def _read_file_gt_points(points_path: Path | None, mesh_path: Path | None) -> np
     area-uniform sampler as the metrics, :func:`corepp.metrics.sample_surface_points_m`)."""
     if points_path is not None:
         return _readers().points(points_path)
+    assert mesh_path is not None  # both callers raise CoreppError for a tuber with neither
     return sample_surface_points_m(_readers().mesh(mesh_path), GT_SAMPLE_POINTS, seed=0)
 
 

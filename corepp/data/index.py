@@ -293,12 +293,13 @@ def scan_public(root: Path) -> Index:
         # says so itself, naming the missing file (Dataset.check_ground_truth).
         log.info("%s: no %s; tubers get no split, cultivar or volume", root, layout.GROUND_TRUTH_CSV)
         lookup = _RowLookup({})
-    intrinsics_path: Path | None = layout.intrinsics_path(root)
-    if intrinsics_path.is_file():
-        intrinsics = load_intrinsics(intrinsics_path)
+    expected_intrinsics = layout.intrinsics_path(root)
+    intrinsics_path: Path | None = None
+    if expected_intrinsics.is_file():
+        intrinsics = load_intrinsics(expected_intrinsics)
+        intrinsics_path = expected_intrinsics
     else:
-        intrinsics = _default_intrinsics(root, [intrinsics_path])
-        intrinsics_path = None
+        intrinsics = _default_intrinsics(root, [expected_intrinsics])
 
     image_ids = _subdirs(root / layout.IMAGE_DIR)
     ids = image_ids | _subdirs(root / layout.MESH_DIR) | _subdirs(root / layout.GT_PCD_DIR)

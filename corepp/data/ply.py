@@ -105,22 +105,23 @@ def read_ply_vertices(path: str | Path) -> dict[str, np.ndarray]:
     if vertex.has_list:
         raise CoreppError("PLY vertex element has a list property; not a point cloud", path=path)
     dtype = np.dtype([(name, code) for name, code in vertex.properties])
+    fields: tuple[str, ...] = tuple(name for name, _ in vertex.properties)  # dtype.names, typed as not None
 
     if fmt == "ascii":
         lines = data[offset:].decode("ascii", errors="replace").splitlines()
         skip = sum(e.count for e in elements[:index])
         rows = [ln.split() for ln in lines[skip : skip + vertex.count]]
-        if len(rows) < vertex.count or any(len(r) < len(dtype.names) for r in rows):
+        if len(rows) < vertex.count or any(len(r) < len(fields) for r in rows):
             raise CoreppError(f"PLY file is truncated: expected {vertex.count} vertices", path=path)
         try:
-            table = np.array([r[: len(dtype.names)] for r in rows], dtype=np.float64).reshape(-1, len(dtype.names))
+            table = np.array([r[: len(fields)] for r in rows], dtype=np.float64).reshape(-1, len(fields))
         except ValueError as err:
             raise CoreppError(f"PLY vertex data is not numeric ({err})", path=path) from err
-        return {name: table[:, i].astype(dtype[name]) for i, name in enumerate(dtype.names)}
+        return {name: table[:, i].astype(dtype[name]) for i, name in enumerate(fields)}
 
     if any(e.has_list for e in elements[:index]):
         raise CoreppError("PLY file has list properties before its vertices; not supported", path=path)
-    endian = "<" if fmt == "binary_little_endian" else ">"
+    endian: Literal["<", ">"] = "<" if fmt == "binary_little_endian" else ">"
     dtype = dtype.newbyteorder(endian)
     for e in elements[:index]:
         offset += e.count * np.dtype([(n, c) for n, c in e.properties]).itemsize
@@ -130,8 +131,8 @@ def read_ply_vertices(path: str | Path) -> dict[str, np.ndarray]:
             f"PLY file is truncated: {vertex.count} vertices need {needed} bytes, {max(len(data) - offset, 0)} present",
             path=path,
         )
-    table = np.frombuffer(data, dtype=dtype, count=vertex.count, offset=offset)
-    return {name: table[name].astype(table[name].dtype.newbyteorder("=")) for name in dtype.names}
+    records = np.frombuffer(data, dtype=dtype, count=vertex.count, offset=offset)
+    return {name: records[name].astype(records[name].dtype.newbyteorder("=")) for name in fields}
 
 
 def write_points_ply(

@@ -52,7 +52,7 @@ class DecoderTrainResult:
 
 
 def decoder_loss(
-    decoder: torch.nn.Module, latents: torch.Tensor, batch: torch.Tensor, *, clamp_m: float, bf16: bool
+    decoder: models.DeepSDFDecoder, latents: torch.Tensor, batch: torch.Tensor, *, clamp_m: float, bf16: bool
 ) -> torch.Tensor:
     """Clamped L1 in decoder units between predicted and true sdf of ``batch`` rows (x, y, z, sdf)."""
     scale = float(decoder.coord_scale_m)
@@ -232,7 +232,7 @@ class _ValidationSet:
         samples = [s for _, _, s in cached_samples(used, cache_dir, augment_copies=0, seed=config.seed, sample=sample)]
         return cls([t for t, _ in keep], samples, [t.load_gt_points() for t, _ in keep], outside)
 
-    def evaluate(self, decoder: torch.nn.Module, cube: QueryCube, *, config: DecoderTrainConfig) -> dict:
+    def evaluate(self, decoder: models.DeepSDFDecoder, cube: QueryCube, *, config: DecoderTrainConfig) -> dict:
         """Reconstruct each val shape's latent with the decoder frozen, mesh it, Chamfer against GT points."""
         recon = ReconstructConfig(iterations=config.val_reconstruct_iters, lr_decay_at=config.val_reconstruct_iters // 2,
                                   samples_per_iter=config.val_samples_per_iter, bf16=config.bf16, seed=config.seed)
@@ -249,10 +249,10 @@ class _ValidationSet:
         return {"val_chamfer_mm": float(np.mean(chamfers + penalty)), "val_failures": failures}
 
 
-def decode_val_latents(decoder: torch.nn.Module, latents: np.ndarray, cube: QueryCube, config: DecoderTrainConfig):
+def decode_val_latents(decoder: models.DeepSDFDecoder, latents: np.ndarray, cube: QueryCube, config: DecoderTrainConfig):
     """The validation's decode of reconstructed latents: :func:`corepp.decode.decode_latents` with the mesher
     ``val_meshing`` at the training clamp, one latent after another (what a :class:`corepp.complete.Completer`
     with this decoder and mesher gives for one latent)."""
     meshing = MeshingConfig.for_learned_sdf(config.val_meshing, clamp_m=config.clamp_m)
-    dtype = "auto" if config.bf16 else "float32"  # decoder_sdf resolves "auto" on the decoder's device
+    dtype: accel.Dtype = "auto" if config.bf16 else "float32"  # decoder_sdf resolves "auto" on the decoder's device
     return decode_latents(decoder, latents, cube=cube, meshing=meshing, dtype=dtype, together=False)

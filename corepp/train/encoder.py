@@ -257,6 +257,7 @@ def _validate(encoder, decoder, dec_manifest: dict, val: PreparedFrames, volumes
             continue
         errors.append(decoded.volume_ml - true)
         if frame.tuber_id in gt_points:
+            assert decoded.mesh is not None  # ok: its volume was measured on this mesh
             chamfers.append(surface_metrics(decoded.mesh, gt_points[frame.tuber_id], n_pred_points=50_000).chamfer_mm)
     rmse = float(np.sqrt(np.mean(np.square(errors)))) if errors else math.nan
     out = {"val_volume_rmse_ml": rmse, "val_failures": failures, "val_frames_without_volume": no_truth}
@@ -270,6 +271,6 @@ def decode_val_latents(decoder, dec_manifest: dict, latents: np.ndarray, config:
     """The validation's decode of the val frames' latents: :func:`corepp.decode.decode_latents` with the decoder's
     cube and clamp and the mesher ``val_meshing``, one latent after another (what a
     :class:`corepp.complete.Completer` with this decoder and mesher gives for one latent)."""
-    dtype = "auto" if config.bf16 else "float32"  # decoder_sdf resolves "auto" on the decoder's device
+    dtype: accel.Dtype = "auto" if config.bf16 else "float32"  # decoder_sdf resolves "auto" on the decoder's device
     return decode_latents(decoder, latents, cube=manifest_cube(dec_manifest),
                           meshing=manifest_meshing(dec_manifest, config.val_meshing), dtype=dtype, together=False)
