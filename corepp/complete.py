@@ -29,6 +29,7 @@ from typing import Literal
 
 import numpy as np
 import torch
+import trimesh
 
 from corepp import data, layout, models, weights
 from corepp.accel import Dtype, resolve_dtype
@@ -44,7 +45,7 @@ from corepp.preprocess import PreprocessConfig, Preprocessed, check_belt_depth_m
 from corepp.records import Frame, FrameImages
 from corepp.train.config import ReconstructConfig
 from corepp.train.reconstruct import reconstruct_from_partial
-from corepp.volume_head import load_volume_head
+from corepp.volume_head import VolumeHead, load_volume_head
 from corepp.weights import decoder_clamp_m
 
 Method = Literal["corepp", "core", "deepsdf", "linear"]
@@ -159,7 +160,7 @@ class Completion:
     status: Literal["ok", "failed"] = "failed"
     reason: str = ""
     latent: np.ndarray | None = None
-    mesh: object | None = None
+    mesh: trimesh.Trimesh | None = None
     volume_ml: float | None = None
     volume_mesh_ml: float | None = None
     volume_head_ml: float | None = None
@@ -184,7 +185,7 @@ class LoadedFrame:
 
     name: str
     images: FrameImages | None
-    intrinsics: Intrinsics | None
+    intrinsics: Intrinsics
     error: str = ""
     load_ms: float = 0.0
 
@@ -220,7 +221,7 @@ class Prepared:
 
     completion: Completion
     preprocessed: Preprocessed | None
-    intrinsics: Intrinsics | None
+    intrinsics: Intrinsics
 
 
 def load_batch(items: Sequence[Frame | tuple[FrameImages, Intrinsics] | LoadedFrame]) -> tuple[list[LoadedFrame], list[float]]:
@@ -248,13 +249,15 @@ def prepare_inputs(inputs: Sequence[LoadedFrame], load_ms: Sequence[float], *, m
         if inp.error:
             r.reason = inp.error
             continue
-        implausible = implausible_frame(inp.images.mask, inp.images.depth_mm)
+        images = inp.images
+        assert images is not None  # load_frame leaves images out only with an error
+        implausible = implausible_frame(images.mask, images.depth_mm)
         if implausible:  # preprocessing would accept it and every method return a confident wrong volume
             r.reason = implausible
             continue
         t = time.perf_counter()
         try:
-            prepared.preprocessed = preprocess_frame(inp.images.rgb, inp.images.depth_mm, inp.images.mask,
+            prepared.preprocessed = preprocess_frame(images.rgb, images.depth_mm, images.mask,
                                                      config=preprocess_config, belt_depth_mm=belt_depth_mm)
             r.warnings += list(prepared.preprocessed.warnings)
         except CoreppError as err:
@@ -302,10 +305,10 @@ class Completer:
         self.device = torch.device(config.device) if config.device else models.default_device()
         self.dtype = resolve_dtype(config.dtype, self.device)
         paths = weights.default_paths()
-        self.decoder = None
-        self.encoder = None
-        self.baseline = None
-        self.volume_head = None
+        self.decoder: models.DeepSDFDecoder | None = None
+        self.encoder: torch.nn.Module | None = None
+        self.baseline: VolumeRegression | None = None
+        self.volume_head: VolumeHead | None = None
         self.volume_head_manifest: dict = {}
         self.decoder_manifest: dict = {}
         self.cube = QueryCube()
@@ -330,7 +333,8 @@ class Completer:
                 enc_path, expect_architecture=f"{config.method}-encoder", expect_latent_size=self.decoder.latent_size
             )
             # NHWC convolutions (oneDNN): 1.65x (float32) and 3x (bf16) faster encoder here, same latents to 1e-7.
-            self.encoder.to(self.device).to(memory_format=torch.channels_last).eval()
+            # (Module.to takes memory_format at run time; torch's stubs leave it out.)
+            self.encoder.to(self.device).to(memory_format=torch.channels_last).eval()  # type: ignore[call-overload]
             self.preprocess_config = preprocess_config_for(config, encoder_path=enc_path)
 
     # ------------------------------------------------------------------ decoding (shared with the viewer)
@@ -405,7 +409,7 @@ class Completer:
         """Mesh the latents of ``results``: all together for ``star`` (one decoder call per solver step for
         the rays of all frames), one after another for the grid meshers. Decoder and meshing times of a
         batch are shared equally among its frames."""
-        for r, d in zip(results, self._decode([r.latent for r in results], self.meshing)):
+        for r, d in zip(results, self._decode(_latents(results), self.meshing)):
             timer = d.timings_ms
             if self.config.volume == "head":
                 del timer["volume"]  # the volume stage is the head's
@@ -424,8 +428,9 @@ class Completer:
 
     def _head_volumes(self, results: list[Completion]) -> None:
         """Volumes of all ``results`` from the volume head, in one call (its time is the ``volume`` stage)."""
+        assert self.volume_head is not None  # loaded in __init__ for volume="head"
         t = time.perf_counter()
-        volumes = self.volume_head.predict_ml(np.stack([r.latent for r in results]))
+        volumes = self.volume_head.predict_ml(np.stack(_latents(results)))
         per_frame = (time.perf_counter() - t) * 1000 / len(results)
         lo, hi = self.volume_head_manifest.get("volume_range_ml", (0.0, math.inf))
         for r, v in zip(results, volumes):
@@ -442,6 +447,7 @@ class Completer:
     def _encode(self, results: list[Completion], pres: list, idx: list[int]) -> None:
         batch = np.stack([p.tensor for p in pres]).astype(np.float32)
         t = time.perf_counter()
+        assert self.encoder is not None  # loaded in __init__ for the encoder methods
         with torch.autocast(self.device.type, dtype=torch.bfloat16, enabled=self.dtype == "bfloat16"):
             latents = encode(self.encoder, batch, batch=len(batch))
         per_frame = (time.perf_counter() - t) * 1000 / len(idx)
@@ -454,6 +460,7 @@ class Completer:
         return points_m
 
     def _linear(self, r: Completion, pre, intrinsics: Intrinsics) -> None:
+        assert self.baseline is not None  # loaded in __init__ for method="linear"
         t = time.perf_counter()
         try:
             dims = partial_cloud_dims_mm(pre.filtered_depth_mm, intrinsics)
@@ -469,12 +476,22 @@ class Completer:
         n = self.config.reconstruct_points
         cfg = ReconstructConfig(iterations=iters, lr_decay_at=iters // 2, samples_per_iter=n,
                                 free_space_samples=max(1, n // 4), bf16=self.dtype == "bfloat16")
+        assert self.decoder is not None  # loaded in __init__ for every method but linear
         try:
             fit = reconstruct_from_partial(self.decoder, self._partial_cloud(pre, intrinsics), config=cfg)
             r.latent, r.pose_mesh_to_camera = fit.latent, fit.pose_mesh_to_camera
         except CoreppError as err:
             r.reason = f"deepsdf: {err}"
         r.timings_ms["encoder"] = (time.perf_counter() - t) * 1000  # the optimisation stands in for the encoder
+
+
+def _latents(results: Sequence[Completion]) -> list[np.ndarray]:
+    """The latents of ``results`` (the callers pass only completions that have one)."""
+    out = []
+    for r in results:
+        assert r.latent is not None
+        out.append(r.latent)
+    return out
 
 
 def with_method(config: CompleterConfig, method: Method) -> CompleterConfig:
