@@ -20,6 +20,8 @@ import threading
 import time
 from pathlib import Path
 
+import viser
+
 from corepp.data import open_dataset
 from corepp.errors import CoreppError
 from corepp_viewer.config import ViewerConfig, parse_args
@@ -42,7 +44,7 @@ class ViewerApp:
         self.config = config
         self.sessions: dict[int, ClientSession] = {}
         self._sessions_lock = threading.Lock()
-        self.server = None
+        self.server: viser.ViserServer | None = None
         self.state: SharedState | None = None
         self.loader: threading.Thread | None = None
         self.data_ready_at: float | None = None
@@ -51,6 +53,7 @@ class ViewerApp:
     @property
     def url(self) -> str:
         host = self.config.host if self.config.host not in ("0.0.0.0", "::") else "localhost"
+        assert self.server is not None, "start() the viewer first"
         return f"http://{host}:{self.server.get_port()}"
 
     def data_root(self) -> Path | None:
@@ -79,22 +82,23 @@ class ViewerApp:
         check_bind(self.config.host, self.config.port)
         self.port_note = port_problem(self.config.host, self.config.port)
         self.state = SharedState(self.config, results_dir=results)
-        self.server = start_viser(self.config.host, self.config.port, label="corepp viewer", verbose=False)
-        if self.config.port and self.server.get_port() != self.config.port:
+        self.server = server = start_viser(self.config.host, self.config.port, label="corepp viewer", verbose=False)
+        if self.config.port and server.get_port() != self.config.port:
             self.port_note = (f"port {self.config.port} is {self.port_note or 'not available'}; serving on "
-                              f"{self.server.get_port()} instead")
+                              f"{server.get_port()} instead")
         else:
             self.port_note = None
-        self.server.gui.configure_theme(titlebar_content=None, dark_mode=False)
-        self.server.initial_camera.position = COMPARE_VIEW.position
-        self.server.initial_camera.look_at = COMPARE_VIEW.look_at
-        self.server.on_client_connect(self._on_connect)
-        self.server.on_client_disconnect(self._on_disconnect)
+        server.gui.configure_theme(titlebar_content=None, dark_mode=False)
+        server.initial_camera.position = COMPARE_VIEW.position
+        server.initial_camera.look_at = COMPARE_VIEW.look_at
+        server.on_client_connect(self._on_connect)
+        server.on_client_disconnect(self._on_disconnect)
         self.loader = threading.Thread(target=self._load, args=(data,), name="corepp-loader", daemon=True)
         self.loader.start()
         return self
 
     def _on_connect(self, client) -> None:
+        assert self.state is not None  # clients connect only after start() made it
         session = ClientSession(self.state, client)
         with self._sessions_lock:
             self.sessions[client.client_id] = session
@@ -107,6 +111,7 @@ class ViewerApp:
 
     def _load(self, data: Path | None) -> None:
         st = self.state
+        assert st is not None  # start() makes it before this thread
         try:
             if data is None:
                 st.set_progress(0, "preparing the built-in demo dataset")
@@ -137,11 +142,13 @@ class ViewerApp:
 
     def wait_ready(self, timeout_s: float = 120.0) -> bool:
         """Block until the dataset is open (True) or the timeout / a load error (False)."""
+        st = self.state
+        assert st is not None, "start() the viewer first"
         deadline = time.monotonic() + timeout_s
         while time.monotonic() < deadline:
-            if self.state.ready:
+            if st.ready:
                 return True
-            if self.state.error:
+            if st.error:
                 return False
             time.sleep(0.05)
         return False
@@ -203,6 +210,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         if app.port_note:
             print(f"corepp-viewer: note: {app.port_note}", file=sys.stderr, flush=True)
+        assert app.state is not None  # start() made it
         print(f"corepp viewer at {app.url}  (data: {config.data or 'built-in demo'}; results: "
               f"{app.state.results_dir})", flush=True)
         while True:

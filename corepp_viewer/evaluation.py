@@ -88,6 +88,7 @@ class EvaluationJob:
     def command(self) -> list[str]:
         """The child process that fills ``rows.jsonl`` (``corepp evaluate``, resumable; tests swap it)."""
         st = self.state
+        assert st.dataset is not None  # the job starts once the dataset is open
         return [sys.executable, "-m", "corepp.cli", "evaluate", "--data", str(st.dataset.root), "--split",
                 st.config.split, "--out", str(self.results_dir), "--methods", ",".join(TABLE_METHODS),
                 "--chamfer-points", str(st.config.chamfer_points)]
@@ -189,8 +190,10 @@ class EvaluationJob:
         """Publish the rows every :data:`POLL_S` while they grow, until the child exits (then once more)."""
         st = self.state
         seen = st.rows_read
+        proc = self.proc
+        assert proc is not None  # followed only after the child started
         while True:
-            finished = self.proc.poll() is not None
+            finished = proc.poll() is not None
             table = st.read_evaluation_rows()
             if table is not None and table.n_rows != seen:
                 seen = table.n_rows

@@ -102,7 +102,7 @@ class FrameCache:
             try:
                 config = self.models.completer(variant).preprocess_config
             except CoreppError:
-                config = PreprocessConfig(variant=variant)  # type: ignore[arg-type]
+                config = PreprocessConfig(variant=variant)
             im = self.frame_images(frame)
             return preprocess_frame(im.rgb, im.depth_mm, im.mask, config=config)
 

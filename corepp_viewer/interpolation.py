@@ -73,6 +73,7 @@ class Interpolation:
 
         def compute() -> np.ndarray:
             completer = self.models.completer("corepp")
+            assert completer.encoder is not None  # a CoRe++ completer loads its encoder
             centre = tuber.frames[0].intrinsics.height / 2
             frame = min(tuber.frames, key=lambda f: abs(f.vertical_px - centre))
             pre = self.frames.preprocess(frame, "corepp")

@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import io
 from dataclasses import dataclass
-from typing import Literal
+from typing import Literal, overload
 
 import cv2
 import numpy as np
@@ -153,6 +153,11 @@ def mesh_ply_bytes(mesh: object) -> bytes:
     return buf.getvalue()
 
 
+@overload
+def subsample(points: np.ndarray, colors: np.ndarray, *, max_points: int, seed: int = 0
+              ) -> tuple[np.ndarray, np.ndarray]: ...
+@overload
+def subsample(points: np.ndarray, colors: None, *, max_points: int, seed: int = 0) -> tuple[np.ndarray, None]: ...
 def subsample(points: np.ndarray, colors: np.ndarray | None, *, max_points: int, seed: int = 0
               ) -> tuple[np.ndarray, np.ndarray | None]:
     """At most ``max_points`` of a cloud (a fixed random subset, so the same frame looks the same)."""
@@ -185,7 +190,8 @@ def quat_to_z(up: np.ndarray) -> tuple[float, float, float, float]:
     axis = np.cross(u, z)
     axis /= np.linalg.norm(axis)
     half = np.arccos(d) / 2
-    return (float(np.cos(half)), *(float(v) for v in np.sin(half) * axis))
+    qx, qy, qz = (float(v) for v in np.sin(half) * axis)
+    return (float(np.cos(half)), qx, qy, qz)
 
 
 def rotation_matrix(wxyz: tuple[float, float, float, float]) -> np.ndarray:
@@ -202,7 +208,7 @@ def matrix_to_wxyz(r: np.ndarray) -> tuple[float, float, float, float]:
     tr = float(np.trace(m))
     if tr > 0:
         s = 2.0 * np.sqrt(tr + 1.0)
-        q = (0.25 * s, (m[2, 1] - m[1, 2]) / s, (m[0, 2] - m[2, 0]) / s, (m[1, 0] - m[0, 1]) / s)
+        q: list[float] = [0.25 * s, (m[2, 1] - m[1, 2]) / s, (m[0, 2] - m[2, 0]) / s, (m[1, 0] - m[0, 1]) / s]
     else:
         i = int(np.argmax(np.diag(m)))
         j, k = (i + 1) % 3, (i + 2) % 3
@@ -212,11 +218,12 @@ def matrix_to_wxyz(r: np.ndarray) -> tuple[float, float, float, float]:
         q[1 + i] = 0.25 * s
         q[1 + j] = (m[j, i] + m[i, j]) / s
         q[1 + k] = (m[k, i] + m[i, k]) / s
-    q = np.asarray(q) / np.linalg.norm(q)
-    return tuple(float(v) for v in (q if q[0] >= 0 else -q))  # type: ignore[return-value]
+    unit = np.asarray(q) / np.linalg.norm(q)
+    w, x, y, z = (float(v) for v in (unit if unit[0] >= 0 else -unit))
+    return (w, x, y, z)
 
 
-def look_at_wxyz(position: np.ndarray, target: np.ndarray, up: np.ndarray = (0.0, 0.0, 1.0)
+def look_at_wxyz(position: np.ndarray, target: np.ndarray, up: np.ndarray | tuple[float, float, float] = (0.0, 0.0, 1.0)
                  ) -> tuple[float, float, float, float]:
     """The camera-to-world rotation (wxyz) of a viser camera at ``position`` looking at ``target``.
 

@@ -33,7 +33,8 @@ def save_screenshot(out: Path, *, data: Path | None = None, tab: str | None = No
     app = ViewerApp(ViewerConfig(data=data, port=0, evaluate=False)).start()
     try:
         if not app.wait_ready(timeout_s):
-            raise RuntimeError(f"the viewer's data did not load: {app.state.error}")
+            error = app.state.error if app.state is not None else "not started"
+            raise RuntimeError(f"the viewer's data did not load: {error}")
         with sync_playwright() as p:
             browser = p.chromium.launch(executable_path=CHROMIUM, args=list(CHROMIUM_ARGS))
             page = browser.new_page(viewport={"width": width_px, "height": height_px})

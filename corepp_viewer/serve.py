@@ -216,7 +216,7 @@ def install_http_guard(limits: HttpLimits = LIMITS) -> None:
             return original(handler, *args, **kwargs)
 
         serve._corepp_guard = True  # type: ignore[attr-defined]
-        ws_server.serve = serve  # type: ignore[assignment]
+        ws_server.serve = serve  # type: ignore[assignment, misc]  # websockets declares serve a class; a wrapper stands in
 
 
 # ---------------------------------------------------------------------------------------------- the server

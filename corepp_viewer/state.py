@@ -16,12 +16,12 @@ from __future__ import annotations
 import sys
 import threading
 from pathlib import Path
-from typing import Any
+from typing import Any, cast
 
 import numpy as np
 import pandas as pd
 
-from corepp.data import Dataset
+from corepp.data import Dataset, Split
 from corepp.errors import CoreppError
 from corepp.records import Tuber
 from corepp_viewer import results as rs
@@ -98,7 +98,8 @@ class SharedState:
             tubers = [t for t in dataset.tubers() if t.frames and t.tuber_id in ids]
             what = f"tubers of {self.results_dir / rs.PREDICT_FRAMES}"
         else:
-            tubers = [t for t in dataset.tubers(split=self.config.split) if t.frames]
+            # tubers() checks the split and names a typo (the option is free text, not a choice).
+            tubers = [t for t in dataset.tubers(split=cast(Split, self.config.split)) if t.frames]
             what = f"{self.config.split!r} tubers with frames"
         if not tubers:
             raise CoreppError(f"no {what}", path=dataset.root)
@@ -138,6 +139,7 @@ class SharedState:
             for f in t.frames:
                 if f.pose_mesh_to_camera is not None:
                     pose = t.pose_canonical_to_camera(f)  # the meshes shown are in the canonical GT frame
+                    assert pose is not None  # the frame has a pose (checked above)
                     towards_camera = -pose[:3, :3].T @ [0.0, 0.0, 1.0]
                     axis = int(np.argmax(np.abs(towards_camera)))
                     up = np.zeros(3)

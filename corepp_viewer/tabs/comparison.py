@@ -75,7 +75,7 @@ class ComparisonTab:
             slots = self._slots(extent)
             top = nodes.up * extent * 0.6
             solid = self.opacity.value < 0.999 or self.wireframe.value or self.color_mode.value == "solid"
-            style = {"opacity": self.opacity.value if self.opacity.value < 0.999 else None,
+            style: dict[str, Any] = {"opacity": self.opacity.value if self.opacity.value < 0.999 else None,
                      "wireframe": bool(self.wireframe.value)}
             if gt is not None:
                 nodes.add_mesh("gt", gt, color=SOLID_COLORS["gt"], position=slots["gt"],
