@@ -224,7 +224,8 @@ class Prepared:
     intrinsics: Intrinsics
 
 
-def load_batch(items: Sequence[Frame | tuple[FrameImages, Intrinsics] | LoadedFrame]) -> tuple[list[LoadedFrame], list[float]]:
+def load_batch(items: Sequence[Frame | tuple[FrameImages, Intrinsics] | LoadedFrame]
+               ) -> tuple[list[LoadedFrame], list[float]]:
     """Read the frames of a batch (in threads; frames loaded already are taken as they are): the loaded frames
     and the load time each completion reports (a loaded frame's own, else a share of the threaded reads)."""
     t = time.perf_counter()
@@ -318,7 +319,8 @@ class Completer:
         if config.method == "linear":
             self.baseline = VolumeRegression.load(Path(baseline_path or weights.assets_dir() / "baseline.json"))
             return
-        self.decoder, manifest = weights.load_model(decoder_path or paths["decoder"], expect_architecture="deepsdf-decoder")
+        self.decoder, manifest = weights.load_model(decoder_path or paths["decoder"],
+                                                    expect_architecture="deepsdf-decoder")
         self.decoder.to(self.device).eval()
         self.decoder_manifest = manifest
         self.cube = manifest_cube(manifest, path=weights.model_paths(decoder_path or paths["decoder"])[1])

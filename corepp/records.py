@@ -206,5 +206,6 @@ def _read_file_gt_points(points_path: Path | None, mesh_path: Path | None) -> np
 
 
 @functools.lru_cache(maxsize=4096)
-def _canonical_frame_cached(points_path: Path | None, mesh_path: Path | None, version: tuple[int, int]) -> CanonicalFrame:
+def _canonical_frame_cached(points_path: Path | None, mesh_path: Path | None,
+                            version: tuple[int, int]) -> CanonicalFrame:
     return canonical_frame(_read_file_gt_points(points_path, mesh_path))

@@ -217,8 +217,8 @@ def _results_table(app):
             for m in ("corepp", "linear"):
                 r = st.frames.result(f, t, m)
                 rows.append({"frame": f.name, "method": m, "status": r.status, "reason": r.reason,
-                             "volume_ml": r.volume_ml, "n_queries": 0, **{f"{k}_ms": v for k, v in r.timings_ms.items()},
-                             **r.metrics})
+                             "volume_ml": r.volume_ml, "n_queries": 0,
+                             **{f"{k}_ms": v for k, v in r.timings_ms.items()}, **r.metrics})
     _TABLES[key] = ResultsTable.from_rows(rows, st.frame_index)
     return _TABLES[key]
 

@@ -135,7 +135,7 @@ def test_eight_clients_drag_the_latent_slider(viewer_data, viewer_assets, tmp_pa
         for _ in range(N_CLIENTS):  # one at a time, to pair each client with its session
             n = len(app.sessions)
             clients.append(ViserWireClient(app.url))
-            assert _wait(lambda: len(app.sessions) == n + 1, 30)
+            assert _wait(lambda n=n: len(app.sessions) == n + 1, 30)
             sessions.append(max(app.sessions.items())[1])
         for s in sessions:
             assert s.wait_idle(300), s.frame_worker.errors
@@ -171,7 +171,7 @@ def test_eight_clients_drag_the_latent_slider(viewer_data, viewer_assets, tmp_pa
         for s in sessions:
             assert s.wait_idle(600)
         for i, s in enumerate(sessions):
-            assert _wait(lambda: s.latent.latent_t == finals[i], 120), (i, s.latent.latent_t, finals[i])
+            assert _wait(lambda s=s, i=i: s.latent.latent_t == finals[i], 120), (i, s.latent.latent_t, finals[i])
         st = app.state
         a, b = sessions[0].latent.end_a.value, sessions[0].latent.end_b.value
         for i, (s, c) in enumerate(zip(sessions, clients)):
@@ -179,18 +179,22 @@ def test_eight_clients_drag_the_latent_slider(viewer_data, viewer_assets, tmp_pa
             mesh, volume = shape.mesh, shape.volume_ml
             expected_label = f"t = {finals[i]:.2f}: {volume:.1f} ml" if volume is not None else f"t = {finals[i]:.2f}:"
             assert s.labels["/latent/label"].startswith(expected_label)
-            assert _wait(lambda: c.label is not None and c.label.startswith(expected_label), 60), (i, c.label)
+            assert _wait(lambda c=c, want=expected_label: c.label is not None and c.label.startswith(want), 60), \
+                (i, c.label)
             if mesh is not None:
                 assert np.allclose(np.asarray(s.nodes["/latent/mesh"].vertices), np.asarray(mesh.vertices, np.float32))
-                assert _wait(lambda: c.vertices is not None and c.vertices.shape == np.shape(mesh.vertices), 60)
+                assert _wait(lambda c=c, mesh=mesh: c.vertices is not None
+                             and c.vertices.shape == np.shape(mesh.vertices), 60)
                 assert np.allclose(c.vertices, np.asarray(mesh.vertices, np.float32))
             assert not s.latent.worker.errors and not s.frame_worker.errors
             assert not c.errors
         rss_end = rss_mb()
         report = (f"load: {N_CLIENTS} clients x {N_EVENTS} slider events; RSS {rss_start:.0f} MB at start, "
-              f"{rss_warm:.0f} MB with the clients connected, {rss_mid:.0f} MB after {N_EVENTS // 2} events each, {rss_end:.0f} MB at the end; "
+              f"{rss_warm:.0f} MB with the clients connected, {rss_mid:.0f} MB after {N_EVENTS // 2} events each, "
+              f"{rss_end:.0f} MB at the end; "
               f"{N_CLIENTS * N_EVENTS / (first_s + second_s):.0f} events/s sent; "
-              f"{len(st.interpolation.meshes)} meshes cached; latencies kept per session: {len(sessions[0].latent.latencies_ms)}; "
+              f"{len(st.interpolation.meshes)} meshes cached; latencies kept per session: "
+              f"{len(sessions[0].latent.latencies_ms)}; "
                   f"{sum(c.n_received for c in clients)} server batches decoded by the clients")
         with capfd.disabled():
             print("\n" + report)

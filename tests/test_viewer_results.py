@@ -110,7 +110,8 @@ def _predict_output(out, tubers):
                 failed = m == "core" and j == 0
                 rows.append({"tuber_id": t.tuber_id, "frame": f.name, "vertical_px": float(f.vertical_px),
                              "band": "", "method": m, "status": "failed" if failed else "ok",
-                             "reason": "no depth" if failed else "", "volume_ml": math.nan if failed else 95.0 + 10 * i + j,
+                             "reason": "no depth" if failed else "",
+                             "volume_ml": math.nan if failed else 95.0 + 10 * i + j,
                              "volume_mesh_ml": 95.0, "volume_head_ml": math.nan, "n_queries": 550, "load_ms": 1.0,
                              "preprocess_ms": 2.0, "encoder_ms": 3.0, "decoder_ms": 4.0, "meshing_ms": 5.0,
                              "volume_ms": 0.1, "total_ms": 15.0})

@@ -12,7 +12,7 @@ from __future__ import annotations
 import difflib
 from collections.abc import Iterable, Iterator
 from pathlib import Path
-from typing import Literal, Union
+from typing import Literal
 
 from corepp import layout
 from corepp.camera import Intrinsics
@@ -24,7 +24,7 @@ __all__ = ["Dataset", "open_dataset", "detect_layout", "Split", "LayoutName"]
 
 Split = Literal["train", "val", "test"]
 LayoutName = _index.LayoutName
-_Selector = Union[str, Iterable[str], None]
+_Selector = str | Iterable[str] | None
 
 _PUBLIC_SUBFOLDERS = {"1_rgbd", "2_sfm", "1_image", "2_pcd", "1_mesh", "0_camera_intrinsics", "3_pose"}
 _MAX_LISTED_PROBLEMS = 20

@@ -14,6 +14,7 @@ and cultivar "" and no ground truth numbers.
 from __future__ import annotations
 
 import csv
+import functools
 import json
 import logging
 import math
@@ -134,7 +135,7 @@ def read_ground_truth(path: str | Path) -> dict[str, GroundTruthRow]:
             continue  # blank line
         if label in rows:
             raise CoreppError(f"line {line}: label {label!r} already on line {rows[label].line}", path=path)
-        num = lambda column: _number(r, column, path=path, line=line)  # noqa: E731
+        num = functools.partial(_number, r, path=path, line=line)  # num(column): this row's number
         rows[label] = GroundTruthRow(
             label=label,
             unique_id=r.get("unique_id", "").strip(),

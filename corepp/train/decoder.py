@@ -26,7 +26,7 @@ import torch
 from tqdm import tqdm
 
 from corepp import accel, models, weights
-from corepp.decode import decode_latents
+from corepp.decode import Decoded, decode_latents
 from corepp.errors import CoreppError
 from corepp.meshing import MeshingConfig, QueryCube
 from corepp.metrics import surface_metrics
@@ -108,7 +108,8 @@ def train_decoder(
     latents = torch.nn.Embedding(len(bank), config.latent_size, max_norm=1.0).to(device)
     torch.nn.init.normal_(latents.weight, 0.0, config.latent_init_std / math.sqrt(config.latent_size))
     optimiser = torch.optim.Adam(
-        [{"params": decoder.parameters(), "lr": config.lr_decoder}, {"params": latents.parameters(), "lr": config.lr_latent}]
+        [{"params": decoder.parameters(), "lr": config.lr_decoder},
+         {"params": latents.parameters(), "lr": config.lr_latent}]
     )
     generator = torch.Generator()
     steps_per_epoch = max(1, math.ceil(len(bank) / config.shapes_per_batch))
@@ -187,7 +188,8 @@ def train_decoder(
     weights.save_tensors(
         latents_path,
         {"latents": train_latents[copy0].float().contiguous()},
-        manifest={"tuber_ids": [bank.names[i] for i in copy0], "latent_size": config.latent_size, "kind": "train-latents"},
+        manifest={"tuber_ids": [bank.names[i] for i in copy0], "latent_size": config.latent_size,
+                  "kind": "train-latents"},
     )
     return DecoderTrainResult(
         out_dir=out_dir,
@@ -224,7 +226,8 @@ class _ValidationSet:
         meshes = training_meshes(chosen)
         outside = [name for name, mesh in meshes if not fits_cube(mesh, sample)]
         if outside:
-            tqdm.write(f"note: {len(outside)} val tubers reach outside the query cube and are not validated on: {outside[:5]}")
+            tqdm.write(f"note: {len(outside)} val tubers reach outside the query cube and are not validated on: "
+                       f"{outside[:5]}")
         keep = [(t, (name, m)) for t, (name, m) in zip(chosen, meshes) if name not in outside]
         if not keep:
             return cls([], [], [], outside)
@@ -234,7 +237,8 @@ class _ValidationSet:
 
     def evaluate(self, decoder: models.DeepSDFDecoder, cube: QueryCube, *, config: DecoderTrainConfig) -> dict:
         """Reconstruct each val shape's latent with the decoder frozen, mesh it, Chamfer against GT points."""
-        recon = ReconstructConfig(iterations=config.val_reconstruct_iters, lr_decay_at=config.val_reconstruct_iters // 2,
+        recon = ReconstructConfig(iterations=config.val_reconstruct_iters,
+                                  lr_decay_at=config.val_reconstruct_iters // 2,
                                   samples_per_iter=config.val_samples_per_iter, bf16=config.bf16, seed=config.seed)
         z, _ = reconstruct_from_samples(decoder, self.samples, config=recon, show_progress=False)
         chamfers, failures = [], 0
@@ -249,7 +253,8 @@ class _ValidationSet:
         return {"val_chamfer_mm": float(np.mean(chamfers + penalty)), "val_failures": failures}
 
 
-def decode_val_latents(decoder: models.DeepSDFDecoder, latents: np.ndarray, cube: QueryCube, config: DecoderTrainConfig):
+def decode_val_latents(decoder: models.DeepSDFDecoder, latents: np.ndarray, cube: QueryCube,
+                       config: DecoderTrainConfig) -> list[Decoded]:
     """The validation's decode of reconstructed latents: :func:`corepp.decode.decode_latents` with the mesher
     ``val_meshing`` at the training clamp, one latent after another (what a :class:`corepp.complete.Completer`
     with this decoder and mesher gives for one latent)."""

@@ -151,7 +151,8 @@ def train_encoder(
     if missing:
         tqdm.write(f"note: {len(missing)} training tubers have no decoder latent and are skipped: {missing[:5]}...")
     if not frames:
-        raise CoreppError("no training frames with a decoder latent: train the decoder on these tubers first", path=latents_path)
+        raise CoreppError("no training frames with a decoder latent: train the decoder on these tubers first",
+                          path=latents_path)
     train = prepare_frames(frames, preprocess_config, desc="preprocessing train frames")
     val_frames = select_frames([f for t in val_tubers for f in t.frames], config.val_frames_per_tuber)
     val = prepare_frames(val_frames, preprocess_config, desc="preprocessing val frames")
@@ -196,8 +197,8 @@ def train_encoder(
 
     def save_best(epoch: int) -> None:
         (out_dir / "best").mkdir(exist_ok=True)
-        weights.save_model(encoder, out_dir / "best" / f"encoder_{config.arch}", manifest={"training": {"epoch": epoch}},
-                           half=False)
+        weights.save_model(encoder, out_dir / "best" / f"encoder_{config.arch}",
+                           manifest={"training": {"epoch": epoch}}, half=False)
 
     def restore(state: dict[str, Any], start: int) -> None:
         encoder.load_state_dict(state["encoder"])

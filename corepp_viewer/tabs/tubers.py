@@ -64,7 +64,8 @@ class TubersTab:
         for handle in (self.sort_by, self.cultivar, self.size):
             handle.on_update(lambda _: self.refresh())
         self.tuber.on_update(lambda _: self._on_tuber())
-        self.frame_slider.on_update(lambda _: None if self._suspend else self.select_frame(int(self.frame_slider.value)))
+        self.frame_slider.on_update(
+            lambda _: None if self._suspend else self.select_frame(int(self.frame_slider.value)))
         self.worst_button.on_click(lambda _: self.select_worst_frame())
         self.export_mesh.on_click(lambda _: self.download_mesh())
         self.export_csv.on_click(lambda _: self.download_csv())
@@ -84,7 +85,8 @@ class TubersTab:
                 vol = f"{r.true_volume_ml:.0f} ml" if math.isfinite(r.true_volume_ml) else "? ml"
                 err = f" · |err| {r.abs_error_ml:.1f} ml" if math.isfinite(r.abs_error_ml) else ""
             else:
-                vol = f"{r.predicted_volume_ml:.0f} ml predicted" if math.isfinite(r.predicted_volume_ml) else "not predicted"
+                predicted = math.isfinite(r.predicted_volume_ml)
+                vol = f"{r.predicted_volume_ml:.0f} ml predicted" if predicted else "not predicted"
                 err = ""
             labels[f"{r.tuber_id} · {r.cultivar or '-'} · {vol}{err}"] = r.tuber_id
         return labels
