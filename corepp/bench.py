@@ -295,10 +295,15 @@ def bench_encoder_options(encoder: torch.nn.Module, images: np.ndarray, *, repea
 
 
 # ------------------------------------------------------------------------------------------------ clouds
-def bench_cloud_fits(tubers, *, n_clouds: int, paper: bool = False, paths: dict | None = None) -> pd.DataFrame:
+def bench_cloud_fits(tubers, *, n_clouds: int, paper: bool = False, paths: dict | None = None,
+                     on_update: Callable[[pd.DataFrame], None] | None = None) -> pd.DataFrame:
     """``corepp complete-cloud`` on the partial clouds of ``n_clouds`` tubers with known volume (one frame each):
-    the fast fit (:mod:`corepp.train.cloud_fit`) and, with ``paper``, the paper's 800-iteration fit (~20 min
-    per cloud on a 2-core CPU). Both mesh with ``adaptive`` (complete-cloud's default); one row per cloud."""
+    the fast fit (:mod:`corepp.train.cloud_fit`) and, with ``paper``, the paper's 800-iteration fit (minutes
+    per cloud on a 2-core CPU). Both mesh with ``adaptive`` (complete-cloud's default); one row per cloud.
+
+    The fast fits of all clouds run first, then the paper fits one cloud after another; ``on_update`` gets the
+    table after each fit, so a long run that is stopped keeps what it measured (the CLI rewrites ``--out``).
+    """
     paths = paths or {}
     decoder, manifest = weights.load_model(paths.get("decoder_path") or weights.default_paths()["decoder"],
                                            expect_architecture="deepsdf-decoder")
@@ -315,25 +320,34 @@ def bench_cloud_fits(tubers, *, n_clouds: int, paper: bool = False, paths: dict 
         decoded = decode_fit(decoder, manifest, fit)
         return decoded.volume_ml if decoded.ok and decoded.volume_ml is not None else float("nan")
 
-    rows = []
-    for k, t in enumerate(tqdm(chosen, desc="clouds", unit="cloud")):
+    def table_of(rows: list[dict]) -> pd.DataFrame:
+        table = pd.DataFrame(rows)
+        for col in ("fast", "paper"):
+            if f"{col}_ml" in table:
+                table[f"{col}_err_ml"] = table[f"{col}_ml"] - table["true_ml"]
+        return table
+
+    rows, clouds = [], []
+    for k, t in enumerate(tqdm(chosen, desc="clouds (fast fit)", unit="cloud")):
         frames = [f for f in t.frames if f.pcd_path is not None and f.pcd_path.is_file()]
         f = frames[k % len(frames)]
         pts, _ = load_partial_cloud(f.pcd_path)
+        clouds.append(pts)
         row = {"cloud": f.pcd_path.name, "points": len(pts), "true_ml": t.volume_ml}
         start = time.perf_counter()
         fast = fit_partial_cloud(decoder, pts, latent_prior=prior)
         row.update(fast_s=time.perf_counter() - start, fast_iterations=fast.iterations, fast_ml=volume(fast))
-        if paper:
+        rows.append(row)
+        if on_update:
+            on_update(table_of(rows))
+    if paper:
+        for row, pts in zip(rows, tqdm(clouds, desc="clouds (paper fit)", unit="cloud")):
             start = time.perf_counter()
             old = reconstruct_from_partial(decoder, pts, config=ReconstructConfig())
             row.update(paper_s=time.perf_counter() - start, paper_ml=volume(old))
-        rows.append(row)
-    table = pd.DataFrame(rows)
-    for col in ("fast", "paper"):
-        if f"{col}_ml" in table:
-            table[f"{col}_err_ml"] = table[f"{col}_ml"] - table["true_ml"]
-    return table
+            if on_update:
+                on_update(table_of(rows))
+    return table_of(rows)
 
 
 def _positive_int(value: int | None, option: str) -> None:
@@ -418,7 +432,13 @@ def cli_main(argv: list[str]) -> int:
         return _engine_bench(a)
     tubers = open_dataset(a.data).tubers(split=a.split, require_ground_truth=True)
     if a.clouds:
-        table = bench_cloud_fits(tubers, n_clouds=a.clouds, paper=a.paper_fit,
+        def save(table: pd.DataFrame) -> None:  # after every fit: a stopped run keeps its rows
+            if a.out:
+                tmp = Path(f"{a.out}.tmp")
+                table.to_csv(tmp, index=False)
+                tmp.replace(a.out)
+
+        table = bench_cloud_fits(tubers, n_clouds=a.clouds, paper=a.paper_fit, on_update=save,
                                  paths={"volume_head_path": a.volume_head} if a.volume_head else None)
         with pd.option_context("display.width", 200, "display.float_format", "{:.1f}".format):
             print(table.to_string(index=False))

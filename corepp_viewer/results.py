@@ -62,8 +62,16 @@ def is_predict_output(results_dir: Path) -> bool:
 
 
 def predict_data_roots(results_dir: Path) -> list[Path]:
-    """The dataset folders a ``corepp predict`` output was made from (its manifest's ``data``)."""
-    return [Path(p) for p in _manifest(results_dir).get("data", []) if Path(p).is_dir()]
+    """The dataset folders a ``corepp predict`` output was made from: its manifest's ``data`` where those are
+    folders, else the dataset roots its frames came from (the ``source`` column; ``data`` may be globs)."""
+    roots = [Path(p) for p in _manifest(results_dir).get("data", []) if Path(p).is_dir()]
+    if roots:
+        return roots
+    try:
+        sources = pd.read_parquet(Path(results_dir) / PREDICT_FRAMES, columns=["source"])["source"]
+    except (OSError, ValueError, KeyError):  # no table yet, or one without the column
+        return []
+    return [Path(p) for p in dict.fromkeys(sources.dropna().astype(str)) if Path(p).is_dir()]
 
 
 def _manifest(results_dir: Path) -> dict[str, Any]:

@@ -85,3 +85,23 @@ def test_predict_output_without_a_dataset_is_one_line(tmp_path, capsys):
     assert main(["--results", str(out), "--port", "0"]) == 1
     err = capsys.readouterr().err.strip()
     assert err.startswith("corepp-viewer: error: --results") and "give --data" in err and "\n" not in err
+
+
+def test_predict_output_of_frame_globs_finds_its_dataset_from_the_frames(tmp_path):
+    """``corepp predict "<root>/1_rgbd/1_image/*/*_rgb_*.png"`` records the glob, not a folder; the frames'
+    ``source`` column names the dataset root, so the viewer still opens it without ``--data``."""
+    import json
+
+    import pandas as pd
+
+    from corepp_viewer.results import predict_data_roots
+
+    root = tmp_path / "season"
+    root.mkdir()
+    out = tmp_path / "pred"
+    out.mkdir()
+    (out / "predict.json").write_text(json.dumps({"kind": "corepp-predict", "data": [f"{root}/1_rgbd/*/*_rgb_*.png"]}))
+    assert predict_data_roots(out) == []  # no table yet: nothing to go on (the app then asks for --data)
+    pd.DataFrame({"source": [str(root), str(root), str(tmp_path / "gone")], "frame": ["a_001", "a_002", "b_001"]}
+                 ).to_parquet(out / "frames.parquet")
+    assert predict_data_roots(out) == [root]  # once, and only folders that exist
