@@ -11,8 +11,8 @@ import shutil
 import pandas as pd
 import pytest
 import torch
+from test_predict import TIMING, _paths
 
-from corepp import complete
 from corepp.data import open_dataset
 from corepp.evaluate import EvaluateConfig, evaluate
 from corepp.predict import PredictConfig, predict
@@ -20,13 +20,6 @@ from corepp.predict import PredictConfig, predict
 ray = pytest.importorskip("ray")
 
 pytestmark = pytest.mark.slow
-TIMING = [f"{s}_ms" for s in (*complete.STAGES, "total")]
-
-
-def _paths(tiny) -> dict:
-    a = tiny.assets
-    return {m: {"decoder_path": a / "decoder", "encoder_path": a / f"encoder_{m}", "baseline_path": a / "baseline.json"}
-            for m in ("corepp", "core", "linear")}
 
 
 @pytest.fixture()

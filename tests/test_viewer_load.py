@@ -23,6 +23,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 from test_viewer import FRAMES, N_TEST, viewer_assets, viewer_data  # noqa: F401  (session fixtures)
+from viewer_helpers import wait_for
 
 pytestmark = pytest.mark.slow
 
@@ -36,15 +37,6 @@ def rss_mb() -> float:
         if line.startswith("VmRSS:"):
             return int(line.split()[1]) / 1024
     return float("nan")
-
-
-def _wait(cond, timeout_s: float, step_s: float = 0.05) -> bool:
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        if cond():
-            return True
-        time.sleep(step_s)
-    return bool(cond())
 
 
 class ViserWireClient:
@@ -135,7 +127,7 @@ def test_eight_clients_drag_the_latent_slider(viewer_data, viewer_assets, tmp_pa
         for _ in range(N_CLIENTS):  # one at a time, to pair each client with its session
             n = len(app.sessions)
             clients.append(ViserWireClient(app.url))
-            assert _wait(lambda n=n: len(app.sessions) == n + 1, 30)
+            assert wait_for(lambda n=n: len(app.sessions) == n + 1, 30)
             sessions.append(max(app.sessions.items())[1])
         for s in sessions:
             assert s.wait_idle(300), s.frame_worker.errors
@@ -171,7 +163,7 @@ def test_eight_clients_drag_the_latent_slider(viewer_data, viewer_assets, tmp_pa
         for s in sessions:
             assert s.wait_idle(600)
         for i, s in enumerate(sessions):
-            assert _wait(lambda s=s, i=i: s.latent.latent_t == finals[i], 120), (i, s.latent.latent_t, finals[i])
+            assert wait_for(lambda s=s, i=i: s.latent.latent_t == finals[i], 120), (i, s.latent.latent_t, finals[i])
         st = app.state
         a, b = sessions[0].latent.end_a.value, sessions[0].latent.end_b.value
         for i, (s, c) in enumerate(zip(sessions, clients)):
@@ -179,11 +171,11 @@ def test_eight_clients_drag_the_latent_slider(viewer_data, viewer_assets, tmp_pa
             mesh, volume = shape.mesh, shape.volume_ml
             expected_label = f"t = {finals[i]:.2f}: {volume:.1f} ml" if volume is not None else f"t = {finals[i]:.2f}:"
             assert s.labels["/latent/label"].startswith(expected_label)
-            assert _wait(lambda c=c, want=expected_label: c.label is not None and c.label.startswith(want), 60), \
+            assert wait_for(lambda c=c, want=expected_label: c.label is not None and c.label.startswith(want), 60), \
                 (i, c.label)
             if mesh is not None:
                 assert np.allclose(np.asarray(s.nodes["/latent/mesh"].vertices), np.asarray(mesh.vertices, np.float32))
-                assert _wait(lambda c=c, mesh=mesh: c.vertices is not None
+                assert wait_for(lambda c=c, mesh=mesh: c.vertices is not None
                              and c.vertices.shape == np.shape(mesh.vertices), 60)
                 assert np.allclose(c.vertices, np.asarray(mesh.vertices, np.float32))
             assert not s.latent.worker.errors and not s.frame_worker.errors
@@ -226,9 +218,9 @@ def test_killed_evaluation_resumes_without_losing_or_duplicating_rows(viewer_dat
     try:
         assert app.wait_ready(60)
         st = app.state
-        assert _wait(lambda: rows_path.is_file() and len(_rows(rows_path)) >= len(TABLE_METHODS), 600)
+        assert wait_for(lambda: rows_path.is_file() and len(_rows(rows_path)) >= len(TABLE_METHODS), 600)
         os.kill(st.job.proc.pid, signal.SIGKILL)  # mid-way, as the OOM killer or `kill -9` would
-        assert _wait(lambda: st.progress.done, 60)
+        assert wait_for(lambda: st.progress.done, 60)
         before = _rows(rows_path)
         assert 0 < len(before) < total, len(before)
         assert "was killed (signal 9)" in st.results_problem and "a restart resumes" in st.results_problem
@@ -240,7 +232,7 @@ def test_killed_evaluation_resumes_without_losing_or_duplicating_rows(viewer_dat
     try:
         assert app.wait_ready(60)
         st = app.state
-        assert _wait(lambda: st.progress.done, 900)
+        assert wait_for(lambda: st.progress.done, 900)
         assert st.progress.percent == 100 and not st.results_problem, st.progress.text
         after = _rows(rows_path)
         keys = [(json.loads(ln)["frame"], json.loads(ln)["method"]) for ln in after]
