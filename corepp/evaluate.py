@@ -21,9 +21,7 @@ from __future__ import annotations
 import hashlib
 import json
 import math
-import multiprocessing as mp
 import os
-import signal
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field, replace
@@ -41,7 +39,6 @@ from corepp.accel import Dtype, resolve_dtype
 from corepp.checks import ArgumentParser, check_output_dir, non_negative_int
 from corepp.cli_config import add_config_arguments, check_ranges, cli, config_kwargs
 from corepp.complete import (
-    LOAD_THREADS,
     METHODS,
     STAGES,
     Completer,
@@ -60,7 +57,6 @@ from corepp.errors import CoreppError
 from corepp.metrics import concavity_factor_mm, elongation_factor, surface_metrics
 from corepp.models import default_device
 from corepp.records import Frame, Tuber
-from corepp.stream import prefetch_batches
 
 # The paper's 13 horizontal image bands (vertical pixel position of the tuber's centre) and size classes.
 BAND_EDGES_PX: tuple[int, ...] = (0, 100, 150, 200, 250, 300, 350, 400, 450, 500, 550, 600, 650, 720)
@@ -228,24 +224,6 @@ class _Evaluator:
         return out
 
 
-_WORKER: _Evaluator | None = None
-_WORKER_TUBERS: dict[str, Tuber] = {}
-
-
-def _init_worker(config: EvaluateConfig, paths: dict, tubers: dict[str, Tuber]) -> None:
-    global _WORKER, _WORKER_TUBERS
-    # Ctrl-C reaches the whole process group: the parent stops the pool; workers must not print tracebacks.
-    signal.signal(signal.SIGINT, signal.SIG_IGN)
-    torch.set_num_threads(1)
-    _WORKER = _Evaluator(config, paths)
-    _WORKER_TUBERS = tubers
-
-
-def _run_jobs(jobs: list[_Job]) -> list[dict]:
-    assert _WORKER is not None
-    return _WORKER.rows(jobs, [load_frame(job.frame) for job in jobs], _WORKER_TUBERS)
-
-
 @dataclass
 class _EvaluatePipeline:
     """:func:`evaluate` on a :mod:`corepp.engine`: a unit is a batch of frames' jobs, read (once for all
@@ -353,26 +331,16 @@ def evaluate(
                 done.extend(rows)
                 bar.update(n_frames)
 
-            if config.engine != "local":
-                chunks = [jobs[i : i + config.batch] for i in range(0, len(jobs), config.batch)]
-                pipeline = _EvaluatePipeline(config, paths, tuber_by_id)
-                for k, rows in run_engine(config.engine, chunks, pipeline, workers=config.workers,
-                                          address=config.address):
-                    emit(rows, len(chunks[k]))
-            elif config.workers > 1 and len(jobs) > 1:
-                # Batches small enough that every worker gets several.
-                size = max(1, min(config.batch, len(jobs) // (2 * config.workers)))
-                chunks = [jobs[i : i + size] for i in range(0, len(jobs), size)]
-                ctx = mp.get_context("spawn")
-                with ctx.Pool(config.workers, initializer=_init_worker, initargs=(config, paths, tuber_by_id)) as pool:
-                    for chunk, rows in zip(chunks, pool.imap(_run_jobs, chunks, chunksize=1)):
-                        emit(rows, len(chunk))
-            elif jobs:
-                ev = _Evaluator(config, paths)
-                # Each frame is read once for all methods, and the next batch is decoded while this one runs.
-                for chunk, loaded in prefetch_batches(jobs, lambda job: load_frame(job.frame), batch=config.batch,
-                                                      threads=LOAD_THREADS):
-                    emit(ev.rows(chunk, loaded, tuber_by_id), len(chunk))
+            # One way for every engine (corepp.engine): a unit is a batch of whole frames, each read once for
+            # all methods; in one local process the next batch is read while this one runs. Batches are small
+            # enough that each of several workers gets a few.
+            size = config.batch if config.workers == 1 else max(1, min(config.batch, len(jobs) // (2 * config.workers)))
+            chunks = [jobs[i : i + size] for i in range(0, len(jobs), size)]
+            # One model worker in this process keeps torch's threads; pool workers and actors get one each.
+            threads = torch.get_num_threads() if config.engine == "local" and config.workers == 1 else 1
+            pipeline = _EvaluatePipeline(config, paths, tuber_by_id, threads=threads)
+            for k, rows in run_engine(config.engine, chunks, pipeline, workers=config.workers, address=config.address):
+                emit(rows, len(chunks[k]))
     finally:
         bar.close()
     shape = {t.tuber_id: tuber_shape_factors(t) for t in tubers}

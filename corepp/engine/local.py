@@ -10,6 +10,7 @@ from typing import Any
 
 import torch
 
+from corepp.complete import LOAD_THREADS
 from corepp.stream import prefetch_batches
 
 _WORKER: Callable[[Any], Any] | None = None
@@ -45,9 +46,10 @@ def run_local(units: Sequence[Any], pipeline: Any, *, workers: int = 1) -> Itera
     torch.set_num_threads(pipeline.threads)
     try:
         worker = pipeline.load()
-        # The next unit is read and preprocessed in a thread while this one runs (PNG decoding frees the GIL).
+        # The next units are read and preprocessed in threads while this one runs (PNG decoding frees the GIL):
+        # one reading thread alone (~40-50 ms of CPU per frame) is slower than the models with the volume head.
         for chunk, prepared in prefetch_batches(list(enumerate(units)), lambda item: pipeline.prepare(item[1]),
-                                                batch=1, threads=1):
+                                                batch=1, threads=LOAD_THREADS, ahead=LOAD_THREADS):
             yield chunk[0][0], worker(prepared[0])
     finally:
         torch.set_num_threads(before)
