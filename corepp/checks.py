@@ -24,6 +24,7 @@ __all__ = [
     "int_at_least",
     "positive_int",
     "non_negative_int",
+    "float_at_least",
     "non_negative_float",
     "check_output_dir",
     "check_output_file",
@@ -70,15 +71,23 @@ positive_int = int_at_least(1)
 non_negative_int = int_at_least(0)
 
 
-def non_negative_float(text: str) -> float:
-    """An argparse ``type`` accepting finite floats ``>= 0``."""
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"invalid float value: {text!r}") from None
-    if not np.isfinite(value) or value < 0:
-        raise argparse.ArgumentTypeError(f"must be a finite number >= 0, got {text}")
-    return value
+def float_at_least(minimum: float) -> Callable[[str], float]:
+    """An argparse ``type`` accepting finite floats ``>= minimum``."""
+
+    def parse(text: str) -> float:
+        try:
+            value = float(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"invalid float value: {text!r}") from None
+        if not np.isfinite(value) or value < minimum:
+            raise argparse.ArgumentTypeError(f"must be a finite number >= {minimum:g}, got {text}")
+        return value
+
+    parse.__name__ = f"float>={minimum:g}"
+    return parse
+
+
+non_negative_float = float_at_least(0.0)
 
 
 def _probe_writable(folder: Path, *, what: Path) -> None:

@@ -47,7 +47,7 @@ from collections.abc import Callable, Iterable, Mapping, Sequence
 from pathlib import Path
 from typing import Any, Union
 
-from corepp.checks import int_at_least
+from corepp.checks import float_at_least, int_at_least
 from corepp.errors import CoreppError
 
 __all__ = ["cli", "add_config_arguments", "config_kwargs", "check_ranges", "option_name"]
@@ -129,7 +129,7 @@ def _scalar(tp: Any, name: str, minimum: float | None) -> tuple[Callable[[str], 
     if tp is int:
         return (int_at_least(int(minimum)) if minimum is not None else int), None
     if tp is float:
-        return (_float_at_least(minimum) if minimum is not None else float), None
+        return (float_at_least(minimum) if minimum is not None else float), None
     if tp is str:
         return str, None
     if tp is Path:
@@ -139,20 +139,6 @@ def _scalar(tp: Any, name: str, minimum: float | None) -> tuple[Callable[[str], 
 
 def _kind(value: Any) -> Callable[[str], Any]:
     return type(value)
-
-
-def _float_at_least(minimum: float) -> Callable[[str], float]:
-    def parse(text: str) -> float:
-        try:
-            value = float(text)
-        except ValueError:
-            raise argparse.ArgumentTypeError(f"invalid float value: {text!r}") from None
-        if not math.isfinite(value) or value < minimum:
-            raise argparse.ArgumentTypeError(f"must be a finite number >= {minimum:g}, got {text}")
-        return value
-
-    parse.__name__ = f"float>={minimum:g}"
-    return parse
 
 
 def _split(sep: str, item: Callable[[str], Any], choices: tuple[Any, ...] | None) -> Callable[[str], tuple[Any, ...]]:

@@ -12,12 +12,11 @@ from __future__ import annotations
 import contextlib
 import json
 import socket
-import time
 from pathlib import Path
 
 import pytest
 from test_viewer import viewer_assets, viewer_data  # noqa: F401  (session fixtures)
-from viewer_helpers import fake_evaluator, fake_rows, session_for
+from viewer_helpers import fake_evaluator, fake_rows, session_for, wait_for
 
 RAW_MARKERS = ("idxmax", "Traceback", "Errno", "NaN values", "skipna")
 
@@ -31,15 +30,6 @@ def dataset_state(data: Path, tmp: Path):
     st = SharedState(ViewerConfig(evaluate=False), results_dir=tmp / "unused")
     st.set_dataset(open_dataset(data))
     return st
-
-
-def _wait(cond, timeout_s: float = 60.0, step_s: float = 0.1) -> bool:
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        if cond():
-            return True
-        time.sleep(step_s)
-    return cond()
 
 
 def _page_text(session) -> str:
@@ -156,7 +146,7 @@ def test_unwritable_results_folder_is_said_on_the_page_and_the_page_keeps_servin
     app = _app(viewer_data, blocker / "res")  # cannot be created: its parent is a file
     try:
         st = app.state
-        assert _wait(lambda: st.progress.done, 30)
+        assert wait_for(lambda: st.progress.done, 30)
         assert "cannot be created" in st.results_problem and "Not evaluating" in st.progress.text
         s = _session(app)
         try:
@@ -184,7 +174,7 @@ def test_read_only_results_with_rows_are_shown(viewer_data, viewer_assets, tmp_p
     app = _app(viewer_data, res)
     try:
         st = app.state
-        assert _wait(lambda: st.progress.done, 30)
+        assert wait_for(lambda: st.progress.done, 30)
         assert "not writable" in st.results_problem
         assert st.frames_evaluated() == 4 and f"4 of {n_frames} frames" in st.progress.text
         s = _session(app)
@@ -264,8 +254,8 @@ def test_regions_fill_in_live_as_rows_arrive(viewer_data, viewer_assets, tmp_pat
                     texts.append(s.regions.size_md.content + s.regions.cultivar_md.content + s.status.content)
                 return st.progress.done or st.job.finished()
 
-            _wait(sample, 120, 0.05)
-            assert _wait(lambda: s.regions.shown_rows == len(rows), 30)
+            wait_for(sample, 120, 0.05)
+            assert wait_for(lambda: s.regions.shown_rows == len(rows), 30)
             # several partial tables shown on the way, growing
             partial = [n for n in seen if 0 < n < len(rows)]
             assert len(partial) >= 2 and partial == sorted(partial)
@@ -289,7 +279,7 @@ def test_a_killed_evaluation_is_said_in_words_and_the_rows_stay(viewer_data, vie
     app = _app(viewer_data, res)
     try:
         st = app.state
-        assert _wait(lambda: st.progress.done, 60)
+        assert wait_for(lambda: st.progress.done, 60)
         assert "was killed (signal 9)" in st.results_problem and "a restart resumes" in st.results_problem
         assert st.frames_evaluated() == 2 and st.results is not None
     finally:
