@@ -26,7 +26,7 @@ from corepp_viewer.app import ViewerApp
 from corepp_viewer.config import ViewerConfig
 
 CHROMIUM = "/usr/lib/chromium/chromium"
-ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
+ARGS = ["--headless", "--no-sandbox", "--disable-quic", "--no-first-run",
         "--disable-background-networking", "--disable-component-update", "--disable-sync", "--use-gl=angle",
         "--use-angle=swiftshader", "--enable-unsafe-swiftshader"]
 
@@ -57,6 +57,9 @@ def main() -> None:
     p.add_argument("--steps", type=int, default=30, help="slider steps to time")
     p.add_argument("--viewport", default="1400x860", help="browser window WIDTHxHEIGHT (software GL draws a small "
                    "one faster)")
+    p.add_argument("--gl-compositing", action="store_true", help="composite the page with GL (SwiftShader here), as "
+                   "a desktop Chromium with a GPU does, instead of the software compositor (--disable-gpu, the "
+                   "browser tests' setting), which reads the WebGL canvas back to memory every frame")
     a = p.parse_args()
     results = Path(tempfile.mkdtemp(prefix="corepp-latency-"))
     app = ViewerApp(ViewerConfig(data=a.data, results=results, port=0, evaluate=False)).start()
@@ -64,7 +67,8 @@ def main() -> None:
         if not app.wait_ready(600):
             raise SystemExit("the viewer did not become ready in 10 min")
         with sync_playwright() as pw:
-            browser = pw.chromium.launch(executable_path=CHROMIUM, args=ARGS)
+            args = ARGS if a.gl_compositing else [*ARGS, "--disable-gpu"]
+            browser = pw.chromium.launch(executable_path=CHROMIUM, args=args)
             width, height = (int(x) for x in a.viewport.lower().split("x"))
             page = browser.new_page(viewport={"width": width, "height": height})
             page.set_default_timeout(120_000)
@@ -117,8 +121,8 @@ def main() -> None:
               f"over {len(server_ms)} requests")
     if long_ms:
         print(f"  the rest: the websocket and the browser drawing the new mesh; {len(long_ms)} long main-thread tasks "
-              f"(median {statistics.median(long_ms):.0f} ms), i.e. the scene drawn by software GL (headless Chromium "
-              f"--disable-gpu, SwiftShader) at {a.viewport}")
+              f"(median {statistics.median(long_ms):.0f} ms), i.e. the scene drawn by software GL (headless Chromium, "
+              f"SwiftShader, {'GL' if a.gl_compositing else 'software'} compositing) at {a.viewport}")
 
 
 if __name__ == "__main__":

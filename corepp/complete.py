@@ -74,6 +74,10 @@ class CompleterConfig:
             (:mod:`corepp.accel`); the resolved value is the completer's ``dtype``.
         mesh_resolution: ``(coarse, target)`` grid of the ``adaptive`` mesher; None = its defaults (16 -> 64).
             The viewer's interactive path and the bench's ``adaptive-32`` use ``(8, 32)``.
+        star_mesh_subdivisions: Icosphere subdivisions of the ``star`` display mesh; None = the mesher's
+            default (4: 2,562 vertices, 5,120 triangles). Only the drawn mesh changes: the volume is the Lebedev
+            quadrature's and the mesh is scaled to enclose exactly it. The viewer's latent tab uses 3 (1,280
+            triangles), since a browser without a GPU draws a scene at a cost proportional to its triangles.
         reconstruct_iterations: Iterations of the ``deepsdf`` latent + pose optimisation.
         reconstruct_points: Observed points per iteration of that optimisation (a quarter as many free-space
             points are added).
@@ -94,6 +98,7 @@ class CompleterConfig:
         "default star (rays from the centre; adaptive grid fallback where not star-shaped)"))
     dtype: Dtype = field(default="float32", metadata=cli("auto: bfloat16 only where this machine computes it natively"))
     mesh_resolution: tuple[int, int] | None = None
+    star_mesh_subdivisions: int | None = None
     reconstruct_iterations: int = 800
     reconstruct_points: int = 8192
     device: str | None = None
@@ -121,10 +126,13 @@ class CompleterConfig:
     @property
     def mesh_overrides(self) -> dict[str, int]:
         """The :class:`corepp.meshing.MeshingConfig` fields this config sets beyond the mode."""
-        if self.mesh_resolution is None:
-            return {}
-        coarse, target = self.mesh_resolution
-        return {"coarse_resolution": int(coarse), "target_resolution": int(target)}
+        out: dict[str, int] = {}
+        if self.mesh_resolution is not None:
+            coarse, target = self.mesh_resolution
+            out.update(coarse_resolution=int(coarse), target_resolution=int(target))
+        if self.star_mesh_subdivisions is not None:
+            out["star_mesh_subdivisions"] = int(self.star_mesh_subdivisions)
+        return out
 
     @classmethod
     def paper(cls, method: Method = "corepp") -> CompleterConfig:

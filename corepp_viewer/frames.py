@@ -24,7 +24,7 @@ from corepp.metrics import surface_metrics
 from corepp.preprocess import PreprocessConfig, preprocess_frame
 from corepp.records import Frame, FrameImages, Tuber
 from corepp_viewer.registry import ModelRegistry
-from corepp_viewer.scene import vertex_distances_mm
+from corepp_viewer.scene import display_mesh, vertex_distances_mm
 from corepp_viewer.workers import LruCache
 
 SURFACE_METRICS = ("chamfer_mm", "precision", "recall", "fscore")
@@ -90,6 +90,7 @@ class FrameCache:
         self.preprocessed: LruCache[tuple[str, str], Any] = LruCache(64)
         self.results: LruCache[tuple[str, str], FrameResult] = LruCache(256)
         self.meshes: LruCache[str, trimesh.Trimesh] = LruCache(64)
+        self.display_meshes: LruCache[str, trimesh.Trimesh] = LruCache(64)
         self.gt_points_cache: LruCache[str, np.ndarray] = LruCache(64)
 
     def frame_images(self, frame: Frame) -> FrameImages:
@@ -117,6 +118,16 @@ class FrameCache:
         if not self._ground_truth():
             raise CoreppError(f"tuber {tuber.tuber_id}: no ground truth is shown for a corepp predict output")
         return self.meshes.get(tuber.tuber_id, tuber.load_mesh)
+
+    def gt_display_mesh(self, tuber: Tuber) -> trimesh.Trimesh:
+        """The ground-truth mesh as drawn: :meth:`gt_mesh` decimated to :data:`~corepp_viewer.scene.DISPLAY_MAX_FACES`
+        triangles (metrics use the full mesh).
+
+        Raises:
+            CoreppError: As :meth:`gt_mesh`.
+        """
+        full = self.gt_mesh(tuber)
+        return self.display_meshes.get(tuber.tuber_id, lambda: display_mesh(full))
 
     def gt_points(self, tuber: Tuber) -> np.ndarray:
         if not self._ground_truth():

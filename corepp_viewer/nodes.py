@@ -16,6 +16,27 @@ import trimesh
 
 from corepp_viewer import scene as sc
 
+# A hemisphere light from the scene's +z (the mesh frame's up) fills the undersides that the environment map
+# lit before (see :func:`light_scene`).
+FILL_SKY_RGB = (255, 255, 255)
+FILL_GROUND_RGB = (110, 110, 120)
+FILL_INTENSITY = 1.6
+
+
+def light_scene(client: Any) -> None:
+    """Light ``client``'s scene so that a browser without a GPU can draw it at interactive rates.
+
+    viser's defaults cost that browser (software GL: SwiftShader, llvmpipe) about 2.5x per frame in the
+    Latent tab (``benchmarks/slider_latency.py``): the main light casts shadows through three 1024² cascades,
+    redrawn every frame, and the image-based environment map is sampled per pixel. Here the directional lights
+    stay, without shadows (meshes neither cast nor receive any, see :meth:`SceneNodes.add_mesh`), and a
+    hemisphere light replaces the environment map's fill, so undersides are grey rather than black.
+    """
+    client.scene.configure_default_lights(True, cast_shadow=False)
+    client.scene.configure_environment_map(None)
+    client.scene.add_light_hemisphere("/lights/fill", sky_color=FILL_SKY_RGB, ground_color=FILL_GROUND_RGB,
+                                      intensity=FILL_INTENSITY, position=(0.0, 0.0, 1.0))
+
 
 class SceneNodes:
     """Nodes under the root ``name`` of ``client``'s scene.
@@ -49,18 +70,19 @@ class SceneNodes:
     def add_mesh(self, name: str, mesh: trimesh.Trimesh, *, color: tuple[int, int, int], position: np.ndarray,
                  visible: bool = True, vertex_colors: np.ndarray | None = None, opacity: float | None = None,
                  wireframe: bool = False) -> None:
-        """A mesh in one colour, or with per-vertex colours (``vertex_colors``, Nx3 uint8)."""
+        """A mesh in one colour, or with per-vertex colours (``vertex_colors``, Nx3 uint8), without shadows
+        (:func:`light_scene`)."""
         v = np.asarray(mesh.vertices, np.float32)
         f = np.asarray(mesh.faces, np.uint32)
         scene = self.client.scene
         full = f"{self.name}/{name}"
         if vertex_colors is None:
             h = scene.add_mesh_simple(full, v, f, color=color, opacity=opacity, wireframe=wireframe,
-                                      position=position, visible=visible)
+                                      position=position, visible=visible, cast_shadow=False, receive_shadow=False)
         else:
             rgba = np.column_stack([vertex_colors, np.full(len(vertex_colors), 255, np.uint8)])
             h = scene.add_mesh_trimesh(full, trimesh.Trimesh(v, f, vertex_colors=rgba, process=False),
-                                       position=position, visible=visible)
+                                       position=position, visible=visible, cast_shadow=False, receive_shadow=False)
         with self._lock:
             self.nodes[full] = h
 

@@ -12,6 +12,10 @@ from corepp.complete import Completer, CompleterConfig
 from corepp.errors import CoreppError
 
 NEURAL_METHODS: tuple[str, ...] = ("core", "corepp")
+# The latent slider's shapes: icosphere level 3 (1,280 triangles instead of 5,120; the same quadrature volume).
+# A browser without a GPU draws the Latent tab's nine shapes at a cost proportional to their triangles, and
+# that drawing, not the decoder, is what the slider waits for there (benchmarks/slider_latency.py).
+INTERACTIVE_STAR_SUBDIVISIONS = 3
 
 
 class ModelRegistry:
@@ -43,7 +47,8 @@ class ModelRegistry:
                 raise CoreppError(self._errors[key])
             # bf16 only where this machine computes it natively: emulated bf16 is slower than float32.
             dtype = "auto" if (interactive or self.fast_meshing) else "float32"
-            config = CompleterConfig(method="corepp" if interactive else method, dtype=dtype)  # type: ignore[arg-type]
+            config = CompleterConfig(method="corepp" if interactive else method, dtype=dtype,  # type: ignore[arg-type]
+                                     star_mesh_subdivisions=INTERACTIVE_STAR_SUBDIVISIONS if interactive else None)
             try:
                 completer = Completer(config)
             except CoreppError as err:

@@ -18,7 +18,13 @@ from typing import Literal, overload
 import cv2
 import numpy as np
 import open3d as o3d
+import trimesh
 from scipy.spatial import cKDTree
+
+# Triangles of a mesh as drawn. A browser without a GPU (software GL, e.g. SwiftShader) draws a scene at a cost
+# proportional to its triangles, whatever the window size; a scanned ground truth has 30-150k. 5,120 is the
+# star mesher's own display mesh, so a decimated ground truth looks as detailed as a completion beside it.
+DISPLAY_MAX_FACES = 5_120
 
 # Distances at or above this many millimetres get the colormap's last colour (the legend says so).
 DISTANCE_CMAP_MAX_MM = 10.0
@@ -88,6 +94,21 @@ def distance_colors(distances_mm: np.ndarray, *, max_mm: float = DISTANCE_CMAP_M
     """Nx3 uint8 colours of distances (0 = blue ... ``max_mm`` and above = dark red)."""
     scaled = np.clip(np.asarray(distances_mm, dtype=np.float64) / max_mm, 0, 1)
     return cv2.applyColorMap((scaled * 255).astype(np.uint8)[:, None], _CMAP)[:, 0, ::-1].copy()
+
+
+def display_mesh(mesh: trimesh.Trimesh, *, max_faces: int | None = None) -> trimesh.Trimesh:
+    """``mesh`` as drawn: itself when it has at most ``max_faces`` (default :data:`DISPLAY_MAX_FACES`)
+    triangles, else a quadric-error decimation to about that many (open3d). For the eye only: volumes and
+    distances are computed on the full mesh."""
+    max_faces = DISPLAY_MAX_FACES if max_faces is None else max_faces
+    if len(mesh.faces) <= max_faces:
+        return mesh
+    full = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(np.asarray(mesh.vertices, np.float64)),
+                                     o3d.utility.Vector3iVector(np.asarray(mesh.faces, np.int32)))
+    small = full.simplify_quadric_decimation(target_number_of_triangles=max_faces)
+    out = trimesh.Trimesh(np.asarray(small.vertices), np.asarray(small.triangles), process=False)
+    out.remove_unreferenced_vertices()
+    return out
 
 
 def vertex_distances_mm(vertices_m: np.ndarray, gt_points_m: np.ndarray) -> np.ndarray:

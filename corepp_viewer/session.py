@@ -19,7 +19,7 @@ from typing import Any
 from corepp.records import Frame
 from corepp_viewer import scene as sc
 from corepp_viewer.frames import FrameResult
-from corepp_viewer.nodes import SceneNodes
+from corepp_viewer.nodes import SceneNodes, light_scene
 from corepp_viewer.results import TABLE_METHODS
 from corepp_viewer.state import SharedState
 from corepp_viewer.tabs import LATENT_TABS, TAB_NAMES, TabBar
@@ -50,6 +50,7 @@ class ClientSession:
         self.built = False
         self.front = TAB_NAMES[0]
         client.gui.configure_theme(control_width="large")
+        light_scene(client)
         self.progress = client.gui.add_progress_bar(state.progress.percent, animated=not state.progress.done)
         self.status = client.gui.add_markdown(self._status_text())
         self.frame_worker = LatestWorker(self._show_frame, name=f"frame-{client.client_id}")

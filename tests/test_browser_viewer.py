@@ -13,6 +13,8 @@ import time
 import pytest
 from test_viewer import _results_table, viewer_assets, viewer_data  # noqa: F401  (session fixtures)
 
+from corepp_viewer.scene import DISPLAY_MAX_FACES
+
 pytestmark = pytest.mark.browser
 
 CHROMIUM = "/usr/lib/chromium/chromium"
@@ -20,6 +22,15 @@ ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-f
         "--disable-background-networking", "--disable-component-update", "--disable-sync", "--use-gl=angle",
         "--use-angle=swiftshader", "--enable-unsafe-swiftshader"]
 # The first vertices of the first geometry under a node: changes when the mesh is replaced by another shape.
+# What the browser draws per frame: shadow-casting lights and meshes, the environment map, visible triangles.
+DRAW_COST = ("() => { const m = window.__viserMutable; const out = {shadow_lights: 0, shadow_meshes: 0, "
+             "environment: m.scene.environment !== null, triangles: 0, largest: 0}; "
+             "m.scene.traverse(o => { let shown = true; for (let p = o; p; p = p.parent) shown = shown && p.visible; "
+             "if (!shown) return; if (o.isLight && o.castShadow) out.shadow_lights += 1; "
+             "if (o.isMesh && o.material && o.material.type === 'MeshStandardMaterial') { "
+             "if (o.castShadow || o.receiveShadow) out.shadow_meshes += 1; "
+             "const n = o.geometry.index ? o.geometry.index.count / 3 : o.geometry.attributes.position.count / 3; "
+             "out.triangles += n; out.largest = Math.max(out.largest, n); } }); return out; }")
 GEOMETRY = ("(() => { let c = null; n.traverse(o => { if (c === null && o.geometry) "
             "c = Array.from(o.geometry.attributes.position.array.slice(0, 9)).join(','); }); return c; })()")
 
@@ -132,6 +143,12 @@ def test_drag_latent_slider_changes_the_mesh(page, browser_app):
     if lat.latent_mesh_vertices:
         after = _node(page, "/latent/mesh", GEOMETRY)
         assert after is not None and after != before
+    # Cheap to draw for a browser without a GPU (this one: SwiftShader): no shadow maps, no environment map,
+    # the 8 latent shapes at 1,280 triangles (star mesh level 3) and the two ground truths within the budget.
+    cost = page.evaluate(DRAW_COST)
+    assert cost["shadow_lights"] == cost["shadow_meshes"] == 0 and not cost["environment"], cost
+    assert lat.latent_mesh_vertices == 642 and all(len(s.mesh.vertices) == 642 for s in lat.stops if s.mesh)
+    assert cost["triangles"] <= 8 * 1280 + 2 * DISPLAY_MAX_FACES, cost
 
 
 def test_latent_strip_shows_seven_stops_and_saves_a_png(page, browser_app):

@@ -8,6 +8,7 @@ import pytest
 from corepp.complete import STAGES, Completer, CompleterConfig
 from corepp.data import open_dataset
 from corepp.metrics import is_watertight, mesh_volume_ml
+from corepp.models import encode
 from corepp.records import FrameImages
 
 
@@ -111,6 +112,24 @@ def test_mesh_resolution_sets_the_adaptive_grid_and_keeps_the_clamp_band(tiny_as
     assert coarse.clamp_m is not None
     assert coarse.meshing.max_band_m == default.meshing.max_band_m == pytest.approx(0.5 * coarse.clamp_m)
     assert coarse.meshing.dilate_cells == 1
+
+
+def test_star_mesh_subdivisions_change_the_drawn_mesh_only(tiny_assets, frames):
+    """The viewer's latent shapes are drawn with a quarter of the triangles; their volume is the same Lebedev
+    quadrature, so the labels still match the results table."""
+    default = Completer(CompleterConfig(method="corepp"), **_paths(tiny_assets, "corepp"))
+    light = Completer(CompleterConfig(method="corepp", star_mesh_subdivisions=3), **_paths(tiny_assets, "corepp"))
+    assert light.meshing.star_mesh_subdivisions == 3 and light.meshing.max_band_m == default.meshing.max_band_m
+    assert default.encoder is not None
+    prepared = default.prepare(frames[:1])[0].preprocessed
+    assert prepared is not None
+    tensor = prepared.tensor
+    latent = encode(default.encoder, tensor[None].astype(np.float32), batch=1)[0]
+    a, b = default.decode(latent), light.decode(latent)
+    assert a.status == b.status == "ok" and a.n_queries == b.n_queries
+    assert a.mesh is not None and b.mesh is not None and len(a.mesh.vertices) == 2562  # the star mesh, no fallback
+    assert len(b.mesh.vertices) == 642 and len(b.mesh.faces) == 1280 and b.mesh.is_watertight
+    assert b.volume_ml == pytest.approx(a.volume_ml, rel=1e-6)
 
 
 def test_star_batch_equals_frame_by_frame_and_mesher_notes_become_warnings(corepp_completer, frames, monkeypatch):

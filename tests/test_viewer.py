@@ -256,6 +256,24 @@ def test_distance_colours_run_from_blue_to_red():
     assert sc.colorbar_image().shape == (18, 256, 3)
 
 
+def test_display_mesh_keeps_small_meshes_and_decimates_big_ones_to_the_budget():
+    """A scanned ground truth (tens of thousands of triangles) is drawn with at most DISPLAY_MAX_FACES: a browser
+    without a GPU pays per triangle. The drawn shape stays the shape: closed, same volume to 1 %."""
+    import trimesh
+
+    from corepp_viewer import scene as sc
+
+    big = trimesh.creation.icosphere(subdivisions=6)  # 81,920 triangles
+    big.vertices = big.vertices * [0.045, 0.032, 0.024]
+    small = sc.display_mesh(big)
+    assert len(small.faces) <= sc.DISPLAY_MAX_FACES < len(big.faces)
+    assert small.is_watertight and small.volume == pytest.approx(big.volume, rel=0.01)
+    assert np.allclose(small.bounds, big.bounds, atol=5e-4)
+    assert len(sc.display_mesh(big, max_faces=1000).faces) <= 1000
+    star = trimesh.creation.icosphere(subdivisions=4)  # a star mesh: 5,120, drawn as it is
+    assert sc.display_mesh(star) is star
+
+
 def test_partial_cloud_placement_inverts_the_pose_and_registers_without_one():
     from corepp_viewer import scene as sc
 

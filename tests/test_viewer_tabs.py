@@ -140,7 +140,8 @@ def test_frame_tab_shows_the_images_and_says_why_not(client, state, tmp_path):
 
 
 # ---------------------------------------------------------------------------------------------- Comparison
-def test_comparison_tab_draws_side_by_side_or_overlaid(client, state):
+def test_comparison_tab_draws_side_by_side_or_overlaid(client, state, monkeypatch):
+    monkeypatch.setattr(sc, "DISPLAY_MAX_FACES", 500)  # the tiny ground truths have 1,280 triangles
     nodes = SceneNodes(client, "/cmp_test", up=state.up_vector(), visible=True)
     changes = []
     tab = ComparisonTab(client, state, nodes, on_change=lambda: changes.append(1))
@@ -153,6 +154,9 @@ def test_comparison_tab_draws_side_by_side_or_overlaid(client, state):
     assert nodes.labels["/cmp_test/corepp_label"].startswith("CoRe++ failed: no grid point")
     x = {k: float(np.asarray(nodes.nodes[f"/cmp_test/{k}"].position) @ nodes.side) for k in ("gt", "core")}
     assert x["gt"] < x["core"] == 0.0
+    # the ground truth is drawn decimated to the display budget (its metrics use the full mesh)
+    full = state.frames.gt_mesh(state.tuber(frame.tuber_id))
+    assert len(nodes.nodes["/cmp_test/gt"].faces) <= 500 < len(full.faces)
     assert tab.placement_method == "pose"
     tab.layer["gt"].value = False
     tab.layout.value = "overlaid"

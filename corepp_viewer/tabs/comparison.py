@@ -68,7 +68,7 @@ class ComparisonTab:
         with self.client.atomic():
             nodes.remove()
             try:
-                gt = st.frames.gt_mesh(tuber)
+                gt = st.frames.gt_display_mesh(tuber)
                 extent = float(np.max(gt.extents))
             except CoreppError:
                 gt, extent = None, 0.1

@@ -159,7 +159,7 @@ class LatentTab:
         for key, tid, sign in (("a", a, -1), ("b", b, 1)):
             tuber = self.state.tuber(tid)
             try:
-                mesh = self.state.frames.gt_mesh(tuber)
+                mesh = self.state.frames.gt_display_mesh(tuber)
             except CoreppError:
                 continue
             pos = row + sign * 2.0 * self.spacing_m * self.nodes.side
