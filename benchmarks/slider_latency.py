@@ -1,11 +1,13 @@
 """Latent slider → mesh latency, measured in a real browser (headless Debian Chromium via playwright).
 
-    python benchmarks/slider_latency.py [--data DIR] [--steps 30]
+    python benchmarks/slider_latency.py [--data DIR] [--steps 30] [--viewport 1400x860] [--gl-compositing]
 
 Starts the viewer (no background evaluation), opens it in Chromium, shows the Latent tab and presses the
 slider's arrow key ``--steps`` times, waiting after each press until the browser's scene holds a different
 ``/latent/mesh`` geometry. The latency is taken in the page: ``performance.now()`` just before the key press
 to the first animation frame whose mesh differs (the server's request → flush time is printed beside it).
+Chromium draws WebGL with SwiftShader (software GL) either way; by default it also composites the page in
+software, as the browser tests do, and ``--gl-compositing`` composites with GL as a desktop Chromium does.
 A benchmark: it prints numbers, it asserts nothing. Needs the test extra (playwright) and Debian chromium.
 """
 

@@ -26,9 +26,10 @@ FILL_INTENSITY = 1.6
 def light_scene(client: Any) -> None:
     """Light ``client``'s scene so that a browser without a GPU can draw it at interactive rates.
 
-    viser's defaults cost that browser (software GL: SwiftShader, llvmpipe) about 2.5x per frame in the
-    Latent tab (``benchmarks/slider_latency.py``): the main light casts shadows through three 1024² cascades,
-    redrawn every frame, and the image-based environment map is sampled per pixel. Here the directional lights
+    With viser's defaults, a browser drawing with software GL (headless Chromium's SwiftShader) took about
+    twice as long per frame of the Latent tab (``benchmarks/slider_latency.py``): the main light casts shadows
+    through three 1024² cascades, redrawn every frame, and the image-based environment map is sampled per
+    pixel. Here the directional lights
     stay, without shadows (meshes neither cast nor receive any, see :meth:`SceneNodes.add_mesh`), and a
     hemisphere light replaces the environment map's fill, so undersides are grey rather than black.
     """
