@@ -21,7 +21,6 @@ CHROMIUM = "/usr/lib/chromium/chromium"
 ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
         "--disable-background-networking", "--disable-component-update", "--disable-sync", "--use-gl=angle",
         "--use-angle=swiftshader", "--enable-unsafe-swiftshader"]
-# The first vertices of the first geometry under a node: changes when the mesh is replaced by another shape.
 # What the browser draws per frame: shadow-casting lights and meshes, the environment map, visible triangles.
 DRAW_COST = ("() => { const m = window.__viserMutable; const out = {shadow_lights: 0, shadow_meshes: 0, "
              "environment: m.scene.environment !== null, triangles: 0, largest: 0}; "
@@ -31,6 +30,7 @@ DRAW_COST = ("() => { const m = window.__viserMutable; const out = {shadow_light
              "if (o.castShadow || o.receiveShadow) out.shadow_meshes += 1; "
              "const n = o.geometry.index ? o.geometry.index.count / 3 : o.geometry.attributes.position.count / 3; "
              "out.triangles += n; out.largest = Math.max(out.largest, n); } }); return out; }")
+# The first vertices of the first geometry under a node: changes when the mesh is replaced by another shape.
 GEOMETRY = ("(() => { let c = null; n.traverse(o => { if (c === null && o.geometry) "
             "c = Array.from(o.geometry.attributes.position.array.slice(0, 9)).join(','); }); return c; })()")
 
