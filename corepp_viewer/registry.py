@@ -13,8 +13,9 @@ from corepp.errors import CoreppError
 
 NEURAL_METHODS: tuple[str, ...] = ("core", "corepp")
 # The latent slider's shapes: icosphere level 3 (1,280 triangles instead of 5,120; the same quadrature volume).
-# A browser without a GPU draws the Latent tab's nine shapes at a cost proportional to their triangles, and
-# that drawing, not the decoder, is what the slider waits for there (benchmarks/slider_latency.py).
+# A browser without a GPU draws the Latent tab's eight shapes (seven stops and the slider's) at a cost
+# proportional to their triangles, and that drawing, not the decoder, is what the slider waits for there
+# (benchmarks/slider_latency.py).
 INTERACTIVE_STAR_SUBDIVISIONS = 3
 
 
