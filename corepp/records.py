@@ -12,6 +12,7 @@ built by hand needs ``import corepp.data`` before it can read).
 from __future__ import annotations
 
 import functools
+import math
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -44,6 +45,40 @@ class FrameImages:
     mask: np.ndarray
 
 
+#: The mesh traits the per-frame tables and the viewer's filters carry (:class:`MeshTraits` attribute names).
+TRAIT_COLUMNS = ("major_axis_cm", "middle_axis_cm", "minor_axis_cm", "aspect_ratio", "sphericity", "convexity")
+
+
+@dataclass(frozen=True)
+class MeshTraits:
+    """One row of ``mesh_traits.csv``: the SfM mesh's traits (None = empty cell).
+
+    Attributes:
+        volume_ml: ``volume (cm3)``, the volume the published results score against.
+        year: The season the row belongs to (``year``), as text ("" when empty).
+        minor_axis_cm, middle_axis_cm, major_axis_cm, area_cm2, aspect_ratio, volume_surface_ratio,
+        sphericity, convexity: The other columns, in the file's units.
+    """
+
+    label: str
+    year: str
+    volume_ml: float | None
+    minor_axis_cm: float | None
+    middle_axis_cm: float | None
+    major_axis_cm: float | None
+    area_cm2: float | None
+    aspect_ratio: float | None
+    volume_surface_ratio: float | None
+    sphericity: float | None
+    convexity: float | None
+    line: int
+
+    def columns(self) -> dict[str, float]:
+        """The traits as table columns (:data:`TRAIT_COLUMNS`; NaN for an empty cell)."""
+        values = {c: getattr(self, c) for c in TRAIT_COLUMNS}
+        return {c: math.nan if v is None else float(v) for c, v in values.items()}
+
+
 @dataclass(frozen=True)
 class Frame:
     """One RGB-D frame of one marked tuber.
@@ -54,6 +89,7 @@ class Frame:
         vertical_px: The tuber's vertical pixel position (row of its centre), parsed from ``frame_key``.
         cultivar: Cultivar name, or "" when unknown.
         split: ``train``, ``val``, ``test`` or "".
+        season: The tuber's growing season (``"2023"``, ``"2025"``) or "" when no table says.
         intrinsics: The camera that took the frame.
         rgb_path, depth_path: The image files (RGBA PNG with the mask in alpha; uint16 depth PNG, or .npy).
         mask_path: A separate mask image (re-organised layout); None when the mask is the RGBA alpha.
@@ -74,6 +110,7 @@ class Frame:
     mask_path: Path | None = None
     pcd_path: Path | None = None
     pose_mesh_to_camera: np.ndarray | None = field(default=None, compare=False, repr=False)
+    season: str = ""
 
     @property
     def name(self) -> str:
@@ -94,7 +131,8 @@ class Tuber:
         tuber_id: The tuber's id.
         cultivar: Cultivar name, or "".
         split: ``train``, ``val``, ``test`` or "".
-        volume_ml: Ground-truth mesh volume (``volume_metashape``; the paper's RMSE is against it), or None.
+        volume_ml: Ground-truth mesh volume, the one RMSEs are against: ``mesh_traits.csv``'s ``volume (cm3)``,
+            else ``ground_truth.csv``'s ``volume_metashape`` (its rounded copy); None when neither has it.
         volume_water_ml: Water-displacement volume (``volume_ml`` column), or None.
         length_mm, width_mm, depth_mm: Calipered dimensions (``x1_length_mm``...), or None.
         weight_g: Weight including the tack, or None.
@@ -102,6 +140,10 @@ class Tuber:
         gt_points_path: 20k points on the ground-truth surface, or None.
         frames: The tuber's frames, sorted by vertical position.
         sdf_samples_path: Precomputed DeepSDF samples (re-organised layout's ``laser/samples.npz``), or None.
+        season: Growing season (``growing_season``, else the year of ``measurement_day``, else
+            ``mesh_traits.csv``'s ``year``), or "".
+        volume_source: Where ``volume_ml`` came from: ``mesh_traits``, ``volume_metashape`` or "" (none).
+        traits: The tuber's ``mesh_traits.csv`` row, or None.
     """
 
     tuber_id: str
@@ -117,6 +159,16 @@ class Tuber:
     gt_points_path: Path | None
     frames: tuple[Frame, ...] = ()
     sdf_samples_path: Path | None = None
+    season: str = ""
+    volume_source: str = ""
+    traits: MeshTraits | None = None
+
+    @property
+    def weight_only(self) -> bool:
+        """A weight and no volume in any table (neither a mesh volume nor a water-displacement one), as the
+        2025 rows of ``ground_truth.csv`` without ``mesh_traits.csv``: such a tuber cannot be scored, so
+        evaluation counts and reports it instead."""
+        return self.volume_ml is None and self.volume_water_ml is None and self.weight_g is not None
 
     def load_mesh(self, *, frame: GtFrame = "canonical") -> trimesh.Trimesh:
         """Read the ground-truth mesh (metres), checked to be non-empty (:func:`corepp.data.load_mesh`).

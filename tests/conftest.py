@@ -170,3 +170,52 @@ def tiny_assets(tmp_path_factory):
     from tiny_assets import build_tiny_assets
 
     return build_tiny_assets(tmp_path_factory.mktemp("tiny_assets"))
+
+
+# ------------------------------------------------------------------------------------- the real dataset's tables
+def real_tables_dir() -> Path:
+    """``shared/data/real-tables/``: extracts of the real 3DPotatoTwin tables, as published (CI keeps a copy of
+    ``shared/`` beside the clone; a worktree may sit deeper, so every ancestor of the repository is tried)."""
+    for parent in Path(__file__).resolve().parents:
+        candidate = parent / "shared" / "data" / "real-tables"
+        if candidate.is_dir():
+            return candidate
+    raise FileNotFoundError("shared/data/real-tables/ not found beside the repository (CI keeps a copy there)")
+
+
+def reference_frame_keys(tables: Path | None = None) -> dict[str, list[str]]:
+    """tuber id -> the frame numbers (as written, zero-padded) of the published per-frame results extract."""
+    keys: dict[str, list[str]] = {}
+    with ((tables or real_tables_dir()) / "reference_results_corepp.csv").open(newline="") as fh:
+        for row in csv.DictReader(fh):
+            stem = Path(row["file_name"]).stem
+            keys.setdefault(row["unique_id"], []).append(stem.rsplit("_", 1)[1])
+    return keys
+
+
+def build_real_tables(root: Path, *, ground_truth: str = "ground_truth.csv", split_json: bool = True,
+                      mesh_traits: bool = True, frame_keys: dict[str, list[str]] | None = None,
+                      default_keys: tuple[str, ...] = ("200", "360")) -> Path:
+    """A public-layout dataset carrying the real tables as published (``ground_truth`` names the copy), with
+    tiny frames and a sphere mesh of our own making for every labelled tuber (the extracts have no images).
+
+    ``frame_keys`` gives some tubers their frame names (e.g. the reference's frame numbers, padded or not);
+    the others get ``default_keys``. ``split_json`` / ``mesh_traits`` copy those tables to the root.
+    """
+    tables = real_tables_dir()
+    root.mkdir(parents=True, exist_ok=True)
+    (root / layout.GROUND_TRUTH_CSV).write_bytes((tables / ground_truth).read_bytes())
+    if split_json:
+        (root / "split.json").write_bytes((tables / "split.json").read_bytes())
+    if mesh_traits:
+        (root / "mesh_traits.csv").write_bytes((tables / "mesh_traits.csv").read_bytes())
+    save_intrinsics(TINY_INTRINSICS, layout.intrinsics_path(root))
+    with (tables / ground_truth).open(newline="") as fh:
+        labels = [row["label"] for row in csv.DictReader(fh)]
+    for i, label in enumerate(labels):
+        for j, key in enumerate((frame_keys or {}).get(label, default_keys)):
+            rgb, depth, mask = frame_pixels(seed=1000 + 100 * i + j)
+            write_png(layout.rgb_path(root, label, key), np.dstack([rgb, np.where(mask, 255, 0).astype(np.uint8)]))
+            write_png(layout.depth_path(root, label, key), depth)
+        _write_mesh_and_points(layout.mesh_path(root, label), layout.gt_points_path(root, label))
+    return root

@@ -17,12 +17,15 @@ from typing import Literal
 from corepp import layout
 from corepp.camera import Intrinsics
 from corepp.data import index as _index
+from corepp.data.tables import MESH_TRAITS_CSV, check_season
 from corepp.errors import CoreppError
 from corepp.records import Frame, Tuber
 
-__all__ = ["Dataset", "open_dataset", "detect_layout", "Split", "LayoutName"]
+__all__ = ["ALL", "Dataset", "open_dataset", "detect_layout", "Split", "LayoutName"]
 
 Split = Literal["train", "val", "test"]
+#: ``--split all``: every tuber, whatever its split.
+ALL = "all"
 LayoutName = _index.LayoutName
 _Selector = str | Iterable[str] | None
 
@@ -88,6 +91,8 @@ class Dataset:
         intrinsics: The dataset's camera (frames of a re-organised tuber with its own ``intrinsic.json`` carry
             that one instead).
         intrinsics_path: The JSON the intrinsics came from, or None when the D405 default was used.
+        split_path: The split file the splits came from (given, or ``split.json`` at the root), or None when
+            they came from ``ground_truth.csv``'s ``split`` column.
     """
 
     def __init__(
@@ -98,8 +103,10 @@ class Dataset:
         intrinsics: Intrinsics,
         intrinsics_path: Path | None,
         tubers: list[Tuber],
+        split_path: Path | None = None,
     ) -> None:
         self.root = root
+        self.split_path = split_path
         self.layout: LayoutName = layout
         self.intrinsics = intrinsics
         self.intrinsics_path = intrinsics_path
@@ -108,6 +115,11 @@ class Dataset:
         self._n_frames = sum(len(t.frames) for t in self._tubers)
 
     # -------------------------------------------------------------------------------------------- selection
+
+    @property
+    def seasons(self) -> list[str]:
+        """The seasons present (sorted; "" excluded)."""
+        return sorted({t.season for t in self._tubers if t.season})
 
     @property
     def cultivars(self) -> list[str]:
@@ -134,24 +146,28 @@ class Dataset:
         cultivar: str | Iterable[str] | None = None,
         tuber_id: str | Iterable[str] | None = None,
         require_ground_truth: bool = False,
+        season: str | None = None,
     ) -> list[Tuber]:
         """Tubers matching every given filter, in natural id order.
 
         Args:
-            split: ``train``, ``val``, ``test`` or several; tubers with split "" (empty or ``exclude`` in the
-                table) are never selected by a split filter.
+            split: ``train``, ``val``, ``test`` or several, or ``all`` (every tuber, whatever its split: the
+                2025 season is in no split, the paper trained on 2023 only); tubers with split "" (empty or
+                ``exclude`` in the table, or not in the split file) are never selected by a split filter.
             cultivar: One or several cultivar names (case-insensitive).
             tuber_id: One or several ids.
             require_ground_truth: Raise unless every selected tuber has its ground-truth surface file and a
-                mesh volume (see :meth:`check_ground_truth`).
+                mesh volume (see :meth:`check_ground_truth`; "weight only" tubers are not checked: evaluation
+                counts them).
+            season: A season (``"2023"``, ``"2025"``); tubers of no known season are not selected.
 
         Raises:
-            CoreppError: An unknown split, cultivar or tuber id (a typo would otherwise select nothing), or a
-                selected tuber without ground truth when ``require_ground_truth``.
+            CoreppError: An unknown split, cultivar, season or tuber id (a typo would otherwise select nothing),
+                or a selected tuber without ground truth when ``require_ground_truth``.
         """
-        splits = _as_set(split)
+        splits = None if split == ALL else _as_set(split)
         if splits is not None and not splits <= set(_index.SPLITS):
-            raise CoreppError(f"unknown split {sorted(splits - set(_index.SPLITS))}; use train, val or test")
+            raise CoreppError(f"unknown split {sorted(splits - set(_index.SPLITS))}; use train, val, test or all")
         cultivars = _as_set(cultivar)
         if cultivars is not None:
             known = {c.lower() for c in self.cultivars}
@@ -164,11 +180,16 @@ class Dataset:
         if ids is not None:
             for i in ids:
                 self.tuber(i)
+        season = check_season(season)
+        if season is not None and season not in self.seasons:
+            have = ", ".join(self.seasons) or "none: no growing_season, measurement_day or mesh_traits.csv year"
+            raise CoreppError(f"--season {season}: no tuber of that season here (seasons: {have})", path=self.root)
         selected = [
             t for t in self._tubers
             if (splits is None or t.split in splits)
             and (cultivars is None or t.cultivar.lower() in cultivars)
             and (ids is None or t.tuber_id in ids)
+            and (season is None or t.season == season)
         ]
         if require_ground_truth:
             self.check_ground_truth(selected)
@@ -181,10 +202,11 @@ class Dataset:
         cultivar: str | Iterable[str] | None = None,
         tuber_id: str | Iterable[str] | None = None,
         require_ground_truth: bool = False,
+        season: str | None = None,
     ) -> list[Frame]:
         """Frames of the selected tubers (same filters as :meth:`tubers`): tuber by tuber in id order, each
         tuber's frames sorted by vertical position."""
-        selected = self.tubers(split=split, cultivar=cultivar, tuber_id=tuber_id)
+        selected = self.tubers(split=split, cultivar=cultivar, tuber_id=tuber_id, season=season)
         if require_ground_truth:
             self.check_ground_truth([t for t in selected if t.frames])
         return [f for t in selected for f in t.frames]
@@ -213,22 +235,26 @@ class Dataset:
             problems.append(f"no ground-truth points (expected {expected})")
         csv_path = self.root / layout.GROUND_TRUTH_CSV
         if tuber.volume_ml is None or tuber.volume_ml <= 0:
-            if not csv_path.is_file():
-                where = f"no {csv_path}"
+            traits = self.root / MESH_TRAITS_CSV
+            if not csv_path.is_file() and not traits.is_file():
+                where = f"no {csv_path} and no {traits}"
             elif tuber.volume_ml is None:
-                where = f"column volume_metashape of {csv_path} is empty or the tuber has no row"
+                where = (f"no volume (cm3) in {traits} and column volume_metashape of {csv_path} is empty or the "
+                         "tuber has no row")
             else:
-                where = f"volume_metashape = {tuber.volume_ml} in {csv_path}"
+                where = f"{tuber.volume_source} = {tuber.volume_ml}"
             problems.append(f"no mesh volume ({where})")
         return problems
 
     def check_ground_truth(self, items: Iterable[Tuber | Frame]) -> None:
         """Raise one CoreppError listing every tuber (of these tubers or frames) that lacks a ground-truth
-        surface file or a positive mesh volume (``volume_metashape``, the paper's reference)."""
+        surface file or a positive mesh volume (``mesh_traits.csv``'s, else ``volume_metashape``). "Weight
+        only" tubers (:attr:`Tuber.weight_only`) are not problems: evaluation counts and reports them."""
         seen: dict[str, Tuber] = {}
         for item in items:
             tuber = item if isinstance(item, Tuber) else self.tuber(item.tuber_id)
-            seen.setdefault(tuber.tuber_id, tuber)
+            if not tuber.weight_only:
+                seen.setdefault(tuber.tuber_id, tuber)
         lines = []
         for tuber in seen.values():
             lines += [f"{tuber.tuber_id}: {p}" for p in self.missing_ground_truth(tuber)]
@@ -241,11 +267,16 @@ class Dataset:
             )
 
 
-def open_dataset(root: str | Path) -> Dataset:
+def open_dataset(root: str | Path, *, split_file: str | Path | None = None) -> Dataset:
     """Open a dataset folder in the public 3DPotatoTwin layout or the re-organised per-tuber layout.
 
     Lists the folder (no image is read; see :mod:`corepp.data.index` for which tubers are listed and how
     missing rows, folders and intrinsics are handled) and returns the :class:`Dataset`.
+
+    Args:
+        split_file: Where the splits come from: a split JSON, ``"paper"`` (the paper's split, shipped with the
+            package), or None: ``root/split.json`` when there is one (either layout), else ``ground_truth.csv``'s
+            ``split`` column. A split file wins over the column; one warning counts where they disagree.
 
     Raises:
         CoreppError: The folder is in neither layout (the message lists the expected paths), or one of its
@@ -253,7 +284,7 @@ def open_dataset(root: str | Path) -> Dataset:
     """
     root = Path(root)
     kind = detect_layout(root)
-    found = _index.scan_public(root) if kind == "public" else _index.scan_reorganised(root)
-    return Dataset(
-        root=root, layout=kind, intrinsics=found.intrinsics, intrinsics_path=found.intrinsics_path, tubers=found.tubers
-    )
+    scan = _index.scan_public if kind == "public" else _index.scan_reorganised
+    found = scan(root, split_file=split_file)
+    return Dataset(root=root, layout=kind, intrinsics=found.intrinsics, intrinsics_path=found.intrinsics_path,
+                   tubers=found.tubers, split_path=found.split_path)

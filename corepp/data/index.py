@@ -15,7 +15,6 @@ from __future__ import annotations
 
 import csv
 import functools
-import json
 import logging
 import math
 import os
@@ -30,19 +29,26 @@ import numpy as np
 from corepp import layout
 from corepp.camera import D405_1280x720, Intrinsics, load_intrinsics
 from corepp.data.geometry import load_poses
+from corepp.data.tables import (
+    MESH_TRAITS_CSV,
+    SPLIT_JSON,
+    SPLITS,
+    read_mesh_traits,
+    read_split_json,
+    resolve_split_file,
+    season_of,
+)
 from corepp.errors import CoreppError
-from corepp.records import Frame, Tuber
+from corepp.records import Frame, MeshTraits, Tuber
 
 __all__ = [
-    "GroundTruthRow", "Index", "SPLITS", "natural_key", "read_ground_truth", "read_split_json", "reorganised_ids",
-    "scan_public", "scan_reorganised",
+    "GroundTruthRow", "Index", "SPLITS", "SPLIT_JSON", "natural_key", "read_ground_truth", "read_split_json",
+    "reorganised_ids", "scan_public", "scan_reorganised",
 ]
 
 log = logging.getLogger("corepp.data")
 
 LayoutName = Literal["public", "reorganised"]
-SPLITS = ("train", "val", "test")
-SPLIT_JSON = "split.json"
 
 # Re-organised layout (reference implementation): <root>/<id>/realsense/{color,depth,masks}/, <root>/<id>/laser/.
 REORG_CAMERA_DIR = "realsense"
@@ -83,6 +89,9 @@ class GroundTruthRow:
     width_mm: float | None
     depth_mm: float | None
     weight_g: float | None
+    season: str  # the year of growing_season, else of measurement_day ("" when neither says)
+    has_split: bool  # the table has a split column (one public copy has none)
+    note: str
     line: int
 
 
@@ -110,7 +119,9 @@ def read_ground_truth(path: str | Path) -> dict[str, GroundTruthRow]:
     """Read ``ground_truth.csv`` into ``label -> row``.
 
     Only ``label`` is required; the other columns of the public table are optional (empty cells and missing
-    columns become None / ""). ``split`` empty or ``exclude`` becomes "".
+    columns become None / ""). ``split`` empty or ``exclude`` becomes "". Both public copies read: the one
+    with ``split`` and ``note``, and the 2023-only one without ``split`` but with ``growing_season`` and
+    ``weight_class``; the season is ``growing_season``'s year, else ``measurement_day``'s.
 
     Raises:
         CoreppError: Unreadable file, no ``label`` column, a duplicate label, a non-numeric number cell, or
@@ -147,32 +158,12 @@ def read_ground_truth(path: str | Path) -> dict[str, GroundTruthRow]:
             width_mm=num("x2_width_mm"),
             depth_mm=num("x3_depth_mm"),
             weight_g=num("weight_g_inctack"),
+            season=season_of(r.get("growing_season", ""), r.get("measurement_day", ""), ""),
+            has_split="split" in columns,
+            note=r.get("note", "").strip(),
             line=line,
         )
     return rows
-
-
-def read_split_json(path: str | Path) -> dict[str, str]:
-    """Read ``split.json`` (``{"train": [ids], "val": [ids], "test": [ids]}``) into ``tuber id -> split``."""
-    path = Path(path)
-    try:
-        doc = json.loads(path.read_text())
-    except (OSError, ValueError) as err:
-        raise CoreppError(f"split file is not valid JSON ({err})", path=path) from err
-    if not isinstance(doc, dict):
-        raise CoreppError('split file must be an object {"train": [ids], "val": [ids], "test": [ids]}', path=path)
-    out: dict[str, str] = {}
-    for split, ids in doc.items():
-        if split not in SPLITS:
-            log.warning("%s: ignoring unknown split %r (expected train, val, test)", path, split)
-            continue
-        if not isinstance(ids, list) or not all(isinstance(i, str) for i in ids):
-            raise CoreppError(f"split {split!r} must be a list of tuber ids", path=path)
-        for tuber_id in ids:
-            if out.get(tuber_id, split) != split:
-                raise CoreppError(f"tuber {tuber_id!r} is in both {out[tuber_id]!r} and {split!r}", path=path)
-            out[tuber_id] = split
-    return out
 
 
 class _RowLookup:
@@ -196,6 +187,77 @@ class _RowLookup:
                 "%s: %d of %d rows have no files on disk and are not listed (e.g. %s)",
                 csv_path, len(unused), len(self.rows), ", ".join(unused[:5]),
             )
+
+
+@dataclass(frozen=True)
+class Annotation:
+    """What the tables say about one tuber (its split, season, true volume and where that came from)."""
+
+    row: GroundTruthRow | None
+    traits: MeshTraits | None
+    split: str
+    season: str
+    volume_ml: float | None
+    volume_source: str
+
+
+class _Tables:
+    """The tables of a dataset root read once: ``ground_truth.csv``, the split file and ``mesh_traits.csv``.
+
+    Split: the split file's (given, or ``split.json`` at the root) when there is one, else the csv column.
+    True volume: ``mesh_traits.csv``'s ``volume (cm3)``, else ``volume_metashape`` (README, "Using the real
+    3DPotatoTwin data").
+    """
+
+    def __init__(self, root: Path, split_file: str | Path | None) -> None:
+        self.csv_path = root / layout.GROUND_TRUTH_CSV
+        self.lookup = _RowLookup(read_ground_truth(self.csv_path) if self.csv_path.is_file() else {})
+        self.split_path = resolve_split_file(split_file, root)
+        self.splits = read_split_json(self.split_path) if self.split_path is not None else None
+        self.traits_path = root / MESH_TRAITS_CSV
+        self.traits = read_mesh_traits(self.traits_path) if self.traits_path.is_file() else {}
+        self.disagree: list[tuple[str, str, str]] = []  # (tuber id, csv column, split file)
+        self.listed: list[str] = []
+
+    def annotate(self, tuber_id: str) -> Annotation:
+        row = self.lookup.get(tuber_id)
+        traits = self.traits.get(tuber_id) or (self.traits.get(row.label) if row is not None else None)
+        column = row.split if row is not None else ""
+        split = column
+        if self.splits is not None:
+            split = self.splits.get(tuber_id) or (self.splits.get(row.label, "") if row is not None else "")
+            if row is not None and row.has_split and column != split:
+                self.disagree.append((tuber_id, column or "none", split or "none"))
+        self.listed.append(tuber_id)
+        season = season_of(row.season if row else "", "", traits.year if traits else "")
+        if traits is not None and traits.volume_ml is not None:
+            volume, source = traits.volume_ml, "mesh_traits"
+        elif row is not None and row.volume_ml is not None:
+            volume, source = row.volume_ml, "volume_metashape"
+        else:
+            volume, source = None, ""
+        return Annotation(row, traits, split, season, volume, source)
+
+    def report(self) -> None:
+        """Log what the tables and the disk disagree on: one warning for the split disagreements."""
+        if self.disagree:
+            shown = ", ".join(f"{i} ({c} -> {f})" for i, c, f in self.disagree[:3])
+            log.warning(
+                "%s: %d of %d tubers have another split in the split column of %s; the split file's is used "
+                "(e.g. %s)", self.split_path, len(self.disagree), len(self.listed), self.csv_path, shown,
+            )
+        if self.splits is not None:
+            listed = set(self.listed)
+            if self.listed and not listed & set(self.splits):
+                raise CoreppError(
+                    f"the split file lists none of the {len(listed)} tubers here (e.g. {sorted(listed)[0]}); "
+                    "is it this dataset's split?", path=self.split_path,
+                )
+            missing = sorted(set(self.splits) - listed, key=natural_key)
+            if missing:
+                log.info("%s: %d ids have no files here and are not listed (e.g. %s)",
+                         self.split_path, len(missing), ", ".join(missing[:5]))
+        self.lookup.log_unused(self.csv_path)
 
 
 # ------------------------------------------------------------------------------------------------ file system
@@ -222,19 +284,23 @@ def _files(folder: Path) -> set[str]:
     return {e.name for e in _entries(folder) if e.is_file()}
 
 
-def _tuber(tuber_id: str, row: GroundTruthRow | None, split: str, frames: list[Frame], **paths: Path | None) -> Tuber:
+def _tuber(tuber_id: str, note: Annotation, frames: list[Frame], **paths: Path | None) -> Tuber:
     frames.sort(key=lambda f: (f.vertical_px, f.frame_key))
+    row = note.row
     return Tuber(
         tuber_id=tuber_id,
         cultivar=row.cultivar if row else "",
-        split=split,
-        volume_ml=row.volume_ml if row else None,
+        split=note.split,
+        volume_ml=note.volume_ml,
         volume_water_ml=row.volume_water_ml if row else None,
         length_mm=row.length_mm if row else None,
         width_mm=row.width_mm if row else None,
         depth_mm=row.depth_mm if row else None,
         weight_g=row.weight_g if row else None,
         frames=tuple(frames),
+        season=note.season,
+        volume_source=note.volume_source,
+        traits=note.traits,
         **paths,
     )
 
@@ -279,21 +345,20 @@ class Index:
     intrinsics: Intrinsics
     intrinsics_path: Path | None
     tubers: list[Tuber]
+    split_path: Path | None = None  # the split file used (None: the csv column)
 
 
 # ------------------------------------------------------------------------------------------------ public layout
 
 
-def scan_public(root: Path) -> Index:
-    """Index a folder in the public 3DPotatoTwin layout (:mod:`corepp.layout`)."""
-    csv_path = root / layout.GROUND_TRUTH_CSV
-    if csv_path.is_file():
-        lookup = _RowLookup(read_ground_truth(csv_path))
-    else:
+def scan_public(root: Path, *, split_file: str | Path | None = None) -> Index:
+    """Index a folder in the public 3DPotatoTwin layout (:mod:`corepp.layout`); ``split_file`` as in
+    :func:`corepp.data.tables.resolve_split_file` (a ``split.json`` at the root is the split)."""
+    tables = _Tables(root, split_file)
+    if not tables.csv_path.is_file():
         # Normal for harvester recordings (``corepp predict``); what needs ground truth (evaluate, training)
         # says so itself, naming the missing file (Dataset.check_ground_truth).
         log.info("%s: no %s; tubers get no split, cultivar or volume", root, layout.GROUND_TRUTH_CSV)
-        lookup = _RowLookup({})
     expected_intrinsics = layout.intrinsics_path(root)
     intrinsics_path: Path | None = None
     if expected_intrinsics.is_file():
@@ -308,9 +373,9 @@ def scan_public(root: Path) -> Index:
     skipped: list[str] = []
     no_depth: list[str] = []
     for tuber_id in sorted(ids, key=natural_key):
-        row = lookup.get(tuber_id)
-        split = row.split if row else ""
-        cultivar = row.cultivar if row else ""
+        note = tables.annotate(tuber_id)
+        split, season = note.split, note.season
+        cultivar = note.row.cultivar if note.row else ""
         frames: list[Frame] = []
         if tuber_id in image_ids:
             poses = _poses_by_key(root, tuber_id)
@@ -337,6 +402,7 @@ def scan_public(root: Path) -> Index:
                     vertical_px=int(key),
                     cultivar=cultivar,
                     split=split,
+                    season=season,
                     intrinsics=intrinsics,
                     rgb_path=image_dir / name,
                     depth_path=depth_dir / depth,
@@ -346,7 +412,7 @@ def scan_public(root: Path) -> Index:
         mesh = layout.mesh_path(root, tuber_id)
         gt_points = layout.gt_points_path(root, tuber_id)
         tubers.append(_tuber(
-            tuber_id, row, split, frames,
+            tuber_id, note, frames,
             mesh_path=mesh if mesh.is_file() else None,
             gt_points_path=gt_points if gt_points.is_file() else None,
         ))
@@ -354,8 +420,8 @@ def scan_public(root: Path) -> Index:
         log.warning("%d frames have no depth image; loading them will fail (e.g. %s)", len(no_depth), no_depth[0])
     if skipped:
         log.warning("%d rgb images are in another tuber's folder and were skipped (e.g. %s)", len(skipped), skipped[0])
-    lookup.log_unused(csv_path)
-    return Index("public", intrinsics, intrinsics_path, tubers)
+    tables.report()
+    return Index("public", intrinsics, intrinsics_path, tubers, tables.split_path)
 
 
 # ------------------------------------------------------------------------------------------- re-organised layout
@@ -377,13 +443,11 @@ def _root_intrinsics(root: Path) -> Path | None:
     return None
 
 
-def scan_reorganised(root: Path) -> Index:
-    """Index a folder in the re-organised per-tuber layout of the reference implementation."""
-    csv_path = root / layout.GROUND_TRUTH_CSV
-    lookup = _RowLookup(read_ground_truth(csv_path) if csv_path.is_file() else {})
-    split_path = root / SPLIT_JSON
-    splits = read_split_json(split_path) if split_path.is_file() else None
-    if splits is None and not lookup.rows:
+def scan_reorganised(root: Path, *, split_file: str | Path | None = None) -> Index:
+    """Index a folder in the re-organised per-tuber layout of the reference implementation (``split_file`` as
+    in :func:`scan_public`)."""
+    tables = _Tables(root, split_file)
+    if tables.splits is None and not tables.lookup.rows:
         log.warning("%s: no %s and no %s; tubers get no split", root, SPLIT_JSON, layout.GROUND_TRUTH_CSV)
 
     ids = sorted(reorganised_ids(root), key=natural_key)
@@ -401,9 +465,9 @@ def scan_reorganised(root: Path) -> Index:
     tubers: list[Tuber] = []
     unnamed: list[str] = []
     for tuber_id in ids:
-        row = lookup.get(tuber_id)
-        split = splits.get(tuber_id, "") if splits is not None else (row.split if row else "")
-        cultivar = row.cultivar if row else ""
+        note = tables.annotate(tuber_id)
+        split, season = note.split, note.season
+        cultivar = note.row.cultivar if note.row else ""
         camera = load_intrinsics(own_intrinsics[tuber_id]) if tuber_id in own_intrinsics else intrinsics
         cam_dir = root / tuber_id / REORG_CAMERA_DIR
         depth_names = _files(cam_dir / REORG_DEPTH_DIR)
@@ -426,6 +490,7 @@ def scan_reorganised(root: Path) -> Index:
                 vertical_px=int(m["key"]),
                 cultivar=cultivar,
                 split=split,
+                season=season,
                 intrinsics=camera,
                 rgb_path=cam_dir / REORG_COLOR_DIR / name,
                 depth_path=cam_dir / REORG_DEPTH_DIR / depth_name,
@@ -433,7 +498,7 @@ def scan_reorganised(root: Path) -> Index:
             ))
         laser = root / tuber_id / REORG_LASER_DIR
         tubers.append(_tuber(
-            tuber_id, row, split, frames,
+            tuber_id, note, frames,
             mesh_path=None,
             gt_points_path=laser / REORG_GT_POINTS if (laser / REORG_GT_POINTS).is_file() else None,
             sdf_samples_path=laser / REORG_SDF_SAMPLES if (laser / REORG_SDF_SAMPLES).is_file() else None,
@@ -443,12 +508,5 @@ def scan_reorganised(root: Path) -> Index:
             "%d colour images have no frame number at the end of their name (<id>_<NNN>.png) and were skipped "
             "(e.g. %s)", len(unnamed), unnamed[0],
         )
-    if splits is not None:
-        missing = sorted(set(splits) - set(ids), key=natural_key)
-        if missing:
-            log.info(
-                "%s: %d ids have no folder and are not listed (e.g. %s)",
-                split_path, len(missing), ", ".join(missing[:5]),
-            )
-    lookup.log_unused(csv_path)
-    return Index("reorganised", intrinsics, intrinsics_path, tubers)
+    tables.report()
+    return Index("reorganised", intrinsics, intrinsics_path, tubers, tables.split_path)

@@ -1,0 +1,138 @@
+"""The real dataset's tables as published (extracts in shared/data/real-tables/): split file, mesh_traits.csv,
+both copies of ground_truth.csv, seasons, "weight only" tubers."""
+
+from __future__ import annotations
+
+import csv
+import json
+import logging
+from pathlib import Path
+
+import pytest
+from conftest import build_public, build_real_tables, real_tables_dir
+
+from corepp.data import open_dataset
+from corepp.data.tables import PAPER_SPLIT, read_mesh_traits, read_split_json
+from corepp.errors import CoreppError
+
+TABLES = real_tables_dir()
+
+
+def _csv_rows(name: str) -> dict[str, dict[str, str]]:
+    with (TABLES / name).open(newline="") as fh:
+        return {r["label"]: r for r in csv.DictReader(fh)}
+
+
+def test_the_shipped_paper_split_is_the_published_one() -> None:
+    assert PAPER_SPLIT.read_bytes() == (TABLES / "split.json").read_bytes()
+    counts: dict[str, int] = {}
+    for split in read_split_json(PAPER_SPLIT).values():
+        counts[split] = counts.get(split, 0) + 1
+    assert counts == {"train": 237, "val": 51, "test": 51}
+
+
+def test_split_json_at_the_root_of_a_public_layout_is_its_split(tmp_path: Path, caplog) -> None:
+    root = build_real_tables(tmp_path / "real")
+    with caplog.at_level(logging.WARNING, logger="corepp.data"):
+        ds = open_dataset(root)
+    assert ds.layout == "public" and ds.split_path == root / "split.json"
+    paper = read_split_json(TABLES / "split.json")
+    column = {label: r["split"] for label, r in _csv_rows("ground_truth.csv").items()}
+    for t in ds.tubers():
+        assert t.split == paper.get(t.tuber_id, ""), t.tuber_id
+        assert all(f.split == t.split for f in t.frames)
+    assert {t.tuber_id for t in ds.tubers(split="test")} == {"R12-1", "2R3-1", "2R3-2", "3R2-1", "4R9-1"}
+    # One warning, with the count of tubers whose column value differs from the file's.
+    expected = sum(1 for label, c in column.items() if (c or "") != paper.get(label, ""))
+    assert expected == 9  # B3R1-1 train -> none, R1-2 test -> val, and seven train/val -> test/val
+    warnings = [r.getMessage() for r in caplog.records if "split column" in r.getMessage()]
+    assert len(warnings) == 1
+    assert f"{expected} of {len(column)} tubers have another split" in warnings[0]
+    assert "2R2-1 (train -> val)" in warnings[0]
+
+
+def test_without_a_split_file_the_column_is_the_split_and_split_file_paper_overrides_it(tmp_path: Path) -> None:
+    root = build_real_tables(tmp_path / "real", split_json=False)
+    ds = open_dataset(root)
+    assert ds.split_path is None
+    assert ds.tuber("R1-2").split == "test" and ds.tuber("R12-1").split == "train"
+    paper = open_dataset(root, split_file="paper")
+    assert paper.split_path == PAPER_SPLIT
+    assert paper.tuber("R1-2").split == "val" and paper.tuber("R12-1").split == "test"
+    assert paper.tuber("2025-000").split == ""  # the paper's split is 2023 only
+
+
+def test_a_given_split_file_wins_over_the_root_one_and_must_match_the_dataset(tmp_path: Path) -> None:
+    root = build_real_tables(tmp_path / "real")
+    own = tmp_path / "mine.json"
+    own.write_text(json.dumps({"train": ["R1-2"], "val": [], "test": ["R1-1"]}))
+    ds = open_dataset(root, split_file=own)
+    assert ds.tuber("R1-2").split == "train" and ds.tuber("R1-1").split == "test" and ds.tuber("R9-9").split == ""
+    with pytest.raises(CoreppError, match="--split-file: no such file"):
+        open_dataset(root, split_file=tmp_path / "nope.json")
+    # A split file that names none of the tubers on disk is the wrong file, not an empty split.
+    other = tmp_path / "other.json"
+    other.write_text(json.dumps({"train": ["syn1-000"], "val": [], "test": ["syn1-001"]}))
+    with pytest.raises(CoreppError, match="lists none of the 6 tubers here"):
+        open_dataset(build_public(tmp_path / "tiny"), split_file=other)
+
+
+def test_volumes_come_from_mesh_traits_with_volume_metashape_as_fallback(tmp_path: Path) -> None:
+    root = build_real_tables(tmp_path / "real")
+    traits = read_mesh_traits(TABLES / "mesh_traits.csv")
+    ds = open_dataset(root)
+    t = ds.tuber("2025-000")  # no volume_metashape: scored against its mesh_traits.csv volume
+    assert t.volume_ml == pytest.approx(155.1429522) and t.volume_source == "mesh_traits"
+    assert t.season == "2025" and t.weight_g == pytest.approx(165.56)
+    assert t.traits is not None and t.traits.sphericity == pytest.approx(0.889875892)
+    assert t.traits.columns()["major_axis_cm"] == pytest.approx(10.05199999)  # the file's column, as is
+    r12 = ds.tuber("R12-1")
+    assert r12.volume_ml == pytest.approx(traits["R12-1"].volume_ml) and r12.volume_source == "mesh_traits"
+    # B3R1-1 has no mesh_traits row and no volume_metashape: no mesh volume, but a water volume (not weight only).
+    b3 = ds.tuber("B3R1-1")
+    assert b3.volume_ml is None and b3.volume_source == "" and not b3.weight_only
+    # Without mesh_traits.csv: volume_metashape for 2023, and the 2025 tubers have a weight only.
+    bare = open_dataset(build_real_tables(tmp_path / "bare", mesh_traits=False))
+    assert bare.tuber("R12-1").volume_ml == 99.0 and bare.tuber("R12-1").volume_source == "volume_metashape"
+    weight_only = [t.tuber_id for t in bare.tubers() if t.weight_only]
+    assert weight_only == [f"2025-00{i}" for i in range(6)]
+    assert not any(t.weight_only for t in ds.tubers())
+    # Weight-only tubers are not ground-truth problems (evaluation counts them); B3R1-1 is one.
+    with pytest.raises(CoreppError, match="B3R1-1: no mesh volume") as err:
+        bare.tubers(require_ground_truth=True)
+    assert "2025-00" not in str(err.value)
+
+
+def test_seasons_from_growing_season_measurement_day_or_mesh_traits_year(tmp_path: Path) -> None:
+    ds = open_dataset(build_real_tables(tmp_path / "real"))
+    assert ds.seasons == ["2023", "2025"]
+    assert {t.tuber_id for t in ds.tubers(season="2025")} == {f"2025-00{i}" for i in range(6)}
+    assert all(f.season == "2025" for t in ds.tubers(season="2025") for f in t.frames)
+    assert len(ds.tubers(season="2023", split="test")) == 5
+    assert len(ds.tubers(split="all")) == 17
+    with pytest.raises(CoreppError, match="--season 2024: no tuber of that season"):
+        ds.tubers(season="2024")
+    with pytest.raises(CoreppError, match="expected a year"):
+        ds.tubers(season="last")
+    # The 2023-only copy: growing_season, weight_class, no split column (no disagreement to warn about).
+    variant = open_dataset(build_real_tables(tmp_path / "v", ground_truth="ground_truth_2023_variant.csv",
+                                             split_json=False))
+    assert variant.seasons == ["2023"] and len(variant.tubers()) == 12
+    assert variant.tuber("R1-3").volume_ml == 143.0 and variant.tuber("R1-3").volume_source == "volume_metashape"
+    assert variant.tuber("R1-1").volume_ml == pytest.approx(79.7198675285296)  # mesh_traits.csv has R1-1
+    assert all(t.split == "" for t in variant.tubers())
+    # No growing_season, no measurement_day: the mesh_traits.csv year.
+    gt = root_without_dates = tmp_path / "nodates"
+    build_real_tables(gt)
+    text = (gt / "ground_truth.csv").read_text().replace("28-09-2025", "")
+    (gt / "ground_truth.csv").write_text(text)
+    assert open_dataset(root_without_dates).tuber("2025-003").season == "2025"
+
+
+def test_the_2023_copy_with_the_paper_split(tmp_path: Path, caplog) -> None:
+    root = build_real_tables(tmp_path / "v", ground_truth="ground_truth_2023_variant.csv", split_json=False)
+    with caplog.at_level(logging.WARNING, logger="corepp.data"):
+        ds = open_dataset(root, split_file="paper")
+    assert not [r for r in caplog.records if "split column" in r.getMessage()]  # that copy has no split column
+    assert {t.tuber_id for t in ds.tubers(split="train")} == {"R2-1", "R2-2"}
+    assert len(ds.tubers(split="val")) == 10
