@@ -33,8 +33,11 @@ test-fast:
 # How the shipped weights were made (fixed seeds), and how to train on your own recordings:
 #   make weights                               synthetic recordings with the real files' conventions, both
 #                                              camera heights (2023 and 2025 set-ups) mixed
-#   make weights DATA=/path/to/3DPotatoTwin    the real dataset (public layout; its ground_truth.csv `split`
-#                                              column picks train / val), e.g. with DEVICE=cuda on a GPU
+#   make weights DATA=/path/to/3DPotatoTwin    the real dataset (public layout), on the paper's split
+#                                              (--split-file paper; NOT ground_truth.csv's `split` column, which
+#                                              puts 33 of the paper's 51 test tubers into training), e.g. with
+#                                              DEVICE=cuda on a GPU. A split.json at DATA's root wins, and so does
+#                                              SPLIT_FILE=PATH; SPLIT_FILE= (empty) uses the dataset's own split.
 # Every stage resumes when rerun (RUNS holds data, checkpoints and logs). WEIGHTS is where the finished
 # weights are copied (default: corepp/assets, the package data a wheel ships).
 RUNS ?= runs
@@ -48,6 +51,12 @@ ENCODER_PRESET ?= cpu
 DECODER_EPOCHS ?= 12
 ENCODER_EPOCHS ?= 8
 WEIGHTS ?= corepp/assets
+# The split of DATA: synthetic recordings (ours: the `note` column says synthetic) and datasets with a split.json
+# at the root use their own (empty SPLIT_FILE: split.json, else ground_truth.csv's split column); any other data
+# is taken for the real dataset and gets the paper's split.
+IS_SYNTHETIC = $(or $(filter $(RUNS)/train,$(DATA)),$(shell grep -qs ',synthetic' '$(DATA)/ground_truth.csv' && echo yes))
+SPLIT_FILE ?= $(if $(or $(IS_SYNTHETIC),$(wildcard $(DATA)/split.json)),,paper)
+SPLIT_FLAG = $(if $(SPLIT_FILE),--split-file $(SPLIT_FILE),)
 DEVICE_FLAG = $(if $(DEVICE),--device $(DEVICE),)
 TRAIN = --threads $(THREADS) $(DEVICE_FLAG)
 DEC_EPOCHS_FLAG = $(if $(DECODER_EPOCHS),--epochs $(DECODER_EPOCHS),)
@@ -62,15 +71,15 @@ $(RUNS)/test2025/ground_truth.csv:
 	corepp synth $(RUNS)/test2025 --tubers 40 --seed 7 --setup 2025 --split test --frames-per-tuber 8 10 --workers 2
 
 weights: $(DATA)/ground_truth.csv
-	corepp train-decoder --data $(DATA) --out $(RUNS)/decoder --preset $(DECODER_PRESET) $(DEC_EPOCHS_FLAG) $(TRAIN)
+	corepp train-decoder --data $(DATA) $(SPLIT_FLAG) --out $(RUNS)/decoder --preset $(DECODER_PRESET) $(DEC_EPOCHS_FLAG) $(TRAIN)
 	mkdir -p $(WEIGHTS)
 	corepp fit-volume-head --decoder $(RUNS)/decoder/decoder --latents $(RUNS)/decoder/train_latents \
 		--out $(WEIGHTS)/volume_head --threads $(THREADS)
-	corepp train-encoder --data $(DATA) --arch corepp --decoder $(RUNS)/decoder/decoder \
+	corepp train-encoder --data $(DATA) $(SPLIT_FLAG) --arch corepp --decoder $(RUNS)/decoder/decoder \
 		--latents $(RUNS)/decoder/train_latents --out $(RUNS)/enc_corepp --preset $(ENCODER_PRESET) $(ENC_EPOCHS_FLAG) $(TRAIN)
-	corepp train-encoder --data $(DATA) --arch core --decoder $(RUNS)/decoder/decoder \
+	corepp train-encoder --data $(DATA) $(SPLIT_FLAG) --arch core --decoder $(RUNS)/decoder/decoder \
 		--latents $(RUNS)/decoder/train_latents --out $(RUNS)/enc_core --preset $(ENCODER_PRESET) $(ENC_EPOCHS_FLAG) $(TRAIN)
-	corepp fit-baseline --data $(DATA) --out $(WEIGHTS)/baseline.json
+	corepp fit-baseline --data $(DATA) $(SPLIT_FLAG) --out $(WEIGHTS)/baseline.json
 	cp $(RUNS)/decoder/decoder.safetensors $(RUNS)/decoder/decoder.json $(WEIGHTS)/
 	cp $(RUNS)/enc_corepp/encoder_corepp.safetensors $(RUNS)/enc_corepp/encoder_corepp.json $(WEIGHTS)/
 	cp $(RUNS)/enc_core/encoder_core.safetensors $(RUNS)/enc_core/encoder_core.json $(WEIGHTS)/

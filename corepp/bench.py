@@ -41,6 +41,7 @@ from corepp.errors import CoreppError
 from corepp.predict import FrameRef, PredictConfig, PredictPipeline, Unit, batches, frame_rows_table, list_frames
 from corepp.preprocess import preprocess_frame
 from corepp.records import Frame
+from corepp.selection import SPLIT_HELP, add_split_file_option
 from corepp.stream import prefetch_batches
 from corepp.train.cloud_fit import decode_fit, fit_partial_cloud, shipped_latent_prior
 from corepp.train.config import ReconstructConfig
@@ -403,7 +404,8 @@ def cli_main(argv: list[str]) -> int:
     """``corepp bench --data DIR [--frames N] [--threads N]``: one table, paper-faithful vs the fast paths."""
     p = argparse.ArgumentParser(prog="corepp bench", description=cli_main.__doc__)
     p.add_argument("--data", type=Path, required=True, help="a dataset (e.g. a synthetic test set)")
-    p.add_argument("--split", default="test")
+    p.add_argument("--split", default="test", help=f"{SPLIT_HELP} (default: test)")
+    add_split_file_option(p)
     p.add_argument("--frames", type=int, default=48, help="frames to time per path (>= 1)")
     p.add_argument("--threads", type=int, default=None, help="torch threads (>= 1; default: torch's choice)")
     p.add_argument("--out", type=Path, default=None, help="also write the table as CSV here")
@@ -430,7 +432,7 @@ def cli_main(argv: list[str]) -> int:
         torch.set_num_threads(a.threads)
     if a.engine != "local":
         return _engine_bench(a)
-    tubers = open_dataset(a.data).tubers(split=a.split, require_ground_truth=True)
+    tubers = open_dataset(a.data, split_file=a.split_file).tubers(split=a.split, require_ground_truth=True)
     if a.clouds:
         def save(table: pd.DataFrame) -> None:  # after every fit: a stopped run keeps its rows
             if a.out:

@@ -3,11 +3,15 @@
 Outputs in ``--out`` (all reproducible from the per-frame table):
 
 - ``frames.parquet`` / ``frames.csv``: one row per frame (wide): ``tuber_id, frame_key, frame, vertical_px,
-  band, cultivar, split, true_volume_ml, size_class, elongation, concavity_mm`` and per method ``m``
+  band, cultivar, split, season, true_volume_ml, volume_source`` (``mesh_traits``, ``volume_metashape`` or
+  ``weight only``: such a tuber's frames are listed, not scored), ``size_class``, the ``mesh_traits.csv`` traits
+  (``major_axis_cm, middle_axis_cm, minor_axis_cm, aspect_ratio, sphericity, convexity``; NaN without it),
+  ``elongation, concavity_mm`` and per method ``m``
   ``{m}_volume_ml, {m}_error_ml, {m}_rel_error_pct, {m}_chamfer_mm, {m}_precision, {m}_recall, {m}_fscore,
   {m}_preprocess_ms, {m}_encoder_ms, {m}_decoder_ms, {m}_meshing_ms, {m}_volume_ms, {m}_total_ms,
   {m}_n_queries, {m}_status, {m}_reason``.
-- ``summary.md`` and ``summary_<table>.csv`` for the tables ``methods`` (paper Table 3), ``size_classes``
+- ``summary.md`` and ``summary_<table>.csv`` for the tables ``methods`` (paper Table 3), ``seasons`` (the
+  methods table per growing season, when the tables give seasons), ``size_classes``
   (Table 4), ``cultivars`` (Table 5), ``bands`` (13 image bands), ``worst`` (worst tubers).
 - ``rows.jsonl``: the raw (frame, method) rows, appended as they finish; a rerun reuses them (resumable).
 
@@ -56,12 +60,15 @@ from corepp.engine import run as run_engine
 from corepp.errors import CoreppError
 from corepp.metrics import concavity_factor_mm, elongation_factor, surface_metrics
 from corepp.models import default_device
-from corepp.records import Frame, Tuber
+from corepp.records import TRAIT_COLUMNS, Frame, Tuber
+from corepp.selection import SPLIT_HELP, add_season_option, add_split_file_option
 
 # The paper's 13 horizontal image bands (vertical pixel position of the tuber's centre) and size classes.
 BAND_EDGES_PX: tuple[int, ...] = (0, 100, 150, 200, 250, 300, 350, 400, 450, 500, 550, 600, 650, 720)
 SIZE_EDGES_ML: tuple[float, ...] = (0.0, 100.0, 150.0, 200.0, 500.0)
 METRIC_FIELDS = ("volume_ml", "error_ml", "rel_error_pct", "chamfer_mm", "precision", "recall", "fscore")
+#: ``volume_source`` of a tuber with a weight and no volume in any table: its frames are listed, not scored.
+WEIGHT_ONLY = "weight only"
 
 
 def band_label(vertical_px: float) -> str:
@@ -297,6 +304,16 @@ def evaluate(
     frames = [f for t in tubers for f in t.frames]
     if not frames:
         raise CoreppError("no frames to evaluate", path=out_dir)
+    # "Weight only" tubers (a weight, no volume in any table) cannot be scored: their frames stay in the table,
+    # marked, and are counted in summary.md, but no method runs on them.
+    unscored = {t.tuber_id for t in tubers if t.weight_only and t.frames}
+    if unscored:
+        n_frames = sum(len(tuber_by_id[i].frames) for i in unscored)
+        tqdm.write(f"note: {len(unscored)} weight-only tubers ({n_frames} frames) have a weight and no volume in "
+                   f"ground_truth.csv or mesh_traits.csv: not scored (e.g. {', '.join(sorted(unscored)[:3])})")
+        if len(unscored) == len(tuber_by_id):
+            raise CoreppError(f"all {len(unscored)} selected tubers are weight only (no volume in ground_truth.csv or "
+                              "mesh_traits.csv): nothing to score", path=out_dir)
     check_output_dir(out_dir)
     # "auto" is resolved here, once, so config.json says which precision ran and every worker uses it.
     config = replace(config, dtype=resolve_dtype(config.dtype, default_device()))
@@ -316,6 +333,8 @@ def evaluate(
                      if "deepsdf" in config.methods else set())
     jobs = []
     for f in frames:
+        if f.tuber_id in unscored:
+            continue
         todo = [
             m for m in config.methods if (f.name, m) not in done_keys and (m != "deepsdf" or f.name in deepsdf_names)
         ]
@@ -454,13 +473,17 @@ def frame_table(frames: Sequence[Frame], tubers: dict[str, Tuber], rows: list[di
         t = tubers[f.tuber_id]
         true = t.volume_ml
         rec = {"tuber_id": f.tuber_id, "frame_key": f.frame_key, "frame": f.name, "vertical_px": f.vertical_px,
-               "band": band_label(f.vertical_px), "cultivar": f.cultivar, "split": f.split,
-               "true_volume_ml": true if true is not None else math.nan, "size_class": size_class(true)}
+               "band": band_label(f.vertical_px), "cultivar": f.cultivar, "split": f.split, "season": t.season,
+               "true_volume_ml": true if true is not None else math.nan,
+               "volume_source": WEIGHT_ONLY if t.weight_only else t.volume_source, "size_class": size_class(true)}
+        rec.update(t.traits.columns() if t.traits is not None else dict.fromkeys(TRAIT_COLUMNS, math.nan))
         rec.update((shape or {}).get(f.tuber_id, {}))
         for m in methods:
             r = by_key.get((f.name, m))
             if r is None:
                 rec[f"{m}_status"] = "skipped"
+                if t.weight_only:
+                    rec[f"{m}_reason"] = "weight only: no volume to score against"
                 continue
             vol = r.get("volume_ml")
             err = (vol - true) if (vol is not None and true is not None) else math.nan
@@ -514,9 +537,15 @@ def _group_stats(df: pd.DataFrame, m: str) -> dict:
 
 
 def summary_tables(table: pd.DataFrame, methods: Sequence[str]) -> dict[str, pd.DataFrame]:
-    """The paper's analysis tables computed from the per-frame table."""
+    """The paper's analysis tables computed from the per-frame table (``seasons``: the methods table of each
+    season, when the tables give seasons)."""
     methods_rows = [{"method": m, **_group_stats(table, m)} for m in methods]
     out = {"methods": pd.DataFrame(methods_rows)}
+    seasons = sorted(s for s in table["season"].dropna().unique() if s) if "season" in table else []
+    if seasons:
+        out["seasons"] = pd.DataFrame([{"season": season, "method": m,
+                                        **_group_stats(table[table["season"] == season], m)}
+                                       for season in seasons for m in methods])
     for name, col, labels in (("size_classes", "size_class", SIZE_LABELS), ("cultivars", "cultivar", None),
                               ("bands", "band", BAND_LABELS)):
         keys = labels if labels is not None else sorted(table[col].dropna().unique())
@@ -561,6 +590,7 @@ def _markdown(df: pd.DataFrame) -> str:
 
 TITLES = {
     "methods": "Methods: accuracy and time per tuber (paper Table 3)",
+    "seasons": "Methods per growing season",
     "size_classes": "Size classes (paper Table 4)",
     "cultivars": "Cultivars (paper Table 5)",
     "bands": "13 image bands by vertical position: volume RMSE per region",
@@ -575,6 +605,12 @@ def write_summaries(table: pd.DataFrame, methods: Sequence[str], out_dir: Path) 
              f"{len(table)} frames of {table['tuber_id'].nunique()} tubers. RMSE over successful frames; "
              "failures are counted in n_failed and in rmse_failed_as_zero_ml. Chamfer distance: the reference "
              "variant (mean unsquared nearest-neighbour distance in each direction, the two averaged, mm)."]
+    if "volume_source" in table:
+        sources = table.drop_duplicates("tuber_id")["volume_source"].value_counts()
+        named = {"mesh_traits": "mesh_traits.csv volume (cm3)", "volume_metashape": "ground_truth.csv volume_metashape",
+                 WEIGHT_ONLY: "weight only (no volume: not scored)", "": "no volume"}
+        parts += ["", "True volumes, tubers by source: " + "; ".join(
+            f"{named.get(k, k)} {v}" for k, v in sources.items()) + "."]
     for name, df in tables.items():
         df.to_csv(out_dir / f"summary_{name}.csv", index=False)
         parts += ["", f"## {TITLES[name]}", "", _markdown(df)]
@@ -586,7 +622,9 @@ def cli_main(argv: list[str]) -> int:
     """``corepp evaluate --data DIR --split test --out RESULTS``."""
     p = ArgumentParser(prog="corepp evaluate", description=cli_main.__doc__)
     p.add_argument("--data", type=Path, required=True)
-    p.add_argument("--split", default="test")
+    p.add_argument("--split", default="test", help=f"{SPLIT_HELP} (default: test)")
+    add_split_file_option(p)
+    add_season_option(p)
     p.add_argument("--out", type=Path, required=True)
     names = add_config_arguments(p, EvaluateConfig)
     p.add_argument("--tubers", type=non_negative_int, default=0, help="evaluate only the first N tubers (0 = all)")
@@ -596,7 +634,8 @@ def cli_main(argv: list[str]) -> int:
     check_output_dir(a.out)  # before the dataset is listed or any model loads
     config = EvaluateConfig(**config_kwargs(a, names))
     # Every evaluated tuber needs its mesh, GT points and mesh volume: one error lists all that lack them.
-    tubers = open_dataset(a.data).tubers(split=a.split, require_ground_truth=True)
+    tubers = open_dataset(a.data, split_file=a.split_file).tubers(split=a.split, season=a.season,
+                                                                  require_ground_truth=True)
     if a.tubers:
         tubers = tubers[: a.tubers]
     t0 = time.perf_counter()

@@ -59,6 +59,7 @@ from corepp.complete import (
     preprocess_config_for,
 )
 from corepp.data import open_dataset
+from corepp.data.tables import check_season
 from corepp.engine import check_engine
 from corepp.engine import run as run_engine
 from corepp.errors import CoreppError
@@ -66,6 +67,7 @@ from corepp.evaluate import BAND_EDGES_PX, EvalMeshing, _completer_config, band_
 from corepp.models import default_device
 from corepp.preprocess import BORDER_WARNING, check_belt_depth_mm
 from corepp.records import Frame
+from corepp.selection import SEASON_HELP, season_type
 
 MANIFEST = "predict.json"
 FRAMES_PARQUET = "frames.parquet"
@@ -106,6 +108,8 @@ class PredictConfig:
         workers: Model workers: local processes or Ray actors (one model load each).
         engine: ``local`` or ``ray`` (:mod:`corepp.engine`).
         address: ``ray``: an existing cluster (None = a local one).
+        season: Only the frames of tubers of this growing season (``ground_truth.csv``'s ``growing_season`` or
+            ``measurement_day``, or ``mesh_traits.csv``'s ``year``); None = every frame.
     """
 
     methods: tuple[Method, ...] = field(default=("corepp",), metadata=cli(
@@ -132,9 +136,11 @@ class PredictConfig:
         "local: this process (--workers processes); ray: --workers Ray actors (pip install 'corepp[ray]')"))
     address: str | None = field(default=None, metadata=cli(
         "with --engine ray: an existing cluster (default: a local one)"))
+    season: str | None = field(default=None, metadata=cli(SEASON_HELP, type=season_type, metavar="YEAR"))
 
     def __post_init__(self) -> None:
         # The CLI's parser checks these too; here for library callers (a config built in code).
+        check_season(self.season)
         if not self.methods:
             raise CoreppError(f"--methods: give at least one of {', '.join(METHODS)}")
         for m in self.methods:
@@ -229,6 +235,24 @@ def list_frames(data: Sequence[str | Path]) -> list[FrameRef]:
         for ref in picked:
             out.setdefault(ref.key, ref)
     return list(out.values())
+
+
+def select_season(frames: Sequence[FrameRef], season: str | None) -> list[FrameRef]:
+    """The frames of ``season`` (all of them for None).
+
+    Raises:
+        CoreppError: No frame is of that season (naming the seasons there are, or why there are none).
+    """
+    if season is None:
+        return list(frames)
+    kept = [ref for ref in frames if ref.frame.season == season]
+    if not kept:
+        have = sorted({ref.frame.season for ref in frames if ref.frame.season})
+        why = (f"seasons here: {', '.join(have)}" if have else
+               "no tuber has a season: it comes from ground_truth.csv's growing_season or measurement_day, or "
+               "mesh_traits.csv's year")
+        raise CoreppError(f"--season {season}: none of the {len(frames)} frames is of that season ({why})")
+    return kept
 
 
 # ------------------------------------------------------------------------------------------------ plan
@@ -508,7 +532,7 @@ def predict(
     """
     out_dir = Path(out_dir)
     check_output_dir(out_dir)
-    frames = list_frames(data)
+    frames = select_season(list_frames(data), config.season)
     pipeline = PredictPipeline.build(config, model_paths)
     config, paths = pipeline.config, pipeline.model_paths
     data_ids = [text if glob.has_magic(text) else str(Path(text).absolute()) for text in map(str, data)]

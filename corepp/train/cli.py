@@ -22,6 +22,7 @@ from corepp.data import load_partial_cloud, open_dataset
 from corepp.errors import CoreppError
 from corepp.meshing import QueryCube
 from corepp.preprocess import PreprocessConfig, preprocess_frame
+from corepp.selection import SPLIT_HELP, add_split_file_option
 from corepp.train.cloud_fit import CloudFitConfig, decode_fit, fit_partial_cloud, shipped_latent_prior
 from corepp.train.config import (
     ARCH_DEFAULTS,
@@ -85,12 +86,13 @@ def train_decoder_main(argv: list[str]) -> int:
     names = add_config_arguments(p, DecoderTrainConfig, only=("epochs", "latent_size", "augment_copies", "seed"),
                                  unset_means=PRESET_MEANS)
     p.add_argument("--cache", type=Path, default=None, help="SDF sample cache folder (default RUN/sdf_cache)")
+    add_split_file_option(p)
     _training(p)
     a = p.parse_args(argv)
     _threads(a.threads)
     device = _device(a.device)
     config = decoder_preset(a.preset, **config_kwargs(a, names, drop_none=True))
-    ds = open_dataset(a.data)
+    ds = open_dataset(a.data, split_file=a.split_file)
     result = train_decoder(
         ds.tubers(split="train"), ds.tubers(split="val"), a.out, config=config, cache_dir=a.cache,
         data_note=f"{ds.root.name} ({ds.layout} layout), preset {a.preset}", device=device,
@@ -121,12 +123,13 @@ def train_encoder_main(argv: list[str]) -> int:
     names = add_config_arguments(p, EncoderTrainConfig, only=fields, unset_means={f: _by_arch(f) for f in fields})
     p.add_argument("--no-depth-filter", action="store_true",
                    help="ablation: CoRe++ preprocessing without the histogram depth filter")
+    add_split_file_option(p)
     _training(p)
     a = p.parse_args(argv)
     _threads(a.threads)
     device = _device(a.device)
     config = encoder_preset(a.preset, **config_kwargs(a, names, drop_none=True))
-    ds = open_dataset(a.data)
+    ds = open_dataset(a.data, split_file=a.split_file)
     preprocess = None
     if a.no_depth_filter:
         if config.arch == "core":
@@ -146,7 +149,8 @@ def reconstruct_main(argv: list[str]) -> int:
     """``corepp reconstruct --data DIR --split val --decoder D --out LATENTS``: latents of complete GT shapes."""
     p = ArgumentParser(prog="corepp reconstruct", description=reconstruct_main.__doc__)
     p.add_argument("--data", type=Path, required=True)
-    p.add_argument("--split", default="val")
+    p.add_argument("--split", default="val", help=f"{SPLIT_HELP} (default: val)")
+    add_split_file_option(p)
     p.add_argument("--decoder", type=Path, default=None, help="default: the shipped decoder")
     p.add_argument("--out", type=Path, required=True, help="latents file to write (safetensors + manifest)")
     names = add_config_arguments(p, ReconstructConfig, only=("iterations", "seed"))
@@ -156,7 +160,7 @@ def reconstruct_main(argv: list[str]) -> int:
     _threads(a.threads)
     decoder_path, manifest_path = _decoder_manifest_path(a.decoder)
     decoder, manifest = weights.load_model(decoder_path, expect_architecture="deepsdf-decoder")
-    tubers = open_dataset(a.data).tubers(split=a.split)
+    tubers = open_dataset(a.data, split_file=a.split_file).tubers(split=a.split)
     if not tubers:
         raise CoreppError(f"split {a.split!r} has no tubers", path=a.data)
     cache = a.cache or a.out.parent / "sdf_cache"
@@ -227,8 +231,9 @@ def fit_baseline_main(argv: list[str]) -> int:
     p.add_argument("--data", type=Path, required=True)
     p.add_argument("--out", type=Path, required=True)
     p.add_argument("--splits", default="train,val")
+    add_split_file_option(p)
     a = p.parse_args(argv)
-    ds = open_dataset(a.data)
+    ds = open_dataset(a.data, split_file=a.split_file)
     tubers = [t for s in a.splits.split(",") for t in ds.tubers(split=s.strip())]
     dims, volumes, failures = [], [], []
     config = PreprocessConfig()
