@@ -563,14 +563,18 @@ def summary_tables(table: pd.DataFrame, methods: Sequence[str]) -> dict[str, pd.
     primary = next((m for m in ("corepp", *methods) if m in methods), None)
     if primary is not None and f"{primary}_error_ml" in table:
         t = table.assign(_abs=table[f"{primary}_error_ml"].abs())
+        if "volume_source" in t:
+            t = t[t["volume_source"] != WEIGHT_ONLY]  # not scored: neither worst nor best
         worst = (t.groupby("tuber_id")
                   .agg(cultivar=("cultivar", "first"), true_volume_ml=("true_volume_ml", "first"),
                        n_frames=("frame", "size"), mean_abs_error_ml=("_abs", "mean"),
-                       mean_error_ml=(f"{primary}_error_ml", "mean"), worst_frame=("_abs", "idxmax"))
+                       mean_error_ml=(f"{primary}_error_ml", "mean"))
                   .reset_index())
-        worst["worst_frame"] = [
-            table.loc[i, "frame"] if isinstance(i, (int, np.integer)) else "" for i in worst["worst_frame"]
-        ]
+        # The worst frame of tubers with an error at all (a tuber whose frames all failed, or a weight-only
+        # tuber, has none: idxmax refuses an all-NaN group).
+        worst_idx = t.dropna(subset=["_abs"]).groupby("tuber_id")["_abs"].idxmax()
+        worst["worst_frame"] = [table.loc[worst_idx[i], "frame"] if i in worst_idx.index else ""
+                                for i in worst["tuber_id"]]
         worst = worst.sort_values("mean_abs_error_ml", ascending=False, na_position="first").head(10)
         worst.insert(0, "method", primary)
         out["worst"] = worst.reset_index(drop=True)
