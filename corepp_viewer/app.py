@@ -8,7 +8,8 @@ demand, and the table, the worst-first order and the region chart fill in as row
 Usage::
 
     corepp-viewer                           # built-in synthetic demo (generated once into the cache)
-    corepp-viewer --data DIR [--split test] [--results DIR] [--host 127.0.0.1] [--port 8080]
+    corepp-viewer --data DIR [--split test] [--split-file PATH|paper] [--season YEAR] [--results DIR]
+                  [--host 127.0.0.1] [--port 8080]
     corepp-viewer --results PREDICT_OUT [--data DIR]   # a `corepp predict` output (no ground truth)
 """
 
@@ -78,7 +79,8 @@ class ViewerApp:
         data = self.data_root()
         results = self.config.results
         if results is None:  # for the demo the folder is known before generation
-            results = results_dir_for(data if data is not None else demo_dir(self.config.demo), self.config.split)
+            results = results_dir_for(data if data is not None else demo_dir(self.config.demo), self.config.split,
+                                      split_file=self.config.split_file, season=self.config.season)
         check_bind(self.config.host, self.config.port)
         self.port_note = port_problem(self.config.host, self.config.port)
         self.state = SharedState(self.config, results_dir=results)
@@ -117,7 +119,7 @@ class ViewerApp:
                 st.set_progress(0, "preparing the built-in demo dataset")
                 data = ensure_demo_dataset(self.config.demo, progress=lambda p, text: st.set_progress(p, text))
             st.set_progress(0, f"opening {data}")
-            st.set_dataset(open_dataset(data))
+            st.set_dataset(open_dataset(data, split_file=self.config.split_file))
             self.data_ready_at = time.perf_counter()
         except CoreppError as err:
             st.error = str(err)

@@ -12,6 +12,7 @@ from typing import NoReturn
 
 from corepp.cli_config import add_config_arguments, cli, config_kwargs
 from corepp.errors import CoreppError
+from corepp.selection import SEASON_HELP, SPLIT_FILE_HELP, SPLIT_HELP, season_type
 from corepp_viewer.demo import DemoConfig
 from corepp_viewer.serve import check_port
 
@@ -40,6 +41,8 @@ class ViewerConfig:
     Attributes:
         data: Dataset root; None = the built-in demo (or the data a ``corepp predict`` output names).
         split: Split to browse (an evaluation; a predict output shows the tubers it predicted).
+        split_file: Where the splits come from (a split JSON or ``paper``; None = the dataset's own).
+        season: Only the tubers of this growing season (None = every season).
         results: An evaluation folder (written/resumed) or a ``corepp predict`` output (read only);
             None = a cache folder keyed by data and weights.
         host: Interface to bind (loopback unless told otherwise: the page runs models on request).
@@ -53,7 +56,9 @@ class ViewerConfig:
 
     data: Path | None = field(default=None, metadata=cli(
         "dataset root (default: the built-in synthetic demo, or the data a predict output names)"))
-    split: str = field(default="test", metadata=cli("split to browse"))
+    split: str = field(default="test", metadata=cli(f"split to browse: {SPLIT_HELP}"))
+    split_file: str | None = field(default=None, metadata=cli(SPLIT_FILE_HELP, metavar="PATH|paper"))
+    season: str | None = field(default=None, metadata=cli(SEASON_HELP, type=season_type, metavar="YEAR"))
     results: Path | None = field(default=None, metadata=cli(
         "evaluation folder to load or compute into, or a `corepp predict` output (default: a cache folder)"))
     host: str = field(default="127.0.0.1", metadata=cli("interface to bind (a loopback address unless told otherwise)"))

@@ -17,6 +17,7 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 
 from corepp import __version__, layout, weights
+from corepp.data.tables import PAPER
 from corepp.errors import CoreppError
 from corepp.synth import SynthConfig, synthesize
 
@@ -96,12 +97,19 @@ def _watch(folder: Path, n_tubers: int, progress: Callable[[float, str], None]) 
     return event.set
 
 
-def results_dir_for(data: Path, split: str) -> Path:
-    """A cache folder for the evaluation of ``data``/``split`` with the current weights.
+def results_dir_for(data: Path, split: str, *, split_file: str | None = None, season: str | None = None) -> Path:
+    """A cache folder for the evaluation of ``data``/``split`` (from ``split_file``, of ``season``) with the
+    current weights.
 
-    Keyed by the dataset path, the split and the weights' checksums, so new weights never reuse old rows.
+    Keyed by the dataset path, the split, the split file and season when given, and the weights' checksums, so
+    new weights never reuse old rows.
     """
-    h = hashlib.sha256(f"{Path(data).resolve()}|{split}".encode())
+    key = f"{Path(data).resolve()}|{split}"
+    if split_file is not None:
+        key += f"|split_file={Path(split_file).resolve() if split_file != PAPER else PAPER}"
+    if season is not None:
+        key += f"|season={season}"
+    h = hashlib.sha256(key.encode())
     for name, path in sorted(weights.default_paths().items()):
         try:
             h.update(str(weights.read_manifest(path).get("sha256", "")).encode())

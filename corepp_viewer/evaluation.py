@@ -89,8 +89,10 @@ class EvaluationJob:
         """The child process that fills ``rows.jsonl`` (``corepp evaluate``, resumable; tests swap it)."""
         st = self.state
         assert st.dataset is not None  # the job starts once the dataset is open
+        selection = [*(["--split-file", str(st.config.split_file)] if st.config.split_file else []),
+                     *(["--season", st.config.season] if st.config.season else [])]
         return [sys.executable, "-m", "corepp.cli", "evaluate", "--data", str(st.dataset.root), "--split",
-                st.config.split, "--out", str(self.results_dir), "--methods", ",".join(TABLE_METHODS),
+                st.config.split, *selection, "--out", str(self.results_dir), "--methods", ",".join(TABLE_METHODS),
                 "--chamfer-points", str(st.config.chamfer_points)]
 
     def writable_problem(self) -> str | None:

@@ -99,8 +99,10 @@ class SharedState:
             what = f"tubers of {self.results_dir / rs.PREDICT_FRAMES}"
         else:
             # tubers() checks the split and names a typo (the option is free text, not a choice).
-            tubers = [t for t in dataset.tubers(split=cast(Split, self.config.split)) if t.frames]
-            what = f"{self.config.split!r} tubers with frames"
+            tubers = [t for t in dataset.tubers(split=cast(Split, self.config.split), season=self.config.season)
+                      if t.frames]
+            what = f"{self.config.split!r} tubers with frames" + (f" of {self.config.season}" if self.config.season
+                                                                  else "")
         if not tubers:
             raise CoreppError(f"no {what}", path=dataset.root)
         with self._lock:

@@ -6,6 +6,8 @@ from __future__ import annotations
 import csv
 import json
 import logging
+import shutil
+import subprocess
 from pathlib import Path
 
 import pytest
@@ -14,8 +16,10 @@ from conftest import build_public, build_real_tables, real_tables_dir
 from corepp.data import open_dataset
 from corepp.data.tables import PAPER_SPLIT, read_mesh_traits, read_split_json
 from corepp.errors import CoreppError
+from corepp.predict import PredictConfig, list_frames, select_season
 
 TABLES = real_tables_dir()
+REPO = Path(__file__).resolve().parents[1]
 
 
 def _csv_rows(name: str) -> dict[str, dict[str, str]]:
@@ -136,3 +140,61 @@ def test_the_2023_copy_with_the_paper_split(tmp_path: Path, caplog) -> None:
     assert not [r for r in caplog.records if "split column" in r.getMessage()]  # that copy has no split column
     assert {t.tuber_id for t in ds.tubers(split="train")} == {"R2-1", "R2-2"}
     assert len(ds.tubers(split="val")) == 10
+
+
+def test_predict_keeps_one_season(tmp_path: Path) -> None:
+    root = build_real_tables(tmp_path / "real")
+    frames = list_frames([root])
+    kept = select_season(frames, "2025")
+    assert {r.frame.tuber_id for r in kept} == {f"2025-00{i}" for i in range(6)}
+    assert select_season(frames, None) == frames
+    with pytest.raises(CoreppError, match=r"--season 2024: none of the 34 frames is of that season \(seasons here"):
+        select_season(frames, "2024")
+    (root / "ground_truth.csv").unlink()
+    (root / "mesh_traits.csv").unlink()
+    (root / "split.json").unlink()
+    with pytest.raises(CoreppError, match="no tuber has a season"):
+        select_season(list_frames([root]), "2025")
+    with pytest.raises(CoreppError, match="expected a year"):
+        PredictConfig(season="25")
+
+
+@pytest.mark.skipif(shutil.which("make") is None, reason="make is not installed")
+@pytest.mark.parametrize("real", [True, False])
+def test_make_weights_uses_the_papers_split_on_the_real_dataset(tmp_path: Path, real: bool) -> None:
+    data = tmp_path / "data"
+    data.mkdir()
+    if real:  # the real tables as published, no split.json: the paper's split
+        (data / "ground_truth.csv").write_bytes((TABLES / "ground_truth.csv").read_bytes())
+    else:  # our synthetic recordings (the note column says so): their own split column
+        (data / "ground_truth.csv").write_text("label,split,note\nsyn1-000,train,synthetic\n")
+    proc = subprocess.run(["make", "-n", "-C", str(REPO), "weights", f"DATA={data}", f"RUNS={tmp_path / 'runs'}"],
+                          capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 0, proc.stderr
+    lines = [ln for ln in proc.stdout.splitlines()
+             if ln.startswith(("corepp train-decoder", "corepp train-encoder", "corepp fit-baseline"))]
+    assert len(lines) == 4
+    assert all(("--split-file paper" in ln) == real for ln in lines), lines
+    (data / "split.json").write_text("{}")  # the dataset's own split.json wins (open_dataset reads it)
+    proc = subprocess.run(["make", "-n", "-C", str(REPO), "weights", f"DATA={data}", f"RUNS={tmp_path / 'runs'}"],
+                          capture_output=True, text=True, timeout=60)
+    assert "--split-file" not in proc.stdout
+
+
+def test_viewer_takes_split_file_and_season_and_passes_them_to_its_evaluation(tmp_path: Path) -> None:
+    from corepp_viewer.config import parse_args
+    from corepp_viewer.demo import results_dir_for
+    from corepp_viewer.evaluation import EvaluationJob
+    from corepp_viewer.state import SharedState
+
+    root = build_real_tables(tmp_path / "real", split_json=False)
+    config = parse_args(["--data", str(root), "--split", "all", "--split-file", "paper", "--season", "2025"])
+    assert (config.split_file, config.season) == ("paper", "2025")
+    st = SharedState(config, results_dir=tmp_path / "results")
+    st.set_dataset(open_dataset(root, split_file=config.split_file))
+    assert [t.tuber_id for t in st.tubers] == [f"2025-00{i}" for i in range(6)]
+    command = EvaluationJob(st).command()
+    assert command[command.index("--split-file") + 1] == "paper" and command[command.index("--season") + 1] == "2025"
+    # Another split file or season is another evaluation: another cache folder.
+    assert results_dir_for(root, "all") != results_dir_for(root, "all", season="2025")
+    assert results_dir_for(root, "all", split_file="paper") != results_dir_for(root, "all")
