@@ -30,6 +30,7 @@ from corepp_viewer.evaluation import EvaluationJob
 from corepp_viewer.events import EventBus, Progress
 from corepp_viewer.frames import FrameCache
 from corepp_viewer.interpolation import Interpolation
+from corepp_viewer.reference import Reference, read_comparison
 from corepp_viewer.registry import ModelRegistry
 
 
@@ -56,6 +57,7 @@ class SharedState:
         self.frames_by_name: dict = {}
         self.frame_index = rs.frame_index([], ground_truth=False)
         self.results: rs.ResultsTable | None = None
+        self.reference: Reference | None = None  # published results beside ours (corepp compare's files)
         self.progress = Progress()
         self.error = ""  # the data cannot be opened (fatal for the page)
         self.results_problem = ""  # a results-folder or evaluation problem, in words (not fatal)
@@ -110,6 +112,11 @@ class SharedState:
             self.frames_by_name = {f.name: f for t in tubers for f in t.frames}
             self.frame_index = rs.frame_index(tubers, ground_truth=not self.predict)
         self.results = self.read_predict_rows() if self.predict else self.read_evaluation_rows()
+        if not self.predict:
+            try:
+                self.reference = read_comparison(self.results_dir)
+            except (OSError, ValueError, KeyError) as err:
+                self.say_problem(f"cannot read the comparison in {self.results_dir} ({type(err).__name__}: {err})")
         self.dataset = dataset  # last: ``ready`` means the rows on disk are read too
         self.bus.emit("dataset")
 

@@ -132,26 +132,77 @@ def _extract_dataset(root: Path, **kwargs) -> Path:
     return root
 
 
-def test_evaluate_and_compare_on_the_extracts_tables(tmp_path: Path, capsys, caplog) -> None:
-    data = _extract_dataset(tmp_path / "data")
-    out = tmp_path / "results"
-    with caplog.at_level(logging.WARNING, logger="corepp.data"):
-        code = main(["evaluate", "--data", str(data), "--split", "all", "--methods", "linear", "--out", str(out)])
-    assert code == 0
+@pytest.fixture(scope="module")
+def compared(tmp_path_factory) -> tuple[Path, Path, str]:
+    """``corepp evaluate --split all --methods linear`` then ``corepp compare`` on the extracts' dataset:
+    (data, results, the evaluation's log)."""
+    tmp = tmp_path_factory.mktemp("compared")
+    data = _extract_dataset(tmp / "data")
+    out = tmp / "results"
+    handler = logging.Handler()
+    seen: list[str] = []
+    handler.emit = lambda record: seen.append(record.getMessage())  # type: ignore[method-assign]
+    logging.getLogger("corepp.data").addHandler(handler)
+    try:
+        assert main(["evaluate", "--data", str(data), "--split", "all", "--methods", "linear", "--out", str(out)]) == 0
+    finally:
+        logging.getLogger("corepp.data").removeHandler(handler)
+    assert main(["compare", str(out), str(REFERENCE), "--name", "CoRe++ published"]) == 0
+    return data, out, "\n".join(seen)
+
+
+def test_evaluate_and_compare_on_the_extracts_tables(compared) -> None:
+    data, out, log = compared
     # split.json at the root is the split: 8 of the 16 tubers on disk disagree with the csv column.
-    assert "8 of 16 tubers have another split in the split column" in caplog.text
+    assert "8 of 16 tubers have another split in the split column" in log
     table = pd.read_parquet(out / "frames.parquet")
     t = table[table["tuber_id"] == "2025-000"]
     assert (t["true_volume_ml"] == 155.1429522).all() and (t["volume_source"] == "mesh_traits").all()
     assert set(table["season"]) == {"2023", "2025"}
     summary = (out / "summary.md").read_text()
     assert "## Methods per growing season" in summary and "| 2025 | linear |" in summary
-    code = main(["compare", str(out), str(REFERENCE), "--name", "CoRe++ published"])
-    assert code == 0
     methods = pd.read_csv(out / "comparison_methods.csv", dtype={"season": str})
     ref = methods[methods["method"] == "CoRe++ published"].set_index("season")
     assert ref.loc["all", "n"] == 128 and ref.loc["2025", "n"] == 73 and ref.loc["2023", "n"] == 55
-    assert "128 frames matched; 0 of the reference's frames are not in our table" in capsys.readouterr().out
+    assert "128 frames matched; 0 of the reference's frames are not in our table" in (out / "comparison.md").read_text()
+
+
+def test_viewer_shows_the_reference_beside_ours_and_sorts_by_it(compared) -> None:
+    from viewer_helpers import HeadlessClient
+
+    from corepp.data import open_dataset
+    from corepp_viewer import results as rs
+    from corepp_viewer.config import ViewerConfig
+    from corepp_viewer.frames import FrameResult
+    from corepp_viewer.serve import start_viser
+    from corepp_viewer.state import SharedState
+    from corepp_viewer.tabs.tubers import TubersTab
+
+    data, out, _ = compared
+    st = SharedState(ViewerConfig(evaluate=False, split="all"), results_dir=out)
+    st.set_dataset(open_dataset(data))
+    assert st.reference is not None and st.reference.name == "CoRe++ published"
+    server = start_viser("127.0.0.1", 0, verbose=False)
+    try:
+        picked: list = []
+        tab = TubersTab(HeadlessClient(server), st, on_frame=picked.append)
+        assert "beats reference most" in tab.sort_by.options
+        advantage = pd.read_csv(out / "comparison_tubers.csv").set_index("tuber_id")["advantage_ml"]
+        for sort, ascending in (("beats reference most", False), ("beats reference least", True)):
+            tab.sort_by.value = sort
+            tab.refresh()
+            compared_ids = [t for t in tab.tuber_order() if t in advantage.index]
+            assert compared_ids == list(advantage.sort_values(ascending=ascending).index)
+            assert tab.tuber_order()[: len(compared_ids)] == compared_ids  # tubers without a reference last
+        frame = st.tuber("2025-000").frames[0]
+        live = {m: FrameResult(m, "ok", "", 100.0) for m in rs.TABLE_METHODS}
+        tab.show_readout(frame, live, "pose")
+        published = next(r for r in _reference_rows()
+                         if r["unique_id"] == "2025-000" and r["file_name"].endswith(f"_{frame.frame_key}.png"))
+        assert "CoRe++ published" in tab.metrics.content
+        assert f"{float(published['pred_volume_ml']):.1f}" in tab.metrics.content
+    finally:
+        server.stop()
 
 
 def test_weight_only_tubers_are_counted_not_scored(tmp_path: Path, capsys) -> None:

@@ -23,10 +23,14 @@ from corepp_viewer.results import TABLE_METHODS
 
 SORT_GT = ("error", "volume", "cultivar", "id")
 SORT_PREDICTED = ("predicted volume", "cultivar", "id")
+# With published results beside ours (corepp compare): by how much CoRe++ beats the reference per tuber.
+SORT_REFERENCE = ("beats reference most", "beats reference least")
 _SORT_KEYS = {"error": (["abs_error_ml", "tuber_id"], [False, True]),
               "volume": (["true_volume_ml", "tuber_id"], [False, True]),
               "predicted volume": (["predicted_volume_ml", "tuber_id"], [False, True]),
-              "cultivar": (["cultivar", "tuber_id"], [True, True]), "id": (["tuber_id"], [True])}
+              "cultivar": (["cultivar", "tuber_id"], [True, True]), "id": (["tuber_id"], [True]),
+              "beats reference most": (["advantage_ml", "tuber_id"], [False, True]),
+              "beats reference least": (["advantage_ml", "tuber_id"], [True, True])}
 PLACEMENTS = {"pose": "by the recording's true pose", "icp": "registered to the CoRe++ completion (ICP)",
               "centroid": "by centroid only"}
 
@@ -42,7 +46,7 @@ class TubersTab:
     def __init__(self, client: Any, state: Any, *, on_frame: Callable[[Frame], None]) -> None:
         self.client, self.state, self.on_frame = client, state, on_frame
         gui, gt = client.gui, state.ground_truth
-        sorts = SORT_GT if gt else SORT_PREDICTED
+        sorts = (SORT_GT + (SORT_REFERENCE if state.reference is not None else ())) if gt else SORT_PREDICTED
         self.sort_by = gui.add_dropdown("Sort by", sorts, initial_value=sorts[0])
         self.cultivar = gui.add_dropdown("Cultivar", ("all", *state.cultivars()), initial_value="all")
         self.size = gui.add_dropdown("Size class", ("all", *SIZE_LABELS), initial_value="all", visible=gt)
@@ -78,6 +82,10 @@ class TubersTab:
         if self.size.value != "all":
             summary = summary[summary["size_class"] == self.size.value]
         by, ascending = _SORT_KEYS[self.sort_by.value]
+        reference = self.state.reference
+        if reference is not None:
+            advantage = [reference.advantage_ml.get(t, math.nan) for t in summary["tuber_id"]]
+            summary = summary.assign(advantage_ml=advantage)
         summary = summary.sort_values(by, ascending=ascending, na_position="last")
         labels = {}
         for r in summary.itertuples(index=False):
@@ -168,6 +176,9 @@ class TubersTab:
             err = (r.volume_ml - true) if (r.volume_ml is not None and true is not None) else math.nan
             rows[m] = {"status": r.status, "reason": r.reason, "volume_ml": r.volume_ml, "error_ml": err,
                        **r.metrics, **{f"{k}_ms": v for k, v in r.timings_ms.items()}, "source": "computed now"}
+        reference = st.reference.frames.get(frame.name) if st.reference is not None else None
+        if reference is not None:
+            rows[st.reference.name] = reference  # the published volume beside ours (corepp compare)
         head = f"**{frame.name}**, true volume {true:.1f} ml\n\n" if true else f"**{frame.name}**\n\n"
         self.metrics.content = (head + charts.metrics_markdown(rows, true, ground_truth=st.ground_truth) +
                                 f"\n\nPartial cloud placed {PLACEMENTS.get(placement, placement)}.")
