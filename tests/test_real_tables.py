@@ -198,3 +198,12 @@ def test_viewer_takes_split_file_and_season_and_passes_them_to_its_evaluation(tm
     # Another split file or season is another evaluation: another cache folder.
     assert results_dir_for(root, "all") != results_dir_for(root, "all", season="2025")
     assert results_dir_for(root, "all", split_file="paper") != results_dir_for(root, "all")
+
+
+def test_split_json_beside_a_partial_public_download_keeps_it_public(tmp_path: Path) -> None:
+    root = build_real_tables(tmp_path / "real")
+    shutil.rmtree(root / "1_rgbd" / "1_image")
+    shutil.rmtree(root / "2_sfm" / "1_mesh")  # only the ground-truth clouds (2_sfm/2_pcd) are left
+    ds = open_dataset(root)
+    assert ds.layout == "public" and ds.split_path == root / "split.json"
+    assert ds.tuber("R12-1").split == "test" and ds.tuber("R12-1").gt_points_path is not None

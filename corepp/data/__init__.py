@@ -10,7 +10,8 @@ Open a folder, select, then read pixels or meshes only for what you use::
     mesh = ds.tuber(frames[0].tuber_id).load_mesh()   # trimesh.Trimesh, metres
 
 Modules, each with one job: :mod:`~corepp.data.dataset` (open, detect, select),
-:mod:`~corepp.data.index` (list a folder into records), :mod:`~corepp.data.images` (read and check a frame's
+:mod:`~corepp.data.index` (list a folder into records), :mod:`~corepp.data.tables` (the split file,
+``mesh_traits.csv``, seasons), :mod:`~corepp.data.images` (read and check a frame's
 pixels), :mod:`~corepp.data.geometry` (meshes, points, clouds, poses, SDF samples), :mod:`~corepp.data.ply`
 (a strict PLY reader and writer). Every bad input is one :class:`~corepp.errors.CoreppError` naming the file.
 The readers take paths; the records (:mod:`corepp.records`) sit below them and read through the readers
@@ -25,6 +26,7 @@ from corepp.data.geometry import load_mesh, load_partial_cloud, load_points, loa
 from corepp.data.images import load_frame_images, read_depth_mm, read_mask, read_rgb
 from corepp.data.index import read_ground_truth, read_split_json
 from corepp.data.ply import read_ply_vertices, write_points_ply
+from corepp.data.tables import read_mesh_traits
 
 records.register_readers(records.Readers(frame_images=load_frame_images, mesh=load_mesh, points=load_points))
 
@@ -47,4 +49,5 @@ __all__ = [
     "write_points_ply",
     "read_ground_truth",
     "read_split_json",
+    "read_mesh_traits",
 ]

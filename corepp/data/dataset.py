@@ -50,8 +50,9 @@ def _expected_layouts() -> str:
 
 
 def detect_layout(root: str | Path) -> LayoutName:
-    """Which layout ``root`` is in: ``public`` (has ``1_rgbd/1_image/`` or ``2_sfm/1_mesh/``) or
-    ``reorganised`` (has ``split.json`` or tuber folders holding ``realsense/`` or ``laser/``).
+    """Which layout ``root`` is in: ``public`` (has ``1_rgbd/1_image/``, ``1_rgbd/2_pcd/``, ``2_sfm/1_mesh/`` or
+    ``2_sfm/2_pcd/``; a ``split.json`` beside them is its split) or ``reorganised`` (has ``split.json`` or tuber
+    folders holding ``realsense/`` or ``laser/``).
 
     Raises:
         CoreppError: ``root`` is missing, not a folder, or in neither layout; the message lists what was expected.
@@ -61,7 +62,9 @@ def detect_layout(root: str | Path) -> LayoutName:
         raise CoreppError("dataset folder does not exist", path=root)
     if not root.is_dir():
         raise CoreppError("is a file, not a dataset folder", path=root)
-    if (root / layout.IMAGE_DIR).is_dir() or (root / layout.MESH_DIR).is_dir():
+    # Any folder of the public layout makes it public, so that a split.json beside a partial download (only the
+    # ground-truth clouds, say) is that dataset's split, not a sign of the re-organised layout.
+    if any((root / d).is_dir() for d in (layout.IMAGE_DIR, layout.MESH_DIR, layout.GT_PCD_DIR, layout.PCD_DIR)):
         return "public"
     if (root / _index.SPLIT_JSON).is_file() or _index.reorganised_ids(root):
         return "reorganised"
