@@ -311,7 +311,7 @@ def evaluate(
         n_frames = sum(len(tuber_by_id[i].frames) for i in unscored)
         tqdm.write(f"note: {len(unscored)} weight-only tubers ({n_frames} frames) have a weight and no volume in "
                    f"ground_truth.csv or mesh_traits.csv: not scored (e.g. {', '.join(sorted(unscored)[:3])})")
-        if len(unscored) == len(tuber_by_id):
+        if unscored == {t.tuber_id for t in tubers if t.frames}:
             raise CoreppError(f"all {len(unscored)} selected tubers are weight only (no volume in ground_truth.csv or "
                               "mesh_traits.csv): nothing to score", path=out_dir)
     check_output_dir(out_dir)

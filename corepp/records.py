@@ -45,7 +45,7 @@ class FrameImages:
     mask: np.ndarray
 
 
-#: The mesh traits the per-frame tables and the viewer's filters carry (:class:`MeshTraits` attribute names).
+#: The mesh traits the per-frame evaluation table carries (:class:`MeshTraits` attribute names).
 TRAIT_COLUMNS = ("major_axis_cm", "middle_axis_cm", "minor_axis_cm", "aspect_ratio", "sphericity", "convexity")
 
 

@@ -91,7 +91,6 @@ class GroundTruthRow:
     weight_g: float | None
     season: str  # the year of growing_season, else of measurement_day ("" when neither says)
     has_split: bool  # the table has a split column (one public copy has none)
-    note: str
     line: int
 
 
@@ -160,7 +159,6 @@ def read_ground_truth(path: str | Path) -> dict[str, GroundTruthRow]:
             weight_g=num("weight_g_inctack"),
             season=season_of(r.get("growing_season", ""), r.get("measurement_day", ""), ""),
             has_split="split" in columns,
-            note=r.get("note", "").strip(),
             line=line,
         )
     return rows
@@ -190,7 +188,7 @@ class _RowLookup:
 
 
 @dataclass(frozen=True)
-class Annotation:
+class _Annotation:
     """What the tables say about one tuber (its split, season, true volume and where that came from)."""
 
     row: GroundTruthRow | None
@@ -219,7 +217,7 @@ class _Tables:
         self.disagree: list[tuple[str, str, str]] = []  # (tuber id, csv column, split file)
         self.listed: list[str] = []
 
-    def annotate(self, tuber_id: str) -> Annotation:
+    def annotate(self, tuber_id: str) -> _Annotation:
         row = self.lookup.get(tuber_id)
         traits = self.traits.get(tuber_id) or (self.traits.get(row.label) if row is not None else None)
         column = row.split if row is not None else ""
@@ -236,7 +234,7 @@ class _Tables:
             volume, source = row.volume_ml, "volume_metashape"
         else:
             volume, source = None, ""
-        return Annotation(row, traits, split, season, volume, source)
+        return _Annotation(row, traits, split, season, volume, source)
 
     def report(self) -> None:
         """Log what the tables and the disk disagree on: one warning for the split disagreements."""
@@ -284,7 +282,7 @@ def _files(folder: Path) -> set[str]:
     return {e.name for e in _entries(folder) if e.is_file()}
 
 
-def _tuber(tuber_id: str, note: Annotation, frames: list[Frame], **paths: Path | None) -> Tuber:
+def _tuber(tuber_id: str, note: _Annotation, frames: list[Frame], **paths: Path | None) -> Tuber:
     frames.sort(key=lambda f: (f.vertical_px, f.frame_key))
     row = note.row
     return Tuber(
