@@ -32,6 +32,8 @@ from tqdm import tqdm
 
 from corepp import weights
 from corepp.accel import native_bf16
+from corepp.checks import check_output_dir
+from corepp.cli_config import add_config_arguments, config_kwargs
 from corepp.complete import LOAD_THREADS, STAGES, Completer, CompleterConfig, VolumeSource, load_frame
 from corepp.data import load_partial_cloud, open_dataset
 from corepp.engine import ENGINES, check_engine
@@ -40,7 +42,8 @@ from corepp.engine.ray_engine import start_local_cluster
 from corepp.errors import CoreppError
 from corepp.predict import FrameRef, PredictConfig, PredictPipeline, Unit, batches, frame_rows_table, list_frames
 from corepp.preprocess import preprocess_frame
-from corepp.records import Frame
+from corepp.records import Frame, Tuber
+from corepp.robustness import RobustnessConfig, markdown_table, pin_colours, run_robustness, summarise, write_outputs
 from corepp.stream import prefetch_batches
 from corepp.train.cloud_fit import decode_fit, fit_partial_cloud, shipped_latent_prior
 from corepp.train.config import ReconstructConfig
@@ -399,6 +402,32 @@ def _print_encoder_options(frames: list[Frame], paths: dict) -> None:
         print(table.to_string(index=False))
 
 
+def _chosen_frames(tubers: Sequence[Tuber], n: int, *, split: str, data: Path) -> list[Frame]:
+    """``n`` frames spread evenly over the split's frames (all of them when it has fewer)."""
+    frames_all = [f for t in tubers for f in t.frames]
+    if not frames_all:
+        raise CoreppError(f"no frames with ground truth in split {split!r}", path=data)
+    idx = np.unique(np.linspace(0, len(frames_all) - 1, min(n, len(frames_all))).astype(int))
+    return [frames_all[i] for i in idx]
+
+
+def _robustness_bench(a: argparse.Namespace, frames: list[Frame], tubers: list[Tuber], config: RobustnessConfig,
+                      completer_config: CompleterConfig) -> int:
+    """``corepp bench --robustness``: :func:`corepp.robustness.run_robustness` on ``--frames`` frames."""
+    per_frame = run_robustness(frames, tubers, config=config, completer_config=completer_config,
+                               pins=pin_colours(a.data))
+    summary = summarise(per_frame)
+    print(markdown_table(summary, config.methods))
+    threads = torch.get_num_threads()
+    print(f"\n{len(frames)} frames of {a.data} (split {a.split}); mesher {completer_config.mesh_mode}, "
+          f"{completer_config.dtype}, {threads} torch thread(s); seed {config.seed}")
+    if a.out:
+        write_outputs(a.out, per_frame, summary, config=config, completer_config=completer_config, data=a.data,
+                      extra={"frames": len(frames), "split": a.split, "threads": threads})
+        print(f"tables in {a.out}")
+    return 0
+
+
 def cli_main(argv: list[str]) -> int:
     """``corepp bench --data DIR [--frames N] [--threads N]``: one table, paper-faithful vs the fast paths."""
     p = argparse.ArgumentParser(prog="corepp bench", description=cli_main.__doc__)
@@ -406,7 +435,8 @@ def cli_main(argv: list[str]) -> int:
     p.add_argument("--split", default="test")
     p.add_argument("--frames", type=int, default=48, help="frames to time per path (>= 1)")
     p.add_argument("--threads", type=int, default=None, help="torch threads (>= 1; default: torch's choice)")
-    p.add_argument("--out", type=Path, default=None, help="also write the table as CSV here")
+    p.add_argument("--out", type=Path, default=None,
+                   help="also write the table as CSV here (with --robustness: a folder for its tables)")
     p.add_argument("--volume-head", type=Path, default=None,
                    help="volume head for the head rows (default: the shipped one; rows skipped when there is none)")
     p.add_argument("--grid-meshers", action="store_true", help="also time the grid meshers (mcubes, adaptive)")
@@ -421,6 +451,11 @@ def cli_main(argv: list[str]) -> int:
                    help="also time the encoder variants tried (channels-last, oneDNN freeze, int8 dynamic, bf16)")
     p.add_argument("--engine", choices=ENGINES, default="local",
                    help="ray: instead, corepp predict's frames/s on the local engine and on Ray with 1 and 2 workers")
+    robust = p.add_argument_group("--robustness (corepp.robustness)")
+    robust.add_argument("--robustness", action="store_true",
+                        help="instead of the timing table: each method's volume change under frame perturbations")
+    robust_names = add_config_arguments(robust, RobustnessConfig)
+    completer_names = add_config_arguments(robust, CompleterConfig, only=("meshing", "dtype"))
     a = p.parse_args(argv)
     # Options first: a bad value costs no computation and gives one line (corepp's CLI prints CoreppError).
     _positive_int(a.frames, "--frames")
@@ -430,6 +465,10 @@ def cli_main(argv: list[str]) -> int:
         torch.set_num_threads(a.threads)
     if a.engine != "local":
         return _engine_bench(a)
+    robustness = RobustnessConfig(**config_kwargs(a, robust_names)) if a.robustness else None
+    completer_config = CompleterConfig(**config_kwargs(a, completer_names))
+    if a.out is not None and robustness is not None:
+        check_output_dir(a.out)
     tubers = open_dataset(a.data).tubers(split=a.split, require_ground_truth=True)
     if a.clouds:
         def save(table: pd.DataFrame) -> None:  # after every fit: a stopped run keeps its rows
@@ -452,11 +491,9 @@ def cli_main(argv: list[str]) -> int:
         if a.out:
             table.to_csv(a.out, index=False)
         return 0
-    frames_all = [f for t in tubers for f in t.frames]
-    if not frames_all:
-        raise CoreppError(f"no frames with ground truth in split {a.split!r}", path=a.data)
-    idx = np.unique(np.linspace(0, len(frames_all) - 1, min(a.frames, len(frames_all))).astype(int))
-    frames = [frames_all[i] for i in idx]
+    frames = _chosen_frames(tubers, a.frames, split=a.split, data=a.data)
+    if robustness is not None:
+        return _robustness_bench(a, frames, tubers, robustness, completer_config)
     truth = {t.tuber_id: float(t.volume_ml) for t in tubers if t.volume_ml is not None}
     peaks = {dt: gemm_peak_gflops(dt) for dt in ("float32", "bfloat16")}
     head_path = a.volume_head or weights.assets_dir() / "volume_head"
