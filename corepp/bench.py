@@ -32,7 +32,7 @@ from tqdm import tqdm
 
 from corepp import weights
 from corepp.accel import native_bf16
-from corepp.checks import check_output_dir
+from corepp.checks import ArgumentParser, check_output_dir
 from corepp.cli_config import add_config_arguments, config_kwargs
 from corepp.complete import LOAD_THREADS, STAGES, Completer, CompleterConfig, VolumeSource, load_frame
 from corepp.data import load_partial_cloud, open_dataset
@@ -430,7 +430,7 @@ def _robustness_bench(a: argparse.Namespace, frames: list[Frame], tubers: list[T
 
 def cli_main(argv: list[str]) -> int:
     """``corepp bench --data DIR [--frames N] [--threads N]``: one table, paper-faithful vs the fast paths."""
-    p = argparse.ArgumentParser(prog="corepp bench", description=cli_main.__doc__)
+    p = ArgumentParser(prog="corepp bench", description=cli_main.__doc__)
     p.add_argument("--data", type=Path, required=True, help="a dataset (e.g. a synthetic test set)")
     p.add_argument("--split", default="test")
     p.add_argument("--frames", type=int, default=48, help="frames to time per path (>= 1)")

@@ -31,7 +31,7 @@ from tqdm import tqdm
 from corepp import layout, perturb
 from corepp.camera import Intrinsics
 from corepp.cli_config import check_ranges, cli
-from corepp.complete import Completer, CompleterConfig, LoadedFrame, load_frame
+from corepp.complete import Completer, CompleterConfig, LoadedFrame, Method, load_frame
 from corepp.errors import CoreppError
 from corepp.records import Frame, FrameImages, Tuber
 from corepp.synth.noise import DepthNoise
@@ -62,8 +62,8 @@ class RobustnessConfig:
         progress: Show a progress bar.
     """
 
-    methods: tuple[str, ...] = field(default=("corepp", "core", "linear"), metadata=cli(
-        "methods to run (deepsdf: slow)", sep=",", choices=("corepp", "core", "linear", "deepsdf")))
+    methods: tuple[Method, ...] = field(default=("corepp", "core", "linear"), metadata=cli(
+        "methods to run, comma-separated (deepsdf: slow)", sep=","))
     seed: int = field(default=0, metadata=cli("seed of the random perturbations"))
     batch: int = field(default=8, metadata=cli("frames per completion batch", min=1))
     skirt_band_px: float = field(default=10.0, metadata=cli("flank skirt: width in pixels", min=1.0))
