@@ -35,7 +35,7 @@ from corepp.train.config import (
     encoder_preset,
 )
 from corepp.train.decoder import train_decoder
-from corepp.train.encoder import train_encoder
+from corepp.train.encoder import check_latent_loss, train_encoder
 from corepp.train.reconstruct import check_partial_cloud, reconstruct_from_partial, reconstruct_from_samples
 from corepp.train.shapes import cached_samples, sample_config, training_meshes
 
@@ -126,6 +126,7 @@ def train_encoder_main(argv: list[str]) -> int:
     _threads(a.threads)
     device = _device(a.device)
     config = encoder_preset(a.preset, **config_kwargs(a, names, drop_none=True))
+    check_latent_loss(config)  # before the dataset is read: a refused option costs nothing
     ds = open_dataset(a.data)
     preprocess = None
     if a.no_depth_filter:

@@ -80,6 +80,19 @@ def prepare_frames(frames: list[Frame], preprocess_config: PreprocessConfig, *,
     return PreparedFrames(kept, np.stack(tensors) if tensors else np.zeros(shape, np.float16), failures)
 
 
+def check_latent_loss(config: EncoderTrainConfig) -> None:
+    """Refuse a latent loss that would leave a requested term out: ``loss="l1"`` trains on the L1 distance
+    alone (CoRe's recipe), so a positive ``w_contrastive`` with it would be ignored without a word.
+
+    Raises:
+        CoreppError: ``loss="l1"`` with ``w_contrastive > 0``, naming both options.
+    """
+    if config.loss == "l1" and config.w_contrastive > 0:
+        raise CoreppError(f"--loss l1 trains on the L1 latent loss alone, without the contrastive term, so "
+                          f"--w-contrastive {config.w_contrastive:g} would be ignored: give --w-contrastive 0 "
+                          "(CoRe's recipe) or --loss mse")
+
+
 def contrastive_loss(
     z: torch.Tensor, ids: torch.Tensor, *, margin: float, reduction: Literal["sum", "mean"] = "sum"
 ) -> torch.Tensor:
@@ -132,6 +145,7 @@ def train_encoder(
     device: torch.device | None = None,
 ) -> dict:
     """Train (or resume) an encoder; returns a summary with the best epoch and its validation metrics."""
+    check_latent_loss(config)
     t_start = time.perf_counter()
     device = device or models.default_device()
     out_dir = Path(out_dir)
