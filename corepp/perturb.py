@@ -191,16 +191,10 @@ def camera_height(images: FrameImages, intrinsics: Intrinsics, *, shift_mm: floa
         raise CoreppError(f"camera height: a shift of {shift_mm} mm puts the tuber behind the camera")
     s = z_mm / (z_mm + shift_mm)
     h, w = mask.shape
-    # Where each output pixel comes from; the nearest-pixel maps are rounded here (OpenCV's own nearest
-    # sampling truncates, which would shift depth and mask by up to half a pixel against the RGB).
-    src_x = ((np.arange(w, dtype=np.float32) - intrinsics.cx) / s + intrinsics.cx)[None, :].repeat(h, axis=0)
-    src_y = ((np.arange(h, dtype=np.float32) - intrinsics.cy) / s + intrinsics.cy)[:, None].repeat(w, axis=1)
-    near_x, near_y = np.rint(src_x), np.rint(src_y)
-    rgb = cv2.remap(images.rgb, src_x, src_y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=(0, 0, 0))
-    depth = cv2.remap(images.depth_mm, near_x, near_y, cv2.INTER_NEAREST, borderMode=cv2.BORDER_CONSTANT,
-                      borderValue=0)
-    moved = cv2.remap(mask.astype(np.uint8), near_x, near_y, cv2.INTER_NEAREST, borderMode=cv2.BORDER_CONSTANT,
-                      borderValue=0) > 0
+    warp = np.array([[s, 0.0, (1.0 - s) * intrinsics.cx], [0.0, s, (1.0 - s) * intrinsics.cy]])
+    rgb = cv2.warpAffine(images.rgb, warp, (w, h), flags=cv2.INTER_LINEAR, borderValue=(0, 0, 0))
+    depth = cv2.warpAffine(images.depth_mm, warp, (w, h), flags=cv2.INTER_NEAREST, borderValue=0)
+    moved = cv2.warpAffine(mask.astype(np.uint8), warp, (w, h), flags=cv2.INTER_NEAREST, borderValue=0) > 0
     depth = np.where(depth > 0, _depth_u16(depth.astype(np.float64) + shift_mm), 0).astype(np.uint16)
     return FrameImages(rgb=rgb, depth_mm=depth, mask=moved)
 
