@@ -12,7 +12,7 @@ postprocessing"), in this order:
 4. **Normalise depth**: ``d' = (d − lo) / (hi − lo)`` on valid pixels, 0 elsewhere. ``normalisation="fixed"``
    is the paper's: ``[depth_min_mm, depth_max_mm]`` = [230, 350] mm, made for the 2023 camera height (belt ≈
    345 mm); on the 2025 recordings (belt ≈ 460 mm) it puts every tuber below the window's far end and the
-   published method's volumes come out at about a third. ``normalisation="belt"`` (the default) places the
+   published method's volumes come out at about half. ``normalisation="belt"`` (the default) places the
    same window relative to the belt depth: ``[belt − (belt_ref_mm − depth_min_mm), belt + (depth_max_mm −
    belt_ref_mm)]`` = [belt − 115, belt + 5] mm, so every camera height gives the network the same
    height-above-belt signal. The belt depth is estimated from the frame (:func:`estimate_belt_depth_mm`), or

@@ -33,6 +33,7 @@ from corepp.camera import Intrinsics
 from corepp.cli_config import check_ranges, cli
 from corepp.complete import Completer, CompleterConfig, LoadedFrame, Method, load_frame
 from corepp.errors import CoreppError
+from corepp.evaluate import weights_identity
 from corepp.records import Frame, FrameImages, Tuber
 from corepp.synth.noise import DepthNoise
 from corepp.synth.pin import PIN_RGB
@@ -267,9 +268,10 @@ def markdown_table(summary: pd.DataFrame, methods: Sequence[str]) -> str:
 
 
 def write_outputs(out: Path, per_frame: pd.DataFrame, summary: pd.DataFrame, *, config: RobustnessConfig,
-                  completer_config: CompleterConfig, data: Path, extra: dict | None = None) -> None:
-    """``robustness_frames.csv``, ``robustness.csv``, ``robustness.md`` and the run's settings
-    (``robustness.json``) in ``out``; each file is written whole, then moved into place."""
+                  completer_config: CompleterConfig, data: Path, model_paths: dict[str, dict] | None = None,
+                  extra: dict | None = None) -> None:
+    """``robustness_frames.csv``, ``robustness.csv``, ``robustness.md`` and the run's settings with the weights'
+    sha256 (``robustness.json``) in ``out``; each file is written whole, then moved into place."""
     out.mkdir(parents=True, exist_ok=True)
     base = per_frame[per_frame["perturbation"] == BASELINE]
     recorded = {m: _rmse(g) for m, g in base.groupby("method", sort=False)}
@@ -279,8 +281,9 @@ def write_outputs(out: Path, per_frame: pd.DataFrame, summary: pd.DataFrame, *, 
           markdown_table(summary, config.methods), "",
           "Recorded-frame RMSE (ml): " + ", ".join(f"{m} {v:.1f}" for m, v in recorded.items()), ""]
     md += [f"- {p.name}: {p.what}" for p in perturbations(config)]
-    settings = {"data": str(data), "robustness": asdict(config), "completer": asdict(completer_config),
-                **(extra or {})}
+    completer = {k: v for k, v in asdict(completer_config).items() if k != "method"}  # one per method
+    settings = {"data": str(data), "robustness": asdict(config), "completer": completer,
+                "weights": weights_identity(config.methods, model_paths or {}), **(extra or {})}
     for name, text in (("robustness_frames.csv", per_frame.to_csv(index=False)),
                        ("robustness.csv", summary.to_csv(index=False)),
                        ("robustness.md", "\n".join(md) + "\n"),

@@ -78,6 +78,7 @@ def test_robustness_bench_end_to_end(tiny_assets, tmp_path, monkeypatch, capsys)
         assert name in printed and name in (out / "robustness.md").read_text()
     settings = json.loads((out / "robustness.json").read_text())
     assert settings["robustness"]["methods"] == ["corepp", "linear"] and settings["frames"] == 3
+    assert set(settings["weights"]) == {"corepp", "linear"}  # which weights made these numbers
 
     # The recorded frames' volumes are those of the one inference path, run directly.
     tubers = open_dataset(tiny_assets.root).tubers(split="test", require_ground_truth=True)
