@@ -463,10 +463,19 @@ def cli_main(argv: list[str]) -> int:
     _positive_int(a.clouds, "--clouds")
     if a.threads:
         torch.set_num_threads(a.threads)
-    if a.engine != "local":
-        return _engine_bench(a)
+    stray = [n for n in (*robust_names, *completer_names) if getattr(a, n) != p.get_default(n)]
+    if stray and not a.robustness:  # they would be ignored without a word
+        raise CoreppError(f"--{stray[0].replace('_', '-')} is an option of --robustness; add --robustness or leave "
+                          "it out")
+    other_modes = {"--clouds": a.clouds, "--engine ray": a.engine != "local", "--encoder-options": a.encoder_options,
+                   "--grid-meshers": a.grid_meshers, "--volume-head": a.volume_head}
+    clash = next((name for name, given in other_modes.items() if given), None)
+    if a.robustness and clash:
+        raise CoreppError(f"--robustness and {clash} are different benches; run them one at a time")
     robustness = RobustnessConfig(**config_kwargs(a, robust_names)) if a.robustness else None
     completer_config = CompleterConfig(**config_kwargs(a, completer_names))
+    if a.engine != "local":
+        return _engine_bench(a)
     if a.out is not None and robustness is not None:
         check_output_dir(a.out)
     tubers = open_dataset(a.data).tubers(split=a.split, require_ground_truth=True)

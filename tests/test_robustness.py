@@ -56,6 +56,29 @@ def test_bad_robustness_options_are_one_line_before_anything_runs(args, option, 
     assert len(err.splitlines()) == 1 and option in err
 
 
+def test_robustness_options_without_robustness_are_refused_not_ignored(capsys, tmp_path):
+    code = main(["bench", "--data", str(tmp_path / "missing"), "--methods", "core"])
+    err = capsys.readouterr().err.strip()
+    assert code == 1 and len(err.splitlines()) == 1 and "--methods" in err and "--robustness" in err
+    code = main(["bench", "--data", str(tmp_path / "missing"), "--robustness", "--clouds", "3"])
+    err = capsys.readouterr().err.strip()
+    assert code == 1 and len(err.splitlines()) == 1 and "--clouds" in err
+
+
+def test_the_pin_is_not_applied_where_its_colour_is_unknown():
+    from corepp.camera import D405_1280x720
+    from corepp.errors import CoreppError
+    from corepp.records import FrameImages
+    from corepp.robustness import FrameContext
+
+    pin = next(p for p in perturbations(RobustnessConfig()) if p.name == "pin-hidden")
+    images = FrameImages(np.zeros((720, 1280, 3), np.uint8), np.zeros((720, 1280), np.uint16),
+                         np.ones((720, 1280), bool))
+    for colour in (None, "magenta"):
+        with pytest.raises(CoreppError, match="not a known pin colour"):
+            pin.apply(images, FrameContext(D405_1280x720, colour), np.random.default_rng(0))
+
+
 def test_robustness_bench_end_to_end(tiny_assets, tmp_path, monkeypatch, capsys):
     from corepp.complete import Completer, CompleterConfig
     from corepp.data import open_dataset
