@@ -10,6 +10,9 @@ GFLOPS beside this machine's measured GEMM peak (an 8192x512x512 matmul, the dec
 Why queries are the lever: the 8x512 decoder costs a fixed ≈3.7 MFLOP per query (2 x its multiply-adds) and
 already runs near the GEMM peak, so its time is queries x 3.7 MFLOP / peak; only fewer queries make it faster.
 The bench measures; it asserts nothing.
+
+Other benches of the same command: ``--clouds`` (complete-cloud's fits), ``--engine ray`` (corepp predict's
+engines) and ``--robustness`` (each method's volume change under frame perturbations: :mod:`corepp.robustness`).
 """
 
 from __future__ import annotations
