@@ -46,7 +46,15 @@ from corepp.errors import CoreppError
 from corepp.predict import FrameRef, PredictConfig, PredictPipeline, Unit, batches, frame_rows_table, list_frames
 from corepp.preprocess import preprocess_frame
 from corepp.records import Frame, Tuber
-from corepp.robustness import RobustnessConfig, markdown_table, pin_colours, run_robustness, summarise, write_outputs
+from corepp.robustness import (
+    RobustnessConfig,
+    markdown_table,
+    run_robustness,
+    season_table,
+    summarise,
+    tuber_notes,
+    write_outputs,
+)
 from corepp.stream import prefetch_batches
 from corepp.train.cloud_fit import decode_fit, fit_partial_cloud, shipped_latent_prior
 from corepp.train.config import ReconstructConfig
@@ -418,9 +426,10 @@ def _robustness_bench(a: argparse.Namespace, frames: list[Frame], tubers: list[T
                       completer_config: CompleterConfig) -> int:
     """``corepp bench --robustness``: :func:`corepp.robustness.run_robustness` on ``--frames`` frames."""
     per_frame = run_robustness(frames, tubers, config=config, completer_config=completer_config,
-                               pins=pin_colours(a.data))
+                               notes=tuber_notes(a.data))
     summary = summarise(per_frame)
     print(markdown_table(summary, config.methods))
+    print("\nmedian signed dV/V by season:\n" + season_table(summarise(per_frame, by_season=True), config.methods))
     threads = torch.get_num_threads()
     print(f"\n{len(frames)} frames of {a.data} (split {a.split}); mesher {completer_config.mesh_mode}, "
           f"{completer_config.dtype}, {threads} torch thread(s); seed {config.seed}")

@@ -38,8 +38,8 @@ from corepp.records import Frame, FrameImages, Tuber
 from corepp.synth.noise import DepthNoise
 from corepp.synth.pin import PIN_RGB
 
-__all__ = ["RobustnessConfig", "Perturbation", "perturbations", "pin_colours", "run_robustness", "summarise",
-           "markdown_table"]
+__all__ = ["RobustnessConfig", "Perturbation", "perturbations", "TuberNotes", "tuber_notes", "run_robustness",
+           "summarise", "markdown_table", "season_table", "write_outputs"]
 
 BASELINE = "none"
 
@@ -146,20 +146,30 @@ def perturbations(config: RobustnessConfig = RobustnessConfig()) -> tuple[Pertur
     )
 
 
-def pin_colours(root: Path) -> dict[str, str]:
-    """``tuber id -> pin_color`` from the dataset's ``ground_truth.csv`` (empty where it has none)."""
+@dataclass(frozen=True)
+class TuberNotes:
+    """What ``ground_truth.csv`` says of a tuber beyond the records: its pin's colour and its season (the year of
+    ``measurement_day``, which tells the camera height apart: 2023 ≈ 330 mm, 2025 higher); "" = not given."""
+
+    pin_color: str = ""
+    season: str = ""
+
+
+def tuber_notes(root: Path) -> dict[str, TuberNotes]:
+    """``tuber id -> TuberNotes`` from the dataset's ``ground_truth.csv`` (empty without one)."""
     path = Path(root) / layout.GROUND_TRUTH_CSV
     if not path.is_file():
         return {}
     with path.open(newline="") as fh:
-        return {row["label"]: (row.get("pin_color") or "").strip().lower()
+        return {row["label"]: TuberNotes((row.get("pin_color") or "").strip().lower(),
+                                         (row.get("measurement_day") or "").strip()[:4])
                 for row in csv.DictReader(fh) if row.get("label")}
 
 
 def run_robustness(frames: Sequence[Frame], tubers: Sequence[Tuber], *, config: RobustnessConfig = RobustnessConfig(),
-                   completer_config: CompleterConfig | None = None, pins: dict[str, str] | None = None,
+                   completer_config: CompleterConfig | None = None, notes: dict[str, TuberNotes] | None = None,
                    model_paths: dict[str, dict] | None = None) -> pd.DataFrame:
-    """One row per frame, perturbation (``none`` = as recorded) and method: volume, status, reason.
+    """One row per frame, perturbation (``none`` = as recorded) and method: season, volume, status, reason.
 
     Args:
         frames: The frames (read once; each perturbation starts from the recorded pixels).
@@ -167,11 +177,12 @@ def run_robustness(frames: Sequence[Frame], tubers: Sequence[Tuber], *, config: 
         config: Methods and perturbation strengths.
         completer_config: Mesher, precision, volume source of every method (its ``method`` is replaced);
             None = :class:`CompleterConfig`'s defaults.
-        pins: ``tuber id -> pin_color`` (:func:`pin_colours`); a tuber without one gets "not applied".
+        notes: ``tuber id -> TuberNotes`` (:func:`tuber_notes`): the pin colour (a tuber without one gets "not
+            applied" for the pin) and the season.
         model_paths: Per method, the :class:`Completer` weight paths (default: the shipped weights).
     """
     truth = {t.tuber_id: t.volume_ml for t in tubers}
-    pins = pins or {}
+    notes = notes or {}
     paths = model_paths or {}
     base = completer_config or CompleterConfig()
     completers = {m: Completer(replace(base, method=m), **paths.get(m, {})) for m in config.methods}
@@ -187,7 +198,7 @@ def run_robustness(frames: Sequence[Frame], tubers: Sequence[Tuber], *, config: 
             reason = ""
             item: LoadedFrame | None = lf  # an unreadable frame goes on: the completer records its failure
             if p is not None and lf.images is not None:
-                ctx = FrameContext(frame.intrinsics, pins.get(frame.tuber_id) or None)
+                ctx = FrameContext(frame.intrinsics, notes.get(frame.tuber_id, TuberNotes()).pin_color or None)
                 try:
                     images = p.apply(lf.images, ctx, np.random.default_rng([config.seed, j, i]))
                     item = LoadedFrame(lf.name, images, lf.intrinsics)
@@ -207,21 +218,24 @@ def run_robustness(frames: Sequence[Frame], tubers: Sequence[Tuber], *, config: 
             bar.update(len(items) - len(todo))
             for i, frame in enumerate(frames):
                 status, volume, why = results.get(i, ("not applied", None, reasons[i]))
-                rows.append({"frame": frame.name, "tuber": frame.tuber_id, "perturbation": name, "method": method,
-                             "status": status, "volume_ml": volume, "true_volume_ml": truth.get(frame.tuber_id),
-                             "reason": why})
+                rows.append({"frame": frame.name, "tuber": frame.tuber_id,
+                             "season": notes.get(frame.tuber_id, TuberNotes()).season, "perturbation": name,
+                             "method": method, "status": status, "volume_ml": volume,
+                             "true_volume_ml": truth.get(frame.tuber_id), "reason": why})
     bar.close()
     return pd.DataFrame(rows)
 
 
-def summarise(per_frame: pd.DataFrame) -> pd.DataFrame:
-    """Per perturbation and method: frames, not applied, failed, and over the frames where the recorded and
-    the perturbed frame both completed: median and p90 of ``|ΔV| / V`` in %, the median signed ``ΔV / V``,
-    the volume RMSE of the recorded and of the perturbed frames against the ground truth, and its change."""
+def summarise(per_frame: pd.DataFrame, *, by_season: bool = False) -> pd.DataFrame:
+    """Per perturbation and method (and season, with ``by_season``): frames, not applied, failed, and over the
+    frames where the recorded and the perturbed frame both completed: median and p90 of ``|ΔV| / V`` in %, the
+    median signed ``ΔV / V``, the volume RMSE of the recorded and of the perturbed frames against the ground
+    truth, and its change."""
     base = per_frame[per_frame["perturbation"] == BASELINE].set_index(["method", "frame"])
+    keys = ["perturbation", "method"] + (["season"] if by_season else [])
     out = []
-    for (name, method), g in per_frame[per_frame["perturbation"] != BASELINE].groupby(
-            ["perturbation", "method"], sort=False):
+    for key, g in per_frame[per_frame["perturbation"] != BASELINE].groupby(keys, sort=False, dropna=False):
+        name, method = key[0], key[1]
         g = g.set_index(["method", "frame"])
         b = base.loc[g.index]
         applied = g["status"] != "not applied"
@@ -234,7 +248,8 @@ def summarise(per_frame: pd.DataFrame) -> pd.DataFrame:
         rmse0 = float(np.sqrt(np.mean((v0[known] - truth[known]) ** 2))) if known.any() else float("nan")
         rmse1 = float(np.sqrt(np.mean((v1[known] - truth[known]) ** 2))) if known.any() else float("nan")
         out.append({
-            "perturbation": name, "method": method, "frames": len(g), "not_applied": int((~applied).sum()),
+            "perturbation": name, "method": method, **({"season": key[2]} if by_season else {}),
+            "frames": len(g), "not_applied": int((~applied).sum()),
             "failed": int((applied & ~both).sum()), "compared": int(both.sum()),
             "median_abs_dv_pct": float(rel.abs().median()) if len(rel) else float("nan"),
             "p90_abs_dv_pct": float(rel.abs().quantile(0.9)) if len(rel) else float("nan"),
@@ -267,11 +282,25 @@ def markdown_table(summary: pd.DataFrame, methods: Sequence[str]) -> str:
     return "\n".join(lines)
 
 
+def season_table(by_season: pd.DataFrame, methods: Sequence[str]) -> str:
+    """One row per perturbation, per method and season the median signed ``ΔV / V`` (%): which way it moves."""
+    seasons = sorted(by_season["season"].unique())
+    cols = [(m, se) for m in methods for se in seasons]
+    lines = ["| perturbation | " + " | ".join(f"{m} {se or '?'}: median ΔV/V %" for m, se in cols) + " |",
+             "|---|" + "---|" * len(cols)]
+    for name, g in by_season.groupby("perturbation", sort=False):
+        g = g.set_index(["method", "season"])
+        cells = [f"{g.loc[c, 'median_dv_pct']:+.1f}" if c in g.index else "–" for c in cols]
+        lines.append(f"| {name} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
 def write_outputs(out: Path, per_frame: pd.DataFrame, summary: pd.DataFrame, *, config: RobustnessConfig,
                   completer_config: CompleterConfig, data: Path, model_paths: dict[str, dict] | None = None,
                   extra: dict | None = None) -> None:
-    """``robustness_frames.csv``, ``robustness.csv``, ``robustness.md`` and the run's settings with the weights'
-    sha256 (``robustness.json``) in ``out``; each file is written whole, then moved into place."""
+    """``robustness_frames.csv``, ``robustness.csv``, ``robustness_by_season.csv``, ``robustness.md`` (both
+    tables) and the run's settings with the weights' sha256 (``robustness.json``) in ``out``; each file is
+    written whole, then moved into place."""
     out.mkdir(parents=True, exist_ok=True)
     base = per_frame[per_frame["perturbation"] == BASELINE]
     recorded = {m: _rmse(g) for m, g in base.groupby("method", sort=False)}
@@ -281,11 +310,15 @@ def write_outputs(out: Path, per_frame: pd.DataFrame, summary: pd.DataFrame, *, 
           markdown_table(summary, config.methods), "",
           "Recorded-frame RMSE (ml): " + ", ".join(f"{m} {v:.1f}" for m, v in recorded.items()), ""]
     md += [f"- {p.name}: {p.what}" for p in perturbations(config)]
+    by_season = summarise(per_frame, by_season=True)
+    md += ["", "Median signed ΔV/V by season (the year of measurement_day; '?' = not given):", "",
+           season_table(by_season, config.methods)]
     completer = {k: v for k, v in asdict(completer_config).items() if k != "method"}  # one per method
     settings = {"data": str(data), "robustness": asdict(config), "completer": completer,
                 "weights": weights_identity(config.methods, model_paths or {}), **(extra or {})}
     for name, text in (("robustness_frames.csv", per_frame.to_csv(index=False)),
                        ("robustness.csv", summary.to_csv(index=False)),
+                       ("robustness_by_season.csv", by_season.to_csv(index=False)),
                        ("robustness.md", "\n".join(md) + "\n"),
                        ("robustness.json", json.dumps(settings, indent=2, default=str) + "\n")):
         tmp = out / f".{name}.tmp"

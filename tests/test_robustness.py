@@ -9,12 +9,12 @@ import pandas as pd
 import pytest
 
 from corepp.cli import main
-from corepp.robustness import BASELINE, RobustnessConfig, perturbations, summarise
+from corepp.robustness import BASELINE, RobustnessConfig, perturbations, season_table, summarise
 
 
 def _rows(perturbation: str, volumes: list[float | None], statuses: list[str], truth: list[float]) -> list[dict]:
-    return [{"frame": f"f{i}", "tuber": f"t{i}", "perturbation": perturbation, "method": "corepp", "status": s,
-             "volume_ml": v, "true_volume_ml": t, "reason": ""}
+    return [{"frame": f"f{i}", "tuber": f"t{i}", "season": "2023" if i < 2 else "2025", "perturbation": perturbation,
+             "method": "corepp", "status": s, "volume_ml": v, "true_volume_ml": t, "reason": ""}
             for i, (v, s, t) in enumerate(zip(volumes, statuses, truth))]
 
 
@@ -32,6 +32,11 @@ def test_summary_compares_each_frame_with_its_own_recorded_prediction():
     rmse1 = np.sqrt((10**2 + 80**2 + 45**2) / 3)
     assert row["rmse_recorded_ml"] == pytest.approx(rmse0)
     assert row["rmse_change_ml"] == pytest.approx(rmse1 - rmse0)
+    # By season: f0, f1 are 2023 (+10 %, -10 %), f2-f4 2025 (+10 %; one failed, one not applied).
+    seasons = summarise(table, by_season=True).set_index("season")
+    assert seasons.loc["2023", "median_dv_pct"] == pytest.approx(0.0)
+    assert (seasons.loc["2025", "median_dv_pct"], seasons.loc["2025", "compared"]) == (pytest.approx(10.0), 1)
+    assert "| skirt | +0.0 | +10.0 |" in season_table(summarise(table, by_season=True), ["corepp"])
 
 
 def test_every_perturbation_of_the_issue_is_in_the_table():
@@ -90,7 +95,10 @@ def test_robustness_bench_end_to_end(tiny_assets, tmp_path, monkeypatch, capsys)
     assert code == 0
     printed = capsys.readouterr().out
     summary = pd.read_csv(out / "robustness.csv")
-    frames = pd.read_csv(out / "robustness_frames.csv")
+    frames = pd.read_csv(out / "robustness_frames.csv", dtype={"season": str})
+    by_season = pd.read_csv(out / "robustness_by_season.csv", dtype={"season": str})
+    assert set(frames["season"]) == {"2023"}  # the tiny set is recorded with the 2023 set-up
+    assert len(by_season) == len(summary)
     names = [p.name for p in perturbations(RobustnessConfig())]
     assert list(summary["perturbation"].unique()) == names
     assert set(summary["method"]) == {"corepp", "linear"}
