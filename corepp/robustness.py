@@ -5,7 +5,10 @@ The same frames are completed once as recorded and once under each perturbation 
 darker), by every method, through the one inference path (:meth:`corepp.complete.Completer.complete_batch`).
 For each perturbation and method the table gives the median and 90th percentile of ``|ΔV| / V`` (against the
 method's own prediction on the unperturbed frame: how far the input change moves the output) and the change
-of the volume RMSE against the ground truth on the same frames (whether it moves it the wrong way).
+of the volume RMSE against the ground truth on the same frames (whether it moves it the wrong way); a second
+table splits the median signed ``ΔV / V`` by season (the year of ``ground_truth.csv``'s ``measurement_day``,
+which tells the camera heights apart), since a perturbation may move the volume one way at one height and the
+other way at the other.
 
 Why a bench mode and not a script under ``benchmarks/``: it needs nothing beyond the library, reruns with one
 command whenever the weights change (the retrained weights are measured with the same table), and its options
