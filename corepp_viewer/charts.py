@@ -48,10 +48,22 @@ def best_band(bands: pd.DataFrame, method: str = "corepp") -> str | None:
     return str(part.loc[part["rmse_ml"].idxmin(), "band"])
 
 
+def evaluated_counts(summary: pd.DataFrame, key: str) -> pd.DataFrame:
+    """Per group of ``key`` (in order): ``done``, its frames with a row of any method so far, and ``total``,
+    all its frames. The chart and the tables of the Regions tab both count with this, so on partial results
+    they agree (the RMSE beside a count comes from the ``done`` frames)."""
+    per = summary.groupby(key, sort=False).agg(done=("n", "max"), total=("n_frames", "first"))
+    return per.astype(int)
+
+
+def count_text(done: int, total: int) -> str:
+    """"done/total" frames of a group ("0" for a group without frames)."""
+    return f"{done}/{total}" if total else "0"
+
+
 def band_counts(bands: pd.DataFrame) -> list[str]:
     """Per band (in order) "evaluated/all": frames with a row of any method so far, of the band's frames."""
-    per_band = bands.groupby("band", sort=False).agg(done=("n", "max"), total=("n_frames", "first"))
-    return [f"{int(r.done)}/{int(r.total)}" if r.total else "0" for r in per_band.itertuples()]
+    return [count_text(r.done, r.total) for r in evaluated_counts(bands, "band").itertuples()]
 
 
 def band_figure(bands: pd.DataFrame, methods: Sequence[str], *, value: str = "rmse_ml") -> go.Figure:
@@ -72,9 +84,9 @@ def band_figure(bands: pd.DataFrame, methods: Sequence[str], *, value: str = "rm
     counts = band_counts(bands)
     fig.add_scatter(name="frames", x=x, y=[0] * len(x), mode="markers", marker=dict(opacity=0), text=counts,
                     showlegend=False, hovertemplate="%{x}: %{text} frames<extra></extra>")
-    for band, text in zip(x, counts):
+    for band, text in zip(x, counts):  # upright they ran together ("12/1212/12") in a narrow panel
         fig.add_annotation(x=band, y=1.0, yref="paper", yanchor="bottom", text=text, showarrow=False,
-                           font=dict(size=9, color="#555"))
+                           textangle=-90, font=dict(size=10, color="#444"))
     best = best_band(bands) if value == "rmse_ml" else None
     if best is not None:
         part = _of(bands, "corepp")
@@ -82,25 +94,27 @@ def band_figure(bands: pd.DataFrame, methods: Sequence[str], *, value: str = "rm
         fig.layout.annotations = (dict(x=best, y=y, text="best", showarrow=True, arrowhead=2, ay=-30),
                                   *fig.layout.annotations)
     title = VALUE_TITLES.get(value, value)
-    fig.update_layout(barmode="group", height=380, margin=dict(l=40, r=10, t=48, b=120),
+    fig.update_layout(barmode="group", height=440, margin=dict(l=40, r=10, t=110, b=120),
                       title=dict(text=f"{title}<br><sup>above the bars: frames evaluated / frames in the band</sup>",
-                                 font=dict(size=12), y=0.98),
+                                 font=dict(size=12), x=0.01, xanchor="left", y=0.99, yanchor="top"),
                       xaxis=dict(title="vertical position (px)", tickangle=-45), yaxis=dict(title="ml"),
                       legend=dict(orientation="h", y=-0.42, x=0))
     return fig
 
 
 def group_markdown(summary: pd.DataFrame, key: str, methods: Sequence[str], *, value: str = "rmse_ml") -> str:
-    """A long summary (size classes or cultivars) as markdown: one row per group, frames and ``value`` per
-    method."""
+    """A long summary (size classes or cultivars) as markdown: one row per group, its frames evaluated / all
+    (as the band chart counts, :func:`evaluated_counts`) and ``value`` per method (over the evaluated frames)."""
     wide = summary.pivot_table(index=key, columns="method", values=value, aggfunc="first", dropna=False, sort=False)
-    frames = summary.groupby(key, sort=False)["n_frames"].first()
-    table = pd.DataFrame({"group": frames.index, "n_frames": frames.to_numpy()})
+    counts = evaluated_counts(summary, key)
+    # A non-breaking hyphen keeps "100-150" on one line in a narrow panel.
+    table = pd.DataFrame({"group": [str(g).replace("-", "\u2011") for g in counts.index],
+                          "frames": [count_text(r.done, r.total) for r in counts.itertuples()]})
     what = "RMSE ml" if value == "rmse_ml" else "median ml"
-    cols = [("group", "group"), ("n_frames", "frames")]
+    cols = [("group", "group"), ("frames", "frames evaluated/all")]
     for m in methods:
         if m in wide:
-            table[m] = wide[m].reindex(frames.index).to_numpy()
+            table[m] = wide[m].reindex(counts.index).to_numpy()
             cols.append((m, f"{METHOD_TITLES.get(m, m)} {what}"))
     return markdown_table(table, cols)
 

@@ -21,6 +21,13 @@ from corepp_viewer import scene as sc
 FILL_SKY_RGB = (255, 255, 255)
 FILL_GROUND_RGB = (110, 110, 120)
 FILL_INTENSITY = 1.6
+LABEL_SCALE = 1.5  # labels in the 3D view, times viser's screen-space default (readable at 1400x860)
+# The material of a mesh with per-vertex colours, as viser's own solid meshes have it (three.js
+# MeshStandardMaterial: metalness 0, roughness 1). A glTF mesh without a material gets glTF's default, which is
+# fully metallic: with no environment map a metal gets no diffuse or fill light, so distance colours rendered
+# almost black, and the near-zero distances on the undersides read as "0 mm".
+VERTEX_COLOR_METALNESS = 0.0
+VERTEX_COLOR_ROUGHNESS = 1.0
 
 
 def light_scene(client: Any) -> None:
@@ -37,6 +44,20 @@ def light_scene(client: Any) -> None:
     client.scene.configure_environment_map(None)
     client.scene.add_light_hemisphere("/lights/fill", sky_color=FILL_SKY_RGB, ground_color=FILL_GROUND_RGB,
                                       intensity=FILL_INTENSITY, position=(0.0, 0.0, 1.0))
+
+
+def vertex_colored_mesh(vertices: np.ndarray, faces: np.ndarray, colors: np.ndarray) -> trimesh.Trimesh:
+    """A mesh carrying ``colors`` (Nx3 uint8) per vertex with a non-metallic material (see
+    :data:`VERTEX_COLOR_METALNESS`) and smooth vertex normals, as ``add_mesh_trimesh`` sends it (GLB)."""
+    rgba = np.column_stack([colors, np.full(len(colors), 255, np.uint8)]).astype(np.uint8)
+    material = trimesh.visual.material.PBRMaterial(baseColorFactor=[255, 255, 255, 255],
+                                                   metallicFactor=VERTEX_COLOR_METALNESS,
+                                                   roughnessFactor=VERTEX_COLOR_ROUGHNESS)
+    visual = trimesh.visual.TextureVisuals(material=material)
+    visual.vertex_attributes["color"] = rgba
+    mesh = trimesh.Trimesh(vertices, faces, visual=visual, process=False)
+    _ = mesh.vertex_normals  # cached normals are exported: smooth shading, as the solid meshes get
+    return mesh
 
 
 class SceneNodes:
@@ -81,8 +102,7 @@ class SceneNodes:
             h = scene.add_mesh_simple(full, v, f, color=color, opacity=opacity, wireframe=wireframe,
                                       position=position, visible=visible, cast_shadow=False, receive_shadow=False)
         else:
-            rgba = np.column_stack([vertex_colors, np.full(len(vertex_colors), 255, np.uint8)])
-            h = scene.add_mesh_trimesh(full, trimesh.Trimesh(v, f, vertex_colors=rgba, process=False),
+            h = scene.add_mesh_trimesh(full, vertex_colored_mesh(v, f, vertex_colors),
                                        position=position, visible=visible, cast_shadow=False, receive_shadow=False)
         with self._lock:
             self.nodes[full] = h
@@ -97,7 +117,8 @@ class SceneNodes:
 
     def add_label(self, name: str, text: str, *, position: np.ndarray, visible: bool = True) -> None:
         full = f"{self.name}/{name}"
-        h = self.client.scene.add_label(full, text, position=position, visible=visible, anchor="bottom-center")
+        h = self.client.scene.add_label(full, text, position=position, visible=visible, anchor="bottom-center",
+                                        font_screen_scale=LABEL_SCALE)
         with self._lock:
             self.nodes[full] = h
             self.labels[full] = text

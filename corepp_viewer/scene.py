@@ -28,7 +28,11 @@ DISPLAY_MAX_FACES = 5_120
 
 # Distances at or above this many millimetres get the colormap's last colour (the legend says so).
 DISTANCE_CMAP_MAX_MM = 10.0
+DISTANCE_TICKS_MM = (0.0, 2.0, 4.0, 6.0, 8.0, 10.0)  # the legend's ticks
 _CMAP = cv2.COLORMAP_TURBO
+# Distance colours use turbo from this index up: turbo's first tenth is a near-black violet, which on a shaded
+# mesh reads as a shadow rather than as "0 mm". From here 0 mm is blue, as the legend says.
+_DISTANCE_CMAP_START = 28
 
 
 def downscale(image: np.ndarray, *, max_width_px: int = 480) -> np.ndarray:
@@ -84,16 +88,61 @@ def network_input_images(tensor: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return np.ascontiguousarray(rgb), colorize(depth, valid=valid if valid.any() else None)
 
 
-def colorbar_image(*, max_mm: float = DISTANCE_CMAP_MAX_MM, width_px: int = 256, height_px: int = 18) -> np.ndarray:
-    """A horizontal legend strip of the distance colormap, 0 mm (left) to ``max_mm`` (right)."""
-    ramp = np.tile(np.linspace(0, 255, width_px).astype(np.uint8), (height_px, 1))
-    return np.ascontiguousarray(cv2.applyColorMap(ramp, _CMAP)[..., ::-1])
+def _distance_index(distances_mm: np.ndarray, max_mm: float) -> np.ndarray:
+    scaled = np.clip(np.asarray(distances_mm, dtype=np.float64) / max_mm, 0, 1)
+    return np.round(_DISTANCE_CMAP_START + scaled * (255 - _DISTANCE_CMAP_START)).astype(np.uint8)
+
+
+def colorbar_image(*, max_mm: float = DISTANCE_CMAP_MAX_MM, ticks_mm: tuple[float, ...] = DISTANCE_TICKS_MM,
+                   width_px: int = 320, bar_px: int = 18) -> np.ndarray:
+    """The distance legend: a horizontal strip of the distance colours, 0 mm (left) to ``max_mm`` (right),
+    with a tick and its label in mm under each of ``ticks_mm`` (the last one reads "≥ max")."""
+    pad = 14  # room for the first and last labels
+    inner = width_px - 2 * pad
+    ramp = np.tile(_distance_index(np.linspace(0, max_mm, inner), max_mm), (bar_px, 1))
+    out = np.full((bar_px + 22, width_px, 3), 255, np.uint8)
+    out[:bar_px, pad:pad + inner] = cv2.applyColorMap(ramp, _CMAP)[..., ::-1]
+    for tick in ticks_mm:
+        x = pad + round(tick / max_mm * (inner - 1))
+        out[bar_px:bar_px + 4, max(0, x - 1):x + 1] = 0
+        text = f"{tick:g}" + ("+" if tick >= max_mm else "")
+        (w, _), _ = cv2.getTextSize(text, cv2.FONT_HERSHEY_SIMPLEX, 0.4, 1)
+        cv2.putText(out, text, (int(np.clip(x - w // 2, 0, width_px - w)), bar_px + 17), cv2.FONT_HERSHEY_SIMPLEX,
+                    0.4, (0, 0, 0), 1, cv2.LINE_AA)
+    return np.ascontiguousarray(out)
 
 
 def distance_colors(distances_mm: np.ndarray, *, max_mm: float = DISTANCE_CMAP_MAX_MM) -> np.ndarray:
     """Nx3 uint8 colours of distances (0 = blue ... ``max_mm`` and above = dark red)."""
-    scaled = np.clip(np.asarray(distances_mm, dtype=np.float64) / max_mm, 0, 1)
-    return cv2.applyColorMap((scaled * 255).astype(np.uint8)[:, None], _CMAP)[:, 0, ::-1].copy()
+    idx = _distance_index(np.asarray(distances_mm).reshape(-1), max_mm)
+    return cv2.applyColorMap(idx[:, None], _CMAP)[:, 0, ::-1].copy()
+
+
+def depth_colorbar(lo_mm: float, hi_mm: float, *, width_px: int = 320, bar_px: int = 14) -> np.ndarray:
+    """The depth images' legend: the turbo ramp of :func:`colorize_depth` from ``lo_mm`` (near, left) to
+    ``hi_mm`` (far, right), its ends and middle labelled in mm."""
+    pad = 24
+    inner = width_px - 2 * pad
+    ramp = np.tile(np.linspace(0, 255, inner).astype(np.uint8), (bar_px, 1))
+    out = np.full((bar_px + 22, width_px, 3), 255, np.uint8)
+    out[:bar_px, pad:pad + inner] = cv2.applyColorMap(ramp, _CMAP)[..., ::-1]
+    for frac in (0.0, 0.5, 1.0):
+        x = pad + round(frac * (inner - 1))
+        out[bar_px:bar_px + 4, max(0, x - 1):x + 1] = 0
+        text = f"{lo_mm + frac * (hi_mm - lo_mm):.0f}" + (" mm" if frac == 1.0 else "")
+        (w, _), _ = cv2.getTextSize(text, cv2.FONT_HERSHEY_SIMPLEX, 0.4, 1)
+        cv2.putText(out, text, (int(np.clip(x - w // 2, 0, width_px - w)), bar_px + 17), cv2.FONT_HERSHEY_SIMPLEX,
+                    0.4, (0, 0, 0), 1, cv2.LINE_AA)
+    return np.ascontiguousarray(out)
+
+
+def depth_range_mm(depth_mm: np.ndarray) -> tuple[float, float]:
+    """The depths :func:`colorize_depth` spans: the 1st and 99th percentile of the valid (> 0) pixels."""
+    d = np.asarray(depth_mm, np.float64)
+    valid = d[d > 0]
+    if not len(valid):
+        return 0.0, 0.0
+    return float(np.percentile(valid, 1)), float(np.percentile(valid, 99))
 
 
 def display_mesh(mesh: trimesh.Trimesh, *, max_faces: int | None = None) -> trimesh.Trimesh:

@@ -49,6 +49,7 @@ class ClientSession:
         self._lock = threading.Lock()
         self.built = False
         self.front = TAB_NAMES[0]
+        self._framed: tuple[str, str] = ("", "")  # (tuber, layout) the comparison camera was last framed on
         client.gui.configure_theme(control_width="large")
         light_scene(client)
         self.progress = client.gui.add_progress_bar(state.progress.percent, animated=not state.progress.done)
@@ -110,7 +111,8 @@ class ClientSession:
         if latent and self.latent.latent_t is None:
             self.latent.request()
         if latent != latent_before:
-            self._move_camera(self.latent.home_view(*self._lens()) if latent else COMPARE_VIEW)
+            self._move_camera(self.latent.home_view(*self._lens()) if latent else
+                              self.comparison.home_view(*self._lens()))
 
     def _on_strip(self) -> None:
         if self.front in LATENT_TABS:  # a new strip: frame it
@@ -180,6 +182,10 @@ class ClientSession:
         tuber = st.tuber(frame.tuber_id)
         results: dict[str, FrameResult] = {}
         self.comparison.draw(frame, results)  # ground truth and partial cloud at once, completions as they come
+        framing = (frame.tuber_id, str(self.comparison.layout.value))
+        if self.front not in LATENT_TABS and framing != self._framed:  # another tuber's size, or layout: refit
+            self._framed = framing
+            self._move_camera(self.comparison.home_view(*self._lens()))
         for m in TABLE_METHODS:
             if self.frame_name != name:  # a newer frame was asked for: drop this one
                 return

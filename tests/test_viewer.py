@@ -253,7 +253,15 @@ def test_distance_colours_run_from_blue_to_red():
     assert c.dtype == np.uint8 and c.shape == (3, 3)
     assert c[0, 2] > c[0, 0] and c[1, 0] > c[1, 2]  # near = blue, far = red
     assert (c[1] == c[2]).all()  # clipped at the legend's maximum
-    assert sc.colorbar_image().shape == (18, 256, 3)
+    # 0 mm is a clear blue, not turbo's near-black violet (black reads as a shadow, or as "0 mm")
+    assert c[0, 2] >= 150 and c[0].max() - c[0].min() >= 80
+    small = sc.distance_colors(np.linspace(0.0, 3.5, 8))  # the undersides' 1.6-3.2 mm: blue to cyan, bright
+    assert (small.max(axis=1) >= 150).all()
+    bar = sc.colorbar_image()
+    assert bar.shape == (40, 320, 3)
+    # the legend's first colour is the colour of 0 mm and its last that of the maximum; ticks under the bar
+    assert np.abs(bar[5, 14].astype(int) - c[0]).max() <= 3 and np.abs(bar[5, 320 - 15].astype(int) - c[1]).max() <= 3
+    assert (bar[19:22] < 60).all(axis=2).sum() >= len(sc.DISTANCE_TICKS_MM)
 
 
 def test_display_mesh_keeps_small_meshes_and_decimates_big_ones_to_the_budget():

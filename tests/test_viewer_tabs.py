@@ -108,6 +108,7 @@ def test_tubers_tab_lists_worst_first_and_selects_the_worst_frame(client, state)
                for t in tab.tuber_order())
     tab.download_csv()
     assert client.downloads[-1][0] == "corepp_results.csv"
+    assert client.download_options[-1].get("save_immediately") is True  # a download, not a toast with a link
 
 
 def test_tubers_tab_of_a_prediction_sorts_by_predicted_volume_and_hides_ground_truth(client, predict_state):
@@ -152,8 +153,20 @@ def test_comparison_tab_draws_side_by_side_or_overlaid(client, state, monkeypatc
     assert {"/cmp_test/gt", "/cmp_test/core", "/cmp_test/partial", "/cmp_test/corepp_label"} <= nodes.visible_names()
     assert nodes.labels["/cmp_test/core_label"] == "CoRe 80.0 ml"
     assert nodes.labels["/cmp_test/corepp_label"].startswith("CoRe++ failed: no grid point")
-    x = {k: float(np.asarray(nodes.nodes[f"/cmp_test/{k}"].position) @ nodes.side) for k in ("gt", "core")}
-    assert x["gt"] < x["core"] == 0.0
+    # side by side, every layer has its own slot (the partial cloud hides no completion), the row centred
+    x = {k: float(np.asarray(nodes.nodes[f"/cmp_test/{k}"].position) @ nodes.side) for k in ("partial", "gt", "core")}
+    assert x["partial"] < x["gt"] < x["core"] and tab.slot_order() == ("partial", "gt", "core", "corepp")
+    assert abs(x["partial"] + x["core"] + tab.step_m(tab.extent_m)) < 1e-9
+    assert nodes.labels["/cmp_test/partial_label"].startswith("partial cloud")
+    # the legend is shown only while the completions are coloured by distance
+    assert tab.legend.visible and tab.legend_text.visible and not tab.solid_note.visible
+    for handle, value, back in ((tab.wireframe, True, False), (tab.opacity, 0.5, 1.0), (tab.color_mode, "solid",
+                                                                                       "distance to GT")):
+        handle.value = value
+        assert not tab.legend.visible and not tab.legend_text.visible and tab.solid_note.visible, handle.label
+        handle.value = back
+        assert tab.legend.visible
+    changes.clear()
     # the ground truth is drawn decimated to the display budget (its metrics use the full mesh)
     full = state.frames.gt_mesh(state.tuber(frame.tuber_id))
     assert len(nodes.nodes["/cmp_test/gt"].faces) <= 500 < len(full.faces)
@@ -233,6 +246,7 @@ def test_latent_tab_strip_slider_play_and_png(client, state, monkeypatch):
     tab.save_strip_png()
     name, data = client.downloads[-1]
     assert name == f"latent_strip_{tab.end_a.value}_to_{tab.end_b.value}.png" and data[:4] == b"\x89PNG"
+    assert client.download_options[-1].get("save_immediately") is True
     render = client.renders[-1]
     world = sc.rotation_matrix(sc.quat_to_z(nodes.up))
     for k in range(7):
@@ -259,3 +273,33 @@ def test_regions_tab_with_and_without_ground_truth(client, state, predict_state)
     assert "No ground truth" in pred.size_md.content and "Best" not in pred.size_md.content
     assert "Median predicted volume" in pred.band_plot.figure.layout.title.text
     assert "median predicted ml" in pred.cultivar_md.content
+
+
+def _table_counts(markdown: str) -> dict[str, tuple[int, int]]:
+    """``group -> (evaluated, all)`` from a Regions table's "frames evaluated/all" column."""
+    out = {}
+    for line in markdown.splitlines():
+        cells = [c.strip() for c in line.strip().strip("|").split("|")]
+        if len(cells) > 1 and "/" in cells[1] and cells[0] != "group":
+            done, total = cells[1].split("/")
+            out[cells[0].replace("\u2011", "-")] = (int(done), int(total))
+    return out
+
+
+def test_regions_tab_counts_agree_between_tables_and_chart_on_partial_results(client, state):
+    """On a partial table, the size-class and cultivar tables count the frames evaluated (of all the group's),
+    as the band chart does, and their RMSE comes from exactly those frames."""
+    all_rows = _rows(state.tubers)
+    evaluated = {f.name for t in state.tubers for f in t.frames[: len(t.frames) // 2]}
+    state.set_results(rs.ResultsTable.from_rows([r for r in all_rows if r["frame"] in evaluated], state.frame_index))
+    tab = RegionsTab(client, state)
+    tab.refresh()
+    fi = state.frame_index
+    chart = [t for t in tab.band_plot.figure.data if t.name == "frames"][0].text
+    assert sum(int(c.split("/")[0]) for c in chart) == len(evaluated) < len(fi)
+    for key, md in (("size_class", tab.size_md.content), ("cultivar", tab.cultivar_md.content)):
+        counts = _table_counts(md.split("**Size classes**")[-1])
+        want = {g: (int(part["frame"].isin(evaluated).sum()), len(part)) for g, part in fi.groupby(key)}
+        assert {g: c for g, c in counts.items() if g in want} == want, key
+        assert sum(d for d, _ in counts.values()) == len(evaluated)
+    assert "100\u2011150" in tab.size_md.content or "100-150" not in tab.size_md.content  # cells do not wrap

@@ -44,6 +44,7 @@ class HeadlessClient:
         self.camera = HeadlessCamera()
         self.notifications: list[tuple[str, str]] = []
         self.downloads: list[tuple[str, bytes]] = []
+        self.download_options: list[dict[str, Any]] = []  # the keyword arguments of each download
         self.renders: list[dict[str, Any]] = []
 
     def atomic(self):
@@ -55,8 +56,9 @@ class HeadlessClient:
     def add_notification(self, title: str, body: str, **_: Any) -> None:
         self.notifications.append((title, body))
 
-    def send_file_download(self, filename: str, content: bytes, **_: Any) -> None:
+    def send_file_download(self, filename: str, content: bytes, **options: Any) -> None:
         self.downloads.append((filename, content))
+        self.download_options.append(options)
 
     def get_render(self, height: int, width: int, **kwargs: Any) -> np.ndarray:
         self.renders.append({"height": height, "width": width, **kwargs})

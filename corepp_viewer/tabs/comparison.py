@@ -46,20 +46,54 @@ class ComparisonTab:
         self.color_mode = gui.add_dropdown("Colour", modes, initial_value=modes[0], visible=gt)
         self.opacity = gui.add_slider("Opacity", min=0.1, max=1.0, step=0.05, initial_value=1.0)
         self.wireframe = gui.add_checkbox("Wireframe", initial_value=False)
-        if gt:
-            gui.add_image(sc.colorbar_image(), label="distance to GT", format="png")
-            gui.add_markdown(f"Completion colour = distance of each vertex to the ground-truth surface: 0 mm "
-                             f"(blue) to ≥ {sc.DISTANCE_CMAP_MAX_MM:g} mm (red). Opacity < 1 or wireframe draws "
-                             "solid colours.")
+        # The legend, shown only while the completions are drawn in distance colours (see :meth:`distance_colored`).
+        self.legend = gui.add_image(sc.colorbar_image(), label="distance to GT (mm)", format="png", visible=gt)
+        self.legend_text = gui.add_markdown(
+            f"Completion colour = distance of each vertex to the ground-truth surface, in mm: blue = 0 to dark red "
+            f"= {sc.DISTANCE_CMAP_MAX_MM:g} or more.", visible=gt)
+        self.solid_note = gui.add_markdown("Solid colours: opacity < 1, wireframe or \"solid\" draws the "
+                                           "completions in one colour each.", visible=False)
         self.placement_method = ""
+        self.extent_m = 0.1
         for handle in (*self.layer.values(), self.layout, self.color_mode, self.opacity, self.wireframe):
             handle.on_update(lambda _: on_change())
+        for handle in (self.color_mode, self.opacity, self.wireframe):
+            handle.on_update(lambda _: self._show_legend())
+
+    def distance_colored(self) -> bool:
+        """Whether completions are drawn in distance-to-GT colours now (else solid colours, and no legend)."""
+        return bool(self.state.ground_truth and self.opacity.value >= 0.999 and not self.wireframe.value
+                    and self.color_mode.value != "solid")
+
+    def _show_legend(self) -> None:
+        shown = self.distance_colored()
+        self.legend.visible = self.legend_text.visible = shown
+        self.solid_note.visible = bool(self.state.ground_truth) and not shown
+
+    def slot_order(self) -> tuple[str, ...]:
+        """The layers left to right side by side: each has its own slot, so the partial cloud hides nothing."""
+        return ("partial", "gt", "core", "corepp") if self.state.ground_truth else ("partial", "core", "corepp")
 
     def _slots(self, extent_m: float) -> dict[str, np.ndarray]:
         if self.layout.value == "overlaid":
             return {k: np.zeros(3) for k in LAYERS}
-        step = max(0.08, 1.4 * extent_m) * self.nodes.side
-        return {"gt": -step, "core": np.zeros(3), "corepp": step, "partial": step}
+        order = self.slot_order()
+        step = self.step_m(extent_m)
+        slots = {k: (i - (len(order) - 1) / 2) * step * self.nodes.side for i, k in enumerate(order)}
+        return {k: slots.get(k, np.zeros(3)) for k in LAYERS}
+
+    @staticmethod
+    def step_m(extent_m: float) -> float:
+        """Distance between neighbouring slots side by side: the largest extent and a gap."""
+        return max(0.06, 1.25 * extent_m)
+
+    def home_view(self, aspect: float, fov_rad: float) -> sc.CameraView:
+        """A camera framing the row of the last drawn frame (world coordinates: the row runs along x) so that
+        it fills the window's left part (the control panel floats over the right ~30 %)."""
+        n = len(self.slot_order()) if self.layout.value != "overlaid" else 1
+        half = 0.5 * n * self.step_m(self.extent_m)
+        return sc.row_view(half, aspect=aspect, fov_rad=fov_rad, centre=(0.38 * half, 0.0, 0.0), margin=1.45,
+                           elevation=0.5)
 
     def draw(self, frame: Frame, results: dict[str, FrameResult]) -> None:
         """Draw ``frame``: ground truth and partial cloud at once, each completion in ``results`` so far."""
@@ -72,9 +106,10 @@ class ComparisonTab:
                 extent = float(np.max(gt.extents))
             except CoreppError:
                 gt, extent = None, 0.1
+            self.extent_m = extent
             slots = self._slots(extent)
             top = nodes.up * extent * 0.6
-            solid = self.opacity.value < 0.999 or self.wireframe.value or self.color_mode.value == "solid"
+            solid = not self.distance_colored()
             style: dict[str, Any] = {"opacity": self.opacity.value if self.opacity.value < 0.999 else None,
                      "wireframe": bool(self.wireframe.value)}
             if gt is not None:
@@ -86,7 +121,7 @@ class ComparisonTab:
                 self._draw_completion(m, results.get(m), slots[m], top, solid, style)
             if frame.pose_mesh_to_camera is None and "corepp" not in results:
                 return  # registration needs the CoRe++ completion: the cloud comes with it
-            self._draw_cloud(frame, results.get("corepp"), slots["partial"])
+            self._draw_cloud(frame, results.get("corepp"), slots["partial"], top)
 
     def _draw_completion(self, m: str, r: FrameResult | None, slot: np.ndarray, top: np.ndarray, solid: bool,
                          style: dict[str, Any]) -> None:
@@ -105,7 +140,7 @@ class ComparisonTab:
                 else f"{METHOD_TITLES[m]} failed: {r.reason[:80]}")
         self.nodes.add_label(f"{m}_label", text, position=slot + top, visible=visible)
 
-    def _draw_cloud(self, frame: Frame, corepp: FrameResult | None, slot: np.ndarray) -> None:
+    def _draw_cloud(self, frame: Frame, corepp: FrameResult | None, slot: np.ndarray, top: np.ndarray) -> None:
         st = self.state
         try:
             points, colors = st.frames.partial_cloud(frame)
@@ -115,5 +150,8 @@ class ComparisonTab:
             pts, cols = sc.subsample(placed.points_m, colors, max_points=MAX_CLOUD_POINTS)
             self.placement_method = placed.method
             self.nodes.add_points("partial", pts, cols, position=slot, visible=self.layer["partial"].value)
+            if self.layout.value != "overlaid":
+                self.nodes.add_label("partial_label", f"partial cloud ({len(points):,} points)", position=slot + top,
+                                     visible=self.layer["partial"].value)
         except CoreppError as err:
             self.placement_method = f"none ({err})"

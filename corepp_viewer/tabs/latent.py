@@ -210,7 +210,7 @@ class LatentTab:
         self.last_render = image
         data = sc.png_bytes(image)
         name = f"latent_strip_{a}_to_{b}.png"
-        self.client.send_file_download(name, data)
+        self.client.send_file_download(name, data, save_immediately=True)  # not a toast with a link
         self.last_download = (name, len(data))
 
 

@@ -195,5 +195,6 @@ class TubersTab:
         self._send("corepp_results.csv", table.to_csv())
 
     def _send(self, name: str, data: bytes) -> None:
-        self.client.send_file_download(name, data)
+        # Saved at once: without it viser only shows a toast with a link, and the file comes when that is clicked.
+        self.client.send_file_download(name, data, save_immediately=True)
         self.last_download = (name, len(data))
