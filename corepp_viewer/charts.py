@@ -119,24 +119,35 @@ def group_markdown(summary: pd.DataFrame, key: str, methods: Sequence[str], *, v
     return markdown_table(table, cols)
 
 
+STAGE_ROWS = (("load_ms", "load ms"), ("preprocess_ms", "preprocess ms"), ("encoder_ms", "encoder ms"),
+              ("decoder_ms", "decoder ms"), ("meshing_ms", "meshing ms"), ("volume_ms", "volume ms"))
+
+
 def metrics_markdown(rows: dict[str, dict[str, Any]], true_volume_ml: float | None, *,
                      ground_truth: bool = True) -> str:
     """The selected frame's readout: one column per method, one row per metric (no ground-truth rows
-    without ground truth)."""
+    without ground truth).
+
+    Every stage of ``total ms`` has a row (loading, reading and decoding the files, included), so the stages add
+    up to the total; a stage a method does not have (the linear regression has no encoder, decoder or mesher:
+    its time is 0) reads "–", not "0.0".
+    """
     methods = list(rows)
     header = "| | " + " | ".join(METHOD_TITLES.get(m, m) for m in methods) + " |"
     lines = [header, "|---|" + "---|" * len(methods)]
     spec = [("status", "status", 0), ("volume_ml", "volume ml", 1), ("true", "true ml", 1), ("error_ml", "error ml", 1),
             ("chamfer_mm", "Chamfer mm", 2), ("precision", "precision %", 1), ("recall", "recall %", 1),
-            ("fscore", "F-score %", 1), ("preprocess_ms", "preprocess ms", 1), ("encoder_ms", "encoder ms", 1),
-            ("decoder_ms", "decoder ms", 1), ("meshing_ms", "meshing ms", 1), ("total_ms", "total ms", 1),
+            ("fscore", "F-score %", 1), *((k, t, 1) for k, t in STAGE_ROWS), ("total_ms", "total ms", 1),
             ("source", "source", 0)]
+    stages = {k for k, _ in STAGE_ROWS}
     for key, title, digits in spec:
         if not ground_truth and key in GT_METRICS:
             continue
         cells = []
         for m in methods:
             v = true_volume_ml if key == "true" else rows[m].get(key, math.nan)
+            if key in stages and isinstance(v, (int, float)) and v == 0:
+                v = math.nan  # not a stage of this method
             cells.append(_fmt(v if v is not None else math.nan, digits))
         lines.append(f"| {title} | " + " | ".join(cells) + " |")
     reasons = [f"- **{METHOD_TITLES.get(m, m)}**: {rows[m]['reason']}" for m in methods if rows[m].get("reason")]

@@ -152,8 +152,7 @@ class EvaluationJob:
         repair_rows_file(self.results_dir / ROWS_FILE)
         log_path = self.results_dir / "evaluate.log"
         env = {**os.environ, "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
-        st.set_progress(100 * min(st.rows_read, total) / total, f"evaluating {n_frames} frames in the background "
-                        "(pick any frame meanwhile: it is completed on demand)")
+        st.set_progress(100 * min(st.rows_read, total) / total, resume_text(st.frames_evaluated(), n_frames))
         try:
             log = log_path.open("a")
         except OSError as err:
@@ -203,3 +202,12 @@ class EvaluationJob:
             if finished:
                 return
             time.sleep(POLL_S)
+
+
+def resume_text(done: int, n_frames: int) -> str:
+    """The status line as the background evaluation starts: a resumed one says how many frames it already has
+    (its rows are shown at once) and how many are left."""
+    if done:
+        return (f"resuming the evaluation in the background: {done} of {n_frames} frames already done, "
+                f"{n_frames - done} to go (pick any frame meanwhile: it is completed on demand)")
+    return f"evaluating {n_frames} frames in the background (pick any frame meanwhile: it is completed on demand)"

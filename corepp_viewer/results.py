@@ -41,7 +41,8 @@ GT_COLUMNS: tuple[str, ...] = ("true_volume_ml", "size_class", "error_ml", "abs_
 FRAME_COLUMNS: tuple[str, ...] = ("tuber_id", "frame", "frame_key", "vertical_px", "band", "cultivar",
                                   "true_volume_ml", "size_class")
 ROW_NUMBERS: tuple[str, ...] = ("volume_ml", "chamfer_mm", "precision", "recall", "fscore", "n_queries",
-                                "preprocess_ms", "encoder_ms", "decoder_ms", "meshing_ms", "volume_ms", "total_ms")
+                                "load_ms", "preprocess_ms", "encoder_ms", "decoder_ms", "meshing_ms", "volume_ms",
+                                "total_ms")
 
 
 def frame_index(tubers: Sequence[Tuber], *, ground_truth: bool) -> pd.DataFrame:

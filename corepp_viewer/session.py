@@ -20,7 +20,6 @@ from corepp.records import Frame
 from corepp_viewer import scene as sc
 from corepp_viewer.frames import FrameResult
 from corepp_viewer.nodes import SceneNodes, light_scene
-from corepp_viewer.results import TABLE_METHODS
 from corepp_viewer.state import SharedState
 from corepp_viewer.tabs import LATENT_TABS, TAB_NAMES, TabBar
 from corepp_viewer.tabs.comparison import ComparisonTab
@@ -186,7 +185,7 @@ class ClientSession:
         if self.front not in LATENT_TABS and framing != self._framed:  # another tuber's size, or layout: refit
             self._framed = framing
             self._move_camera(self.comparison.home_view(*self._lens()))
-        for m in TABLE_METHODS:
+        for m in st.shown_methods():
             if self.frame_name != name:  # a newer frame was asked for: drop this one
                 return
             results[m] = st.frames.result(frame, tuber, m)

@@ -164,6 +164,15 @@ class SharedState:
     def results_complete(self) -> bool:
         return self.results is not None and (self.predict or self.results.covers(rs.TABLE_METHODS))
 
+    def shown_methods(self) -> tuple[str, ...]:
+        """The methods the pages show: every table method for an evaluation (completed on demand where there
+        is no row yet), only a prediction's own methods for a ``corepp predict`` output (nothing else is
+        computed for it, so its readout does not mix predicted and computed-now numbers)."""
+        table = self.results
+        if self.predict and table is not None:
+            return tuple(m for m in rs.TABLE_METHODS if m in table.methods) or rs.TABLE_METHODS
+        return rs.TABLE_METHODS
+
     def tuber_summary(self) -> pd.DataFrame:
         return rs.tuber_summary(self.tubers, self.results)
 

@@ -10,6 +10,8 @@ from __future__ import annotations
 import os
 import time
 
+import cv2
+import numpy as np
 import pytest
 from test_viewer import _results_table, viewer_assets, viewer_data  # noqa: F401  (session fixtures)
 
@@ -177,7 +179,7 @@ def test_latent_strip_shows_seven_stops_and_saves_a_png(page, browser_app):
                             "n.getWorldPosition(v); return v.x; })()"))
     assert xs == sorted(xs) and len(set(xs)) == len(xs), xs
     body = page.inner_text("body")
-    assert "7 stops" in body and "volume ml" in body
+    assert "7 stops" in body and "CoRe++ ml" in body and "CoRe++ predictions" in body
     for stop in lat.stops:
         if stop.volume_ml is not None:
             assert f"{stop.volume_ml:.1f}" in body  # the stops' table in the panel
@@ -266,3 +268,123 @@ def test_regions_tab_fills_in_live_in_the_browser(page, viewer_data, viewer_asse
         assert f"{n_frames}/" in body or "Volume RMSE per image band" in body
     finally:
         app.stop()
+
+
+# What the page shows of a mesh node: its material(s) and, per sampled vertex, where it lands on the screen (CSS
+# px) and whether it faces the camera. ``k`` samples every k-th vertex.
+MESH_ON_SCREEN = """(args) => { const [name, k] = args; const m = window.__viserMutable;
+  const n = m.nodeRefFromName[name];
+  if (n == null) return null; const cam = m.camera; const rect = m.canvas.getBoundingClientRect();
+  let mesh = null; n.traverse(o => { if (mesh === null && o.isMesh) mesh = o; }); if (mesh === null) return null;
+  mesh.updateWorldMatrix(true, false); const pos = mesh.geometry.attributes.position;
+  const nor = mesh.geometry.attributes.normal;
+  const V = cam.position.constructor; const out = []; const camPos = new V(); cam.getWorldPosition(camPos);
+  const normalMatrix = new (mesh.normalMatrix.constructor)().getNormalMatrix(mesh.matrixWorld);
+  for (let i = 0; i < pos.count; i += k) {
+    const w = new V().fromBufferAttribute(pos, i).applyMatrix4(mesh.matrixWorld);
+    const nw = new V().fromBufferAttribute(nor, i).applyMatrix3(normalMatrix).normalize();
+    const facing = nw.dot(new V().subVectors(camPos, w).normalize());
+    const p = w.clone().project(cam);
+    out.push([i, rect.left + (p.x + 1) / 2 * rect.width, rect.top + (1 - p.y) / 2 * rect.height, facing]); }
+  return {metalness: mesh.material.metalness, vertexColors: mesh.material.vertexColors, points: out,
+          width: rect.width, height: rect.height}; }"""
+
+
+def _screen_pixels(page) -> np.ndarray:
+    png = page.screenshot(type="png")
+    return cv2.cvtColor(cv2.imdecode(np.frombuffer(png, np.uint8), cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB)
+
+
+def test_distance_coloured_meshes_are_not_black_where_the_distance_is_small(page, browser_app):
+    """The CoRe++ completion in "distance to GT" colours, read back from the page's pixels: where a vertex is
+    close to the ground truth (< 5 mm: blue to green) and faces the camera, the pixel is a clear colour, not the
+    black a metallic material without an environment map gave (which on this scale reads as "0 mm"). Seen from
+    the usual camera and from below (the undersides that were pitch black)."""
+    from corepp_viewer import scene as sc
+
+    session = _session(browser_app)
+    _tab(page, "Comparison")
+    cmp = session.comparison
+    assert cmp.distance_colored() and session.wait_idle(180)
+    r = browser_app.state.frames.results.peek((session.frame_name, "corepp"))
+    assert r is not None and r.mesh is not None and r.vertex_distance_mm is not None
+    for layer in ("partial", "gt", "core"):  # the CoRe++ mesh alone, nothing in front of it
+        page.get_by_label(sc_title(layer), exact=True).click()
+    deadline = time.monotonic() + 60
+    while any(cmp.layer[k].value for k in ("partial", "gt", "core")) and time.monotonic() < deadline:
+        time.sleep(0.1)
+    assert session.wait_idle(180)
+    _wait_node(page, "/compare/corepp", "n.visible", True)
+    try:
+        centre = np.asarray(session.compare_nodes.nodes["/compare/corepp"].position, np.float64)
+        world_centre = sc.rotation_matrix(sc.quat_to_z(session.compare_nodes.up)) @ centre
+        span = float(np.max(r.mesh.extents))
+        views = {"front": sc.CameraView(tuple(world_centre + [0.0, -3.2 * span, 1.4 * span]), tuple(world_centre)),
+                 "below": sc.CameraView(tuple(world_centre + [0.0, -3.2 * span, -2.2 * span]), tuple(world_centre))}
+        near = r.vertex_distance_mm < 5.0  # blue to green on the scale
+        assert near.mean() > 0.1  # the test checks something: part of the completion is near the truth
+        for what, view in views.items():
+            session._move_camera(view)
+            time.sleep(2.0)  # the browser draws the new camera
+            info = page.evaluate(MESH_ON_SCREEN, ["/compare/corepp", 3])
+            assert info is not None and info["metalness"] == 0 and info["vertexColors"], info and info["metalness"]
+            image = _screen_pixels(page)
+            h, w = image.shape[:2]
+            samples = []
+            for i, x, y, facing in info["points"]:
+                xi, yi = int(round(x)), int(round(y))
+                if near[i] and facing > 0.35 and 2 <= xi < min(w - 2, 0.6 * w) and 2 <= yi < h - 2:
+                    samples.append(np.median(image[yi - 1:yi + 2, xi - 1:xi + 2].reshape(-1, 3), axis=0))
+            assert len(samples) >= 20, (what, len(samples))
+            brightest = np.max(np.asarray(samples), axis=1)
+            shots = os.environ.get("COREPP_SCREENSHOT_DIR")
+            if shots:
+                cv2.imwrite(os.path.join(shots, f"distance_colours_{what}.png"), image[..., ::-1])
+            assert np.mean(brightest < 60) <= 0.02, (what, np.percentile(brightest, [1, 5, 50]))
+            assert np.median(brightest) > 120, (what, np.percentile(brightest, [1, 5, 50]))
+    finally:
+        for layer in ("partial", "gt", "core"):
+            if not cmp.layer[layer].value:
+                page.get_by_label(sc_title(layer), exact=True).click()
+        deadline = time.monotonic() + 60
+        while not all(cmp.layer[k].value for k in ("partial", "gt", "core")) and time.monotonic() < deadline:
+            time.sleep(0.1)
+        session.wait_idle(180)
+        _tab(page, "Tubers")
+
+
+def sc_title(layer: str) -> str:
+    from corepp_viewer.tabs.comparison import LAYER_TITLES
+
+    return LAYER_TITLES[layer]
+
+
+def test_each_download_button_downloads_a_file(page, browser_app, tmp_path):
+    """PLY, CSV and PNG: a click starts a real download in the browser (not a toast with a link)."""
+    session = _session(browser_app)
+    _tab(page, "Tubers")
+    assert session.wait_idle(180)
+    got = {}
+    for tab, button in (("Tubers", "Download CoRe++ mesh (PLY)"), ("Tubers", "Download results (CSV)"),
+                        ("Latent", "Save strip as PNG")):
+        _tab(page, tab)
+        if tab == "Latent":
+            deadline = time.monotonic() + 120
+            while len(session.latent.stops) != 7 and time.monotonic() < deadline:
+                time.sleep(0.1)
+            assert session.wait_idle(120)
+        with page.expect_download(timeout=120_000) as info:
+            page.get_by_role("button", name=button).click()
+        download = info.value
+        path = tmp_path / download.suggested_filename
+        download.save_as(str(path))
+        got[button] = (download.suggested_filename, path.read_bytes())
+    name, data = got["Download CoRe++ mesh (PLY)"]
+    assert name == f"{session.frame_name}_corepp.ply" and data.startswith(b"ply")
+    name, data = got["Download results (CSV)"]
+    assert name == "corepp_results.csv" and data.decode().startswith("tuber_id,")
+    name, data = got["Save strip as PNG"]
+    assert name.startswith("latent_strip_") and data[:8] == b"\x89PNG\r\n\x1a\n"
+    image = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)
+    assert image.shape[:2] == (480, 1600)  # the asked size, not the window's width
+    _tab(page, "Tubers")

@@ -334,6 +334,14 @@ def test_band_chart_marks_the_best_band():
     assert [t for t in fig.data if t.name == "frames"][0].text == ("3/3", "4/4", "0")
 
 
+def test_a_resumed_evaluation_says_how_far_it_already_is():
+    from corepp_viewer.evaluation import resume_text
+
+    text = resume_text(72, 144)
+    assert "72 of 144 frames already done, 72 to go" in text and "evaluating 144 frames" not in text
+    assert resume_text(0, 144).startswith("evaluating 144 frames")
+
+
 # ---------------------------------------------------------------------------------------------- the app
 def test_serves_at_once_and_prints_url(viewer_data, viewer_assets, tmp_path):
     from corepp_viewer.app import ViewerApp, ViewerConfig
@@ -396,7 +404,7 @@ def test_layer_toggles_and_layout(session):
 
 def test_frame_slider_and_worst_frame(session, app):
     tuber = app.state.tuber(session.tuber_id)
-    session.tubers.frame_slider.value = len(tuber.frames) - 1
+    session.tubers.frame_slider.value = len(tuber.frames)  # counts 1..n
     assert session.wait_idle(120)
     assert session.frame_name == tuber.frames[-1].name == session.frame.frame_name
     assert f"frame **{tuber.frames[-1].frame_key}**" in session.tubers.frame_info.content

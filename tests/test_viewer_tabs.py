@@ -99,10 +99,21 @@ def test_tubers_tab_lists_worst_first_and_selects_the_worst_frame(client, state)
     worst = tab.tuber_order()[0]
     frames = corepp[corepp["tuber_id"] == worst]
     assert picked[-1].name == frames.loc[frames["abs_error_ml"].idxmax(), "frame"] == tab.frame_name
-    tab.frame_slider.value = 0
-    assert picked[-1].name == state.tuber(worst).frames[0].name
+    tab.frame_slider.value = 1  # the slider counts 1..n, as the text under it does
+    assert picked[-1].name == state.tuber(worst).frames[0].name and "(1 of " in tab.frame_info.content
+    n = len(state.tuber(worst).frames)
+    assert (tab.frame_slider.min, tab.frame_slider.max) == (1, n)
+    tab.frame_slider.value = n
+    assert picked[-1].name == state.tuber(worst).frames[-1].name and f"({n} of {n}," in tab.frame_info.content
     tab.select_worst_frame()
     assert picked[-1].name == frames.loc[frames["abs_error_ml"].idxmax(), "frame"]
+    assert tab.frame_info.content.count("of") and f"({int(tab.frame_slider.value)} of {n}," in tab.frame_info.content
+    # a tuber without a CoRe++ error (every CoRe++ row failed): Worst frame says so, and shows a frame
+    before = len(client.notifications)
+    tab.select_tuber(state.tubers[0].tuber_id)
+    tab.select_worst_frame()
+    assert len(client.notifications) == before + 1 and client.notifications[-1][0] == "No worst frame yet"
+    assert picked[-1].tuber_id == state.tubers[0].tuber_id
     tab.size.value = state.tuber_summary()["size_class"].iloc[0]
     assert all(state.tuber_summary().set_index("tuber_id").loc[t, "size_class"] == tab.size.value
                for t in tab.tuber_order())
@@ -126,6 +137,50 @@ def test_tubers_tab_of_a_prediction_sorts_by_predicted_volume_and_hides_ground_t
     text = tab.metrics.content
     assert "| volume ml |" in text and "results table" in text
     assert not any(k in text for k in ("true ml", "error ml", "Chamfer", "F-score", "true volume"))
+    # the per-tuber figure of the list is named as such beside the frame's own
+    per_tuber = predict_state.tuber_summary().set_index("tuber_id").loc[frame.tuber_id, "predicted_volume_ml"]
+    assert f"{per_tuber:.1f} ml predicted** (per tuber" in text and "computed now" not in text
+
+
+def test_prediction_shows_only_its_own_methods(client, predict_state, tmp_path):
+    """A prediction of CoRe++ alone: the readout and the comparison show CoRe++ only, nothing "computed now"."""
+    import pandas as pd
+
+    path = predict_state.results_dir / rs.PREDICT_FRAMES
+    rows = pd.read_parquet(path)
+    rows[rows["method"] == "corepp"].to_parquet(path)
+    predict_state.set_results(predict_state.read_predict_rows())
+    assert predict_state.shown_methods() == ("corepp",)
+    tab = TubersTab(client, predict_state, on_frame=lambda f: None)
+    tab.refresh()
+    frame = predict_state.tuber(tab.tuber_id).frames[0]
+    tab.show_readout(frame, {"corepp": FrameResult("corepp", "ok", "", 101.0)}, "pose")
+    assert "CoRe++" in tab.metrics.content and "| CoRe |" not in tab.metrics.content
+    assert "Linear" not in tab.metrics.content and "computed now" not in tab.metrics.content
+    nodes = SceneNodes(client, "/cmp_pred", up=predict_state.up_vector(), visible=True)
+    cmp = ComparisonTab(client, predict_state, nodes, on_change=lambda: None)
+    cmp.draw(frame, {"corepp": FrameResult("corepp", "ok", "", 101.0, mesh=_sphere(0.03))})
+    assert nodes.labels["/cmp_pred/core_label"] == "CoRe: not in this prediction"
+
+
+def test_readout_lists_every_stage_and_dashes_the_missing_ones(client, state):
+    """Stages add up to the total (loading is listed), and a stage a method lacks reads "–", not "0.0"."""
+    from corepp_viewer import charts
+
+    rows = {"corepp": {"status": "ok", "volume_ml": 100.0, "load_ms": 700.0, "preprocess_ms": 20.0,
+                       "encoder_ms": 30.0, "decoder_ms": 40.0, "meshing_ms": 35.0, "volume_ms": 5.0, "total_ms": 830.0},
+            "linear": {"status": "ok", "volume_ml": 90.0, "load_ms": 700.0, "preprocess_ms": 20.0, "encoder_ms": 0.0,
+                       "decoder_ms": 0.0, "meshing_ms": 0.0, "volume_ms": 1.0, "total_ms": 721.0}}
+    text = charts.metrics_markdown(rows, 95.0)
+    cells = {line.split("|")[1].strip(): [c.strip() for c in line.split("|")[2:-1]] for line in text.splitlines()
+             if line.startswith("| ") and not line.startswith("| |")}
+    assert cells["load ms"] == ["700.0", "700.0"]
+    assert cells["encoder ms"] == ["30.0", "–"]
+    assert cells["decoder ms"] == ["40.0", "–"] and cells["meshing ms"] == ["35.0", "–"]
+    stages = [k for k in cells if k.endswith(" ms") and k != "total ms"]
+    for j, m in enumerate(rows):
+        listed = sum(float(cells[k][j]) for k in stages if cells[k][j] != "–")
+        assert abs(listed - float(cells["total ms"][j])) < 0.5, m
 
 
 # ---------------------------------------------------------------------------------------------- Frame
@@ -134,6 +189,8 @@ def test_frame_tab_shows_the_images_and_says_why_not(client, state, tmp_path):
     frame = state.tubers[0].frames[0]
     tab.show(frame)
     assert tab.img_rgb.image.shape[1] <= 480 and tab.img_net_rgb.image.shape == (304, 304, 3)
+    lo, hi = tab.depth_range_mm  # the depth image has a colour scale, spanning this frame's depths
+    assert 0 < lo < hi and tab.depth_scale.image.shape[1] == 320
     assert tab.frame_name == frame.name and "failed" not in tab.notes.content
     broken = dataclasses.replace(frame, frame_key="999", rgb_path=tmp_path / "missing_rgb_999.png")
     tab.show(broken)
@@ -236,6 +293,13 @@ def test_latent_tab_strip_slider_play_and_png(client, state, monkeypatch):
     assert np.allclose(np.diff(xs), tab.spacing_m) and abs(sum(xs)) < 1e-9  # evenly spaced, centred
     assert nodes.labels["/lat_test/label"] == f"t = 0.25: {FakeInterpolation().shape_at('', '', 0.25).volume_ml:.1f} ml"
     assert all(f"{v:.1f}" in tab.strip_md.content for v in volumes)
+    # the stops are said to be CoRe++ predictions, beside the endpoints' ground truths (which may differ)
+    assert "CoRe++ predictions" in tab.strip_md.content and "| CoRe++ ml |" in tab.strip_md.content
+    truth_row = next(line for line in tab.strip_md.content.splitlines() if line.startswith("| ground truth ml |"))
+    cells = [c.strip() for c in truth_row.split("|")[2:-1]]
+    assert cells[0] == f"{by_vol[0].volume_ml:.1f}" and cells[-1] == f"{by_vol[-1].volume_ml:.1f}"
+    assert not any(cells[1:-1])
+    assert nodes.labels["/lat_test/gt_b_label"] == f"{by_vol[-1].tuber_id} ground truth: {by_vol[-1].volume_ml:.1f} ml"
     # play: the slider sweeps 0 -> 1
     seen = []
     tab.t_slider.on_update(lambda _: seen.append(tab.t_slider.value))

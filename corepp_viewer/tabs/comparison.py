@@ -117,8 +117,13 @@ class ComparisonTab:
                                visible=self.layer["gt"].value, **style)
                 nodes.add_label("gt_label", f"ground truth {tuber.volume_ml:.1f} ml" if tuber.volume_ml else
                                 "ground truth", position=slots["gt"] + top, visible=self.layer["gt"].value)
+            shown = self.state.shown_methods()
             for m in ("core", "corepp"):
-                self._draw_completion(m, results.get(m), slots[m], top, solid, style)
+                if m in shown:
+                    self._draw_completion(m, results.get(m), slots[m], top, solid, style)
+                else:  # a prediction without this method: said, not "completing…" for ever
+                    nodes.add_label(f"{m}_label", f"{METHOD_TITLES[m]}: not in this prediction",
+                                    position=slots[m] + top, visible=self.layer[m].value)
             if frame.pose_mesh_to_camera is None and "corepp" not in results:
                 return  # registration needs the CoRe++ completion: the cloud comes with it
             self._draw_cloud(frame, results.get("corepp"), slots["partial"], top)

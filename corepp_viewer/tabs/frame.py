@@ -23,10 +23,14 @@ class FrameTab:
         blank = np.zeros((10, 10, 3), np.uint8)
         self.img_rgb = gui.add_image(blank, label="RGB + mask outline", format="jpeg")
         self.img_depth = gui.add_image(blank, label="depth (colourised)", format="jpeg")
+        self.depth_scale = gui.add_image(sc.depth_colorbar(0.0, 1.0), label="depth scale (mm from the camera)",
+                                         format="png")
         self.img_net_rgb = gui.add_image(blank, label="network input: RGB", format="jpeg")
-        self.img_net_depth = gui.add_image(blank, label="network input: depth", format="jpeg")
+        self.img_net_depth = gui.add_image(blank, label="network input: depth (same colours: near blue, far red)",
+                                           format="jpeg")
         self.notes = gui.add_markdown("")
         self.frame_name = ""
+        self.depth_range_mm = (0.0, 0.0)  # the depths the colour scale spans now
 
     def show(self, frame: Frame) -> None:
         """Show ``frame``'s images (a frame that cannot be read says why instead)."""
@@ -38,6 +42,8 @@ class FrameTab:
             return
         self.img_rgb.image = sc.downscale(sc.rgb_with_mask_outline(im.rgb, im.mask))
         self.img_depth.image = sc.downscale(sc.colorize_depth(im.depth_mm))
+        self.depth_range_mm = sc.depth_range_mm(im.depth_mm)
+        self.depth_scale.image = sc.depth_colorbar(*self.depth_range_mm)
         try:
             pre = self.state.frames.preprocess(frame, "corepp")
             net_rgb, net_depth = sc.network_input_images(pre.tensor)

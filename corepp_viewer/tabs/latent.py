@@ -28,7 +28,7 @@ from corepp_viewer.workers import LatestWorker
 
 PLAY_STEP = 0.02
 PLAY_INTERVAL_S = 0.08
-STRIP_PNG_PX = (1600, 480)  # width, height of the strip's PNG (at most the browser window's size)
+STRIP_PNG_PX = (1600, 480)  # width, height of the strip's PNG (the browser renders it offscreen at this size)
 SLIDER_NODES = ("mesh", "label", "gt_")  # the slider row, hidden while the strip is rendered alone
 
 
@@ -58,9 +58,8 @@ class LatentTab:
         self.save_png = gui.add_button("Save strip as PNG")
         self.readout = gui.add_markdown("")
         self.strip_md = gui.add_markdown("")
-        gui.add_markdown("Endpoints: the CoRe++ latent of each tuber's most central frame (test tubers have no "
-                         "optimised ground-truth latent). Meshes: the star mesher (about 550 decoder queries), "
-                         "bf16 decoder where this machine computes bf16 natively.")
+        gui.add_markdown("Meshes: the star mesher (about 550 decoder queries), bf16 decoder where this machine "
+                         "computes bf16 natively.")
         self.latent_t: float | None = None
         self.latent_volume_ml: float | None = None
         self.latent_reason = ""
@@ -147,9 +146,18 @@ class LatentTab:
                                      position=pos + lift * self.nodes.up, visible=self.show_strip.value)
         self.stops = stops
         cells = [f"{s.volume_ml:.1f}" if s.volume_ml is not None else "failed" for s in stops]
-        self.strip_md.content = (f"**{N_STOPS} stops** from {a} to {b}\n\n| t | " +
-                                 " | ".join(_t_text(s.t) for s in stops) + " |\n|---|" + "---|" * len(stops) +
-                                 "\n| volume ml | " + " | ".join(cells) + " |")
+        truths = [""] * len(stops)
+        if self.state.ground_truth:
+            for k, tid in ((0, a), (len(stops) - 1, b)):
+                vol = self.state.tuber(tid).volume_ml
+                truths[k] = f"{vol:.1f}" if vol else ""
+        gt_row = ("\n| ground truth ml | " + " | ".join(truths) + " |") if any(truths) else ""
+        self.strip_md.content = (f"**{N_STOPS} stops** from {a} to {b}: **CoRe++ predictions**. t = 0 and t = 1 "
+                                 f"decode the CoRe++ latent of each tuber's most central frame (test tubers have no "
+                                 f"optimised ground-truth latent), so their volumes are that one frame's "
+                                 f"predictions, not the ground truths (grey, beside the slider; row below).\n\n"
+                                 "| t | " + " | ".join(_t_text(s.t) for s in stops) + " |\n|---|" + "---|" * len(stops) +
+                                 "\n| CoRe++ ml | " + " | ".join(cells) + " |" + gt_row)
         self.on_strip()
 
     def _draw_endpoints(self, a: str, b: str) -> None:
@@ -163,10 +171,10 @@ class LatentTab:
             except CoreppError:
                 continue
             pos = row + sign * 2.0 * self.spacing_m * self.nodes.side
-            vol = f" {tuber.volume_ml:.1f} ml" if tuber.volume_ml else ""
+            vol = f": {tuber.volume_ml:.1f} ml" if tuber.volume_ml else ""
             self.nodes.add_mesh(f"gt_{key}", mesh, color=SOLID_COLORS["gt"], position=pos, visible=visible)
-            self.nodes.add_label(f"gt_{key}_label", f"{tid}{vol}", position=pos + 0.6 * self.spacing_m * self.nodes.up,
-                                 visible=visible)
+            self.nodes.add_label(f"gt_{key}_label", f"{tid} ground truth{vol}",
+                                 position=pos + 0.6 * self.spacing_m * self.nodes.up, visible=visible)
 
     def home_view(self, aspect: float, fov_rad: float) -> sc.CameraView:
         """A camera framing the strip and the slider row (world coordinates: the strip runs along x) in the
@@ -189,8 +197,7 @@ class LatentTab:
         if not self.stops:
             self.client.add_notification("No strip yet", "The stops are still being meshed.", color="red")
             return
-        width = min(STRIP_PNG_PX[0], int(getattr(self.client.camera, "image_width", 0) or STRIP_PNG_PX[0]))
-        height = round(width * STRIP_PNG_PX[1] / STRIP_PNG_PX[0])
+        width, height = STRIP_PNG_PX
         view = sc.row_view((N_STOPS / 2) * self.spacing_m, aspect=width / height,
                            centre=(0.0, 0.0, 0.15 * self.spacing_m))
         with self._lock:

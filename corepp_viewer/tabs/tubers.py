@@ -19,7 +19,6 @@ from corepp.records import Frame
 from corepp_viewer import charts
 from corepp_viewer import scene as sc
 from corepp_viewer.frames import FrameResult
-from corepp_viewer.results import TABLE_METHODS
 
 SORT_GT = ("error", "volume", "cultivar", "id")
 SORT_PREDICTED = ("predicted volume", "cultivar", "id")
@@ -47,7 +46,8 @@ class TubersTab:
         self.cultivar = gui.add_dropdown("Cultivar", ("all", *state.cultivars()), initial_value="all")
         self.size = gui.add_dropdown("Size class", ("all", *SIZE_LABELS), initial_value="all", visible=gt)
         self.tuber = gui.add_dropdown("Tuber", ("(none)",), initial_value="(none)")
-        self.frame_slider = gui.add_slider("Frame", min=0, max=1, step=1, initial_value=0)
+        # Counts 1..n, as the text under it does ("frame 544 (10 of 12)").
+        self.frame_slider = gui.add_slider("Frame", min=1, max=2, step=1, initial_value=1)
         self.frame_info = gui.add_markdown("")
         self.worst_button = gui.add_button("Worst frame", visible=gt)
         self.metrics = gui.add_markdown("")
@@ -65,7 +65,7 @@ class TubersTab:
             handle.on_update(lambda _: self.refresh())
         self.tuber.on_update(lambda _: self._on_tuber())
         self.frame_slider.on_update(
-            lambda _: None if self._suspend else self.select_frame(int(self.frame_slider.value)))
+            lambda _: None if self._suspend else self.select_frame(int(self.frame_slider.value) - 1))
         self.worst_button.on_click(lambda _: self.select_worst_frame())
         self.export_mesh.on_click(lambda _: self.download_mesh())
         self.export_csv.on_click(lambda _: self.download_csv())
@@ -124,9 +124,9 @@ class TubersTab:
             idx = self._worst_index()
             self._suspend = True
             try:
-                self.frame_slider.max = max(1, len(tuber.frames) - 1)
+                self.frame_slider.max = max(2, len(tuber.frames))
                 self.frame_slider.disabled = len(tuber.frames) < 2
-                self.frame_slider.value = idx
+                self.frame_slider.value = idx + 1
             finally:
                 self._suspend = False
         self.select_frame(idx)
@@ -136,39 +136,67 @@ class TubersTab:
         names = [f.name for f in self.state.tuber(self.tuber_id).frames]
         return names.index(worst) if worst in names else 0
 
+    def has_errors(self) -> bool:
+        """Whether the selected tuber has a CoRe++ volume error in the results table (a worst frame to jump to)."""
+        table = self.state.results
+        if table is None or not table.ground_truth:
+            return False
+        rows = table.rows
+        mine = rows[(rows["tuber_id"] == self.tuber_id) & (rows["method"] == "corepp")]
+        return bool(mine["abs_error_ml"].notna().any())
+
     def select_frame(self, idx: int) -> None:
         """Select the selected tuber's frame number ``idx`` (0 = lowest in the image)."""
         frames = self.state.tuber(self.tuber_id).frames
         idx = int(np.clip(idx, 0, len(frames) - 1))
         frame = frames[idx]
-        self.frame_info.content = (f"frame **{frame.frame_key}** ({idx + 1} of {len(frames)}), tuber centre at "
-                                   f"row {frame.vertical_px} px")
+        self.frame_info.content = (f"frame **{frame.frame_key}** ({idx + 1} of {len(frames)}, by vertical position), "
+                                   f"tuber centre at row {frame.vertical_px} px")
         self.frame_name = frame.name
         self.on_frame(frame)
 
     def select_worst_frame(self) -> None:
-        """Jump to the selected tuber's frame with the largest CoRe++ volume error."""
-        self.frame_slider.value = self._worst_index()
+        """Jump to the selected tuber's frame with the largest CoRe++ volume error; without one (no CoRe++ row
+        with an error yet, or every one failed) say so instead of doing nothing."""
+        if not self.has_errors():
+            self.client.add_notification(
+                "No worst frame yet", f"Tuber {self.tuber_id} has no CoRe++ volume error in the results yet (not "
+                "evaluated, or every CoRe++ completion failed); showing its most central frame.", color="yellow")
+        idx = self._worst_index()
+        if int(self.frame_slider.value) == idx + 1:
+            self.select_frame(idx)  # the slider does not call back when its value stays
+        else:
+            self.frame_slider.value = idx + 1
 
     # ------------------------------------------------------------------ the readout
     def show_readout(self, frame: Frame, results: dict[str, FrameResult], placement: str) -> None:
-        """The frame's numbers per method: from the results table when it has the row, else computed now."""
+        """The frame's numbers per method: from the results table when it has the row, else computed now.
+
+        A ``corepp predict`` output shows only the methods it predicted (nothing else is computed for it).
+        """
         st = self.state
         tuber = st.tuber(frame.tuber_id)
         true = tuber.volume_ml if st.ground_truth else None
         rows: dict[str, dict[str, Any]] = {}
         self._live_methods = set()
-        for m in TABLE_METHODS:
+        for m in st.shown_methods():
             row = st.results.row(frame.name, m) if st.results is not None else None
             if row is not None:
                 rows[m] = {**row, "source": "results table"}
                 continue
-            r = results[m]
+            r = results.get(m)
+            if r is None:
+                continue
             self._live_methods.add(m)
             err = (r.volume_ml - true) if (r.volume_ml is not None and true is not None) else math.nan
             rows[m] = {"status": r.status, "reason": r.reason, "volume_ml": r.volume_ml, "error_ml": err,
                        **r.metrics, **{f"{k}_ms": v for k, v in r.timings_ms.items()}, "source": "computed now"}
         head = f"**{frame.name}**, true volume {true:.1f} ml\n\n" if true else f"**{frame.name}**\n\n"
+        if st.predict:
+            per_tuber = st.tuber_summary().set_index("tuber_id").loc[frame.tuber_id, "predicted_volume_ml"]
+            if math.isfinite(per_tuber):
+                head += (f"Tuber {frame.tuber_id}: **{per_tuber:.1f} ml predicted** (per tuber: the median over its "
+                         "frames, as in the list); below, this frame's own prediction.\n\n")
         self.metrics.content = (head + charts.metrics_markdown(rows, true, ground_truth=st.ground_truth) +
                                 f"\n\nPartial cloud placed {PLACEMENTS.get(placement, placement)}.")
 
