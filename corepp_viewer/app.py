@@ -31,6 +31,7 @@ from corepp_viewer.results import is_predict_output, predict_data_roots
 from corepp_viewer.serve import check_bind, port_problem, start_viser
 from corepp_viewer.session import COMPARE_VIEW, ClientSession
 from corepp_viewer.state import SharedState
+from corepp_viewer.tabs.latent import default_endpoints
 
 
 class ViewerApp:
@@ -119,6 +120,9 @@ class ViewerApp:
             st.set_progress(0, f"opening {data}")
             st.set_dataset(open_dataset(data))
             self.data_ready_at = time.perf_counter()
+            # Load the models and mesh the Latent tab's default line in the background now, so that its first
+            # visit (and the first frame's completions) does not wait for them.
+            st.interpolation.prefill(*default_endpoints(st), line=False)
         except CoreppError as err:
             st.error = str(err)
             st.set_progress(0, f"cannot open the data: {err}", done=True)

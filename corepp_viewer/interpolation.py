@@ -103,14 +103,17 @@ class Interpolation:
                 out.append(LatentShape(t, None, None, str(err)))
         return out
 
-    def prefill(self, a: str, b: str) -> None:
-        """Mesh the line between ``a`` and ``b`` in the background: the stops first, then every 0.01 (a newer
-        pair interrupts an older one)."""
+    def prefill(self, a: str, b: str, *, line: bool = True) -> None:
+        """Mesh the line between ``a`` and ``b`` in the background: the stops first, then (``line``) every 0.01
+        (a newer pair interrupts an older one). ``line=False`` (the app, as soon as the dataset is open) loads
+        the models and meshes the endpoints and stops only."""
         self._prefill_pair = (a, b)
-        self._prefill.submit((a, b))
+        self._prefill.submit((a, b, line))
 
-    def _prefill_line(self, pair: tuple[str, str]) -> None:
-        for t in stop_positions() + [s / 100 for s in range(101)]:
+    def _prefill_line(self, request: tuple[str, str, bool]) -> None:
+        a, b, line = request
+        pair = (a, b)
+        for t in stop_positions() + ([s / 100 for s in range(101)] if line else []):
             if self._prefill_pair != pair:
                 return
             try:

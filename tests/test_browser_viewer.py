@@ -209,10 +209,26 @@ def test_region_chart(page, browser_app):
     assert "Best CoRe++ band" in page.inner_text("body")
 
 
+# The Regions tab as the page shows it: the chart's per-band "evaluated/all" counts and every table with a
+# "frames evaluated/all" column (size classes, cultivars), as lists of cell texts.
+REGION_COUNTS = ("() => { const p = document.querySelector('.js-plotly-plot'); "
+                 "const tr = p && p.data ? p.data.find(t => t.name === 'frames') : null; "
+                 "const tables = Array.from(document.querySelectorAll('table')).map(t => "
+                 "Array.from(t.querySelectorAll('tr')).map(r => Array.from(r.cells).map(c => c.innerText.trim()))) "
+                 ".filter(rows => rows.length && rows[0][1] === 'frames evaluated/all'); "
+                 "return {chart: tr ? Array.from(tr.text) : null, tables: tables}; }")
+
+
+def _done(cells) -> int:
+    return sum(int(c.split("/")[0]) for c in cells if "/" in c)
+
+
 def test_regions_tab_fills_in_live_in_the_browser(page, viewer_data, viewer_assets, tmp_path,  # noqa: F811
                                                   monkeypatch):
     """While rows arrive, the Regions tab in the browser shows more evaluated frames each time, never a raw
-    library message; screenshots go to ``$COREPP_SCREENSHOT_DIR`` when set (else the test's folder).
+    library message, and its chart and its size-class and cultivar tables count the same frames evaluated (the
+    tables once counted every frame of a group beside an RMSE of the evaluated ones); screenshots go to
+    ``$COREPP_SCREENSHOT_DIR`` when set (else the test's folder).
 
     A second page of the module's browser (playwright's sync API allows one driver per thread)."""
     import re
@@ -247,10 +263,19 @@ def test_regions_tab_fills_in_live_in_the_browser(page, viewer_data, viewer_asse
             pg.wait_for_selector(".js-plotly-plot", timeout=30_000)
             gate.write_text("go")
             counts: list[int] = []
+            agreeing: list[int] = []  # partial snapshots where the chart and both tables count the same frames
             deadline = time.monotonic() + 180
             while time.monotonic() < deadline:
                 body = pg.inner_text("body")
                 assert not any(k in body for k in RAW_MARKERS), body[-1500:]
+                shown = pg.evaluate(REGION_COUNTS)
+                if shown["chart"] and len(shown["tables"]) == 2:
+                    chart = _done(shown["chart"])
+                    tables = [_done(row[1] for row in t[1:]) for t in shown["tables"]]
+                    if 0 < chart < n_frames:
+                        assert all(t < n_frames for t in tables), (chart, tables, shown)  # not every frame
+                        if tables == [chart, chart]:
+                            agreeing.append(chart)
                 m = re.search(r"(\d+) of (\d+) frames evaluated so far", body)
                 if m and (not counts or int(m.group(1)) != counts[-1]):
                     counts.append(int(m.group(1)))
@@ -264,6 +289,7 @@ def test_regions_tab_fills_in_live_in_the_browser(page, viewer_data, viewer_asse
             pg.close()
         partial = [c for c in counts if 0 < c < n_frames]
         assert len(partial) >= 2 and partial == sorted(partial), counts
+        assert agreeing, counts
         assert "results ready" in body and "Best CoRe++ band" in body, body[-1500:]
         assert f"{n_frames}/" in body or "Volume RMSE per image band" in body
     finally:

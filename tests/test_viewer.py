@@ -334,6 +334,28 @@ def test_band_chart_marks_the_best_band():
     assert [t for t in fig.data if t.name == "frames"][0].text == ("3/3", "4/4", "0")
 
 
+def test_the_latent_stops_are_prefetched_before_any_page_asks(viewer_data, viewer_assets, tmp_path):  # noqa: F811
+    """Once the dataset is open the app loads the models and meshes the Latent tab's default stops in the
+    background, so the tab's first visit does not wait for them (it took 2-7 s on a fresh server)."""
+    from viewer_helpers import wait_for
+
+    from corepp_viewer.app import ViewerApp, ViewerConfig
+    from corepp_viewer.interpolation import T_UNITS, stop_positions
+    from corepp_viewer.tabs.latent import default_endpoints
+
+    application = ViewerApp(ViewerConfig(data=viewer_data, results=tmp_path, port=0, evaluate=False)).start()
+    try:
+        assert application.wait_ready(60)
+        st = application.state
+        a, b = default_endpoints(st)
+        keys = [(a, b, round(t * T_UNITS)) for t in stop_positions()]
+        assert wait_for(lambda: all(st.interpolation.meshes.peek(k) is not None for k in keys), 180)
+        assert not application.sessions  # no page was open
+        assert len(st.interpolation.meshes) == len(keys)  # the stops only: the line is meshed on the tab's visit
+    finally:
+        application.stop()
+
+
 def test_a_resumed_evaluation_says_how_far_it_already_is():
     from corepp_viewer.evaluation import resume_text
 

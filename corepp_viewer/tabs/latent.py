@@ -48,7 +48,7 @@ class LatentTab:
         self.client, self.state, self.nodes, self.on_strip = client, state, nodes, on_strip
         gui, gt = client.gui, state.ground_truth
         ids = [t.tuber_id for t in state.tubers]
-        small, large = _extremes(state)
+        small, large = default_endpoints(state)
         self.end_a = gui.add_dropdown("From tuber", ids, initial_value=small)
         self.end_b = gui.add_dropdown("To tuber", ids, initial_value=large)
         self.t_slider = gui.add_slider("t", min=0.0, max=1.0, step=0.01, initial_value=0.5)
@@ -97,6 +97,9 @@ class LatentTab:
     def _show(self, request: tuple[float | None, float]) -> None:
         t, t_submit = request
         t = float(self.t_slider.value) if t is None else t
+        if self._endpoints != (self.end_a.value, self.end_b.value):  # the strip is (re)made first: say so
+            self.readout.content = (f"*computing the {N_STOPS} stops between {self.end_a.value} and "
+                                    f"{self.end_b.value}…*")
         try:
             a, b = self._ensure_endpoints()
             shape = self.state.interpolation.shape_at(a, b, t)
@@ -261,8 +264,9 @@ class Sweep:
             self.button.label = "Play"
 
 
-def _extremes(state: Any) -> tuple[str, str]:
-    """The smallest and largest tuber: by true volume, else by predicted volume, else the first and last id."""
+def default_endpoints(state: Any) -> tuple[str, str]:
+    """The smallest and largest tuber: by true volume, else by predicted volume, else the first and last id
+    (the Latent tab's endpoints at first; the app prefetches their line as soon as the dataset is open)."""
     summary = state.tuber_summary()
     col = "true_volume_ml" if state.ground_truth else "predicted_volume_ml"
     known = summary[summary[col].notna()].sort_values([col, "tuber_id"])
