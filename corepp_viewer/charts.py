@@ -94,9 +94,11 @@ def band_figure(bands: pd.DataFrame, methods: Sequence[str], *, value: str = "rm
         fig.layout.annotations = (dict(x=best, y=y, text="best", showarrow=True, arrowhead=2, ay=-30),
                                   *fig.layout.annotations)
     title = VALUE_TITLES.get(value, value)
-    fig.update_layout(barmode="group", height=440, margin=dict(l=40, r=10, t=110, b=120),
+    # viser sizes the figure (height = width x the panel's aspect); the title sits a little below the top edge,
+    # which the panel's frame would otherwise cut.
+    fig.update_layout(barmode="group", height=440, margin=dict(l=40, r=10, t=115, b=120),
                       title=dict(text=f"{title}<br><sup>above the bars: frames evaluated / frames in the band</sup>",
-                                 font=dict(size=12), x=0.01, xanchor="left", y=0.99, yanchor="top"),
+                                 font=dict(size=12), x=0.02, xanchor="left", y=0.955, yanchor="top"),
                       xaxis=dict(title="vertical position (px)", tickangle=-45), yaxis=dict(title="ml"),
                       legend=dict(orientation="h", y=-0.42, x=0))
     return fig

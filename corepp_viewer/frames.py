@@ -24,7 +24,7 @@ from corepp.metrics import surface_metrics
 from corepp.preprocess import PreprocessConfig, preprocess_frame
 from corepp.records import Frame, FrameImages, Tuber
 from corepp_viewer.registry import ModelRegistry
-from corepp_viewer.scene import display_mesh, vertex_distances_mm
+from corepp_viewer.scene import display_mesh, vertex_distances_to_surface_mm
 from corepp_viewer.workers import LruCache
 
 SURFACE_METRICS = ("chamfer_mm", "precision", "recall", "fscore")
@@ -168,7 +168,7 @@ class FrameCache:
             return res
         try:
             gt = self.gt_points(tuber)
-            res.vertex_distance_mm = vertex_distances_mm(np.asarray(c.mesh.vertices), gt)
+            res.vertex_distance_mm = vertex_distances_to_surface_mm(np.asarray(c.mesh.vertices), self.gt_mesh(tuber))
             row = self._table_metrics(frame.name, method)
             if row is not None and math.isfinite(row.get("chamfer_mm", math.nan)):
                 res.metrics = {k: float(row[k]) for k in SURFACE_METRICS}

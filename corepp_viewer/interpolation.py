@@ -60,7 +60,7 @@ class Interpolation:
         self.frames = frames
         self.tuber = tuber
         self.latents: LruCache[str, np.ndarray] = LruCache(256)
-        self.meshes: LruCache[tuple[str, str, int], LatentShape] = LruCache(1024)
+        self.meshes: LruCache[tuple[str, str, int, bool], LatentShape] = LruCache(1024)  # (a, b, t units, detail)
         self._prefill_pair: tuple[str, str] | None = None
         self._prefill = LatestWorker(self._prefill_line, name="latent-prefill")
 
@@ -81,16 +81,18 @@ class Interpolation:
 
         return self.latents.get(tuber.tuber_id, compute)
 
-    def shape_at(self, a: str, b: str, t: float) -> LatentShape:
-        """The shape at ``t`` (clipped to 0..1, rounded to 1/600) between tubers ``a`` and ``b``."""
+    def shape_at(self, a: str, b: str, t: float, *, detail: bool = False) -> LatentShape:
+        """The shape at ``t`` (clipped to 0..1, rounded to 1/600) between tubers ``a`` and ``b``: a light mesh
+        for the moving slider, or (``detail``) the finer one of a shape that stays; the volume is the same."""
         units = round(float(np.clip(t, 0, 1)) * T_UNITS)
 
         def compute() -> LatentShape:
             za, zb = self.latent_of(self.tuber(a)), self.latent_of(self.tuber(b))
-            decoded = self.models.completer("corepp", interactive=True).decode(latent_at(za, zb, units / T_UNITS))
+            completer = self.models.completer("corepp", interactive=True, detail=detail)
+            decoded = completer.decode(latent_at(za, zb, units / T_UNITS))
             return LatentShape(units / T_UNITS, decoded.mesh, decoded.volume_ml, decoded.reason)
 
-        return self.meshes.get((a, b, units), compute)
+        return self.meshes.get((a, b, units, detail), compute)
 
     def stops(self, a: str, b: str, n: int = N_STOPS) -> list[LatentShape]:
         """The paper's ``n`` stops between ``a`` and ``b``, both ends included (a stop that cannot be made is a
@@ -98,7 +100,7 @@ class Interpolation:
         out = []
         for t in stop_positions(n):
             try:
-                out.append(self.shape_at(a, b, t))
+                out.append(self.shape_at(a, b, t, detail=True))
             except CoreppError as err:
                 out.append(LatentShape(t, None, None, str(err)))
         return out
@@ -113,10 +115,11 @@ class Interpolation:
     def _prefill_line(self, request: tuple[str, str, bool]) -> None:
         a, b, line = request
         pair = (a, b)
-        for t in stop_positions() + ([s / 100 for s in range(101)] if line else []):
+        jobs = [(t, True) for t in stop_positions()] + ([(s / 100, False) for s in range(101)] if line else [])
+        for t, detail in jobs:
             if self._prefill_pair != pair:
                 return
             try:
-                self.shape_at(pair[0], pair[1], t)
+                self.shape_at(pair[0], pair[1], t, detail=detail)
             except CoreppError:
                 return

@@ -17,6 +17,10 @@ NEURAL_METHODS: tuple[str, ...] = ("core", "corepp")
 # proportional to their triangles, and that drawing, not the decoder, is what the slider waits for there
 # (benchmarks/slider_latency.py).
 INTERACTIVE_STAR_SUBDIVISIONS = 3
+# The latent shapes where nothing is dragged (the strip's stops, the slider's shape once it rests): the star
+# mesher's own level 4 (5,120 triangles, as the comparison meshes). Same decoder, same rays, same quadrature
+# volume as the light shapes: only the drawn surface is finer.
+DETAIL_STAR_SUBDIVISIONS = 4
 
 
 class ModelRegistry:
@@ -33,14 +37,15 @@ class ModelRegistry:
         self._errors: dict[str, str] = {}
         self._lock = threading.Lock()
 
-    def completer(self, method: str, *, interactive: bool = False) -> Completer:
+    def completer(self, method: str, *, interactive: bool = False, detail: bool = False) -> Completer:
         """The completer of ``method``; ``interactive=True`` gives the CoRe++ decoder under bf16 where
-        native, for the latent slider.
+        native, for the latent line: light meshes for the slider while it moves, ``detail=True`` finer ones
+        (:data:`DETAIL_STAR_SUBDIVISIONS`) for shapes that stay.
 
         Raises:
             CoreppError: The weights are missing or broken (the message is remembered and repeated).
         """
-        key = f"{method}:interactive" if interactive else method
+        key = (f"{method}:interactive" + (":detail" if detail else "")) if interactive else method
         with self._lock:
             if key in self._completers:
                 return self._completers[key]
@@ -49,7 +54,8 @@ class ModelRegistry:
             # bf16 only where this machine computes it natively: emulated bf16 is slower than float32.
             dtype = "auto" if (interactive or self.fast_meshing) else "float32"
             config = CompleterConfig(method="corepp" if interactive else method, dtype=dtype,  # type: ignore[arg-type]
-                                     star_mesh_subdivisions=INTERACTIVE_STAR_SUBDIVISIONS if interactive else None)
+                                     star_mesh_subdivisions=(None if not interactive else DETAIL_STAR_SUBDIVISIONS
+                                                             if detail else INTERACTIVE_STAR_SUBDIVISIONS))
             try:
                 completer = Completer(config)
             except CoreppError as err:

@@ -166,6 +166,17 @@ def vertex_distances_mm(vertices_m: np.ndarray, gt_points_m: np.ndarray) -> np.n
     return dist * 1000.0
 
 
+def vertex_distances_to_surface_mm(vertices_m: np.ndarray, surface: trimesh.Trimesh) -> np.ndarray:
+    """Distance of each vertex to the nearest point of the ``surface`` mesh (its triangles, not its vertices),
+    in millimetres: the distance colours. Against a sampled cloud instead, each vertex measured to the nearest
+    sample, and the spacing of the samples (~1 mm) drew rings of false distance over a good completion."""
+    scene = o3d.t.geometry.RaycastingScene()
+    scene.add_triangles(o3d.core.Tensor(np.asarray(surface.vertices, np.float32)),
+                        o3d.core.Tensor(np.asarray(surface.faces, np.uint32)))
+    query = o3d.core.Tensor(np.asarray(vertices_m, np.float32))
+    return scene.compute_distance(query).numpy().astype(np.float64) * 1000.0
+
+
 def transform_points(points_m: np.ndarray, matrix: np.ndarray) -> np.ndarray:
     """Apply a 4x4 rigid transform to Nx3 points."""
     p = np.asarray(points_m, dtype=np.float64)

@@ -81,6 +81,11 @@ class LatestWorker:
             self._pending = [value]
             self._cond.notify_all()
 
+    def has_pending(self) -> bool:
+        """Whether a newer value waits (a long job may give up for it)."""
+        with self._cond:
+            return bool(self._pending) or self._closed
+
     def _run(self) -> None:
         while True:
             with self._cond:

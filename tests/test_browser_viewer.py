@@ -145,12 +145,13 @@ def test_drag_latent_slider_changes_the_mesh(page, browser_app):
     if lat.latent_mesh_vertices:
         after = _node(page, "/latent/mesh", GEOMETRY)
         assert after is not None and after != before
-    # Cheap to draw for a browser without a GPU (this one: SwiftShader): no shadow maps, no environment map,
-    # the 8 latent shapes at 1,280 triangles (star mesh level 3) and the two ground truths within the budget.
+    # Cheap to draw for a browser without a GPU (this one: SwiftShader): no shadow maps, no environment map;
+    # at rest the 8 latent shapes are the star mesher's level 4 (5,120 triangles; 1,280 only while the slider
+    # moves) and the two ground truths are within the display budget.
     cost = page.evaluate(DRAW_COST)
     assert cost["shadow_lights"] == cost["shadow_meshes"] == 0 and not cost["environment"], cost
-    assert lat.latent_mesh_vertices == 642 and all(len(s.mesh.vertices) == 642 for s in lat.stops if s.mesh)
-    assert cost["triangles"] <= 8 * 1280 + 2 * DISPLAY_MAX_FACES, cost
+    assert lat.latent_mesh_vertices == 2562 and all(len(s.mesh.vertices) == 2562 for s in lat.stops if s.mesh)
+    assert cost["triangles"] <= 8 * 5120 + 2 * DISPLAY_MAX_FACES, cost
 
 
 def test_latent_strip_shows_seven_stops_and_saves_a_png(page, browser_app):
@@ -413,4 +414,22 @@ def test_each_download_button_downloads_a_file(page, browser_app, tmp_path):
     assert name.startswith("latent_strip_") and data[:8] == b"\x89PNG\r\n\x1a\n"
     image = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)
     assert image.shape[:2] == (480, 1600)  # the asked size, not the window's width
+    _tab(page, "Tubers")
+
+
+def test_a_screenshot_of_each_tab(page, browser_app, tmp_path):
+    """Every tab shown in the browser and photographed (into ``$COREPP_SCREENSHOT_DIR`` when set): the README's
+    ``assets/tab_*.png`` are made by the same function on the demo (``python -m corepp_viewer.screenshot``)."""
+    from pathlib import Path
+
+    from corepp_viewer.screenshot import capture_tabs
+    from corepp_viewer.tabs import TAB_NAMES
+
+    session = _session(browser_app)
+    out = Path(os.environ.get("COREPP_SCREENSHOT_DIR") or tmp_path)
+    paths = capture_tabs(page, session, out, settle_s=1.0)
+    assert [p.name for p in paths] == [f"tab_{t.lower()}.png" for t in TAB_NAMES]
+    for path in paths:
+        image = cv2.imread(str(path))
+        assert image is not None and image.shape[:2] == (860, 1400) and float(image.std()) > 5.0, path
     _tab(page, "Tubers")

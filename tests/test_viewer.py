@@ -264,6 +264,21 @@ def test_distance_colours_run_from_blue_to_red():
     assert (bar[19:22] < 60).all(axis=2).sum() >= len(sc.DISTANCE_TICKS_MM)
 
 
+def test_distance_colours_measure_to_the_ground_truth_surface_not_its_samples():
+    """A completion 2 mm outside a sphere is 2 mm from it everywhere: measured to the surface, not to the nearest of
+    a sampled cloud, whose spacing drew rings of false distance."""
+    import trimesh
+
+    from corepp_viewer import scene as sc
+
+    truth = trimesh.creation.icosphere(subdivisions=5, radius=0.03)
+    shell = trimesh.creation.icosphere(subdivisions=4, radius=0.032)
+    d = sc.vertex_distances_to_surface_mm(shell.vertices, truth)
+    assert abs(float(d.mean()) - 2.0) < 0.05 and float(d.std()) < 0.05
+    sampled = sc.vertex_distances_mm(shell.vertices, trimesh.sample.sample_surface(truth, 2000, seed=0)[0])
+    assert float(sampled.std()) > 4 * float(d.std())  # what the colours showed before
+
+
 def test_display_mesh_keeps_small_meshes_and_decimates_big_ones_to_the_budget():
     """A scanned ground truth (tens of thousands of triangles) is drawn with at most DISPLAY_MAX_FACES: a browser
     without a GPU pays per triangle. The drawn shape stays the shape: closed, same volume to 1 %."""
@@ -348,7 +363,7 @@ def test_the_latent_stops_are_prefetched_before_any_page_asks(viewer_data, viewe
         assert application.wait_ready(60)
         st = application.state
         a, b = default_endpoints(st)
-        keys = [(a, b, round(t * T_UNITS)) for t in stop_positions()]
+        keys = [(a, b, round(t * T_UNITS), True) for t in stop_positions()]
         assert wait_for(lambda: all(st.interpolation.meshes.peek(k) is not None for k in keys), 180)
         assert not application.sessions  # no page was open
         assert len(st.interpolation.meshes) == len(keys)  # the stops only: the line is meshed on the tab's visit

@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import time
 
 import numpy as np
 import pytest
@@ -251,13 +252,16 @@ class FakeInterpolation:
 
     def __init__(self):
         self.prefilled = []
+        self.asked: list[tuple[float, bool]] = []
 
-    def shape_at(self, a, b, t):
-        mesh = _sphere(0.02 + 0.01 * t)
-        return LatentShape(t, mesh, float(mesh.volume * 1e6))
+    def shape_at(self, a, b, t, *, detail=False):
+        """Light shapes are icospheres of level 1, detailed ones of level 2 (the same volume)."""
+        self.asked.append((t, detail))
+        mesh = trimesh.creation.icosphere(subdivisions=2 if detail else 1, radius=0.02 + 0.01 * t)
+        return LatentShape(t, mesh, float(4 / 3 * math.pi * (0.02 + 0.01 * t) ** 3 * 1e6))
 
     def stops(self, a, b, n=7):
-        return [self.shape_at(a, b, t) for t in stop_positions(n)]
+        return [self.shape_at(a, b, t, detail=True) for t in stop_positions(n)]
 
     def prefill(self, a, b):
         self.prefilled.append((a, b))
@@ -294,11 +298,14 @@ def test_latent_tab_strip_slider_play_and_png(client, state, monkeypatch):
     assert nodes.labels["/lat_test/label"] == f"t = 0.25: {FakeInterpolation().shape_at('', '', 0.25).volume_ml:.1f} ml"
     assert all(f"{v:.1f}" in tab.strip_md.content for v in volumes)
     # the stops are said to be CoRe++ predictions, beside the endpoints' ground truths (which may differ)
-    assert "CoRe++ predictions" in tab.strip_md.content and "| CoRe++ ml |" in tab.strip_md.content
-    truth_row = next(line for line in tab.strip_md.content.splitlines() if line.startswith("| ground truth ml |"))
-    cells = [c.strip() for c in truth_row.split("|")[2:-1]]
-    assert cells[0] == f"{by_vol[0].volume_ml:.1f}" and cells[-1] == f"{by_vol[-1].volume_ml:.1f}"
-    assert not any(cells[1:-1])
+    assert "CoRe++ predictions" in tab.strip_md.content
+    rows = [[c.strip() for c in line.split("|")[1:-1]] for line in tab.strip_md.content.splitlines()
+            if line.startswith("| ")]
+    assert rows[0] == ["t", "CoRe++ ml", "ground truth ml"] and len(rows) == 8  # one row per stop
+    assert [r[1] for r in rows[1:]] == [f"{v:.1f}" for v in volumes]
+    truths = [r[2] for r in rows[1:]]
+    assert truths[0] == f"{by_vol[0].volume_ml:.1f}" and truths[-1] == f"{by_vol[-1].volume_ml:.1f}"
+    assert not any(truths[1:-1])
     assert nodes.labels["/lat_test/gt_b_label"] == f"{by_vol[-1].tuber_id} ground truth: {by_vol[-1].volume_ml:.1f} ml"
     # play: the slider sweeps 0 -> 1
     seen = []
@@ -367,3 +374,35 @@ def test_regions_tab_counts_agree_between_tables_and_chart_on_partial_results(cl
         assert {g: c for g, c in counts.items() if g in want} == want, key
         assert sum(d for d, _ in counts.values()) == len(evaluated)
     assert "100\u2011150" in tab.size_md.content or "100-150" not in tab.size_md.content  # cells do not wrap
+
+
+def test_latent_slider_draws_light_shapes_while_moving_and_a_finer_one_at_rest(client, state, monkeypatch):
+    """While values keep coming the slider's shape is the light mesh; once the slider rests (REST_S without a new
+    value) the same shape is drawn finer; the strip's stops are the finer meshes from the start."""
+    from corepp_viewer.tabs import latent as latent_module
+
+    monkeypatch.setattr(latent_module, "REST_S", 1.0)  # a drag's values come far faster than this, even here
+    fake = FakeInterpolation()
+    state.interpolation = fake
+    nodes = SceneNodes(client, "/lat_rest", up=state.up_vector(), visible=True)
+    tab = LatentTab(client, state, nodes)
+    fine = len(_ico(2).vertices)
+    tab.request(0.1)
+    assert tab.worker.wait_idle(30) and not tab.worker.errors
+    assert all(len(s.mesh.vertices) == fine for s in tab.stops)
+    assert tab.latent_mesh_vertices == fine and fake.asked[-2:] == [(0.1, False), (0.1, True)]
+    fake.asked.clear()
+    for k in range(8):  # a drag: a new value well within REST_S each time
+        tab.request(0.2 + 0.05 * k)
+        time.sleep(0.05)
+    during = list(fake.asked)
+    assert tab.worker.wait_idle(30) and not tab.worker.errors
+    assert not any(detail for _, detail in during[:-1]), during  # nothing finer while it moved
+    assert fake.asked[-1] == (0.55, True) and tab.latent_mesh_vertices == fine
+    assert tab.latent_t == 0.55 and nodes.labels["/lat_rest/label"].startswith("t = 0.55:")
+    assert len(tab.latencies_ms) == 1 + sum(not d for _, d in fake.asked)  # the rest redraw is not a request
+    tab.close()
+
+
+def _ico(level: int) -> trimesh.Trimesh:
+    return trimesh.creation.icosphere(subdivisions=level)

@@ -92,7 +92,7 @@ class ComparisonTab:
         it fills the window's left part (the control panel floats over the right ~30 %)."""
         n = len(self.slot_order()) if self.layout.value != "overlaid" else 1
         half = 0.5 * n * self.step_m(self.extent_m)
-        return sc.row_view(half, aspect=aspect, fov_rad=fov_rad, centre=(0.38 * half, 0.0, 0.0), margin=1.45,
+        return sc.row_view(half, aspect=aspect, fov_rad=fov_rad, centre=(0.4 * half, 0.0, 0.0), margin=1.75,
                            elevation=0.5)
 
     def draw(self, frame: Frame, results: dict[str, FrameResult]) -> None:

@@ -26,6 +26,7 @@ from corepp_viewer.nodes import SceneNodes
 from corepp_viewer.tabs.comparison import SOLID_COLORS
 from corepp_viewer.workers import LatestWorker
 
+REST_S = 0.3  # the slider counts as resting (its shape is redrawn finer) after this long without a new value
 PLAY_STEP = 0.02
 PLAY_INTERVAL_S = 0.08
 STRIP_PNG_PX = (1600, 480)  # width, height of the strip's PNG (the browser renders it offscreen at this size)
@@ -91,18 +92,24 @@ class LatentTab:
         order; reading the slider when the work starts makes the latest value win whatever the order (the
         submit time is kept for the latency).
         """
-        self.worker.submit((None if t is None else float(t), time.perf_counter()))
+        self.worker.submit((None if t is None else float(t), time.perf_counter(), False))
 
     # ------------------------------------------------------------------ drawing
-    def _show(self, request: tuple[float | None, float]) -> None:
-        t, t_submit = request
+    def _show(self, request: tuple[float | None, float, bool]) -> None:
+        t, t_submit, detail = request
         t = float(self.t_slider.value) if t is None else t
+        if detail:  # the slider rests: once no newer value came for REST_S, draw its shape finer
+            deadline = time.monotonic() + REST_S
+            while time.monotonic() < deadline:
+                if self.worker.has_pending():
+                    return
+                time.sleep(0.02)
         if self._endpoints != (self.end_a.value, self.end_b.value):  # the strip is (re)made first: say so
             self.readout.content = (f"*computing the {N_STOPS} stops between {self.end_a.value} and "
                                     f"{self.end_b.value}…*")
         try:
             a, b = self._ensure_endpoints()
-            shape = self.state.interpolation.shape_at(a, b, t)
+            shape = self.state.interpolation.shape_at(a, b, t, detail=detail)
         except CoreppError as err:
             shape = LatentShape(t, None, None, str(err))
         row = self._slider_row()
@@ -114,11 +121,15 @@ class LatentTab:
             text = _label(t, shape)
             self.nodes.add_label("label", text, position=row + 0.6 * self.spacing_m * self.nodes.up)
         self.client.flush()
-        latency = (time.perf_counter() - t_submit) * 1000
-        self.latencies_ms.append(latency)
         self.latent_t, self.latent_volume_ml, self.latent_reason = t, shape.volume_ml, shape.reason
         self.latent_mesh_vertices = 0 if shape.mesh is None else len(shape.mesh.vertices)
+        if detail:
+            return  # the latency and the readout are those of the request itself
+        latency = (time.perf_counter() - t_submit) * 1000
+        self.latencies_ms.append(latency)
         self.readout.content = f"**{text}** · {latency:.0f} ms from the request to the mesh"
+        if shape.mesh is not None:
+            self.worker.submit((t, t_submit, True))  # replaced by the next value while the slider moves
 
     def _slider_row(self) -> np.ndarray:
         return 1.4 * self.spacing_m * self.nodes.up
@@ -148,19 +159,22 @@ class LatentTab:
                 self.nodes.add_label(f"strip/stop_{k}_label", _label(s.t, s, short=True),
                                      position=pos + lift * self.nodes.up, visible=self.show_strip.value)
         self.stops = stops
-        cells = [f"{s.volume_ml:.1f}" if s.volume_ml is not None else "failed" for s in stops]
         truths = [""] * len(stops)
         if self.state.ground_truth:
             for k, tid in ((0, a), (len(stops) - 1, b)):
                 vol = self.state.tuber(tid).volume_ml
                 truths[k] = f"{vol:.1f}" if vol else ""
-        gt_row = ("\n| ground truth ml | " + " | ".join(truths) + " |") if any(truths) else ""
+        # One row per stop (a row of seven numbers ran together in the panel).
+        header = "| t | CoRe++ ml |" + (" ground truth ml |" if any(truths) else "")
+        lines = [header, "|---|---|" + ("---|" if any(truths) else "")]
+        for s, truth in zip(stops, truths):
+            cell = f"{s.volume_ml:.1f}" if s.volume_ml is not None else "failed"
+            lines.append(f"| {_t_text(s.t)} | {cell} |" + (f" {truth} |" if any(truths) else ""))
         self.strip_md.content = (f"**{N_STOPS} stops** from {a} to {b}: **CoRe++ predictions**. t = 0 and t = 1 "
                                  f"decode the CoRe++ latent of each tuber's most central frame (test tubers have no "
                                  f"optimised ground-truth latent), so their volumes are that one frame's "
-                                 f"predictions, not the ground truths (grey, beside the slider; row below).\n\n"
-                                 "| t | " + " | ".join(_t_text(s.t) for s in stops) + " |\n|---|" + "---|" * len(stops) +
-                                 "\n| CoRe++ ml | " + " | ".join(cells) + " |" + gt_row)
+                                 f"predictions, not the ground truths (grey, beside the slider).\n\n" +
+                                 "\n".join(lines))
         self.on_strip()
 
     def _draw_endpoints(self, a: str, b: str) -> None:

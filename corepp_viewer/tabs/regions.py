@@ -31,7 +31,7 @@ class RegionsTab:
     def __init__(self, client: Any, state: Any) -> None:
         self.state = state
         gui = client.gui
-        self.band_plot = gui.add_plotly(charts.band_figure(_empty_bands(), TABLE_METHODS), aspect=1.2)
+        self.band_plot = gui.add_plotly(charts.band_figure(_empty_bands(), TABLE_METHODS), aspect=1.3)
         self.size_md = gui.add_markdown("")
         self.cultivar_md = gui.add_markdown("")
         self.shown_rows = -1
