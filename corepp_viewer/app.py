@@ -186,6 +186,13 @@ def _check_paths(config: ViewerConfig) -> str | None:
     return None
 
 
+def startup_text(data: Path | None, results: Path, predict: bool) -> str:
+    """What the console says it serves: the dataset actually opened (a predict output's own data, not "the
+    built-in demo") and the results folder, named as a prediction or an evaluation."""
+    what = f"data: {data}" if data is not None else "data: built-in demo"
+    return f"{what}; {'corepp predict output' if predict else 'results'}: {results}"
+
+
 def main(argv: list[str] | None = None) -> int:
     """Entry point of the ``corepp-viewer`` console script.
 
@@ -215,8 +222,8 @@ def main(argv: list[str] | None = None) -> int:
         if app.port_note:
             print(f"corepp-viewer: note: {app.port_note}", file=sys.stderr, flush=True)
         assert app.state is not None  # start() made it
-        print(f"corepp viewer at {app.url}  (data: {config.data or 'built-in demo'}; results: "
-              f"{app.state.results_dir})", flush=True)
+        served = startup_text(app.data_root(), app.state.results_dir, app.state.predict)
+        print(f"corepp viewer at {app.url}  ({served})", flush=True)
         while True:
             time.sleep(3600)
     except KeyboardInterrupt:

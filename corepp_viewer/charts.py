@@ -56,6 +56,11 @@ def evaluated_counts(summary: pd.DataFrame, key: str) -> pd.DataFrame:
     return per.astype(int)
 
 
+def _done_word(value: str) -> str:
+    """How the counted frames are named: evaluated (an error needs ground truth) or predicted."""
+    return "evaluated" if value == "rmse_ml" else "predicted"
+
+
 def count_text(done: int, total: int) -> str:
     """"done/total" frames of a group ("0" for a group without frames)."""
     return f"{done}/{total}" if total else "0"
@@ -97,7 +102,8 @@ def band_figure(bands: pd.DataFrame, methods: Sequence[str], *, value: str = "rm
     # viser sizes the figure (height = width x the panel's aspect); the title sits a little below the top edge,
     # which the panel's frame would otherwise cut.
     fig.update_layout(barmode="group", height=440, margin=dict(l=40, r=10, t=115, b=120),
-                      title=dict(text=f"{title}<br><sup>above the bars: frames evaluated / frames in the band</sup>",
+                      title=dict(text=f"{title}<br><sup>above the bars: frames {_done_word(value)} / frames in the "
+                                      "band</sup>",
                                  font=dict(size=12), x=0.02, xanchor="left", y=0.955, yanchor="top"),
                       xaxis=dict(title="vertical position (px)", tickangle=-45), yaxis=dict(title="ml"),
                       legend=dict(orientation="h", y=-0.42, x=0))
@@ -113,7 +119,7 @@ def group_markdown(summary: pd.DataFrame, key: str, methods: Sequence[str], *, v
     table = pd.DataFrame({"group": [str(g).replace("-", "\u2011") for g in counts.index],
                           "frames": [count_text(r.done, r.total) for r in counts.itertuples()]})
     what = "RMSE ml" if value == "rmse_ml" else "median ml"
-    cols = [("group", "group"), ("frames", "frames evaluated/all")]
+    cols = [("group", "group"), ("frames", f"frames {_done_word(value)}/all")]
     for m in methods:
         if m in wide:
             table[m] = wide[m].reindex(counts.index).to_numpy()

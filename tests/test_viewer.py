@@ -371,6 +371,15 @@ def test_the_latent_stops_are_prefetched_before_any_page_asks(viewer_data, viewe
         application.stop()
 
 
+def test_the_console_names_the_data_a_prediction_was_made_from(tmp_path):
+    from corepp_viewer.app import startup_text
+
+    text = startup_text(tmp_path / "season", tmp_path / "volumes", True)
+    assert "built-in demo" not in text and f"data: {tmp_path / 'season'}" in text
+    assert f"corepp predict output: {tmp_path / 'volumes'}" in text
+    assert startup_text(None, tmp_path, False).startswith("data: built-in demo; results:")
+
+
 def test_a_resumed_evaluation_says_how_far_it_already_is():
     from corepp_viewer.evaluation import resume_text
 

@@ -344,6 +344,9 @@ def test_regions_tab_with_and_without_ground_truth(client, state, predict_state)
     assert "No ground truth" in pred.size_md.content and "Best" not in pred.size_md.content
     assert "Median predicted volume" in pred.band_plot.figure.layout.title.text
     assert "median predicted ml" in pred.cultivar_md.content
+    # a prediction's counts are frames predicted, not "evaluated"
+    assert "evaluated" not in pred.size_md.content + pred.cultivar_md.content
+    assert "frames predicted" in pred.band_plot.figure.layout.title.text
 
 
 def _table_counts(markdown: str) -> dict[str, tuple[int, int]]:

@@ -44,7 +44,8 @@ class RegionsTab:
             self.size_md.content = "*Size classes and cultivars appear as the evaluation finishes frames.*"
             return
         n, total = st.frames_evaluated(), len(st.frames_by_name)
-        live = "" if st.results_complete() else (f"*{n} of {total} frames evaluated so far; this tab fills in "
+        done = "evaluated" if table.ground_truth else "predicted"
+        live = "" if st.results_complete() else (f"*{n} of {total} frames {done} so far; this tab fills in "
                                                   "as rows arrive.*\n\n")
         methods = table.methods
         try:
@@ -65,7 +66,8 @@ class RegionsTab:
         else:
             self.band_plot.figure = charts.band_figure(bands, methods, value="median_volume_ml")
             self.size_md.content = (f"{live}**No ground truth** (a `corepp predict` output): errors per band "
-                                    f"cannot be computed; shown is the median predicted volume ({n} frames).")
+                                    f"cannot be computed; shown is the median predicted volume ({n} frames "
+                                    "predicted).")
             self.cultivar_md.content = ("**Cultivars** (median predicted ml)\n\n" +
                                         charts.group_markdown(cultivars, "cultivar", methods,
                                                               value="median_volume_ml"))
