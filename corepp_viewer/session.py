@@ -177,6 +177,7 @@ class ClientSession:
         if frame is None:
             return
         if kind == "frame":
+            self.tubers.show_computing(frame)
             self.frame.show(frame)
         tuber = st.tuber(frame.tuber_id)
         results: dict[str, FrameResult] = {}

@@ -164,6 +164,15 @@ def test_prediction_shows_only_its_own_methods(client, predict_state, tmp_path):
     assert nodes.labels["/cmp_pred/core_label"] == "CoRe: not in this prediction"
 
 
+def test_readout_says_computing_for_a_frame_without_rows(client, viewer_data, tmp_path):  # noqa: F811
+    st = _state(viewer_data, tmp_path / "res", rows=False)
+    tab = TubersTab(client, st, on_frame=lambda f: None)
+    frame = st.tubers[0].frames[0]
+    assert tab.show_computing(frame) and "computing CoRe++, CoRe, Linear regression" in tab.metrics.content
+    st.set_results(rs.ResultsTable.from_rows(_rows(st.tubers), st.frame_index))
+    assert not tab.show_computing(frame)  # the table has its rows: nothing to wait for
+
+
 def test_readout_lists_every_stage_and_dashes_the_missing_ones(client, state):
     """Stages add up to the total (loading is listed), and a stage a method lacks reads "–", not "0.0"."""
     from corepp_viewer import charts

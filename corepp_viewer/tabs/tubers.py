@@ -19,6 +19,7 @@ from corepp.records import Frame
 from corepp_viewer import charts
 from corepp_viewer import scene as sc
 from corepp_viewer.frames import FrameResult
+from corepp_viewer.results import METHOD_TITLES
 
 SORT_GT = ("error", "volume", "cultivar", "id")
 SORT_PREDICTED = ("predicted volume", "cultivar", "id")
@@ -199,6 +200,18 @@ class TubersTab:
                          "frames, as in the list); below, this frame's own prediction.\n\n")
         self.metrics.content = (head + charts.metrics_markdown(rows, true, ground_truth=st.ground_truth) +
                                 f"\n\nPartial cloud placed {PLACEMENTS.get(placement, placement)}.")
+
+    def show_computing(self, frame: Frame) -> bool:
+        """Say that ``frame``'s numbers are being computed when the results table lacks a row of a shown method
+        (completing a frame takes seconds here; the readout then fills in). Returns whether it said so."""
+        table = self.state.results
+        missing = [m for m in self.state.shown_methods() if table is None or table.row(frame.name, m) is None]
+        if not missing:
+            return False
+        names = ", ".join(METHOD_TITLES.get(m, m) for m in missing)
+        self.metrics.content = (f"**{frame.name}**\n\n*computing {names} for this frame now (no results row "
+                                "yet)…*")
+        return True
 
     def readout_stale(self) -> bool:
         """Whether the results table now has a row the readout computed itself (then it is drawn again)."""
