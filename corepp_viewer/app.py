@@ -50,6 +50,7 @@ class ViewerApp:
         self.loader: threading.Thread | None = None
         self.data_ready_at: float | None = None
         self.port_note: str | None = None
+        self.loaded = threading.Event()  # the loader is through: dataset open (or failed) and the status says so
 
     @property
     def url(self) -> str:
@@ -111,6 +112,12 @@ class ViewerApp:
             session.close()
 
     def _load(self, data: Path | None) -> None:
+        try:
+            self._open(data)
+        finally:
+            self.loaded.set()
+
+    def _open(self, data: Path | None) -> None:
         st = self.state
         assert st is not None  # start() makes it before this thread
         try:
@@ -120,9 +127,6 @@ class ViewerApp:
             st.set_progress(0, f"opening {data}")
             st.set_dataset(open_dataset(data))
             self.data_ready_at = time.perf_counter()
-            # Load the models and mesh the Latent tab's default line in the background now, so that its first
-            # visit (and the first frame's completions) does not wait for them.
-            st.interpolation.prefill(*default_endpoints(st), line=False)
         except CoreppError as err:
             st.error = str(err)
             st.set_progress(0, f"cannot open the data: {err}", done=True)
@@ -141,16 +145,22 @@ class ViewerApp:
             st.set_progress(100 * n / max(1, len(st.frames_by_name)),
                             f"Evaluation off. {st.have_text()}" + (f" (rows from {st.results_dir})" if n else ""),
                             done=True)
+        else:  # complete rows on disk and nothing to evaluate: say so (the status said "opening ..." for ever)
+            st.set_progress(100, f"results ready: {len(st.frames_by_name)} frames ({st.results_dir})", done=True)
         if st.results is not None:
             st.bus.emit("table")
+        # Load the models and mesh the Latent tab's default stops in the background now, so that its first
+        # visit (and the first frame's completions) does not wait for them.
+        st.interpolation.prefill(*default_endpoints(st), line=False)
 
     def wait_ready(self, timeout_s: float = 120.0) -> bool:
-        """Block until the dataset is open (True) or the timeout / a load error (False)."""
+        """Block until the dataset is open and the status says what comes next (True), or the timeout / a load
+        error (False)."""
         st = self.state
         assert st is not None, "start() the viewer first"
         deadline = time.monotonic() + timeout_s
         while time.monotonic() < deadline:
-            if st.ready:
+            if st.ready and self.loaded.is_set():
                 return True
             if st.error:
                 return False

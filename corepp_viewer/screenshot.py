@@ -33,7 +33,7 @@ CHROMIUM_ARGS = ("--headless", "--no-sandbox", "--disable-gpu", "--disable-quic"
                  "--disable-background-networking", "--disable-component-update", "--disable-sync",
                  "--use-gl=angle", "--use-angle=swiftshader", "--enable-unsafe-swiftshader")
 PANEL_PX = 420  # the control panel floats over the window's right edge; the GIF keeps the 3D view left of it
-GIF_WIDTH_PX = 560
+GIF_WIDTH_PX = 720
 GIF_FRAME_MS = 110
 
 
@@ -86,7 +86,7 @@ def capture_latent_sweep(page: Any, session: Any, out: Path, *, steps: int = 21,
     show_tab(page, session, "Latent")
     _close_notifications(page)
     lat = session.latent
-    frames: list[Image.Image] = []
+    views: list[np.ndarray] = []
     for t in np.linspace(0.0, 1.0, steps):
         lat.t_slider.value = round(float(t), 2)
         _wait(lambda t=t: lat.latent_t is not None and abs(lat.latent_t - round(float(t), 2)) < 1e-9, 60)
@@ -96,9 +96,18 @@ def capture_latent_sweep(page: Any, session: Any, out: Path, *, steps: int = 21,
         if bgr is None:  # pragma: no cover - Chromium always returns a PNG
             raise RuntimeError("the browser's screenshot is not a PNG")
         rgb = cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
-        view = rgb[:, : max(1, rgb.shape[1] - PANEL_PX)]
-        h = round(view.shape[0] * GIF_WIDTH_PX / view.shape[1])
-        small = cv2.resize(view, (GIF_WIDTH_PX, h), interpolation=cv2.INTER_AREA)
+        views.append(rgb[:, : max(1, rgb.shape[1] - PANEL_PX)])
+    # Cropped to what any frame shows (the shapes and labels), with a margin: the 3D view is mostly white.
+    ink = np.any(np.stack([v.min(axis=2) < 235 for v in views]), axis=0)
+    ink[-80:, :80] = False  # the axes gizmo in the corner
+    ys, xs = np.nonzero(ink)
+    y0, y1 = max(0, int(ys.min()) - 24), min(ink.shape[0], int(ys.max()) + 24)
+    x0, x1 = max(0, int(xs.min()) - 24), min(ink.shape[1], int(xs.max()) + 24)
+    frames: list[Image.Image] = []
+    for view in views:
+        crop = view[y0:y1, x0:x1]
+        size = (GIF_WIDTH_PX, round(crop.shape[0] * GIF_WIDTH_PX / crop.shape[1]))
+        small = cv2.resize(crop, size, interpolation=cv2.INTER_AREA)
         frames.append(Image.fromarray(small).quantize(colors=96, method=Image.Quantize.MEDIANCUT))
     loop = frames + frames[-2:0:-1]  # there and back
     out.parent.mkdir(parents=True, exist_ok=True)

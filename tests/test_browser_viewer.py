@@ -157,8 +157,8 @@ def test_drag_latent_slider_changes_the_mesh(page, browser_app):
 def test_latent_strip_shows_seven_stops_and_saves_a_png(page, browser_app):
     """The Latent tab shows the paper's 7 stops side by side with their volumes, in the browser; "Save strip as
     PNG" renders the strip in this browser and offers it as a download. The page's screenshot goes to
-    ``$COREPP_SCREENSHOT_DIR`` when set (the README's ``assets/latent_strip.png`` is made by
-    ``python -m corepp_viewer.screenshot --tab Latent``)."""
+    ``$COREPP_SCREENSHOT_DIR`` when set (the README's ``assets/tab_latent.png`` is made by
+    ``python -m corepp_viewer.screenshot --tabs all``)."""
     from pathlib import Path
 
     import numpy as np

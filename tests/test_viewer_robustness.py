@@ -284,3 +284,19 @@ def test_a_killed_evaluation_is_said_in_words_and_the_rows_stay(viewer_data, vie
         assert st.frames_evaluated() == 2 and st.results is not None
     finally:
         app.stop()
+
+
+def test_complete_results_with_evaluation_off_say_results_ready(viewer_data, viewer_assets, tmp_path):  # noqa: F811
+    """Every row on disk and --no-evaluate: the status says the results are ready (it said "opening ..." for
+    ever)."""
+    probe = dataset_state(viewer_data, tmp_path)
+    res = tmp_path / "res"
+    res.mkdir()
+    (res / "rows.jsonl").write_text("".join(json.dumps(r) + "\n" for r in fake_rows(probe)))
+    app = _app(viewer_data, res, evaluate=False)
+    try:
+        st = app.state
+        assert wait_for(lambda: st.progress.done, 30), st.progress
+        assert st.progress.text.startswith("results ready") and st.progress.percent == 100
+    finally:
+        app.stop()
