@@ -29,6 +29,7 @@ from corepp_viewer.workers import LatestWorker, LruCache
 
 N_STOPS = 7  # the paper's latent-interpolation figure
 T_UNITS = 600  # cache key unit: 1/600 holds both 0.01 and 1/6 exactly
+SLIDER_START_T = 0.5  # where the Latent tab's slider starts
 
 
 @dataclass(frozen=True)
@@ -108,15 +109,22 @@ class Interpolation:
     def prefill(self, a: str, b: str, *, line: bool = True) -> None:
         """Mesh the line between ``a`` and ``b`` in the background: the stops first, then (``line``) every 0.01
         (a newer pair interrupts an older one). ``line=False`` (the app, as soon as the dataset is open) loads
-        the models and meshes the endpoints and stops only."""
+        the models, decimates the endpoints' ground truths for display and meshes the stops and the slider's
+        starting shape only."""
         self._prefill_pair = (a, b)
         self._prefill.submit((a, b, line))
 
     def _prefill_line(self, request: tuple[str, str, bool]) -> None:
         a, b, line = request
         pair = (a, b)
-        jobs = [(t, True) for t in stop_positions()] + ([(s / 100, False) for s in range(101)] if line else [])
-        for t, detail in jobs:
+        jobs = [(t, True) for t in stop_positions()] + [(SLIDER_START_T, False)]
+        if not line:  # the first visit also draws the endpoints' ground truths (decimating a scan takes seconds)
+            for tid in pair:
+                try:
+                    self.frames.gt_display_mesh(self.tuber(tid))
+                except CoreppError:
+                    pass  # no ground truth shown (a predict output): the tab draws none either
+        for t, detail in jobs + ([(s / 100, False) for s in range(101)] if line else []):
             if self._prefill_pair != pair:
                 return
             try:

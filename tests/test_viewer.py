@@ -355,7 +355,7 @@ def test_the_latent_stops_are_prefetched_before_any_page_asks(viewer_data, viewe
     from viewer_helpers import wait_for
 
     from corepp_viewer.app import ViewerApp, ViewerConfig
-    from corepp_viewer.interpolation import T_UNITS, stop_positions
+    from corepp_viewer.interpolation import SLIDER_START_T, T_UNITS, stop_positions
     from corepp_viewer.tabs.latent import default_endpoints
 
     application = ViewerApp(ViewerConfig(data=viewer_data, results=tmp_path, port=0, evaluate=False)).start()
@@ -364,9 +364,12 @@ def test_the_latent_stops_are_prefetched_before_any_page_asks(viewer_data, viewe
         st = application.state
         a, b = default_endpoints(st)
         keys = [(a, b, round(t * T_UNITS), True) for t in stop_positions()]
+        keys.append((a, b, round(SLIDER_START_T * T_UNITS), False))  # the slider's first shape
         assert wait_for(lambda: all(st.interpolation.meshes.peek(k) is not None for k in keys), 180)
         assert not application.sessions  # no page was open
-        assert len(st.interpolation.meshes) == len(keys)  # the stops only: the line is meshed on the tab's visit
+        assert len(st.interpolation.meshes) == len(keys)  # not the line: it is meshed on the tab's visit
+        # the endpoints' ground truths, decimated for display, are ready too
+        assert all(st.frames.display_meshes.peek(t) is not None for t in (a, b))
     finally:
         application.stop()
 

@@ -21,7 +21,7 @@ import numpy as np
 
 from corepp.errors import CoreppError
 from corepp_viewer import scene as sc
-from corepp_viewer.interpolation import N_STOPS, LatentShape
+from corepp_viewer.interpolation import N_STOPS, SLIDER_START_T, LatentShape
 from corepp_viewer.nodes import SceneNodes
 from corepp_viewer.tabs.comparison import SOLID_COLORS
 from corepp_viewer.workers import LatestWorker
@@ -52,7 +52,7 @@ class LatentTab:
         small, large = default_endpoints(state)
         self.end_a = gui.add_dropdown("From tuber", ids, initial_value=small)
         self.end_b = gui.add_dropdown("To tuber", ids, initial_value=large)
-        self.t_slider = gui.add_slider("t", min=0.0, max=1.0, step=0.01, initial_value=0.5)
+        self.t_slider = gui.add_slider("t", min=0.0, max=1.0, step=0.01, initial_value=SLIDER_START_T)
         self.play_button = gui.add_button("Play")
         self.show_strip = gui.add_checkbox(f"Show the {N_STOPS} stops", initial_value=True)
         self.show_ends = gui.add_checkbox("Show endpoint ground truths", initial_value=True, visible=gt)
