@@ -167,7 +167,7 @@ def test_eight_clients_drag_the_latent_slider(viewer_data, viewer_assets, tmp_pa
         st = app.state
         a, b = sessions[0].latent.end_a.value, sessions[0].latent.end_b.value
         for i, (s, c) in enumerate(zip(sessions, clients)):
-            shape = st.interpolation.shape_at(a, b, finals[i])
+            shape = st.interpolation.shape_at(a, b, finals[i], detail=True)  # at rest: the finer mesh
             mesh, volume = shape.mesh, shape.volume_ml
             expected_label = f"t = {finals[i]:.2f}: {volume:.1f} ml" if volume is not None else f"t = {finals[i]:.2f}:"
             assert s.labels["/latent/label"].startswith(expected_label)
