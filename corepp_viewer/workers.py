@@ -81,6 +81,16 @@ class LatestWorker:
             self._pending = [value]
             self._cond.notify_all()
 
+    def submit_if_idle(self, value: Any) -> bool:
+        """Submit ``value`` only when nothing is pending (atomically): a follow-up job that must never replace a
+        newer request. Returns whether it was submitted."""
+        with self._cond:
+            if self._pending or self._closed:
+                return False
+            self._pending = [value]
+            self._cond.notify_all()
+            return True
+
     def has_pending(self) -> bool:
         """Whether a newer value waits (a long job may give up for it)."""
         with self._cond:

@@ -649,3 +649,28 @@ def test_demo_dataset_is_generated_once(tmp_path, monkeypatch):
     assert len(tubers) == 1 and len(tubers[0].frames) == 2
     stamp = (root / ".complete").stat().st_mtime
     assert ensure_demo_dataset(config) == root and (root / ".complete").stat().st_mtime == stamp
+
+
+def test_a_follow_up_job_never_replaces_a_newer_request():
+    """The latent slider's "draw it finer at rest" job is submitted only when nothing newer waits: replacing a
+    newer slider value lost it (a load test ended on an older t)."""
+    import threading
+
+    from corepp_viewer.workers import LatestWorker
+
+    seen, gate = [], threading.Event()
+
+    def fn(v):
+        gate.wait(5)
+        seen.append(v)
+
+    w = LatestWorker(fn)
+    w.submit("first")
+    time.sleep(0.1)  # the worker is busy with "first"
+    w.submit("newer")
+    assert not w.submit_if_idle("follow-up")  # "newer" waits: the follow-up is dropped
+    gate.set()
+    assert w.wait_idle(5)
+    assert seen == ["first", "newer"]
+    assert w.submit_if_idle("follow-up") and w.wait_idle(5) and seen[-1] == "follow-up"
+    w.close()

@@ -128,8 +128,8 @@ class LatentTab:
         latency = (time.perf_counter() - t_submit) * 1000
         self.latencies_ms.append(latency)
         self.readout.content = f"**{text}** · {latency:.0f} ms from the request to the mesh"
-        if shape.mesh is not None:
-            self.worker.submit((t, t_submit, True))  # replaced by the next value while the slider moves
+        if shape.mesh is not None:  # the finer mesh once the slider rests; never in place of a newer value
+            self.worker.submit_if_idle((t, t_submit, True))
 
     def _slider_row(self) -> np.ndarray:
         return 1.4 * self.spacing_m * self.nodes.up
