@@ -347,6 +347,28 @@ def test_band_chart_marks_the_best_band():
     assert [t.name for t in fig.data][:2] == ["CoRe++", "CoRe"]
     assert fig.layout.annotations[0].x == "100-150"
     assert [t for t in fig.data if t.name == "frames"][0].text == ("3/3", "4/4", "0")
+    counts = [a for a in fig.layout.annotations if a.text in ("3/3", "4/4", "0")]
+    assert len(counts) == 3 and all(a.textangle == -90 for a in counts)  # upright they ran together
+    assert fig.layout.title.y < 0.97 and fig.layout.title.yanchor == "top"  # not cut by the panel's edge
+
+
+def test_vertex_coloured_meshes_are_not_metallic():
+    """glTF's default material is fully metallic: without an environment map such a mesh rendered black."""
+    import io
+    import json
+
+    import trimesh
+
+    from corepp_viewer.nodes import vertex_colored_mesh
+
+    m = trimesh.creation.icosphere(subdivisions=1)
+    glb = io.BytesIO()
+    vertex_colored_mesh(m.vertices, m.faces, np.zeros((len(m.vertices), 3), np.uint8)).export(glb, file_type="glb")
+    data = glb.getvalue()
+    doc = json.loads(data[20:20 + int.from_bytes(data[12:16], "little")])
+    prim = doc["meshes"][0]["primitives"][0]
+    assert {"COLOR_0", "NORMAL"} <= set(prim["attributes"])
+    assert doc["materials"][prim["material"]]["pbrMetallicRoughness"]["metallicFactor"] == 0.0
 
 
 def test_the_latent_stops_are_prefetched_before_any_page_asks(viewer_data, viewer_assets, tmp_path):  # noqa: F811

@@ -233,6 +233,17 @@ def test_comparison_tab_draws_side_by_side_or_overlaid(client, state, monkeypatc
         assert not tab.legend.visible and not tab.legend_text.visible and tab.solid_note.visible, handle.label
         handle.value = back
         assert tab.legend.visible
+    # the camera frames the row: every slot inside the picture, left of the control panel, the row wide
+    view = tab.home_view(1400 / 860, 1.0)
+    world = sc.rotation_matrix(sc.quat_to_z(nodes.up))
+    us = []
+    for k in tab.slot_order():  # each slot's label (the failed CoRe++ has no mesh, but its label)
+        z, u, _ = _project(view.wxyz, view.position, view.fov_rad, 1400, 860,
+                           world @ np.asarray(nodes.nodes[f"/cmp_test/{k}_label"].position))
+        assert z > 0
+        us.append(u)
+    assert len(us) == 4 and us == sorted(us)
+    assert 0.08 * 1400 < min(us) and max(us) < 0.68 * 1400 and max(us) - min(us) > 0.35 * 1400, us
     changes.clear()
     # the ground truth is drawn decimated to the display budget (its metrics use the full mesh)
     full = state.frames.gt_mesh(state.tuber(frame.tuber_id))
