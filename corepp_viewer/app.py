@@ -32,6 +32,7 @@ from corepp_viewer.results import is_predict_output, predict_data_roots
 from corepp_viewer.serve import check_bind, port_problem, start_viser
 from corepp_viewer.session import COMPARE_VIEW, ClientSession
 from corepp_viewer.state import SharedState
+from corepp_viewer.tabs.latent import default_endpoints
 
 
 class ViewerApp:
@@ -50,6 +51,7 @@ class ViewerApp:
         self.loader: threading.Thread | None = None
         self.data_ready_at: float | None = None
         self.port_note: str | None = None
+        self.loaded = threading.Event()  # the loader is through: dataset open (or failed) and the status says so
 
     @property
     def url(self) -> str:
@@ -112,6 +114,12 @@ class ViewerApp:
             session.close()
 
     def _load(self, data: Path | None) -> None:
+        try:
+            self._open(data)
+        finally:
+            self.loaded.set()
+
+    def _open(self, data: Path | None) -> None:
         st = self.state
         assert st is not None  # start() makes it before this thread
         try:
@@ -139,16 +147,22 @@ class ViewerApp:
             st.set_progress(100 * n / max(1, len(st.frames_by_name)),
                             f"Evaluation off. {st.have_text()}" + (f" (rows from {st.results_dir})" if n else ""),
                             done=True)
+        else:  # complete rows on disk and nothing to evaluate: say so (the status said "opening ..." for ever)
+            st.set_progress(100, f"results ready: {len(st.frames_by_name)} frames ({st.results_dir})", done=True)
         if st.results is not None:
             st.bus.emit("table")
+        # Load the models and mesh the Latent tab's default stops in the background now, so that its first
+        # visit (and the first frame's completions) does not wait for them.
+        st.interpolation.prefill(*default_endpoints(st), line=False)
 
     def wait_ready(self, timeout_s: float = 120.0) -> bool:
-        """Block until the dataset is open (True) or the timeout / a load error (False)."""
+        """Block until the dataset is open and the status says what comes next (True), or the timeout / a load
+        error (False)."""
         st = self.state
         assert st is not None, "start() the viewer first"
         deadline = time.monotonic() + timeout_s
         while time.monotonic() < deadline:
-            if st.ready:
+            if st.ready and self.loaded.is_set():
                 return True
             if st.error:
                 return False
@@ -184,6 +198,13 @@ def _check_paths(config: ViewerConfig) -> str | None:
     return None
 
 
+def startup_text(data: Path | None, results: Path, predict: bool) -> str:
+    """What the console says it serves: the dataset actually opened (a predict output's own data, not "the
+    built-in demo") and the results folder, named as a prediction or an evaluation."""
+    what = f"data: {data}" if data is not None else "data: built-in demo"
+    return f"{what}; {'corepp predict output' if predict else 'results'}: {results}"
+
+
 def main(argv: list[str] | None = None) -> int:
     """Entry point of the ``corepp-viewer`` console script.
 
@@ -213,8 +234,8 @@ def main(argv: list[str] | None = None) -> int:
         if app.port_note:
             print(f"corepp-viewer: note: {app.port_note}", file=sys.stderr, flush=True)
         assert app.state is not None  # start() made it
-        print(f"corepp viewer at {app.url}  (data: {config.data or 'built-in demo'}; results: "
-              f"{app.state.results_dir})", flush=True)
+        served = startup_text(app.data_root(), app.state.results_dir, app.state.predict)
+        print(f"corepp viewer at {app.url}  ({served})", flush=True)
         while True:
             time.sleep(3600)
     except KeyboardInterrupt:

@@ -20,7 +20,6 @@ from corepp.records import Frame
 from corepp_viewer import scene as sc
 from corepp_viewer.frames import FrameResult
 from corepp_viewer.nodes import SceneNodes, light_scene
-from corepp_viewer.results import TABLE_METHODS
 from corepp_viewer.state import SharedState
 from corepp_viewer.tabs import LATENT_TABS, TAB_NAMES, TabBar
 from corepp_viewer.tabs.comparison import ComparisonTab
@@ -49,6 +48,7 @@ class ClientSession:
         self._lock = threading.Lock()
         self.built = False
         self.front = TAB_NAMES[0]
+        self._framed: tuple[str, str] = ("", "")  # (tuber, layout) the comparison camera was last framed on
         client.gui.configure_theme(control_width="large")
         light_scene(client)
         self.progress = client.gui.add_progress_bar(state.progress.percent, animated=not state.progress.done)
@@ -110,7 +110,8 @@ class ClientSession:
         if latent and self.latent.latent_t is None:
             self.latent.request()
         if latent != latent_before:
-            self._move_camera(self.latent.home_view(*self._lens()) if latent else COMPARE_VIEW)
+            self._move_camera(self.latent.home_view(*self._lens()) if latent else
+                              self.comparison.home_view(*self._lens()))
 
     def _on_strip(self) -> None:
         if self.front in LATENT_TABS:  # a new strip: frame it
@@ -176,11 +177,16 @@ class ClientSession:
         if frame is None:
             return
         if kind == "frame":
+            self.tubers.show_computing(frame)
             self.frame.show(frame)
         tuber = st.tuber(frame.tuber_id)
         results: dict[str, FrameResult] = {}
         self.comparison.draw(frame, results)  # ground truth and partial cloud at once, completions as they come
-        for m in TABLE_METHODS:
+        framing = (frame.tuber_id, str(self.comparison.layout.value))
+        if self.front not in LATENT_TABS and framing != self._framed:  # another tuber's size, or layout: refit
+            self._framed = framing
+            self._move_camera(self.comparison.home_view(*self._lens()))
+        for m in st.shown_methods():
             if self.frame_name != name:  # a newer frame was asked for: drop this one
                 return
             results[m] = st.frames.result(frame, tuber, m)

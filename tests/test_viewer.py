@@ -253,7 +253,30 @@ def test_distance_colours_run_from_blue_to_red():
     assert c.dtype == np.uint8 and c.shape == (3, 3)
     assert c[0, 2] > c[0, 0] and c[1, 0] > c[1, 2]  # near = blue, far = red
     assert (c[1] == c[2]).all()  # clipped at the legend's maximum
-    assert sc.colorbar_image().shape == (18, 256, 3)
+    # 0 mm is a clear blue, not turbo's near-black violet (black reads as a shadow, or as "0 mm")
+    assert c[0, 2] >= 150 and c[0].max() - c[0].min() >= 80
+    small = sc.distance_colors(np.linspace(0.0, 3.5, 8))  # the undersides' 1.6-3.2 mm: blue to cyan, bright
+    assert (small.max(axis=1) >= 150).all()
+    bar = sc.colorbar_image()
+    assert bar.shape == (40, 320, 3)
+    # the legend's first colour is the colour of 0 mm and its last that of the maximum; ticks under the bar
+    assert np.abs(bar[5, 14].astype(int) - c[0]).max() <= 3 and np.abs(bar[5, 320 - 15].astype(int) - c[1]).max() <= 3
+    assert (bar[19:22] < 60).all(axis=2).sum() >= len(sc.DISTANCE_TICKS_MM)
+
+
+def test_distance_colours_measure_to_the_ground_truth_surface_not_its_samples():
+    """A completion 2 mm outside a sphere is 2 mm from it everywhere: measured to the surface, not to the nearest of
+    a sampled cloud, whose spacing drew rings of false distance."""
+    import trimesh
+
+    from corepp_viewer import scene as sc
+
+    truth = trimesh.creation.icosphere(subdivisions=5, radius=0.03)
+    shell = trimesh.creation.icosphere(subdivisions=4, radius=0.032)
+    d = sc.vertex_distances_to_surface_mm(shell.vertices, truth)
+    assert abs(float(d.mean()) - 2.0) < 0.05 and float(d.std()) < 0.05
+    sampled = sc.vertex_distances_mm(shell.vertices, trimesh.sample.sample_surface(truth, 2000, seed=0)[0])
+    assert float(sampled.std()) > 4 * float(d.std())  # what the colours showed before
 
 
 def test_display_mesh_keeps_small_meshes_and_decimates_big_ones_to_the_budget():
@@ -324,6 +347,70 @@ def test_band_chart_marks_the_best_band():
     assert [t.name for t in fig.data][:2] == ["CoRe++", "CoRe"]
     assert fig.layout.annotations[0].x == "100-150"
     assert [t for t in fig.data if t.name == "frames"][0].text == ("3/3", "4/4", "0")
+    counts = [a for a in fig.layout.annotations if a.text in ("3/3", "4/4", "0")]
+    assert len(counts) == 3 and all(a.textangle == -90 for a in counts)  # upright they ran together
+    assert fig.layout.title.y < 0.97 and fig.layout.title.yanchor == "top"  # not cut by the panel's edge
+
+
+def test_vertex_coloured_meshes_are_not_metallic():
+    """glTF's default material is fully metallic: without an environment map such a mesh rendered black."""
+    import io
+    import json
+
+    import trimesh
+
+    from corepp_viewer.nodes import vertex_colored_mesh
+
+    m = trimesh.creation.icosphere(subdivisions=1)
+    glb = io.BytesIO()
+    vertex_colored_mesh(m.vertices, m.faces, np.zeros((len(m.vertices), 3), np.uint8)).export(glb, file_type="glb")
+    data = glb.getvalue()
+    doc = json.loads(data[20:20 + int.from_bytes(data[12:16], "little")])
+    prim = doc["meshes"][0]["primitives"][0]
+    assert {"COLOR_0", "NORMAL"} <= set(prim["attributes"])
+    assert doc["materials"][prim["material"]]["pbrMetallicRoughness"]["metallicFactor"] == 0.0
+
+
+def test_the_latent_stops_are_prefetched_before_any_page_asks(viewer_data, viewer_assets, tmp_path):  # noqa: F811
+    """Once the dataset is open the app loads the models and meshes the Latent tab's default stops in the
+    background, so the tab's first visit does not wait for them (it took 2-7 s on a fresh server)."""
+    from viewer_helpers import wait_for
+
+    from corepp_viewer.app import ViewerApp, ViewerConfig
+    from corepp_viewer.interpolation import SLIDER_START_T, T_UNITS, stop_positions
+    from corepp_viewer.tabs.latent import default_endpoints
+
+    application = ViewerApp(ViewerConfig(data=viewer_data, results=tmp_path, port=0, evaluate=False)).start()
+    try:
+        assert application.wait_ready(60)
+        st = application.state
+        a, b = default_endpoints(st)
+        keys = [(a, b, round(t * T_UNITS), True) for t in stop_positions()]
+        keys.append((a, b, round(SLIDER_START_T * T_UNITS), False))  # the slider's first shape
+        assert wait_for(lambda: all(st.interpolation.meshes.peek(k) is not None for k in keys), 180)
+        assert not application.sessions  # no page was open
+        assert len(st.interpolation.meshes) == len(keys)  # not the line: it is meshed on the tab's visit
+        # the endpoints' ground truths, decimated for display, are ready too
+        assert all(st.frames.display_meshes.peek(t) is not None for t in (a, b))
+    finally:
+        application.stop()
+
+
+def test_the_console_names_the_data_a_prediction_was_made_from(tmp_path):
+    from corepp_viewer.app import startup_text
+
+    text = startup_text(tmp_path / "season", tmp_path / "volumes", True)
+    assert "built-in demo" not in text and f"data: {tmp_path / 'season'}" in text
+    assert f"corepp predict output: {tmp_path / 'volumes'}" in text
+    assert startup_text(None, tmp_path, False).startswith("data: built-in demo; results:")
+
+
+def test_a_resumed_evaluation_says_how_far_it_already_is():
+    from corepp_viewer.evaluation import resume_text
+
+    text = resume_text(72, 144)
+    assert "72 of 144 frames already done, 72 to go" in text and "evaluating 144 frames" not in text
+    assert resume_text(0, 144).startswith("evaluating 144 frames")
 
 
 # ---------------------------------------------------------------------------------------------- the app
@@ -388,7 +475,7 @@ def test_layer_toggles_and_layout(session):
 
 def test_frame_slider_and_worst_frame(session, app):
     tuber = app.state.tuber(session.tuber_id)
-    session.tubers.frame_slider.value = len(tuber.frames) - 1
+    session.tubers.frame_slider.value = len(tuber.frames)  # counts 1..n
     assert session.wait_idle(120)
     assert session.frame_name == tuber.frames[-1].name == session.frame.frame_name
     assert f"frame **{tuber.frames[-1].frame_key}**" in session.tubers.frame_info.content
@@ -584,3 +671,28 @@ def test_demo_dataset_is_generated_once(tmp_path, monkeypatch):
     assert len(tubers) == 1 and len(tubers[0].frames) == 2
     stamp = (root / ".complete").stat().st_mtime
     assert ensure_demo_dataset(config) == root and (root / ".complete").stat().st_mtime == stamp
+
+
+def test_a_follow_up_job_never_replaces_a_newer_request():
+    """The latent slider's "draw it finer at rest" job is submitted only when nothing newer waits: replacing a
+    newer slider value lost it (a load test ended on an older t)."""
+    import threading
+
+    from corepp_viewer.workers import LatestWorker
+
+    seen, gate = [], threading.Event()
+
+    def fn(v):
+        gate.wait(5)
+        seen.append(v)
+
+    w = LatestWorker(fn)
+    w.submit("first")
+    time.sleep(0.1)  # the worker is busy with "first"
+    w.submit("newer")
+    assert not w.submit_if_idle("follow-up")  # "newer" waits: the follow-up is dropped
+    gate.set()
+    assert w.wait_idle(5)
+    assert seen == ["first", "newer"]
+    assert w.submit_if_idle("follow-up") and w.wait_idle(5) and seen[-1] == "follow-up"
+    w.close()

@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import time
 
 import numpy as np
 import pytest
@@ -99,15 +100,27 @@ def test_tubers_tab_lists_worst_first_and_selects_the_worst_frame(client, state)
     worst = tab.tuber_order()[0]
     frames = corepp[corepp["tuber_id"] == worst]
     assert picked[-1].name == frames.loc[frames["abs_error_ml"].idxmax(), "frame"] == tab.frame_name
-    tab.frame_slider.value = 0
-    assert picked[-1].name == state.tuber(worst).frames[0].name
+    tab.frame_slider.value = 1  # the slider counts 1..n, as the text under it does
+    assert picked[-1].name == state.tuber(worst).frames[0].name and "(1 of " in tab.frame_info.content
+    n = len(state.tuber(worst).frames)
+    assert (tab.frame_slider.min, tab.frame_slider.max) == (1, n)
+    tab.frame_slider.value = n
+    assert picked[-1].name == state.tuber(worst).frames[-1].name and f"({n} of {n}," in tab.frame_info.content
     tab.select_worst_frame()
     assert picked[-1].name == frames.loc[frames["abs_error_ml"].idxmax(), "frame"]
+    assert tab.frame_info.content.count("of") and f"({int(tab.frame_slider.value)} of {n}," in tab.frame_info.content
+    # a tuber without a CoRe++ error (every CoRe++ row failed): Worst frame says so, and shows a frame
+    before = len(client.notifications)
+    tab.select_tuber(state.tubers[0].tuber_id)
+    tab.select_worst_frame()
+    assert len(client.notifications) == before + 1 and client.notifications[-1][0] == "No worst frame yet"
+    assert picked[-1].tuber_id == state.tubers[0].tuber_id
     tab.size.value = state.tuber_summary()["size_class"].iloc[0]
     assert all(state.tuber_summary().set_index("tuber_id").loc[t, "size_class"] == tab.size.value
                for t in tab.tuber_order())
     tab.download_csv()
     assert client.downloads[-1][0] == "corepp_results.csv"
+    assert client.download_options[-1].get("save_immediately") is True  # a download, not a toast with a link
 
 
 def test_tubers_tab_of_a_prediction_sorts_by_predicted_volume_and_hides_ground_truth(client, predict_state):
@@ -125,6 +138,59 @@ def test_tubers_tab_of_a_prediction_sorts_by_predicted_volume_and_hides_ground_t
     text = tab.metrics.content
     assert "| volume ml |" in text and "results table" in text
     assert not any(k in text for k in ("true ml", "error ml", "Chamfer", "F-score", "true volume"))
+    # the per-tuber figure of the list is named as such beside the frame's own
+    per_tuber = predict_state.tuber_summary().set_index("tuber_id").loc[frame.tuber_id, "predicted_volume_ml"]
+    assert f"{per_tuber:.1f} ml predicted** (per tuber" in text and "computed now" not in text
+
+
+def test_prediction_shows_only_its_own_methods(client, predict_state, tmp_path):
+    """A prediction of CoRe++ alone: the readout and the comparison show CoRe++ only, nothing "computed now"."""
+    import pandas as pd
+
+    path = predict_state.results_dir / rs.PREDICT_FRAMES
+    rows = pd.read_parquet(path)
+    rows[rows["method"] == "corepp"].to_parquet(path)
+    predict_state.set_results(predict_state.read_predict_rows())
+    assert predict_state.shown_methods() == ("corepp",)
+    tab = TubersTab(client, predict_state, on_frame=lambda f: None)
+    tab.refresh()
+    frame = predict_state.tuber(tab.tuber_id).frames[0]
+    tab.show_readout(frame, {"corepp": FrameResult("corepp", "ok", "", 101.0)}, "pose")
+    assert "CoRe++" in tab.metrics.content and "| CoRe |" not in tab.metrics.content
+    assert "Linear" not in tab.metrics.content and "computed now" not in tab.metrics.content
+    nodes = SceneNodes(client, "/cmp_pred", up=predict_state.up_vector(), visible=True)
+    cmp = ComparisonTab(client, predict_state, nodes, on_change=lambda: None)
+    cmp.draw(frame, {"corepp": FrameResult("corepp", "ok", "", 101.0, mesh=_sphere(0.03))})
+    assert nodes.labels["/cmp_pred/core_label"] == "CoRe: not in this prediction"
+
+
+def test_readout_says_computing_for_a_frame_without_rows(client, viewer_data, tmp_path):  # noqa: F811
+    st = _state(viewer_data, tmp_path / "res", rows=False)
+    tab = TubersTab(client, st, on_frame=lambda f: None)
+    frame = st.tubers[0].frames[0]
+    assert tab.show_computing(frame) and "computing CoRe++, CoRe, Linear regression" in tab.metrics.content
+    st.set_results(rs.ResultsTable.from_rows(_rows(st.tubers), st.frame_index))
+    assert not tab.show_computing(frame)  # the table has its rows: nothing to wait for
+
+
+def test_readout_lists_every_stage_and_dashes_the_missing_ones(client, state):
+    """Stages add up to the total (loading is listed), and a stage a method lacks reads "–", not "0.0"."""
+    from corepp_viewer import charts
+
+    rows = {"corepp": {"status": "ok", "volume_ml": 100.0, "load_ms": 700.0, "preprocess_ms": 20.0,
+                       "encoder_ms": 30.0, "decoder_ms": 40.0, "meshing_ms": 35.0, "volume_ms": 5.0, "total_ms": 830.0},
+            "linear": {"status": "ok", "volume_ml": 90.0, "load_ms": 700.0, "preprocess_ms": 20.0, "encoder_ms": 0.0,
+                       "decoder_ms": 0.0, "meshing_ms": 0.0, "volume_ms": 1.0, "total_ms": 721.0}}
+    text = charts.metrics_markdown(rows, 95.0)
+    cells = {line.split("|")[1].strip(): [c.strip() for c in line.split("|")[2:-1]] for line in text.splitlines()
+             if line.startswith("| ") and not line.startswith("| |")}
+    assert cells["load ms"] == ["700.0", "700.0"]
+    assert cells["encoder ms"] == ["30.0", "–"]
+    assert cells["decoder ms"] == ["40.0", "–"] and cells["meshing ms"] == ["35.0", "–"]
+    stages = [k for k in cells if k.endswith(" ms") and k != "total ms"]
+    for j, m in enumerate(rows):
+        listed = sum(float(cells[k][j]) for k in stages if cells[k][j] != "–")
+        assert abs(listed - float(cells["total ms"][j])) < 0.5, m
 
 
 # ---------------------------------------------------------------------------------------------- Frame
@@ -133,6 +199,8 @@ def test_frame_tab_shows_the_images_and_says_why_not(client, state, tmp_path):
     frame = state.tubers[0].frames[0]
     tab.show(frame)
     assert tab.img_rgb.image.shape[1] <= 480 and tab.img_net_rgb.image.shape == (304, 304, 3)
+    lo, hi = tab.depth_range_mm  # the depth image has a colour scale, spanning this frame's depths
+    assert 0 < lo < hi and tab.depth_scale.image.shape[1] == 320
     assert tab.frame_name == frame.name and "failed" not in tab.notes.content
     broken = dataclasses.replace(frame, frame_key="999", rgb_path=tmp_path / "missing_rgb_999.png")
     tab.show(broken)
@@ -152,8 +220,31 @@ def test_comparison_tab_draws_side_by_side_or_overlaid(client, state, monkeypatc
     assert {"/cmp_test/gt", "/cmp_test/core", "/cmp_test/partial", "/cmp_test/corepp_label"} <= nodes.visible_names()
     assert nodes.labels["/cmp_test/core_label"] == "CoRe 80.0 ml"
     assert nodes.labels["/cmp_test/corepp_label"].startswith("CoRe++ failed: no grid point")
-    x = {k: float(np.asarray(nodes.nodes[f"/cmp_test/{k}"].position) @ nodes.side) for k in ("gt", "core")}
-    assert x["gt"] < x["core"] == 0.0
+    # side by side, every layer has its own slot (the partial cloud hides no completion), the row centred
+    x = {k: float(np.asarray(nodes.nodes[f"/cmp_test/{k}"].position) @ nodes.side) for k in ("partial", "gt", "core")}
+    assert x["partial"] < x["gt"] < x["core"] and tab.slot_order() == ("partial", "gt", "core", "corepp")
+    assert abs(x["partial"] + x["core"] + tab.step_m(tab.extent_m)) < 1e-9
+    assert nodes.labels["/cmp_test/partial_label"].startswith("partial cloud")
+    # the legend is shown only while the completions are coloured by distance
+    assert tab.legend.visible and tab.legend_text.visible and not tab.solid_note.visible
+    for handle, value, back in ((tab.wireframe, True, False), (tab.opacity, 0.5, 1.0), (tab.color_mode, "solid",
+                                                                                       "distance to GT")):
+        handle.value = value
+        assert not tab.legend.visible and not tab.legend_text.visible and tab.solid_note.visible, handle.label
+        handle.value = back
+        assert tab.legend.visible
+    # the camera frames the row: every slot inside the picture, left of the control panel, the row wide
+    view = tab.home_view(1400 / 860, 1.0)
+    world = sc.rotation_matrix(sc.quat_to_z(nodes.up))
+    us = []
+    for k in tab.slot_order():  # each slot's label (the failed CoRe++ has no mesh, but its label)
+        z, u, _ = _project(view.wxyz, view.position, view.fov_rad, 1400, 860,
+                           world @ np.asarray(nodes.nodes[f"/cmp_test/{k}_label"].position))
+        assert z > 0
+        us.append(u)
+    assert len(us) == 4 and us == sorted(us)
+    assert 0.08 * 1400 < min(us) and max(us) < 0.68 * 1400 and max(us) - min(us) > 0.35 * 1400, us
+    changes.clear()
     # the ground truth is drawn decimated to the display budget (its metrics use the full mesh)
     full = state.frames.gt_mesh(state.tuber(frame.tuber_id))
     assert len(nodes.nodes["/cmp_test/gt"].faces) <= 500 < len(full.faces)
@@ -181,13 +272,16 @@ class FakeInterpolation:
 
     def __init__(self):
         self.prefilled = []
+        self.asked: list[tuple[float, bool]] = []
 
-    def shape_at(self, a, b, t):
-        mesh = _sphere(0.02 + 0.01 * t)
-        return LatentShape(t, mesh, float(mesh.volume * 1e6))
+    def shape_at(self, a, b, t, *, detail=False):
+        """Light shapes are icospheres of level 1, detailed ones of level 2 (the same volume)."""
+        self.asked.append((t, detail))
+        mesh = trimesh.creation.icosphere(subdivisions=2 if detail else 1, radius=0.02 + 0.01 * t)
+        return LatentShape(t, mesh, float(4 / 3 * math.pi * (0.02 + 0.01 * t) ** 3 * 1e6))
 
     def stops(self, a, b, n=7):
-        return [self.shape_at(a, b, t) for t in stop_positions(n)]
+        return [self.shape_at(a, b, t, detail=True) for t in stop_positions(n)]
 
     def prefill(self, a, b):
         self.prefilled.append((a, b))
@@ -223,6 +317,16 @@ def test_latent_tab_strip_slider_play_and_png(client, state, monkeypatch):
     assert np.allclose(np.diff(xs), tab.spacing_m) and abs(sum(xs)) < 1e-9  # evenly spaced, centred
     assert nodes.labels["/lat_test/label"] == f"t = 0.25: {FakeInterpolation().shape_at('', '', 0.25).volume_ml:.1f} ml"
     assert all(f"{v:.1f}" in tab.strip_md.content for v in volumes)
+    # the stops are said to be CoRe++ predictions, beside the endpoints' ground truths (which may differ)
+    assert "CoRe++ predictions" in tab.strip_md.content
+    rows = [[c.strip() for c in line.split("|")[1:-1]] for line in tab.strip_md.content.splitlines()
+            if line.startswith("| ")]
+    assert rows[0] == ["t", "CoRe++ ml", "ground truth ml"] and len(rows) == 8  # one row per stop
+    assert [r[1] for r in rows[1:]] == [f"{v:.1f}" for v in volumes]
+    truths = [r[2] for r in rows[1:]]
+    assert truths[0] == f"{by_vol[0].volume_ml:.1f}" and truths[-1] == f"{by_vol[-1].volume_ml:.1f}"
+    assert not any(truths[1:-1])
+    assert nodes.labels["/lat_test/gt_b_label"] == f"{by_vol[-1].tuber_id} ground truth: {by_vol[-1].volume_ml:.1f} ml"
     # play: the slider sweeps 0 -> 1
     seen = []
     tab.t_slider.on_update(lambda _: seen.append(tab.t_slider.value))
@@ -233,6 +337,7 @@ def test_latent_tab_strip_slider_play_and_png(client, state, monkeypatch):
     tab.save_strip_png()
     name, data = client.downloads[-1]
     assert name == f"latent_strip_{tab.end_a.value}_to_{tab.end_b.value}.png" and data[:4] == b"\x89PNG"
+    assert client.download_options[-1].get("save_immediately") is True
     render = client.renders[-1]
     world = sc.rotation_matrix(sc.quat_to_z(nodes.up))
     for k in range(7):
@@ -259,3 +364,68 @@ def test_regions_tab_with_and_without_ground_truth(client, state, predict_state)
     assert "No ground truth" in pred.size_md.content and "Best" not in pred.size_md.content
     assert "Median predicted volume" in pred.band_plot.figure.layout.title.text
     assert "median predicted ml" in pred.cultivar_md.content
+    # a prediction's counts are frames predicted, not "evaluated"
+    assert "evaluated" not in pred.size_md.content + pred.cultivar_md.content
+    assert "frames predicted" in pred.band_plot.figure.layout.title.text
+
+
+def _table_counts(markdown: str) -> dict[str, tuple[int, int]]:
+    """``group -> (evaluated, all)`` from a Regions table's "frames evaluated/all" column."""
+    out = {}
+    for line in markdown.splitlines():
+        cells = [c.strip() for c in line.strip().strip("|").split("|")]
+        if len(cells) > 1 and "/" in cells[1] and cells[0] != "group":
+            done, total = cells[1].split("/")
+            out[cells[0].replace("\u2011", "-")] = (int(done), int(total))
+    return out
+
+
+def test_regions_tab_counts_agree_between_tables_and_chart_on_partial_results(client, state):
+    """On a partial table, the size-class and cultivar tables count the frames evaluated (of all the group's),
+    as the band chart does, and their RMSE comes from exactly those frames."""
+    all_rows = _rows(state.tubers)
+    evaluated = {f.name for t in state.tubers for f in t.frames[: len(t.frames) // 2]}
+    state.set_results(rs.ResultsTable.from_rows([r for r in all_rows if r["frame"] in evaluated], state.frame_index))
+    tab = RegionsTab(client, state)
+    tab.refresh()
+    fi = state.frame_index
+    chart = [t for t in tab.band_plot.figure.data if t.name == "frames"][0].text
+    assert sum(int(c.split("/")[0]) for c in chart) == len(evaluated) < len(fi)
+    for key, md in (("size_class", tab.size_md.content), ("cultivar", tab.cultivar_md.content)):
+        counts = _table_counts(md.split("**Size classes**")[-1])
+        want = {g: (int(part["frame"].isin(evaluated).sum()), len(part)) for g, part in fi.groupby(key)}
+        assert {g: c for g, c in counts.items() if g in want} == want, key
+        assert sum(d for d, _ in counts.values()) == len(evaluated)
+    assert "100\u2011150" in tab.size_md.content or "100-150" not in tab.size_md.content  # cells do not wrap
+
+
+def test_latent_slider_draws_light_shapes_while_moving_and_a_finer_one_at_rest(client, state, monkeypatch):
+    """While values keep coming the slider's shape is the light mesh; once the slider rests (REST_S without a new
+    value) the same shape is drawn finer; the strip's stops are the finer meshes from the start."""
+    from corepp_viewer.tabs import latent as latent_module
+
+    monkeypatch.setattr(latent_module, "REST_S", 1.0)  # a drag's values come far faster than this, even here
+    fake = FakeInterpolation()
+    state.interpolation = fake
+    nodes = SceneNodes(client, "/lat_rest", up=state.up_vector(), visible=True)
+    tab = LatentTab(client, state, nodes)
+    fine = len(_ico(2).vertices)
+    tab.request(0.1)
+    assert tab.worker.wait_idle(30) and not tab.worker.errors
+    assert all(len(s.mesh.vertices) == fine for s in tab.stops)
+    assert tab.latent_mesh_vertices == fine and fake.asked[-2:] == [(0.1, False), (0.1, True)]
+    fake.asked.clear()
+    for k in range(8):  # a drag: a new value well within REST_S each time
+        tab.request(0.2 + 0.05 * k)
+        time.sleep(0.05)
+    during = list(fake.asked)
+    assert tab.worker.wait_idle(30) and not tab.worker.errors
+    assert not any(detail for _, detail in during[:-1]), during  # nothing finer while it moved
+    assert fake.asked[-1] == (0.55, True) and tab.latent_mesh_vertices == fine
+    assert tab.latent_t == 0.55 and nodes.labels["/lat_rest/label"].startswith("t = 0.55:")
+    assert len(tab.latencies_ms) == 1 + sum(not d for _, d in fake.asked)  # the rest redraw is not a request
+    tab.close()
+
+
+def _ico(level: int) -> trimesh.Trimesh:
+    return trimesh.creation.icosphere(subdivisions=level)

@@ -21,14 +21,15 @@ import numpy as np
 
 from corepp.errors import CoreppError
 from corepp_viewer import scene as sc
-from corepp_viewer.interpolation import N_STOPS, LatentShape
+from corepp_viewer.interpolation import N_STOPS, SLIDER_START_T, LatentShape
 from corepp_viewer.nodes import SceneNodes
 from corepp_viewer.tabs.comparison import SOLID_COLORS
 from corepp_viewer.workers import LatestWorker
 
+REST_S = 0.3  # the slider counts as resting (its shape is redrawn finer) after this long without a new value
 PLAY_STEP = 0.02
 PLAY_INTERVAL_S = 0.08
-STRIP_PNG_PX = (1600, 480)  # width, height of the strip's PNG (at most the browser window's size)
+STRIP_PNG_PX = (1600, 480)  # width, height of the strip's PNG (the browser renders it offscreen at this size)
 SLIDER_NODES = ("mesh", "label", "gt_")  # the slider row, hidden while the strip is rendered alone
 
 
@@ -48,19 +49,18 @@ class LatentTab:
         self.client, self.state, self.nodes, self.on_strip = client, state, nodes, on_strip
         gui, gt = client.gui, state.ground_truth
         ids = [t.tuber_id for t in state.tubers]
-        small, large = _extremes(state)
+        small, large = default_endpoints(state)
         self.end_a = gui.add_dropdown("From tuber", ids, initial_value=small)
         self.end_b = gui.add_dropdown("To tuber", ids, initial_value=large)
-        self.t_slider = gui.add_slider("t", min=0.0, max=1.0, step=0.01, initial_value=0.5)
+        self.t_slider = gui.add_slider("t", min=0.0, max=1.0, step=0.01, initial_value=SLIDER_START_T)
         self.play_button = gui.add_button("Play")
         self.show_strip = gui.add_checkbox(f"Show the {N_STOPS} stops", initial_value=True)
         self.show_ends = gui.add_checkbox("Show endpoint ground truths", initial_value=True, visible=gt)
         self.save_png = gui.add_button("Save strip as PNG")
         self.readout = gui.add_markdown("")
         self.strip_md = gui.add_markdown("")
-        gui.add_markdown("Endpoints: the CoRe++ latent of each tuber's most central frame (test tubers have no "
-                         "optimised ground-truth latent). Meshes: the star mesher (about 550 decoder queries), "
-                         "bf16 decoder where this machine computes bf16 natively.")
+        gui.add_markdown("Meshes: the star mesher (about 550 decoder queries), bf16 decoder where this machine "
+                         "computes bf16 natively.")
         self.latent_t: float | None = None
         self.latent_volume_ml: float | None = None
         self.latent_reason = ""
@@ -92,15 +92,24 @@ class LatentTab:
         order; reading the slider when the work starts makes the latest value win whatever the order (the
         submit time is kept for the latency).
         """
-        self.worker.submit((None if t is None else float(t), time.perf_counter()))
+        self.worker.submit((None if t is None else float(t), time.perf_counter(), False))
 
     # ------------------------------------------------------------------ drawing
-    def _show(self, request: tuple[float | None, float]) -> None:
-        t, t_submit = request
+    def _show(self, request: tuple[float | None, float, bool]) -> None:
+        t, t_submit, detail = request
         t = float(self.t_slider.value) if t is None else t
+        if detail:  # the slider rests: once no newer value came for REST_S, draw its shape finer
+            deadline = time.monotonic() + REST_S
+            while time.monotonic() < deadline:
+                if self.worker.has_pending():
+                    return
+                time.sleep(0.02)
+        if self._endpoints != (self.end_a.value, self.end_b.value):  # the strip is (re)made first: say so
+            self.readout.content = (f"*computing the {N_STOPS} stops between {self.end_a.value} and "
+                                    f"{self.end_b.value}…*")
         try:
             a, b = self._ensure_endpoints()
-            shape = self.state.interpolation.shape_at(a, b, t)
+            shape = self.state.interpolation.shape_at(a, b, t, detail=detail)
         except CoreppError as err:
             shape = LatentShape(t, None, None, str(err))
         row = self._slider_row()
@@ -112,11 +121,15 @@ class LatentTab:
             text = _label(t, shape)
             self.nodes.add_label("label", text, position=row + 0.6 * self.spacing_m * self.nodes.up)
         self.client.flush()
-        latency = (time.perf_counter() - t_submit) * 1000
-        self.latencies_ms.append(latency)
         self.latent_t, self.latent_volume_ml, self.latent_reason = t, shape.volume_ml, shape.reason
         self.latent_mesh_vertices = 0 if shape.mesh is None else len(shape.mesh.vertices)
+        if detail:
+            return  # the latency and the readout are those of the request itself
+        latency = (time.perf_counter() - t_submit) * 1000
+        self.latencies_ms.append(latency)
         self.readout.content = f"**{text}** · {latency:.0f} ms from the request to the mesh"
+        if shape.mesh is not None:  # the finer mesh once the slider rests; never in place of a newer value
+            self.worker.submit_if_idle((t, t_submit, True))
 
     def _slider_row(self) -> np.ndarray:
         return 1.4 * self.spacing_m * self.nodes.up
@@ -146,10 +159,22 @@ class LatentTab:
                 self.nodes.add_label(f"strip/stop_{k}_label", _label(s.t, s, short=True),
                                      position=pos + lift * self.nodes.up, visible=self.show_strip.value)
         self.stops = stops
-        cells = [f"{s.volume_ml:.1f}" if s.volume_ml is not None else "failed" for s in stops]
-        self.strip_md.content = (f"**{N_STOPS} stops** from {a} to {b}\n\n| t | " +
-                                 " | ".join(_t_text(s.t) for s in stops) + " |\n|---|" + "---|" * len(stops) +
-                                 "\n| volume ml | " + " | ".join(cells) + " |")
+        truths = [""] * len(stops)
+        if self.state.ground_truth:
+            for k, tid in ((0, a), (len(stops) - 1, b)):
+                vol = self.state.tuber(tid).volume_ml
+                truths[k] = f"{vol:.1f}" if vol else ""
+        # One row per stop (a row of seven numbers ran together in the panel).
+        header = "| t | CoRe++ ml |" + (" ground truth ml |" if any(truths) else "")
+        lines = [header, "|---|---|" + ("---|" if any(truths) else "")]
+        for s, truth in zip(stops, truths):
+            cell = f"{s.volume_ml:.1f}" if s.volume_ml is not None else "failed"
+            lines.append(f"| {_t_text(s.t)} | {cell} |" + (f" {truth} |" if any(truths) else ""))
+        self.strip_md.content = (f"**{N_STOPS} stops** from {a} to {b}: **CoRe++ predictions**. t = 0 and t = 1 "
+                                 f"decode the CoRe++ latent of each tuber's most central frame (test tubers have no "
+                                 f"optimised ground-truth latent), so their volumes are that one frame's "
+                                 f"predictions, not the ground truths (grey, beside the slider).\n\n" +
+                                 "\n".join(lines))
         self.on_strip()
 
     def _draw_endpoints(self, a: str, b: str) -> None:
@@ -163,10 +188,10 @@ class LatentTab:
             except CoreppError:
                 continue
             pos = row + sign * 2.0 * self.spacing_m * self.nodes.side
-            vol = f" {tuber.volume_ml:.1f} ml" if tuber.volume_ml else ""
+            vol = f": {tuber.volume_ml:.1f} ml" if tuber.volume_ml else ""
             self.nodes.add_mesh(f"gt_{key}", mesh, color=SOLID_COLORS["gt"], position=pos, visible=visible)
-            self.nodes.add_label(f"gt_{key}_label", f"{tid}{vol}", position=pos + 0.6 * self.spacing_m * self.nodes.up,
-                                 visible=visible)
+            self.nodes.add_label(f"gt_{key}_label", f"{tid} ground truth{vol}",
+                                 position=pos + 0.6 * self.spacing_m * self.nodes.up, visible=visible)
 
     def home_view(self, aspect: float, fov_rad: float) -> sc.CameraView:
         """A camera framing the strip and the slider row (world coordinates: the strip runs along x) in the
@@ -189,8 +214,7 @@ class LatentTab:
         if not self.stops:
             self.client.add_notification("No strip yet", "The stops are still being meshed.", color="red")
             return
-        width = min(STRIP_PNG_PX[0], int(getattr(self.client.camera, "image_width", 0) or STRIP_PNG_PX[0]))
-        height = round(width * STRIP_PNG_PX[1] / STRIP_PNG_PX[0])
+        width, height = STRIP_PNG_PX
         view = sc.row_view((N_STOPS / 2) * self.spacing_m, aspect=width / height,
                            centre=(0.0, 0.0, 0.15 * self.spacing_m))
         with self._lock:
@@ -210,7 +234,7 @@ class LatentTab:
         self.last_render = image
         data = sc.png_bytes(image)
         name = f"latent_strip_{a}_to_{b}.png"
-        self.client.send_file_download(name, data)
+        self.client.send_file_download(name, data, save_immediately=True)  # not a toast with a link
         self.last_download = (name, len(data))
 
 
@@ -254,8 +278,9 @@ class Sweep:
             self.button.label = "Play"
 
 
-def _extremes(state: Any) -> tuple[str, str]:
-    """The smallest and largest tuber: by true volume, else by predicted volume, else the first and last id."""
+def default_endpoints(state: Any) -> tuple[str, str]:
+    """The smallest and largest tuber: by true volume, else by predicted volume, else the first and last id
+    (the Latent tab's endpoints at first; the app prefetches their line as soon as the dataset is open)."""
     summary = state.tuber_summary()
     col = "true_volume_ml" if state.ground_truth else "predicted_volume_ml"
     known = summary[summary[col].notna()].sort_values([col, "tuber_id"])
