@@ -3,7 +3,7 @@
 Why here and not where the work happens: a job that fails after minutes of fitting because ``--out`` is
 read-only, or that silently returns the unfitted prior because ``--iterations 0``, wastes the user's time or
 lies to them. Every check raises (or, for argparse, reports) one line naming the option or file and the
-problem; the batch paths turn the frame checks into a failed row instead.
+problem. The checks of a frame's images are :mod:`corepp.plausibility`'s.
 """
 
 from __future__ import annotations
@@ -28,18 +28,7 @@ __all__ = [
     "non_negative_float",
     "check_output_dir",
     "check_output_file",
-    "implausible_frame",
-    "MAX_MASK_SHARE",
-    "MAX_TUBER_DEPTH_MM",
 ]
-
-# A tuber covers a few per cent of a belt camera's frame (a 150 mm tuber at 310 mm: ~7 % of a D405 frame).
-# A mask over half the frame is an alpha channel left at 255 or a mask of the wrong object.
-MAX_MASK_SHARE = 0.5
-# The belt is 0.3-0.5 m below the camera (2023: 345 mm, 2025: 460 mm). Depth beyond this under the mask is a
-# saturated sensor (65535), or depth not in millimetres.
-MAX_TUBER_DEPTH_MM = 2000.0
-
 
 class ArgumentParser(argparse.ArgumentParser):
     """argparse with a one-line error: ``corepp X: error: argument --n: must be >= 1, got 0 (see --help)``.
@@ -142,22 +131,3 @@ def check_output_file(path: str | Path) -> Path:
         raise CoreppError("is a folder; expected a file to write", path=path)
     check_output_dir(path.parent, what=path)
     return path
-
-
-def implausible_frame(mask: np.ndarray, depth_mm: np.ndarray) -> str:
-    """Why a frame's mask or depth cannot be one tuber seen by a belt camera, or "" when it can.
-
-    Preprocessing accepts both cases below and the networks then return a confident, wildly wrong volume
-    (an all-255 alpha gave 545 ml for a 51 ml tuber; the linear baseline 3.6 l), so they are failures.
-    """
-    mask = np.asarray(mask, dtype=bool)
-    share = float(mask.mean()) if mask.size else 0.0
-    if share > MAX_MASK_SHARE:
-        return (f"mask covers {100 * share:.0f} % of the frame (more than {100 * MAX_MASK_SHARE:.0f} %): "
-                "not one tuber's mask (an alpha channel left at 255?)")
-    depth = np.asarray(depth_mm, dtype=np.float64)[mask]
-    depth = depth[np.isfinite(depth) & (depth > 0)]
-    if depth.size and float(np.median(depth)) > MAX_TUBER_DEPTH_MM:
-        return (f"depth under the mask is {np.median(depth):.0f} mm (median), beyond the "
-                f"{MAX_TUBER_DEPTH_MM:.0f} mm a belt camera sees: saturated depth, or depth not in millimetres")
-    return ""

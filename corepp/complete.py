@@ -18,6 +18,7 @@ for bad frames: the :class:`Completion` carries ``status="failed"`` and the reas
 
 from __future__ import annotations
 
+import logging
 import math
 import os
 import time
@@ -35,12 +36,13 @@ from corepp import data, layout, models, weights
 from corepp.accel import Dtype, resolve_dtype
 from corepp.baseline import VolumeRegression, partial_cloud_dims_mm
 from corepp.camera import Intrinsics, depth_to_points
-from corepp.checks import ArgumentParser, check_output_dir, implausible_frame
+from corepp.checks import ArgumentParser, check_output_dir
 from corepp.cli_config import add_config_arguments, cli, config_kwargs
 from corepp.decode import Decoded, decode_latents, manifest_cube, manifest_meshing
 from corepp.errors import CoreppError
 from corepp.meshing import MeshingConfig, MeshMode, QueryCube
 from corepp.models import encode
+from corepp.plausibility import check_frame
 from corepp.preprocess import PreprocessConfig, Preprocessed, check_belt_depth_mm, preprocess_frame
 from corepp.records import Frame, FrameImages
 from corepp.train.config import ReconstructConfig
@@ -57,6 +59,7 @@ STAGES = ("load", "preprocess", "encoder", "decoder", "meshing", "volume")
 # Frames of a batch are read by this many threads (PNG decoding, 25-45 ms of CPU per 1280x720 RGBA + 16-bit
 # depth frame, releases the GIL in OpenCV).
 LOAD_THREADS = max(1, min(4, os.cpu_count() or 1))
+log = logging.getLogger(__name__)
 
 
 @dataclass(frozen=True)
@@ -260,13 +263,18 @@ def prepare_inputs(inputs: Sequence[LoadedFrame], load_ms: Sequence[float], *, m
             continue
         images = inp.images
         assert images is not None  # load_frame leaves images out only with an error
-        implausible = implausible_frame(images.mask, images.depth_mm)
-        if implausible:  # preprocessing would accept it and every method return a confident wrong volume
-            r.reason = implausible
+        # One check of every input for every method: preprocessing would accept a speck or two tubers and each
+        # method return a confident wrong volume (corepp.plausibility).
+        verdict = check_frame(images.rgb, images.depth_mm, images.mask, inp.intrinsics)
+        for warning in verdict.warnings:
+            log.warning("%s: %s", inp.name or "frame", warning)
+        if not verdict.ok:
+            r.reason = verdict.problem
             continue
+        r.warnings += verdict.warnings
         t = time.perf_counter()
         try:
-            prepared.preprocessed = preprocess_frame(images.rgb, images.depth_mm, images.mask,
+            prepared.preprocessed = preprocess_frame(images.rgb, images.depth_mm, verdict.mask,
                                                      config=preprocess_config, belt_depth_mm=belt_depth_mm)
             r.warnings += list(prepared.preprocessed.warnings)
         except CoreppError as err:

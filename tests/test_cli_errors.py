@@ -20,12 +20,13 @@ import pytest
 import torch
 
 from corepp import layout
-from corepp.checks import implausible_frame
+from corepp.camera import Intrinsics
 from corepp.cli import main
 from corepp.complete import Completer, CompleterConfig
 from corepp.data import open_dataset, write_points_ply
 from corepp.errors import CoreppError
 from corepp.evaluate import EvaluateConfig, _group_stats, evaluate
+from corepp.plausibility import check_frame
 from corepp.records import FrameImages
 
 
@@ -122,13 +123,74 @@ def test_case9_14_implausible_mask_or_depth_fails_for_every_method(tiny_assets, 
     assert "mask covers" not in r_ok.reason and "depth under" not in r_ok.reason  # the real frame is not refused
 
 
-def test_implausible_frame_accepts_a_tuber_sized_mask():
+D405 = Intrinsics(width=1280, height=720, fx=653.8, fy=652.1, cx=643.5, cy=366.1)
+
+
+def _blob(mask: np.ndarray, row: int, col: int, half_rows: int, half_cols: int) -> None:
+    rows, cols = np.mgrid[: mask.shape[0], : mask.shape[1]]
+    mask |= ((rows - row) / half_rows) ** 2 + ((cols - col) / half_cols) ** 2 <= 1.0
+
+
+def _check(mask: np.ndarray, depth_mm: float = 310.0, intrinsics: Intrinsics = D405, rgb=None):
+    depth = np.full(mask.shape, depth_mm, np.uint16)
+    if rgb is None:
+        rgb = np.random.default_rng(0).integers(0, 256, (*mask.shape, 3), dtype=np.uint8)
+    return check_frame(rgb, depth, mask, intrinsics)
+
+
+def test_check_frame_accepts_one_tuber_sized_mask():
     mask = np.zeros((720, 1280), bool)
-    mask[300:420, 500:700] = True  # a large tuber: 2.6 % of the frame
-    depth = np.full(mask.shape, 310, np.uint16)
-    assert implausible_frame(mask, depth) == ""
-    assert "mask covers" in implausible_frame(np.ones_like(mask), depth)
-    assert "depth under the mask" in implausible_frame(mask, np.full_like(depth, 65535))
+    _blob(mask, 360, 600, 70, 110)  # 220 x 140 px at 310 mm: 105 x 67 mm
+    verdict = _check(mask)
+    assert verdict.ok and verdict.warnings == [] and np.array_equal(verdict.mask, mask)
+
+
+@pytest.mark.parametrize("case, problem", [
+    ("N16 one pixel", "mask has 1 pixel(s): too few to be a tuber"),
+    ("N23 two blobs", "mask has 2 separate regions"),
+    ("14 all 255", "mask covers 100 % of the frame"),
+    ("9 saturated depth", "beyond the 2000 mm a belt camera sees"),
+    ("speck-sized tuber", "no tuber is that small"),
+    ("N19 depth in 0.1 mm", "declare depth_scale 10000"),
+])
+def test_check_frame_refuses_what_cannot_be_one_tuber(case, problem):
+    mask = np.zeros((720, 1280), bool)
+    depth, k = 310.0, D405
+    if case.startswith("N16"):
+        mask[400, 600] = True
+    elif case.startswith("N23"):
+        _blob(mask, 300, 400, 60, 90)
+        _blob(mask, 420, 900, 50, 80)
+    elif case.startswith("14"):
+        mask[:] = True
+    else:
+        _blob(mask, 360, 600, 70, 110)
+    if case.startswith("9"):
+        depth = 65535
+    elif case.startswith("speck"):
+        mask[:] = False
+        _blob(mask, 360, 600, 4, 6)  # 13 x 9 px: 6 mm long
+    elif case.startswith("N19"):
+        k = Intrinsics(width=1280, height=720, fx=653.8, fy=652.1, cx=643.5, cy=366.1, depth_scale=10000.0)
+    verdict = _check(mask, depth, k)
+    assert not verdict.ok and problem in verdict.problem, verdict.problem
+
+
+def test_check_frame_warns_of_specks_holes_size_and_blank_rgb():
+    mask = np.zeros((720, 1280), bool)
+    _blob(mask, 360, 600, 70, 110)
+    mask[360:366, 600:606] = False  # a hole (a specular highlight the segmentation missed)
+    mask[100:103, 100:103] = True  # a speck far away
+    verdict = _check(mask)
+    assert verdict.ok
+    assert any("1 speck(s) apart from the tuber (9 px): removed" in w for w in verdict.warnings)
+    assert any("1 hole(s) inside the tuber (36 px): filled" in w for w in verdict.warnings)
+    assert not verdict.mask[101, 101] and verdict.mask[362, 602]  # the speck removed, the hole filled
+    small = np.zeros((720, 1280), bool)
+    _blob(small, 360, 600, 20, 25)  # 51 x 41 px at 310 mm: 24 x 20 mm, a small marble
+    assert any("outside the real tubers'" in w for w in _check(small).warnings)
+    grey = np.full((720, 1280, 3), 128, np.uint8)
+    assert any("rgb under the mask is uniform" in w for w in _check(small, rgb=grey).warnings)
 
 
 def test_case14_cli_all_255_alpha_is_a_failure(tiny_copy, tmp_path, capsys):
@@ -146,7 +208,9 @@ def test_case13_tuber_cut_by_the_border_is_warned_in_the_output(tiny_copy, tmp_p
     rgba, depth = _read_frame(frame)
     cols = np.nonzero((rgba[..., 3] > 0).any(axis=0))[0]
     shift = int(cols.min() + 0.65 * (cols.max() - cols.min()))  # 35 % of the tuber left in view
-    _rewrite_frame(frame, rgba=np.roll(rgba, -shift, axis=1), depth=np.roll(depth, -shift, axis=1))
+    rgba, depth = np.roll(rgba, -shift, axis=1), np.roll(depth, -shift, axis=1)
+    rgba[:, -shift:, 3] = 0  # what rolled round is out of view, not a second blob on the other side
+    _rewrite_frame(frame, rgba=rgba, depth=depth)
     assert main(["complete", str(frame.rgb_path), "--method", "linear", "--out", str(tmp_path / "o")]) == 0
     out = capsys.readouterr().out
     assert "volume_ml" in out and "WARNING: tuber touches the image border" in out
