@@ -571,10 +571,13 @@ def _frames_for_cli(a, data) -> list[Frame]:
             raise CoreppError(f"not inside a dataset: {layout_hint}", path=a.rgb)
         root = parents[3]
         try:
-            ds = data.open_dataset(root)
+            data.detect_layout(root)
         except CoreppError as err:  # the layout message lists every expected path: keep its first line only
             first = str(err).splitlines()[0]
             raise CoreppError(f"not inside a dataset ({layout_hint}; {first})", path=a.rgb) from err
+        # Inside a dataset, a problem with one of its tables (intrinsics, ground_truth.csv) is said as
+        # `corepp evaluate` and `corepp predict` say it, naming that file.
+        ds = data.open_dataset(root)
         frames = [f for f in ds.frames(tuber_id=m["id"]) if f.frame_key == m["key"]]
         if not frames:
             raise CoreppError(f"frame {m['key']} of tuber {m['id']} is not in the dataset at {root}", path=a.rgb)

@@ -22,9 +22,12 @@ import hashlib
 import json
 import math
 import os
+import sys
 import time
+from collections import Counter
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field, replace
+from functools import partial
 from pathlib import Path
 from typing import Literal
 
@@ -34,7 +37,7 @@ import torch
 import trimesh
 from tqdm import tqdm
 
-from corepp import weights
+from corepp import layout, weights
 from corepp.accel import Dtype, resolve_dtype
 from corepp.checks import ArgumentParser, check_output_dir, non_negative_int
 from corepp.cli_config import add_config_arguments, check_ranges, cli, config_kwargs
@@ -50,12 +53,13 @@ from corepp.complete import (
     load_frame,
 )
 from corepp.config_io import DictConfig
-from corepp.data import open_dataset
+from corepp.data import Dataset, open_dataset, read_ground_truth
 from corepp.engine import check_engine
 from corepp.engine import run as run_engine
 from corepp.errors import CoreppError
 from corepp.metrics import concavity_factor_mm, elongation_factor, surface_metrics
 from corepp.models import default_device
+from corepp.outdir import claim, locked, owner_problem, write_atomic, write_text_atomic
 from corepp.records import Frame, Tuber
 
 # The paper's 13 horizontal image bands (vertical pixel position of the tuber's centre) and size classes.
@@ -298,17 +302,31 @@ def evaluate(
     if not frames:
         raise CoreppError("no frames to evaluate", path=out_dir)
     check_output_dir(out_dir)
+    problem = owner_problem(out_dir, "evaluate")  # a predict output's tables are not ours to replace
+    if problem:
+        raise CoreppError(problem)
     # "auto" is resolved here, once, so config.json says which precision ran and every worker uses it.
     config = replace(config, dtype=resolve_dtype(config.dtype, default_device()))
     paths = model_paths or {}
     stored = {**config.to_dict(), "weights": weights_identity(config.methods, paths)}
+    out_dir.mkdir(parents=True, exist_ok=True)
+    # One writer at a time: two runs on one folder mixed their rows (corepp.outdir).
+    with locked(out_dir, "evaluate"):
+        claim(out_dir, "evaluate")
+        return _evaluate_locked(tubers, frames, tuber_by_id, out_dir, config, paths, stored, progress=progress,
+                                restart=restart)
+
+
+def _evaluate_locked(tubers: Sequence[Tuber], frames: list[Frame], tuber_by_id: dict[str, Tuber], out_dir: Path,
+                     config: EvaluateConfig, paths: dict, stored: dict, *, progress: bool,
+                     restart: bool) -> pd.DataFrame:
+    """:func:`evaluate`'s work, with the folder locked and claimed."""
     rows_path = out_dir / "rows.jsonl"
     if restart:
         _discard_results(out_dir)
     else:
         _check_resumable(out_dir, stored)
-    out_dir.mkdir(parents=True, exist_ok=True)
-    (out_dir / CONFIG_JSON).write_text(json.dumps(stored, indent=1))
+    write_text_atomic(out_dir / CONFIG_JSON, json.dumps(stored, indent=1))
     done = _read_rows(rows_path)
     done_keys = {(r["frame"], r["method"]) for r in done}
     height = frames[0].intrinsics.height
@@ -326,8 +344,12 @@ def evaluate(
         with rows_path.open("a") as sink:
             def emit(rows: list[dict], n_frames: int) -> None:
                 # One write per batch of whole frames: an interrupt lands between frames, never inside a row.
-                sink.write("".join(json.dumps(row) + "\n" for row in rows))
-                sink.flush()
+                try:
+                    sink.write("".join(json.dumps(row) + "\n" for row in rows))
+                    sink.flush()
+                except OSError as err:  # a full disk: the rows before this batch are whole (resumable)
+                    raise CoreppError(f"cannot append rows ({err.strerror or err}); the rows before are kept and "
+                                      "a rerun resumes from them", path=rows_path) from err
                 done.extend(rows)
                 bar.update(n_frames)
 
@@ -345,8 +367,9 @@ def evaluate(
         bar.close()
     shape = {t.tuber_id: tuber_shape_factors(t) for t in tubers}
     table = frame_table(frames, tuber_by_id, done, config.methods, shape)
-    table.to_parquet(out_dir / "frames.parquet", index=False)
-    table.to_csv(out_dir / "frames.csv", index=False)
+    # Written to a temporary name and renamed: a full disk leaves the last good table (corepp.outdir).
+    write_atomic(out_dir / "frames.parquet", lambda p: table.to_parquet(p, index=False))
+    write_atomic(out_dir / "frames.csv", lambda p: table.to_csv(p, index=False))
     write_summaries(table, config.methods, out_dir)
     return table
 
@@ -576,9 +599,9 @@ def write_summaries(table: pd.DataFrame, methods: Sequence[str], out_dir: Path) 
              "failures are counted in n_failed and in rmse_failed_as_zero_ml. Chamfer distance: the reference "
              "variant (mean unsquared nearest-neighbour distance in each direction, the two averaged, mm)."]
     for name, df in tables.items():
-        df.to_csv(out_dir / f"summary_{name}.csv", index=False)
+        write_atomic(out_dir / f"summary_{name}.csv", partial(df.to_csv, index=False))
         parts += ["", f"## {TITLES[name]}", "", _markdown(df)]
-    (out_dir / "summary.md").write_text("\n".join(parts) + "\n")
+    write_text_atomic(out_dir / "summary.md", "\n".join(parts) + "\n")
     return tables
 
 
@@ -595,12 +618,55 @@ def cli_main(argv: list[str]) -> int:
     a = p.parse_args(argv)
     check_output_dir(a.out)  # before the dataset is listed or any model loads
     config = EvaluateConfig(**config_kwargs(a, names))
-    # Every evaluated tuber needs its mesh, GT points and mesh volume: one error lists all that lack them.
-    tubers = open_dataset(a.data).tubers(split=a.split, require_ground_truth=True)
+    ds = open_dataset(a.data)
+    selected = ds.tubers(split=a.split)
+    tubers = [t for t in selected if t.frames]
+    if not tubers:
+        raise CoreppError(f"no frames to evaluate: {_why_no_frames(ds, a.split, selected)}", path=a.data)
+    unseen = _ground_truth_without_frames(ds, a.split, selected)
+    if unseen:
+        print(f"corepp evaluate: warning: {unseen}", file=sys.stderr)
     if a.tubers:
         tubers = tubers[: a.tubers]
+    # Every evaluated tuber needs its mesh, GT points and mesh volume: one error lists all that lack them.
+    ds.check_ground_truth(tubers)
     t0 = time.perf_counter()
     evaluate(tubers, a.out, config=config, restart=a.restart)
     print((a.out / "summary.md").read_text())
     print(f"evaluated in {time.perf_counter() - t0:.0f} s; tables in {a.out}")
     return 0
+
+
+def _why_no_frames(ds: Dataset, split: str, selected: Sequence[Tuber]) -> str:
+    """Why split ``split`` of ``ds`` gives no frame, in words: no table, no split column, an empty split, or
+    tubers without images."""
+    if selected:
+        return (f"the {len(selected)} tuber(s) of split {split!r} have no frames (expected "
+                f"{layout.IMAGE_DIR}/<id>/<id>_rgb_<NNN>.png)")
+    counts = Counter(t.split for t in ds.tubers() if t.split)
+    if counts:
+        have = ", ".join(f"{k} {counts[k]}" for k in sorted(counts))
+        return f"split {split!r} has no tubers (this dataset's splits: {have} tubers)"
+    csv = ds.root / layout.GROUND_TRUTH_CSV
+    if ds.layout == "public" and not csv.is_file():
+        return f"split {split!r} has no tubers: there is no {csv}, which gives each tuber its split"
+    return (f"split {split!r} has no tubers: no tuber of the {len(ds.tubers())} has a split ({csv} has no split "
+            "column, or every row is excluded)")
+
+
+def _ground_truth_without_frames(ds: Dataset, split: str, selected: Sequence[Tuber]) -> str:
+    """A warning naming the tubers of ``split`` with ground truth but no frame (not evaluated), or ""."""
+    listed = [t.tuber_id for t in selected if not t.frames]
+    csv = ds.root / layout.GROUND_TRUTH_CSV
+    known = {t.tuber_id for t in ds.tubers()}
+    try:
+        rows = read_ground_truth(csv) if csv.is_file() else {}
+    except CoreppError:  # opening the dataset read it already; a problem there was raised then
+        rows = {}
+    unlisted = [r.label for r in rows.values() if r.split == split and r.label not in known
+                and r.unique_id not in known]
+    ids = listed + unlisted
+    if not ids:
+        return ""
+    shown = ", ".join(ids[:5]) + (", ..." if len(ids) > 5 else "")
+    return (f"{len(ids)} tuber(s) of split {split!r} in {csv} have no frames and are not evaluated: {shown}")

@@ -29,7 +29,6 @@ import glob
 import hashlib
 import json
 import math
-import os
 import time
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass, field, replace
@@ -64,6 +63,7 @@ from corepp.engine import run as run_engine
 from corepp.errors import CoreppError
 from corepp.evaluate import BAND_EDGES_PX, EvalMeshing, _completer_config, band_label, completion_row, weights_identity
 from corepp.models import default_device
+from corepp.outdir import claim, locked, owner_problem, write_atomic
 from corepp.preprocess import BORDER_WARNING, check_belt_depth_mm
 from corepp.records import Frame
 
@@ -408,16 +408,6 @@ def tuber_table(frames: pd.DataFrame, *, band_policy: str = "central", min_frame
 
 
 # ------------------------------------------------------------------------------------------------ resume
-def _write_atomic(path: Path, write) -> None:
-    """``write(tmp)`` then rename onto ``path``: readers and reruns see the old file or the whole new one."""
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    try:
-        write(tmp)
-        os.replace(tmp, path)
-    finally:
-        tmp.unlink(missing_ok=True)
-
-
 def _manifest_settings(config: PredictConfig, weights: dict, data: list[str]) -> dict:
     return {"kind": KIND, "version": VERSION, "config": json.loads(json.dumps(asdict(config))), "weights": weights,
             "methods": list(config.methods), "data": data}
@@ -513,6 +503,20 @@ def predict(
     config, paths = pipeline.config, pipeline.model_paths
     data_ids = [text if glob.has_magic(text) else str(Path(text).absolute()) for text in map(str, data)]
     settings = _manifest_settings(config, _weights(config, paths), data_ids)
+    problem = owner_problem(out_dir, "predict")  # an evaluation's tables are not ours to replace
+    if problem:
+        raise CoreppError(problem)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    # One writer at a time: two runs on one folder mixed their shards (corepp.outdir).
+    with locked(out_dir, "predict"):
+        claim(out_dir, "predict")
+        return _predict_locked(frames, out_dir, pipeline, settings, progress=progress, restart=restart)
+
+
+def _predict_locked(frames: list[FrameRef], out_dir: Path, pipeline: PredictPipeline, settings: dict, *,
+                    progress: bool, restart: bool) -> PredictResult:
+    """:func:`predict`'s work, with the folder locked and claimed."""
+    config = pipeline.config
     if restart:
         _discard(out_dir)
     else:
@@ -521,7 +525,7 @@ def predict(
     shard_dir.mkdir(parents=True, exist_ok=True)
     shards = plan_shards(frames, config.shard_frames)
     manifest = {**settings, "shards": len(shards), "n_frames": len(frames), "complete": False}
-    _write_atomic(out_dir / MANIFEST, lambda p: p.write_text(json.dumps(manifest, indent=1)))
+    write_atomic(out_dir / MANIFEST, lambda p: p.write_text(json.dumps(manifest, indent=1)))
     todo = [s for s in shards if not (shard_dir / s.name).is_file()]
     units = [u for s in todo for u in units_of(s, config.batch_size)]
     n_units = {s.index: len(units_of(s, config.batch_size)) for s in todo}
@@ -539,7 +543,7 @@ def predict(
                     shard_rows = [r for _, rs in sorted(pending.pop(unit.shard), key=lambda x: x[0]) for r in rs]
                     table = frame_rows_table(shard_rows)
                     # partial binds this shard's table now (a lambda would see the loop's last one).
-                    _write_atomic(shard_dir / by_index[unit.shard].name, partial(table.to_parquet, index=False))
+                    write_atomic(shard_dir / by_index[unit.shard].name, partial(table.to_parquet, index=False))
         finally:
             bar.close()
     wall = time.perf_counter() - t0
@@ -549,10 +553,10 @@ def predict(
             stale.unlink()
     table = pd.concat([pd.read_parquet(shard_dir / s.name) for s in shards], ignore_index=True)
     tubers = tuber_table(table, band_policy=config.band_policy, min_frames=config.min_frames)
-    _write_atomic(out_dir / FRAMES_PARQUET, lambda p: table.to_parquet(p, index=False))
-    _write_atomic(out_dir / TUBERS_PARQUET, lambda p: tubers.to_parquet(p, index=False))
+    write_atomic(out_dir / FRAMES_PARQUET, lambda p: table.to_parquet(p, index=False))
+    write_atomic(out_dir / TUBERS_PARQUET, lambda p: tubers.to_parquet(p, index=False))
     manifest["complete"] = True
-    _write_atomic(out_dir / MANIFEST, lambda p: p.write_text(json.dumps(manifest, indent=1)))
+    write_atomic(out_dir / MANIFEST, lambda p: p.write_text(json.dumps(manifest, indent=1)))
     return PredictResult(table, tubers, len(shards), len(shards) - len(todo), wall, sum(len(s.frames) for s in todo))
 
 

@@ -27,7 +27,7 @@ from corepp.errors import CoreppError
 from corepp_viewer.config import ViewerConfig, parse_args
 from corepp_viewer.demo import demo_dir, ensure_demo_dataset, results_dir_for
 from corepp_viewer.frames import unexpected
-from corepp_viewer.results import is_predict_output, predict_data_roots
+from corepp_viewer.results import is_predict_output, predict_data_roots, predict_n_frames
 from corepp_viewer.serve import check_bind, port_problem, start_viser
 from corepp_viewer.session import COMPARE_VIEW, ClientSession
 from corepp_viewer.state import SharedState
@@ -49,6 +49,7 @@ class ViewerApp:
         self.loader: threading.Thread | None = None
         self.data_ready_at: float | None = None
         self.port_note: str | None = None
+        self.data: Path | None = None  # the dataset opened (None: the built-in demo)
 
     @property
     def url(self) -> str:
@@ -75,7 +76,7 @@ class ViewerApp:
             CoreppError: The host or port cannot be served (checked before anything else starts), or a
                 predict output names no dataset.
         """
-        data = self.data_root()
+        self.data = data = self.data_root()
         results = self.config.results
         if results is None:  # for the demo the folder is known before generation
             results = results_dir_for(data if data is not None else demo_dir(self.config.demo), self.config.split)
@@ -122,15 +123,19 @@ class ViewerApp:
         except CoreppError as err:
             st.error = str(err)
             st.set_progress(0, f"cannot open the data: {err}", done=True)
+            print(f"corepp-viewer: error: cannot open the data: {err}", file=sys.stderr, flush=True)  # as the page
             return
         except Exception as err:  # noqa: BLE001 - the page must show the problem, not hang
             st.error = unexpected(err, f"opening {data or 'the demo dataset'}")
             st.set_progress(0, st.error, done=True)
+            print(f"corepp-viewer: error: {st.error}", file=sys.stderr, flush=True)
             return
         n = st.frames_evaluated()
         if st.predict:
+            written = predict_n_frames(st.results_dir)
+            gone = f"; {written - n} predicted frame(s) are no longer on disk" if written and written > n else ""
             st.set_progress(100, f"corepp predict output {st.results_dir}: {n} of {len(st.frames_by_name)} frames "
-                            "predicted (no ground truth: nothing to evaluate)", done=True)
+                            f"predicted{gone} (no ground truth: nothing to evaluate)", done=True)
         elif self.config.evaluate:
             st.job.start()
         elif not st.results_complete():
@@ -211,7 +216,7 @@ def main(argv: list[str] | None = None) -> int:
         if app.port_note:
             print(f"corepp-viewer: note: {app.port_note}", file=sys.stderr, flush=True)
         assert app.state is not None  # start() made it
-        print(f"corepp viewer at {app.url}  (data: {config.data or 'built-in demo'}; results: "
+        print(f"corepp viewer at {app.url}  (data: {app.data or 'built-in demo'}; results: "
               f"{app.state.results_dir})", flush=True)
         while True:
             time.sleep(3600)

@@ -23,6 +23,7 @@ import traceback
 from pathlib import Path
 from typing import TYPE_CHECKING
 
+from corepp.outdir import owner_problem
 from corepp_viewer.results import ROWS_FILE, TABLE_METHODS
 
 if TYPE_CHECKING:  # pragma: no cover
@@ -145,6 +146,10 @@ class EvaluationJob:
             return
         n_frames = len(st.frames_by_name)
         total = n_frames * len(TABLE_METHODS)
+        owner = owner_problem(self.results_dir, "evaluate")  # a predict output is not ours to evaluate into
+        if owner:
+            st.stop_with(f"Not evaluating in the background: {owner}")
+            return
         problem = self.writable_problem()
         if problem is not None:
             st.stop_with(f"Not evaluating in the background: {problem}")

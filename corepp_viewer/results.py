@@ -74,6 +74,12 @@ def predict_data_roots(results_dir: Path) -> list[Path]:
     return [Path(p) for p in dict.fromkeys(sources.dropna().astype(str)) if Path(p).is_dir()]
 
 
+def predict_n_frames(results_dir: Path) -> int | None:
+    """How many frames a ``corepp predict`` output's manifest says were predicted (None when it does not say)."""
+    n = _manifest(results_dir).get("n_frames")
+    return int(n) if isinstance(n, int) else None
+
+
 def _manifest(results_dir: Path) -> dict[str, Any]:
     try:
         data = json.loads((Path(results_dir) / PREDICT_MANIFEST).read_text())
