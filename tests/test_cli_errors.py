@@ -502,3 +502,117 @@ def test_wheel_ships_the_weights_and_completes_a_frame_from_elsewhere(tmp_path):
     assert done.returncode == 0, done.stderr
     assert "volume_ml" in done.stdout
     assert list((elsewhere / "meshes").glob("*_corepp.ply"))
+
+
+# ----------------------------------------------------------------------------------------- round 2 (N cases)
+
+
+def _rewrite_csv(root: Path, **columns) -> None:
+    """Rewrite ground_truth.csv with ``columns`` set (a value) or dropped (None)."""
+    csv = root / layout.GROUND_TRUTH_CSV
+    table = pd.read_csv(csv, dtype=str, keep_default_na=False)
+    for name, value in columns.items():
+        table = table.drop(columns=[name]) if value is None else table.assign(**{name: value})
+    table.to_csv(csv, index=False)
+
+
+@pytest.mark.parametrize("case, why", [
+    ("35 no table", "split 'test' has no tubers: there is no "),
+    ("N4 no split column", "no tuber of the 6 has a split"),
+    ("N29 empty split", "split 'val' has no tubers (this dataset's splits: test 5 tubers)"),
+])
+def test_case35_n4_n29_no_frames_to_evaluate_says_why(tiny_public, tmp_path, capsys, case, why):
+    split = "test"
+    if case.startswith("35"):
+        (tiny_public / layout.GROUND_TRUTH_CSV).unlink()
+    elif case.startswith("N4"):
+        _rewrite_csv(tiny_public, split=None)
+    else:
+        _rewrite_csv(tiny_public, split="test")
+        split = "val"
+    argv = ["evaluate", "--data", str(tiny_public), "--split", split, "--methods", "linear",
+            "--out", str(tmp_path / "o")]
+    assert main(argv) == 1
+    err = _err_line(capsys)
+    assert "no frames to evaluate: " in err and why in err and str(tiny_public) in err
+    assert not (tmp_path / "o").exists()
+
+
+def test_n7_ground_truth_rows_without_frames_are_counted_in_a_warning(tiny_copy, tmp_path, capsys):
+    test = open_dataset(tiny_copy).tubers(split="test")
+    (tiny_copy / layout.GROUND_TRUTH_CSV).open("a").write(f"syn-ghost,ghost,,,test,,,{test[0].cultivar},,,,,,,,,90,\n")
+    assert main(_eval_argv(tiny_copy, tmp_path / "o")) == 0
+    err = capsys.readouterr().err
+    assert f"1 tuber(s) of split 'test' in {tiny_copy / layout.GROUND_TRUTH_CSV} have no frames" in err
+    assert "syn-ghost" in err
+
+
+@pytest.mark.parametrize("case, problem", [
+    ("16 intrinsics cut short", "not an Open3D intrinsics JSON"),
+    ("17 fx = 0", "implausible intrinsics fx=0.0"),
+    ("N35 bad ground_truth.csv", "not a number"),
+])
+def test_case16_17_n35_complete_says_a_dataset_table_problem_as_evaluate_does(tiny_public, capsys, case, problem):
+    rgb = layout.rgb_path(tiny_public, "R1-10", "350")
+    if case.startswith("N35"):
+        _rewrite_csv(tiny_public, volume_metashape="lots")
+        named = tiny_public / layout.GROUND_TRUTH_CSV
+    else:
+        named = layout.intrinsics_path(tiny_public)
+        doc = json.loads(named.read_text())
+        if case.startswith("17"):
+            doc["intrinsic_matrix"][0] = 0.0
+        named.write_text(json.dumps(doc)[: None if case.startswith("17") else 40])
+    assert main(["complete", str(rgb), "--method", "linear"]) == 1
+    err = _err_line(capsys)
+    assert "not inside a dataset" not in err and problem in err and str(named) in err
+    assert main(["evaluate", "--data", str(tiny_public), "--methods", "linear", "--out", str(tiny_public / "o")]) == 1
+    assert _err_line(capsys).split("error: ", 1)[1] == err.split("error: ", 1)[1]  # the same line
+
+
+@pytest.mark.parametrize("method", ["linear", "corepp"])
+@pytest.mark.parametrize("case, problem", [
+    ("N16 one-pixel mask", "mask has 1 pixel(s): too few to be a tuber"),
+    ("N23 two blobs", "mask has 2 separate regions"),
+    ("N19 depth in 0.1 mm", "declare depth_scale 10000"),
+])
+def test_n16_n19_n23_frames_that_cannot_be_one_tuber_fail_for_every_method(tiny_copy, tmp_path, capsys, method,
+                                                                          case, problem):
+    frame = _test_frame(tiny_copy)
+    rgba, depth = _read_frame(frame)
+    if case.startswith("N16"):
+        rows, cols = np.nonzero(rgba[..., 3])
+        rgba[..., 3] = 0
+        rgba[rows[len(rows) // 2], cols[len(cols) // 2], 3] = 255
+    elif case.startswith("N23"):
+        rows, cols = np.nonzero(rgba[..., 3])
+        width = cols.max() - cols.min() + 1
+        assert cols.max() + width + 4 < rgba.shape[1], "no room for a second blob"
+        rgba[rows, cols + width + 4, 3] = 255  # the same tuber's mask again beside it
+        depth[rows, cols + width + 4] = depth[rows, cols]
+    else:
+        intrinsics = layout.intrinsics_path(tiny_copy)
+        doc = json.loads(intrinsics.read_text())
+        intrinsics.write_text(json.dumps({**doc, "depth_scale": 10000}))
+        depth = (depth.astype(np.uint32) * 10).clip(0, 65535).astype(np.uint16)
+    _rewrite_frame(frame, rgba=rgba, depth=depth)
+    assert main(["complete", str(frame.rgb_path), "--method", method, "--out", str(tmp_path / "o")]) == 1
+    out = capsys.readouterr().out
+    assert "FAILED" in out and problem in out and "volume_ml" not in out
+
+
+def test_viewer_terminal_says_what_the_page_says_when_the_data_cannot_be_opened(tiny_public, tmp_path, capsys):
+    from corepp_viewer.app import ViewerApp
+    from corepp_viewer.config import ViewerConfig
+    from corepp_viewer.state import SharedState
+
+    loop = layout.rgb_path(tiny_public, "R1-1", "300").parent.parent / "loop"
+    loop.symlink_to("loop")  # case 20: a tuber folder that links to itself
+    config = ViewerConfig(data=tiny_public, evaluate=False)
+    app = ViewerApp(config)
+    app.state = SharedState(config, results_dir=tmp_path / "res")
+    app._load(tiny_public)
+    err = capsys.readouterr().err
+    page = app.state.progress.text
+    assert app.state.progress.done and "symbolic links" in page
+    assert err.strip().splitlines()[-1] == f"corepp-viewer: error: {page}"  # the terminal's line is the page's
