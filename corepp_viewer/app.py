@@ -113,6 +113,8 @@ class ViewerApp:
     def _load(self, data: Path | None) -> None:
         st = self.state
         assert st is not None  # start() makes it before this thread
+        # Read before the dataset is published, so the page's first words after it are the final ones.
+        written = predict_n_frames(st.results_dir) if st.predict else None
         try:
             if data is None:
                 st.set_progress(0, "preparing the built-in demo dataset")
@@ -132,7 +134,6 @@ class ViewerApp:
             return
         n = st.frames_evaluated()
         if st.predict:
-            written = predict_n_frames(st.results_dir)
             gone = f"; {written - n} predicted frame(s) are no longer on disk" if written and written > n else ""
             st.set_progress(100, f"corepp predict output {st.results_dir}: {n} of {len(st.frames_by_name)} frames "
                             f"predicted{gone} (no ground truth: nothing to evaluate)", done=True)

@@ -141,11 +141,14 @@ def test_n12_n13_a_second_writer_refuses_naming_the_running_one(data, tmp_path, 
 # A real `corepp evaluate`, slowed down before its first batch so that a second one surely starts meanwhile.
 _SLOW_EVALUATE = textwrap.dedent("""
     import sys, time
+    from pathlib import Path
     from corepp import evaluate as ev
     real = ev._Evaluator.rows
     def slow(self, *args, **kwargs):
         print("writing", flush=True)
-        time.sleep(float(sys.argv[1]))
+        go, t = Path(sys.argv[1]), time.monotonic()
+        while not go.exists() and time.monotonic() - t < 300:  # until the test has run the second writers
+            time.sleep(0.1)
         return real(self, *args, **kwargs)
     ev._Evaluator.rows = slow
     from corepp.cli import main
@@ -156,15 +159,19 @@ _SLOW_EVALUATE = textwrap.dedent("""
 def test_n12_n13_two_evaluates_at_once_the_second_refuses(data, tmp_path):
     out = tmp_path / "ev"
     env = {**os.environ, "PYTHONPATH": os.pathsep.join(sys.path), "OMP_NUM_THREADS": "1"}
-    first = subprocess.Popen([sys.executable, "-c", _SLOW_EVALUATE, "20", *_evaluate(data, out)],
+    go = tmp_path / "go"
+    first = subprocess.Popen([sys.executable, "-c", _SLOW_EVALUATE, str(go), *_evaluate(data, out)],
                              stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
-    assert first.stdout is not None and first.stdout.readline().strip() == "writing"
-    for extra in ((), ("--meshing", "hull")):  # N12: the same settings; N13: others
-        second = subprocess.run([sys.executable, "-m", "corepp.cli", *_evaluate(data, out, *extra)],
-                                capture_output=True, text=True, env=env, timeout=300)
-        assert second.returncode == 1, second.stderr
-        assert f"is being written by another run (pid {first.pid}" in second.stderr
-        assert len(second.stderr.strip().splitlines()) == 1 and "Traceback" not in second.stderr
+    try:
+        assert first.stdout is not None and first.stdout.readline().strip() == "writing"
+        for extra in ((), ("--meshing", "hull")):  # N12: the same settings; N13: others
+            second = subprocess.run([sys.executable, "-m", "corepp.cli", *_evaluate(data, out, *extra)],
+                                    capture_output=True, text=True, env=env, timeout=300)
+            assert second.returncode == 1, second.stderr
+            assert f"is being written by another run (pid {first.pid}" in second.stderr
+            assert len(second.stderr.strip().splitlines()) == 1 and "Traceback" not in second.stderr
+    finally:
+        go.touch()  # let the first writer go on (also when an assertion failed)
     assert first.wait(300) == 0, first.stderr.read() if first.stderr else ""
     rows = [json.loads(line) for line in (out / "rows.jsonl").read_text().splitlines()]
     n_frames = len(open_dataset(data).frames(split="test"))
