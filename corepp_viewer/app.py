@@ -125,12 +125,13 @@ class ViewerApp:
         except CoreppError as err:
             st.error = str(err)
             st.set_progress(0, f"cannot open the data: {err}", done=True)
-            print(f"corepp-viewer: error: cannot open the data: {err}", file=sys.stderr, flush=True)  # as the page
+            # As the page says it; one write, so the line does not interleave with the URL line of the main thread.
+            print(f"corepp-viewer: error: cannot open the data: {err}\n", end="", file=sys.stderr, flush=True)
             return
         except Exception as err:  # noqa: BLE001 - the page must show the problem, not hang
             st.error = unexpected(err, f"opening {data or 'the demo dataset'}")
             st.set_progress(0, st.error, done=True)
-            print(f"corepp-viewer: error: {st.error}", file=sys.stderr, flush=True)
+            print(f"corepp-viewer: error: {st.error}\n", end="", file=sys.stderr, flush=True)
             return
         n = st.frames_evaluated()
         if st.predict:
