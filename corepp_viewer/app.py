@@ -135,6 +135,8 @@ class ViewerApp:
             return
         n = st.frames_evaluated()
         if st.predict:
+            # Frames with a row of any method (a prediction may hold no CoRe++ row), of those on disk now.
+            n = int(st.results.rows["frame"].nunique()) if st.results is not None else 0
             gone = f"; {written - n} predicted frame(s) are no longer on disk" if written and written > n else ""
             st.set_progress(100, f"corepp predict output {st.results_dir}: {n} of {len(st.frames_by_name)} frames "
                             f"predicted{gone} (no ground truth: nothing to evaluate)", done=True)

@@ -616,3 +616,22 @@ def test_viewer_terminal_says_what_the_page_says_when_the_data_cannot_be_opened(
     page = app.state.progress.text
     assert app.state.progress.done and "symbolic links" in page
     assert err.strip().splitlines()[-1] == f"corepp-viewer: error: {page}"  # the terminal's line is the page's
+
+
+def test_n11_viewer_on_a_predict_output_says_which_data_and_how_many_frames_are_gone(tiny_copy, tmp_path, capsys):
+    from corepp_viewer.app import ViewerApp
+    from corepp_viewer.config import ViewerConfig
+    from corepp_viewer.state import SharedState
+
+    pred = tmp_path / "pred"
+    assert main(["predict", str(tiny_copy), "--out", str(pred), "--methods", "linear"]) == 0
+    frame = _test_frame(tiny_copy)
+    frame.rgb_path.unlink()
+    frame.depth_path.unlink()
+    config = ViewerConfig(results=pred, evaluate=False)
+    app = ViewerApp(config)
+    assert app.data_root() == tiny_copy.absolute()  # the terminal's "data:" is the predict output's dataset
+    app.state = SharedState(config, results_dir=pred)
+    app._load(tiny_copy)
+    n = len(open_dataset(tiny_copy))
+    assert f"{n} of {n} frames predicted; 1 predicted frame(s) are no longer on disk" in app.state.progress.text
