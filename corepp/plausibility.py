@@ -134,8 +134,10 @@ def _clean_mask(mask: np.ndarray, warnings: list[str]) -> tuple[np.ndarray, str]
     return keep, ""
 
 
-def _touches_border(region: np.ndarray) -> bool:
-    return bool(region[0].any() or region[-1].any() or region[:, 0].any() or region[:, -1].any())
+def _touches_border_of(crop: np.ndarray, r0: int, r1: int, c0: int, c1: int, shape: tuple[int, ...]) -> bool:
+    """Whether the mask ``crop`` (at rows r0:r1, columns c0:c1 of an image of ``shape``) touches the image border."""
+    return bool((r0 == 0 and crop[0].any()) or (r1 == shape[0] and crop[-1].any())
+                or (c0 == 0 and crop[:, 0].any()) or (c1 == shape[1] and crop[:, -1].any()))
 
 
 def check_frame(rgb: np.ndarray, depth_mm: np.ndarray, mask: np.ndarray, intrinsics: Intrinsics) -> FrameCheck:
@@ -150,25 +152,36 @@ def check_frame(rgb: np.ndarray, depth_mm: np.ndarray, mask: np.ndarray, intrins
     Returns:
         The verdict: a refusal (``problem``), warnings, and the mask to use.
     """
-    m = np.asarray(mask) > 0
+    m = np.asarray(mask)
+    m = m if m.dtype == bool else m > 0
+    m = np.ascontiguousarray(m)
     warnings: list[str] = []
     problem = _check_intrinsics(intrinsics, warnings)
     if problem:
         return _refuse(problem, m, warnings)
-    n_px = int(m.sum())
-    if n_px == 0:
+    # Everything below works on the mask's bounding box (+1 px, so the background around the tuber is one
+    # region): on a 1280x720 frame the whole-frame version cost 5x the preprocessing.
+    x, y, w, h = cv2.boundingRect(m.view(np.uint8))
+    if w == 0 or h == 0:
         return _refuse("mask is empty", m, warnings)
+    r0, r1 = max(0, y - 1), min(m.shape[0], y + h + 1)
+    c0, c1 = max(0, x - 1), min(m.shape[1], x + w + 1)
+    n_px = int(np.count_nonzero(m[r0:r1, c0:c1]))
     share = n_px / m.size
     if share > MAX_MASK_SHARE:
         return _refuse(f"mask covers {100 * share:.0f} % of the frame (more than {100 * MAX_MASK_SHARE:.0f} %): "
                        "not one tuber's mask (an alpha channel left at 255?)", m, warnings)
     if n_px < MIN_MASK_PIXELS:
         return _refuse(f"mask has {n_px} pixel(s): too few to be a tuber (at least {MIN_MASK_PIXELS})", m, warnings)
-    m, problem = _clean_mask(m, warnings)
+    crop, problem = _clean_mask(m[r0:r1, c0:c1], warnings)
     if problem:
         return _refuse(problem, m, warnings)
+    if not np.array_equal(crop, m[r0:r1, c0:c1]):
+        m = m.copy()
+        m[r0:r1, c0:c1] = crop
+    at_border = r0 == 0 or c0 == 0 or r1 == m.shape[0] or c1 == m.shape[1]
 
-    depth = np.asarray(depth_mm, dtype=np.float64)[m]
+    depth = np.asarray(depth_mm)[r0:r1, c0:c1][crop].astype(np.float64)
     valid = depth[np.isfinite(depth) & (depth > 0)]
     if valid.size == 0:
         return _refuse("no valid depth under the mask (all zero / NaN)", m, warnings)
@@ -185,22 +198,24 @@ def check_frame(rgb: np.ndarray, depth_mm: np.ndarray, mask: np.ndarray, intrins
         warnings.append(f"only {100 * depth_share:.0f} % of the mask has depth: the volume rests on few pixels")
 
     # Size at the frame's depth: the mask's minimum-area rectangle, in pixels, scaled by depth / focal length.
-    points = cv2.findNonZero(m.astype(np.uint8))
-    (_, _), (w_px, h_px), _ = cv2.minAreaRect(points)
+    contours, _ = cv2.findContours(crop.astype(np.uint8), cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
+    (_, _), (w_px, h_px), _ = cv2.minAreaRect(np.vstack(contours))
     mm_per_px = median_mm / (0.5 * (intrinsics.fx + intrinsics.fy))
     length_mm, width_mm = (max(w_px, h_px) + 1) * mm_per_px, (min(w_px, h_px) + 1) * mm_per_px
     size = f"mask is {length_mm:.0f} x {width_mm:.0f} mm at {median_mm:.0f} mm depth"
     if not REFUSED_LENGTH_MM[0] <= length_mm <= REFUSED_LENGTH_MM[1]:
         return _refuse(f"{size}: no tuber is {'that small' if length_mm < REFUSED_LENGTH_MM[0] else 'that large'} "
                        f"(real tubers are {TUBER_LENGTH_MM[0]:.0f}-{TUBER_LENGTH_MM[1]:.0f} mm long)", m, warnings)
-    in_view = not _touches_border(m)  # a tuber partly out of view is shorter (preprocessing warns of that)
+    # A tuber partly out of view is shorter (preprocessing warns of that). The crop's +1 px margin is cut only
+    # at the image border, so a mask touching the border gives a crop reaching it.
+    in_view = not (at_border and _touches_border_of(crop, r0, r1, c0, c1, m.shape))
     if length_mm > TUBER_LENGTH_MM[1] or width_mm > TUBER_WIDTH_MM[1] or (
             in_view and (length_mm < TUBER_LENGTH_MM[0] or width_mm < TUBER_WIDTH_MM[0])):
         warnings.append(f"{size}, outside the real tubers' {TUBER_LENGTH_MM[0]:.0f}-{TUBER_LENGTH_MM[1]:.0f} x "
                         f"{TUBER_WIDTH_MM[0]:.0f}-{TUBER_WIDTH_MM[1]:.0f} mm: not one whole tuber, or wrong "
                         "intrinsics?")
 
-    colours = np.asarray(rgb)[..., :3][m].astype(np.float64)
+    colours = np.asarray(rgb)[r0:r1, c0:c1, :3][crop].astype(np.float64)
     if colours.size and float(colours.std(axis=0).max()) < 2.0:
         warnings.append(f"rgb under the mask is uniform ({', '.join(f'{v:.0f}' for v in colours.mean(axis=0))}): "
                         "a blank or saturated exposure?")
