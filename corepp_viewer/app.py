@@ -28,7 +28,7 @@ from corepp.errors import CoreppError
 from corepp_viewer.config import ViewerConfig, parse_args
 from corepp_viewer.demo import demo_dir, ensure_demo_dataset, results_dir_for
 from corepp_viewer.frames import unexpected
-from corepp_viewer.results import is_predict_output, predict_data_roots
+from corepp_viewer.results import is_predict_output, predict_data_roots, predict_n_frames
 from corepp_viewer.serve import check_bind, port_problem, start_viser
 from corepp_viewer.session import COMPARE_VIEW, ClientSession
 from corepp_viewer.state import SharedState
@@ -52,6 +52,7 @@ class ViewerApp:
         self.data_ready_at: float | None = None
         self.port_note: str | None = None
         self.loaded = threading.Event()  # the loader is through: dataset open (or failed) and the status says so
+        self.data: Path | None = None  # the dataset opened (None: the built-in demo)
 
     @property
     def url(self) -> str:
@@ -78,7 +79,7 @@ class ViewerApp:
             CoreppError: The host or port cannot be served (checked before anything else starts), or a
                 predict output names no dataset.
         """
-        data = self.data_root()
+        self.data = data = self.data_root()
         results = self.config.results
         if results is None:  # for the demo the folder is known before generation
             results = results_dir_for(data if data is not None else demo_dir(self.config.demo), self.config.split,
@@ -122,6 +123,8 @@ class ViewerApp:
     def _open(self, data: Path | None) -> None:
         st = self.state
         assert st is not None  # start() makes it before this thread
+        # Read before the dataset is published, so the page's first words after it are the final ones.
+        written = predict_n_frames(st.results_dir) if st.predict else None
         try:
             if data is None:
                 st.set_progress(0, "preparing the built-in demo dataset")
@@ -132,15 +135,21 @@ class ViewerApp:
         except CoreppError as err:
             st.error = str(err)
             st.set_progress(0, f"cannot open the data: {err}", done=True)
+            # As the page says it; one write, so the line does not interleave with the URL line of the main thread.
+            print(f"corepp-viewer: error: cannot open the data: {err}\n", end="", file=sys.stderr, flush=True)
             return
         except Exception as err:  # noqa: BLE001 - the page must show the problem, not hang
             st.error = unexpected(err, f"opening {data or 'the demo dataset'}")
             st.set_progress(0, st.error, done=True)
+            print(f"corepp-viewer: error: {st.error}\n", end="", file=sys.stderr, flush=True)
             return
         n = st.frames_evaluated()
         if st.predict:
+            # Frames with a row of any method (a prediction may hold no CoRe++ row), of those on disk now.
+            n = int(st.results.rows["frame"].nunique()) if st.results is not None else 0
+            gone = f"; {written - n} predicted frame(s) are no longer on disk" if written and written > n else ""
             st.set_progress(100, f"corepp predict output {st.results_dir}: {n} of {len(st.frames_by_name)} frames "
-                            "predicted (no ground truth: nothing to evaluate)", done=True)
+                            f"predicted{gone} (no ground truth: nothing to evaluate)", done=True)
         elif self.config.evaluate:
             st.job.start()
         elif not st.results_complete():
@@ -234,7 +243,7 @@ def main(argv: list[str] | None = None) -> int:
         if app.port_note:
             print(f"corepp-viewer: note: {app.port_note}", file=sys.stderr, flush=True)
         assert app.state is not None  # start() made it
-        served = startup_text(app.data_root(), app.state.results_dir, app.state.predict)
+        served = startup_text(app.data, app.state.results_dir, app.state.predict)
         print(f"corepp viewer at {app.url}  ({served})", flush=True)
         while True:
             time.sleep(3600)

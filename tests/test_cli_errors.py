@@ -20,12 +20,13 @@ import pytest
 import torch
 
 from corepp import layout
-from corepp.checks import implausible_frame
+from corepp.camera import Intrinsics
 from corepp.cli import main
 from corepp.complete import Completer, CompleterConfig
 from corepp.data import open_dataset, write_points_ply
 from corepp.errors import CoreppError
 from corepp.evaluate import EvaluateConfig, _group_stats, evaluate
+from corepp.plausibility import check_frame
 from corepp.records import FrameImages
 
 
@@ -122,13 +123,74 @@ def test_case9_14_implausible_mask_or_depth_fails_for_every_method(tiny_assets, 
     assert "mask covers" not in r_ok.reason and "depth under" not in r_ok.reason  # the real frame is not refused
 
 
-def test_implausible_frame_accepts_a_tuber_sized_mask():
+D405 = Intrinsics(width=1280, height=720, fx=653.8, fy=652.1, cx=643.5, cy=366.1)
+
+
+def _blob(mask: np.ndarray, row: int, col: int, half_rows: int, half_cols: int) -> None:
+    rows, cols = np.mgrid[: mask.shape[0], : mask.shape[1]]
+    mask |= ((rows - row) / half_rows) ** 2 + ((cols - col) / half_cols) ** 2 <= 1.0
+
+
+def _check(mask: np.ndarray, depth_mm: float = 310.0, intrinsics: Intrinsics = D405, rgb=None):
+    depth = np.full(mask.shape, depth_mm, np.uint16)
+    if rgb is None:
+        rgb = np.random.default_rng(0).integers(0, 256, (*mask.shape, 3), dtype=np.uint8)
+    return check_frame(rgb, depth, mask, intrinsics)
+
+
+def test_check_frame_accepts_one_tuber_sized_mask():
     mask = np.zeros((720, 1280), bool)
-    mask[300:420, 500:700] = True  # a large tuber: 2.6 % of the frame
-    depth = np.full(mask.shape, 310, np.uint16)
-    assert implausible_frame(mask, depth) == ""
-    assert "mask covers" in implausible_frame(np.ones_like(mask), depth)
-    assert "depth under the mask" in implausible_frame(mask, np.full_like(depth, 65535))
+    _blob(mask, 360, 600, 70, 110)  # 220 x 140 px at 310 mm: 105 x 67 mm
+    verdict = _check(mask)
+    assert verdict.ok and verdict.warnings == [] and np.array_equal(verdict.mask, mask)
+
+
+@pytest.mark.parametrize("case, problem", [
+    ("N16 one pixel", "mask has 1 pixel(s): too few to be a tuber"),
+    ("N23 two blobs", "mask has 2 separate regions"),
+    ("14 all 255", "mask covers 100 % of the frame"),
+    ("9 saturated depth", "beyond the 2000 mm a belt camera sees"),
+    ("speck-sized tuber", "no tuber is that small"),
+    ("N19 depth in 0.1 mm", "declare depth_scale 10000"),
+])
+def test_check_frame_refuses_what_cannot_be_one_tuber(case, problem):
+    mask = np.zeros((720, 1280), bool)
+    depth, k = 310.0, D405
+    if case.startswith("N16"):
+        mask[400, 600] = True
+    elif case.startswith("N23"):
+        _blob(mask, 300, 400, 60, 90)
+        _blob(mask, 420, 900, 50, 80)
+    elif case.startswith("14"):
+        mask[:] = True
+    else:
+        _blob(mask, 360, 600, 70, 110)
+    if case.startswith("9"):
+        depth = 65535
+    elif case.startswith("speck"):
+        mask[:] = False
+        _blob(mask, 360, 600, 4, 6)  # 13 x 9 px: 6 mm long
+    elif case.startswith("N19"):
+        k = Intrinsics(width=1280, height=720, fx=653.8, fy=652.1, cx=643.5, cy=366.1, depth_scale=10000.0)
+    verdict = _check(mask, depth, k)
+    assert not verdict.ok and problem in verdict.problem, verdict.problem
+
+
+def test_check_frame_warns_of_specks_holes_size_and_blank_rgb():
+    mask = np.zeros((720, 1280), bool)
+    _blob(mask, 360, 600, 70, 110)
+    mask[360:366, 600:606] = False  # a hole (a specular highlight the segmentation missed)
+    mask[100:103, 100:103] = True  # a speck far away
+    verdict = _check(mask)
+    assert verdict.ok
+    assert any("1 speck(s) apart from the tuber (9 px): removed" in w for w in verdict.warnings)
+    assert any("1 hole(s) inside the tuber (36 px): filled" in w for w in verdict.warnings)
+    assert not verdict.mask[101, 101] and verdict.mask[362, 602]  # the speck removed, the hole filled
+    small = np.zeros((720, 1280), bool)
+    _blob(small, 360, 600, 20, 25)  # 51 x 41 px at 310 mm: 24 x 20 mm, a small marble
+    assert any("outside the real tubers'" in w for w in _check(small).warnings)
+    grey = np.full((720, 1280, 3), 128, np.uint8)
+    assert any("rgb under the mask is uniform" in w for w in _check(small, rgb=grey).warnings)
 
 
 def test_case14_cli_all_255_alpha_is_a_failure(tiny_copy, tmp_path, capsys):
@@ -146,7 +208,9 @@ def test_case13_tuber_cut_by_the_border_is_warned_in_the_output(tiny_copy, tmp_p
     rgba, depth = _read_frame(frame)
     cols = np.nonzero((rgba[..., 3] > 0).any(axis=0))[0]
     shift = int(cols.min() + 0.65 * (cols.max() - cols.min()))  # 35 % of the tuber left in view
-    _rewrite_frame(frame, rgba=np.roll(rgba, -shift, axis=1), depth=np.roll(depth, -shift, axis=1))
+    rgba, depth = np.roll(rgba, -shift, axis=1), np.roll(depth, -shift, axis=1)
+    rgba[:, -shift:, 3] = 0  # what rolled round is out of view, not a second blob on the other side
+    _rewrite_frame(frame, rgba=rgba, depth=depth)
     assert main(["complete", str(frame.rgb_path), "--method", "linear", "--out", str(tmp_path / "o")]) == 0
     out = capsys.readouterr().out
     assert "volume_ml" in out and "WARNING: tuber touches the image border" in out
@@ -438,3 +502,136 @@ def test_wheel_ships_the_weights_and_completes_a_frame_from_elsewhere(tmp_path):
     assert done.returncode == 0, done.stderr
     assert "volume_ml" in done.stdout
     assert list((elsewhere / "meshes").glob("*_corepp.ply"))
+
+
+# ----------------------------------------------------------------------------------------- round 2 (N cases)
+
+
+def _rewrite_csv(root: Path, **columns) -> None:
+    """Rewrite ground_truth.csv with ``columns`` set (a value) or dropped (None)."""
+    csv = root / layout.GROUND_TRUTH_CSV
+    table = pd.read_csv(csv, dtype=str, keep_default_na=False)
+    for name, value in columns.items():
+        table = table.drop(columns=[name]) if value is None else table.assign(**{name: value})
+    table.to_csv(csv, index=False)
+
+
+@pytest.mark.parametrize("case, why", [
+    ("35 no table", "split 'test' has no tubers: there is no "),
+    ("N4 no split column", "no tuber of the 6 has a split"),
+    ("N29 empty split", "split 'val' has no tubers (this dataset's splits: test 5 tubers)"),
+])
+def test_case35_n4_n29_no_frames_to_evaluate_says_why(tiny_public, tmp_path, capsys, case, why):
+    split = "test"
+    if case.startswith("35"):
+        (tiny_public / layout.GROUND_TRUTH_CSV).unlink()
+    elif case.startswith("N4"):
+        _rewrite_csv(tiny_public, split=None)
+    else:
+        _rewrite_csv(tiny_public, split="test")
+        split = "val"
+    argv = ["evaluate", "--data", str(tiny_public), "--split", split, "--methods", "linear",
+            "--out", str(tmp_path / "o")]
+    assert main(argv) == 1
+    err = _err_line(capsys)
+    assert "no frames to evaluate: " in err and why in err and str(tiny_public) in err
+    assert not (tmp_path / "o").exists()
+
+
+def test_n7_ground_truth_rows_without_frames_are_counted_in_a_warning(tiny_copy, tmp_path, capsys):
+    test = open_dataset(tiny_copy).tubers(split="test")
+    (tiny_copy / layout.GROUND_TRUTH_CSV).open("a").write(f"syn-ghost,ghost,,,test,,,{test[0].cultivar},,,,,,,,,90,\n")
+    assert main(_eval_argv(tiny_copy, tmp_path / "o")) == 0
+    err = capsys.readouterr().err
+    assert f"1 tuber(s) of split 'test' in {tiny_copy / layout.GROUND_TRUTH_CSV} have no frames" in err
+    assert "syn-ghost" in err
+
+
+@pytest.mark.parametrize("case, problem", [
+    ("16 intrinsics cut short", "not an Open3D intrinsics JSON"),
+    ("17 fx = 0", "implausible intrinsics fx=0.0"),
+    ("N35 bad ground_truth.csv", "not a number"),
+])
+def test_case16_17_n35_complete_says_a_dataset_table_problem_as_evaluate_does(tiny_public, capsys, case, problem):
+    rgb = layout.rgb_path(tiny_public, "R1-10", "350")
+    if case.startswith("N35"):
+        _rewrite_csv(tiny_public, volume_metashape="lots")
+        named = tiny_public / layout.GROUND_TRUTH_CSV
+    else:
+        named = layout.intrinsics_path(tiny_public)
+        doc = json.loads(named.read_text())
+        if case.startswith("17"):
+            doc["intrinsic_matrix"][0] = 0.0
+        named.write_text(json.dumps(doc)[: None if case.startswith("17") else 40])
+    assert main(["complete", str(rgb), "--method", "linear"]) == 1
+    err = _err_line(capsys)
+    assert "not inside a dataset" not in err and problem in err and str(named) in err
+    assert main(["evaluate", "--data", str(tiny_public), "--methods", "linear", "--out", str(tiny_public / "o")]) == 1
+    assert _err_line(capsys).split("error: ", 1)[1] == err.split("error: ", 1)[1]  # the same line
+
+
+@pytest.mark.parametrize("method", ["linear", "corepp"])
+@pytest.mark.parametrize("case, problem", [
+    ("N16 one-pixel mask", "mask has 1 pixel(s): too few to be a tuber"),
+    ("N23 two blobs", "mask has 2 separate regions"),
+    ("N19 depth in 0.1 mm", "declare depth_scale 10000"),
+])
+def test_n16_n19_n23_frames_that_cannot_be_one_tuber_fail_for_every_method(tiny_copy, tmp_path, capsys, method,
+                                                                          case, problem):
+    frame = _test_frame(tiny_copy)
+    rgba, depth = _read_frame(frame)
+    if case.startswith("N16"):
+        rows, cols = np.nonzero(rgba[..., 3])
+        rgba[..., 3] = 0
+        rgba[rows[len(rows) // 2], cols[len(cols) // 2], 3] = 255
+    elif case.startswith("N23"):
+        rows, cols = np.nonzero(rgba[..., 3])
+        width = cols.max() - cols.min() + 1
+        assert cols.max() + width + 4 < rgba.shape[1], "no room for a second blob"
+        rgba[rows, cols + width + 4, 3] = 255  # the same tuber's mask again beside it
+        depth[rows, cols + width + 4] = depth[rows, cols]
+    else:
+        intrinsics = layout.intrinsics_path(tiny_copy)
+        doc = json.loads(intrinsics.read_text())
+        intrinsics.write_text(json.dumps({**doc, "depth_scale": 10000}))
+        depth = (depth.astype(np.uint32) * 10).clip(0, 65535).astype(np.uint16)
+    _rewrite_frame(frame, rgba=rgba, depth=depth)
+    assert main(["complete", str(frame.rgb_path), "--method", method, "--out", str(tmp_path / "o")]) == 1
+    out = capsys.readouterr().out
+    assert "FAILED" in out and problem in out and "volume_ml" not in out
+
+
+def test_viewer_terminal_says_what_the_page_says_when_the_data_cannot_be_opened(tiny_public, tmp_path, capsys):
+    from corepp_viewer.app import ViewerApp
+    from corepp_viewer.config import ViewerConfig
+    from corepp_viewer.state import SharedState
+
+    loop = layout.rgb_path(tiny_public, "R1-1", "300").parent.parent / "loop"
+    loop.symlink_to("loop")  # case 20: a tuber folder that links to itself
+    config = ViewerConfig(data=tiny_public, evaluate=False)
+    app = ViewerApp(config)
+    app.state = SharedState(config, results_dir=tmp_path / "res")
+    app._load(tiny_public)
+    err = capsys.readouterr().err
+    page = app.state.progress.text
+    assert app.state.progress.done and "symbolic links" in page
+    assert err.strip().splitlines()[-1] == f"corepp-viewer: error: {page}"  # the terminal's line is the page's
+
+
+def test_n11_viewer_on_a_predict_output_says_which_data_and_how_many_frames_are_gone(tiny_copy, tmp_path, capsys):
+    from corepp_viewer.app import ViewerApp
+    from corepp_viewer.config import ViewerConfig
+    from corepp_viewer.state import SharedState
+
+    pred = tmp_path / "pred"
+    assert main(["predict", str(tiny_copy), "--out", str(pred), "--methods", "linear"]) == 0
+    frame = _test_frame(tiny_copy)
+    frame.rgb_path.unlink()
+    frame.depth_path.unlink()
+    config = ViewerConfig(results=pred, evaluate=False)
+    app = ViewerApp(config)
+    assert app.data_root() == tiny_copy.absolute()  # the terminal's "data:" is the predict output's dataset
+    app.state = SharedState(config, results_dir=pred)
+    app._load(tiny_copy)
+    n = len(open_dataset(tiny_copy))
+    assert f"{n} of {n} frames predicted; 1 predicted frame(s) are no longer on disk" in app.state.progress.text
