@@ -13,7 +13,6 @@ and cultivar "" and no ground truth numbers.
 
 from __future__ import annotations
 
-import csv
 import functools
 import logging
 import math
@@ -33,6 +32,7 @@ from corepp.data.tables import (
     MESH_TRAITS_CSV,
     SPLIT_JSON,
     SPLITS,
+    labelled_rows,
     read_mesh_traits,
     read_split_json,
     resolve_split_file,
@@ -127,24 +127,8 @@ def read_ground_truth(path: str | Path) -> dict[str, GroundTruthRow]:
             an unknown split value — naming the file and the line.
     """
     path = Path(path)
-    try:
-        with path.open(newline="", encoding="utf-8-sig") as fh:
-            reader = csv.DictReader(fh)
-            columns = [c.strip() for c in (reader.fieldnames or [])]
-            if "label" not in columns:
-                raise CoreppError(f"has no 'label' column (columns: {columns})", path=path)
-            raw_rows = [{(k or "").strip(): (v or "") for k, v in r.items()} for r in reader]
-    except (OSError, UnicodeDecodeError, csv.Error) as err:
-        raise CoreppError(f"ground truth table cannot be read ({err})", path=path) from err
     rows: dict[str, GroundTruthRow] = {}
-    for line, r in enumerate(raw_rows, start=2):
-        label = r.get("label", "").strip()
-        if not label:
-            if any(v.strip() for v in r.values()):
-                raise CoreppError(f"line {line}: empty label", path=path)
-            continue  # blank line
-        if label in rows:
-            raise CoreppError(f"line {line}: label {label!r} already on line {rows[label].line}", path=path)
+    for line, label, r, columns in labelled_rows(path, "ground truth table"):
         num = functools.partial(_number, r, path=path, line=line)  # num(column): this row's number
         rows[label] = GroundTruthRow(
             label=label,

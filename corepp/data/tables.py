@@ -112,14 +112,15 @@ def _number(text: str, column: str, *, path: Path, line: int) -> float | None:
     return value if math.isfinite(value) else None
 
 
-def read_mesh_traits(path: str | Path) -> dict[str, MeshTraits]:
-    """Read ``mesh_traits.csv`` into ``label -> traits``. Only ``label`` is required; missing columns and
-    empty cells become None.
+def labelled_rows(path: Path, what: str) -> list[tuple[int, str, dict[str, str], list[str]]]:
+    """The non-blank rows of a CSV table keyed by ``label`` (``ground_truth.csv``, ``mesh_traits.csv``):
+    ``(line, label, cells, columns)`` with stripped column names, in file order. One reader for both tables,
+    so they refuse the same defects with the same words.
 
     Raises:
-        CoreppError: Unreadable, no ``label`` column, a duplicate label or a non-numeric cell (file and line).
+        CoreppError: Unreadable (``what`` names the table), no ``label`` column, an empty label on a row
+            with cells, or a label already on an earlier line (file and line).
     """
-    path = Path(path)
     try:
         with path.open(newline="", encoding="utf-8-sig") as fh:
             reader = csv.DictReader(fh)
@@ -128,16 +129,32 @@ def read_mesh_traits(path: str | Path) -> dict[str, MeshTraits]:
                 raise CoreppError(f"has no 'label' column (columns: {columns})", path=path)
             raw = [{(k or "").strip(): (v or "") for k, v in r.items()} for r in reader]
     except (OSError, UnicodeDecodeError, csv.Error) as err:
-        raise CoreppError(f"mesh traits table cannot be read ({err})", path=path) from err
-    out: dict[str, MeshTraits] = {}
+        raise CoreppError(f"{what} cannot be read ({err})", path=path) from err
+    seen: dict[str, int] = {}
+    rows = []
     for line, r in enumerate(raw, start=2):
         label = r.get("label", "").strip()
         if not label:
             if any(v.strip() for v in r.values()):
                 raise CoreppError(f"line {line}: empty label", path=path)
-            continue
-        if label in out:
-            raise CoreppError(f"line {line}: label {label!r} already on line {out[label].line}", path=path)
+            continue  # blank line
+        if label in seen:
+            raise CoreppError(f"line {line}: label {label!r} already on line {seen[label]}", path=path)
+        seen[label] = line
+        rows.append((line, label, r, columns))
+    return rows
+
+
+def read_mesh_traits(path: str | Path) -> dict[str, MeshTraits]:
+    """Read ``mesh_traits.csv`` into ``label -> traits``. Only ``label`` is required; missing columns and
+    empty cells become None.
+
+    Raises:
+        CoreppError: Unreadable, no ``label`` column, a duplicate label or a non-numeric cell (file and line).
+    """
+    path = Path(path)
+    out: dict[str, MeshTraits] = {}
+    for line, label, r, _ in labelled_rows(path, "mesh traits table"):
         values = {attr: _number(r.get(col, ""), col, path=path, line=line) for col, attr in _TRAIT_FILE_COLUMNS.items()}
         year = year_of(r.get("year", ""))
         out[label] = MeshTraits(label=label, year=year, line=line, **values)
