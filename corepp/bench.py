@@ -32,6 +32,7 @@ from tqdm import tqdm
 
 from corepp import weights
 from corepp.accel import native_bf16
+from corepp.cloud_fit import decode_fit, fit_partial_cloud, shipped_latent_prior
 from corepp.complete import LOAD_THREADS, STAGES, Completer, CompleterConfig, VolumeSource, load_frame
 from corepp.data import load_partial_cloud, open_dataset
 from corepp.engine import ENGINES, check_engine
@@ -42,9 +43,6 @@ from corepp.predict import FrameRef, PredictConfig, PredictPipeline, Unit, batch
 from corepp.preprocess import preprocess_frame
 from corepp.records import Frame
 from corepp.stream import prefetch_batches
-from corepp.train.cloud_fit import decode_fit, fit_partial_cloud, shipped_latent_prior
-from corepp.train.config import ReconstructConfig
-from corepp.train.reconstruct import reconstruct_from_partial
 
 PAPER = ("hull", "float32", 1)
 MESH_STAGES = ("decoder", "meshing", "volume")
@@ -295,14 +293,14 @@ def bench_encoder_options(encoder: torch.nn.Module, images: np.ndarray, *, repea
 
 
 # ------------------------------------------------------------------------------------------------ clouds
-def bench_cloud_fits(tubers, *, n_clouds: int, paper: bool = False, paths: dict | None = None,
+def bench_cloud_fits(tubers, *, n_clouds: int, paths: dict | None = None,
                      on_update: Callable[[pd.DataFrame], None] | None = None) -> pd.DataFrame:
-    """``corepp complete-cloud`` on the partial clouds of ``n_clouds`` tubers with known volume (one frame each):
-    the fast fit (:mod:`corepp.train.cloud_fit`) and, with ``paper``, the paper's 800-iteration fit (minutes
-    per cloud on a 2-core CPU). Both mesh with ``adaptive`` (complete-cloud's default); one row per cloud.
+    """``corepp complete-cloud`` on the partial cloud PLYs of ``n_clouds`` tubers with known volume (one frame
+    each): the fit of :mod:`corepp.cloud_fit` from the mean latent without a belt (a PLY carries neither; the
+    ``deepsdf`` row of ``corepp evaluate`` has both), ``star`` mesher; one row per cloud.
 
-    The fast fits of all clouds run first, then the paper fits one cloud after another; ``on_update`` gets the
-    table after each fit, so a long run that is stopped keeps what it measured (the CLI rewrites ``--out``).
+    ``on_update`` gets the table after each fit, so a long run that is stopped keeps what it measured (the CLI
+    rewrites ``--out``).
     """
     paths = paths or {}
     decoder, manifest = weights.load_model(paths.get("decoder_path") or weights.default_paths()["decoder"],
@@ -316,23 +314,21 @@ def bench_cloud_fits(tubers, *, n_clouds: int, paper: bool = False, paths: dict 
         for i in np.unique(np.linspace(0, len(with_clouds) - 1, min(n_clouds, len(with_clouds))).astype(int))
     ]
 
-    def volume(fit) -> float:  # complete-cloud's decode of the fit (adaptive mesher); NaN where it fails
+    def volume(fit) -> float:  # complete-cloud's decode of the fit (star mesher); NaN where it fails
         decoded = decode_fit(decoder, manifest, fit)
         return decoded.volume_ml if decoded.ok and decoded.volume_ml is not None else float("nan")
 
     def table_of(rows: list[dict]) -> pd.DataFrame:
         table = pd.DataFrame(rows)
-        for col in ("fast", "paper"):
-            if f"{col}_ml" in table:
-                table[f"{col}_err_ml"] = table[f"{col}_ml"] - table["true_ml"]
+        if "fast_ml" in table:
+            table["fast_err_ml"] = table["fast_ml"] - table["true_ml"]
         return table
 
-    rows, clouds = [], []
-    for k, t in enumerate(tqdm(chosen, desc="clouds (fast fit)", unit="cloud")):
+    rows = []
+    for k, t in enumerate(tqdm(chosen, desc="clouds (fit)", unit="cloud")):
         frames = [f for f in t.frames if f.pcd_path is not None and f.pcd_path.is_file()]
         f = frames[k % len(frames)]
         pts, _ = load_partial_cloud(f.pcd_path)
-        clouds.append(pts)
         row = {"cloud": f.pcd_path.name, "points": len(pts), "true_ml": t.volume_ml}
         start = time.perf_counter()
         fast = fit_partial_cloud(decoder, pts, latent_prior=prior)
@@ -340,13 +336,6 @@ def bench_cloud_fits(tubers, *, n_clouds: int, paper: bool = False, paths: dict 
         rows.append(row)
         if on_update:
             on_update(table_of(rows))
-    if paper:
-        for row, pts in zip(rows, tqdm(clouds, desc="clouds (paper fit)", unit="cloud")):
-            start = time.perf_counter()
-            old = reconstruct_from_partial(decoder, pts, config=ReconstructConfig())
-            row.update(paper_s=time.perf_counter() - start, paper_ml=volume(old))
-            if on_update:
-                on_update(table_of(rows))
     return table_of(rows)
 
 
@@ -414,9 +403,8 @@ def cli_main(argv: list[str]) -> int:
         "--clouds",
         type=int,
         default=None,
-        help="instead of the frame table: complete-cloud's fast fit on this many partial clouds with known volume",
+        help="instead of the frame table: complete-cloud's fit on this many partial cloud PLYs with known volume",
     )
-    p.add_argument("--paper-fit", action="store_true", help="with --clouds: also the paper's 800-iteration fit (slow)")
     p.add_argument("--encoder-options", action="store_true",
                    help="also time the encoder variants tried (channels-last, oneDNN freeze, int8 dynamic, bf16)")
     p.add_argument("--engine", choices=ENGINES, default="local",
@@ -438,17 +426,13 @@ def cli_main(argv: list[str]) -> int:
                 table.to_csv(tmp, index=False)
                 tmp.replace(a.out)
 
-        table = bench_cloud_fits(tubers, n_clouds=a.clouds, paper=a.paper_fit, on_update=save,
+        table = bench_cloud_fits(tubers, n_clouds=a.clouds, on_update=save,
                                  paths={"volume_head_path": a.volume_head} if a.volume_head else None)
         with pd.option_context("display.width", 200, "display.float_format", "{:.1f}".format):
             print(table.to_string(index=False))
-        for col in ("fast", "paper"):
-            if f"{col}_err_ml" in table:
-                e = table[f"{col}_err_ml"]
-                print(
-                    f"{col}: volume RMSE {np.sqrt(np.nanmean(e**2)):.1f} ml, mean abs {np.nanmean(np.abs(e)):.1f} ml, "
-                    f"median {table[f'{col}_s'].median():.1f} s per cloud (max {table[f'{col}_s'].max():.1f} s)"
-                )
+        e = table["fast_err_ml"]
+        print(f"fit: volume RMSE {np.sqrt(np.nanmean(e**2)):.1f} ml, mean abs {np.nanmean(np.abs(e)):.1f} ml, "
+              f"median {table['fast_s'].median():.1f} s per cloud (max {table['fast_s'].max():.1f} s)")
         if a.out:
             table.to_csv(a.out, index=False)
         return 0

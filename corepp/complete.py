@@ -7,8 +7,9 @@ table, a training log and a mesh in the browser come from the same code.
 Methods:
     ``corepp``   CoRe++ encoder -> latent -> decoder -> mesh (paper: ``hull`` meshing).
     ``core``     CoRe encoder (no depth filter, depth in metres) -> latent -> decoder (paper: ``mcubes``).
-    ``deepsdf``  latent + pose optimised against the filtered partial cloud with the decoder frozen
-                 (paper: 800 iterations, ~33 s per tuber; best accuracy, far too slow for a harvester).
+    ``deepsdf``  latent + pose fitted to the filtered partial cloud with the decoder frozen, from CoRe++'s
+                 latent for the frame, with the belt plane as a constraint (:mod:`corepp.cloud_fit`, the fit
+                 ``corepp complete-cloud`` runs; seconds per frame).
     ``linear``   the oriented-box linear regression on the filtered partial cloud (no mesh).
 
 Meshes are in metres in the ground truth's canonical frame (centred at its centroid, principal axes along
@@ -37,14 +38,13 @@ from corepp.baseline import VolumeRegression, partial_cloud_dims_mm
 from corepp.camera import Intrinsics, depth_to_points
 from corepp.checks import ArgumentParser, check_output_dir, implausible_frame
 from corepp.cli_config import add_config_arguments, cli, config_kwargs
+from corepp.cloud_fit import CloudFitConfig, fit_partial_cloud, shipped_latent_prior
 from corepp.decode import Decoded, decode_latents, manifest_cube, manifest_meshing
 from corepp.errors import CoreppError
 from corepp.meshing import MeshingConfig, MeshMode, QueryCube
 from corepp.models import encode
 from corepp.preprocess import PreprocessConfig, Preprocessed, check_belt_depth_mm, preprocess_frame
 from corepp.records import Frame, FrameImages
-from corepp.train.config import ReconstructConfig
-from corepp.train.reconstruct import reconstruct_from_partial
 from corepp.volume_head import VolumeHead, load_volume_head
 from corepp.weights import decoder_clamp_m
 
@@ -78,9 +78,8 @@ class CompleterConfig:
             default (4: 2,562 vertices, 5,120 triangles). Only the drawn mesh changes: the volume is the Lebedev
             quadrature's and the mesh is scaled to enclose exactly it. The viewer's latent tab uses 3 (1,280
             triangles), since a browser without a GPU draws a scene at a cost proportional to its triangles.
-        reconstruct_iterations: Iterations of the ``deepsdf`` latent + pose optimisation.
-        reconstruct_points: Observed points per iteration of that optimisation (a quarter as many free-space
-            points are added).
+        cloud_fit: The ``deepsdf`` fit (:class:`corepp.cloud_fit.CloudFitConfig`; its ``dtype`` is replaced by
+            the completer's). With ``encoder_start`` the CoRe++ encoder is loaded too, for the start latent.
         device: ``"cpu"``, ``"cuda"``; None = CUDA when present.
         belt_depth_mm: The belt's depth (mm) for belt-relative depth normalisation where frames show no belt;
             None = estimated per frame (:func:`corepp.preprocess.preprocess_frame`).
@@ -99,8 +98,7 @@ class CompleterConfig:
     dtype: Dtype = field(default="float32", metadata=cli("auto: bfloat16 only where this machine computes it natively"))
     mesh_resolution: tuple[int, int] | None = None
     star_mesh_subdivisions: int | None = None
-    reconstruct_iterations: int = 800
-    reconstruct_points: int = 8192
+    cloud_fit: CloudFitConfig = CloudFitConfig()
     device: str | None = None
     belt_depth_mm: float | None = field(default=None, metadata=cli(
         "belt depth for belt-relative depth normalisation where the frame shows no belt (default: estimated)"))
@@ -277,11 +275,13 @@ def prepare_inputs(inputs: Sequence[LoadedFrame], load_ms: Sequence[float], *, m
 
 def preprocess_config_for(config: CompleterConfig, *, encoder_path: str | Path | None = None) -> PreprocessConfig:
     """The preprocessing a completer of ``config`` applies: the one its encoder was trained with (from the
-    encoder's manifest; no model is loaded), else the method's default variant."""
-    default = PreprocessConfig(variant="core" if config.method == "core" else "corepp")
-    if config.method not in ("corepp", "core"):
+    encoder's manifest; no model is loaded), else the method's default variant. ``deepsdf`` fits the cloud of
+    CoRe++'s preprocessing (and starts from its encoder's latent), so it preprocesses as CoRe++ does."""
+    arch = "corepp" if config.method == "deepsdf" else config.method
+    default = PreprocessConfig(variant="core" if arch == "core" else "corepp")
+    if arch not in ("corepp", "core"):
         return default
-    path = encoder_path or weights.default_paths()[f"encoder_{config.method}"]
+    path = encoder_path or weights.default_paths()[f"encoder_{arch}"]
     manifest = weights.read_manifest(path)
     if "preprocess" not in manifest:
         return default
@@ -337,15 +337,20 @@ class Completer:
         if config.volume == "head":
             self.volume_head, self.volume_head_manifest = load_volume_head(
                 volume_head_path or weights.assets_dir() / "volume_head", decoder_manifest=manifest)
-        if config.method in ("corepp", "core"):
-            enc_path = encoder_path or paths[f"encoder_{config.method}"]
+        self.latent_prior: tuple[np.ndarray, np.ndarray] | None = None
+        if config.method == "deepsdf":
+            self.latent_prior = shipped_latent_prior(manifest, volume_head_path)
+        # The deepsdf fit starts from CoRe++'s latent for the frame: it needs CoRe++'s encoder and preprocessing.
+        arch = "corepp" if config.method == "deepsdf" else config.method
+        if config.method in ("corepp", "core") or (config.method == "deepsdf" and config.cloud_fit.encoder_start):
+            enc_path = encoder_path or paths[f"encoder_{arch}"]
             self.encoder, enc_manifest = weights.load_model(
-                enc_path, expect_architecture=f"{config.method}-encoder", expect_latent_size=self.decoder.latent_size
+                enc_path, expect_architecture=f"{arch}-encoder", expect_latent_size=self.decoder.latent_size
             )
             # NHWC convolutions (oneDNN): 1.65x (float32) and 3x (bf16) faster encoder here, same latents to 1e-7.
             # (Module.to takes memory_format at run time; torch's stubs leave it out.)
             self.encoder.to(self.device).to(memory_format=torch.channels_last).eval()  # type: ignore[call-overload]
-            self.preprocess_config = preprocess_config_for(config, encoder_path=enc_path)
+        self.preprocess_config = preprocess_config_for(config, encoder_path=encoder_path)
 
     # ------------------------------------------------------------------ decoding (shared with the viewer)
     def decode(self, latent: np.ndarray, *, meshing: MeshMode | None = None) -> Decoded:
@@ -392,7 +397,7 @@ class Completer:
         pre = [p.preprocessed for p in prepared]
         intrinsics = [p.intrinsics for p in prepared]
         ready = [i for i, p in enumerate(pre) if p is not None]
-        if method in ("corepp", "core") and ready:
+        if self.encoder is not None and ready:
             self._encode(results, [pre[i] for i in ready], ready)
         for i in ready:
             r = results[i]
@@ -481,18 +486,21 @@ class Completer:
         r.timings_ms["volume"] = (time.perf_counter() - t) * 1000
 
     def _deepsdf(self, r: Completion, pre, intrinsics: Intrinsics) -> None:
+        """Fit latent and pose to the frame's filtered partial cloud (:func:`corepp.cloud_fit.fit_partial_cloud`),
+        from CoRe++'s latent (already in ``r.latent`` with ``encoder_start``) and on the frame's belt plane."""
         t = time.perf_counter()
-        iters = self.config.reconstruct_iterations
-        n = self.config.reconstruct_points
-        cfg = ReconstructConfig(iterations=iters, lr_decay_at=iters // 2, samples_per_iter=n,
-                                free_space_samples=max(1, n // 4), bf16=self.dtype == "bfloat16")
         assert self.decoder is not None  # loaded in __init__ for every method but linear
+        start, r.latent = r.latent, None
+        belt_m = pre.belt_mm / 1000.0 if pre.belt_mm is not None else None
         try:
-            fit = reconstruct_from_partial(self.decoder, self._partial_cloud(pre, intrinsics), config=cfg)
+            fit = fit_partial_cloud(self.decoder, self._partial_cloud(pre, intrinsics),
+                                    config=replace(self.config.cloud_fit, dtype=self.dtype),
+                                    latent_prior=self.latent_prior, start_latent=start, belt_depth_m=belt_m)
             r.latent, r.pose_mesh_to_camera = fit.latent, fit.pose_mesh_to_camera
         except CoreppError as err:
             r.reason = f"deepsdf: {err}"
-        r.timings_ms["encoder"] = (time.perf_counter() - t) * 1000  # the optimisation stands in for the encoder
+        # The fit stands in for the encoder (its time includes the encoder's, where it started from it).
+        r.timings_ms["encoder"] = r.timings_ms.get("encoder", 0.0) + (time.perf_counter() - t) * 1000
 
 
 def _latents(results: Sequence[Completion]) -> list[np.ndarray]:
@@ -552,25 +560,31 @@ def cli_main(argv: list[str]) -> int:
 
 def _frames_for_cli(a, data) -> list[Frame]:
     if a.rgb is not None:
-        m = layout.RGB_PATTERN.match(a.rgb.name)
-        if not m:
-            raise CoreppError("expected a file named <id>_rgb_<NNN>.png", path=a.rgb)
-        if not a.rgb.is_file():
-            raise CoreppError("file does not exist" if not a.rgb.exists() else "is not a file", path=a.rgb)
-        parents = a.rgb.resolve().parents
-        layout_hint = "expected it at <dataset>/1_rgbd/1_image/<id>/<id>_rgb_<NNN>.png"
-        if len(parents) < 4:
-            raise CoreppError(f"not inside a dataset: {layout_hint}", path=a.rgb)
-        root = parents[3]
-        try:
-            ds = data.open_dataset(root)
-        except CoreppError as err:  # the layout message lists every expected path: keep its first line only
-            first = str(err).splitlines()[0]
-            raise CoreppError(f"not inside a dataset ({layout_hint}; {first})", path=a.rgb) from err
-        frames = [f for f in ds.frames(tuber_id=m["id"]) if f.frame_key == m["key"]]
-        if not frames:
-            raise CoreppError(f"frame {m['key']} of tuber {m['id']} is not in the dataset at {root}", path=a.rgb)
-        return frames
+        return frames_of_rgb(a.rgb)
     if a.data is None or a.tuber is None:
         raise CoreppError("give an <id>_rgb_<NNN>.png, or --data DIR --tuber ID")
     return data.open_dataset(a.data).frames(tuber_id=a.tuber)
+
+
+def frames_of_rgb(rgb: Path) -> list[Frame]:
+    """The frame of ``<dataset>/1_rgbd/1_image/<id>/<id>_rgb_<NNN>.png`` (a one-item list), or a CoreppError
+    naming the file: not such a name, not a file, not inside a dataset, or not in its dataset."""
+    m = layout.RGB_PATTERN.match(rgb.name)
+    if not m:
+        raise CoreppError("expected a file named <id>_rgb_<NNN>.png", path=rgb)
+    if not rgb.is_file():
+        raise CoreppError("file does not exist" if not rgb.exists() else "is not a file", path=rgb)
+    parents = rgb.resolve().parents
+    layout_hint = "expected it at <dataset>/1_rgbd/1_image/<id>/<id>_rgb_<NNN>.png"
+    if len(parents) < 4:
+        raise CoreppError(f"not inside a dataset: {layout_hint}", path=rgb)
+    root = parents[3]
+    try:
+        ds = data.open_dataset(root)
+    except CoreppError as err:  # the layout message lists every expected path: keep its first line only
+        first = str(err).splitlines()[0]
+        raise CoreppError(f"not inside a dataset ({layout_hint}; {first})", path=rgb) from err
+    frames = [f for f in ds.frames(tuber_id=m["id"]) if f.frame_key == m["key"]]
+    if not frames:
+        raise CoreppError(f"frame {m['key']} of tuber {m['id']} is not in the dataset at {root}", path=rgb)
+    return frames

@@ -38,6 +38,7 @@ from corepp import weights
 from corepp.accel import Dtype, resolve_dtype
 from corepp.checks import ArgumentParser, check_output_dir, non_negative_int
 from corepp.cli_config import add_config_arguments, check_ranges, cli, config_kwargs
+from corepp.cloud_fit import CloudFitConfig
 from corepp.complete import (
     METHODS,
     STAGES,
@@ -103,11 +104,12 @@ class EvaluateConfig(DictConfig):
         chamfer_points: Points sampled on each predicted mesh for Chamfer/F-score (the paper's evaluation
             code samples 1,000,000).
         threshold_mm: F-score threshold (paper: 5 mm).
-        deepsdf_frames_per_tuber: The DeepSDF row costs ~800 decoder passes per frame; it runs on this many
-            frames per tuber (the ones nearest the image centre; 0 = all frames).
+        deepsdf_frames_per_tuber: The DeepSDF row (a fit of seconds per frame, :mod:`corepp.cloud_fit`) runs
+            on this many frames per tuber (the ones nearest the image centre; 0 = all frames, the same frames
+            as every other method).
         deepsdf_max_tubers: ...and on at most this many tubers (0 = all), spread evenly over the list.
-        reconstruct_iterations: DeepSDF iterations (paper: 800).
-        reconstruct_points: DeepSDF observed points per iteration.
+        fit_iterations: Upper bound on the DeepSDF fit's iterations (``corepp complete-cloud --iterations``).
+        fit_seed: Seed of the DeepSDF fit's point subsample (``corepp complete-cloud --seed``).
         workers: Parallel worker processes (each with one torch thread).
         belt_depth_mm: Belt depth for belt-relative normalisation where frames show no belt (None = estimated).
         volume: ``mesh`` or ``head`` (the volume head; meshes are still built for Chamfer/F-score, and each row
@@ -129,11 +131,12 @@ class EvaluateConfig(DictConfig):
     chamfer_points: int = field(default=1_000_000, metadata=cli("points sampled per predicted mesh for "
                                                                 "Chamfer/F-score", min=1))
     threshold_mm: float = field(default=5.0, metadata=cli("F-score distance threshold (> 0)"))
-    deepsdf_frames_per_tuber: int = field(default=1, metadata=cli(
+    deepsdf_frames_per_tuber: int = field(default=0, metadata=cli(
         "DeepSDF frames per tuber, those nearest the image centre (0 = all)", min=0))
     deepsdf_max_tubers: int = field(default=0, metadata=cli("run DeepSDF on at most N tubers (0 = all)", min=0))
-    reconstruct_iterations: int = field(default=800, metadata=cli("DeepSDF iterations", min=1))
-    reconstruct_points: int = field(default=8192, metadata=cli("DeepSDF observed points per iteration", min=1))
+    fit_iterations: int = field(default=CloudFitConfig.max_iterations, metadata=cli(
+        "upper bound on the DeepSDF fit's iterations", min=1))
+    fit_seed: int = field(default=CloudFitConfig.seed, metadata=cli("seed of the DeepSDF fit's point subsample"))
     workers: int = field(default=1, metadata=cli("parallel worker processes (one torch thread each)", min=1))
     belt_depth_mm: float | None = field(default=None, metadata=cli(
         "belt depth for belt-relative depth normalisation where frames show no belt (default: estimated)"))
@@ -166,8 +169,9 @@ def _completer_config(method: str, config, *, build_mesh: bool | None = True) ->
     if config.meshing == "paper":
         return CompleterConfig.paper(method)  # type: ignore[arg-type]
     return CompleterConfig(method=method, meshing=config.meshing, dtype=config.dtype,  # type: ignore[arg-type]
-                           reconstruct_iterations=config.reconstruct_iterations,
-                           reconstruct_points=config.reconstruct_points, belt_depth_mm=config.belt_depth_mm,
+                           cloud_fit=replace(CompleterConfig.cloud_fit, max_iterations=config.fit_iterations,
+                                             seed=config.fit_seed),
+                           belt_depth_mm=config.belt_depth_mm,
                            volume=config.volume if method != "linear" else "mesh", build_mesh=build_mesh)
 
 
@@ -374,6 +378,8 @@ def weights_identity(methods: Sequence[str], model_paths: dict) -> dict[str, dic
             roles["decoder"] = Path(given.get("decoder_path") or defaults["decoder"])
             if m in ("corepp", "core"):
                 roles["encoder"] = Path(given.get("encoder_path") or defaults[f"encoder_{m}"])
+            if m == "deepsdf" and CompleterConfig.cloud_fit.encoder_start:  # its start latent
+                roles["encoder"] = Path(given.get("encoder_path") or defaults["encoder_corepp"])
         ids: dict[str, str] = {}
         for role, path in roles.items():
             try:

@@ -45,6 +45,7 @@ from corepp import layout, weights
 from corepp.accel import Dtype, resolve_dtype
 from corepp.checks import ArgumentParser, check_output_dir
 from corepp.cli_config import add_config_arguments, check_ranges, cli, config_kwargs
+from corepp.cloud_fit import CloudFitConfig
 from corepp.complete import (
     METHODS,
     STAGES,
@@ -98,7 +99,7 @@ class PredictConfig:
             batches are cut the same way on every engine, so the numbers do not depend on the engine.
         shard_frames: Frames per shard, the unit of resuming.
         belt_depth_mm: Belt depth for belt-relative normalisation where frames show no belt (None = estimated).
-        reconstruct_iterations, reconstruct_points: ``deepsdf`` only (as ``corepp evaluate``).
+        fit_iterations, fit_seed: ``deepsdf`` only (as ``corepp evaluate``).
         band_policy: Which frames make a tuber's volume: ``central`` (the bands nearest the paper's best band,
             see :func:`tuber_table`) or ``all``.
         min_frames: ``central``: widen from the best band until this many successful frames are used.
@@ -120,8 +121,8 @@ class PredictConfig:
     shard_frames: int = field(default=256, metadata=cli("frames per resumable shard", min=1))
     belt_depth_mm: float | None = field(default=None, metadata=cli(
         "belt depth for belt-relative normalisation where frames show no belt (default: estimated)"))
-    reconstruct_iterations: int = field(default=800, metadata=cli(min=1, skip=True))
-    reconstruct_points: int = field(default=8192, metadata=cli(min=1, skip=True))
+    fit_iterations: int = field(default=CloudFitConfig.max_iterations, metadata=cli(min=1, skip=True))
+    fit_seed: int = field(default=CloudFitConfig.seed, metadata=cli(skip=True))
     band_policy: BandPolicy = field(default="central", metadata=cli(
         "frames of a tuber's volume: central (the bands nearest 350-400 px, paper Fig. 8) or all"))
     min_frames: int = field(default=3, metadata=cli(

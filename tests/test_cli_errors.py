@@ -209,15 +209,14 @@ def test_case27_iterations_must_be_positive(clouds, value, capsys):
 
 
 def test_case27_a_fit_that_never_ran_is_an_error(tiny_assets, clouds):
-    from corepp.data import load_partial_cloud
+    from corepp.cloud_fit import CloudFitConfig
     from corepp.train.config import ReconstructConfig
-    from corepp.train.reconstruct import reconstruct_from_partial, reconstruct_from_samples
+    from corepp.train.reconstruct import reconstruct_from_samples
     from corepp.weights import load_model
 
     decoder, _ = load_model(tiny_assets.assets / "decoder")
-    pts, _ = load_partial_cloud(clouds["ok"])
     with pytest.raises(CoreppError, match="iterations >= 1"):
-        reconstruct_from_partial(decoder, pts, config=ReconstructConfig(iterations=0))
+        CloudFitConfig(max_iterations=0)
     with pytest.raises(CoreppError, match="iterations >= 1"):
         reconstruct_from_samples(decoder, [], config=ReconstructConfig(iterations=-5))
 

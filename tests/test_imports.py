@@ -191,8 +191,11 @@ def test_records_sit_below_the_data_layer_and_training_below_nothing_it_feeds():
     assert not reaches("corepp.records", "corepp.data")  # records read through the readers corepp.data registers
     assert reaches("corepp.data", "corepp.records")
     assert not reaches("corepp.decode", "corepp.complete")
-    for stage in ("corepp.train.decoder", "corepp.train.encoder", "corepp.train.cloud_fit"):
+    for stage in ("corepp.train.decoder", "corepp.train.encoder", "corepp.cloud_fit"):
         assert reaches(stage, "corepp.decode") and not reaches(stage, "corepp.complete"), stage
+    # Inference never imports training: the DeepSDF fit and everything that completes frames.
+    for inference in ("corepp.cloud_fit", "corepp.complete", "corepp.complete_cloud", "corepp.evaluate"):
+        assert not any(reaches(inference, m) for m in graph if m.startswith("corepp.train")), inference
 
 
 def test_corepp_imports_at_module_level_only():

@@ -17,7 +17,7 @@ from corepp.train import loop
 from corepp.train.augment import colour, geometric
 from corepp.train.config import ENCODER_PRESETS, ReconstructConfig, decoder_preset, encoder_preset
 from corepp.train.encoder import _pair_batches, contrastive_loss
-from corepp.train.reconstruct import reconstruct_from_partial, reconstruct_from_samples
+from corepp.train.reconstruct import reconstruct_from_samples
 
 
 def _tuber(tmp: Path, name: str, radii_m: tuple[float, float, float], split: str) -> Tuber:
@@ -117,6 +117,7 @@ def test_reconstruction_fits_better_than_the_mean_shape(trained, shapes):
 def test_decoder_validation_and_the_completer_give_identical_volumes(trained, shapes, monkeypatch):
     """The decoder stage validates with the Completer's decode path: the same latent gives the same mesh volume
     and query count from both (the exported decoder's manifest carries the training cube and clamp)."""
+    from corepp.cloud_fit import CloudFitConfig
     from corepp.complete import Completer, CompleterConfig
     from corepp.decode import manifest_cube
     from corepp.train.shapes import sample_config
@@ -133,24 +134,13 @@ def test_decoder_validation_and_the_completer_give_identical_volumes(trained, sh
     val.evaluate(model, cube, config=config)
     (latents, decoded), = seen
     dtype = "auto" if config.bf16 else "float32"
-    completer = Completer(CompleterConfig(method="deepsdf", meshing=config.val_meshing, dtype=dtype),
+    completer = Completer(CompleterConfig(method="deepsdf", meshing=config.val_meshing, dtype=dtype,
+                                          cloud_fit=CloudFitConfig(encoder_start=False)),
                           decoder_path=result.decoder_path)
     assert len(decoded) == len(shapes[1])
     for z, d in zip(latents, decoded):
         c = completer.decode(z)
         assert (c.status, c.volume_ml, c.n_queries) == (d.status, d.volume_ml, d.n_queries)
-
-
-def test_partial_reconstruction_rejects_bad_clouds(trained):
-    from corepp.errors import CoreppError
-
-    model, _ = weights.load_model(trained[0].decoder_path)
-    with pytest.raises(CoreppError, match="at least 10 points"):
-        reconstruct_from_partial(model, np.zeros((3, 3)))
-    bad = np.random.default_rng(0).normal(size=(50, 3))
-    bad[4, 1] = np.nan
-    with pytest.raises(CoreppError, match="NaN"):
-        reconstruct_from_partial(model, bad)
 
 
 def test_contrastive_loss_attracts_same_and_repels_different_tubers():
@@ -224,37 +214,6 @@ def test_encoder_without_validation_keeps_the_last_epoch(tiny_assets, tmp_path):
     assert manifest["training"]["n_train_frames"] == min(len(frames), 2 * len({f.tuber_id for f in frames}))
     assert manifest["preprocess"]["variant"] == "corepp"
     assert manifest["training"]["precision"] in ("float32", "bfloat16")
-
-
-class _SphereDecoder(torch.nn.Module):
-    """An analytic 'decoder': a sphere at the mesh origin whose radius is 30 mm + 10 mm x latent[0]."""
-
-    latent_size = 8
-    coord_scale_m = 0.1
-
-    def __init__(self):
-        super().__init__()
-        self.dummy = torch.nn.Parameter(torch.zeros(1))  # so the decoder has a device and parameters
-
-    def forward(self, latents, xyz_m):
-        return xyz_m.norm(dim=1) - (0.03 + 0.01 * latents[:, 0]) + 0 * self.dummy
-
-
-def test_partial_reconstruction_recovers_size_and_position_from_the_top_view():
-    # The visible upper half of a 35 mm sphere whose centre is 300 mm in front of the camera.
-    rng = np.random.default_rng(0)
-    d = rng.normal(size=(4000, 3))
-    d /= np.linalg.norm(d, axis=1, keepdims=True)
-    d = d[d[:, 2] < -0.2]  # the side facing the camera (camera looks along +z)
-    centre = np.array([0.01, -0.02, 0.30])
-    cloud = centre + 0.035 * d
-    fit = reconstruct_from_partial(
-        _SphereDecoder(),
-        cloud,
-        config=ReconstructConfig(iterations=300, lr_decay_at=200, samples_per_iter=1024, bf16=False),
-    )
-    assert 0.03 + 0.01 * fit.latent[0] == pytest.approx(0.035, abs=0.002)
-    assert np.allclose(fit.pose_mesh_to_camera[:3, 3], centre, atol=0.003)
 
 
 def test_latent_init_std_sets_the_starting_spread_of_the_codes(shapes, tmp_path):

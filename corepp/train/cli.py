@@ -16,13 +16,12 @@ from tqdm import tqdm
 
 from corepp import models, sdf, weights
 from corepp.baseline import VolumeRegression, partial_cloud_dims_mm
-from corepp.checks import ArgumentParser, check_output_file, positive_int
+from corepp.checks import ArgumentParser, positive_int
 from corepp.cli_config import add_config_arguments, config_kwargs
-from corepp.data import load_partial_cloud, open_dataset
+from corepp.data import open_dataset
 from corepp.errors import CoreppError
 from corepp.meshing import QueryCube
 from corepp.preprocess import PreprocessConfig, preprocess_frame
-from corepp.train.cloud_fit import CloudFitConfig, decode_fit, fit_partial_cloud, shipped_latent_prior
 from corepp.train.config import (
     ARCH_DEFAULTS,
     DECODER_PRESETS,
@@ -36,7 +35,7 @@ from corepp.train.config import (
 )
 from corepp.train.decoder import train_decoder
 from corepp.train.encoder import train_encoder
-from corepp.train.reconstruct import check_partial_cloud, reconstruct_from_partial, reconstruct_from_samples
+from corepp.train.reconstruct import reconstruct_from_samples
 from corepp.train.shapes import cached_samples, sample_config, training_meshes
 
 PRESET_MEANS = "the preset's"
@@ -172,46 +171,6 @@ def reconstruct_main(argv: list[str]) -> int:
                                    "kind": "reconstructed-latents", "iterations": config.iterations,
                                    "final_loss_mean": float(np.mean(losses))})
     print(f"wrote {len(tubers)} latents to {a.out} (mean final loss {np.mean(losses):.4f})")
-    return 0
-
-
-def complete_cloud_main(argv: list[str]) -> int:
-    """``corepp complete-cloud FILE.ply [--out MESH.ply]``: complete a partial cloud by latent + pose optimisation."""
-    p = ArgumentParser(prog="corepp complete-cloud", description=complete_cloud_main.__doc__)
-    p.add_argument("cloud", type=Path, help="partial cloud PLY in camera coordinates (metres), e.g. <id>_pcd_NNN.ply")
-    p.add_argument("--decoder", type=Path, default=None)
-    p.add_argument("--out", type=Path, default=None, help="mesh to write (default: FILE_completed.ply)")
-    p.add_argument("--iterations", type=positive_int, default=None,
-                   help=f"run the paper's fixed schedule ({ReconstructConfig().iterations} = ~20 min on a 2-core "
-                        "CPU) instead of the fast fit (fixed subsample, early stopping; seconds; "
-                        "corepp.train.cloud_fit)")
-    p.add_argument("--meshing", choices=["hull", "mcubes", "adaptive"], default="adaptive")
-    p.add_argument("--camera-frame", action="store_true",
-                   help="write the mesh in camera coordinates (default: mesh frame)")
-    add_config_arguments(p, CloudFitConfig, only=("seed",))
-    _threads_option(p)
-    a = p.parse_args(argv)
-    _threads(a.threads)
-    # Output path and cloud first: a bad one must fail before the decoder loads and the fit runs.
-    out = check_output_file(a.out or a.cloud.with_name(a.cloud.stem + "_completed.ply"))
-    points_m, _ = load_partial_cloud(a.cloud)
-    check_partial_cloud(points_m, path=a.cloud)
-    decoder_path, _ = _decoder_manifest_path(a.decoder)
-    decoder, manifest = weights.load_model(decoder_path, expect_architecture="deepsdf-decoder")
-    if a.iterations:
-        fit = reconstruct_from_partial(decoder, points_m, show_progress=True,
-                                       config=ReconstructConfig().with_iterations(a.iterations, seed=a.seed))
-    else:
-        fit = fit_partial_cloud(decoder, points_m, config=CloudFitConfig(seed=a.seed),
-                                latent_prior=shipped_latent_prior(manifest))
-    completed = decode_fit(decoder, manifest, fit, meshing=a.meshing)
-    if completed.mesh is None or completed.volume_ml is None:
-        raise CoreppError(f"completion failed: {completed.reason}", path=a.cloud)
-    mesh = completed.mesh.copy()
-    if a.camera_frame:
-        mesh.apply_transform(fit.pose_mesh_to_camera)
-    mesh.export(out)
-    print(f"volume_ml {completed.volume_ml:.1f}  mesh {out}")
     return 0
 
 

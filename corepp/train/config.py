@@ -69,10 +69,6 @@ class ReconstructConfig(DictConfig):
     code_reg_lambda: float = 1e-4
     bf16: bool = True  # where native (module docstring)
     seed: int = field(default=0, metadata=cli("seed of the sampled points"))
-    # partial-cloud reconstruction only:
-    free_space_samples: int = 2048  # points on camera rays in front of the observed surface (sdf > 0 there)
-    free_space_weight: float = 0.5
-    pose_lr: float = 0.01
 
     def with_iterations(self, iterations: int, **overrides: Any) -> ReconstructConfig:
         """This schedule run for ``iterations``, the lr decay at the same fraction of it (half, by default)."""
