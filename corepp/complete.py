@@ -92,7 +92,8 @@ class CompleterConfig:
     """
 
     method: Method = field(default="corepp", metadata=cli(
-        "corepp (CoRe++), core (CoRe), deepsdf (latent optimisation, slow) or linear (box regression)"))
+        "corepp (CoRe++), core (CoRe), deepsdf (latent + pose fit to the partial cloud from CoRe++'s latent; "
+        "seconds) or linear (box regression)"))
     meshing: MeshMode | None = field(default=None, metadata=cli(
         "default star (rays from the centre; adaptive grid fallback where not star-shaped)"))
     dtype: Dtype = field(default="float32", metadata=cli("auto: bfloat16 only where this machine computes it natively"))

@@ -230,7 +230,7 @@ def test_case27_a_fit_that_never_ran_is_an_error(tiny_assets, clouds):
     ["evaluate", "--data", "D", "--out", "o", "--workers", "-1"],
     ["evaluate", "--data", "D", "--out", "o", "--tubers", "-1"],  # case 52
     ["evaluate", "--data", "D", "--out", "o", "--chamfer-points", "0"],  # case 53
-    ["evaluate", "--data", "D", "--out", "o", "--reconstruct-points", "0"],
+    ["evaluate", "--data", "D", "--out", "o", "--fit-iterations", "0"],
     ["evaluate", "--data", "D", "--out", "o", "--batch", "0"],
 ])
 def test_case28_52_53_numeric_options_are_checked_by_the_parser(argv, clouds, capsys):
