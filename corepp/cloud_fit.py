@@ -94,16 +94,16 @@ class CloudFitConfig(DictConfig):
         seed: Seed of the point subsample.
     """
 
-    max_iterations: int = field(default=200, metadata=cli(
+    max_iterations: int = field(default=300, metadata=cli(
         "upper bound on the fit's Adam iterations (it stops earlier at a loss plateau)", flag="--iterations", min=1))
     trial_iterations: int = 30
-    surface_points: int = 512
-    free_space_points: int = 128
-    belt_points: int = 128
+    surface_points: int = 1024
+    free_space_points: int = 256
+    belt_points: int = 256
     lr: float = 0.05
     pose_lr: float = 0.002
     yaw_lr: float = 0.01
-    patience: int = 25
+    patience: int = 40
     rel_tol: float = 1e-3
     decays: int = 1
     clamp_m: float = 0.01
