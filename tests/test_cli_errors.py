@@ -273,15 +273,14 @@ def test_case27_iterations_must_be_positive(clouds, value, capsys):
 
 
 def test_case27_a_fit_that_never_ran_is_an_error(tiny_assets, clouds):
-    from corepp.data import load_partial_cloud
+    from corepp.cloud_fit import CloudFitConfig
     from corepp.train.config import ReconstructConfig
-    from corepp.train.reconstruct import reconstruct_from_partial, reconstruct_from_samples
+    from corepp.train.reconstruct import reconstruct_from_samples
     from corepp.weights import load_model
 
     decoder, _ = load_model(tiny_assets.assets / "decoder")
-    pts, _ = load_partial_cloud(clouds["ok"])
     with pytest.raises(CoreppError, match="iterations >= 1"):
-        reconstruct_from_partial(decoder, pts, config=ReconstructConfig(iterations=0))
+        CloudFitConfig(max_iterations=0)
     with pytest.raises(CoreppError, match="iterations >= 1"):
         reconstruct_from_samples(decoder, [], config=ReconstructConfig(iterations=-5))
 
@@ -295,7 +294,7 @@ def test_case27_a_fit_that_never_ran_is_an_error(tiny_assets, clouds):
     ["evaluate", "--data", "D", "--out", "o", "--workers", "-1"],
     ["evaluate", "--data", "D", "--out", "o", "--tubers", "-1"],  # case 52
     ["evaluate", "--data", "D", "--out", "o", "--chamfer-points", "0"],  # case 53
-    ["evaluate", "--data", "D", "--out", "o", "--reconstruct-points", "0"],
+    ["evaluate", "--data", "D", "--out", "o", "--fit-iterations", "0"],
     ["evaluate", "--data", "D", "--out", "o", "--batch", "0"],
 ])
 def test_case28_52_53_numeric_options_are_checked_by_the_parser(argv, clouds, capsys):
