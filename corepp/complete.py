@@ -136,10 +136,16 @@ class CompleterConfig:
             out["star_mesh_subdivisions"] = int(self.star_mesh_subdivisions)
         return out
 
+    def with_paper_meshing(self) -> CompleterConfig:
+        """This config with its method's published mesher (``--meshing paper``: hull for CoRe++, marching cubes
+        for CoRe and DeepSDF), every other setting kept: a transform, so ``--meshing paper --volume head`` or
+        ``--dtype bfloat16`` are honoured rather than reset."""
+        return replace(self, meshing=PAPER_MESHING.get(self.method, "adaptive"))  # type: ignore[arg-type]
+
     @classmethod
     def paper(cls, method: Method = "corepp") -> CompleterConfig:
-        """The published pipeline of ``method`` (its paper mesher, float32)."""
-        return cls(method=method, meshing=PAPER_MESHING.get(method, "adaptive"), dtype="float32")  # type: ignore[arg-type]
+        """The published pipeline of ``method``: its paper mesher, float32, everything else at the defaults."""
+        return cls(method=method, dtype="float32").with_paper_meshing()
 
 
 @dataclass

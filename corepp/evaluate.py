@@ -177,13 +177,14 @@ class _Job:
 def _completer_config(method: str, config, *, build_mesh: bool | None = True) -> CompleterConfig:
     """The completer of ``method`` under ``config`` (an :class:`EvaluateConfig`, or ``corepp predict``'s config
     with the same fields); evaluation builds meshes for Chamfer/F-score, prediction only where the volume needs one."""
-    if config.meshing == "paper":
-        return CompleterConfig.paper(method)  # type: ignore[arg-type]
-    return CompleterConfig(method=method, meshing=config.meshing, dtype=config.dtype,  # type: ignore[arg-type]
-                           cloud_fit=replace(CompleterConfig.cloud_fit, max_iterations=config.fit_iterations,
-                                             seed=config.fit_seed),
-                           belt_depth_mm=config.belt_depth_mm,
-                           volume=config.volume if method != "linear" else "mesh", build_mesh=build_mesh)
+    paper = config.meshing == "paper"
+    completer = CompleterConfig(method=method, meshing=None if paper else config.meshing,  # type: ignore[arg-type]
+                                dtype=config.dtype,
+                                cloud_fit=replace(CompleterConfig.cloud_fit, max_iterations=config.fit_iterations,
+                                                  seed=config.fit_seed),
+                                belt_depth_mm=config.belt_depth_mm,
+                                volume=config.volume if method != "linear" else "mesh", build_mesh=build_mesh)
+    return completer.with_paper_meshing() if paper else completer
 
 
 def completion_row(r: Completion) -> dict:

@@ -7,8 +7,10 @@ import pytest
 
 from corepp.complete import STAGES, Completer, CompleterConfig
 from corepp.data import open_dataset
+from corepp.evaluate import EvaluateConfig, _completer_config
 from corepp.metrics import is_watertight, mesh_volume_ml
 from corepp.models import encode
+from corepp.predict import PredictConfig
 from corepp.records import FrameImages
 
 
@@ -180,3 +182,18 @@ def test_frames_loaded_ahead_complete_as_frames_do(corepp_completer, frames, tmp
     assert x.images is None and bad.depth_path.name in x.error
     r = corepp_completer.complete_batch([x])[0]
     assert r.status == "failed" and bad.depth_path.name in r.reason
+
+
+@pytest.mark.parametrize("config_type", ["evaluate", "predict"])
+def test_meshing_paper_changes_the_mesher_only(config_type):
+    """``--meshing paper`` used to return the paper's config whole, dropping ``--volume head``, ``--dtype`` and
+    the belt depth: ``predict --meshing paper --volume head`` then built meshes instead of using the head."""
+    kind = EvaluateConfig if config_type == "evaluate" else PredictConfig
+    config = kind(meshing="paper", volume="head", dtype="bfloat16", belt_depth_mm=460.0, fit_iterations=7)
+    for method, mesher in (("corepp", "hull"), ("core", "mcubes"), ("deepsdf", "mcubes")):
+        got = _completer_config(method, config, build_mesh=None)
+        assert got.meshing == mesher
+        assert (got.volume, got.dtype, got.belt_depth_mm, got.build_mesh) == ("head", "bfloat16", 460.0, None)
+        assert got.cloud_fit.max_iterations == 7
+    assert _completer_config("linear", config).volume == "mesh"  # the regression has no head
+    assert CompleterConfig.paper("core") == CompleterConfig(method="core", meshing="mcubes", dtype="float32")
