@@ -241,6 +241,7 @@ def test_report_cli_prints_table(tiny: Path, capsys: pytest.CaptureFixture[str])
     out = capsys.readouterr().out
     assert "volume_ml" in out and "cells within tolerance" in out
     assert "q5 syn/real" in out and "q95 syn/real" in out and "max syn/real" in out
+    assert "flank depth of 2 frames per tuber" in out and "extent/height" in out and "0.49, 29 mm" in out
     with pytest.raises(CoreppError):
         main(["--report", str(tiny / "nope"), "--quiet"])
 
@@ -257,3 +258,20 @@ def test_report_checks_tails_and_the_maximum() -> None:
     assert volume[MAX_LEVEL].real == 324.0 and volume[MAX_LEVEL].ok
     too_big = compare({"Kitahime": [stats(v) for v in [*np.linspace(90, 250, 50), 360.0]]})
     assert not next(c for c in too_big if c.metric == "volume_ml" and c.level == MAX_LEVEL).ok
+
+
+def test_report_checks_2025_kitahime_against_the_2025_table() -> None:
+    from corepp.synth.report import MAX_LEVEL, SEASON_2025_SUFFIX, ShapeStats, compare
+
+    def stats(volumes: np.ndarray) -> list[ShapeStats]:
+        return [ShapeStats(7.0, 6.0, 5.0, float(v), 1.3, 0.95, 0.98) for v in volumes]
+
+    group = "Kitahime" + SEASON_2025_SUFFIX
+    like_2025 = np.exp(np.interp(np.linspace(0, 1, 201), [0, 0.05, 0.25, 0.5, 0.75, 0.95, 1.0],
+                                 np.log([12, 20, 48, 153, 273, 424, 560])))
+    cells = compare({group: stats(like_2025)})
+    assert {c.metric for c in cells} == {"volume_ml"} and len(cells) == 6 and all(c.ok for c in cells)
+    assert next(c for c in cells if c.level == MAX_LEVEL).real == 588.0
+    # The 2023 Kitahime sizes (86-324 ml) fail the 2025 table at both ends.
+    failed = {c.level for c in compare({group: stats(np.linspace(90, 250, 60))}) if not c.ok}
+    assert {0.05, 0.25, 0.95} <= failed

@@ -1,5 +1,6 @@
-"""Tests of the real-data conventions corepp.synth writes: SfM-like GT frame, set-ups, pins, depth dropout,
-size cap, clean manifold meshes, and refusing / overwriting a non-empty output folder."""
+"""Tests of the real-data conventions corepp.synth writes: SfM-like GT frame, set-ups, pins, flank depth (holes
+and skirt, drawn per recording), the 2025 sizes, size cap, clean manifold meshes, and refusing / overwriting a
+non-empty output folder."""
 
 from __future__ import annotations
 
@@ -15,8 +16,16 @@ import trimesh
 from corepp import camera, layout
 from corepp.errors import CoreppError
 from corepp.synth import SynthConfig, synthesize, tuber_id_for
-from corepp.synth.real_stats import MAX_VOLUME_MARGIN, MAX_VOLUME_ML
-from corepp.synth.shapes import CULTIVAR_SHAPES, generate_tuber_mesh, mesh_defects
+from corepp.synth.flank import FlankStats, flank_stats
+from corepp.synth.noise import DepthNoise, DepthNoiseRanges
+from corepp.synth.real_stats import (
+    MAX_VOLUME_MARGIN,
+    MAX_VOLUME_ML,
+    QUANTILE_LEVELS,
+    SEASON_2025_MAX_VOLUME_ML,
+    SEASON_2025_VOLUME_ML,
+)
+from corepp.synth.shapes import CULTIVAR_SHAPES, generate_tuber_mesh, mesh_defects, season_volume_ml
 
 INTR = camera.D405_1280x720
 
@@ -108,25 +117,100 @@ def test_pin_is_visible_in_its_colour() -> None:
     assert green.sum() > 80  # a 8-10 mm head is ~150-300 px at 0.33 m
 
 
-def test_depth_loses_the_steep_flanks() -> None:
-    """The partial cloud's depth extent (0.5-99.5 percentiles) is about half the tuber's height, as on the
-    real 2023 frame (48 %), not the two thirds a plain ray caster sees."""
+def _flank_frames(depth_noise: DepthNoise | None, setup: str, n_recordings: int, seed: int) -> list[FlankStats]:
+    """Flank measurements of two frames of each of ``n_recordings`` recordings at ``setup``'s camera height,
+    with ``depth_noise`` (None = each recording's own random draw)."""
     from corepp.synth.scene import plan_recording, render_frame
 
-    ratios = []
-    for i in range(3):
-        rng = np.random.default_rng(100 + i)
-        cultivar = sorted(CULTIVAR_SHAPES)[i]
-        mesh = generate_tuber_mesh(cultivar, rng)
-        rec = plan_recording(cultivar=cultivar, rng=rng, intrinsics=INTR, n_frames=4, camera_height_mm=330.0,
-                             n_neighbours=3, tare=False, marked_mesh=mesh, pin_color="green")
-        for k in (1, 2):
+    height_mm = 330.0 if setup == "2023" else 450.0
+    out = []
+    for i in range(n_recordings):
+        rng = np.random.default_rng([seed, i])
+        cultivar = sorted(CULTIVAR_SHAPES)[i % 3]
+        mesh = generate_tuber_mesh(cultivar, rng, season=setup)
+        rec = plan_recording(cultivar=cultivar, rng=rng, intrinsics=INTR, n_frames=6, camera_height_mm=height_mm,
+                             n_neighbours=3, tare=False, marked_mesh=mesh, pin_color="green", season=setup)
+        if depth_noise is not None:
+            rec.depth_noise = depth_noise
+        for k in (2, 3):
             frame = render_frame(rec, k, INTR)
-            z = (mesh.vertices @ frame.pose[:3, :3].T + frame.pose[:3, 3])[:, 2] * 1000
-            d = frame.depth_mm[frame.mask & (frame.depth_mm > 0)].astype(float)
-            lo, hi = np.percentile(d, [0.5, 99.5])
-            ratios.append((hi - lo) / (z.max() - z.min()))
-    assert 0.35 < float(np.median(ratios)) < 0.62
+            stats = flank_stats(frame.depth_mm, frame.mask)
+            assert stats is not None
+            assert abs(stats.belt_mm - rec.belt_depth_m * 1000.0) <= 2.0  # the belt estimate finds the belt
+            out.append(stats)
+    return out
+
+
+def test_flank_holes_and_skirt_are_the_two_mechanisms() -> None:
+    """Holes at grazing incidence leave about half the tuber's height in depth (real 2023 frame: 0.49; a plain
+    ray caster sees two thirds); the skirt (edge depth smoothed toward the belt) shows the flanks down near
+    the belt (real 2025 frame: 0.86, 7 mm above the belt)."""
+    holes = _flank_frames(DepthNoise(grazing_cos=0.4, skirt_prob=0.0), "2025", 2, seed=100)
+    skirt = _flank_frames(DepthNoise(grazing_cos=0.4, skirt_prob=0.8, skirt_sigma_px=4.0, skirt_outer_reach=1.0),
+                          "2025", 2, seed=100)
+    hole_ext = float(np.median([s.extent_over_height for s in holes]))
+    skirt_ext = float(np.median([s.extent_over_height for s in skirt]))
+    assert 0.3 < hole_ext < 0.62
+    assert skirt_ext > hole_ext + 0.15 and skirt_ext > 0.7
+    assert np.median([s.lowest_above_belt_mm for s in skirt]) < np.median([s.lowest_above_belt_mm for s in holes]) - 10
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("setup", ["2023", "2025"])
+def test_flank_depth_spreads_over_the_real_range(setup: str) -> None:
+    """Drawn per recording, the flank depth spans the two real frames' numbers (extent over height 0.49 and
+    0.86, lowest point 29 and 7 mm above the belt) at either camera height, a longer range giving more."""
+    stats = _flank_frames(None, setup, 15, seed=5)
+    extent = np.array([s.extent_over_height for s in stats])
+    lowest = np.array([s.lowest_above_belt_mm for s in stats])
+    assert extent.min() < 0.49 and extent.max() > 0.8
+    assert lowest.max() > 29.0 and lowest.min() < (12.0 if setup == "2023" else 7.0)
+    assert 0.55 < float(np.median(extent)) < 0.85  # spread, not piled at either end
+
+
+def test_depth_nuisances_are_drawn_per_recording() -> None:
+    draws = [DepthNoise.random(np.random.default_rng(i)) for i in range(40)]
+    ranges = DepthNoiseRanges()
+    for name in DepthNoiseRanges.__dataclass_fields__:
+        values = np.array([getattr(d, name) for d in draws])
+        lo, hi = getattr(ranges, name)
+        assert values.min() >= lo and values.max() <= hi
+        assert values.max() - values.min() > 0.5 * (hi - lo), name  # spread over the range, not one value
+    assert DepthNoise.random(np.random.default_rng(3)) == DepthNoise.random(np.random.default_rng(3))
+
+
+def test_2025_kitahime_sizes_follow_the_2025_table() -> None:
+    """2025 Kitahime volumes come from the 2025 table (q05 20, median 153, q95 424 ml, at most 588 + 10 %);
+    2023 Kitahime keep the 2023 statistics (largest real one 324 ml)."""
+    from scipy.special import ndtri
+
+    for level, real in zip(QUANTILE_LEVELS, SEASON_2025_VOLUME_ML["Kitahime"]):
+        assert season_volume_ml("Kitahime", float(ndtri(level))) == pytest.approx(real, rel=1e-6)
+    cap = SEASON_2025_MAX_VOLUME_ML["Kitahime"] * (1 + MAX_VOLUME_MARGIN)
+    assert 588.0 < season_volume_ml("Kitahime", 4.0) <= cap
+    for score, want in ((-1.645, 20.0), (0.0, 153.0), (1.645, 424.0), (3.5, None)):
+        mesh = generate_tuber_mesh("Kitahime", np.random.default_rng(1), size_normal=np.array([score, 0.0, 0.0]),
+                                   season="2025")
+        volume = mesh.volume * 1e6
+        assert volume == pytest.approx(want, rel=0.01) if want else 588.0 < volume <= cap
+        assert not mesh_defects(mesh)
+    big_2023 = generate_tuber_mesh("Kitahime", np.random.default_rng(1), size_normal=np.full(3, 3.5))
+    assert big_2023.volume * 1e6 <= MAX_VOLUME_ML["Kitahime"] * (1 + MAX_VOLUME_MARGIN)
+    # Sayaka and Corolle have no 2025 table: the same draw gives the same tuber in either season.
+    a = generate_tuber_mesh("Sayaka", np.random.default_rng(2), season="2025")
+    b = generate_tuber_mesh("Sayaka", np.random.default_rng(2), season="2023")
+    assert np.array_equal(a.vertices, b.vertices)
+
+
+@pytest.mark.slow
+def test_2025_kitahime_sample_passes_the_report() -> None:
+    from corepp.synth.report import SEASON_2025_SUFFIX, compare, sample_stats
+
+    stats = sample_stats(150, seed=0, cultivars=("Kitahime",), progress=False)
+    cells = [c for c in compare(stats) if c.cultivar == "Kitahime" + SEASON_2025_SUFFIX]
+    assert len(cells) == 6 and all(c.ok for c in cells), cells
+    volumes = np.array([s.volume_ml for s in stats["Kitahime" + SEASON_2025_SUFFIX]])
+    assert (volumes < 50).mean() > 0.15 and (volumes > 400).mean() > 0.04
 
 
 @pytest.mark.parametrize("cultivar", sorted(CULTIVAR_SHAPES))

@@ -44,6 +44,14 @@ class PolygonStyle:
     tangent_jitter_px: float = 1.0
     spacing_jitter: float = 0.35
 
+    @classmethod
+    def random(cls, rng: np.random.Generator) -> PolygonStyle:
+        """One annotator's habits, drawn per recording: a careful one clicks on or just inside the outline, a
+        hasty one a few pixels out (the mask's bleed varies between recordings, not only between frames)."""
+        centre = float(rng.uniform(-0.5, 1.5))
+        spread = float(rng.uniform(0.8, 2.5))
+        return cls(bias_px=(centre - 1.0, centre + 1.0), jitter_px=(0.7 * spread, 1.3 * spread))
+
 
 _PAD_PX = 12
 _SUBPIXEL_SHIFT = 4  # cv2.fillPoly fixed point: vertex coordinates in 1/16 px

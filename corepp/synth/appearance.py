@@ -135,6 +135,11 @@ class BeltModel:
     dust: float
     cell_coarse_m: float = 0.02
     cell_fine_m: float = 0.0015
+    rib_darkness: float = 0.55
+    rib_share: float = 0.12
+    coarse_amp: float = 0.12
+    fine_amp: float = 0.10
+    tint: tuple[float, float, float] = (1.0, 1.0, 1.03)
 
     @classmethod
     def random(cls, rng: np.random.Generator, *, field: bool, extent_m: float = 1.6) -> BeltModel:
@@ -146,6 +151,12 @@ class BeltModel:
             noise_coarse=rng.uniform(-1, 1, (n_c, n_c)),
             noise_fine=rng.uniform(-1, 1, (n_f, n_f)).astype(np.float32),
             dust=rng.uniform(0.25, 0.5) if field else 0.0,
+            # Belts differ between runs and wear: groove darkness and width, blotchiness, grain and tint.
+            rib_darkness=float(rng.uniform(0.4, 0.85)),
+            rib_share=float(rng.uniform(0.06, 0.22)),
+            coarse_amp=float(rng.uniform(0.05, 0.25)),
+            fine_amp=float(rng.uniform(0.04, 0.18)),
+            tint=(float(rng.uniform(0.96, 1.04)), 1.0, float(rng.uniform(0.98, 1.08))),
         )
 
     def albedo_grid(self, x_m: np.ndarray, y_m: np.ndarray) -> np.ndarray:
@@ -174,9 +185,11 @@ class BeltModel:
         jx = np.rint((x_m + half) / self.cell_fine_m).astype(np.int64) % n_fx
         fine = self.noise_fine[jy[:, None], jx[None, :]]
         phase = np.mod(y_m / self.rib_pitch_m, 1.0)
-        rib = np.where(phase < 0.12, 0.55, 1.0).astype(np.float32)[:, None]  # dark grooves between ribs
-        grey = np.float32(self.base) * (1.0 + 0.12 * coarse + 0.10 * fine) * rib
-        rgb = np.stack([grey, grey, grey * np.float32(1.03)], axis=-1)
+        # Dark grooves between ribs.
+        rib = np.where(phase < self.rib_share, self.rib_darkness, 1.0).astype(np.float32)[:, None]
+        grey = np.float32(self.base) * (1.0 + np.float32(self.coarse_amp) * coarse
+                                        + np.float32(self.fine_amp) * fine) * rib
+        rgb = np.stack([grey * np.float32(t) for t in self.tint], axis=-1)
         if self.dust > 0:
             amount = np.clip(np.float32(self.dust) * (0.6 + 0.5 * coarse) + 0.1 * fine, 0.0, 0.8)[..., None]
             rgb = rgb * (1 - amount) + amount * (_SOIL_RGB * 0.8).astype(np.float32)

@@ -5,9 +5,10 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from corepp.checks import ArgumentParser
+from corepp.checks import ArgumentParser, non_negative_int
 from corepp.cli_config import add_config_arguments, config_kwargs
 from corepp.synth.config import SynthConfig
+from corepp.synth.flank import dataset_flank_stats, format_flank_table
 from corepp.synth.pipeline import synthesize
 from corepp.synth.report import compare, dataset_stats, format_table, sample_stats
 
@@ -23,6 +24,8 @@ def _parser() -> tuple[argparse.ArgumentParser, list[str]]:
     p = ArgumentParser(prog="corepp synth", description=__doc__)
     p.add_argument("out", nargs="?", type=Path, help="dataset root to write")
     p.add_argument("--report", type=Path, metavar="DIR", help="compare DIR's meshes with the real statistics")
+    p.add_argument("--report-flank-frames", type=non_negative_int, default=2, metavar="N",
+                   help="with --report DIR: frames per tuber whose flank depth is measured (default 2; 0 = none)")
     p.add_argument("--report-sample", type=int, metavar="N",
                    help="with --report DIR: also compare N fresh shapes per cultivar; with --report -: only "
                         f"those (default {DEFAULT_REPORT_SAMPLE})")
@@ -42,6 +45,11 @@ def main(argv: list[str]) -> int:
             print(f"dataset {args.report}:")
             print(format_table(cells, {k: len(v) for k, v in stats.items()}))
             ok &= all(c.ok for c in cells)
+            if args.report_flank_frames > 0:
+                flanks = dataset_flank_stats(args.report, frames_per_tuber=args.report_flank_frames,
+                                             progress=args.progress)
+                print(f"flank depth of {args.report_flank_frames} frames per tuber, beside the real D405 frames:")
+                print(format_flank_table(flanks))
         n_sample = args.report_sample or (DEFAULT_REPORT_SAMPLE if str(args.report) == "-" else 0)
         if n_sample:
             stats = sample_stats(n_sample, seed=args.seed, cultivars=tuple(args.cultivars),

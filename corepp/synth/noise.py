@@ -21,7 +21,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-__all__ = ["DepthNoise", "apply_depth_noise"]
+__all__ = ["DepthNoise", "DepthNoiseRanges", "apply_depth_noise"]
 
 
 @dataclass(frozen=True)
@@ -33,7 +33,10 @@ class DepthNoise:
     is lost within about this many pixels of a depth edge, on both sides (``silhouette_width_px`` =
     softness). ``dropout_patchiness``: weight of the correlated noise added to both scores before
     thresholding. The defaults were calibrated toward the real frame's extent ratio (about 0.5, see the
-    module docstring; one real sample, so a direction rather than a target).
+    module docstring; one real sample, so a direction rather than a target). ``skirt_prob``,
+    ``skirt_sigma_px``, ``skirt_reach``: the flank skirt (module docstring); the default 0 = none.
+    ``skirt_outer_reach``: how far (in smoothing widths) the skirt reaches on the far side of an edge (the
+    belt's): there the smoothed depth runs down to the belt, so this sets how low the lowest flank depth gets.
     """
 
     sd_mm_at_300: float = 0.45
@@ -52,6 +55,36 @@ class DepthNoise:
     silhouette_band_px: float = 3.0
     silhouette_width_px: float = 1.0
     dropout_patchiness: float = 0.6
+    skirt_prob: float = 0.0
+    skirt_sigma_px: float = 2.0
+    skirt_reach: float = 1.5
+    skirt_outer_reach: float = 0.5
+
+    @classmethod
+    def random(cls, rng: np.random.Generator, ranges: DepthNoiseRanges | None = None) -> DepthNoise:
+        """One recording's depth camera: every nuisance of :class:`DepthNoiseRanges` drawn uniformly."""
+        r = ranges or DepthNoiseRanges()
+        draw = {name: float(rng.uniform(*getattr(r, name))) for name in DepthNoiseRanges.__dataclass_fields__}
+        return cls(**draw)
+
+
+@dataclass(frozen=True)
+class DepthNoiseRanges:
+    """Inclusive ranges that :meth:`DepthNoise.random` draws each recording's depth nuisances from.
+
+    Chosen so that the flank statistics of the frames (``corepp synth --report DIR``, README "Synthetic
+    harvester recordings") span the two real frames' (extent over height 0.49 and 0.86, lowest point 29 and
+    7 mm above the belt) and a little beyond, at either camera height; not fitted to either frame.
+    """
+
+    sd_mm_at_300: tuple[float, float] = (0.3, 0.9)
+    wobble_mm: tuple[float, float] = (0.1, 0.45)
+    flying_prob: tuple[float, float] = (0.1, 0.6)
+    grazing_cos: tuple[float, float] = (0.15, 0.5)
+    silhouette_band_px: tuple[float, float] = (2.0, 4.0)
+    skirt_prob: tuple[float, float] = (0.0, 0.8)
+    skirt_sigma_px: tuple[float, float] = (1.2, 4.5)
+    skirt_outer_reach: tuple[float, float] = (0.0, 1.2)
 
 
 def _low_res_noise(shape: tuple[int, int], factor: int, rng: np.random.Generator) -> np.ndarray:
@@ -62,6 +95,30 @@ def _low_res_noise(shape: tuple[int, int], factor: int, rng: np.random.Generator
     small = rng.standard_normal((shape[0] // factor + 2, shape[1] // factor + 2), dtype=np.float32)
     big = cv2.resize(small, (small.shape[1] * factor, small.shape[0] * factor), interpolation=cv2.INTER_LINEAR)
     return big[: shape[0], : shape[1]]
+
+
+def _skirt(
+    z_mm: np.ndarray, valid: np.ndarray, edge: np.ndarray, dist_px: np.ndarray, model: DepthNoise,
+    rng: np.random.Generator,
+) -> tuple[np.ndarray, np.ndarray] | None:
+    """The flank skirt (module docstring): which pixels near a depth edge keep a smoothed depth, and that
+    depth (mm); None when the model has none or the window has no depth edge.
+
+    The smoothing width grows with the range of the edge (``skirt_sigma_px`` at 300 mm, times the square root
+    of range / 300 mm): the stereo matcher's window is fixed in pixels and its disparity search coarser in
+    depth further away. Which pixels keep it is
+    thresholded on spatially correlated noise, so the skirt comes in patches along the outline.
+    """
+    if model.skirt_prob <= 0.0 or not edge.any():
+        return None
+    edge_m = float(np.median(z_mm[edge])) / 1000.0
+    sigma = float(model.skirt_sigma_px) * float(np.sqrt(max(edge_m, 0.05) / 0.3))
+    smooth = cv2.GaussianBlur(z_mm, (0, 0), sigma)
+    reach = np.where(z_mm > smooth, np.float32(model.skirt_outer_reach * sigma), np.float32(model.skirt_reach * sigma))
+    near = valid & (dist_px <= reach) & (np.abs(smooth - z_mm) > np.float32(0.5))
+    score = _low_res_noise(z_mm.shape, 4, rng)
+    cut = float(np.quantile(score, min(model.skirt_prob, 1.0)))
+    return near & (score <= cut), smooth
 
 
 def apply_depth_noise(
@@ -149,7 +206,13 @@ def apply_depth_noise(
     graze = (np.float32(model.grazing_cos) - facing_cos[win]) / np.float32(model.grazing_width)
     band = (np.float32(model.silhouette_band_px) - dist) / np.float32(model.silhouette_width_px)
     patch = _low_res_noise(zw.shape, 4, rng) * np.float32(model.dropout_patchiness)
-    holes[win] |= np.maximum(graze, band) + patch > 0
+    lost = np.maximum(graze, band) + patch > 0
+    skirt = _skirt(zw, vw, edge, dist, model, rng)
+    if skirt is not None:
+        sel, smooth = skirt
+        noisy[win] = np.where(sel, smooth + sd[win] * unit_noise[win], noisy[win])
+        lost &= ~sel
+    holes[win] |= lost
     keep = valid & ~shadow & ~holes
     out = np.where(keep, np.round(noisy), 0.0)
     return np.clip(out, 0, 65535).astype(np.uint16)

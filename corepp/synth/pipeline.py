@@ -38,7 +38,10 @@ from corepp.synth.writer import write_depth_png, write_obj, write_ply, write_pos
 
 __all__ = ["synthesize", "tuber_id_for"]
 
-_MIN_MASK_PX = 1500  # frames where the marked tuber is (nearly) invisible are not written
+# Frames where the marked tuber is (nearly) invisible are not written: fewer visible pixels than this, or than
+# _MIN_MASK_SHARE of its footprint's area in the image (a 10 ml 2025 tuber covers about 1,000 px in all).
+_MIN_MASK_PX = 1500
+_MIN_MASK_SHARE = 0.4
 _PIN_COLOURS = tuple(sorted(PIN_RGB))
 
 
@@ -93,7 +96,7 @@ def _render_tuber(task: _Task) -> dict[str, Any]:
     root = Path(task.out_dir)
     rng = np.random.default_rng(task.seed)
     intr = camera.D405_1280x720
-    mesh = generate_tuber_mesh(task.cultivar, rng, size_normal=np.asarray(task.size_normal))
+    mesh = generate_tuber_mesh(task.cultivar, rng, size_normal=np.asarray(task.size_normal), season=task.setup)
     n_frames = int(rng.integers(cfg.frames_per_tuber[0], cfg.frames_per_tuber[1] + 1))
     n_neigh = int(rng.integers(cfg.neighbours[0], cfg.neighbours[1] + 1))
     setup = SETUPS[task.setup]
@@ -107,13 +110,18 @@ def _render_tuber(task: _Task) -> dict[str, Any]:
     rec = plan_recording(
         cultivar=task.cultivar, rng=rng, intrinsics=intr, n_frames=n_frames,
         camera_height_mm=height_mm, n_neighbours=n_neigh, tare=cfg.tare, marked_mesh=mesh, pin_color=pin_color,
+        season=task.setup,
     )
     tid = task.tuber_id
     poses: dict[str, np.ndarray] = {}
+    ext_mm = np.asarray(mesh.extents) * 1000.0  # principal frame: x longest, z = height on the belt
+    range_mm = rec.belt_depth_m * 1000.0 - ext_mm[2] / 2.0
+    footprint_px = np.pi / 4.0 * ext_mm[0] * ext_mm[1] * (intr.fx / range_mm) * (intr.fy / range_mm)
+    min_px = min(_MIN_MASK_PX, _MIN_MASK_SHARE * footprint_px)
     for k in range(n_frames):
         frame = render_frame(rec, k, intr, mask_mode=cfg.mask)
         key = layout.frame_key_for(frame.centre_row)
-        if key in poses or int(frame.mask_exact.sum()) < _MIN_MASK_PX:
+        if key in poses or int(frame.mask_exact.sum()) < min_px:
             continue
         poses[key] = frame.pose @ from_sfm
         write_rgba_png(layout.rgb_path(root, tid, key), frame.rgb, frame.mask)
@@ -130,7 +138,6 @@ def _render_tuber(task: _Task) -> dict[str, Any]:
               sample_surface_points_m(mesh_sfm, 20000, seed=int(rng.integers(2**31))))
 
     volume = mesh_volume_ml(mesh)
-    ext_mm = np.asarray(mesh.extents) * 1000.0  # principal frame: x longest, z = height on the belt
     caliper = ext_mm + rng.normal(0.0, 1.0, 3)
     row = {
         "label": tid,

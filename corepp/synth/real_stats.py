@@ -1,5 +1,6 @@
-"""Real 3DPotatoTwin tuber statistics (2023 season, 339 SfM meshes), embedded so the package never reads
-``/work/shared`` at run time. Source: ``spec/real-tuber-stats.md``; quantile levels 5/25/50/75/95 %.
+"""Real 3DPotatoTwin tuber statistics (2023 season, 339 SfM meshes; 2025 season, 230 Kitahime meshes of the
+public mesh-trait table), embedded so the package never reads the project documents at run time; quantile
+levels 5/25/50/75/95 %.
 
 Axis lengths are the extents of the mesh along its principal axes (cm), volume in ml, aspect = major/minor,
 sphericity = pi^(1/3) (6V)^(2/3) / area, convexity = volume / convex-hull volume.
@@ -63,3 +64,8 @@ MIN_VOLUME_ML: dict[str, float] = {"Sayaka": 34.0, "Kitahime": 86.0, "Corolle": 
 MAX_VOLUME_ML: dict[str, float] = {"Sayaka": 458.0, "Kitahime": 324.0, "Corolle": 280.0}
 # A synthetic tuber may exceed its cultivar's real maximum by at most this fraction.
 MAX_VOLUME_MARGIN = 0.10
+
+# The 2025 season (the public mesh-trait table's 230 tubers, all Kitahime): a much wider size range than 2023's
+# Kitahime (a quarter under 50 ml, 7 % over 400 ml). Volume quantiles at QUANTILE_LEVELS, and the maximum.
+SEASON_2025_VOLUME_ML: dict[str, tuple[float, ...]] = {"Kitahime": (20.0, 48.0, 153.0, 273.0, 424.0)}
+SEASON_2025_MAX_VOLUME_ML: dict[str, float] = {"Kitahime": 588.0}

@@ -30,10 +30,17 @@ from corepp.synth.real_stats import (
     QUANTILE_LEVELS,
     REAL_STATS,
     RELATIVE_TOLERANCE,
+    SEASON_2025_MAX_VOLUME_ML,
+    SEASON_2025_VOLUME_ML,
 )
-from corepp.synth.shapes import generate_tuber_mesh, stratified_size_normals
+from corepp.synth.shapes import generate_tuber_mesh, season_sizes, stratified_size_normals
 
-__all__ = ["ShapeStats", "shape_stats", "compare", "dataset_stats", "sample_stats", "format_table", "ReportCell"]
+__all__ = ["ShapeStats", "shape_stats", "compare", "dataset_stats", "sample_stats", "format_table", "ReportCell",
+           "SEASON_2025_SUFFIX"]
+
+# A group of 2025 tubers whose sizes follow the 2025 table (``Kitahime 2025``): only their volumes are compared,
+# with the 2025 quantiles and maximum (the only 2025 statistics published).
+SEASON_2025_SUFFIX = " 2025"
 
 REPORT_LEVELS = (0.05, 0.25, 0.50, 0.75, 0.95)
 MAX_LEVEL = 1.0  # the ``level`` of a maximum cell
@@ -80,6 +87,10 @@ def compare(stats_by_cultivar: dict[str, list[ShapeStats]]) -> list[ReportCell]:
     per cultivar the largest volume against the real maximum (+10 %)."""
     cells = []
     for cultivar, stats in stats_by_cultivar.items():
+        base = cultivar.removesuffix(SEASON_2025_SUFFIX)
+        if cultivar != base and base in SEASON_2025_VOLUME_ML and stats:
+            cells += _season_2025_cells(cultivar, base, np.array([s.volume_ml for s in stats]))
+            continue
         if cultivar not in REAL_STATS or not stats:
             continue
         for metric in METRICS:
@@ -99,8 +110,23 @@ def compare(stats_by_cultivar: dict[str, list[ShapeStats]]) -> list[ReportCell]:
     return cells
 
 
+def _season_2025_cells(group: str, cultivar: str, volumes: np.ndarray) -> list[ReportCell]:
+    """Volume cells of a 2025 group against the 2025 table (±10 %) and its maximum (+10 %)."""
+    cells = []
+    tolerance = RELATIVE_TOLERANCE["volume_ml"]
+    for level in REPORT_LEVELS:
+        syn = float(np.quantile(volumes, level))
+        real = float(SEASON_2025_VOLUME_ML[cultivar][QUANTILE_LEVELS.index(level)])
+        cells.append(ReportCell(group, "volume_ml", level, syn, real, abs(syn / real - 1.0) <= tolerance))
+    syn_max, real_max = float(volumes.max()), SEASON_2025_MAX_VOLUME_ML[cultivar]
+    cells.append(ReportCell(group, "volume_ml", MAX_LEVEL, syn_max, real_max,
+                            syn_max <= real_max * (1.0 + MAX_VOLUME_MARGIN)))
+    return cells
+
+
 def dataset_stats(root: Path, *, progress: bool = True) -> dict[str, list[ShapeStats]]:
-    """Shape statistics of every ground-truth mesh of a dataset, grouped by cultivar."""
+    """Shape statistics of every ground-truth mesh of a dataset, grouped by cultivar; the 2025 recordings
+    (``measurement_day``) of a cultivar with 2025 sizes form their own group, ``<cultivar> 2025``."""
     gt = Path(root) / layout.GROUND_TRUTH_CSV
     if not gt.is_file():
         raise CoreppError("no ground_truth.csv (is this a dataset root?)", path=gt)
@@ -119,7 +145,9 @@ def dataset_stats(root: Path, *, progress: bool = True) -> dict[str, list[ShapeS
             raise CoreppError(f"cannot read mesh ({err})", path=path) from err
         if not isinstance(mesh, trimesh.Trimesh):
             raise CoreppError(f"not a triangle mesh ({type(mesh).__name__})", path=path)
-        out.setdefault(row["cultivar"], []).append(shape_stats(mesh))
+        season = (row.get("measurement_day") or "")[:4]
+        group = row["cultivar"] + (SEASON_2025_SUFFIX if season_sizes(row["cultivar"], season) else "")
+        out.setdefault(group, []).append(shape_stats(mesh))
     if not out:
         raise CoreppError("no ground-truth meshes found", path=Path(root))
     return out
@@ -130,14 +158,18 @@ def sample_stats(
     progress: bool = True,
 ) -> dict[str, list[ShapeStats]]:
     """Statistics of ``n_per_cultivar`` freshly generated shapes per cultivar (no rendering; sizes from a
-    Latin hypercube, as :func:`corepp.synth.synthesize` draws them)."""
+    Latin hypercube, as :func:`corepp.synth.synthesize` draws them), and as many of the 2025 set-up for each
+    cultivar with 2025 sizes (group ``<cultivar> 2025``)."""
+    groups = [(c, "2023") for c in cultivars] + [(c, "2025") for c in cultivars if season_sizes(c, "2025")]
+    streams = np.random.SeedSequence(seed).spawn(len(groups))
     out: dict[str, list[ShapeStats]] = {}
-    for i, cultivar in enumerate(cultivars):
-        rng = np.random.default_rng(np.random.SeedSequence(seed).spawn(len(cultivars))[i])
+    for (cultivar, season), stream in zip(groups, streams):
+        rng = np.random.default_rng(stream)
         sizes = stratified_size_normals(n_per_cultivar, rng)
-        out[cultivar] = [
-            shape_stats(generate_tuber_mesh(cultivar, rng, size_normal=sizes[j]))
-            for j in tqdm(range(n_per_cultivar), desc=f"shapes {cultivar}", disable=not progress)
+        name = cultivar + (SEASON_2025_SUFFIX if season == "2025" else "")
+        out[name] = [
+            shape_stats(generate_tuber_mesh(cultivar, rng, size_normal=sizes[j], season=season))
+            for j in tqdm(range(n_per_cultivar), desc=f"shapes {name}", disable=not progress)
         ]
     return out
 
@@ -146,7 +178,7 @@ def format_table(cells: list[ReportCell], counts: dict[str, int]) -> str:
     """A plain-text table: per cultivar and metric, synthetic/real at 5/25/50/75/95 % and the maximum (volume
     only: the real maxima are the only extremes published) with pass/fail marks."""
     columns = [f"q{int(round(level * 100))}" for level in REPORT_LEVELS] + ["max"]
-    lines = [f"{'cultivar':9s} {'n':>4s} {'metric':11s} " + " ".join(f"{f'{c} syn/real':>19s}" for c in columns)]
+    lines = [f"{'cultivar':13s} {'n':>4s} {'metric':11s} " + " ".join(f"{f'{c} syn/real':>19s}" for c in columns)]
     by_key: dict[tuple[str, str], dict[float, ReportCell]] = {}
     for cell in cells:
         by_key.setdefault((cell.cultivar, cell.metric), {})[cell.level] = cell
@@ -158,7 +190,8 @@ def format_table(cells: list[ReportCell], counts: dict[str, int]) -> str:
             parts.append(
                 "-" if c is None else f"{fmt.format(c.synthetic)}/{fmt.format(c.real)} {'ok' if c.ok else 'FAIL'}"
             )
-        lines.append(f"{cultivar:9s} {counts.get(cultivar, 0):4d} {metric:11s} " + " ".join(f"{p:>19s}" for p in parts))
+        lines.append(f"{cultivar:13s} {counts.get(cultivar, 0):4d} {metric:11s} "
+                     + " ".join(f"{p:>19s}" for p in parts))
     n_ok = sum(c.ok for c in cells)
     lines.append(f"{n_ok}/{len(cells)} cells within tolerance (±10 % sizes/aspect, ±0.01 sphericity/convexity; "
                  f"max volume <= real max +{MAX_VOLUME_MARGIN:.0%})")

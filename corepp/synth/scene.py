@@ -21,9 +21,9 @@ import open3d as o3d
 import trimesh
 
 from corepp.camera import Intrinsics
-from corepp.synth.annotate import polygon_mask
+from corepp.synth.annotate import PolygonStyle, polygon_mask
 from corepp.synth.appearance import FIELD_CULTIVARS, BeltModel, SkinModel, TareModel
-from corepp.synth.noise import apply_depth_noise
+from corepp.synth.noise import DepthNoise, apply_depth_noise
 from corepp.synth.pin import PIN_RGB, generate_pin_mesh
 from corepp.synth.shapes import generate_tuber_mesh
 from corepp.synth.tare import generate_tare_mesh
@@ -69,6 +69,10 @@ class Recording:
         belt_shift_m: Per frame displacement of the belt along y (metres, negative = up the image).
         belt_depth_m: Depth of the belt plane.
         belt: Belt texture; light: lighting of this recording.
+        depth_noise: This recording's depth camera (:meth:`corepp.synth.noise.DepthNoise.random`: noise, flying
+            pixels, flank holes and skirt drawn per recording).
+        mask_style: This recording's annotator (:meth:`corepp.synth.annotate.PolygonStyle.random`: how far the
+            polygons bleed out or cut in).
     """
 
     marked: SceneObject
@@ -79,6 +83,8 @@ class Recording:
     belt: BeltModel
     light: Lighting
     frame_seeds: list[np.random.SeedSequence]
+    depth_noise: DepthNoise = DepthNoise()
+    mask_style: PolygonStyle = PolygonStyle()
     belt_cache: tuple[np.ndarray, np.ndarray, float] | None = None
     noise_field: np.ndarray | None = None
 
@@ -152,8 +158,12 @@ def plan_recording(
     tare: bool,
     marked_mesh: trimesh.Trimesh | None = None,
     pin_color: str | None = None,
+    season: str = "2023",
 ) -> Recording:
     """Lay out one recording: the marked tuber's path and poses, neighbours touching it, tare, lighting.
+
+    ``season`` (``2023``/``2025``) sizes the neighbouring tubers as that season's
+    (:func:`corepp.synth.shapes.generate_tuber_mesh`).
 
     ``pin_color`` (a :data:`corepp.synth.pin.PIN_RGB` key) pins a thumbtack of that colour into the marked
     tuber; None = no pin.
@@ -201,7 +211,7 @@ def plan_recording(
     n_touch = min(int(rng.integers(1, 4)), n_neighbours)
     for i, kind in enumerate(kinds):
         if kind == "tuber":
-            obj_mesh = generate_tuber_mesh(cultivar, rng, voxel_mm=2.0, check=False)  # ray cast only
+            obj_mesh = generate_tuber_mesh(cultivar, rng, voxel_mm=2.0, check=False, season=season)  # ray cast only
             albedo: SkinModel | TareModel = SkinModel.for_tuber(obj_mesh, cultivar, rng)
             if rng.random() < NEIGHBOUR_PIN_PROB:
                 obj_pin = generate_pin_mesh(obj_mesh, rng)
@@ -230,9 +240,12 @@ def plan_recording(
                 others.append(SceneObject(mesh=obj_mesh, albedo=albedo, pose0=pose, pin=obj_pin, pin_rgb=obj_pin_rgb))
                 break
     seeds = np.random.SeedSequence(int(rng.integers(0, 2**63))).spawn(n_frames)
+    belt = BeltModel.random(rng, field=is_field)
+    light = _lighting(rng)
     return Recording(
         marked=marked, others=others, marked_poses=poses, belt_shift_m=shift, belt_depth_m=belt_depth,
-        belt=BeltModel.random(rng, field=is_field), light=_lighting(rng), frame_seeds=seeds,
+        belt=belt, light=light, frame_seeds=seeds, depth_noise=DepthNoise.random(rng),
+        mask_style=PolygonStyle.random(rng),
     )
 
 
@@ -464,8 +477,8 @@ def render_frame(
         exact |= gid == pin_ids[0]
     depth_clean = np.where(on_obj, t, np.float32(rec.belt_depth_m))
     depth_mm = apply_depth_noise(depth_clean, luma=luma, facing_cos=facing, rng=rng, active=on_obj,
-                                 unit_noise=_noise_window(rec, intrinsics, rng, 1))
-    mask = polygon_mask(exact, rng) if mask_mode == "polygon" else exact
+                                 unit_noise=_noise_window(rec, intrinsics, rng, 1), model=rec.depth_noise)
+    mask = polygon_mask(exact, rng, rec.mask_style) if mask_mode == "polygon" else exact
     pose = rec.marked_poses[k]
     centre_row = float(pose[1, 3] * intrinsics.fy / pose[2, 3] + intrinsics.cy)
     return RenderedFrame(rgb=rgb, depth_mm=depth_mm, mask=mask, pose=pose, centre_row=centre_row,

@@ -29,7 +29,7 @@ from corepp.synth import real_stats
 
 __all__ = [
     "CultivarShape", "CULTIVAR_SHAPES", "generate_tuber_mesh", "sample_extents_mm", "stratified_size_normals",
-    "principal_frame", "mesh_defects",
+    "principal_frame", "mesh_defects", "season_sizes", "season_volume_ml",
 ]
 
 _VOXEL_MM = 1.0
@@ -298,6 +298,23 @@ def principal_frame(mesh: trimesh.Trimesh) -> np.ndarray:
     return transform
 
 
+def season_sizes(cultivar: str, season: str) -> bool:
+    """Whether ``cultivar`` in ``season`` draws its volume from that season's own table
+    (:data:`corepp.synth.real_stats.SEASON_2025_VOLUME_ML`) rather than from the 2023 statistics."""
+    return season == "2025" and cultivar in real_stats.SEASON_2025_VOLUME_ML
+
+
+def season_volume_ml(cultivar: str, size_normal: float) -> float:
+    """The 2025 volume (ml) of ``cultivar`` at standard-normal score ``size_normal``: the 2025 table's quantile
+    function (log-linear between the quantiles, gently extrapolated), capped at the season's largest tuber
+    + :data:`corepp.synth.real_stats.MAX_VOLUME_MARGIN`."""
+    levels = np.asarray(real_stats.QUANTILE_LEVELS)
+    values = np.asarray(real_stats.SEASON_2025_VOLUME_ML[cultivar])
+    volume = float(_quantile_function(levels, values, np.array([ndtr(size_normal)]))[0])
+    cap = real_stats.SEASON_2025_MAX_VOLUME_ML[cultivar] * (1.0 + real_stats.MAX_VOLUME_MARGIN)
+    return min(volume, cap * 0.999)
+
+
 def generate_tuber_mesh(
     cultivar: str,
     rng: np.random.Generator,
@@ -305,6 +322,7 @@ def generate_tuber_mesh(
     voxel_mm: float = _VOXEL_MM,
     size_normal: np.ndarray | None = None,
     check: bool = True,
+    season: str = "2023",
 ) -> trimesh.Trimesh:
     """One random tuber of ``cultivar``: watertight, metres, centred at its centroid, principal frame.
 
@@ -319,6 +337,9 @@ def generate_tuber_mesh(
         check: Require one clean manifold body (:func:`mesh_defects`, retried with a wider level clearance,
             else :class:`CoreppError`). Ground truth needs it; a background tuber that is only ray cast does
             not, and skipping the check saves a tenth of a second per mesh.
+        season: ``2023`` or ``2025``: where :func:`season_sizes` holds (2025 Kitahime), the shape is drawn as
+            usual and then scaled uniformly to a volume from the 2025 table (:func:`season_volume_ml`, at
+            the first size score, so stratified sizes stay stratified), instead of the 2023 volume tail.
     """
     shape = _check_cultivar(cultivar)
     extents_mm, size_score = sample_extents_mm(cultivar, rng, size_normal=size_normal)
@@ -342,7 +363,13 @@ def generate_tuber_mesh(
     shift = mesh.center_mass
     mesh.vertices = mesh.vertices - shift
     eye_points = eye_points - shift
-    eye_points = _limit_volume(mesh, eye_points, cultivar, shape.volume_tail_gamma)
+    if season_sizes(cultivar, season):
+        score = float(size_normal[0]) if size_normal is not None else float(rng.standard_normal())
+        factor = (season_volume_ml(cultivar, score) / (float(mesh.volume) * 1e6)) ** (1.0 / 3.0)
+        mesh.vertices = mesh.vertices * factor
+        eye_points = eye_points * factor
+    else:
+        eye_points = _limit_volume(mesh, eye_points, cultivar, shape.volume_tail_gamma)
     idx = np.argmin(((mesh.vertices[None, :, :] - eye_points[:, None, :]) ** 2).sum(-1), axis=1)
     mesh.metadata["eye_points_m"] = mesh.vertices[idx].copy()
     mesh.metadata["cultivar"] = cultivar
