@@ -305,8 +305,9 @@ def test_train_encoder_cli_loss_flags_reach_the_config(tiny_assets, tmp_path, mo
     seen = {}
 
     def fake_train_encoder(train_frames, val_tubers, decoder_path, latents_path, out_dir, *, config, data_note, device,
-                           preprocess_config):
+                           preprocess_config, init_from):
         seen["config"] = config
+        assert init_from is None
         return {"path": out_dir / "x", "best": {}, "seconds": 0.0, "failures": 0}
 
     monkeypatch.setattr(cli, "train_encoder", fake_train_encoder)
@@ -324,3 +325,66 @@ def test_shortened_presets_keep_their_milestones_at_the_same_fractions():
     assert decoder_preset("cpu", epochs=12, lr_halve_every=7).lr_halve_every == 7
     enc_full, enc_short = encoder_preset("cpu"), encoder_preset("cpu", epochs=8)
     assert enc_short.lr_gamma ** 8 == pytest.approx(enc_full.lr_gamma ** enc_full.epochs, rel=1e-9)
+
+
+def test_decoder_init_from_starts_from_saved_weights_with_fresh_latents(trained, shapes, tmp_path):
+    from corepp.errors import CoreppError
+    from corepp.models import DeepSDFDecoder
+    from corepp.train.init_from import init_decoder_from
+
+    result, config = trained
+    source, source_manifest = weights.load_model(result.decoder_path, expect_architecture="deepsdf-decoder")
+    fresh = DeepSDFDecoder(latent_size=config.latent_size)
+    info = init_decoder_from(fresh, result.decoder_path)
+    assert info["sha256"] == source_manifest["sha256"]
+    for key, value in source.state_dict().items():
+        assert torch.equal(fresh.state_dict()[key], value), key
+    with pytest.raises(CoreppError, match="sizes"):
+        init_decoder_from(DeepSDFDecoder(latent_size=config.latent_size + 1), result.decoder_path)
+
+    train, val = shapes
+    tuned = dec.train_decoder(train, val, tmp_path / "tuned", config=replace(config, epochs=2),
+                              cache_dir=tmp_path / "cache", init_from=result.decoder_path)
+    _, manifest = weights.load_model(tuned.decoder_path, expect_architecture="deepsdf-decoder")
+    assert manifest["training"]["init_from"]["sha256"] == source_manifest["sha256"]
+    assert [h["epoch"] for h in manifest["training"]["history"]] == [0, 1]
+    # A trained decoder is a better start than the sphere: the first epoch's loss is lower than from scratch.
+    assert tuned.history[0]["loss"] < 0.8 * result.history[0]["loss"]
+    # The latents are new (drawn as from scratch), not the source's: the latents file holds this run's.
+    fresh_latents = weights.load_tensors(tuned.latents_path)[0]["latents"]
+    assert not torch.allclose(fresh_latents, weights.load_tensors(result.latents_path)[0]["latents"])
+
+
+def test_encoder_init_from_copies_the_features_not_the_head(tiny_assets):
+    from corepp.errors import CoreppError
+    from corepp.models import build_encoder
+    from corepp.train.init_from import HEAD_PREFIX, init_encoder_features_from
+
+    path = tiny_assets.assets / "encoder_corepp"
+    source, _ = weights.load_model(path, expect_architecture="corepp-encoder")
+    fresh = build_encoder("corepp", source.latent_size)
+    head_before = {k: v.clone() for k, v in fresh.state_dict().items() if k.startswith(HEAD_PREFIX)}
+    info = init_encoder_features_from(fresh, path, "corepp")
+    assert info["tensors"] == len([k for k in source.state_dict() if not k.startswith(HEAD_PREFIX)]) > 0
+    for key, value in fresh.state_dict().items():
+        if key.startswith(HEAD_PREFIX):
+            assert torch.equal(value, head_before[key]), key  # the head starts fresh
+        else:
+            assert torch.equal(value, source.state_dict()[key]), key
+    with pytest.raises(CoreppError):
+        init_encoder_features_from(build_encoder("core", source.latent_size), path, "core")  # a CoRe++ file
+
+
+def test_train_cli_init_from_reaches_the_stages(tiny_assets, tmp_path, monkeypatch):
+    import corepp.train.cli as cli
+
+    seen = {}
+
+    def fake_encoder(*args, init_from, **kwargs):
+        seen["encoder"] = init_from
+        return {"path": tmp_path / "x", "best": {}, "seconds": 0.0, "failures": 0}
+
+    monkeypatch.setattr(cli, "train_encoder", fake_encoder)
+    assert cli.train_encoder_main(["--data", str(tiny_assets.root), "--decoder", "d", "--latents", "l", "--out",
+                                   str(tmp_path), "--init-from", str(tiny_assets.assets / "encoder_corepp")]) == 0
+    assert seen["encoder"] == tiny_assets.assets / "encoder_corepp"

@@ -85,6 +85,9 @@ def train_decoder_main(argv: list[str]) -> int:
     names = add_config_arguments(p, DecoderTrainConfig, only=("epochs", "latent_size", "augment_copies", "seed"),
                                  unset_means=PRESET_MEANS)
     p.add_argument("--cache", type=Path, default=None, help="SDF sample cache folder (default RUN/sdf_cache)")
+    p.add_argument("--init-from", type=Path, default=None, metavar="WEIGHTS",
+                   help="fine-tune: start from these decoder weights (path without .safetensors, e.g. the shipped "
+                        "corepp/assets/decoder); the training shapes get new latents")
     _training(p)
     a = p.parse_args(argv)
     _threads(a.threads)
@@ -93,7 +96,7 @@ def train_decoder_main(argv: list[str]) -> int:
     ds = open_dataset(a.data)
     result = train_decoder(
         ds.tubers(split="train"), ds.tubers(split="val"), a.out, config=config, cache_dir=a.cache,
-        data_note=f"{ds.root.name} ({ds.layout} layout), preset {a.preset}", device=device,
+        data_note=f"{ds.root.name} ({ds.layout} layout), preset {a.preset}", device=device, init_from=a.init_from,
     )
     print(json.dumps({"decoder": str(result.decoder_path), "latents": str(result.latents_path),
                       "best_epoch": result.best_epoch, "val_chamfer_mm": result.best_val_chamfer_mm,
@@ -119,6 +122,9 @@ def train_encoder_main(argv: list[str]) -> int:
                    help=f"schedule (default: {DEFAULT_PRESET})")
     fields = ("arch", "epochs", "frames_per_tuber", "loss", "w_contrastive", "contrastive_reduction", "seed")
     names = add_config_arguments(p, EncoderTrainConfig, only=fields, unset_means={f: _by_arch(f) for f in fields})
+    p.add_argument("--init-from", type=Path, default=None, metavar="WEIGHTS",
+                   help="fine-tune: start from the convolutional features of this encoder of the same --arch (path "
+                        "without .safetensors, e.g. corepp/assets/encoder_corepp); the latent head starts fresh")
     p.add_argument("--no-depth-filter", action="store_true",
                    help="ablation: CoRe++ preprocessing without the histogram depth filter")
     _training(p)
@@ -135,7 +141,7 @@ def train_encoder_main(argv: list[str]) -> int:
     summary = train_encoder(
         ds.frames(split="train"), ds.tubers(split="val"), a.decoder, a.latents, a.out, config=config,
         data_note=f"{ds.root.name} ({ds.layout} layout), preset {a.preset}", device=device,
-        preprocess_config=preprocess,
+        preprocess_config=preprocess, init_from=a.init_from,
     )
     print(json.dumps({"encoder": str(summary["path"]), "best": summary["best"], "seconds": round(summary["seconds"], 1),
                       "preprocess_failures": summary["failures"]}, indent=1, default=str))

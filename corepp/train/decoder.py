@@ -33,6 +33,7 @@ from corepp.metrics import surface_metrics
 from corepp.records import Tuber
 from corepp.sdf import SdfSampleConfig
 from corepp.train.config import DecoderTrainConfig, ReconstructConfig
+from corepp.train.init_from import init_decoder_from
 from corepp.train.loop import Stage, run_epochs
 from corepp.train.reconstruct import reconstruct_from_samples
 from corepp.train.shapes import ShapeBank, cached_samples, fits_cube, pack_samples, sample_config, training_meshes
@@ -72,6 +73,7 @@ def train_decoder(
     cache_dir: Path | None = None,
     data_note: str = "",
     device: torch.device | None = None,
+    init_from: Path | None = None,
 ) -> DecoderTrainResult:
     """Train (or resume training) the decoder on the ground-truth meshes of ``train_tubers``.
 
@@ -83,6 +85,8 @@ def train_decoder(
         cache_dir: Where SDF samples are cached (default ``out_dir / "sdf_cache"``).
         data_note: A description of the training data for the weights manifest.
         device: Default: CUDA when present, else CPU.
+        init_from: Saved decoder weights to start from (fine-tuning, :mod:`corepp.train.init_from`); the
+            training shapes' latents start fresh. None = the geometric initialisation.
     """
     t0 = time.perf_counter()
     if not train_tubers:
@@ -104,7 +108,9 @@ def train_decoder(
     )
     val = _ValidationSet.build(val_tubers, cache_dir, config=config, sample=sample)
 
-    decoder = models.DeepSDFDecoder(latent_size=config.latent_size, dropout=config.dropout).to(device)
+    decoder = models.DeepSDFDecoder(latent_size=config.latent_size, dropout=config.dropout)
+    initial = init_decoder_from(decoder, Path(init_from)) if init_from is not None else None
+    decoder = decoder.to(device)
     latents = torch.nn.Embedding(len(bank), config.latent_size, max_norm=1.0).to(device)
     torch.nn.init.normal_(latents.weight, 0.0, config.latent_init_std / math.sqrt(config.latent_size))
     optimiser = torch.optim.Adam(
@@ -147,9 +153,12 @@ def train_decoder(
         optimiser.load_state_dict(state["optimiser"])
         torch.set_rng_state(state["torch_rng"])
 
+    identity: dict[str, Any] = {"config": config.to_dict(), "names": bank.names}
+    if initial is not None:  # a run from other initial weights is another run (no key: runs from scratch resume)
+        identity["init_from"] = initial
     run = run_epochs(Stage(
         name="decoder",
-        identity={"config": config.to_dict(), "names": bank.names},
+        identity=identity,
         train_epoch=train_epoch,
         validate=(lambda: val.evaluate(decoder, cube, config=config)) if val.tubers else None,
         score_key="val_chamfer_mm",
@@ -178,6 +187,8 @@ def train_decoder(
             "schedule": config.to_dict(),
             "precision": accel.precision(device, bf16=config.bf16),
             "best_epoch": best["epoch"],
+            "init_from": initial,
+            "history": history,
         },
         "validation": {"chamfer_mm": best["score"]},
         "query_cube": cube.to_dict(),

@@ -36,6 +36,7 @@ from corepp.preprocess import PreprocessConfig, preprocess_frame
 from corepp.records import Frame, Tuber
 from corepp.train.augment import augment_batch
 from corepp.train.config import EncoderTrainConfig
+from corepp.train.init_from import init_encoder_features_from
 from corepp.train.loop import Stage, run_epochs
 
 
@@ -130,8 +131,13 @@ def train_encoder(
     preprocess_config: PreprocessConfig | None = None,
     data_note: str = "",
     device: torch.device | None = None,
+    init_from: Path | None = None,
 ) -> dict:
-    """Train (or resume) an encoder; returns a summary with the best epoch and its validation metrics."""
+    """Train (or resume) an encoder; returns a summary with the best epoch and its validation metrics.
+
+    ``init_from``: a saved encoder of the same architecture whose convolutional features start this one
+    (fine-tuning, :mod:`corepp.train.init_from`; the head starts fresh); None = He initialisation.
+    """
     t_start = time.perf_counter()
     device = device or models.default_device()
     out_dir = Path(out_dir)
@@ -162,7 +168,9 @@ def train_encoder(
     tuber_index = np.array([tuber_names.index(f.tuber_id) for f in train.frames])
     targets = torch.from_numpy(np.stack([targets_by_id[f.tuber_id] for f in train.frames]))
 
-    encoder = models.build_encoder(config.arch, latent_size).to(device)
+    encoder = models.build_encoder(config.arch, latent_size)
+    initial = init_encoder_features_from(encoder, Path(init_from), config.arch) if init_from is not None else None
+    encoder = encoder.to(device)
     with torch.no_grad():  # start from the mean latent (a resumed run overwrites this from its checkpoint)
         encoder.head.bias.copy_(targets.mean(dim=0))
     opt = torch.optim.Adam(encoder.parameters(), lr=config.lr, weight_decay=config.weight_decay)
@@ -207,9 +215,12 @@ def train_encoder(
         for _ in range(start):  # keep the random streams identical to an uninterrupted run
             _pair_batches(tuber_index, config.batch_size, rng)
 
+    identity: dict[str, Any] = {"config": config.to_dict(), "frames": [f.name for f in train.frames]}
+    if initial is not None:  # a run from other initial weights is another run (no key: runs from scratch resume)
+        identity["init_from"] = initial
     run = run_epochs(Stage(
         name=f"encoder {config.arch}",
-        identity={"config": config.to_dict(), "frames": [f.name for f in train.frames]},
+        identity=identity,
         train_epoch=train_epoch,
         validate=lambda: _validate(encoder, decoder, dec_manifest, val, volumes, gt_points, config=config),
         score_key="val_chamfer_mm" if config.val_metric == "chamfer" else "val_volume_rmse_ml",
@@ -229,6 +240,8 @@ def train_encoder(
             "n_val_frames": len(val.frames), "schedule": config.to_dict(), "best_epoch": best["epoch"],
             "precision": accel.precision(device, bf16=config.bf16),
             "seconds": time.perf_counter() - t_start,
+            "init_from": initial,
+            "history": history,
         },
         "validation": {k: v for k, v in best.items() if k.startswith("val_")},
     }
