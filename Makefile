@@ -48,6 +48,11 @@ ENCODER_PRESET ?= cpu
 DECODER_EPOCHS ?= 12
 ENCODER_EPOCHS ?= 8
 WEIGHTS ?= corepp/assets
+# Fine-tuning start: a folder of weights in the assets layout (decoder, encoder_corepp, encoder_core) whose
+# decoder and encoder features start the runs (train-decoder / train-encoder --init-from); empty = from scratch.
+INIT_FROM ?=
+DEC_INIT_FLAG = $(if $(INIT_FROM),--init-from $(INIT_FROM)/decoder,)
+ENC_INIT_FLAG = $(if $(INIT_FROM),--init-from $(INIT_FROM)/encoder_$(1),)
 DEVICE_FLAG = $(if $(DEVICE),--device $(DEVICE),)
 TRAIN = --threads $(THREADS) $(DEVICE_FLAG)
 DEC_EPOCHS_FLAG = $(if $(DECODER_EPOCHS),--epochs $(DECODER_EPOCHS),)
@@ -62,14 +67,16 @@ $(RUNS)/test2025/ground_truth.csv:
 	corepp synth $(RUNS)/test2025 --tubers 40 --seed 7 --setup 2025 --split test --frames-per-tuber 8 10 --workers 2
 
 weights: $(DATA)/ground_truth.csv
-	corepp train-decoder --data $(DATA) --out $(RUNS)/decoder --preset $(DECODER_PRESET) $(DEC_EPOCHS_FLAG) $(TRAIN)
+	corepp train-decoder --data $(DATA) --out $(RUNS)/decoder --preset $(DECODER_PRESET) $(DEC_EPOCHS_FLAG) $(TRAIN) $(DEC_INIT_FLAG)
 	mkdir -p $(WEIGHTS)
 	corepp fit-volume-head --decoder $(RUNS)/decoder/decoder --latents $(RUNS)/decoder/train_latents \
 		--out $(WEIGHTS)/volume_head --threads $(THREADS)
 	corepp train-encoder --data $(DATA) --arch corepp --decoder $(RUNS)/decoder/decoder \
-		--latents $(RUNS)/decoder/train_latents --out $(RUNS)/enc_corepp --preset $(ENCODER_PRESET) $(ENC_EPOCHS_FLAG) $(TRAIN)
+		--latents $(RUNS)/decoder/train_latents --out $(RUNS)/enc_corepp --preset $(ENCODER_PRESET) $(ENC_EPOCHS_FLAG) $(TRAIN) \
+		$(call ENC_INIT_FLAG,corepp)
 	corepp train-encoder --data $(DATA) --arch core --decoder $(RUNS)/decoder/decoder \
-		--latents $(RUNS)/decoder/train_latents --out $(RUNS)/enc_core --preset $(ENCODER_PRESET) $(ENC_EPOCHS_FLAG) $(TRAIN)
+		--latents $(RUNS)/decoder/train_latents --out $(RUNS)/enc_core --preset $(ENCODER_PRESET) $(ENC_EPOCHS_FLAG) $(TRAIN) \
+		$(call ENC_INIT_FLAG,core)
 	corepp fit-baseline --data $(DATA) --out $(WEIGHTS)/baseline.json
 	cp $(RUNS)/decoder/decoder.safetensors $(RUNS)/decoder/decoder.json $(WEIGHTS)/
 	cp $(RUNS)/enc_corepp/encoder_corepp.safetensors $(RUNS)/enc_corepp/encoder_corepp.json $(WEIGHTS)/
