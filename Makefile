@@ -43,10 +43,12 @@ DATA ?= $(RUNS)/train
 DEVICE ?=
 DECODER_PRESET ?= cpu
 ENCODER_PRESET ?= cpu
-# The shipped weights ran the cpu presets shortened to these epochs (milestones scaled with them); empty = the
-# preset's own (cpu: 30 decoder and 14 encoder epochs).
-DECODER_EPOCHS ?= 12
-ENCODER_EPOCHS ?= 8
+# The shipped weights ran the cpu presets shortened to these epochs (milestones scaled with them), fine-tuned
+# from the weights shipped before them: INIT_FROM=/tmp/prev/corepp/assets after
+# `mkdir -p /tmp/prev && git archive 4417589 corepp/assets | tar -x -C /tmp/prev`; empty = the preset's own (cpu: 30 decoder
+# and 14 encoder epochs).
+DECODER_EPOCHS ?= 6
+ENCODER_EPOCHS ?= 10
 WEIGHTS ?= corepp/assets
 # Fine-tuning start: a folder of weights in the assets layout (decoder, encoder_corepp, encoder_core) whose
 # decoder and encoder features start the runs (train-decoder / train-encoder --init-from); empty = from scratch.
@@ -60,7 +62,8 @@ ENC_EPOCHS_FLAG = $(if $(ENCODER_EPOCHS),--epochs $(ENCODER_EPOCHS),)
 
 .PHONY: weights evaluate-test
 $(RUNS)/train/ground_truth.csv:
-	corepp synth $(RUNS)/train --tubers 280 --seed 11 --setup mixed --frames-per-tuber 5 7 --workers 2
+	corepp synth $(RUNS)/train --tubers 240 --seed 19 --setup mixed --frames-per-tuber 4 6 \
+		--cultivar-weights 0.45 0.35 0.2 --workers 2
 $(RUNS)/test2023/ground_truth.csv:
 	corepp synth $(RUNS)/test2023 --tubers 40 --seed 7 --setup 2023 --split test --frames-per-tuber 8 10 --workers 2
 $(RUNS)/test2025/ground_truth.csv:
