@@ -15,7 +15,6 @@ from __future__ import annotations
 
 import functools
 import logging
-import math
 import os
 import re
 from collections.abc import Callable
@@ -33,6 +32,7 @@ from corepp.data.tables import (
     SPLIT_JSON,
     SPLITS,
     labelled_rows,
+    parse_number,
     read_mesh_traits,
     read_split_json,
     resolve_split_file,
@@ -64,7 +64,6 @@ REORG_ROOT_INTRINSICS = ("intrinsic.json", "intrinsics.json", "camera_intrinsic.
 
 _COLOR_SUFFIXES = (".png", ".jpg", ".jpeg")
 _REORG_STEM = re.compile(r"^(?:.*_)?(?P<key>\d+)$")
-_NA = {"", "nan", "na", "n/a", "none", "null", "-"}
 
 
 def natural_key(text: str) -> tuple[tuple[str | int, ...], str]:
@@ -104,14 +103,7 @@ def _split_value(text: str, *, path: Path, line: int) -> str:
 
 
 def _number(row: dict[str, str], column: str, *, path: Path, line: int) -> float | None:
-    text = (row.get(column) or "").strip()
-    if text.lower() in _NA:
-        return None
-    try:
-        value = float(text)
-    except ValueError:
-        raise CoreppError(f"line {line}: column {column} is {text!r}, not a number", path=path) from None
-    return value if math.isfinite(value) else None
+    return parse_number(row.get(column) or "", column, path=path, line=line)
 
 
 def read_ground_truth(path: str | Path) -> dict[str, GroundTruthRow]:

@@ -101,14 +101,19 @@ _TRAIT_FILE_COLUMNS = {
 }
 
 
-def _number(text: str, column: str, *, path: Path, line: int) -> float | None:
+def parse_number(text: str, column: str, *, path: Path, line: int) -> float | None:
+    """A number cell of a table: None where empty, ``NA``-like or not finite.
+
+    Raises:
+        CoreppError: Not a number (naming the file, line and column).
+    """
     text = text.strip()
     if text.lower() in _NA:
         return None
     try:
         value = float(text)
     except ValueError:
-        raise CoreppError(f"line {line}: column {column!r} is {text!r}, not a number", path=path) from None
+        raise CoreppError(f"line {line}: column {column} is {text!r}, not a number", path=path) from None
     return value if math.isfinite(value) else None
 
 
@@ -155,7 +160,8 @@ def read_mesh_traits(path: str | Path) -> dict[str, MeshTraits]:
     path = Path(path)
     out: dict[str, MeshTraits] = {}
     for line, label, r, _ in labelled_rows(path, "mesh traits table"):
-        values = {attr: _number(r.get(col, ""), col, path=path, line=line) for col, attr in _TRAIT_FILE_COLUMNS.items()}
+        values = {attr: parse_number(r.get(col, ""), col, path=path, line=line)
+                  for col, attr in _TRAIT_FILE_COLUMNS.items()}
         year = year_of(r.get("year", ""))
         out[label] = MeshTraits(label=label, year=year, line=line, **values)
     return out
