@@ -32,7 +32,7 @@ import pandas as pd
 
 from corepp.checks import ArgumentParser, check_output_dir, positive_int
 from corepp.errors import CoreppError
-from corepp.evaluate import _group_stats, _markdown
+from corepp.evaluate import group_stats, markdown_text
 
 __all__ = ["Reference", "read_reference", "join_reference", "compare", "frame_number", "GT_TOLERANCE_ML",
            "REQUIRED_COLUMNS", "tuber_advantage"]
@@ -160,7 +160,7 @@ def join_reference(table: pd.DataFrame, reference: Reference) -> tuple[pd.DataFr
 
 
 def _stats(df: pd.DataFrame, method: str) -> dict:
-    s = _group_stats(df, method)
+    s = group_stats(df, method)
     ok = df[(df[f"{method}_status"] == "ok") & df["true_volume_ml"].notna()]
     s["bias_pct"] = float(np.mean(ok[f"{method}_rel_error_pct"])) if len(ok) else math.nan
     return {k: s[k] for k in _STATS}
@@ -225,11 +225,11 @@ def compare(results: str | Path, references: Sequence[Reference], out_dir: str |
                   + (f" **{n['gt_mismatch']} matched frames have a reference gt_volume_ml more than "
                      f"{GT_TOLERANCE_ML} ml from our true volume.**" if n["gt_mismatch"] else
                      " The reference's gt_volume_ml equals our true volume on every matched frame."),
-                  "", _markdown(pd.DataFrame(rows).drop(columns=["reference"])),
+                  "", markdown_text(pd.DataFrame(rows).drop(columns=["reference"])),
                   "", f"Frames where our {primary} volume and the reference's differ most:", "",
-                  _markdown(differ[-1].drop(columns=["reference"])),
+                  markdown_text(differ[-1].drop(columns=["reference"])),
                   "", f"Tubers by how much {primary} beats the reference (mean absolute error, ml):", "",
-                  _markdown(adv)]
+                  markdown_text(adv)]
     tables = {"methods": pd.DataFrame(method_rows), "frames": pd.concat(frames, ignore_index=True),
               "differ": pd.concat(differ, ignore_index=True), "tubers": pd.concat(tubers, ignore_index=True),
               "counts": pd.DataFrame(counts)}

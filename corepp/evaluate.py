@@ -531,7 +531,7 @@ def frame_table(frames: Sequence[Frame], tubers: dict[str, Tuber], rows: list[di
     return pd.DataFrame.from_records(records)
 
 
-def _group_stats(df: pd.DataFrame, m: str) -> dict:
+def group_stats(df: pd.DataFrame, m: str) -> dict:
     """Accuracy and time of method ``m`` over the frames of ``df`` (skipped frames are not counted)."""
     status = df.get(f"{m}_status", pd.Series(["skipped"] * len(df), index=df.index))
     ran = df[status != "skipped"]
@@ -569,12 +569,12 @@ def _group_stats(df: pd.DataFrame, m: str) -> dict:
 def summary_tables(table: pd.DataFrame, methods: Sequence[str]) -> dict[str, pd.DataFrame]:
     """The paper's analysis tables computed from the per-frame table (``seasons``: the methods table of each
     season, when the tables give seasons)."""
-    methods_rows = [{"method": m, **_group_stats(table, m)} for m in methods]
+    methods_rows = [{"method": m, **group_stats(table, m)} for m in methods]
     out = {"methods": pd.DataFrame(methods_rows)}
     seasons = sorted(s for s in table["season"].dropna().unique() if s) if "season" in table else []
     if seasons:
         out["seasons"] = pd.DataFrame([{"season": season, "method": m,
-                                        **_group_stats(table[table["season"] == season], m)}
+                                        **group_stats(table[table["season"] == season], m)}
                                        for season in seasons for m in methods])
     for name, col, labels in (("size_classes", "size_class", SIZE_LABELS), ("cultivars", "cultivar", None),
                               ("bands", "band", BAND_LABELS)):
@@ -584,7 +584,7 @@ def summary_tables(table: pd.DataFrame, methods: Sequence[str]) -> dict[str, pd.
             part = table[table[col] == key]
             row = {col: key, "n_frames": len(part)}
             for m in methods:
-                s = _group_stats(part, m)
+                s = group_stats(part, m)
                 row.update({f"{m}_rmse_ml": s["rmse_ml"], f"{m}_n_failed": s["n_failed"], f"{m}_n": s["n"]})
                 if name != "bands":
                     row.update({f"{m}_chamfer_mm": s["chamfer_mm"], f"{m}_fscore_pct": s["fscore_pct"]})
@@ -611,7 +611,9 @@ def summary_tables(table: pd.DataFrame, methods: Sequence[str]) -> dict[str, pd.
     return out
 
 
-def _markdown(df: pd.DataFrame) -> str:
+def markdown_text(df: pd.DataFrame) -> str:
+    """``df`` as a markdown table (floats to two decimals, NaN as ``nan``): the summaries' and
+    ``corepp compare``'s one table format."""
     cols = list(df.columns)
     def fmt(v) -> str:
         if isinstance(v, float):
@@ -647,7 +649,7 @@ def write_summaries(table: pd.DataFrame, methods: Sequence[str], out_dir: Path) 
             f"{named.get(k, k)} {v}" for k, v in sources.items()) + "."]
     for name, df in tables.items():
         write_atomic(out_dir / f"summary_{name}.csv", partial(df.to_csv, index=False))
-        parts += ["", f"## {TITLES[name]}", "", _markdown(df)]
+        parts += ["", f"## {TITLES[name]}", "", markdown_text(df)]
     write_text_atomic(out_dir / "summary.md", "\n".join(parts) + "\n")
     return tables
 

@@ -25,7 +25,7 @@ from corepp.cli import main
 from corepp.complete import Completer, CompleterConfig
 from corepp.data import open_dataset, write_points_ply
 from corepp.errors import CoreppError
-from corepp.evaluate import EvaluateConfig, _group_stats, evaluate
+from corepp.evaluate import EvaluateConfig, evaluate, group_stats
 from corepp.plausibility import check_frame
 from corepp.records import FrameImages
 
@@ -456,12 +456,12 @@ def test_frames_without_gt_volume_are_not_scored():
         "linear_rel_error_pct": [10.0, -5.0, np.nan],
         "linear_total_ms": [1.0, 1.0, 1.0],
     })
-    s = _group_stats(df, "linear")
+    s = group_stats(df, "linear")
     assert s["n"] == 3 and s["n_no_gt"] == 1 and s["n_failed"] == 0
     assert s["rmse_ml"] == pytest.approx(10.0) and s["mae_ml"] == pytest.approx(10.0)
     assert s["rmse_failed_as_zero_ml"] == pytest.approx(10.0)
     failed = df.assign(linear_status=["ok", "ok", "failed"])
-    assert _group_stats(failed, "linear")["rmse_failed_as_zero_ml"] == pytest.approx(10.0)  # no -0 ml error
+    assert group_stats(failed, "linear")["rmse_failed_as_zero_ml"] == pytest.approx(10.0)  # no -0 ml error
 
 
 # ----------------------------------------------------------------------------------------- packaging
