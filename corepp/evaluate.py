@@ -64,7 +64,7 @@ from corepp.engine import run as run_engine
 from corepp.errors import CoreppError
 from corepp.metrics import concavity_factor_mm, elongation_factor, surface_metrics
 from corepp.models import default_device
-from corepp.outdir import claim, locked, owner_problem, write_atomic, write_text_atomic
+from corepp.outdir import claim, locked, refuse_foreign, write_atomic, write_text_atomic
 from corepp.records import TRAIT_COLUMNS, Frame, Tuber
 from corepp.selection import SPLIT_HELP, add_season_option, add_split_file_option
 
@@ -324,9 +324,7 @@ def evaluate(
             raise CoreppError(f"all {len(unscored)} selected tubers are weight only (no volume in ground_truth.csv or "
                               "mesh_traits.csv): nothing to score", path=out_dir)
     check_output_dir(out_dir)
-    problem = owner_problem(out_dir, "evaluate")  # a predict output's tables are not ours to replace
-    if problem:
-        raise CoreppError(problem)
+    refuse_foreign(out_dir, "evaluate")  # a predict output's tables are not ours to replace
     # "auto" is resolved here, once, so config.json says which precision ran and every worker uses it.
     config = replace(config, dtype=resolve_dtype(config.dtype, default_device()))
     paths = model_paths or {}

@@ -32,7 +32,10 @@ from pathlib import Path
 
 from corepp.errors import CoreppError
 
-__all__ = ["MARKER", "LOCK", "SIGNATURES", "owner_problem", "claim", "locked", "write_atomic", "write_text_atomic"]
+__all__ = [
+    "MARKER", "LOCK", "SIGNATURES", "owner_problem", "refuse_foreign", "claim", "locked", "write_atomic",
+    "write_text_atomic",
+]
 
 log = logging.getLogger(__name__)
 
@@ -79,12 +82,18 @@ def owner_problem(out_dir: str | Path, command: str) -> str:
     return ""
 
 
-def claim(out_dir: str | Path, command: str) -> None:
-    """Mark ``out_dir`` (an existing folder) as ``command``'s; raise when it is another's or its marker is damaged."""
-    out_dir = Path(out_dir)
+def refuse_foreign(out_dir: str | Path, command: str) -> None:
+    """Raise :func:`owner_problem`'s line when ``command`` must not write into ``out_dir``: before any model
+    loads (evaluate, predict) and again when the folder is claimed."""
     problem = owner_problem(out_dir, command)
     if problem:
         raise CoreppError(problem)
+
+
+def claim(out_dir: str | Path, command: str) -> None:
+    """Mark ``out_dir`` (an existing folder) as ``command``'s; raise when it is another's or its marker is damaged."""
+    out_dir = Path(out_dir)
+    refuse_foreign(out_dir, command)
     if not (out_dir / MARKER).exists():
         doc = {"kind": _KIND, "version": 1, "command": command}
         write_text_atomic(out_dir / MARKER, json.dumps(doc) + "\n")

@@ -65,7 +65,7 @@ from corepp.engine import run as run_engine
 from corepp.errors import CoreppError
 from corepp.evaluate import BAND_EDGES_PX, EvalMeshing, _completer_config, band_label, completion_row, weights_identity
 from corepp.models import default_device
-from corepp.outdir import claim, locked, owner_problem, write_atomic
+from corepp.outdir import claim, locked, refuse_foreign, write_atomic
 from corepp.preprocess import BORDER_WARNING, check_belt_depth_mm
 from corepp.records import Frame
 from corepp.selection import SEASON_HELP, season_type
@@ -528,9 +528,7 @@ def predict(
     config, paths = pipeline.config, pipeline.model_paths
     data_ids = [text if glob.has_magic(text) else str(Path(text).absolute()) for text in map(str, data)]
     settings = _manifest_settings(config, _weights(config, paths), data_ids)
-    problem = owner_problem(out_dir, "predict")  # an evaluation's tables are not ours to replace
-    if problem:
-        raise CoreppError(problem)
+    refuse_foreign(out_dir, "predict")  # an evaluation's tables are not ours to replace
     out_dir.mkdir(parents=True, exist_ok=True)
     # One writer at a time: two runs on one folder mixed their shards (corepp.outdir).
     with locked(out_dir, "predict"):
