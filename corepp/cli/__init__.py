@@ -74,6 +74,3 @@ def _os_error(err: OSError) -> str:
     files = [f for f in (err.filename, err.filename2) if f is not None]
     return f"{' -> '.join(str(f) for f in files)}: {reason}" if files else reason
 
-
-if __name__ == "__main__":  # pragma: no cover
-    sys.exit(main())
