@@ -151,7 +151,7 @@ class ViewerApp:
             st.set_progress(100, f"corepp predict output {st.results_dir}: {n} of {len(st.frames_by_name)} frames "
                             f"predicted{gone} (no ground truth: nothing to evaluate)", done=True)
         elif self.config.evaluate:
-            st.job.start()
+            st.start_evaluation()
         elif not st.results_complete():
             st.set_progress(100 * n / max(1, len(st.frames_by_name)),
                             f"Evaluation off. {st.have_text()}" + (f" (rows from {st.results_dir})" if n else ""),

@@ -6,6 +6,11 @@ every second and publishes a new results table when they grew, so sorting by err
 improve as results come in. The run is resumable: a restart (of the viewer, after a kill) continues from the
 rows on disk. Whatever goes wrong (a read-only folder, a child that dies) is said on the page in words and
 the page keeps serving what it has; raw library messages go to the console only.
+
+The job knows only what it is given (the viewer's settings, the results folder, the dataset's root and frames,
+the rows already shown) and tells what it finds on an :class:`~corepp_viewer.events.EventBus` of
+:data:`~corepp_viewer.events.JobReport` messages; :class:`~corepp_viewer.state.SharedState` listens and
+applies them, so the state depends on the job and never the other way round.
 """
 
 from __future__ import annotations
@@ -21,13 +26,13 @@ import threading
 import time
 import traceback
 from pathlib import Path
-from typing import TYPE_CHECKING
+
+import pandas as pd
 
 from corepp.outdir import owner_problem
-from corepp_viewer.results import ROWS_FILE, TABLE_METHODS
-
-if TYPE_CHECKING:  # pragma: no cover
-    from corepp_viewer.state import SharedState
+from corepp_viewer.config import ViewerConfig
+from corepp_viewer.events import EventBus, JobReport, NewRows, Problem, Progress, Stopped
+from corepp_viewer.results import ROWS_FILE, TABLE_METHODS, ResultsTable, read_evaluation_rows
 
 POLL_S = 1.0
 
@@ -71,30 +76,33 @@ def repair_rows_file(rows_path: Path) -> None:
 
 
 class EvaluationJob:
-    """Runs, follows and stops the background evaluation of ``state``'s dataset.
+    """Runs, follows and stops the background evaluation of one dataset, reporting on ``reports``.
+
+    Args:
+        config: The viewer's settings (split, split file, season, Chamfer points of the child).
+        results_dir: The evaluation folder the child writes (``rows.jsonl``) and the job follows.
+        reports: Where :class:`~corepp_viewer.events.Progress`, :class:`~corepp_viewer.events.NewRows`,
+            :class:`~corepp_viewer.events.Stopped` and :class:`~corepp_viewer.events.Problem` go.
 
     Attributes:
         proc: The child process (None before it starts).
     """
 
-    def __init__(self, state: SharedState) -> None:
-        self.state = state
+    def __init__(self, config: ViewerConfig, results_dir: Path, reports: EventBus[JobReport]) -> None:
+        self.config = config
+        self.results_dir = Path(results_dir)
+        self.reports = reports
         self.proc: subprocess.Popen | None = None
         self._closing = False
 
-    @property
-    def results_dir(self) -> Path:
-        return self.state.results_dir
-
-    def command(self) -> list[str]:
+    def command(self, data_root: Path) -> list[str]:
         """The child process that fills ``rows.jsonl`` (``corepp evaluate``, resumable; tests swap it)."""
-        st = self.state
-        assert st.dataset is not None  # the job starts once the dataset is open
-        selection = [*(["--split-file", str(st.config.split_file)] if st.config.split_file else []),
-                     *(["--season", st.config.season] if st.config.season else [])]
-        return [sys.executable, "-m", "corepp.cli", "evaluate", "--data", str(st.dataset.root), "--split",
-                st.config.split, *selection, "--out", str(self.results_dir), "--methods", ",".join(TABLE_METHODS),
-                "--chamfer-points", str(st.config.chamfer_points)]
+        cfg = self.config
+        selection = [*(["--split-file", str(cfg.split_file)] if cfg.split_file else []),
+                     *(["--season", cfg.season] if cfg.season else [])]
+        return [sys.executable, "-m", "corepp.cli", "evaluate", "--data", str(data_root), "--split",
+                cfg.split, *selection, "--out", str(self.results_dir), "--methods", ",".join(TABLE_METHODS),
+                "--chamfer-points", str(cfg.chamfer_points)]
 
     def writable_problem(self) -> str | None:
         """Why the evaluation cannot write into the results folder (None when it can)."""
@@ -113,9 +121,17 @@ class EvaluationJob:
             return f"the results folder {d} is not writable ({err.strerror or err})"
         return None
 
-    def start(self) -> threading.Thread:
-        """Start the evaluation and its monitor on a background thread."""
-        thread = threading.Thread(target=self._run_guarded, name="corepp-evaluate", daemon=True)
+    def start(self, data_root: Path, frames: pd.DataFrame, table: ResultsTable | None) -> threading.Thread:
+        """Evaluate the dataset at ``data_root`` and follow it on a background thread.
+
+        Args:
+            data_root: The dataset folder the child evaluates.
+            frames: Its frame index (:func:`~corepp_viewer.results.frame_index`): the frames to evaluate, and
+                what the rows are joined with.
+            table: The rows already shown (read from the folder), or None.
+        """
+        thread = threading.Thread(target=self._run_guarded, args=(data_root, frames, table), name="corepp-evaluate",
+                                  daemon=True)
         thread.start()
         return thread
 
@@ -133,81 +149,90 @@ class EvaluationJob:
     def finished(self) -> bool:
         return self.proc is not None and self.proc.poll() is not None
 
-    def _run_guarded(self) -> None:
+    def _run_guarded(self, data_root: Path, frames: pd.DataFrame, table: ResultsTable | None) -> None:
         try:
-            self._run()
+            self._run(data_root, frames, table)
         except Exception as err:  # noqa: BLE001 - the page must show the problem and keep serving
             traceback.print_exc()
-            self.state.stop_with(f"the background evaluation stopped unexpectedly ({type(err).__name__}); "
-                                 "see the console")
+            self.reports.emit(Stopped(f"the background evaluation stopped unexpectedly ({type(err).__name__}); "
+                                      "see the console"))
 
-    def _run(self) -> None:
-        st = self.state
-        if st.results is not None and st.results.covers(TABLE_METHODS):
-            st.set_progress(100, "results ready", done=True)
+    def _run(self, data_root: Path, frames: pd.DataFrame, table: ResultsTable | None) -> None:
+        say = self.reports.emit
+        if table is not None and table.covers(TABLE_METHODS):
+            say(Progress(100, "results ready", done=True))
             return
-        n_frames = len(st.frames_by_name)
+        n_frames = len(frames)
         total = n_frames * len(TABLE_METHODS)
         owner = owner_problem(self.results_dir, "evaluate")  # a predict output is not ours to evaluate into
         if owner:
-            st.stop_with(f"Not evaluating in the background: {owner}")
+            say(Stopped(f"Not evaluating in the background: {owner}"))
             return
         problem = self.writable_problem()
         if problem is not None:
-            st.stop_with(f"Not evaluating in the background: {problem}")
+            say(Stopped(f"Not evaluating in the background: {problem}"))
             return
         repair_rows_file(self.results_dir / ROWS_FILE)
         log_path = self.results_dir / "evaluate.log"
         env = {**os.environ, "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
-        st.set_progress(100 * min(st.rows_read, total) / total, resume_text(st.frames_evaluated(), n_frames))
+        rows_read, done = (0, 0) if table is None else (table.n_rows, table.frames_evaluated())
+        say(Progress(100 * min(rows_read, total) / total, resume_text(done, n_frames)))
         try:
             log = log_path.open("a")
         except OSError as err:
-            st.stop_with(f"Not evaluating in the background: cannot write {log_path} ({err.strerror or err})")
+            say(Stopped(f"Not evaluating in the background: cannot write {log_path} ({err.strerror or err})"))
             return
         with log:
             try:
-                self.proc = subprocess.Popen(self.command(), stdout=log, stderr=subprocess.STDOUT, env=env,
+                self.proc = subprocess.Popen(self.command(data_root), stdout=log, stderr=subprocess.STDOUT, env=env,
                                              preexec_fn=_die_with_parent)
             except OSError as err:
-                st.stop_with(f"the background evaluation could not start ({err.strerror or err})")
+                say(Stopped(f"the background evaluation could not start ({err.strerror or err})"))
                 return
             try:
                 os.setpriority(os.PRIO_PROCESS, self.proc.pid, 10)
             except (OSError, AttributeError):
                 pass
-            self._follow(n_frames, total)
+            table = self._follow(frames, table)
         code = self.proc.returncode
         if code != 0:
             if self._closing:
                 return
             how = f"was killed (signal {-code})" if code < 0 else f"failed (exit {code})"
             last = last_error_line(log_path)
-            st.stop_with(f"The background evaluation {how}" + (f": {last}" if last else "") +
-                         f"; the rows so far are kept in {self.results_dir} and a restart resumes them "
-                         f"(log: {log_path})")
+            say(Stopped(f"The background evaluation {how}" + (f": {last}" if last else "") +
+                        f"; the rows so far are kept in {self.results_dir} and a restart resumes them "
+                        f"(log: {log_path})"))
             return
-        if st.results is None or not st.results.covers(TABLE_METHODS):
-            st.stop_with(f"the evaluation finished but {self.results_dir / ROWS_FILE} lacks rows (see {log_path})")
+        if table is None or not table.covers(TABLE_METHODS):
+            say(Stopped(f"the evaluation finished but {self.results_dir / ROWS_FILE} lacks rows (see {log_path})"))
             return
-        st.set_progress(100, f"results ready: {len(st.frames_by_name)} frames ({self.results_dir})", done=True)
+        say(Progress(100, f"results ready: {n_frames} frames ({self.results_dir})", done=True))
 
-    def _follow(self, n_frames: int, total: int) -> None:
-        """Publish the rows every :data:`POLL_S` while they grow, until the child exits (then once more)."""
-        st = self.state
-        seen = st.rows_read
+    def _follow(self, frames: pd.DataFrame, table: ResultsTable | None) -> ResultsTable | None:
+        """Report the rows every :data:`POLL_S` while they grow, until the child exits (then once more); returns
+        the last table read."""
+        n_frames = len(frames)
+        total = n_frames * len(TABLE_METHODS)
+        seen = 0 if table is None else table.n_rows
         proc = self.proc
         assert proc is not None  # followed only after the child started
         while True:
             finished = proc.poll() is not None
-            table = st.read_evaluation_rows()
-            if table is not None and table.n_rows != seen:
-                seen = table.n_rows
-                st.set_results(table)
-                st.set_progress(100 * min(seen, total) / total, f"evaluating in the background: "
-                                f"{st.frames_evaluated()} of {n_frames} frames (results table: {self.results_dir})")
+            try:
+                new = read_evaluation_rows(self.results_dir, frames)
+            except OSError as err:
+                self.reports.emit(Problem(f"cannot read {self.results_dir / ROWS_FILE} "
+                                          f"({err.strerror or 'unreadable'})"))
+                new = None
+            if new is not None and new.n_rows != seen:
+                table, seen = new, new.n_rows
+                self.reports.emit(NewRows(table))
+                self.reports.emit(Progress(100 * min(seen, total) / total, f"evaluating in the background: "
+                                           f"{table.frames_evaluated()} of {n_frames} frames (results table: "
+                                           f"{self.results_dir})"))
             if finished:
-                return
+                return table
             time.sleep(POLL_S)
 
 

@@ -268,6 +268,19 @@ def parse_rows_jsonl(text: str) -> list[dict[str, Any]]:
     return rows
 
 
+def read_evaluation_rows(results_dir: Path, frames: pd.DataFrame) -> ResultsTable | None:
+    """The table of an evaluation's ``rows.jsonl`` (its complete rows) on ``frames``; None when the file does
+    not exist yet or holds no row of these frames.
+
+    Raises:
+        OSError: The file exists but cannot be read (the caller says so on the page).
+    """
+    path = Path(results_dir) / ROWS_FILE
+    if not path.is_file():
+        return None
+    return ResultsTable.from_rows(parse_rows_jsonl(path.read_text(encoding="utf-8", errors="replace")), frames)
+
+
 def read_predict_output(results_dir: Path, frames: pd.DataFrame) -> ResultsTable | None:
     """A ``corepp predict`` output's rows (``frames.parquet``) and tuber volumes (``tubers.parquet``).
 

@@ -4,7 +4,8 @@
 - :class:`~corepp_viewer.frames.FrameCache`: pixels, ground truth and completions of frames;
 - :class:`~corepp_viewer.interpolation.Interpolation`: the latent line between two tubers;
 - :class:`~corepp_viewer.results.ResultsTable`: the long result rows (replaced, never mutated, as they grow);
-- :class:`~corepp_viewer.evaluation.EvaluationJob`: the background evaluation;
+- :class:`~corepp_viewer.evaluation.EvaluationJob`: the background evaluation, which reports on a bus of its
+  own (:attr:`SharedState.job_reports`) that the state listens to and applies;
 - :class:`~corepp_viewer.events.EventBus`: tells the sessions when any of it changed.
 
 :class:`SharedState` holds them together with the selected tubers and the status line; each browser client
@@ -27,7 +28,7 @@ from corepp.records import Tuber
 from corepp_viewer import results as rs
 from corepp_viewer.config import ViewerConfig
 from corepp_viewer.evaluation import EvaluationJob
-from corepp_viewer.events import EventBus, Progress
+from corepp_viewer.events import Event, EventBus, JobReport, NewRows, Problem, Progress, Stopped
 from corepp_viewer.frames import FrameCache
 from corepp_viewer.interpolation import Interpolation
 from corepp_viewer.reference import Reference, read_comparison
@@ -46,12 +47,14 @@ class SharedState:
         self.config = config
         self.results_dir = Path(results_dir)
         self.predict = rs.is_predict_output(self.results_dir)
-        self.bus = EventBus()
+        self.bus: EventBus[Event] = EventBus()
         self.models = ModelRegistry(fast_meshing=config.fast_meshing)
         self.frames = FrameCache(self.models, chamfer_points=config.chamfer_points,
                                  ground_truth=lambda: self.ground_truth, table_metrics=self._table_row)
         self.interpolation = Interpolation(self.models, self.frames, self.tuber)
-        self.job = EvaluationJob(self)
+        self.job_reports: EventBus[JobReport] = EventBus()
+        self.job_reports.subscribe(self._on_job_report)
+        self.job = EvaluationJob(config, self.results_dir, self.job_reports)
         self.dataset: Dataset | None = None
         self.tubers: list[Tuber] = []
         self.frames_by_name: dict = {}
@@ -67,6 +70,23 @@ class SharedState:
         """Stop the background evaluation (resumable from its rows) and the interpolation prefill."""
         self.job.close()
         self.interpolation.close()
+
+    def start_evaluation(self) -> None:
+        """Evaluate the open dataset in the background (:class:`~corepp_viewer.evaluation.EvaluationJob`), from
+        the rows already read."""
+        assert self.dataset is not None  # the job starts once the dataset is open
+        self.job.start(self.dataset.root, self.frame_index, self.results)
+
+    def _on_job_report(self, report: JobReport) -> None:
+        """Apply what the background evaluation found: new rows, its status line, a problem, its end."""
+        if isinstance(report, NewRows):
+            self.set_results(report.table)
+        elif isinstance(report, Progress):
+            self.set_progress(report.percent, report.text, done=report.done)
+        elif isinstance(report, Problem):
+            self.say_problem(report.text)
+        elif isinstance(report, Stopped):
+            self.stop_with(report.text)
 
     # ------------------------------------------------------------------ status
     def set_progress(self, percent: float, text: str, *, done: bool = False) -> None:
@@ -192,15 +212,11 @@ class SharedState:
     def read_evaluation_rows(self) -> rs.ResultsTable | None:
         """The table of ``rows.jsonl``'s complete rows (None when there are none; a problem reading it is
         said on the page)."""
-        path = self.results_dir / rs.ROWS_FILE
         try:
-            if not path.is_file():
-                return None
-            text = path.read_text(encoding="utf-8", errors="replace")
+            return rs.read_evaluation_rows(self.results_dir, self.frame_index)
         except OSError as err:
-            self.say_problem(f"cannot read {path} ({err.strerror or 'unreadable'})")
+            self.say_problem(f"cannot read {self.results_dir / rs.ROWS_FILE} ({err.strerror or 'unreadable'})")
             return None
-        return rs.ResultsTable.from_rows(rs.parse_rows_jsonl(text), self.frame_index)
 
     def read_predict_rows(self) -> rs.ResultsTable | None:
         try:

@@ -249,7 +249,7 @@ def test_regions_tab_fills_in_live_in_the_browser(page, viewer_data, viewer_asse
     res = tmp_path / "res"
     gate = tmp_path / "go"  # rows start once the browser shows the Regions tab
     cmd = fake_evaluator(tmp_path, rows, res / "rows.jsonl", delay_s=0.8, gate=gate)
-    monkeypatch.setattr(EvaluationJob, "command", lambda self: cmd)
+    monkeypatch.setattr(EvaluationJob, "command", lambda self, data_root: cmd)
     shots = Path(os.environ.get("COREPP_SCREENSHOT_DIR") or tmp_path)
     shots.mkdir(parents=True, exist_ok=True)
     app = ViewerApp(ViewerConfig(data=viewer_data, results=res, port=0, fast_meshing=True,

@@ -89,7 +89,7 @@ def test_n32_the_viewer_does_not_evaluate_into_a_predict_output_with_a_damaged_m
     (pred / "predict.json").write_text("{ damaged")
     before = (pred / "frames.parquet").read_bytes()
 
-    def no_child(self):
+    def no_child(self, data_root):
         raise AssertionError("the background evaluation was started in a predict output")
 
     monkeypatch.setattr(EvaluationJob, "command", no_child)
@@ -100,7 +100,7 @@ def test_n32_the_viewer_does_not_evaluate_into_a_predict_output_with_a_damaged_m
             (pred / MARKER).unlink()
         st = SharedState(ViewerConfig(evaluate=True), results_dir=pred)
         st.set_dataset(open_dataset(data))
-        EvaluationJob(st)._run()
+        st.job._run(st.dataset.root, st.frame_index, st.results)
         assert "Not evaluating in the background" in st.results_problem, marker
         assert ("damaged" if marker == "damaged" else "corepp predict") in st.results_problem
         assert "Not evaluating in the background" in capsys.readouterr().err  # the terminal says it too

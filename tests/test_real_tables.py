@@ -184,7 +184,6 @@ def test_make_weights_uses_the_papers_split_on_the_real_dataset(tmp_path: Path, 
 def test_viewer_takes_split_file_and_season_and_passes_them_to_its_evaluation(tmp_path: Path) -> None:
     from corepp_viewer.config import parse_args
     from corepp_viewer.demo import results_dir_for
-    from corepp_viewer.evaluation import EvaluationJob
     from corepp_viewer.state import SharedState
 
     root = build_real_tables(tmp_path / "real", split_json=False)
@@ -193,7 +192,7 @@ def test_viewer_takes_split_file_and_season_and_passes_them_to_its_evaluation(tm
     st = SharedState(config, results_dir=tmp_path / "results")
     st.set_dataset(open_dataset(root, split_file=config.split_file))
     assert [t.tuber_id for t in st.tubers] == [f"2025-00{i}" for i in range(6)]
-    command = EvaluationJob(st).command()
+    command = st.job.command(st.dataset.root)
     assert command[command.index("--split-file") + 1] == "paper" and command[command.index("--season") + 1] == "2025"
     # Another split file or season is another evaluation: another cache folder.
     assert results_dir_for(root, "all") != results_dir_for(root, "all", season="2025")

@@ -238,7 +238,7 @@ def test_regions_fill_in_live_as_rows_arrive(viewer_data, viewer_assets, tmp_pat
     rows = fake_rows(probe, failed_tuber=probe.tubers[-1].tuber_id)
     res = tmp_path / "res"
     cmd = fake_evaluator(tmp_path, rows, res / "rows.jsonl", delay_s=0.25, exit_code=0)
-    monkeypatch.setattr(EvaluationJob, "command", lambda self: cmd)
+    monkeypatch.setattr(EvaluationJob, "command", lambda self, data_root: cmd)
     app = _app(viewer_data, res)
     try:
         st = app.state
@@ -275,7 +275,7 @@ def test_a_killed_evaluation_is_said_in_words_and_the_rows_stay(viewer_data, vie
     rows = fake_rows(probe)
     res = tmp_path / "res"
     cmd = fake_evaluator(tmp_path, rows[:6], res / "rows.jsonl", delay_s=0.05, exit_code=-9)
-    monkeypatch.setattr(EvaluationJob, "command", lambda self: cmd)
+    monkeypatch.setattr(EvaluationJob, "command", lambda self, data_root: cmd)
     app = _app(viewer_data, res)
     try:
         st = app.state
@@ -284,6 +284,55 @@ def test_a_killed_evaluation_is_said_in_words_and_the_rows_stay(viewer_data, vie
         assert st.frames_evaluated() == 2 and st.results is not None
     finally:
         app.stop()
+
+
+def test_the_evaluation_job_reports_on_its_bus_and_never_touches_the_state(viewer_data, tmp_path,  # noqa: F811
+                                                                           monkeypatch):
+    """The job alone (no SharedState): what it finds arrives as reports on its bus, in order — the resume line,
+    growing snapshots of the rows, "results ready"; a child that dies ends with one Stopped naming the signal."""
+    from corepp.data import open_dataset
+    from corepp_viewer import results as rs
+    from corepp_viewer.config import ViewerConfig
+    from corepp_viewer.evaluation import EvaluationJob
+    from corepp_viewer.events import EventBus, JobReport, NewRows, Progress, Stopped
+
+    dataset = open_dataset(viewer_data)
+    tubers = [t for t in dataset.tubers(split="test") if t.frames]
+    frames = rs.frame_index(tubers, ground_truth=True)
+    probe = dataset_state(viewer_data, tmp_path)
+    rows = fake_rows(probe)
+    res = tmp_path / "res"
+    res.mkdir()
+    (res / "rows.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows[:3]))  # one frame already done
+    first = rs.read_evaluation_rows(res, frames)
+    assert first is not None and first.frames_evaluated() == 1
+    monkeypatch.setattr(EvaluationJob, "command",
+                        lambda self, data_root: fake_evaluator(tmp_path, rows[3:], res / "rows.jsonl", delay_s=0.05))
+    bus: EventBus[JobReport] = EventBus()
+    reports: list[JobReport] = []
+    bus.subscribe(reports.append)
+    job = EvaluationJob(ViewerConfig(), res, bus)
+    job._run(dataset.root, frames, first)
+    assert isinstance(reports[0], Progress) and "1 of " in reports[0].text and "already done" in reports[0].text
+    snapshots = [r.table.n_rows for r in reports if isinstance(r, NewRows)]
+    assert snapshots and snapshots == sorted(snapshots) and snapshots[-1] == len(rows)
+    assert isinstance(reports[-1], Progress) and reports[-1].done and "results ready" in reports[-1].text
+    assert not any(isinstance(r, Stopped) for r in reports)
+
+    # Every row on disk: nothing to run, said at once.
+    reports.clear()
+    job._run(dataset.root, frames, rs.read_evaluation_rows(res, frames))
+    assert reports == [Progress(100, "results ready", done=True)]
+
+    # A child killed mid-way: the rows it wrote arrive, then one Stopped in words.
+    killed = tmp_path / "killed"
+    killed.mkdir()
+    monkeypatch.setattr(EvaluationJob, "command", lambda self, data_root: fake_evaluator(
+        tmp_path, rows[:6], killed / "rows.jsonl", delay_s=0.05, exit_code=-9))
+    reports.clear()
+    EvaluationJob(ViewerConfig(), killed, bus)._run(dataset.root, frames, None)
+    assert isinstance(reports[-1], Stopped) and "was killed (signal 9)" in reports[-1].text
+    assert [r.table.n_rows for r in reports if isinstance(r, NewRows)][-1] == 6
 
 
 def test_complete_results_with_evaluation_off_say_results_ready(viewer_data, viewer_assets, tmp_path):  # noqa: F811
