@@ -1,9 +1,12 @@
-"""The package's import structure: arrows point one way, imports sit at the top of their module.
+"""The import structure of both packages (``corepp`` and ``corepp_viewer``): arrows point one way, imports sit
+at the top of their module.
 
 Read from the source with ``ast`` (nothing is imported), so a cycle is caught even where the current import
 order happens to work. Edges are what Python runs: ``import a.b.c`` (or ``from a.b import c``) runs
 ``a/__init__``, ``a/b/__init__`` and ``a/b/c`` — except the packages the importing module is itself inside,
-which are already being initialised. Imports under ``if TYPE_CHECKING:`` never run and are not edges.
+which are already being initialised. Imports under ``if TYPE_CHECKING:`` never run but are edges too: they are
+what the type checker and the reader follow, and a cycle through one is a cycle of the design that only the
+run-time import order hides (``import_graph(..., type_checking=False)`` is the run-time graph alone).
 """
 
 from __future__ import annotations
@@ -40,8 +43,9 @@ def _is_type_checking(node: ast.If) -> bool:
         isinstance(test, ast.Attribute) and test.attr == "TYPE_CHECKING")
 
 
-def _module_level_imports(tree: ast.Module) -> list[ast.Import | ast.ImportFrom]:
-    """Imports that run when the module is imported: module body, its if/try/with blocks, class bodies."""
+def _module_level_imports(tree: ast.Module, *, type_checking: bool) -> list[ast.Import | ast.ImportFrom]:
+    """Imports that run when the module is imported: module body, its if/try/with blocks, class bodies; with
+    ``type_checking`` also those under ``if TYPE_CHECKING:``."""
     found: list[ast.Import | ast.ImportFrom] = []
 
     def visit(stmts: list[ast.stmt]) -> None:
@@ -49,7 +53,7 @@ def _module_level_imports(tree: ast.Module) -> list[ast.Import | ast.ImportFrom]
             if isinstance(node, (ast.Import, ast.ImportFrom)):
                 found.append(node)
             elif isinstance(node, ast.If):
-                if not _is_type_checking(node):
+                if type_checking or not _is_type_checking(node):
                     visit(node.body)
                 visit(node.orelse)
             elif isinstance(node, (ast.Try, ast.With)):
@@ -88,15 +92,17 @@ def _targets(node: ast.Import | ast.ImportFrom, importer: str, is_package: bool,
     return out
 
 
-def import_graph(package_dir: Path) -> dict[str, set[str]]:
-    """Module -> the package's modules its top-level imports run."""
+def import_graph(package_dir: Path, *, type_checking: bool = True) -> dict[str, set[str]]:
+    """Module -> the package's modules its top-level imports run (and, with ``type_checking``, those it imports
+    under ``if TYPE_CHECKING:``)."""
     files = module_files(package_dir)
     modules = set(files)
     graph = {}
     for name, path in files.items():
         tree = ast.parse(path.read_text(), filename=str(path))
         is_package = path.name == "__init__.py"
-        graph[name] = set().union(*(_targets(n, name, is_package, modules) for n in _module_level_imports(tree)))
+        imports = _module_level_imports(tree, type_checking=type_checking)
+        graph[name] = set().union(*(_targets(n, name, is_package, modules) for n in imports))
         graph[name].discard(name)
     return graph
 
@@ -166,27 +172,58 @@ def imported_names(package_dir: Path) -> set[tuple[str, str]]:
     return out
 
 
-# ------------------------------------------------------------------------------------------------ the package
-def test_corepp_has_no_import_cycle():
-    graph = import_graph(ROOT / "corepp")
-    assert {"corepp.records", "corepp.data", "corepp.decode", "corepp.complete"} <= set(graph)
+def reaches_in(graph: dict[str, set[str]], a: str, b: str) -> bool:
+    """Whether module ``a`` imports ``b``, directly or through others."""
+    seen, todo = set(), [a]
+    while todo:
+        node = todo.pop()
+        if node == b:
+            return True
+        if node not in seen:
+            seen.add(node)
+            todo += graph.get(node, ())
+    return False
+
+
+# ------------------------------------------------------------------------------------------------ the packages
+PACKAGES = {"corepp": {"corepp.records", "corepp.data", "corepp.decode", "corepp.complete"},
+            "corepp_viewer": {"corepp_viewer.app", "corepp_viewer.state", "corepp_viewer.evaluation",
+                              "corepp_viewer.tabs.tubers"}}
+
+
+@pytest.mark.parametrize("package", sorted(PACKAGES))
+def test_no_import_cycle_type_checking_imports_included(package):
+    graph = import_graph(ROOT / package)
+    assert PACKAGES[package] <= set(graph)
     cycle = find_cycle(graph)
     assert cycle is None, "import cycle: " + " -> ".join(cycle)
+
+
+def test_the_type_checking_import_of_weights_is_an_edge_and_no_cycle():
+    """corepp.weights imports the model classes under TYPE_CHECKING (for load_model's return types): the edge is
+    counted, and corepp.models does not lead back to corepp.weights."""
+    graph = import_graph(ROOT / "corepp")
+    assert "corepp.models" in graph["corepp.weights"]
+    assert not reaches_in(graph, "corepp.models", "corepp.weights")
+
+
+def test_the_viewer_layers_point_one_way():
+    """app -> session -> tabs, and the state -> its parts: a tab knows the state only through its Protocol, and
+    the background evaluation reports on a bus rather than importing the state it feeds."""
+    graph = import_graph(ROOT / "corepp_viewer")
+    tabs = [m for m in graph if m.startswith("corepp_viewer.tabs")]
+    assert len(tabs) >= 6
+    for low in (*tabs, "corepp_viewer.evaluation", "corepp_viewer.events", "corepp_viewer.results"):
+        for high in ("corepp_viewer.state", "corepp_viewer.session", "corepp_viewer.app"):
+            assert not reaches_in(graph, low, high), f"{low} imports {high}"
+    assert reaches_in(graph, "corepp_viewer.state", "corepp_viewer.evaluation")
 
 
 def test_records_sit_below_the_data_layer_and_training_below_nothing_it_feeds():
     graph = import_graph(ROOT / "corepp")
 
     def reaches(a: str, b: str) -> bool:
-        seen, todo = set(), [a]
-        while todo:
-            node = todo.pop()
-            if node == b:
-                return True
-            if node not in seen:
-                seen.add(node)
-                todo += graph.get(node, ())
-        return False
+        return reaches_in(graph, a, b)
 
     assert not reaches("corepp.records", "corepp.data")  # records read through the readers corepp.data registers
     assert reaches("corepp.data", "corepp.records")
@@ -198,8 +235,9 @@ def test_records_sit_below_the_data_layer_and_training_below_nothing_it_feeds():
         assert not any(reaches(inference, m) for m in graph if m.startswith("corepp.train")), inference
 
 
-def test_corepp_imports_at_module_level_only():
-    lazy = function_level_imports(ROOT / "corepp")
+@pytest.mark.parametrize("package", sorted(PACKAGES))
+def test_imports_at_module_level_only(package):
+    lazy = function_level_imports(ROOT / package)
     assert not lazy, "imports inside functions (move them to the top, or allow-list an optional extra):\n" + "\n".join(
         lazy
     )
@@ -223,17 +261,26 @@ def toy(tmp_path):
     write("sub/__init__.py", "from toy.sub import leaf\n")
     write("sub/leaf.py", "import numpy\n")
     write("low.py", "from typing import TYPE_CHECKING\nif TYPE_CHECKING:\n    from toy import high\n")
-    write("high.py", "from toy import low\n\n\ndef f():\n    import open3d\n    return open3d\n")
+    write("high.py", "from toy.sub import leaf\n\n\ndef f():\n    import open3d\n    return open3d\n")
     return pkg, write
 
 
 def test_checks_pass_a_clean_toy_package(toy):
     pkg, _ = toy
     graph = import_graph(pkg)
-    assert graph["toy.high"] == {"toy.low"} and graph["toy.low"] == set()  # TYPE_CHECKING is no edge
+    assert graph["toy.low"] == {"toy.high"}  # a TYPE_CHECKING import is an edge
+    assert import_graph(pkg, type_checking=False)["toy.low"] == set()  # ... that never runs
     assert graph["toy.sub"] == {"toy.sub.leaf"}  # a package importing its own submodule
     assert find_cycle(graph) is None
     assert function_level_imports(pkg) == []  # open3d is allow-listed
+
+
+def test_checks_catch_a_cycle_through_a_type_checking_import(toy):
+    pkg, write = toy
+    write("high.py", "from toy import low\n")  # low -> high only under TYPE_CHECKING
+    assert find_cycle(import_graph(pkg, type_checking=False)) is None  # the run-time order works ...
+    cycle = find_cycle(import_graph(pkg))
+    assert cycle is not None and {"toy.low", "toy.high"} <= set(cycle)  # ... and the cycle is still one
 
 
 def test_checks_catch_a_cycle_through_a_package_init(toy):
