@@ -102,13 +102,13 @@ class ViewerApp:
         self.loader.start()
         return self
 
-    def _on_connect(self, client) -> None:
+    def _on_connect(self, client: viser.ClientHandle) -> None:
         assert self.state is not None  # clients connect only after start() made it
         session = ClientSession(self.state, client)
         with self._sessions_lock:
             self.sessions[client.client_id] = session
 
-    def _on_disconnect(self, client) -> None:
+    def _on_disconnect(self, client: viser.ClientHandle) -> None:
         with self._sessions_lock:
             session = self.sessions.pop(client.client_id, None)
         if session is not None:

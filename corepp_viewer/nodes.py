@@ -13,6 +13,7 @@ from typing import Any
 
 import numpy as np
 import trimesh
+import viser
 
 from corepp_viewer import scene as sc
 
@@ -30,7 +31,7 @@ VERTEX_COLOR_METALNESS = 0.0
 VERTEX_COLOR_ROUGHNESS = 1.0
 
 
-def light_scene(client: Any) -> None:
+def light_scene(client: viser.ClientHandle) -> None:
     """Light ``client``'s scene so that a browser without a GPU can draw it at interactive rates.
 
     With viser's defaults, a browser drawing with software GL (headless Chromium's SwiftShader) took about
@@ -64,13 +65,13 @@ class SceneNodes:
     """Nodes under the root ``name`` of ``client``'s scene.
 
     Args:
-        client: The viser client (or a test stand-in with ``scene``).
+        client: The browser's client (tests use a stand-in with its ``scene``).
         name: The root's name, e.g. ``/compare``.
         up: The mesh frame's up (towards the camera).
         visible: Whether the root is shown at first.
     """
 
-    def __init__(self, client: Any, name: str, *, up: np.ndarray, visible: bool) -> None:
+    def __init__(self, client: viser.ClientHandle, name: str, *, up: np.ndarray, visible: bool) -> None:
         self.client = client
         self.name = name
         self.up = np.asarray(up, np.float64)
@@ -98,6 +99,7 @@ class SceneNodes:
         f = np.asarray(mesh.faces, np.uint32)
         scene = self.client.scene
         full = f"{self.name}/{name}"
+        h: viser.SceneNodeHandle
         if vertex_colors is None:
             h = scene.add_mesh_simple(full, v, f, color=color, opacity=opacity, wireframe=wireframe,
                                       position=position, visible=visible, cast_shadow=False, receive_shadow=False)

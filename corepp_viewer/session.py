@@ -16,8 +16,11 @@ import threading
 import time
 from typing import Any
 
+import viser
+
 from corepp.records import Frame
 from corepp_viewer import scene as sc
+from corepp_viewer.events import Event
 from corepp_viewer.frames import FrameResult
 from corepp_viewer.nodes import SceneNodes, light_scene
 from corepp_viewer.state import SharedState
@@ -39,10 +42,10 @@ class ClientSession:
 
     Args:
         state: The shared dataset, models and caches.
-        client: The viser client (or a stand-in with the same ``gui``/``scene``/``camera`` API).
+        client: The browser's client (tests use a stand-in with the same ``gui``/``scene``/``camera`` API).
     """
 
-    def __init__(self, state: SharedState, client: Any) -> None:
+    def __init__(self, state: SharedState, client: viser.ClientHandle) -> None:
         self.state = state
         self.client = client
         self._lock = threading.Lock()
@@ -139,9 +142,9 @@ class ClientSession:
         notes = [n for n in (st.error, st.results_problem) if n and n not in p.text]
         return f"**Status:** {p.text}" + "".join(f"\n\n**{n}**" for n in notes)
 
-    def _on_state(self, event: str) -> None:
+    def _on_state(self, event: Event) -> None:
         if event == "progress":
-            self.progress.value = self.state.progress.percent
+            self.progress.value = self.state.progress.percent  # type: ignore[misc]
             self.progress.animated = not self.state.progress.done
             self.status.content = self._status_text()
         elif event == "dataset" and not self.built:

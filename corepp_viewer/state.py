@@ -24,7 +24,7 @@ import pandas as pd
 
 from corepp.data import Dataset, Split
 from corepp.errors import CoreppError
-from corepp.records import Tuber
+from corepp.records import Frame, Tuber
 from corepp_viewer import results as rs
 from corepp_viewer.config import ViewerConfig
 from corepp_viewer.evaluation import EvaluationJob
@@ -57,7 +57,7 @@ class SharedState:
         self.job = EvaluationJob(config, self.results_dir, self.job_reports)
         self.dataset: Dataset | None = None
         self.tubers: list[Tuber] = []
-        self.frames_by_name: dict = {}
+        self.frames_by_name: dict[str, Frame] = {}
         self.frame_index = rs.frame_index([], ground_truth=False)
         self.results: rs.ResultsTable | None = None
         self.reference: Reference | None = None  # published results beside ours (corepp compare's files)

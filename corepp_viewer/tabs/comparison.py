@@ -9,14 +9,15 @@ pose when it has one, else registered to the CoRe++ completion (so it comes with
 from __future__ import annotations
 
 from collections.abc import Callable
-from typing import Any
+from typing import Any, Protocol
 
 import numpy as np
+import viser
 
 from corepp.errors import CoreppError
-from corepp.records import Frame
+from corepp.records import Frame, Tuber
 from corepp_viewer import scene as sc
-from corepp_viewer.frames import FrameResult
+from corepp_viewer.frames import FrameCache, FrameResult
 from corepp_viewer.nodes import SceneNodes
 from corepp_viewer.results import METHOD_TITLES
 
@@ -28,6 +29,21 @@ LAYER_TITLES = {"partial": "Partial cloud", "gt": "Ground truth", "core": "CoRe"
 MAX_CLOUD_POINTS = 40_000
 
 
+class ComparisonState(Protocol):
+    """What the Comparison tab reads from the shared state: ground truth or not, the tubers, the frame cache
+    (ground-truth meshes, partial clouds) and the methods shown."""
+
+    @property
+    def ground_truth(self) -> bool: ...
+
+    @property
+    def frames(self) -> FrameCache: ...
+
+    def tuber(self, tuber_id: str) -> Tuber: ...
+
+    def shown_methods(self) -> tuple[str, ...]: ...
+
+
 class ComparisonTab:
     """Args: ``client``, ``state``, ``nodes`` (the ``/compare`` root) and ``on_change`` (a control changed:
     the session redraws the selected frame).
@@ -36,7 +52,8 @@ class ComparisonTab:
         placement_method: How the partial cloud was placed last (``pose``, ``icp``, ``centroid``, or why not).
     """
 
-    def __init__(self, client: Any, state: Any, nodes: SceneNodes, *, on_change: Callable[[], None]) -> None:
+    def __init__(self, client: viser.ClientHandle, state: ComparisonState, nodes: SceneNodes, *,
+                 on_change: Callable[[], None]) -> None:
         self.client, self.state, self.nodes = client, state, nodes
         gui, gt = client.gui, state.ground_truth
         self.layer = {k: gui.add_checkbox(LAYER_TITLES[k], initial_value=True, visible=gt or k != "gt")
@@ -55,7 +72,9 @@ class ComparisonTab:
                                            "completions in one colour each.", visible=False)
         self.placement_method = ""
         self.extent_m = 0.1
-        for handle in (*self.layer.values(), self.layout, self.color_mode, self.opacity, self.wireframe):
+        controls: tuple[viser.GuiInputHandle[Any], ...] = (*self.layer.values(), self.layout, self.color_mode,
+                                                            self.opacity, self.wireframe)
+        for handle in controls:
             handle.on_update(lambda _: on_change())
         for handle in (self.color_mode, self.opacity, self.wireframe):
             handle.on_update(lambda _: self._show_legend())

@@ -5,19 +5,28 @@ Images are downscaled before they go on the wire (a 1280x720 PNG per slider step
 
 from __future__ import annotations
 
-from typing import Any
+from typing import Protocol
 
 import numpy as np
+import viser
 
 from corepp.errors import CoreppError
 from corepp.records import Frame
 from corepp_viewer import scene as sc
+from corepp_viewer.frames import FrameCache
+
+
+class FrameState(Protocol):
+    """What the Frame tab reads from the shared state: the frame cache (pixels, preprocessing)."""
+
+    @property
+    def frames(self) -> FrameCache: ...
 
 
 class FrameTab:
     """Args: ``client`` (its GUI is used), ``state`` (``state.frames`` reads and preprocesses)."""
 
-    def __init__(self, client: Any, state: Any) -> None:
+    def __init__(self, client: viser.ClientHandle, state: FrameState) -> None:
         self.state = state
         gui = client.gui
         blank = np.zeros((10, 10, 3), np.uint8)

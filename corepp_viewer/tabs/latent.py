@@ -14,14 +14,18 @@ from __future__ import annotations
 import threading
 import time
 from collections import deque
-from collections.abc import Callable
-from typing import Any
+from collections.abc import Callable, Sequence
+from typing import Protocol
 
 import numpy as np
+import pandas as pd
+import viser
 
 from corepp.errors import CoreppError
+from corepp.records import Tuber
 from corepp_viewer import scene as sc
-from corepp_viewer.interpolation import N_STOPS, SLIDER_START_T, LatentShape
+from corepp_viewer.frames import FrameCache
+from corepp_viewer.interpolation import N_STOPS, SLIDER_START_T, Interpolation, LatentShape
 from corepp_viewer.nodes import SceneNodes
 from corepp_viewer.tabs.comparison import SOLID_COLORS
 from corepp_viewer.workers import LatestWorker
@@ -31,6 +35,27 @@ PLAY_STEP = 0.02
 PLAY_INTERVAL_S = 0.08
 STRIP_PNG_PX = (1600, 480)  # width, height of the strip's PNG (the browser renders it offscreen at this size)
 SLIDER_NODES = ("mesh", "label", "gt_")  # the slider row, hidden while the strip is rendered alone
+
+
+class LatentState(Protocol):
+    """What the Latent tab reads from the shared state: the tubers and their summary (the default endpoints),
+    ground truth or not, the latent line, and the frame cache (the endpoints' ground-truth meshes)."""
+
+    @property
+    def tubers(self) -> Sequence[Tuber]: ...
+
+    @property
+    def ground_truth(self) -> bool: ...
+
+    @property
+    def interpolation(self) -> Interpolation: ...
+
+    @property
+    def frames(self) -> FrameCache: ...
+
+    def tuber(self, tuber_id: str) -> Tuber: ...
+
+    def tuber_summary(self) -> pd.DataFrame: ...
 
 
 class LatentTab:
@@ -44,7 +69,7 @@ class LatentTab:
         latencies_ms: Request-to-mesh times of the newest slider requests (bounded).
     """
 
-    def __init__(self, client: Any, state: Any, nodes: SceneNodes, *,
+    def __init__(self, client: viser.ClientHandle, state: LatentState, nodes: SceneNodes, *,
                  on_strip: Callable[[], None] = lambda: None) -> None:
         self.client, self.state, self.nodes, self.on_strip = client, state, nodes, on_strip
         gui, gt = client.gui, state.ground_truth
@@ -242,7 +267,7 @@ class Sweep:
     """Moves a slider from 0 to 1 in steps of :data:`PLAY_STEP` on a thread (the slider's own callback does the
     drawing); the button reads "Stop" while it runs."""
 
-    def __init__(self, slider: Any, button: Any) -> None:
+    def __init__(self, slider: viser.GuiSliderHandle[float], button: viser.GuiButtonHandle) -> None:
         self.slider, self.button = slider, button
         self._stop = threading.Event()
         self._lock = threading.Lock()
@@ -272,13 +297,13 @@ class Sweep:
             for t in np.linspace(0.0, 1.0, round(1 / PLAY_STEP) + 1):
                 if self._stop.is_set():
                     break
-                self.slider.value = round(float(t), 2)
+                self.slider.value = round(float(t), 2)  # type: ignore[misc]
                 time.sleep(PLAY_INTERVAL_S)
         finally:
             self.button.label = "Play"
 
 
-def default_endpoints(state: Any) -> tuple[str, str]:
+def default_endpoints(state: LatentState) -> tuple[str, str]:
     """The smallest and largest tuber: by true volume, else by predicted volume, else the first and last id
     (the Latent tab's endpoints at first; the app prefetches their line as soon as the dataset is open)."""
     summary = state.tuber_summary()

@@ -7,13 +7,30 @@ volume per band and per cultivar instead, said as such.
 
 from __future__ import annotations
 
-from typing import Any
+from collections.abc import Mapping
+from typing import Protocol
 
 import pandas as pd
+import viser
 
 from corepp.evaluate import BAND_LABELS
+from corepp.records import Frame
 from corepp_viewer import charts
-from corepp_viewer.results import TABLE_METHODS
+from corepp_viewer.results import TABLE_METHODS, ResultsTable
+
+
+class RegionsState(Protocol):
+    """What the Regions tab reads from the shared state: the results so far and how many frames there are."""
+
+    @property
+    def results(self) -> ResultsTable | None: ...
+
+    @property
+    def frames_by_name(self) -> Mapping[str, Frame]: ...
+
+    def frames_evaluated(self) -> int: ...
+
+    def results_complete(self) -> bool: ...
 
 
 def _empty_bands() -> pd.DataFrame:
@@ -28,7 +45,7 @@ class RegionsTab:
         shown_rows: Rows of the table shown now (-1 before any; tests wait on it).
     """
 
-    def __init__(self, client: Any, state: Any) -> None:
+    def __init__(self, client: viser.ClientHandle, state: RegionsState) -> None:
         self.state = state
         gui = client.gui
         self.band_plot = gui.add_plotly(charts.band_figure(_empty_bands(), TABLE_METHODS), aspect=1.3)

@@ -10,16 +10,19 @@ from __future__ import annotations
 import math
 import threading
 from collections.abc import Callable
-from typing import Any
+from typing import Any, Protocol
 
 import numpy as np
+import pandas as pd
+import viser
 
 from corepp.evaluate import SIZE_LABELS
-from corepp.records import Frame
+from corepp.records import Frame, Tuber
 from corepp_viewer import charts
 from corepp_viewer import scene as sc
-from corepp_viewer.frames import FrameResult
-from corepp_viewer.results import METHOD_TITLES
+from corepp_viewer.frames import FrameCache, FrameResult
+from corepp_viewer.reference import Reference
+from corepp_viewer.results import METHOD_TITLES, ResultsTable
 
 SORT_GT = ("error", "volume", "cultivar", "id")
 SORT_PREDICTED = ("predicted volume", "cultivar", "id")
@@ -35,6 +38,34 @@ PLACEMENTS = {"pose": "by the recording's true pose", "icp": "registered to the 
               "centroid": "by centroid only"}
 
 
+class TubersState(Protocol):
+    """What the Tubers tab reads from the shared state: the tubers and their summary, the results table (and a
+    published reference beside it), the methods shown, and the frame cache (for the mesh download)."""
+
+    @property
+    def ground_truth(self) -> bool: ...
+
+    @property
+    def predict(self) -> bool: ...
+
+    @property
+    def results(self) -> ResultsTable | None: ...
+
+    @property
+    def reference(self) -> Reference | None: ...
+
+    @property
+    def frames(self) -> FrameCache: ...
+
+    def cultivars(self) -> list[str]: ...
+
+    def tuber(self, tuber_id: str) -> Tuber: ...
+
+    def tuber_summary(self) -> pd.DataFrame: ...
+
+    def shown_methods(self) -> tuple[str, ...]: ...
+
+
 class TubersTab:
     """Args: ``client``, ``state`` and ``on_frame`` (called with the frame the user selects).
 
@@ -43,7 +74,7 @@ class TubersTab:
         last_download: ``(file name, bytes)`` of the last download sent.
     """
 
-    def __init__(self, client: Any, state: Any, *, on_frame: Callable[[Frame], None]) -> None:
+    def __init__(self, client: viser.ClientHandle, state: TubersState, *, on_frame: Callable[[Frame], None]) -> None:
         self.client, self.state, self.on_frame = client, state, on_frame
         gui, gt = client.gui, state.ground_truth
         sorts = (SORT_GT + (SORT_REFERENCE if state.reference is not None else ())) if gt else SORT_PREDICTED
@@ -109,7 +140,7 @@ class TubersTab:
             self._suspend = True
             try:
                 self.tuber.options = options
-                self.tuber.value = keep or options[0]
+                self.tuber.value = keep or options[0]  # type: ignore[misc]
             finally:
                 self._suspend = False
             if keep is None:
@@ -121,7 +152,7 @@ class TubersTab:
 
     def select_tuber(self, tuber_id: str) -> None:
         """Select a tuber by id (as picking it in the dropdown does)."""
-        self.tuber.value = next(lab for lab, tid in self._options.items() if tid == tuber_id)
+        self.tuber.value = next(lab for lab, tid in self._options.items() if tid == tuber_id)  # type: ignore[misc]
 
     def _on_tuber(self) -> None:
         with self._lock:
@@ -135,7 +166,7 @@ class TubersTab:
             try:
                 self.frame_slider.max = max(2, len(tuber.frames))
                 self.frame_slider.disabled = len(tuber.frames) < 2
-                self.frame_slider.value = idx + 1
+                self.frame_slider.value = idx + 1  # type: ignore[misc]
             finally:
                 self._suspend = False
         self.select_frame(idx)
@@ -175,7 +206,7 @@ class TubersTab:
         if int(self.frame_slider.value) == idx + 1:
             self.select_frame(idx)  # the slider does not call back when its value stays
         else:
-            self.frame_slider.value = idx + 1
+            self.frame_slider.value = idx + 1  # type: ignore[misc]
 
     # ------------------------------------------------------------------ the readout
     def show_readout(self, frame: Frame, results: dict[str, FrameResult], placement: str) -> None:
@@ -201,7 +232,7 @@ class TubersTab:
             rows[m] = {"status": r.status, "reason": r.reason, "volume_ml": r.volume_ml, "error_ml": err,
                        **r.metrics, **{f"{k}_ms": v for k, v in r.timings_ms.items()}, "source": "computed now"}
         reference = st.reference.frames.get(frame.name) if st.reference is not None else None
-        if reference is not None:
+        if reference is not None and st.reference is not None:
             rows[st.reference.name] = reference  # the published volume beside ours (corepp compare)
         head = f"**{frame.name}**, true volume {true:.1f} ml\n\n" if true else f"**{frame.name}**\n\n"
         if st.predict:
