@@ -25,6 +25,7 @@ from typing import Literal
 
 import numpy as np
 
+from corepp.arrays import Float64Array, FloatArray, UInt16Array
 from corepp.camera import Intrinsics, depth_to_points
 from corepp.errors import CoreppError
 
@@ -44,7 +45,7 @@ _VERSION = 1
 _N_FEATURES = {"dims": 3, "product": 1, "dims_and_product": 4}
 
 
-def oriented_box_dims_mm(points_m: np.ndarray, *, method: BoxMethod = "open3d") -> tuple[float, float, float]:
+def oriented_box_dims_mm(points_m: FloatArray, *, method: BoxMethod = "open3d") -> tuple[float, float, float]:
     """Sides of an oriented bounding box of a point cloud, in mm, sorted descending (length, width, depth).
 
     Args:
@@ -88,7 +89,7 @@ def oriented_box_dims_mm(points_m: np.ndarray, *, method: BoxMethod = "open3d") 
 
 
 def partial_cloud_dims_mm(
-    filtered_depth_mm: np.ndarray, intrinsics: Intrinsics, *, method: BoxMethod = "open3d"
+    filtered_depth_mm: UInt16Array, intrinsics: Intrinsics, *, method: BoxMethod = "open3d"
 ) -> tuple[float, float, float]:
     """Box dimensions (mm, descending) of one frame's partial cloud.
 
@@ -112,7 +113,7 @@ def partial_cloud_dims_mm(
     return oriented_box_dims_mm(points_m, method=method)
 
 
-def _design(dims_mm: np.ndarray, features: Features) -> np.ndarray:
+def _design(dims_mm: FloatArray, features: Features) -> Float64Array:
     d = np.asarray(dims_mm, dtype=np.float64)
     if d.ndim == 1 and d.shape == (3,):
         d = d[None, :]
@@ -159,7 +160,7 @@ class VolumeRegression:
         """True once coefficients are set."""
         return len(self.coef) == _N_FEATURES[self.features]
 
-    def fit(self, dims_mm: np.ndarray, volume_ml: np.ndarray) -> VolumeRegression:
+    def fit(self, dims_mm: FloatArray, volume_ml: FloatArray) -> VolumeRegression:
         """Least-squares fit with an intercept; returns self.
 
         Args:
@@ -185,7 +186,7 @@ class VolumeRegression:
         self.train_rmse_ml = float(np.sqrt(np.mean((a @ sol - y) ** 2)))
         return self
 
-    def predict(self, dims_mm: np.ndarray) -> np.ndarray:
+    def predict(self, dims_mm: FloatArray) -> Float64Array:
         """Predicted volumes (ml), one per row of ``dims_mm`` (a single (3,) row gives a length-1 array)."""
         if not self.fitted:
             raise CoreppError("VolumeRegression is not fitted (call fit() or load())")

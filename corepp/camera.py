@@ -16,6 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
+from corepp.arrays import BoolArray, Float64Array, FloatArray, UInt8Array, UInt16Array
 from corepp.errors import CoreppError
 
 __all__ = [
@@ -42,7 +43,7 @@ class Intrinsics:
     depth_scale: float = 1000.0  # depth PNG units per metre: 1000 = millimetres
 
     @property
-    def matrix(self) -> np.ndarray:
+    def matrix(self) -> Float64Array:
         """The 3x3 camera matrix K (row-major numpy array)."""
         return np.array([[self.fx, 0.0, self.cx], [0.0, self.fy, self.cy], [0.0, 0.0, 1.0]])
 
@@ -113,15 +114,16 @@ def save_intrinsics(intrinsics: Intrinsics, path: str | Path) -> None:
 
 
 def depth_to_points(
-    depth_mm: np.ndarray,
+    depth_mm: UInt16Array | FloatArray,
     intrinsics: Intrinsics,
-    mask: np.ndarray | None = None,
-    rgb: np.ndarray | None = None,
-) -> tuple[np.ndarray, np.ndarray | None]:
+    mask: BoolArray | None = None,
+    rgb: UInt8Array | None = None,
+) -> tuple[Float64Array, Float64Array | None]:
     """Back-project a depth image to a point cloud in the camera frame.
 
     Args:
-        depth_mm: HxW depth in depth-image units (millimetres for ``depth_scale`` 1000); 0 = no depth.
+        depth_mm: HxW depth in depth-image units (millimetres for ``depth_scale`` 1000); 0 = no depth (and,
+            for a float image, NaN or infinite).
         intrinsics: The camera; its ``depth_scale`` converts units to metres.
         mask: Optional HxW boolean mask; only masked pixels with valid depth are kept.
         rgb: Optional HxWx3 uint8 image; when given, the colours (float64 in [0, 1]) are returned too.
@@ -151,8 +153,9 @@ def depth_to_points(
     return points_m, colors
 
 
-def points_to_pixels(points_m: np.ndarray, intrinsics: Intrinsics) -> tuple[np.ndarray, np.ndarray]:
-    """Project camera-frame points (metres) to pixel coordinates ``(u, v)`` (float, column and row)."""
+def points_to_pixels(points_m: FloatArray, intrinsics: Intrinsics) -> tuple[Float64Array, Float64Array]:
+    """Project ``(N, 3)`` camera-frame points (metres) to pixel coordinates ``(u, v)`` (two ``(N,)`` arrays,
+    column and row, fractional; non-finite for points at z = 0)."""
     p = np.asarray(points_m, dtype=np.float64)
     z = p[:, 2]
     with np.errstate(divide="ignore", invalid="ignore"):
@@ -161,9 +164,9 @@ def points_to_pixels(points_m: np.ndarray, intrinsics: Intrinsics) -> tuple[np.n
     return u, v
 
 
-def render_points_to_depth(points_m: np.ndarray, intrinsics: Intrinsics) -> np.ndarray:
-    """Z-buffer camera-frame points into a uint16 depth image (nearest point wins), the inverse of
-    :func:`depth_to_points` for clouds that came from a depth image.
+def render_points_to_depth(points_m: FloatArray, intrinsics: Intrinsics) -> UInt16Array:
+    """Z-buffer ``(N, 3)`` camera-frame points (metres) into an HxW uint16 depth image (nearest point wins), the
+    inverse of :func:`depth_to_points` for clouds that came from a depth image.
 
     Points behind the camera, outside the image, non-finite, or farther than a uint16 depth can hold
     (65.535 m at depth scale 1000) are left out rather than wrapped around.

@@ -26,12 +26,14 @@ reference evaluation. All nearest-neighbour searches are exact (``scipy.spatial.
 from __future__ import annotations
 
 from dataclasses import asdict, dataclass
-from typing import Literal, Union
+from typing import Literal
 
 import numpy as np
 import trimesh
+from numpy.typing import ArrayLike
 from scipy.spatial import ConvexHull, QhullError, cKDTree
 
+from corepp.arrays import Float64Array, FloatArray, Int64Array, IntArray
 from corepp.errors import CoreppError
 
 __all__ = [
@@ -60,8 +62,8 @@ __all__ = [
 M3_TO_ML = 1e6  # 1 m³ = 1,000 l = 1,000,000 ml
 M_TO_MM = 1e3
 
-#: A triangle mesh: a trimesh object or a ``(vertices Nx3, faces Mx3)`` pair of arrays (metres).
-MeshLike = Union[trimesh.Trimesh, "tuple[np.ndarray, np.ndarray]"]
+#: A triangle mesh: a trimesh object or a ``(vertices Nx3 float, faces Mx3 int)`` pair of arrays (metres).
+MeshLike = trimesh.Trimesh | tuple[FloatArray, IntArray]
 
 
 # ----------------------------------------------------------------------------------------------------------
@@ -69,15 +71,15 @@ MeshLike = Union[trimesh.Trimesh, "tuple[np.ndarray, np.ndarray]"]
 # ----------------------------------------------------------------------------------------------------------
 
 
-def as_vertices_faces(mesh: MeshLike) -> tuple[np.ndarray, np.ndarray]:
+def as_vertices_faces(mesh: MeshLike) -> tuple[Float64Array, Int64Array]:
     """Return ``(vertices float64 Nx3, faces int64 Mx3)`` of a mesh given as trimesh or as an array pair.
 
     Raises:
         CoreppError: when the input is not a triangle mesh, is empty, has non-finite vertices or face
             indices out of range.
     """
-    vertices: np.ndarray
-    faces: np.ndarray
+    vertices: FloatArray
+    faces: IntArray
     if isinstance(mesh, trimesh.Trimesh):
         vertices, faces = mesh.vertices, mesh.faces
     elif isinstance(mesh, (tuple, list)) and len(mesh) == 2:
@@ -100,7 +102,7 @@ def as_vertices_faces(mesh: MeshLike) -> tuple[np.ndarray, np.ndarray]:
     return v, f
 
 
-def _as_points(points_m: np.ndarray, what: str) -> np.ndarray:
+def _as_points(points_m: FloatArray, what: str) -> Float64Array:
     p = np.asarray(points_m, dtype=np.float64)
     if p.ndim != 2 or p.shape[1] != 3:
         raise CoreppError(f"{what} must be an Nx3 array of points, got shape {p.shape}")
@@ -115,7 +117,7 @@ def _is_mesh(obj: object) -> bool:
     return isinstance(obj, trimesh.Trimesh) or (isinstance(obj, (tuple, list)) and len(obj) == 2)
 
 
-def _triangles(mesh: MeshLike) -> np.ndarray:
+def _triangles(mesh: MeshLike) -> Float64Array:
     v, f = as_vertices_faces(mesh)
     return v[f]  # M x 3 x 3
 
@@ -125,8 +127,9 @@ def _triangles(mesh: MeshLike) -> np.ndarray:
 # ----------------------------------------------------------------------------------------------------------
 
 
-def sample_surface_points_m(mesh: MeshLike, n_points: int, *, seed: int = 0) -> np.ndarray:
-    """Sample ``n_points`` points uniformly by area on a triangle mesh (same seed -> same points).
+def sample_surface_points_m(mesh: MeshLike, n_points: int, *, seed: int = 0) -> Float64Array:
+    """Sample ``n_points`` points (``(n_points, 3)``, the mesh's unit) uniformly by area on a triangle mesh (same
+    seed -> same points).
 
     Faces are drawn with probability proportional to their area, points inside a face with the
     square-root barycentric rule, which is exactly uniform on each triangle. Points come grouped by face
@@ -152,14 +155,14 @@ def sample_surface_points_m(mesh: MeshLike, n_points: int, *, seed: int = 0) -> 
     return t[:, 0] * (1.0 - r1) + t[:, 1] * (r1 * (1.0 - r2)) + t[:, 2] * (r1 * r2)
 
 
-def nearest_distances_m(pred_points_m: np.ndarray, gt_points_m: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Exact nearest-neighbour distances in both directions, in metres.
+def nearest_distances_m(pred_points_m: FloatArray, gt_points_m: FloatArray) -> tuple[Float64Array, Float64Array]:
+    """Exact nearest-neighbour distances in both directions between ``(N, 3)`` and ``(M, 3)`` points, in metres.
 
     Each set is queried against a KD-tree of the *other* set (the large predicted set against the small GT
     tree, and the GT against the predicted tree), using all cores.
 
     Returns:
-        ``(pred_to_gt_m, gt_to_pred_m)``: for every predicted point its distance to the closest GT point,
+        ``(pred_to_gt_m (N,), gt_to_pred_m (M,))``: for every predicted point its distance to the closest GT point,
         and for every GT point its distance to the closest predicted point.
     """
     pred = _as_points(pred_points_m, "predicted points")
@@ -172,7 +175,7 @@ def nearest_distances_m(pred_points_m: np.ndarray, gt_points_m: np.ndarray) -> t
 
 
 def _chamfer_from_distances(
-    pred_to_gt_m: np.ndarray, gt_to_pred_m: np.ndarray, variant: Literal["reference", "squared"]
+    pred_to_gt_m: Float64Array, gt_to_pred_m: Float64Array, variant: Literal["reference", "squared"]
 ) -> float:
     if variant == "reference":
         return float(0.5 * (pred_to_gt_m.mean() + gt_to_pred_m.mean()) * M_TO_MM)
@@ -182,7 +185,7 @@ def _chamfer_from_distances(
 
 
 def _prf_from_distances(
-    pred_to_gt_m: np.ndarray, gt_to_pred_m: np.ndarray, threshold_mm: float
+    pred_to_gt_m: Float64Array, gt_to_pred_m: Float64Array, threshold_mm: float
 ) -> tuple[float, float, float]:
     if not threshold_mm > 0:
         raise CoreppError(f"threshold_mm must be > 0, got {threshold_mm}")
@@ -194,8 +197,8 @@ def _prf_from_distances(
 
 
 def chamfer_distance_mm(
-    pred_points_m: np.ndarray,
-    gt_points_m: np.ndarray,
+    pred_points_m: FloatArray,
+    gt_points_m: FloatArray,
     *,
     variant: Literal["reference", "squared"] = "reference",
 ) -> float:
@@ -217,9 +220,10 @@ def chamfer_distance_mm(
 
 
 def precision_recall_fscore(
-    pred_points_m: np.ndarray, gt_points_m: np.ndarray, *, threshold_mm: float = 5.0
+    pred_points_m: FloatArray, gt_points_m: FloatArray, *, threshold_mm: float = 5.0
 ) -> tuple[float, float, float]:
-    """Precision, recall and F-score at a distance threshold, each in percent (0–100).
+    """Precision, recall and F-score of ``(N, 3)`` predicted against ``(M, 3)`` GT points (metres) at a distance
+    threshold, each in percent (0–100).
 
     precision = % of predicted points with a GT point strictly closer than ``threshold_mm``;
     recall = % of GT points with a predicted point strictly closer than ``threshold_mm``;
@@ -253,14 +257,14 @@ class SurfaceMetrics:
 
 
 def surface_metrics(
-    pred_mesh_or_points: MeshLike | np.ndarray,
-    gt_points_m: np.ndarray,
+    pred_mesh_or_points: MeshLike | FloatArray,
+    gt_points_m: FloatArray,
     *,
     n_pred_points: int = 1_000_000,
     threshold_mm: float = 5.0,
     seed: int = 0,
 ) -> SurfaceMetrics:
-    """Chamfer distance and precision/recall/F-score of a predicted surface against GT points.
+    """Chamfer distance and precision/recall/F-score of a predicted surface against ``(M, 3)`` GT points (metres).
 
     A mesh prediction is sampled with ``n_pred_points`` area-uniform points (deterministic ``seed``), as the
     reference evaluation does (1M predicted points against the 20k GT points); an Nx3 array is used as is.
@@ -290,7 +294,7 @@ def surface_metrics(
 # ----------------------------------------------------------------------------------------------------------
 
 
-def _edge_stats(faces: np.ndarray) -> tuple[int, int, int]:
+def _edge_stats(faces: Int64Array) -> tuple[int, int, int]:
     """(open edges, non-manifold edges, edges whose two faces disagree on the winding)."""
     n = int(faces.max()) + 1
     a = np.concatenate([faces[:, 0], faces[:, 1], faces[:, 2]])
@@ -306,7 +310,7 @@ def _edge_stats(faces: np.ndarray) -> tuple[int, int, int]:
     return open_edges, non_manifold, flipped
 
 
-def _run_lengths(sorted_keys: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def _run_lengths(sorted_keys: Int64Array) -> tuple[Int64Array, Int64Array]:
     """Unique values and their counts of a sorted 1-D array."""
     starts = np.flatnonzero(np.r_[True, sorted_keys[1:] != sorted_keys[:-1]])
     counts = np.diff(np.r_[starts, len(sorted_keys)])
@@ -332,7 +336,7 @@ def is_watertight(mesh: MeshLike) -> bool:
     return open_edges == 0 and non_manifold == 0
 
 
-def _signed_volume_m3(v: np.ndarray, f: np.ndarray) -> float:
+def _signed_volume_m3(v: Float64Array, f: Int64Array) -> float:
     a, b, c = v[f[:, 0]], v[f[:, 1]], v[f[:, 2]]
     # Centre first: the sum is translation-invariant for a closed surface, and centring keeps it accurate.
     centre = v.mean(axis=0)
@@ -372,15 +376,15 @@ def mesh_area_m2(mesh: MeshLike) -> float:
     return float(0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1).sum())
 
 
-def _hull(points_m: np.ndarray) -> ConvexHull:
+def _hull(points_m: Float64Array) -> ConvexHull:
     try:
         return ConvexHull(points_m)
     except (QhullError, ValueError) as err:
         raise CoreppError(f"convex hull failed (degenerate or too few points: {len(points_m)})") from err
 
 
-def convex_hull_volume_ml(mesh_or_points: MeshLike | np.ndarray) -> float:
-    """Volume of the convex hull of a mesh's vertices (or of a point cloud), in ml."""
+def convex_hull_volume_ml(mesh_or_points: MeshLike | FloatArray) -> float:
+    """Volume of the convex hull of a mesh's vertices (or of an ``(N, 3)`` point cloud, metres), in ml."""
     pts = mesh_or_points if isinstance(mesh_or_points, np.ndarray) else as_vertices_faces(mesh_or_points)[0]
     return float(_hull(_as_points(pts, "points")).volume) * M3_TO_ML
 
@@ -390,7 +394,7 @@ def convex_hull_volume_ml(mesh_or_points: MeshLike | np.ndarray) -> float:
 # ----------------------------------------------------------------------------------------------------------
 
 
-def _paired(pred: np.ndarray | float, true: np.ndarray | float) -> tuple[np.ndarray, np.ndarray]:
+def _paired(pred: ArrayLike, true: ArrayLike) -> tuple[Float64Array, Float64Array]:
     p = np.asarray(pred, dtype=np.float64).reshape(-1)
     t = np.asarray(true, dtype=np.float64).reshape(-1)
     if p.shape != t.shape:
@@ -402,13 +406,13 @@ def _paired(pred: np.ndarray | float, true: np.ndarray | float) -> tuple[np.ndar
     return p, t
 
 
-def rmse(pred: np.ndarray, true: np.ndarray) -> float:
+def rmse(pred: ArrayLike, true: ArrayLike) -> float:
     """Root mean squared error √(mean((pred − true)²)), in the inputs' unit (ml for volumes)."""
     p, t = _paired(pred, true)
     return float(np.sqrt(np.mean((p - t) ** 2)))
 
 
-def relative_error_pct(pred: np.ndarray | float, true: np.ndarray | float) -> np.ndarray | float:
+def relative_error_pct(pred: ArrayLike, true: ArrayLike) -> Float64Array | float:
     """Signed relative error 100·(pred − true)/true, element-wise, in percent (negative = underestimate).
 
     Returns a float for scalar inputs, an array otherwise.
@@ -426,13 +430,13 @@ def relative_error_pct(pred: np.ndarray | float, true: np.ndarray | float) -> np
 # ----------------------------------------------------------------------------------------------------------
 
 
-def _points_of(mesh_or_points: MeshLike | np.ndarray) -> np.ndarray:
+def _points_of(mesh_or_points: MeshLike | FloatArray) -> Float64Array:
     if isinstance(mesh_or_points, np.ndarray):
         return _as_points(mesh_or_points, "points")
     return as_vertices_faces(mesh_or_points)[0]
 
 
-def elongation_factor(gt_mesh: MeshLike | np.ndarray) -> float:
+def elongation_factor(gt_mesh: MeshLike | FloatArray) -> float:
     """Longest / shortest side of the axis-aligned bounding box of the GT mesh (or cloud), ≥ 1.
 
     The paper's definition; GT meshes are stored in a canonical frame, so the axis-aligned box is what the
@@ -476,8 +480,8 @@ def convexity(mesh: MeshLike) -> float:
     return float(mesh_volume_ml(mesh) / hull_ml)
 
 
-def principal_axes_m(mesh_or_points: MeshLike | np.ndarray) -> np.ndarray:
-    """Extents (max − min, metres) of a shape along its principal axes, sorted descending.
+def principal_axes_m(mesh_or_points: MeshLike | FloatArray) -> Float64Array:
+    """Extents (max − min, metres; shape ``(3,)``) of a shape along its principal axes, sorted descending.
 
     The axes are the eigenvectors of the second-moment matrix of the *surface* (area-weighted, computed in
     closed form per triangle, so vertex density does not bias it); for a point cloud, of the points. The

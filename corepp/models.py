@@ -23,6 +23,7 @@ The library never calls ``torch.set_num_threads``; that is the caller's choice.
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 from typing import Literal, cast
 
 import numpy as np
@@ -32,6 +33,7 @@ from torch import nn
 from torch.nn.utils.parametrizations import weight_norm
 
 from corepp.accel import Dtype, resolve_dtype
+from corepp.arrays import Float32Array, FloatArray, IntArray
 from corepp.errors import CoreppError
 
 __all__ = [
@@ -398,12 +400,12 @@ def _module_device(module: nn.Module) -> torch.device:
 
 def decoder_sdf(
     decoder: DeepSDFDecoder,
-    latent: torch.Tensor | np.ndarray,
-    points_m: np.ndarray,
+    latent: torch.Tensor | FloatArray,
+    points_m: FloatArray,
     *,
     batch: int = 4096,
     dtype: Dtype = "float32",
-) -> np.ndarray:
+) -> Float32Array:
     """Deterministic signed distances of many points for one latent.
 
     Runs :meth:`DeepSDFDecoder.sdf` (dropout off, weight norm folded, bf16 weights kept where asked) under
@@ -446,14 +448,15 @@ def decoder_sdf(
 
 def decoder_batch_sdf(
     decoder: DeepSDFDecoder,
-    latents: np.ndarray | torch.Tensor,
+    latents: FloatArray | torch.Tensor,
     *,
     dtype: Dtype = "float32",
     batch: int = 8192,
     timer: dict[str, float] | None = None,
-):
+) -> Callable[[FloatArray, IntArray], Float32Array]:
     """The decoder as a many-shape SDF for :func:`corepp.meshing.mesh_sdf_batch`: ``(points, shape_index)`` ->
-    signed distances, each point decoded with its own shape's latent, one forward pass per ``batch`` points.
+    signed distances, each point decoded with its own shape's latent, one forward pass per ``batch`` points
+    (``(N, 3)`` points in metres and ``(N,)`` shape indices into ``latents`` -> ``(N,)`` float32 metres).
 
     Why: the ``star`` mesher of a batch of frames then runs one GEMM per layer and solver step for the rays of
     all frames (thousands of rows, near the GEMM peak) instead of one small call per frame. Each query costs
@@ -474,7 +477,7 @@ def decoder_batch_sdf(
     if z_all.ndim != 2 or z_all.shape[1] != decoder.latent_size:
         raise CoreppError(f"latents must be [K, {decoder.latent_size}], got {list(z_all.shape)}")
 
-    def fn(points_m: np.ndarray, shape_index: np.ndarray) -> np.ndarray:
+    def fn(points_m: FloatArray, shape_index: IntArray) -> Float32Array:
         t = time.perf_counter()
         out = np.empty(len(points_m), dtype=np.float32)
         idx = torch.as_tensor(np.asarray(shape_index, dtype=np.int64), device=device)
@@ -491,7 +494,7 @@ def decoder_batch_sdf(
     return fn
 
 
-def encode(encoder: nn.Module, tensors: np.ndarray, *, batch: int = 16) -> np.ndarray:
+def encode(encoder: nn.Module, tensors: FloatArray, *, batch: int = 16) -> Float32Array:
     """Deterministic latent codes for a batch of preprocessed frames.
 
     Runs the encoder in ``eval()`` under ``torch.inference_mode``, ``batch`` images at a time, and restores
@@ -517,7 +520,7 @@ def encode(encoder: nn.Module, tensors: np.ndarray, *, batch: int = 16) -> np.nd
     first_conv = next((m for m in encoder.modules() if isinstance(m, nn.Conv2d)), None)
     channels_last = first_conv is not None and first_conv.weight.is_contiguous(memory_format=torch.channels_last) \
         and not first_conv.weight.is_contiguous()
-    outs: list[np.ndarray] = []
+    outs: list[Float32Array] = []
     was_training = encoder.training
     encoder.eval()
     try:

@@ -27,6 +27,7 @@ import cv2
 import numpy as np
 from scipy import ndimage
 
+from corepp.arrays import BoolArray, FloatArray, UInt8Array, UInt16Array
 from corepp.camera import Intrinsics
 from corepp.errors import CoreppError
 from corepp.preprocess import estimate_belt_depth_mm
@@ -48,12 +49,12 @@ __all__ = [
 TONE_GAMMA = 2.2
 
 
-def _depth_u16(depth_mm: np.ndarray) -> np.ndarray:
+def _depth_u16(depth_mm: FloatArray) -> UInt16Array:
     """Depth in mm rounded to the uint16 a depth PNG holds (valid depth stays >= 1 mm: no new holes)."""
     return np.clip(np.rint(depth_mm), 1, 65535).astype(np.uint16)
 
 
-def _box(mask: np.ndarray, pad: int) -> tuple[slice, slice]:
+def _box(mask: BoolArray, pad: int) -> tuple[slice, slice]:
     """The mask's bounding box grown by ``pad`` pixels, clamped to the image."""
     rows = np.flatnonzero(mask.any(axis=1))
     cols = np.flatnonzero(mask.any(axis=0))
@@ -129,8 +130,8 @@ def more_holes(images: FrameImages, rng: np.random.Generator, *, share: float = 
     return replace(images, depth_mm=out)
 
 
-def _disc(px: int) -> np.ndarray:
-    return cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * px + 1, 2 * px + 1))
+def _disc(px: int) -> UInt8Array:
+    return np.asarray(cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * px + 1, 2 * px + 1)), dtype=np.uint8)
 
 
 def erode_mask(images: FrameImages, *, px: int) -> FrameImages:
@@ -192,15 +193,16 @@ def camera_height(images: FrameImages, intrinsics: Intrinsics, *, shift_mm: floa
     s = z_mm / (z_mm + shift_mm)
     h, w = mask.shape
     warp = np.array([[s, 0.0, (1.0 - s) * intrinsics.cx], [0.0, s, (1.0 - s) * intrinsics.cy]])
-    rgb = cv2.warpAffine(images.rgb, warp, (w, h), flags=cv2.INTER_LINEAR, borderValue=(0, 0, 0))
+    rgb = np.asarray(cv2.warpAffine(images.rgb, warp, (w, h), flags=cv2.INTER_LINEAR, borderValue=(0, 0, 0)),
+                     dtype=np.uint8)
     depth = cv2.warpAffine(images.depth_mm, warp, (w, h), flags=cv2.INTER_NEAREST, borderValue=0)
     moved = cv2.warpAffine(mask.astype(np.uint8), warp, (w, h), flags=cv2.INTER_NEAREST, borderValue=0) > 0
-    depth = np.where(depth > 0, _depth_u16(depth.astype(np.float64) + shift_mm), 0).astype(np.uint16)
-    return FrameImages(rgb=rgb, depth_mm=depth, mask=moved)
+    shifted = np.where(depth > 0, _depth_u16(depth.astype(np.float64) + shift_mm), 0).astype(np.uint16)
+    return FrameImages(rgb=rgb, depth_mm=shifted, mask=moved)
 
 
 def find_pin(images: FrameImages, pin_rgb: tuple[float, float, float], *, min_area_px: int = 15,
-             tolerance: float = 0.15) -> np.ndarray:
+             tolerance: float = 0.15) -> BoolArray:
     """The pixels of the pin of albedo ``pin_rgb`` inside the mask (HxW bool; all False when none is found).
 
     Colours are compared as chromaticities (``rgb / (r + g + b)``, which shading does not change): a masked
@@ -236,7 +238,7 @@ def find_pin(images: FrameImages, pin_rgb: tuple[float, float, float], *, min_ar
     return out
 
 
-def hide_pin(images: FrameImages, pin_px: np.ndarray, *, rim_px: int = 2, radius_px: float = 5.0) -> FrameImages:
+def hide_pin(images: FrameImages, pin_px: BoolArray, *, rim_px: int = 2, radius_px: float = 5.0) -> FrameImages:
     """In-paint the RGB of ``pin_px`` (grown by ``rim_px`` to take its shaded rim) from the pixels around it
     (OpenCV's Telea in-painting, ``radius_px``); depth and mask stay (the pin head is 2.5-4 mm tall).
 
@@ -248,7 +250,7 @@ def hide_pin(images: FrameImages, pin_px: np.ndarray, *, rim_px: int = 2, radius
         raise CoreppError("pin: no pin pixels to hide")
     region = cv2.dilate(pin_px.astype(np.uint8), _disc(rim_px)) if rim_px > 0 else pin_px.astype(np.uint8)
     rgb = cv2.inpaint(np.ascontiguousarray(images.rgb[..., :3]), region, radius_px, cv2.INPAINT_TELEA)
-    return replace(images, rgb=rgb)
+    return replace(images, rgb=np.asarray(rgb, dtype=np.uint8))
 
 
 def brightness(images: FrameImages, *, factor: float) -> FrameImages:

@@ -28,6 +28,7 @@ from dataclasses import dataclass, field
 import cv2
 import numpy as np
 
+from corepp.arrays import BoolArray, FloatArray, UInt8Array, UInt16Array
 from corepp.camera import Intrinsics
 
 __all__ = [
@@ -78,12 +79,12 @@ class FrameCheck:
     """The verdict of :func:`check_frame`.
 
     Attributes:
-        mask: The mask the methods should use: holes filled, specks removed (the input mask when neither).
+        mask: The HxW mask the methods should use: holes filled, specks removed (the input mask when neither).
         problem: Why the frame cannot be one tuber seen by a belt camera (one line), or "" when it can.
         warnings: What is odd but still allows a volume (each goes into the row's reason).
     """
 
-    mask: np.ndarray
+    mask: BoolArray
     problem: str = ""
     warnings: list[str] = field(default_factory=list)
 
@@ -92,7 +93,7 @@ class FrameCheck:
         return not self.problem
 
 
-def _refuse(problem: str, mask: np.ndarray, warnings: list[str]) -> FrameCheck:
+def _refuse(problem: str, mask: BoolArray, warnings: list[str]) -> FrameCheck:
     return FrameCheck(mask, problem, warnings)
 
 
@@ -107,7 +108,7 @@ def _check_intrinsics(intrinsics: Intrinsics, warnings: list[str]) -> str:
     return ""
 
 
-def _clean_mask(mask: np.ndarray, warnings: list[str]) -> tuple[np.ndarray, str]:
+def _clean_mask(mask: BoolArray, warnings: list[str]) -> tuple[BoolArray, str]:
     """The mask with specks removed and holes filled, or the problem when it is not one region."""
     n, labels, stats, _ = cv2.connectedComponentsWithStats(mask.astype(np.uint8), connectivity=8)
     areas = stats[1:, cv2.CC_STAT_AREA]
@@ -134,27 +135,26 @@ def _clean_mask(mask: np.ndarray, warnings: list[str]) -> tuple[np.ndarray, str]
     return keep, ""
 
 
-def _touches_border_of(crop: np.ndarray, r0: int, r1: int, c0: int, c1: int, shape: tuple[int, ...]) -> bool:
+def _touches_border_of(crop: BoolArray, r0: int, r1: int, c0: int, c1: int, shape: tuple[int, ...]) -> bool:
     """Whether the mask ``crop`` (at rows r0:r1, columns c0:c1 of an image of ``shape``) touches the image border."""
     return bool((r0 == 0 and crop[0].any()) or (r1 == shape[0] and crop[-1].any())
                 or (c0 == 0 and crop[:, 0].any()) or (c1 == shape[1] and crop[:, -1].any()))
 
 
-def check_frame(rgb: np.ndarray, depth_mm: np.ndarray, mask: np.ndarray, intrinsics: Intrinsics) -> FrameCheck:
+def check_frame(rgb: UInt8Array, depth_mm: UInt16Array | FloatArray, mask: BoolArray | UInt8Array,
+                intrinsics: Intrinsics) -> FrameCheck:
     """Check one frame's RGB, depth, mask and camera for being one tuber seen by a belt camera (module docstring).
 
     Args:
         rgb: HxWx3 uint8.
-        depth_mm: HxW depth in millimetres (0 = none).
+        depth_mm: HxW depth in millimetres (0, or for a float image NaN, = none).
         mask: HxW mask of the tuber (bool or 0/255).
         intrinsics: The camera that took the frame.
 
     Returns:
         The verdict: a refusal (``problem``), warnings, and the mask to use.
     """
-    m = np.asarray(mask)
-    m = m if m.dtype == bool else m > 0
-    m = np.ascontiguousarray(m)
+    m = np.ascontiguousarray(mask if mask.dtype == bool else np.greater(mask, 0), dtype=np.bool_)
     warnings: list[str] = []
     problem = _check_intrinsics(intrinsics, warnings)
     if problem:

@@ -18,9 +18,9 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Literal
 
-import numpy as np
 import trimesh
 
+from corepp.arrays import BoolArray, Float64Array, UInt8Array, UInt16Array
 from corepp.camera import Intrinsics
 from corepp.canonical import GT_SAMPLE_POINTS, CanonicalFrame, canonical_frame
 from corepp.errors import CoreppError
@@ -40,9 +40,9 @@ class FrameImages:
         mask: HxW bool, the marked tuber's pixels.
     """
 
-    rgb: np.ndarray
-    depth_mm: np.ndarray
-    mask: np.ndarray
+    rgb: UInt8Array
+    depth_mm: UInt16Array
+    mask: BoolArray
 
 
 #: The mesh traits the per-frame evaluation table carries (:class:`MeshTraits` attribute names).
@@ -109,7 +109,7 @@ class Frame:
     depth_path: Path
     mask_path: Path | None = None
     pcd_path: Path | None = None
-    pose_mesh_to_camera: np.ndarray | None = field(default=None, compare=False, repr=False)
+    pose_mesh_to_camera: Float64Array | None = field(default=None, compare=False, repr=False)
     season: str = ""
 
     @property
@@ -183,7 +183,7 @@ class Tuber:
         mesh = _readers().mesh(self.mesh_path)
         return mesh if frame == "file" else self.canonical_frame().mesh_to_canonical(mesh)
 
-    def load_gt_points(self, *, frame: GtFrame = "canonical") -> np.ndarray:
+    def load_gt_points(self, *, frame: GtFrame = "canonical") -> Float64Array:
         """Read the ground-truth surface points (Nx3 metres) (:func:`corepp.data.load_points`).
 
         Without a GT cloud on disk, a fixed-seed sample of the mesh stands in for it. ``frame`` as in
@@ -204,13 +204,13 @@ class Tuber:
             version = (0, 0)  # the reader below names the missing file
         return _canonical_frame_cached(self.gt_points_path, self.mesh_path, version)
 
-    def pose_canonical_to_camera(self, frame: Frame) -> np.ndarray | None:
+    def pose_canonical_to_camera(self, frame: Frame) -> Float64Array | None:
         """``frame``'s 4x4 pose of the canonical GT frame in the camera frame, or None when it has no pose."""
         if frame.pose_mesh_to_camera is None:
             return None
         return self.canonical_frame().pose_canonical_to(frame.pose_mesh_to_camera)
 
-    def _file_gt_points(self) -> np.ndarray:
+    def _file_gt_points(self) -> Float64Array:
         if self.gt_points_path is None and self.mesh_path is None:
             raise CoreppError(f"tuber {self.tuber_id} has no ground-truth mesh or points")
         return _read_file_gt_points(self.gt_points_path, self.mesh_path)
@@ -229,7 +229,7 @@ class Readers:
 
     frame_images: Callable[..., FrameImages]
     mesh: Callable[[Path], trimesh.Trimesh]
-    points: Callable[[Path], np.ndarray]
+    points: Callable[[Path], Float64Array]
 
 
 _registered: Readers | None = None
@@ -248,7 +248,7 @@ def _readers() -> Readers:
     return _registered
 
 
-def _read_file_gt_points(points_path: Path | None, mesh_path: Path | None) -> np.ndarray:
+def _read_file_gt_points(points_path: Path | None, mesh_path: Path | None) -> Float64Array:
     """The GT surface points in the file's frame: the GT cloud, or a fixed-seed sample of the mesh (the same
     area-uniform sampler as the metrics, :func:`corepp.metrics.sample_surface_points_m`)."""
     if points_path is not None:

@@ -32,6 +32,7 @@ import numpy as np
 import trimesh
 from tqdm import tqdm
 
+from corepp.arrays import Float32Array, Float64Array, FloatArray, Int64Array
 from corepp.canonical import surface_centroid_m
 from corepp.config_io import DictConfig
 from corepp.errors import CoreppError
@@ -125,8 +126,8 @@ class SdfSamples:
         sdf_m: ``[N]`` float32 signed distance, metres (negative inside).
     """
 
-    points_m: np.ndarray
-    sdf_m: np.ndarray
+    points_m: Float32Array
+    sdf_m: Float32Array
 
     def __len__(self) -> int:
         return int(self.sdf_m.shape[0])
@@ -145,7 +146,7 @@ class SdfSamples:
         n_pos = n_pos if len(pos) else 0
         n_neg = n - n_pos
 
-        def pick(idx: np.ndarray, k: int) -> np.ndarray:
+        def pick(idx: Int64Array, k: int) -> Int64Array:
             if k == 0:
                 return idx[:0]
             return rng.choice(idx, size=k, replace=len(idx) < k)
@@ -170,8 +171,9 @@ def _outward(mesh: trimesh.Trimesh) -> trimesh.Trimesh:
     return out
 
 
-def signed_distance(mesh: trimesh.Trimesh, points_m: np.ndarray, *, n_rays: int = 3) -> np.ndarray:
-    """True signed distance of points to a watertight mesh (negative inside), float32 metres."""
+def signed_distance(mesh: trimesh.Trimesh, points_m: FloatArray, *, n_rays: int = 3) -> Float32Array:
+    """True signed distance of ``(N, 3)`` points (metres) to a watertight mesh: ``(N,)`` float32 metres, negative
+    inside."""
     import open3d as o3d  # heavy import, only where needed
 
     _check_mesh(mesh)
@@ -184,8 +186,8 @@ def signed_distance(mesh: trimesh.Trimesh, points_m: np.ndarray, *, n_rays: int 
     return scene.compute_signed_distance(query, nthreads=0, nsamples=n_rays).numpy().astype(np.float32)
 
 
-def _surface_points(mesh: trimesh.Trimesh, n: int, rng: np.random.Generator) -> np.ndarray:
-    """Area-weighted uniform surface samples (own implementation so the seed fully determines them)."""
+def _surface_points(mesh: trimesh.Trimesh, n: int, rng: np.random.Generator) -> Float64Array:
+    """``n`` area-weighted uniform surface samples ``(n, 3)`` (own implementation so the seed fully determines them)."""
     tri = mesh.triangles  # [F, 3, 3]
     area = mesh.area_faces
     total = float(area.sum())
@@ -233,14 +235,14 @@ def sample_sdf(mesh: trimesh.Trimesh, *, config: SdfSampleConfig = SdfSampleConf
     return SdfSamples(points_m=pts, sdf_m=sdf)
 
 
-def _principal_extents(vertices: np.ndarray) -> np.ndarray:
+def _principal_extents(vertices: Float64Array) -> Float64Array:
     centred = vertices - vertices.mean(axis=0)
     _, _, vt = np.linalg.svd(centred, full_matrices=False)
     proj = centred @ vt.T
     return proj.max(axis=0) - proj.min(axis=0)
 
 
-def _draw_transform(rng: np.random.Generator, cfg: AugmentConfig) -> np.ndarray:
+def _draw_transform(rng: np.random.Generator, cfg: AugmentConfig) -> Float64Array:
     s = rng.uniform(*cfg.scale_range, size=3)
     a = np.deg2rad(rng.uniform(-cfg.rot_z_deg, cfg.rot_z_deg))
     shy, shz = rng.uniform(-cfg.shear, cfg.shear, size=2)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 from dataclasses import replace
 from pathlib import Path
 
@@ -16,7 +17,7 @@ from corepp.train import decoder as dec
 from corepp.train import loop
 from corepp.train.augment import colour, geometric
 from corepp.train.config import ENCODER_PRESETS, ReconstructConfig, decoder_preset, encoder_preset
-from corepp.train.encoder import _pair_batches, contrastive_loss
+from corepp.train.encoder import EncoderTrainResult, _pair_batches, contrastive_loss
 from corepp.train.reconstruct import reconstruct_from_samples
 
 
@@ -209,8 +210,13 @@ def test_encoder_without_validation_keeps_the_last_epoch(tiny_assets, tmp_path):
     run = tiny_assets.root.parent / "run" / "decoder"
     frames = open_dataset(tiny_assets.root).frames(split="train")
     out = train_encoder(frames, [], run / "decoder", run / "train_latents", tmp_path, config=encoder_preset("smoke"))
-    assert out["best"]["epoch"] == 1  # no val split: nothing to select on, the latest epoch is exported
-    model, manifest = weights.load_model(out["path"], expect_architecture="corepp-encoder")
+    assert out.best_epoch == 1  # no val split: nothing to select on, the latest epoch is exported
+    assert out.encoder_path == tmp_path / "encoder_corepp" and out.out_dir == tmp_path
+    assert [r["epoch"] for r in out.history] == [0, 1]
+    model, manifest = weights.load_model(out.encoder_path, expect_architecture="corepp-encoder")
+    assert manifest["training"]["best_epoch"] == out.best_epoch
+    assert manifest["validation"].keys() == out.validation.keys()  # the result says what the manifest records
+    assert out.preprocess_failures == 0
     assert manifest["training"]["n_train_frames"] == min(len(frames), 2 * len({f.tuber_id for f in frames}))
     assert manifest["preprocess"]["variant"] == "corepp"
     assert manifest["training"]["precision"] in ("float32", "bfloat16")
@@ -257,7 +263,7 @@ def test_scaled_encoder_presets_end_at_the_paper_learning_rate(name):
         (["--arch", "core", "--loss", "mse", "--w-contrastive", "0.1"], ("mse", 0.1)),
     ],
 )
-def test_train_encoder_cli_loss_flags_reach_the_config(tiny_assets, tmp_path, monkeypatch, argv, expected):
+def test_train_encoder_cli_loss_flags_reach_the_config(tiny_assets, tmp_path, monkeypatch, capsys, argv, expected):
     import corepp.train.cli as cli
     from corepp.train.cli import train_encoder_main
 
@@ -267,13 +273,19 @@ def test_train_encoder_cli_loss_flags_reach_the_config(tiny_assets, tmp_path, mo
                            preprocess_config, init_from):
         seen["config"] = config
         assert init_from is None
-        return {"path": out_dir / "x", "best": {}, "seconds": 0.0, "failures": 0}
+        return EncoderTrainResult(out_dir=out_dir, encoder_path=out_dir / "x", best_epoch=3,
+                                  validation={"val_volume_rmse_ml": 12.5, "val_failures": 1}, history=[],
+                                  seconds=0.04, preprocess_failures=2)
 
     monkeypatch.setattr(cli, "train_encoder", fake_train_encoder)
     code = train_encoder_main(["--data", str(tiny_assets.root), "--decoder", "d", "--latents", "l",
                                "--out", str(tmp_path), *argv])
     assert code == 0
     assert (seen["config"].loss, seen["config"].w_contrastive) == expected
+    # The command prints the result it got: where the encoder went, its epoch and validation, the failures.
+    printed = json.loads(capsys.readouterr().out)
+    assert printed == {"encoder": str(tmp_path / "x"), "best_epoch": 3, "val_volume_rmse_ml": 12.5,
+                       "val_failures": 1, "seconds": 0.0, "preprocess_failures": 2}
 
 
 def test_shortened_presets_keep_their_milestones_at_the_same_fractions():
@@ -341,7 +353,8 @@ def test_train_cli_init_from_reaches_the_stages(tiny_assets, tmp_path, monkeypat
 
     def fake_encoder(*args, init_from, **kwargs):
         seen["encoder"] = init_from
-        return {"path": tmp_path / "x", "best": {}, "seconds": 0.0, "failures": 0}
+        return EncoderTrainResult(out_dir=tmp_path, encoder_path=tmp_path / "x", best_epoch=0, validation={},
+                                  history=[], seconds=0.0, preprocess_failures=0)
 
     monkeypatch.setattr(cli, "train_encoder", fake_encoder)
     assert cli.train_encoder_main(["--data", str(tiny_assets.root), "--decoder", "d", "--latents", "l", "--out",

@@ -40,6 +40,6 @@ def build_tiny_assets(root: Path) -> TinyAssets:
         out = train_encoder(ds.frames(split="train"), ds.tubers(split="val"), dec.decoder_path, dec.latents_path,
                             run / f"enc_{arch}", config=cfg)
         for suffix in (".safetensors", ".json"):
-            shutil.copy(str(out["path"]) + suffix, assets / f"encoder_{arch}{suffix}")
+            shutil.copy(str(out.encoder_path) + suffix, assets / f"encoder_{arch}{suffix}")
     fit_baseline_main(["--data", str(data), "--out", str(assets / "baseline.json")])
     return TinyAssets(root=data, assets=assets)

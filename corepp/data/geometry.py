@@ -10,10 +10,13 @@ from __future__ import annotations
 import json
 import logging
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import trimesh
+from numpy.typing import NDArray
 
+from corepp.arrays import Float32Array, Float64Array
 from corepp.data.ply import read_ply_vertices
 from corepp.errors import CoreppError
 
@@ -60,7 +63,7 @@ def load_mesh(path: str | Path) -> trimesh.Trimesh:
     return mesh
 
 
-def _xyz(path: Path, columns: dict[str, np.ndarray]) -> np.ndarray:
+def _xyz(path: Path, columns: dict[str, NDArray[Any]]) -> Float64Array:
     if not all(axis in columns for axis in "xyz"):
         raise CoreppError(f"PLY vertices have no x/y/z properties (found {sorted(columns)})", path=path)
     points = np.stack([columns["x"], columns["y"], columns["z"]], axis=1).astype(np.float64)
@@ -71,7 +74,7 @@ def _xyz(path: Path, columns: dict[str, np.ndarray]) -> np.ndarray:
     return points
 
 
-def load_points(path: str | Path) -> np.ndarray:
+def load_points(path: str | Path) -> Float64Array:
     """Read the points of a PLY point cloud (or of a PLY mesh's vertices) as an Nx3 float64 array, metres.
 
     Raises:
@@ -81,7 +84,7 @@ def load_points(path: str | Path) -> np.ndarray:
     return _xyz(path, read_ply_vertices(path))
 
 
-def load_partial_cloud(path: str | Path) -> tuple[np.ndarray, np.ndarray | None]:
+def load_partial_cloud(path: str | Path) -> tuple[Float64Array, Float64Array | None]:
     """Read a partial cloud PLY: ``(points_m Nx3 float64, colors Nx3 float64 in [0, 1] or None)``.
 
     The colours are scaled exactly as :func:`corepp.camera.depth_to_points` scales them (uint8 / 255), so a
@@ -100,7 +103,7 @@ def load_partial_cloud(path: str | Path) -> tuple[np.ndarray, np.ndarray | None]
     return points, colors
 
 
-def load_poses(path: str | Path, *, tuber_id: str | None = None) -> dict[str, np.ndarray]:
+def load_poses(path: str | Path, *, tuber_id: str | None = None) -> dict[str, Float64Array]:
     """Read a pose sidecar ``{"tuber_id": ..., "convention": ..., "frames": {"NNN": 4x4 row-major}}``.
 
     Args:
@@ -122,7 +125,7 @@ def load_poses(path: str | Path, *, tuber_id: str | None = None) -> dict[str, np
         raise CoreppError(f"not a pose JSON with a 'frames' object ({err!r})", path=path) from err
     if tuber_id is not None and "tuber_id" in doc and str(doc["tuber_id"]) != tuber_id:
         raise CoreppError(f"pose file is for tuber {doc['tuber_id']!r}, expected {tuber_id!r}", path=path)
-    poses: dict[str, np.ndarray] = {}
+    poses: dict[str, Float64Array] = {}
     for key, value in frames.items():
         try:
             pose = np.asarray(value, dtype=np.float64)
@@ -136,7 +139,7 @@ def load_poses(path: str | Path, *, tuber_id: str | None = None) -> dict[str, np
     return poses
 
 
-def load_sdf_samples(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
+def load_sdf_samples(path: str | Path) -> tuple[Float32Array, Float32Array]:
     """Read DeepSDF samples (``samples.npz`` with ``pos`` and ``neg`` arrays of rows x, y, z, sdf; metres).
 
     Returns:

@@ -15,10 +15,13 @@ decoder would return a partial image. OpenCV decodes to BGR(A); the result here 
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Any
 
 import cv2
 import numpy as np
+from numpy.typing import NDArray
 
+from corepp.arrays import BoolArray, UInt8Array, UInt16Array
 from corepp.camera import Intrinsics
 from corepp.errors import CoreppError
 from corepp.records import FrameImages
@@ -41,7 +44,7 @@ def _read_bytes(path: Path, what: str) -> bytes:
     return data
 
 
-def _decode(path: Path, what: str) -> np.ndarray:
+def _decode(path: Path, what: str) -> NDArray[Any]:
     """Decode an image file unchanged (bit depth and channels as stored), or raise naming the file."""
     data = _read_bytes(path, what)
     if data.startswith(_PNG_SIGNATURE) and not data.rstrip(b"\x00").endswith(_PNG_IEND):
@@ -55,7 +58,7 @@ def _decode(path: Path, what: str) -> np.ndarray:
     return image
 
 
-def read_rgb(path: str | Path) -> tuple[np.ndarray, np.ndarray | None]:
+def read_rgb(path: str | Path) -> tuple[UInt8Array, UInt8Array | None]:
     """Read an 8-bit colour image: ``(rgb HxWx3 uint8, alpha HxW uint8 or None)``."""
     path = Path(path)
     image = _decode(path, "rgb")
@@ -65,11 +68,12 @@ def read_rgb(path: str | Path) -> tuple[np.ndarray, np.ndarray | None]:
         channels = 1 if image.ndim == 2 else image.shape[2]
         raise CoreppError(f"rgb image must have 3 or 4 channels, got {channels}", path=path)
     if image.shape[2] == 4:
-        return cv2.cvtColor(image, cv2.COLOR_BGRA2RGB), np.ascontiguousarray(image[:, :, 3])
-    return cv2.cvtColor(image, cv2.COLOR_BGR2RGB), None
+        rgb = np.asarray(cv2.cvtColor(image, cv2.COLOR_BGRA2RGB), dtype=np.uint8)  # uint8 in, uint8 out
+        return rgb, np.ascontiguousarray(image[:, :, 3], dtype=np.uint8)
+    return np.asarray(cv2.cvtColor(image, cv2.COLOR_BGR2RGB), dtype=np.uint8), None
 
 
-def _depth_from_array(path: Path, depth: np.ndarray) -> np.ndarray:
+def _depth_from_array(path: Path, depth: NDArray[Any]) -> UInt16Array:
     if depth.ndim == 3 and depth.shape[2] == 1:
         depth = depth[:, :, 0]
     if depth.ndim != 2:
@@ -95,7 +99,7 @@ def _depth_from_array(path: Path, depth: np.ndarray) -> np.ndarray:
     return depth.astype(np.uint16)
 
 
-def read_depth_mm(path: str | Path) -> np.ndarray:
+def read_depth_mm(path: str | Path) -> UInt16Array:
     """Read a depth image as HxW uint16 millimetres (0 = no depth), from a 16-bit PNG or an ``.npy`` array.
 
     An ``.npy`` of another integer or float type is accepted when its values are whole, non-negative
@@ -121,14 +125,14 @@ def read_depth_mm(path: str | Path) -> np.ndarray:
     return image
 
 
-def _binary(values: np.ndarray) -> np.ndarray:
+def _binary(values: UInt8Array | UInt16Array) -> BoolArray:
     """Mask from 0/255 (or 0/65535) images; 0/1 masks are recognised so they do not come out empty."""
     if values.size and values.max() <= 1:
         return values > 0
     return values > np.iinfo(values.dtype).max // 2
 
 
-def read_mask(path: str | Path) -> np.ndarray:
+def read_mask(path: str | Path) -> BoolArray:
     """Read a mask image (0/255, or 0/1) as HxW bool; a colour mask counts a pixel set when any channel is."""
     path = Path(path)
     image = _decode(path, "mask")
@@ -139,7 +143,7 @@ def read_mask(path: str | Path) -> np.ndarray:
     return _binary(image)
 
 
-def _size(a: np.ndarray) -> str:
+def _size(a: NDArray[Any]) -> str:
     return f"{a.shape[1]}x{a.shape[0]}"
 
 

@@ -22,9 +22,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Literal
 
-import numpy as np
-
 from corepp import layout
+from corepp.arrays import Float64Array
 from corepp.camera import D405_1280x720, Intrinsics, load_intrinsics
 from corepp.data.geometry import load_poses
 from corepp.data.tables import (
@@ -289,7 +288,7 @@ def _default_intrinsics(root: Path, looked_for: list[Path]) -> Intrinsics:
     return k
 
 
-def _poses_by_key(root: Path, tuber_id: str) -> dict[str, np.ndarray]:
+def _poses_by_key(root: Path, tuber_id: str) -> dict[str, Float64Array]:
     path = layout.pose_path(root, tuber_id)
     if not path.is_file():
         return {}

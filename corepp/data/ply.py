@@ -15,10 +15,12 @@ from __future__ import annotations
 import os
 import tempfile
 from pathlib import Path
-from typing import Literal
+from typing import Any, Literal
 
 import numpy as np
+from numpy.typing import NDArray
 
+from corepp.arrays import FloatArray, UInt8Array
 from corepp.errors import CoreppError
 
 __all__ = ["read_ply_vertices", "write_points_ply"]
@@ -81,8 +83,9 @@ def _parse_header(path: Path, data: bytes) -> tuple[str, list[_Element], int]:
     return fmt, elements, body_start
 
 
-def read_ply_vertices(path: str | Path) -> dict[str, np.ndarray]:
-    """Read the ``vertex`` element of a PLY file as columns (property name -> 1-D array).
+def read_ply_vertices(path: str | Path) -> dict[str, NDArray[Any]]:
+    """Read the ``vertex`` element of a PLY file as columns (property name -> ``(N,)`` array of the property's
+    stored type, e.g. float32 ``x``, uint8 ``red``).
 
     Raises:
         CoreppError: The file is missing, is not a PLY, is truncated, has no vertex element, or stores the
@@ -137,8 +140,8 @@ def read_ply_vertices(path: str | Path) -> dict[str, np.ndarray]:
 
 def write_points_ply(
     path: str | Path,
-    points_m: np.ndarray,
-    colors: np.ndarray | None = None,
+    points_m: FloatArray,
+    colors: UInt8Array | FloatArray | None = None,
     *,
     precision: Literal["float32", "float64"] = "float32",
 ) -> Path:

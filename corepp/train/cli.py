@@ -141,13 +141,14 @@ def train_encoder_main(argv: list[str]) -> int:
         if config.arch == "core":
             raise CoreppError("--no-depth-filter is a CoRe++ ablation; CoRe has no depth filter")
         preprocess = PreprocessConfig(variant="corepp", depth_filter=False)
-    summary = train_encoder(
+    result = train_encoder(
         ds.frames(split="train"), ds.tubers(split="val"), a.decoder, a.latents, a.out, config=config,
         data_note=f"{ds.root.name} ({ds.layout} layout), preset {a.preset}", device=device,
         preprocess_config=preprocess, init_from=a.init_from,
     )
-    print(json.dumps({"encoder": str(summary["path"]), "best": summary["best"], "seconds": round(summary["seconds"], 1),
-                      "preprocess_failures": summary["failures"]}, indent=1, default=str))
+    print(json.dumps({"encoder": str(result.encoder_path), "best_epoch": result.best_epoch, **result.validation,
+                      "seconds": round(result.seconds, 1), "preprocess_failures": result.preprocess_failures},
+                     indent=1, default=str))
     return 0
 
 

@@ -41,6 +41,32 @@ from corepp.train.loop import Stage, run_epochs
 
 
 @dataclass
+class EncoderTrainResult:
+    """Where the trained encoder went and how its exported epoch validated (stage 2's twin of
+    :class:`corepp.train.decoder.DecoderTrainResult`).
+
+    Attributes:
+        out_dir: The run folder (checkpoint, ``history.json``, ``preprocess_failures.json``).
+        encoder_path: The exported weights, without ``.safetensors`` (as :func:`corepp.weights.load_model`
+            takes them): ``out_dir / f"encoder_{arch}"``.
+        best_epoch: The exported epoch: the best on the validation metric, the last one without a val split.
+        validation: That epoch's ``val_*`` metrics (``val_volume_rmse_ml``, ``val_failures``,
+            ``val_frames_without_volume``; ``val_chamfer_mm`` for CoRe-style validation), as in the manifest.
+        history: One record per epoch (``epoch``, ``loss``, ``lr`` and the ``val_*`` metrics).
+        seconds: Wall time of the call, preprocessing included.
+        preprocess_failures: Train and val frames that failed preprocessing (named in ``preprocess_failures.json``).
+    """
+
+    out_dir: Path
+    encoder_path: Path
+    best_epoch: int
+    validation: dict[str, float]
+    history: list[dict[str, Any]]
+    seconds: float
+    preprocess_failures: int
+
+
+@dataclass
 class PreparedFrames:
     """Preprocessed network inputs of many frames (float16 to halve memory) and what could not be used."""
 
@@ -145,8 +171,8 @@ def train_encoder(
     data_note: str = "",
     device: torch.device | None = None,
     init_from: Path | None = None,
-) -> dict:
-    """Train (or resume) an encoder; returns a summary with the best epoch and its validation metrics.
+) -> EncoderTrainResult:
+    """Train (or resume) an encoder; returns where it went, its exported epoch and that epoch's validation.
 
     ``init_from``: a saved encoder of the same architecture whose convolutional features start this one
     (fine-tuning, :mod:`corepp.train.init_from`; the head starts fresh); None = He initialisation.
@@ -262,8 +288,15 @@ def train_encoder(
     path = out_dir / f"encoder_{config.arch}"
     weights.save_model(best_encoder, path, manifest=manifest)
     (out_dir / "preprocess_failures.json").write_text(json.dumps(train.failures + val.failures, indent=1))
-    return {"path": path, "best": best, "history": history, "seconds": time.perf_counter() - t_start,
-            "failures": len(train.failures) + len(val.failures)}
+    return EncoderTrainResult(
+        out_dir=out_dir,
+        encoder_path=path,
+        best_epoch=int(best["epoch"]),
+        validation={k: v for k, v in best.items() if k.startswith("val_")},
+        history=history,
+        seconds=time.perf_counter() - t_start,
+        preprocess_failures=len(train.failures) + len(val.failures),
+    )
 
 
 def _validate(encoder, decoder, dec_manifest: dict, val: PreparedFrames, volumes: dict, gt_points: dict, *,
