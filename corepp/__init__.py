@@ -3,6 +3,7 @@
 The library is importable without any GUI. Modules, each with one job (dependencies point down the list):
 
 - :mod:`corepp.errors`      the one exception type, CoreppError
+- :mod:`corepp.arrays`      array type aliases (dtype in the annotation, shape in the docstring)
 - :mod:`corepp.camera`      intrinsics and depth <-> point cloud conversion
 - :mod:`corepp.layout`      where each file of the public 3DPotatoTwin layout lives
 - :mod:`corepp.accel`       bf16 autocast only where the hardware computes it natively

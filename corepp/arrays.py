@@ -32,6 +32,7 @@ __all__ = [
     "IntArray",
     "UInt8Array",
     "UInt16Array",
+    "UInt32Array",
 ]
 
 BoolArray = NDArray[np.bool_]
@@ -42,6 +43,9 @@ UInt8Array = NDArray[np.uint8]
 
 UInt16Array = NDArray[np.uint16]
 """Depth images (HxW), whole millimetres, 0 = no depth: the on-disk format of the D405 frames."""
+
+UInt32Array = NDArray[np.uint32]
+"""Face indices ``(F, 3)`` as Open3D's ray caster takes them."""
 
 Int64Array = NDArray[np.int64]
 """Indices (faces ``(F, 3)``, pixel rows/columns, tuber indices)."""

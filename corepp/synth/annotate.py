@@ -19,6 +19,8 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
+from corepp.arrays import BoolArray, Float64Array
+
 __all__ = ["PolygonStyle", "polygon_mask"]
 
 
@@ -57,7 +59,7 @@ _PAD_PX = 12
 _SUBPIXEL_SHIFT = 4  # cv2.fillPoly fixed point: vertex coordinates in 1/16 px
 
 
-def _outward_normals(contour: np.ndarray, inside: np.ndarray, origin: np.ndarray) -> np.ndarray:
+def _outward_normals(contour: Float64Array, inside: BoolArray, origin: Float64Array) -> Float64Array:
     """Unit normals of a closed pixel contour (Nx2, x/y), pointing out of ``inside`` (the cropped mask)."""
     n = len(contour)
     step = min(3, max(1, n // 4))
@@ -75,7 +77,7 @@ def _outward_normals(contour: np.ndarray, inside: np.ndarray, origin: np.ndarray
     return normal
 
 
-def polygon_mask(exact: np.ndarray, rng: np.random.Generator, style: PolygonStyle = PolygonStyle()) -> np.ndarray:
+def polygon_mask(exact: BoolArray, rng: np.random.Generator, style: PolygonStyle = PolygonStyle()) -> BoolArray:
     """An annotator's polygon around the visible pixels ``exact`` (HxW bool); same shape, bool.
 
     Returns ``exact`` unchanged (a copy) when it is empty.

@@ -17,6 +17,8 @@ import trimesh
 from scipy.ndimage import map_coordinates
 from scipy.spatial import cKDTree
 
+from corepp.arrays import Float32Array, Float64Array, FloatArray
+
 __all__ = ["SKIN_RGB", "FIELD_CULTIVARS", "SkinModel", "TareModel", "BeltModel"]
 
 # Linear-ish base skin colours (0..1) per cultivar: Sayaka darker buff (field-grown, before washing),
@@ -34,28 +36,28 @@ _SOIL_RGB = np.array([0.34, 0.24, 0.15])
 class _ValueNoise3D:
     """Smooth random field on a lattice with ``cell_m`` spacing (trilinear), values in about [-1, 1]."""
 
-    def __init__(self, lo_m: np.ndarray, hi_m: np.ndarray, cell_m: float, rng: np.random.Generator) -> None:
+    def __init__(self, lo_m: Float64Array, hi_m: Float64Array, cell_m: float, rng: np.random.Generator) -> None:
         self.lo = lo_m - 2 * cell_m
         self.cell = cell_m
         shape = np.ceil((hi_m - self.lo) / cell_m).astype(int) + 3
         self.grid = rng.uniform(-1.0, 1.0, tuple(shape))
 
-    def __call__(self, points_m: np.ndarray) -> np.ndarray:
+    def __call__(self, points_m: FloatArray) -> Float64Array:
         coords = ((points_m - self.lo) / self.cell).T
         return map_coordinates(self.grid, coords, order=1, mode="nearest")
 
 
 @dataclass
 class SkinModel:
-    """Skin colour of one tuber (object frame)."""
+    """Skin colour of one tuber (object frame); ``base`` and ``soil_rgb`` are RGB in [0, 1]."""
 
-    base: np.ndarray
+    base: Float64Array
     blotch: _ValueNoise3D
     fine: _ValueNoise3D
     soil: _ValueNoise3D | None
     soil_fine: _ValueNoise3D | None
     soil_level: float
-    soil_rgb: np.ndarray
+    soil_rgb: Float64Array
     lenticels: cKDTree
     lenticel_radius_m: float
     eyes: cKDTree | None
@@ -84,8 +86,8 @@ class SkinModel:
             eyes=cKDTree(np.asarray(eyes)) if eyes is not None and len(eyes) else None,
         )
 
-    def albedo(self, points_m: np.ndarray) -> np.ndarray:
-        """Nx3 colours in [0, 1] at object-frame surface points."""
+    def albedo(self, points_m: FloatArray) -> Float64Array:
+        """Nx3 colours in [0, 1] at ``(N, 3)`` object-frame surface points (metres)."""
         shade = 1.0 + 0.07 * self.blotch(points_m) + 0.05 * self.fine(points_m)
         rgb = self.base[None, :] * shade[:, None]
         dist, _ = self.lenticels.query(points_m, k=1, distance_upper_bound=0.002)
@@ -107,7 +109,7 @@ class SkinModel:
 class TareModel:
     """Colour of a clod (soil brown) or a stone (grey), with mottling."""
 
-    base: np.ndarray
+    base: Float64Array
     noise: _ValueNoise3D
 
     @classmethod
@@ -120,7 +122,8 @@ class TareModel:
         lo, hi = mesh.bounds
         return cls(base=base, noise=_ValueNoise3D(lo, hi, 0.002, rng))
 
-    def albedo(self, points_m: np.ndarray) -> np.ndarray:
+    def albedo(self, points_m: FloatArray) -> Float64Array:
+        """Nx3 colours in [0, 1] at ``(N, 3)`` object-frame surface points (metres)."""
         return self.base[None, :] * (1.0 + 0.15 * self.noise(points_m))[:, None]
 
 
@@ -130,8 +133,8 @@ class BeltModel:
 
     base: float
     rib_pitch_m: float
-    noise_coarse: np.ndarray
-    noise_fine: np.ndarray
+    noise_coarse: Float64Array
+    noise_fine: Float32Array
     dust: float
     cell_coarse_m: float = 0.02
     cell_fine_m: float = 0.0015
@@ -159,8 +162,8 @@ class BeltModel:
             tint=(float(rng.uniform(0.96, 1.04)), 1.0, float(rng.uniform(0.98, 1.08))),
         )
 
-    def albedo_grid(self, x_m: np.ndarray, y_m: np.ndarray) -> np.ndarray:
-        """HxWx3 colours of the belt on the grid ``y_m[i] x x_m[j]`` (belt coordinates, metres).
+    def albedo_grid(self, x_m: FloatArray, y_m: FloatArray) -> Float32Array:
+        """HxWx3 float32 colours in [0, 1] of the belt on the grid ``y_m[i] x x_m[j]`` (belt coordinates, metres).
 
         The belt is seen head-on, so an image of it samples an axis-aligned grid of belt coordinates; the
         texture lookups are then separable (row and column indices computed once), which is much faster

@@ -21,6 +21,7 @@ import numpy as np
 from tqdm import tqdm
 
 from corepp import layout
+from corepp.arrays import BoolArray, FloatArray, UInt16Array
 from corepp.data import open_dataset
 from corepp.errors import CoreppError
 from corepp.preprocess import estimate_belt_depth_mm
@@ -46,7 +47,8 @@ class FlankStats:
 REAL_FRAMES: dict[str, tuple[float, float]] = {"2023": (0.49, 29.0), "2025": (0.86, 7.0)}
 
 
-def flank_stats(depth_mm: np.ndarray, mask: np.ndarray, *, belt_mm: float | None = None) -> FlankStats | None:
+def flank_stats(depth_mm: UInt16Array | FloatArray, mask: BoolArray, *,
+                belt_mm: float | None = None) -> FlankStats | None:
     """The flank measurement of one frame (HxW depth in mm, 0 = no depth; HxW mask); None when the frame has
     fewer than 200 masked depth pixels, no belt in view (and ``belt_mm`` not given) or no height above it."""
     depth = np.asarray(depth_mm, dtype=np.float32)

@@ -21,6 +21,8 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
+from corepp.arrays import BoolArray, Float32Array, FloatArray, UInt16Array
+
 __all__ = ["DepthNoise", "DepthNoiseRanges", "apply_depth_noise"]
 
 
@@ -87,20 +89,20 @@ class DepthNoiseRanges:
     skirt_outer_reach: tuple[float, float] = (0.0, 1.2)
 
 
-def _low_res_noise(shape: tuple[int, int], factor: int, rng: np.random.Generator) -> np.ndarray:
+def _low_res_noise(shape: tuple[int, int], factor: int, rng: np.random.Generator) -> Float32Array:
     """Spatially correlated unit noise: white noise on a grid ``factor`` times coarser, bilinearly upsampled.
 
     ``cv2.resize`` does the upsampling (about 20x faster than ``scipy.ndimage.zoom`` on a 1280x720 frame).
     """
     small = rng.standard_normal((shape[0] // factor + 2, shape[1] // factor + 2), dtype=np.float32)
     big = cv2.resize(small, (small.shape[1] * factor, small.shape[0] * factor), interpolation=cv2.INTER_LINEAR)
-    return big[: shape[0], : shape[1]]
+    return np.asarray(big[: shape[0], : shape[1]], dtype=np.float32)  # float32 in, float32 out
 
 
 def _skirt(
-    z_mm: np.ndarray, valid: np.ndarray, edge: np.ndarray, dist_px: np.ndarray, model: DepthNoise,
+    z_mm: Float32Array, valid: BoolArray, edge: BoolArray, dist_px: Float32Array, model: DepthNoise,
     rng: np.random.Generator,
-) -> tuple[np.ndarray, np.ndarray] | None:
+) -> tuple[BoolArray, Float32Array] | None:
     """The flank skirt (module docstring): which pixels near a depth edge keep a smoothed depth, and that
     depth (mm); None when the model has none or the window has no depth edge.
 
@@ -113,7 +115,7 @@ def _skirt(
         return None
     edge_m = float(np.median(z_mm[edge])) / 1000.0
     sigma = float(model.skirt_sigma_px) * float(np.sqrt(max(edge_m, 0.05) / 0.3))
-    smooth = cv2.GaussianBlur(z_mm, (0, 0), sigma)
+    smooth = np.asarray(cv2.GaussianBlur(z_mm, (0, 0), sigma), dtype=np.float32)  # float32 in, float32 out
     reach = np.where(z_mm > smooth, np.float32(model.skirt_outer_reach * sigma), np.float32(model.skirt_reach * sigma))
     near = valid & (dist_px <= reach) & (np.abs(smooth - z_mm) > np.float32(0.5))
     score = _low_res_noise(z_mm.shape, 4, rng)
@@ -122,16 +124,16 @@ def _skirt(
 
 
 def apply_depth_noise(
-    depth_m: np.ndarray,
+    depth_m: FloatArray,
     *,
-    luma: np.ndarray,
-    facing_cos: np.ndarray,
+    luma: FloatArray,
+    facing_cos: FloatArray,
     rng: np.random.Generator,
     model: DepthNoise = DepthNoise(),
-    active: np.ndarray | None = None,
-    unit_noise: np.ndarray | None = None,
-) -> np.ndarray:
-    """Noisy uint16 depth in mm from clean depth in metres (inf / 0 = no hit).
+    active: BoolArray | None = None,
+    unit_noise: Float32Array | None = None,
+) -> UInt16Array:
+    """Noisy HxW uint16 depth in mm from clean depth in metres (inf / 0 = no hit).
 
     Args:
         depth_m: HxW clean depth (z) in metres.
@@ -202,7 +204,7 @@ def apply_depth_noise(
         & (rng.random((h, w), dtype=np.float32) < model.specular_dropout_prob)
     )
     # Lost flanks and silhouette band (see the module docstring), inside the active window.
-    dist = cv2.distanceTransform(np.where(edge, 0, 255).astype(np.uint8), cv2.DIST_L2, 3)
+    dist = np.asarray(cv2.distanceTransform(np.where(edge, 0, 255).astype(np.uint8), cv2.DIST_L2, 3), dtype=np.float32)
     graze = (np.float32(model.grazing_cos) - facing_cos[win]) / np.float32(model.grazing_width)
     band = (np.float32(model.silhouette_band_px) - dist) / np.float32(model.silhouette_width_px)
     patch = _low_res_noise(zw.shape, 4, rng) * np.float32(model.dropout_patchiness)

@@ -11,6 +11,8 @@ from __future__ import annotations
 import numpy as np
 import trimesh
 
+from corepp.arrays import Float64Array
+
 __all__ = ["PIN_RGB", "generate_pin_mesh"]
 
 # Linear-ish albedo of the pin plastics; the keys are the ``pin_color`` values written to ground_truth.csv.
@@ -24,8 +26,8 @@ PIN_RGB: dict[str, tuple[float, float, float]] = {
 }
 
 
-def _frame_from_normal(normal: np.ndarray) -> np.ndarray:
-    """A rotation whose third column is ``normal``."""
+def _frame_from_normal(normal: Float64Array) -> Float64Array:
+    """A 3x3 rotation whose third column is ``normal``."""
     n = normal / np.linalg.norm(normal)
     helper = np.array([1.0, 0.0, 0.0]) if abs(n[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
     a = np.cross(helper, n)

@@ -26,6 +26,7 @@ import numpy as np
 from tqdm import tqdm
 
 from corepp import camera, layout
+from corepp.arrays import Float64Array
 from corepp.errors import CoreppError
 from corepp.metrics import mesh_volume_ml, sample_surface_points_m
 from corepp.synth.config import SETUPS, SynthConfig, SynthSummary
@@ -113,7 +114,7 @@ def _render_tuber(task: _Task) -> dict[str, Any]:
         season=task.setup,
     )
     tid = task.tuber_id
-    poses: dict[str, np.ndarray] = {}
+    poses: dict[str, Float64Array] = {}
     ext_mm = np.asarray(mesh.extents) * 1000.0  # principal frame: x longest, z = height on the belt
     range_mm = rec.belt_depth_m * 1000.0 - ext_mm[2] / 2.0
     footprint_px = np.pi / 4.0 * ext_mm[0] * ext_mm[1] * (intr.fx / range_mm) * (intr.fy / range_mm)

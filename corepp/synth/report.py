@@ -21,6 +21,7 @@ import trimesh
 from tqdm import tqdm
 
 from corepp import layout, metrics
+from corepp.arrays import Float64Array
 from corepp.errors import CoreppError
 from corepp.synth.real_stats import (
     ABSOLUTE_TOLERANCE,
@@ -110,7 +111,7 @@ def compare(stats_by_cultivar: dict[str, list[ShapeStats]]) -> list[ReportCell]:
     return cells
 
 
-def _season_2025_cells(group: str, cultivar: str, volumes: np.ndarray) -> list[ReportCell]:
+def _season_2025_cells(group: str, cultivar: str, volumes: Float64Array) -> list[ReportCell]:
     """Volume cells of a 2025 group against the 2025 table (±10 %) and its maximum (+10 %)."""
     cells = []
     tolerance = RELATIVE_TOLERANCE["volume_ml"]

@@ -20,6 +20,7 @@ import numpy as np
 import open3d as o3d
 import trimesh
 
+from corepp.arrays import BoolArray, Float32Array, Float64Array, FloatArray, UInt8Array, UInt16Array, UInt32Array
 from corepp.camera import Intrinsics
 from corepp.synth.annotate import PolygonStyle, polygon_mask
 from corepp.synth.appearance import FIELD_CULTIVARS, BeltModel, SkinModel, TareModel
@@ -47,11 +48,11 @@ class SceneObject:
 
     mesh: trimesh.Trimesh
     albedo: SkinModel | TareModel
-    pose0: np.ndarray  # 4x4 object -> camera at frame 0
+    pose0: Float64Array  # 4x4 object -> camera at frame 0
     pin: trimesh.Trimesh | None = None
-    pin_rgb: np.ndarray | None = None
-    vertices_m: np.ndarray = field(init=False)
-    faces_u32: np.ndarray = field(init=False)
+    pin_rgb: Float64Array | None = None  # (3,) RGB in [0, 1]
+    vertices_m: Float64Array = field(init=False)  # (V, 3)
+    faces_u32: UInt32Array = field(init=False)  # (F, 3)
 
     def __post_init__(self) -> None:
         self.vertices_m = np.asarray(self.mesh.vertices, dtype=np.float64)
@@ -77,52 +78,52 @@ class Recording:
 
     marked: SceneObject
     others: list[SceneObject]
-    marked_poses: list[np.ndarray]
-    belt_shift_m: np.ndarray
+    marked_poses: list[Float64Array]
+    belt_shift_m: Float64Array
     belt_depth_m: float
     belt: BeltModel
     light: Lighting
     frame_seeds: list[np.random.SeedSequence]
     depth_noise: DepthNoise = DepthNoise()
     mask_style: PolygonStyle = PolygonStyle()
-    belt_cache: tuple[np.ndarray, np.ndarray, float] | None = None
-    noise_field: np.ndarray | None = None
+    belt_cache: tuple[Float32Array, Float32Array, float] | None = None
+    noise_field: Float32Array | None = None
 
 
 @dataclass(frozen=True)
 class Lighting:
     """Per-recording lighting: LED positions (camera frame), brightness and colour gains (colour temperature)."""
 
-    leds_m: np.ndarray
+    leds_m: Float64Array  # (4, 3)
     brightness: float
-    gains: np.ndarray
+    gains: Float64Array  # (3,) RGB
     ambient: float
 
 
 @dataclass(frozen=True)
 class RenderedFrame:
-    rgb: np.ndarray  # HxWx3 uint8
-    depth_mm: np.ndarray  # HxW uint16
-    mask: np.ndarray  # HxW bool, the mask written (polygon or exact)
-    pose: np.ndarray  # 4x4 marked mesh (principal frame) -> camera
+    rgb: UInt8Array  # HxWx3
+    depth_mm: UInt16Array  # HxW
+    mask: BoolArray  # HxW, the mask written (polygon or exact)
+    pose: Float64Array  # 4x4 marked mesh (principal frame) -> camera
     centre_row: float
-    mask_exact: np.ndarray  # HxW bool, the marked tuber's (and its pin's) visible pixels
+    mask_exact: BoolArray  # HxW, the marked tuber's (and its pin's) visible pixels
 
 
-def rest_rotation() -> np.ndarray:
-    """Rotation taking the canonical tuber frame (flat side at -z) to lying on the belt seen from above.
+def rest_rotation() -> Float64Array:
+    """The 3x3 rotation taking the canonical tuber frame (flat side at -z) to lying on the belt seen from above.
 
     Mesh -z (the flattened side) must point down, i.e. along camera +z: a half turn about x.
     """
     return np.diag([1.0, -1.0, -1.0])
 
 
-def _yaw(theta: float) -> np.ndarray:
+def _yaw(theta: float) -> Float64Array:
     c, s = np.cos(theta), np.sin(theta)
     return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
 
 
-def _resting_pose(mesh: trimesh.Trimesh, yaw: float, xy_m: np.ndarray, belt_depth_m: float) -> np.ndarray:
+def _resting_pose(mesh: trimesh.Trimesh, yaw: float, xy_m: Float64Array, belt_depth_m: float) -> Float64Array:
     rot = _yaw(yaw) @ rest_rotation()
     z_low = float((mesh.vertices @ rot.T)[:, 2].max())  # lowest point = largest depth
     pose = np.eye(4)
@@ -131,7 +132,7 @@ def _resting_pose(mesh: trimesh.Trimesh, yaw: float, xy_m: np.ndarray, belt_dept
     return pose
 
 
-def _footprint_support(mesh: trimesh.Trimesh, pose: np.ndarray, direction: np.ndarray) -> float:
+def _footprint_support(mesh: trimesh.Trimesh, pose: Float64Array, direction: Float64Array) -> float:
     """Support function of the object's footprint on the belt (xy) in ``direction`` (unit 2-vector)."""
     pts = mesh.vertices @ pose[:3, :3].T
     return float((pts[:, :2] @ direction).max())
@@ -197,7 +198,7 @@ def plan_recording(
     marked = SceneObject(mesh=mesh, albedo=skin, pose0=poses[0], pin=pin, pin_rgb=pin_rgb)
 
     # Neighbours and tare, in belt coordinates at frame 0, placed without overlap (footprint support test).
-    placed: list[tuple[trimesh.Trimesh, np.ndarray]] = [(mesh, poses[0])]
+    placed: list[tuple[trimesh.Trimesh, Float64Array]] = [(mesh, poses[0])]
     others: list[SceneObject] = []
     z_mid = belt_depth - 0.03
     x_half = (intrinsics.width / 2) * z_mid / intrinsics.fx
@@ -249,12 +250,13 @@ def plan_recording(
     )
 
 
-def _pin_albedo(color: str, rng: np.random.Generator) -> np.ndarray:
+def _pin_albedo(color: str, rng: np.random.Generator) -> Float64Array:
     """The pin's plastic colour, varying a little from pin to pin."""
     return np.clip(np.asarray(PIN_RGB[color]) * np.exp(rng.normal(0.0, 0.04, 3)), 0.0, 1.0)
 
 
-def _separated(m1: trimesh.Trimesh, p1: np.ndarray, m2: trimesh.Trimesh, p2: np.ndarray, *, allow: float) -> bool:
+def _separated(m1: trimesh.Trimesh, p1: Float64Array, m2: trimesh.Trimesh, p2: Float64Array, *,
+               allow: float) -> bool:
     """Whether two footprints overlap by at most ``allow`` of their support sum along the centre line."""
     delta = p2[:2, 3] - p1[:2, 3]
     dist = float(np.linalg.norm(delta))
@@ -265,10 +267,10 @@ def _separated(m1: trimesh.Trimesh, p1: np.ndarray, m2: trimesh.Trimesh, p2: np.
     return dist >= reach * (1.0 - allow) * 0.98
 
 
-_RAY_CACHE: dict[Intrinsics, np.ndarray] = {}
+_RAY_CACHE: dict[Intrinsics, Float32Array] = {}
 
 
-def _ray_directions(intrinsics: Intrinsics) -> np.ndarray:
+def _ray_directions(intrinsics: Intrinsics) -> Float32Array:
     if intrinsics not in _RAY_CACHE:
         v, u = np.mgrid[0 : intrinsics.height, 0 : intrinsics.width]
         d = np.stack(
@@ -278,7 +280,7 @@ def _ray_directions(intrinsics: Intrinsics) -> np.ndarray:
     return _RAY_CACHE[intrinsics]
 
 
-def _shade(points: np.ndarray, normals: np.ndarray, light: Lighting) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def _shade(points: FloatArray, normals: FloatArray, light: Lighting) -> tuple[Float32Array, Float32Array, Float32Array]:
     """Lambertian shading (ambient + LEDs with inverse-square falloff), Blinn sheen and facing cosine.
 
     Written per coordinate in float32 (three N-vectors instead of Nx3 reductions): this runs on every
@@ -312,7 +314,7 @@ def _shade(points: np.ndarray, normals: np.ndarray, light: Lighting) -> tuple[np
     return shade, spec / n, facing
 
 
-def _belt_strip(rec: Recording, intrinsics: Intrinsics) -> tuple[np.ndarray, np.ndarray, float]:
+def _belt_strip(rec: Recording, intrinsics: Intrinsics) -> tuple[Float32Array, Float32Array, float]:
     """The belt as an albedo image strip tall enough for the whole recording, its camera-fixed shading, and
     its pixels per metre of travel.
 
@@ -338,7 +340,7 @@ def _belt_strip(rec: Recording, intrinsics: Intrinsics) -> tuple[np.ndarray, np.
 _NOISE_PAD = 48
 
 
-def _noise_window(rec: Recording, intrinsics: Intrinsics, rng: np.random.Generator, channels: int) -> np.ndarray:
+def _noise_window(rec: Recording, intrinsics: Intrinsics, rng: np.random.Generator, channels: int) -> Float32Array:
     """A random HxW(xC) window of the recording's unit Gaussian noise field (``channels`` 3: RGB read noise,
     1: axial depth noise).
 
@@ -360,10 +362,10 @@ def _noise_window(rec: Recording, intrinsics: Intrinsics, rng: np.random.Generat
 _TONE_LUT_255 = (np.linspace(0.0, 1.0, 4096, dtype=np.float32) ** np.float32(1 / 1.6) * np.float32(255.0)).astype(
     np.float32
 )
-_VIGNETTE: dict[tuple[int, int], np.ndarray] = {}
+_VIGNETTE: dict[tuple[int, int], Float32Array] = {}
 
 
-def _vignette(h: int, w: int) -> np.ndarray:
+def _vignette(h: int, w: int) -> Float32Array:
     if (h, w) not in _VIGNETTE:
         x = (np.arange(w, dtype=np.float32) - w / 2) / w
         y = (np.arange(h, dtype=np.float32)[:, None] - h / 2) / w

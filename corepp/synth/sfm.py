@@ -15,6 +15,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from corepp.arrays import Float64Array
+
 __all__ = ["SfmFrame", "sfm_transform"]
 
 # Principal x (long axis) -> file z (up), principal y -> file x, principal z -> file y: a proper rotation.
@@ -37,13 +39,13 @@ class SfmFrame:
     tilt_sd_deg: float = 6.0
 
 
-def _axis_angle(axis: np.ndarray, angle: float) -> np.ndarray:
+def _axis_angle(axis: Float64Array, angle: float) -> Float64Array:
     x, y, z = axis / np.linalg.norm(axis)
     k = np.array([[0.0, -z, y], [z, 0.0, -x], [-y, x, 0.0]])
     return np.eye(3) + np.sin(angle) * k + (1.0 - np.cos(angle)) * (k @ k)
 
 
-def sfm_transform(rng: np.random.Generator, frame: SfmFrame = SfmFrame()) -> np.ndarray:
+def sfm_transform(rng: np.random.Generator, frame: SfmFrame = SfmFrame()) -> Float64Array:
     """A random 4x4 rigid transform from the principal frame to the SfM-like file frame (metres).
 
     Which end of the long axis points up is random, then the long axis is tilted by a few degrees and the

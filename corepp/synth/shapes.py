@@ -24,6 +24,7 @@ from scipy.special import erfinv, ndtr
 from scipy.stats import qmc
 from skimage.measure import marching_cubes
 
+from corepp.arrays import Float64Array
 from corepp.errors import CoreppError
 from corepp.synth import real_stats
 
@@ -109,7 +110,7 @@ def _check_cultivar(cultivar: str) -> CultivarShape:
     return CULTIVAR_SHAPES[cultivar]
 
 
-def _quantile_function(levels: np.ndarray, values: np.ndarray, u: np.ndarray) -> np.ndarray:
+def _quantile_function(levels: Float64Array, values: Float64Array, u: Float64Array) -> Float64Array:
     """Inverse CDF through the given quantiles, linear in (normal score, log value), extrapolated gently."""
     z_levels = np.sqrt(2.0) * erfinv(2.0 * levels - 1.0)
     z = np.sqrt(2.0) * erfinv(np.clip(2.0 * u - 1.0, -0.999, 0.999))
@@ -122,7 +123,7 @@ def _quantile_function(levels: np.ndarray, values: np.ndarray, u: np.ndarray) ->
     return np.exp(out)
 
 
-def stratified_size_normals(n: int, rng: np.random.Generator) -> np.ndarray:
+def stratified_size_normals(n: int, rng: np.random.Generator) -> Float64Array:
     """``n`` x 3 standard-normal size scores from a Latin hypercube: every marginal is stratified, so the
     size quantiles of a modest sample (a dataset's tubers of one cultivar, a calibration sample) sit close
     to the target ones instead of wandering by +-10 % as independent draws do at n = 60."""
@@ -131,8 +132,8 @@ def stratified_size_normals(n: int, rng: np.random.Generator) -> np.ndarray:
 
 
 def sample_extents_mm(
-    cultivar: str, rng: np.random.Generator, *, size_normal: np.ndarray | None = None
-) -> tuple[np.ndarray, float]:
+    cultivar: str, rng: np.random.Generator, *, size_normal: Float64Array | None = None
+) -> tuple[Float64Array, float]:
     """Principal extents (major, middle, minor) in mm of one tuber of ``cultivar``, sorted descending, and
     its size score (mean normal score of the axes, about N(0, 1)).
 
@@ -162,7 +163,7 @@ def sample_extents_mm(
     return out, float(np.mean(z))
 
 
-def _random_directions(rng: np.random.Generator, n: int) -> np.ndarray:
+def _random_directions(rng: np.random.Generator, n: int) -> Float64Array:
     v = rng.standard_normal((n, 3))
     return v / np.linalg.norm(v, axis=1, keepdims=True)
 
@@ -171,7 +172,7 @@ _TABLE_THETA = 121  # polar samples (0..pi) of the radial table; the pole axis i
 _TABLE_PHI = 240  # azimuth samples (0..2pi), wrapping
 
 
-def _table_directions() -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def _table_directions() -> tuple[Float64Array, Float64Array, Float64Array]:
     theta = np.linspace(0.0, np.pi, _TABLE_THETA)
     phi = np.linspace(0.0, 2 * np.pi, _TABLE_PHI, endpoint=False)
     t, f = np.meshgrid(theta, phi, indexing="ij")
@@ -179,7 +180,8 @@ def _table_directions() -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     return np.sin(t) * np.cos(f), np.cos(t), np.sin(t) * np.sin(f)
 
 
-def _bumps(dx, dy, dz, centres: np.ndarray, amps: np.ndarray, widths: np.ndarray) -> np.ndarray:
+def _bumps(dx: Float64Array, dy: Float64Array, dz: Float64Array, centres: Float64Array, amps: Float64Array,
+           widths: Float64Array) -> Float64Array:
     """Sum of Gaussian bumps in angle: amp * exp(-(1 - cos angle) / width^2)."""
     out = np.zeros_like(dx)
     for centre, amp, width in zip(centres, amps, widths):
@@ -189,8 +191,8 @@ def _bumps(dx, dy, dz, centres: np.ndarray, amps: np.ndarray, widths: np.ndarray
 
 
 def _radius_table(
-    shape: CultivarShape, semi_mm: np.ndarray, size_score: float, rng: np.random.Generator
-) -> tuple[np.ndarray, np.ndarray]:
+    shape: CultivarShape, semi_mm: Float64Array, size_score: float, rng: np.random.Generator
+) -> tuple[Float64Array, Float64Array]:
     """Surface radius (mm) as a function of direction on a (theta, phi) table, and the eye directions.
 
     The tuber is star-shaped about its centre: along each direction d the surface lies at
@@ -247,8 +249,8 @@ def _radius_table(
 
 
 def _implicit(
-    shape: CultivarShape, semi_mm: np.ndarray, size_score: float, rng: np.random.Generator, voxel_mm: float
-) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    shape: CultivarShape, semi_mm: Float64Array, size_score: float, rng: np.random.Generator, voxel_mm: float
+) -> tuple[Float64Array, Float64Array, Float64Array]:
     """The field |p| - R(p/|p|) on a 1 mm grid (negative inside), its grid origin (mm) and eye points (mm)."""
     table, eyes = _radius_table(shape, semi_mm, size_score, rng)
     dirs = np.stack(_table_directions(), axis=-1)
@@ -271,7 +273,7 @@ def _implicit(
     return field, origin, eyes * er[:, None]
 
 
-def principal_frame(mesh: trimesh.Trimesh) -> np.ndarray:
+def principal_frame(mesh: trimesh.Trimesh) -> Float64Array:
     """4x4 transform putting ``mesh`` at its centre of mass with principal axes x (longest), y, z (shortest).
 
     Axis signs are fixed so the transform is a proper rotation and deterministic: x points to the side with the
@@ -320,7 +322,7 @@ def generate_tuber_mesh(
     rng: np.random.Generator,
     *,
     voxel_mm: float = _VOXEL_MM,
-    size_normal: np.ndarray | None = None,
+    size_normal: Float64Array | None = None,
     check: bool = True,
     season: str = "2023",
 ) -> trimesh.Trimesh:
@@ -376,7 +378,7 @@ def generate_tuber_mesh(
     return mesh
 
 
-def _surface(field: np.ndarray, origin_mm: np.ndarray, voxel_mm: float, clearance_mm: float) -> trimesh.Trimesh:
+def _surface(field: Float64Array, origin_mm: Float64Array, voxel_mm: float, clearance_mm: float) -> trimesh.Trimesh:
     """Marching cubes of the zero level of ``field`` (mm grid at ``origin_mm``), outward-facing, metres."""
     field = np.where(np.abs(field) < clearance_mm, np.where(field < 0, -clearance_mm, clearance_mm), field)
     verts, faces, _, _ = marching_cubes(field, level=0.0, spacing=(voxel_mm,) * 3)
@@ -392,7 +394,7 @@ def _surface(field: np.ndarray, origin_mm: np.ndarray, voxel_mm: float, clearanc
     return mesh
 
 
-def _limit_volume(mesh: trimesh.Trimesh, eye_points_m: np.ndarray, cultivar: str, gamma: float) -> np.ndarray:
+def _limit_volume(mesh: trimesh.Trimesh, eye_points_m: Float64Array, cultivar: str, gamma: float) -> Float64Array:
     """Compress the upper volume tail (``gamma``, see :class:`CultivarShape`) and cap the volume at the
     cultivar's real maximum + :data:`corepp.synth.real_stats.MAX_VOLUME_MARGIN`, shrinking ``mesh``
     uniformly in place (about its centre of mass at the origin); returns the eye points scaled alike.

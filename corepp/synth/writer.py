@@ -13,6 +13,7 @@ import cv2
 import numpy as np
 import trimesh
 
+from corepp.arrays import BoolArray, Float64Array, FloatArray, UInt8Array, UInt16Array
 from corepp.errors import CoreppError
 
 __all__ = ["write_rgba_png", "write_depth_png", "write_ply", "write_obj", "write_poses", "POSE_CONVENTION",
@@ -35,16 +36,16 @@ def _ensure_parent(path: Path) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
 
 
-def write_rgba_png(path: Path, rgb: np.ndarray, mask: np.ndarray) -> None:
-    """RGBA 8-bit PNG with the mask (0/255) in alpha."""
+def write_rgba_png(path: Path, rgb: UInt8Array, mask: BoolArray) -> None:
+    """RGBA 8-bit PNG of an HxWx3 image with the HxW mask (0/255) in alpha."""
     _ensure_parent(path)
     bgra = np.dstack([rgb[..., 2], rgb[..., 1], rgb[..., 0], np.where(mask, 255, 0).astype(np.uint8)])
     if not cv2.imwrite(str(path), bgra, _PNG_PARAMS):
         raise CoreppError("could not write PNG", path=path)
 
 
-def write_depth_png(path: Path, depth_mm: np.ndarray) -> None:
-    """uint16 single-channel PNG, millimetres, 0 = no depth."""
+def write_depth_png(path: Path, depth_mm: UInt16Array) -> None:
+    """HxW uint16 single-channel PNG, millimetres, 0 = no depth."""
     _ensure_parent(path)
     if depth_mm.dtype != np.uint16:
         raise CoreppError(f"depth must be uint16, got {depth_mm.dtype}", path=path)
@@ -52,8 +53,9 @@ def write_depth_png(path: Path, depth_mm: np.ndarray) -> None:
         raise CoreppError("could not write depth PNG", path=path)
 
 
-def write_ply(path: Path, points_m: np.ndarray, colors: np.ndarray | None = None) -> None:
-    """Binary little-endian PLY: double x, y, z (+ uchar red, green, blue from colours in [0, 1])."""
+def write_ply(path: Path, points_m: FloatArray, colors: FloatArray | None = None) -> None:
+    """Binary little-endian PLY of ``(N, 3)`` points: double x, y, z (+ uchar red, green, blue from ``(N, 3)``
+    colours in [0, 1])."""
     _ensure_parent(path)
     pts = np.ascontiguousarray(points_m, dtype="<f8")
     header = ["ply", "format binary_little_endian 1.0", f"element vertex {len(pts)}",
@@ -82,12 +84,12 @@ def write_obj(path: Path, mesh: trimesh.Trimesh) -> None:
     path.write_text("\n".join(lines) + "\n")
 
 
-def _rows(matrix: np.ndarray) -> list[list[float]]:
+def _rows(matrix: Float64Array) -> list[list[float]]:
     return [[round(float(x), 9) for x in row] for row in matrix]
 
 
 def write_poses(
-    path: Path, tuber_id: str, poses: dict[str, np.ndarray], *, principal_to_sfm: np.ndarray | None = None
+    path: Path, tuber_id: str, poses: dict[str, Float64Array], *, principal_to_sfm: Float64Array | None = None
 ) -> None:
     """The pose sidecar: per frame key, the 4x4 row-major mesh (file frame) -> camera transform.
 
