@@ -187,7 +187,8 @@ class VolumeRegression:
         return self
 
     def predict(self, dims_mm: FloatArray) -> Float64Array:
-        """Predicted volumes (ml), one per row of ``dims_mm`` (a single (3,) row gives a length-1 array)."""
+        """Predicted volumes (ml), ``(N,)``: one per row of the ``(N, 3)`` ``dims_mm`` (a single ``(3,)`` row gives
+        a length-1 array)."""
         if not self.fitted:
             raise CoreppError("VolumeRegression is not fitted (call fit() or load())")
         x = _design(dims_mm, self.features)

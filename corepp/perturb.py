@@ -239,8 +239,9 @@ def find_pin(images: FrameImages, pin_rgb: tuple[float, float, float], *, min_ar
 
 
 def hide_pin(images: FrameImages, pin_px: BoolArray, *, rim_px: int = 2, radius_px: float = 5.0) -> FrameImages:
-    """In-paint the RGB of ``pin_px`` (grown by ``rim_px`` to take its shaded rim) from the pixels around it
-    (OpenCV's Telea in-painting, ``radius_px``); depth and mask stay (the pin head is 2.5-4 mm tall).
+    """In-paint the RGB of ``pin_px`` (HxW bool, as :func:`find_pin` gives it; grown by ``rim_px`` to take its
+    shaded rim) from the pixels around it (OpenCV's Telea in-painting, ``radius_px``); depth and mask stay (the
+    pin head is 2.5-4 mm tall).
 
     Raises:
         CoreppError: ``pin_px`` is empty (nothing to hide; see :func:`find_pin`).

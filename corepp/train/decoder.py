@@ -48,7 +48,7 @@ class DecoderTrainResult:
     latents_path: Path
     best_epoch: int
     best_val_chamfer_mm: float
-    history: list[dict]
+    history: list[dict[str, Any]]
     seconds: float
 
 
