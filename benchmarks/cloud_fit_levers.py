@@ -2,8 +2,8 @@
 
 Every frame is preprocessed and encoded once (CoRe++: the start latent, its volume for comparison); then each
 variant fits every frame's filtered partial cloud with :func:`corepp.cloud_fit.fit_partial_cloud` and measures
-the ``star`` volume (:func:`corepp.cloud_fit.decode_fit`), as the ``deepsdf`` row of ``corepp evaluate`` does.
-It prints, never asserts.
+the ``star`` volume (float32, :meth:`corepp.decode.Decoding.decode_one`), as the ``deepsdf`` row of
+``corepp evaluate`` does. It prints, never asserts.
 
     python benchmarks/cloud_fit_levers.py DATA [--every 2] [--variant '{"prior_weight": 0.03}' ...]
 
@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import argparse
 import json
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -23,7 +24,7 @@ import torch
 from tqdm import tqdm
 
 from corepp.camera import depth_to_points
-from corepp.cloud_fit import CloudFitConfig, decode_fit, fit_partial_cloud, shipped_latent_prior
+from corepp.cloud_fit import CloudFitConfig, fit_partial_cloud, shipped_latent_prior
 from corepp.complete import Completer, CompleterConfig
 from corepp.data import open_dataset
 
@@ -38,7 +39,8 @@ def main() -> None:
     torch.manual_seed(0)
     variants = a.variant or ["{}", '{"belt": false}', '{"encoder_start": false}']
     comp = Completer(CompleterConfig(method="corepp", dtype="auto"))
-    assert comp.decoder is not None
+    assert comp.decoding is not None
+    decoding = replace(comp.decoding, dtype="float32")  # the fitted latents' volumes in float32, as complete-cloud
     tubers = open_dataset(a.data).tubers(split=a.split, require_ground_truth=True)
     truth = {t.tuber_id: t.volume_ml for t in tubers}
     items = []
@@ -54,7 +56,7 @@ def main() -> None:
         items.append((truth[f.tuber_id], r.volume_ml, r.latent, pts, belt_m))
     e = np.array([c - t for t, c, *_ in items])
     print(f"CoRe++: RMSE {np.sqrt(np.mean(e**2)):.1f} ml, bias {e.mean():+.1f} ml, {len(e)} frames")
-    prior = shipped_latent_prior(comp.decoder_manifest)
+    prior = shipped_latent_prior(decoding.manifest)
     for v in variants:
         kw = json.loads(v)
         belt, start, noise_mm = kw.pop("belt", True), kw.pop("encoder_start", True), kw.pop("noise_mm", 0.0)
@@ -65,9 +67,9 @@ def main() -> None:
             if noise_mm:
                 shift_m = rng.normal(0, noise_mm / 1e3, (len(pts), 1))
                 pts = pts * (1 + shift_m / np.linalg.norm(pts, axis=1, keepdims=True))
-            fit = fit_partial_cloud(comp.decoder, pts, config=config, latent_prior=prior,
+            fit = fit_partial_cloud(decoding.decoder, pts, config=config, latent_prior=prior,
                                     start_latent=latent if start else None, belt_depth_m=belt_m if belt else None)
-            d = decode_fit(comp.decoder, comp.decoder_manifest, fit)
+            d = decoding.decode_one(fit.latent)
             errs.append((d.volume_ml if d.ok and d.volume_ml is not None else 0.0) - true_ml)
             secs.append(fit.seconds)
         err = np.array(errs)

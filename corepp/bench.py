@@ -37,9 +37,10 @@ from corepp import weights
 from corepp.accel import native_bf16
 from corepp.checks import ArgumentParser, check_output_dir
 from corepp.cli_config import add_config_arguments, config_kwargs
-from corepp.cloud_fit import decode_fit, fit_partial_cloud, shipped_latent_prior
+from corepp.cloud_fit import fit_partial_cloud, shipped_latent_prior
 from corepp.complete import LOAD_THREADS, STAGES, Completer, CompleterConfig, VolumeSource, load_frame
 from corepp.data import load_partial_cloud, open_dataset
+from corepp.decode import Decoding
 from corepp.engine import ENGINES, check_engine
 from corepp.engine import run as run_engine
 from corepp.engine.ray_engine import start_local_cluster
@@ -176,10 +177,10 @@ def bench_config(frames: list[Frame], truth: dict[str, float], *, meshing: str, 
     out["wall_ms_per_tuber"] = 1000 * wall / len(frames)
     out["queries_per_tuber"] = float(df["queries"].median())
     decoder_s = float(df["decoder"].sum()) / 1000
-    assert completer.decoder is not None  # every bench path is a neural one
-    flops = decoder_flops_per_query(completer.decoder) * float(df["queries"].sum())
+    assert completer.decoding is not None  # every bench path is a neural one
+    flops = decoder_flops_per_query(completer.decoding.decoder) * float(df["queries"].sum())
     out["decoder_gflops"] = flops / decoder_s / 1e9 if decoder_s > 0 else float("nan")
-    out["decoder_mflop_per_query"] = decoder_flops_per_query(completer.decoder) / 1e6
+    out["decoder_mflop_per_query"] = decoder_flops_per_query(completer.decoding.decoder) / 1e6
     out["n_failed"] = int((~df["ok"]).sum())
     out["volume_rmse_ml"] = float(np.sqrt(np.nanmean(df["error"] ** 2))) if df["error"].notna().any() else float("nan")
     out["volumes"] = df["predicted_ml"].to_numpy()
@@ -318,9 +319,8 @@ def bench_cloud_fits(tubers, *, n_clouds: int, paths: dict | None = None,
     rewrites ``--out``).
     """
     paths = paths or {}
-    decoder, manifest = weights.load_model(paths.get("decoder_path") or weights.default_paths()["decoder"],
-                                           expect_architecture="deepsdf-decoder")
-    prior = shipped_latent_prior(manifest, paths.get("volume_head_path"))
+    decoding = Decoding.load(paths.get("decoder_path"))
+    prior = shipped_latent_prior(decoding.manifest, paths.get("volume_head_path"))
     with_clouds = [t for t in tubers if any(f.pcd_path is not None and f.pcd_path.is_file() for f in t.frames)]
     if not with_clouds:
         raise CoreppError("no tuber of this split has partial clouds (<id>_pcd_NNN.ply)")
@@ -330,7 +330,7 @@ def bench_cloud_fits(tubers, *, n_clouds: int, paths: dict | None = None,
     ]
 
     def volume(fit) -> float:  # complete-cloud's decode of the fit (star mesher); NaN where it fails
-        decoded = decode_fit(decoder, manifest, fit)
+        decoded = decoding.decode_one(fit.latent)
         return decoded.volume_ml if decoded.ok and decoded.volume_ml is not None else float("nan")
 
     def table_of(rows: list[dict]) -> pd.DataFrame:
@@ -346,7 +346,7 @@ def bench_cloud_fits(tubers, *, n_clouds: int, paths: dict | None = None,
         pts, _ = load_partial_cloud(f.pcd_path)
         row = {"cloud": f.pcd_path.name, "points": len(pts), "true_ml": t.volume_ml}
         start = time.perf_counter()
-        fast = fit_partial_cloud(decoder, pts, latent_prior=prior)
+        fast = fit_partial_cloud(decoding.decoder, pts, latent_prior=prior)
         row.update(fast_s=time.perf_counter() - start, fast_iterations=fast.iterations, fast_ml=volume(fast))
         rows.append(row)
         if on_update:
@@ -421,7 +421,7 @@ def _robustness_bench(a: argparse.Namespace, frames: list[Frame], tubers: list[T
     print(markdown_table(summary, config.methods))
     print("\nmedian signed dV/V by season:\n" + season_table(summarise(per_frame, by_season=True), config.methods))
     threads = torch.get_num_threads()
-    print(f"\n{len(frames)} frames of {a.data} (split {a.split}); mesher {completer_config.mesh_mode}, "
+    print(f"\n{len(frames)} frames of {a.data} (split {a.split}); mesher {completer_config.meshing}, "
           f"{completer_config.dtype}, {threads} torch thread(s); seed {config.seed}")
     if a.out:
         write_outputs(a.out, per_frame, summary, config=config, completer_config=completer_config, data=a.data,
@@ -637,9 +637,9 @@ def frame_cost(frames: Sequence[FrameRef], *, config: PredictConfig, model_paths
     neural = next((m for m in config.methods if m in ("corepp", "core")), None)
     if neural is not None:
         c = worker.completers[neural]
-        assert c.encoder is not None and c.decoder is not None  # the neural methods load both
+        assert c.encoder is not None and c.decoding is not None  # the neural methods load both
         cost["encoder_gflop_per_frame"] = encoder_flops_per_frame(c.encoder) / 1e9
-        cost["decoder_gflop_per_frame"] = decoder_flops_per_query(c.decoder) * cost["queries_per_frame"] / 1e9
+        cost["decoder_gflop_per_frame"] = decoder_flops_per_query(c.decoding.decoder) * cost["queries_per_frame"] / 1e9
     return cost
 
 

@@ -21,17 +21,19 @@ A single top view leaves the underside unseen, so the objective adds what is kno
   directions tried in one batch for ``trial_iterations``, the better one kept.
 
 The schedule is short: a fixed subsample of points (deterministic loss for a seed), Adam with early stopping
-at a loss plateau and one learning-rate decay. The volume is then the library's decode path
-(:func:`corepp.decode.decode_latents`, ``star`` mesher by default, like every other method).
+at a loss plateau and one learning-rate decay. The volume is then the library's decode path: the fitted
+latent goes to the decoder's :class:`corepp.decode.Decoding` (``decoding.decode_one(fit.latent)``, ``star``
+mesher by default, like every other method).
 """
 
 from __future__ import annotations
 
 import math
 import time
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Literal
+from typing import Any, Literal
 
 import numpy as np
 import torch
@@ -40,9 +42,7 @@ from corepp import weights
 from corepp.accel import Dtype, resolve_dtype
 from corepp.cli_config import cli
 from corepp.config_io import DictConfig
-from corepp.decode import Decoded, decode_latents, manifest_cube, manifest_meshing
 from corepp.errors import CoreppError
-from corepp.meshing import MeshMode
 from corepp.models import DeepSDFDecoder
 from corepp.volume_head import load_volume_head
 
@@ -54,7 +54,6 @@ __all__ = [
     "initial_pose",
     "fit_partial_cloud",
     "shipped_latent_prior",
-    "decode_fit",
 ]
 
 # Mesh frame -> camera frame for a tuber lying on the belt: the mesh's z (its shortest principal axis,
@@ -366,7 +365,7 @@ def fit_partial_cloud(
                     iterations=it, seconds=time.perf_counter() - start)
 
 
-def shipped_latent_prior(decoder_manifest: dict, head_path: str | Path | None = None
+def shipped_latent_prior(decoder_manifest: Mapping[str, Any], head_path: str | Path | None = None
                          ) -> tuple[np.ndarray, np.ndarray] | None:
     """``(mean, std)`` of the latents the decoder's volume head was fitted on (the training latents and their
     perturbations), when a head for this decoder exists (default: the shipped one); else None (start at 0)."""
@@ -378,11 +377,3 @@ def shipped_latent_prior(decoder_manifest: dict, head_path: str | Path | None = 
     except CoreppError:
         return None
     return head.z_mean.numpy().copy(), head.z_std.numpy().copy()
-
-
-def decode_fit(decoder: DeepSDFDecoder, decoder_manifest: dict, fit: CloudFit, *,
-               meshing: MeshMode = "star") -> Decoded:
-    """The completed shape of a cloud fit (mesh in the decoder's frame, volume): :func:`corepp.decode.decode_latents`
-    on the fitted latent with the decoder's cube and clamp (``star``, the library's default mesher)."""
-    return decode_latents(decoder, fit.latent, cube=manifest_cube(decoder_manifest),
-                          meshing=manifest_meshing(decoder_manifest, meshing))[0]

@@ -1,8 +1,8 @@
 """The one inference entry point: frame(s) in, latent + watertight mesh + volume + timings out.
 
 ``corepp evaluate``, ``corepp complete``, the benchmark and the viewer go through :class:`Completer`; it decodes
-with :func:`corepp.decode.decode_latents`, the decode path the training stages validate with, so a number in a
-table, a training log and a mesh in the browser come from the same code.
+with a :class:`corepp.decode.Decoding` (built once, from the decoder's manifest), the decode path the training
+stages validate with, so a number in a table, a training log and a mesh in the browser come from the same code.
 
 Methods:
     ``corepp``   CoRe++ encoder -> latent -> decoder -> mesh (paper: ``hull`` meshing).
@@ -27,7 +27,7 @@ from collections.abc import Sequence
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field, replace
 from pathlib import Path
-from typing import Literal
+from typing import Any, Literal
 
 import numpy as np
 import torch
@@ -40,15 +40,14 @@ from corepp.camera import Intrinsics, depth_to_points
 from corepp.checks import ArgumentParser, check_output_dir
 from corepp.cli_config import add_config_arguments, cli, config_kwargs
 from corepp.cloud_fit import CloudFitConfig, fit_partial_cloud, shipped_latent_prior
-from corepp.decode import Decoded, decode_latents, manifest_cube, manifest_meshing
+from corepp.decode import Decoded, Decoding
 from corepp.errors import CoreppError
-from corepp.meshing import MeshingConfig, MeshMode, QueryCube
+from corepp.meshing import MeshMode, StarConfig
 from corepp.models import encode
 from corepp.plausibility import check_frame
 from corepp.preprocess import PreprocessConfig, Preprocessed, check_belt_depth_mm, preprocess_frame
 from corepp.records import Frame, FrameImages
 from corepp.volume_head import VolumeHead, load_volume_head
-from corepp.weights import decoder_clamp_m
 
 Method = Literal["corepp", "core", "deepsdf", "linear"]
 VolumeSource = Literal["mesh", "head"]
@@ -68,9 +67,9 @@ class CompleterConfig:
 
     Attributes:
         method: See the module docstring.
-        meshing: Mesher; ``None`` = ``star`` (ours: one root per ray from the cube centre, ≈10x fewer decoder
-            queries than the 20³ grid, Lebedev-quadrature volume, watertight by construction; falls back to
-            ``adaptive`` where the shape is not star-shaped). ``adaptive`` is the grid mesher that keeps
+        meshing: The mesher's mode; ``star`` (ours, the default: one root per ray from the cube centre, ≈10x
+            fewer decoder queries than the 20³ grid, Lebedev-quadrature volume, watertight by construction;
+            falls back to ``adaptive`` where the shape is not star-shaped). ``adaptive`` is the grid mesher that keeps
             concavities. Use :meth:`paper` for the published per-method meshers.
         dtype: ``bfloat16`` runs the networks under CPU/CUDA autocast (several times faster on AMX CPUs,
             slower on CPUs without native bf16); ``auto`` picks bf16 only where it is native
@@ -97,7 +96,7 @@ class CompleterConfig:
     method: Method = field(default="corepp", metadata=cli(
         "corepp (CoRe++), core (CoRe), deepsdf (latent + pose fit to the partial cloud from CoRe++'s latent; "
         "seconds) or linear (box regression)"))
-    meshing: MeshMode | None = field(default=None, metadata=cli(
+    meshing: MeshMode = field(default="star", metadata=cli(
         "default star (rays from the centre; adaptive grid fallback where not star-shaped)"))
     dtype: Dtype = field(default="float32", metadata=cli("auto: bfloat16 only where this machine computes it natively"))
     mesh_resolution: tuple[int, int] | None = None
@@ -117,23 +116,19 @@ class CompleterConfig:
         check_belt_depth_mm(self.belt_depth_mm, name="--belt-depth-mm")
 
     @property
-    def mesh_mode(self) -> str:
-        return self.meshing or "star"
-
-    @property
     def meshes(self) -> bool:
         """Whether completions are meshed (see ``build_mesh``)."""
         return self.volume == "mesh" if self.build_mesh is None else bool(self.build_mesh)
 
     @property
-    def mesh_overrides(self) -> dict[str, int]:
+    def mesh_overrides(self) -> dict[str, Any]:
         """The :class:`corepp.meshing.MeshingConfig` fields this config sets beyond the mode."""
-        out: dict[str, int] = {}
+        out: dict[str, Any] = {}
         if self.mesh_resolution is not None:
             coarse, target = self.mesh_resolution
             out.update(coarse_resolution=int(coarse), target_resolution=int(target))
         if self.star_mesh_subdivisions is not None:
-            out["star_mesh_subdivisions"] = int(self.star_mesh_subdivisions)
+            out["star"] = StarConfig(mesh_subdivisions=int(self.star_mesh_subdivisions))
         return out
 
     def with_paper_meshing(self) -> CompleterConfig:
@@ -329,26 +324,19 @@ class Completer:
         self.device = torch.device(config.device) if config.device else models.default_device()
         self.dtype = resolve_dtype(config.dtype, self.device)
         paths = weights.default_paths()
-        self.decoder: models.DeepSDFDecoder | None = None
+        #: The decoder with its cube, clamp and mesher (None for ``linear``, which has no decoder).
+        self.decoding: Decoding | None = None
         self.encoder: torch.nn.Module | None = None
         self.baseline: VolumeRegression | None = None
         self.volume_head: VolumeHead | None = None
         self.volume_head_manifest: dict = {}
-        self.decoder_manifest: dict = {}
-        self.cube = QueryCube()
-        self.clamp_m: float | None = None
-        self.meshing = MeshingConfig(mode=config.mesh_mode, **config.mesh_overrides)  # type: ignore[arg-type]
         self.preprocess_config = PreprocessConfig(variant="core" if config.method == "core" else "corepp")
         if config.method == "linear":
             self.baseline = VolumeRegression.load(Path(baseline_path or weights.assets_dir() / "baseline.json"))
             return
-        self.decoder, manifest = weights.load_model(decoder_path or paths["decoder"],
-                                                    expect_architecture="deepsdf-decoder")
-        self.decoder.to(self.device).eval()
-        self.decoder_manifest = manifest
-        self.cube = manifest_cube(manifest, path=weights.model_paths(decoder_path or paths["decoder"])[1])
-        self.clamp_m = decoder_clamp_m(manifest)
-        self.meshing = manifest_meshing(manifest, config.mesh_mode, **config.mesh_overrides)  # type: ignore[arg-type]
+        self.decoding = Decoding.load(decoder_path or paths["decoder"], device=self.device, meshing=config.meshing,
+                                      dtype=self.dtype, **config.mesh_overrides)
+        manifest = self.decoding.manifest
         if config.volume == "head":
             self.volume_head, self.volume_head_manifest = load_volume_head(
                 volume_head_path or weights.assets_dir() / "volume_head", decoder_manifest=manifest)
@@ -360,7 +348,7 @@ class Completer:
         if config.method in ("corepp", "core") or (config.method == "deepsdf" and config.cloud_fit.encoder_start):
             enc_path = encoder_path or paths[f"encoder_{arch}"]
             self.encoder, enc_manifest = weights.load_model(
-                enc_path, expect_architecture=f"{arch}-encoder", expect_latent_size=self.decoder.latent_size
+                enc_path, expect_architecture=f"{arch}-encoder", expect_latent_size=self.decoding.decoder.latent_size
             )
             # NHWC convolutions (oneDNN): 1.65x (float32) and 3x (bf16) faster encoder here, same latents to 1e-7.
             # (Module.to takes memory_format at run time; torch's stubs leave it out.)
@@ -369,15 +357,15 @@ class Completer:
 
     # ------------------------------------------------------------------ decoding (shared with the viewer)
     def decode(self, latent: np.ndarray, *, meshing: MeshMode | None = None) -> Decoded:
-        """Mesh one latent and measure its volume (:func:`corepp.decode.decode_latents`); ``meshing`` picks
+        """Mesh one latent and measure its volume (:meth:`corepp.decode.Decoding.decode_one`); ``meshing`` picks
         another mesher than the completer's (set up for this decoder's clamp, at its default resolution)."""
-        cfg = self.meshing if meshing is None else manifest_meshing(self.decoder_manifest, meshing)
-        return self._decode([latent], cfg)[0]
+        decoding = self._decoding()
+        return (decoding if meshing is None else decoding.with_meshing(meshing)).decode_one(latent)
 
-    def _decode(self, latents: Sequence[np.ndarray], meshing: MeshingConfig) -> list[Decoded]:
-        if self.decoder is None:
+    def _decoding(self) -> Decoding:
+        if self.decoding is None:
             raise CoreppError(f"method {self.config.method!r} has no decoder")
-        return decode_latents(self.decoder, np.stack(latents), cube=self.cube, meshing=meshing, dtype=self.dtype)
+        return self.decoding
 
     # ------------------------------------------------------------------ frames
     def complete(self, item: Frame | tuple[FrameImages, Intrinsics] | LoadedFrame, *,
@@ -439,7 +427,7 @@ class Completer:
         """Mesh the latents of ``results``: all together for ``star`` (one decoder call per solver step for
         the rays of all frames), one after another for the grid meshers. Decoder and meshing times of a
         batch are shared equally among its frames."""
-        for r, d in zip(results, self._decode(_latents(results), self.meshing)):
+        for r, d in zip(results, self._decoding().decode(np.stack(_latents(results)))):
             timer = d.timings_ms
             if self.config.volume == "head":
                 del timer["volume"]  # the volume stage is the head's
@@ -504,11 +492,10 @@ class Completer:
         """Fit latent and pose to the frame's filtered partial cloud (:func:`corepp.cloud_fit.fit_partial_cloud`),
         from CoRe++'s latent (already in ``r.latent`` with ``encoder_start``) and on the frame's belt plane."""
         t = time.perf_counter()
-        assert self.decoder is not None  # loaded in __init__ for every method but linear
         start, r.latent = r.latent, None
         belt_m = pre.belt_mm / 1000.0 if pre.belt_mm is not None else None
         try:
-            fit = fit_partial_cloud(self.decoder, self._partial_cloud(pre, intrinsics),
+            fit = fit_partial_cloud(self._decoding().decoder, self._partial_cloud(pre, intrinsics),
                                     config=replace(self.config.cloud_fit, dtype=self.dtype),
                                     latent_prior=self.latent_prior, start_latent=start, belt_depth_m=belt_m)
             r.latent, r.pose_mesh_to_camera = fit.latent, fit.pose_mesh_to_camera

@@ -14,12 +14,13 @@ from pathlib import Path
 
 import torch
 
-from corepp import layout, weights
+from corepp import layout
 from corepp.checks import ArgumentParser, check_output_file, positive_int
 from corepp.cli_config import add_config_arguments, config_kwargs
-from corepp.cloud_fit import CloudFitConfig, check_partial_cloud, decode_fit, fit_partial_cloud, shipped_latent_prior
+from corepp.cloud_fit import CloudFitConfig, check_partial_cloud, fit_partial_cloud, shipped_latent_prior
 from corepp.complete import Completer, CompleterConfig, frames_of_rgb
 from corepp.data import load_partial_cloud
+from corepp.decode import Decoding
 from corepp.errors import CoreppError
 from corepp.preprocess import check_belt_depth_mm
 
@@ -75,12 +76,11 @@ def _complete_frame(a: argparse.Namespace, fit_config: CloudFitConfig):
 def _complete_ply(a: argparse.Namespace, fit_config: CloudFitConfig):
     points_m, _ = load_partial_cloud(a.cloud)
     check_partial_cloud(points_m, path=a.cloud)
-    decoder_path = a.decoder or weights.default_paths()["decoder"]
-    decoder, manifest = weights.load_model(decoder_path, expect_architecture="deepsdf-decoder")
+    decoding = Decoding.load(a.decoder, meshing=a.meshing)
     belt_m = a.belt_depth_mm / 1000.0 if a.belt_depth_mm is not None else None
-    fit = fit_partial_cloud(decoder, points_m, config=fit_config, latent_prior=shipped_latent_prior(manifest),
-                            belt_depth_m=belt_m)
-    completed = decode_fit(decoder, manifest, fit, meshing=a.meshing)
+    fit = fit_partial_cloud(decoding.decoder, points_m, config=fit_config,
+                            latent_prior=shipped_latent_prior(decoding.manifest), belt_depth_m=belt_m)
+    completed = decoding.decode_one(fit.latent)
     if completed.mesh is None or completed.volume_ml is None:
         raise CoreppError(f"completion failed: {completed.reason}", path=a.cloud)
     mesh = completed.mesh.copy()

@@ -178,7 +178,8 @@ def _completer_config(method: str, config, *, build_mesh: bool | None = True) ->
     """The completer of ``method`` under ``config`` (an :class:`EvaluateConfig`, or ``corepp predict``'s config
     with the same fields); evaluation builds meshes for Chamfer/F-score, prediction only where the volume needs one."""
     paper = config.meshing == "paper"
-    completer = CompleterConfig(method=method, meshing=None if paper else config.meshing,  # type: ignore[arg-type]
+    meshing = CompleterConfig.meshing if paper or config.meshing is None else config.meshing
+    completer = CompleterConfig(method=method, meshing=meshing,  # type: ignore[arg-type]
                                 dtype=config.dtype,
                                 cloud_fit=replace(CompleterConfig.cloud_fit, max_iterations=config.fit_iterations,
                                                   seed=config.fit_seed),

@@ -9,7 +9,8 @@ viewer, ``corepp complete --out``) the mesh is still built.
 How it is fitted (:func:`fit_volume_head`): the training latents of the decoder, plus latents perturbed
 around them (Gaussian, a fraction of the latents' per-dimension spread: an encoder's predictions are off
 the training latents by about that much) and interpolated between random pairs (slightly beyond both ends),
-are meshed with the completer's exact mesher in batches (:func:`corepp.meshing.mesh_sdf_batch`); the head
+are meshed with the completer's exact decode path (the decoder's :class:`corepp.decode.Decoding`, ``star``) in
+batches (:func:`corepp.meshing.mesh_sdf_batch`); the head
 regresses log volume on standardised latents (a relative error, the same for a 50 ml and a 400 ml tuber).
 A held-out tenth of the fitted latents gives the head's error against the mesher, stored in its manifest.
 
@@ -31,10 +32,9 @@ from torch import nn
 from tqdm import tqdm
 
 from corepp import weights
-from corepp.accel import Dtype
 from corepp.checks import ArgumentParser, check_output_file, positive_int
 from corepp.config_io import DictConfig
-from corepp.decode import decode_latents, manifest_cube, manifest_meshing
+from corepp.decode import Decoding
 from corepp.errors import CoreppError
 
 __all__ = ["VolumeHeadConfig", "VolumeHead", "fit_volume_head", "save_volume_head", "load_volume_head",
@@ -117,18 +117,18 @@ class VolumeHead(nn.Module):
 
 
 # ------------------------------------------------------------------------------------------------ targets
-def mesher_volumes_ml(decoder, latents: np.ndarray, *, cube, meshing, dtype: Dtype = "auto",
-                      batch: int = 64, progress: bool = False) -> np.ndarray:
+def mesher_volumes_ml(decoding: Decoding, latents: np.ndarray, *, batch: int = 64,
+                      progress: bool = False) -> np.ndarray:
     """The completer's mesh volume (ml) of each latent; NaN where the mesher fails.
 
     Meshes ``batch`` latents per :func:`corepp.meshing.mesh_sdf_batch` call (one decoder GEMM per solver step
-    for all their rays) with :func:`corepp.decode.decode_latents`, the completer's decode path.
+    for all their rays) with :meth:`corepp.decode.Decoding.decode`, the completer's decode path.
     """
     z = np.asarray(latents, dtype=np.float32)
     out = np.full(len(z), np.nan)
     starts = range(0, len(z), batch)
     for s in tqdm(starts, desc="mesh latents", unit="batch", disable=not progress):
-        decoded = decode_latents(decoder, z[s : s + batch], cube=cube, meshing=meshing, dtype=dtype, together=True)
+        decoded = decoding.decode(z[s : s + batch], together=True)
         for i, d in enumerate(decoded):
             if d.ok:
                 out[s + i] = d.volume_ml
@@ -179,15 +179,19 @@ def _errors(pred: np.ndarray, truth: np.ndarray) -> dict[str, float]:
             "mean_abs_rel_pct": float(100 * np.mean(np.abs(d) / truth))}
 
 
-def fit_volume_head(decoder, decoder_manifest: Mapping[str, Any], train_latents: np.ndarray, *,
-                    config: VolumeHeadConfig = VolumeHeadConfig(), dtype: Dtype = "auto",
+def fit_volume_head(decoding: Decoding, train_latents: np.ndarray, *, config: VolumeHeadConfig = VolumeHeadConfig(),
                     progress: bool = False) -> tuple[VolumeHead, dict[str, Any]]:
-    """Mesh the training latents (plus perturbed and interpolated ones) and fit a head to their volumes.
+    """Mesh the training latents (plus perturbed and interpolated ones) with ``decoding`` (a saved decoder's,
+    ``star`` mesher: what the completer measures) and fit a head to their volumes.
 
     Returns:
         ``(head, manifest)``: the manifest holds the decoder's sha256, the mesher that made the targets, the
         config, the volume range seen and the head's error against the mesher on the held-out latents.
     """
+    if decoding.meshing != "star" or not decoding.manifest:
+        raise CoreppError(f"a volume head is fitted to a saved decoder's star mesher, got {decoding.meshing!r}"
+                          f"{'' if decoding.manifest else ' without a decoder manifest'}")
+    decoder, decoder_manifest = decoding.decoder, decoding.manifest
     train = np.asarray(train_latents, dtype=np.float32)
     if train.ndim != 2 or train.shape[1] != decoder.latent_size or len(train) < 2:
         raise CoreppError(f"need at least 2 training latents of size {decoder.latent_size}, got {list(train.shape)}")
@@ -195,11 +199,8 @@ def fit_volume_head(decoder, decoder_manifest: Mapping[str, Any], train_latents:
         raise CoreppError("training latents hold NaN or infinite values")
     rng = np.random.default_rng(config.seed)
     z = _augmented_latents(train, config, rng)
-    cube = manifest_cube(decoder_manifest)
-    meshing = manifest_meshing(decoder_manifest, "star")
     t0 = time.perf_counter()
-    v = mesher_volumes_ml(decoder, z, cube=cube, meshing=meshing, dtype=dtype, batch=config.mesh_batch,
-                          progress=progress)
+    v = mesher_volumes_ml(decoding, z, batch=config.mesh_batch, progress=progress)
     mesh_s = time.perf_counter() - t0
     keep = np.isfinite(v) & (v > 0)
     if keep.sum() < 10:
@@ -219,8 +220,8 @@ def fit_volume_head(decoder, decoder_manifest: Mapping[str, Any], train_latents:
         "hidden": head.hidden,
         "decoder_sha256": str(decoder_manifest["sha256"]),
         "decoder_file": str(decoder_manifest.get("file", "")),
-        "targets": {"mesher": meshing.to_dict(), "volume": "signed tetrahedra of the star mesh",
-                    "dtype": dtype, "n_train_latents": int(len(train)), "n_meshed": int(len(keep)),
+        "targets": {"mesher": decoding.mesher.to_dict(), "volume": "signed tetrahedra of the star mesh",
+                    "dtype": decoding.dtype, "n_train_latents": int(len(train)), "n_meshed": int(len(keep)),
                     "n_failed": int((~keep).sum()), "mesh_seconds": round(mesh_s, 1)},
         "volume_range_ml": [float(v.min()), float(v.max())],
         "config": config.to_dict(),
@@ -286,10 +287,9 @@ def cli_main(argv: list[str]) -> int:
     tensors, lat_manifest = weights.load_tensors(a.latents)
     if "latents" not in tensors:
         raise CoreppError("latents file has no 'latents' tensor", path=weights.model_paths(a.latents)[0])
-    decoder, dec_manifest = weights.load_model(a.decoder, expect_architecture="deepsdf-decoder")
     config = VolumeHeadConfig(steps=a.steps, seed=a.seed)
-    head, manifest = fit_volume_head(decoder, dec_manifest, tensors["latents"].numpy(), config=config,
-                                     dtype=a.dtype, progress=True)
+    head, manifest = fit_volume_head(Decoding.load(a.decoder, dtype=a.dtype), tensors["latents"].numpy(),
+                                     config=config, progress=True)
     manifest["latents_sha256"] = lat_manifest.get("sha256")
     save_volume_head(head, a.out, manifest)
     h = manifest["error_vs_mesher"]["holdout"]

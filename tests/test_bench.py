@@ -52,7 +52,7 @@ def test_batched_decoder_sdf_and_star_batch_match_the_per_shape_path():
     import numpy as np
     import torch
 
-    from corepp.meshing import MeshingConfig, mesh_sdf, mesh_sdf_batch
+    from corepp.meshing import MeshingConfig, StarConfig, mesh_sdf, mesh_sdf_batch
     from corepp.models import DeepSDFDecoder, decoder_batch_sdf, decoder_sdf
 
     torch.manual_seed(0)
@@ -65,7 +65,7 @@ def test_batched_decoder_sdf_and_star_batch_match_the_per_shape_path():
     batched = decoder_batch_sdf(dec, latents, dtype="float32", batch=128)(pts, idx)
     for k in range(3):
         np.testing.assert_allclose(batched[idx == k], decoder_sdf(dec, latents[k], pts[idx == k]), atol=1e-6)
-    config = MeshingConfig.for_learned_sdf("star", clamp_m=0.01, star_fallback="none")
+    config = MeshingConfig.for_learned_sdf("star", clamp_m=0.01, star=StarConfig(fallback="none"))
     together = mesh_sdf_batch(decoder_batch_sdf(dec, latents, dtype="float32"), 3, config=config)
     for k, res in enumerate(together):
         alone = mesh_sdf(lambda p, k=k: decoder_sdf(dec, latents[k], p), config=config)

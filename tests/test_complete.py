@@ -36,7 +36,7 @@ def _paths(tiny, method):
 def test_completion_has_latent_mesh_volume_and_timings(corepp_completer, frames):
     r = corepp_completer.complete(frames[0])
     assert r.name == frames[0].name
-    assert r.latent is not None and r.latent.shape == (corepp_completer.decoder.latent_size,)
+    assert r.latent is not None and r.latent.shape == (corepp_completer.decoding.decoder.latent_size,)
     assert set(STAGES) | {"total"} <= set(r.timings_ms)
     assert r.timings_ms["total"] == pytest.approx(sum(r.timings_ms[s] for s in STAGES))
     assert r.timings_ms["encoder"] > 0 and r.timings_ms["preprocess"] > 0
@@ -80,10 +80,23 @@ def test_linear_baseline_and_paper_meshers(tiny_assets, frames):
     r = lin.complete(frames[0])
     assert r.ok and r.volume_ml > 0 and r.mesh is None
     hull = Completer(CompleterConfig.paper("corepp"), **_paths(tiny_assets, "corepp"))
-    assert hull.meshing.mode == "hull" and hull.config.dtype == "float32"
+    assert hull.decoding.meshing == "hull" and hull.config.dtype == "float32"
     r = hull.complete(frames[0])
     if r.ok:
         assert r.n_queries == 20**3
+
+
+def test_the_mesher_is_named_by_its_mode_and_built_once_from_the_decoder(tiny_assets):
+    """``meshing`` is a mode everywhere and star by default, in the settings and in the mesher; the completer's
+    mesher is the decoder's Decoding's, made once from its manifest (clamp included); ``linear`` has none."""
+    from corepp.meshing import MeshingConfig
+
+    assert CompleterConfig().meshing == MeshingConfig().mode == "star"
+    for mode in ("star", "mcubes"):
+        c = Completer(CompleterConfig(method="corepp", meshing=mode), **_paths(tiny_assets, "corepp"))
+        assert c.decoding is not None and c.decoding.meshing == mode
+        assert c.decoding.mesher == MeshingConfig.for_learned_sdf(mode, clamp_m=c.decoding.clamp_m)
+    assert Completer(CompleterConfig(method="linear"), **_paths(tiny_assets, "corepp")).decoding is None
 
 
 def test_core_uses_its_own_preprocessing(tiny_assets, frames):
@@ -109,11 +122,12 @@ def test_mesh_resolution_sets_the_adaptive_grid_and_keeps_the_clamp_band(tiny_as
     band cap for a clamp-trained decoder stays on."""
     default = Completer(CompleterConfig(method="corepp"), **_paths(tiny_assets, "corepp"))
     coarse = Completer(CompleterConfig(method="corepp", mesh_resolution=(8, 32)), **_paths(tiny_assets, "corepp"))
-    assert (default.meshing.coarse_resolution, default.meshing.target_resolution) == (16, 64)
-    assert (coarse.meshing.coarse_resolution, coarse.meshing.target_resolution) == (8, 32)
-    assert coarse.clamp_m is not None
-    assert coarse.meshing.max_band_m == default.meshing.max_band_m == pytest.approx(0.5 * coarse.clamp_m)
-    assert coarse.meshing.dilate_cells == 1
+    d, c = default.decoding.mesher, coarse.decoding.mesher
+    assert (d.coarse_resolution, d.target_resolution) == (16, 64)
+    assert (c.coarse_resolution, c.target_resolution) == (8, 32)
+    assert coarse.decoding.clamp_m is not None
+    assert c.max_band_m == d.max_band_m == pytest.approx(0.5 * coarse.decoding.clamp_m)
+    assert c.dilate_cells == 1
 
 
 def test_star_mesh_subdivisions_change_the_drawn_mesh_only(tiny_assets, frames):
@@ -121,7 +135,8 @@ def test_star_mesh_subdivisions_change_the_drawn_mesh_only(tiny_assets, frames):
     quadrature, so the labels still match the results table."""
     default = Completer(CompleterConfig(method="corepp"), **_paths(tiny_assets, "corepp"))
     light = Completer(CompleterConfig(method="corepp", star_mesh_subdivisions=3), **_paths(tiny_assets, "corepp"))
-    assert light.meshing.star_mesh_subdivisions == 3 and light.meshing.max_band_m == default.meshing.max_band_m
+    assert light.decoding.mesher.star.mesh_subdivisions == 3
+    assert light.decoding.mesher.max_band_m == default.decoding.mesher.max_band_m
     assert default.encoder is not None
     prepared = default.prepare(frames[:1])[0].preprocessed
     assert prepared is not None

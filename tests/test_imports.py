@@ -191,8 +191,15 @@ def test_records_sit_below_the_data_layer_and_training_below_nothing_it_feeds():
     assert not reaches("corepp.records", "corepp.data")  # records read through the readers corepp.data registers
     assert reaches("corepp.data", "corepp.records")
     assert not reaches("corepp.decode", "corepp.complete")
-    for stage in ("corepp.train.decoder", "corepp.train.encoder", "corepp.cloud_fit"):
+    for stage in ("corepp.train.decoder", "corepp.train.encoder", "corepp.cloud_fit", "corepp.volume_head"):
         assert reaches(stage, "corepp.decode") and not reaches(stage, "corepp.complete"), stage
+    # The meshers know nothing of decoders; inside the package the grid meshers know nothing of star (star falls
+    # back to them) and the settings nothing of any mesher.
+    meshing = [m for m in graph if m == "corepp.meshing" or m.startswith("corepp.meshing.")]
+    assert {f"corepp.meshing.{part}" for part in ("config", "result", "grid", "star", "mesh")} <= set(meshing)
+    assert not any(reaches(m, "corepp.decode") or reaches(m, "corepp.models") for m in meshing)
+    assert not reaches("corepp.meshing.grid", "corepp.meshing.star")
+    assert not any(reaches("corepp.meshing.config", m) for m in meshing if m != "corepp.meshing.config")
     # Inference never imports training: the DeepSDF fit and everything that completes frames.
     for inference in ("corepp.cloud_fit", "corepp.complete", "corepp.complete_cloud", "corepp.evaluate"):
         assert not any(reaches(inference, m) for m in graph if m.startswith("corepp.train")), inference

@@ -2,15 +2,20 @@
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 import trimesh
 
 from corepp.errors import CoreppError
-from corepp.meshing import MeshingConfig, QueryCube, grid_points_m, mesh_sdf, mesh_sdf_batch
+from corepp.meshing import MeshingConfig, QueryCube, StarConfig, grid_points_m, mesh_sdf, mesh_sdf_batch
 from corepp.metrics import is_watertight, mesh_volume_ml
 
 # --- analytic shapes (metres; every SDF below is 1-Lipschitz with the exact zero set) -------------------
+
+#: The grid mesher with narrow-band refinement (the default mesher is star).
+ADAPTIVE = MeshingConfig(mode="adaptive")
 
 ELLIPSOID_AXES_M = np.array([0.050, 0.030, 0.0225])
 ELLIPSOID_ML = 4 / 3 * np.pi * ELLIPSOID_AXES_M.prod() * 1e6  # 141.37 ml
@@ -100,11 +105,11 @@ def test_query_cube_from_training_meshes_and_round_trip():
 
 def test_config_validation():
     with pytest.raises(CoreppError, match="power of two"):
-        MeshingConfig(coarse_resolution=16, target_resolution=48)
+        MeshingConfig(mode="adaptive", coarse_resolution=16, target_resolution=48)
     with pytest.raises(CoreppError, match="mode"):
         MeshingConfig(mode="poisson")  # type: ignore[arg-type]
-    assert MeshingConfig(target_resolution=128).levels == 3
-    assert MeshingConfig().to_dict()["mode"] == "adaptive"
+    assert MeshingConfig(mode="adaptive", target_resolution=128).levels == 3
+    assert MeshingConfig().mode == "star" and MeshingConfig().to_dict()["star"] == StarConfig().to_dict()
 
 
 # --- the hull mesher shrinks a 141 ml ellipsoid (corepp.meshing's docstring) ------------------------------
@@ -138,16 +143,16 @@ def test_query_counts_are_exact_and_adaptive_is_sparse():
 def test_adaptive_on_the_hull_budget_is_far_more_accurate():
     # coarse 8 -> target 32 queries fewer points than the published 20³ grid and still interpolates the surface.
     hull = mesh_sdf(ellipsoid, config=MeshingConfig(mode="hull"))
-    cheap = mesh_sdf(ellipsoid, config=MeshingConfig(coarse_resolution=8, target_resolution=32))
+    cheap = mesh_sdf(ellipsoid, config=MeshingConfig(mode="adaptive", coarse_resolution=8, target_resolution=32))
     assert cheap.ok and cheap.n_queries < hull.n_queries  # measured ≈7k vs 8k
     assert abs(rel_err(mesh_volume_ml(cheap.mesh), ELLIPSOID_ML)) < 0.03  # measured ≈ −1 %, hull −28 %
 
 
 def test_batches_respect_the_batch_size_and_do_not_change_the_mesh():
     fn = Counting(ellipsoid)
-    small = mesh_sdf(fn, config=MeshingConfig(query_batch_size=1000))
+    small = mesh_sdf(fn, config=MeshingConfig(mode="adaptive", query_batch_size=1000))
     assert fn.max_batch == 1000
-    big = mesh_sdf(ellipsoid)
+    big = mesh_sdf(ellipsoid, config=ADAPTIVE)
     assert np.array_equal(small.mesh.vertices, big.mesh.vertices)
     assert np.array_equal(small.mesh.faces, big.mesh.faces)
 
@@ -177,7 +182,7 @@ def test_hull_overestimates_concave_shapes_where_adaptive_does_not():
 
 
 def test_adaptive_finer_target_converges():
-    res = mesh_sdf(dented, config=MeshingConfig(target_resolution=128))
+    res = mesh_sdf(dented, config=MeshingConfig(mode="adaptive", target_resolution=128))
     assert res.ok and res.dense_queries == 129**3
     assert abs(rel_err(mesh_volume_ml(res.mesh), DENT_ML)) < 0.003  # measured 0.06 %
     assert res.dense_queries / res.n_queries > 15  # measured ≈24x
@@ -185,7 +190,7 @@ def test_adaptive_finer_target_converges():
 
 def test_adaptive_tolerates_an_sdf_that_overestimates_distance():
     # Twice the true distance: a learned SDF need not be 1-Lipschitz. Same zero set, same volume expected.
-    res = mesh_sdf(lambda p: 2.0 * dented(p))
+    res = mesh_sdf(lambda p: 2.0 * dented(p), config=ADAPTIVE)
     assert res.ok and abs(rel_err(mesh_volume_ml(res.mesh), DENT_ML)) < 0.02
 
 
@@ -195,7 +200,7 @@ def test_adaptive_finds_a_shape_smaller_than_the_coarse_spacing():
     fn = sphere(0.004, centre)
     coarse = grid_points_m(QueryCube(), 17)
     assert (fn(coarse) > 0).all()
-    res = mesh_sdf(fn, config=MeshingConfig(target_resolution=128))
+    res = mesh_sdf(fn, config=MeshingConfig(mode="adaptive", target_resolution=128))
     assert res.ok, res.reason
     assert mesh_volume_ml(res.mesh) == pytest.approx(4 / 3 * np.pi * 0.004**3 * 1e6, rel=0.1)
 
@@ -257,17 +262,17 @@ def test_floating_blob_is_dropped_by_default():
     def two_bodies(p):
         return np.minimum(sphere(0.03)(p), sphere(0.008, (0.06, 0.06, 0.0))(p))
 
-    kept = mesh_sdf(two_bodies)
+    kept = mesh_sdf(two_bodies, config=ADAPTIVE)
     assert kept.ok and kept.n_components == 2
     assert mesh_volume_ml(kept.mesh) == pytest.approx(4 / 3 * np.pi * 0.03**3 * 1e6, rel=0.01)
-    both = mesh_sdf(two_bodies, config=MeshingConfig(largest_component_only=False))
+    both = mesh_sdf(two_bodies, config=MeshingConfig(mode="adaptive", largest_component_only=False))
     expected = 4 / 3 * np.pi * (0.03**3 + 0.008**3) * 1e6
     assert both.ok and mesh_volume_ml(both.mesh) == pytest.approx(expected, rel=0.02)
 
 
 def test_meshing_is_deterministic():
-    a = mesh_sdf(dented)
-    b = mesh_sdf(dented)
+    a = mesh_sdf(dented, config=ADAPTIVE)
+    b = mesh_sdf(dented, config=ADAPTIVE)
     assert a.n_queries == b.n_queries
     assert a.mesh.vertices.tobytes() == b.mesh.vertices.tobytes()
     assert a.mesh.faces.tobytes() == b.mesh.faces.tobytes()
@@ -276,7 +281,7 @@ def test_meshing_is_deterministic():
 def test_mesh_is_in_metres_in_the_cube_frame():
     centre = (0.01, -0.02, 0.005)
     cube = QueryCube(centre_m=centre, half_extent_m=0.06)
-    res = mesh_sdf(sphere(0.03, centre), cube=cube)
+    res = mesh_sdf(sphere(0.03, centre), cube=cube, config=ADAPTIVE)
     assert res.ok
     np.testing.assert_allclose(res.mesh.vertices.mean(axis=0), centre, atol=5e-4)
     np.testing.assert_allclose(res.mesh.extents, [0.06] * 3, atol=1e-3)
@@ -343,7 +348,7 @@ def test_star_counts_rays_that_cross_the_surface_twice_and_falls_back_when_told(
     assert kept.ok and kept.star.multi_crossing_rays >= 1 and kept.star.fallback == ""
     assert "star-shapedness doubtful" in kept.reason
     strict = mesh_sdf(clamped(body_and_satellite),
-                      config=MeshingConfig.for_learned_sdf("star", clamp_m=0.01, star_max_suspect_fraction=0.0))
+                      config=replace(STAR, star=StarConfig(max_suspect_fraction=0.0)))
     assert strict.ok and strict.star.fallback == "adaptive" and "fell back to adaptive" in strict.reason
     assert strict.n_queries > kept.n_queries  # the fallback's grid queries are counted too
 
@@ -352,7 +357,7 @@ def test_star_falls_back_to_the_grid_when_the_centre_is_outside():
     res = mesh_sdf(clamped(torus), config=STAR)  # the centre is in the hole: no ray from it works
     assert res.ok and res.star.fallback == "adaptive" and "centre is outside" in res.reason
     assert rel_err(mesh_volume_ml(res.mesh), TORUS_ML) == pytest.approx(0.0, abs=0.03)
-    off = mesh_sdf(clamped(torus), config=MeshingConfig.for_learned_sdf("star", clamp_m=0.01, star_fallback="none"))
+    off = mesh_sdf(clamped(torus), config=replace(STAR, star=StarConfig(fallback="none")))
     assert off.status == "failed" and "centre is outside" in off.reason
 
 
@@ -401,11 +406,13 @@ def test_star_batch_nan_fails_only_its_shape_and_grid_modes_work_too():
 
 
 def test_star_config_validation_and_learned_sdf_defaults():
-    with pytest.raises(CoreppError, match="star_order"):
-        MeshingConfig(mode="star", star_order=16)
-    with pytest.raises(CoreppError, match="star_min_evals"):
-        MeshingConfig(mode="star", star_min_evals=4, star_max_evals=3)
-    with pytest.raises(CoreppError, match="star_fallback"):
-        MeshingConfig(mode="star", star_fallback="hull")  # type: ignore[arg-type]
+    with pytest.raises(CoreppError, match=r"star\.order"):
+        StarConfig(order=16)
+    with pytest.raises(CoreppError, match=r"star\.min_evals"):
+        StarConfig(min_evals=4, max_evals=3)
+    with pytest.raises(CoreppError, match=r"star\.fallback"):
+        StarConfig(fallback="hull")  # type: ignore[arg-type]
+    with pytest.raises(CoreppError, match=r"meshing\.json: star\.order"):  # stored settings: key and file named
+        MeshingConfig.from_dict({"mode": "star", "star": {"order": 16}}, path="meshing.json")
     assert STAR.sdf_clamp_m == 0.01 and STAR.max_band_m == 0.005 and STAR.dilate_cells == 1
     assert STAR.to_dict()["mode"] == "star"

@@ -10,6 +10,7 @@ import pytest
 
 from corepp.complete import Completer, CompleterConfig
 from corepp.data import open_dataset
+from corepp.decode import Decoding
 from corepp.errors import CoreppError
 from corepp.volume_head import VolumeHeadConfig, fit_volume_head, load_volume_head, save_volume_head
 
@@ -24,9 +25,10 @@ def fitted(tiny_assets, tmp_path_factory):
     assets = tmp_path_factory.mktemp("head_assets")
     for f in tiny_assets.assets.iterdir():
         shutil.copy(f, assets / f.name)
-    decoder, manifest = weights.load_model(assets / "decoder")
+    decoding = Decoding.load(assets / "decoder", dtype="auto")
+    decoder, manifest = decoding.decoder, dict(decoding.manifest)
     tensors, _ = weights.load_tensors(tiny_assets.root.parent / "run" / "decoder" / "train_latents")
-    head, head_manifest = fit_volume_head(decoder, manifest, tensors["latents"].numpy(), config=SMALL)
+    head, head_manifest = fit_volume_head(decoding, tensors["latents"].numpy(), config=SMALL)
     save_volume_head(head, assets / "volume_head", head_manifest)
     return assets, decoder, manifest, head, head_manifest
 
@@ -44,6 +46,8 @@ def test_manifest_ties_the_head_to_its_decoder_and_records_its_error(fitted):
     lo, hi = head_manifest["volume_range_ml"]
     assert 0 < lo <= hi
     assert head_manifest["targets"]["mesher"]["mode"] == "star"
+    with pytest.raises(CoreppError, match="star mesher, got 'hull'"):
+        fit_volume_head(Decoding.load(fitted[0] / "decoder", meshing="hull"), np.zeros((3, 8)))
 
 
 def test_head_tracks_the_mesher_on_latents_it_was_not_fitted_on(fitted):
@@ -54,8 +58,10 @@ def test_head_tracks_the_mesher_on_latents_it_was_not_fitted_on(fitted):
     _, decoder, manifest, head, _ = fitted
     rng = np.random.default_rng(7)
     train = head.z_mean.numpy()[None] + head.z_std.numpy()[None] * rng.normal(0, 0.3, size=(6, head.latent_size))
-    truth = mesher_volumes_ml(decoder, train.astype(np.float32), cube=QueryCube.from_dict(manifest["query_cube"]),
-                              meshing=MeshingConfig.for_learned_sdf("star", clamp_m=decoder_clamp_m(manifest)))
+    clamp_m = decoder_clamp_m(manifest)
+    decoding = Decoding(decoder, QueryCube.from_dict(manifest["query_cube"]), clamp_m,
+                        MeshingConfig.for_learned_sdf("star", clamp_m=clamp_m), dtype="auto")
+    truth = mesher_volumes_ml(decoding, train.astype(np.float32))
     ok = np.isfinite(truth)
     assert ok.sum() >= 3
     pred = head.predict_ml(train[ok])

@@ -7,7 +7,7 @@ learning rates, halved every ``lr_halve_every`` epochs.
 
 Every epoch ends with a checkpoint (resume by running the same command again); every ``val_every`` epochs
 the validation shapes are reconstructed with the decoder frozen, meshed and compared with their ground-truth
-points by Chamfer distance (decoded by :func:`corepp.decode.decode_latents`, like every completion); the
+points by Chamfer distance (decoded by :meth:`corepp.decode.Decoding.decode`, like every completion); the
 snapshot with the lowest validation Chamfer distance is exported as the decoder weights
 (``decoder.safetensors``) with the training latents (``train_latents.safetensors``). Resume, validation cadence
 and best-epoch tracking are :mod:`corepp.train.loop`'s, shared with the encoder stage.
@@ -26,9 +26,9 @@ import torch
 from tqdm import tqdm
 
 from corepp import accel, models, weights
-from corepp.decode import Decoded, decode_latents
+from corepp.decode import Decoded, Decoding
 from corepp.errors import CoreppError
-from corepp.meshing import MeshingConfig, QueryCube
+from corepp.meshing import QueryCube
 from corepp.metrics import surface_metrics
 from corepp.records import Tuber
 from corepp.sdf import SdfSampleConfig
@@ -266,9 +266,9 @@ class _ValidationSet:
 
 def decode_val_latents(decoder: models.DeepSDFDecoder, latents: np.ndarray, cube: QueryCube,
                        config: DecoderTrainConfig) -> list[Decoded]:
-    """The validation's decode of reconstructed latents: :func:`corepp.decode.decode_latents` with the mesher
+    """The validation's decode of reconstructed latents: :meth:`corepp.decode.Decoding.decode` with the mesher
     ``val_meshing`` at the training clamp, one latent after another (what a :class:`corepp.complete.Completer`
     with this decoder and mesher gives for one latent)."""
-    meshing = MeshingConfig.for_learned_sdf(config.val_meshing, clamp_m=config.clamp_m)
     dtype: accel.Dtype = "auto" if config.bf16 else "float32"  # decoder_sdf resolves "auto" on the decoder's device
-    return decode_latents(decoder, latents, cube=cube, meshing=meshing, dtype=dtype, together=False)
+    decoding = Decoding.build(decoder, cube=cube, clamp_m=config.clamp_m, meshing=config.val_meshing, dtype=dtype)
+    return decoding.decode(latents, together=False)

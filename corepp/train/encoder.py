@@ -10,7 +10,7 @@ drawn as pairs of frames of the same tuber so the "same tuber" term is never emp
 
 Each epoch ends with validation on the val split — decode each val frame's latent, mesh it, volume RMSE
 against the ground-truth mesh volume (CoRe: marching cubes + Chamfer distance), decoded by
-:func:`corepp.decode.decode_latents` like every completion — and a checkpoint; the best epoch is exported as
+:meth:`corepp.decode.Decoding.decode` like every completion — and a checkpoint; the best epoch is exported as
 ``encoder_<arch>.safetensors`` (resume, cadence and best epoch: :mod:`corepp.train.loop`).
 """
 
@@ -28,7 +28,7 @@ import torch
 from tqdm import tqdm
 
 from corepp import accel, models, weights
-from corepp.decode import Decoded, decode_latents, manifest_cube, manifest_meshing
+from corepp.decode import Decoded, Decoding
 from corepp.errors import CoreppError
 from corepp.metrics import surface_metrics
 from corepp.models import encode
@@ -296,9 +296,9 @@ def _validate(encoder, decoder, dec_manifest: dict, val: PreparedFrames, volumes
 
 
 def decode_val_latents(decoder, dec_manifest: dict, latents: np.ndarray, config: EncoderTrainConfig) -> list[Decoded]:
-    """The validation's decode of the val frames' latents: :func:`corepp.decode.decode_latents` with the decoder's
+    """The validation's decode of the val frames' latents: :meth:`corepp.decode.Decoding.decode` with the decoder's
     cube and clamp and the mesher ``val_meshing``, one latent after another (what a
     :class:`corepp.complete.Completer` with this decoder and mesher gives for one latent)."""
     dtype: accel.Dtype = "auto" if config.bf16 else "float32"  # decoder_sdf resolves "auto" on the decoder's device
-    return decode_latents(decoder, latents, cube=manifest_cube(dec_manifest),
-                          meshing=manifest_meshing(dec_manifest, config.val_meshing), dtype=dtype, together=False)
+    decoding = Decoding.from_manifest(decoder, dec_manifest, meshing=config.val_meshing, dtype=dtype)
+    return decoding.decode(latents, together=False)
