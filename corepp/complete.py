@@ -97,7 +97,7 @@ class CompleterConfig:
         "corepp (CoRe++), core (CoRe), deepsdf (latent + pose fit to the partial cloud from CoRe++'s latent; "
         "seconds) or linear (box regression)"))
     meshing: MeshMode = field(default="star", metadata=cli(
-        "default star (rays from the centre; adaptive grid fallback where not star-shaped)"))
+        "star: rays from the centre (adaptive grid fallback where not star-shaped)"))
     dtype: Dtype = field(default="float32", metadata=cli("auto: bfloat16 only where this machine computes it natively"))
     mesh_resolution: tuple[int, int] | None = None
     star_mesh_subdivisions: int | None = None
