@@ -15,12 +15,9 @@ NEURAL_METHODS: tuple[str, ...] = ("core", "corepp")
 # The latent slider's shapes: icosphere level 3 (1,280 triangles instead of 5,120; the same quadrature volume).
 # A browser without a GPU draws the Latent tab's eight shapes (seven stops and the slider's) at a cost
 # proportional to their triangles, and that drawing, not the decoder, is what the slider waits for there
-# (benchmarks/slider_latency.py).
+# (benchmarks/slider_latency.py). The shapes that stay are meshed finer from the same completer
+# (corepp_viewer.interpolation).
 INTERACTIVE_STAR_SUBDIVISIONS = 3
-# The latent shapes where nothing is dragged (the strip's stops, the slider's shape once it rests): the star
-# mesher's own level 4 (5,120 triangles, as the comparison meshes). Same decoder, same rays, same quadrature
-# volume as the light shapes: only the drawn surface is finer.
-DETAIL_STAR_SUBDIVISIONS = 4
 
 
 class ModelRegistry:
@@ -37,15 +34,14 @@ class ModelRegistry:
         self._errors: dict[str, str] = {}
         self._lock = threading.Lock()
 
-    def completer(self, method: str, *, interactive: bool = False, detail: bool = False) -> Completer:
+    def completer(self, method: str, *, interactive: bool = False) -> Completer:
         """The completer of ``method``; ``interactive=True`` gives the CoRe++ decoder under bf16 where
-        native, for the latent line: light meshes for the slider while it moves, ``detail=True`` finer ones
-        (:data:`DETAIL_STAR_SUBDIVISIONS`) for shapes that stay.
+        native, for the latent line, with light star meshes (:data:`INTERACTIVE_STAR_SUBDIVISIONS`).
 
         Raises:
             CoreppError: The weights are missing or broken (the message is remembered and repeated).
         """
-        key = (f"{method}:interactive" + (":detail" if detail else "")) if interactive else method
+        key = f"{method}:interactive" if interactive else method
         with self._lock:
             if key in self._completers:
                 return self._completers[key]
@@ -54,8 +50,7 @@ class ModelRegistry:
             # bf16 only where this machine computes it natively: emulated bf16 is slower than float32.
             dtype = "auto" if (interactive or self.fast_meshing) else "float32"
             config = CompleterConfig(method="corepp" if interactive else method, dtype=dtype,  # type: ignore[arg-type]
-                                     star_mesh_subdivisions=(None if not interactive else DETAIL_STAR_SUBDIVISIONS
-                                                             if detail else INTERACTIVE_STAR_SUBDIVISIONS))
+                                     star_mesh_subdivisions=INTERACTIVE_STAR_SUBDIVISIONS if interactive else None)
             try:
                 completer = Completer(config)
             except CoreppError as err:

@@ -378,6 +378,7 @@ def test_the_latent_stops_are_prefetched_before_any_page_asks(viewer_data, viewe
 
     from corepp_viewer.app import ViewerApp, ViewerConfig
     from corepp_viewer.interpolation import SLIDER_START_T, T_UNITS, stop_positions
+    from corepp_viewer.scene import DISPLAY_MAX_FACES
     from corepp_viewer.tabs.latent import default_endpoints
 
     application = ViewerApp(ViewerConfig(data=viewer_data, results=tmp_path, port=0, evaluate=False)).start()
@@ -385,11 +386,17 @@ def test_the_latent_stops_are_prefetched_before_any_page_asks(viewer_data, viewe
         assert application.wait_ready(60)
         st = application.state
         a, b = default_endpoints(st)
-        keys = [(a, b, round(t * T_UNITS), True) for t in stop_positions()]
-        keys.append((a, b, round(SLIDER_START_T * T_UNITS), False))  # the slider's first shape
+        positions = [*stop_positions(), SLIDER_START_T]  # the strip and the slider's first shape
+        keys = [(a, b, round(t * T_UNITS), detail) for t in positions for detail in (False, True)]
         assert wait_for(lambda: all(st.interpolation.meshes.peek(k) is not None for k in keys), 180)
         assert not application.sessions  # no page was open
-        assert len(st.interpolation.meshes) == len(keys)  # not the line: it is meshed on the tab's visit
+        assert len(st.interpolation.meshes) == len(set(keys))  # not the line: it is meshed on the tab's visit
+        # the strip's and the slider's detailed meshes are the decoder's own surface, within the display budget
+        detailed = [st.interpolation.peek(a, b, t, detail=True) for t in positions]
+        assert all(s is not None and s.detail and len(s.mesh.faces) <= DISPLAY_MAX_FACES for s in detailed)
+        for t, shape in zip(positions, detailed):
+            light = st.interpolation.peek(a, b, t)
+            assert light is not None and not light.detail and shape.volume_ml == light.volume_ml
         # the endpoints' ground truths, decimated for display, are ready too
         assert all(st.frames.display_meshes.peek(t) is not None for t in (a, b))
     finally:

@@ -268,20 +268,29 @@ def test_comparison_tab_of_a_prediction_has_no_ground_truth(client, predict_stat
 
 # ---------------------------------------------------------------------------------------------- Latent
 class FakeInterpolation:
-    """Spheres that grow along the line (volume = the sphere's), instantly."""
+    """Spheres that grow along the line (volume = the sphere's), instantly; detailed ones take ``detail_s``."""
 
-    def __init__(self):
+    def __init__(self, detail_s: float = 0.0):
         self.prefilled = []
         self.asked: list[tuple[float, bool]] = []
+        self.detail_s = detail_s
+        self.made: dict[tuple[float, bool], LatentShape] = {}
 
     def shape_at(self, a, b, t, *, detail=False):
         """Light shapes are icospheres of level 1, detailed ones of level 2 (the same volume)."""
         self.asked.append((t, detail))
+        if detail:
+            time.sleep(self.detail_s)
         mesh = trimesh.creation.icosphere(subdivisions=2 if detail else 1, radius=0.02 + 0.01 * t)
-        return LatentShape(t, mesh, float(4 / 3 * math.pi * (0.02 + 0.01 * t) ** 3 * 1e6))
+        shape = LatentShape(t, mesh, float(4 / 3 * math.pi * (0.02 + 0.01 * t) ** 3 * 1e6), detail=detail)
+        self.made[(t, detail)] = shape
+        return shape
 
-    def stops(self, a, b, n=7):
-        return [self.shape_at(a, b, t, detail=True) for t in stop_positions(n)]
+    def peek(self, a, b, t, *, detail=False):
+        return self.made.get((t, detail))
+
+    def stop(self, a, b, t, *, detail):
+        return self.shape_at(a, b, t, detail=detail)
 
     def prefill(self, a, b):
         self.prefilled.append((a, b))
@@ -399,9 +408,39 @@ def test_regions_tab_counts_agree_between_tables_and_chart_on_partial_results(cl
     assert "100\u2011150" in tab.size_md.content or "100-150" not in tab.size_md.content  # cells do not wrap
 
 
-def test_latent_slider_draws_light_shapes_while_moving_and_a_finer_one_at_rest(client, state, monkeypatch):
+def test_latent_strip_is_drawn_light_then_refined_with_a_visible_refining_state(client, state):
+    """The strip appears at once with the light meshes and says "refining…"; the detailed stops replace them in
+    the background, the endpoints first, and the panel says when every stop is detailed. The slider's worker is
+    never the one that makes a detailed stop, so it answers a new value while the strip is refining."""
+    fake = FakeInterpolation(detail_s=0.3)
+    state.interpolation = fake
+    nodes = SceneNodes(client, "/lat_refine", up=state.up_vector(), visible=True)
+    tab = LatentTab(client, state, nodes)
+    light, fine = len(_ico(1).vertices), len(_ico(2).vertices)
+    tab.request(0.1)
+    assert tab.worker.wait_idle(30) and not tab.worker.errors
+    assert len(tab.stops) == 7 and tab.strip_detailed_at is None
+    assert "refining" in tab.mesh_md.content
+    # the slider answers while the strip refines (each detailed stop takes 0.3 s here)
+    t0 = time.perf_counter()
+    tab.request(0.4)
+    assert tab.worker.wait_idle(30) and tab.latent_t == 0.4
+    assert time.perf_counter() - t0 < 0.25 and tab.refiner.has_pending() is False
+    assert tab.strip_detailed_at is None  # still refining: the answer did not wait for it
+    assert tab.wait_detail(60) and not tab.refiner.errors and not tab.rest_worker.errors
+    assert all(s.detail and len(s.mesh.vertices) == fine for s in tab.stops)
+    assert tab.strip_detailed_at is not None and "refining" not in tab.mesh_md.content
+    for k in range(7):  # the scene holds the detailed meshes
+        assert len(nodes.nodes[f"/lat_refine/strip/stop_{k}"].vertices) == fine
+    made = [t for t, d in fake.asked if d and t in stop_positions(7)]
+    assert made[:2] == [0.0, 1.0]  # the endpoints first
+    assert light != fine
+    tab.close()
+
+
+def test_latent_slider_draws_light_shapes_while_moving_and_a_detailed_one_at_rest(client, state, monkeypatch):
     """While values keep coming the slider's shape is the light mesh; once the slider rests (REST_S without a new
-    value) the same shape is drawn finer; the strip's stops are the finer meshes from the start."""
+    value) the same shape is drawn detailed, on the rest worker, and not over a newer value."""
     from corepp_viewer.tabs import latent as latent_module
 
     monkeypatch.setattr(latent_module, "REST_S", 1.0)  # a drag's values come far faster than this, even here
@@ -409,19 +448,21 @@ def test_latent_slider_draws_light_shapes_while_moving_and_a_finer_one_at_rest(c
     state.interpolation = fake
     nodes = SceneNodes(client, "/lat_rest", up=state.up_vector(), visible=True)
     tab = LatentTab(client, state, nodes)
-    fine = len(_ico(2).vertices)
+    light, fine = len(_ico(1).vertices), len(_ico(2).vertices)
     tab.request(0.1)
     assert tab.worker.wait_idle(30) and not tab.worker.errors
-    assert all(len(s.mesh.vertices) == fine for s in tab.stops)
-    assert tab.latent_mesh_vertices == fine and fake.asked[-2:] == [(0.1, False), (0.1, True)]
+    assert tab.latent_mesh_vertices == light and not tab.latent_detail  # drawn light first
+    assert tab.wait_detail(30)
+    assert tab.latent_mesh_vertices == fine and tab.latent_detail and (0.1, True) in fake.asked
+    assert len(nodes.nodes["/lat_rest/mesh"].vertices) == fine
     fake.asked.clear()
     for k in range(8):  # a drag: a new value well within REST_S each time
         tab.request(0.2 + 0.05 * k)
         time.sleep(0.05)
-    during = list(fake.asked)
-    assert tab.worker.wait_idle(30) and not tab.worker.errors
-    assert not any(detail for _, detail in during[:-1]), during  # nothing finer while it moved
-    assert fake.asked[-1] == (0.55, True) and tab.latent_mesh_vertices == fine
+        assert not tab.latent_detail or k == 0  # light while it moves
+    assert tab.wait_detail(30) and not tab.worker.errors and not tab.rest_worker.errors
+    assert [x for x in fake.asked if x[1]] == [(0.55, True)], fake.asked  # nothing detailed while it moved
+    assert fake.asked[-1] == (0.55, True) and tab.latent_mesh_vertices == fine and tab.latent_detail
     assert tab.latent_t == 0.55 and nodes.labels["/lat_rest/label"].startswith("t = 0.55:")
     assert len(tab.latencies_ms) == 1 + sum(not d for _, d in fake.asked)  # the rest redraw is not a request
     tab.close()

@@ -5,6 +5,10 @@
   each labelled with its volume, between the smallest and the largest tuber by default.
 - **The slider**: any t, one shape above the row between the two endpoints' ground truths; it is updated
   while dragging (latest value wins) and **Play** sweeps it from 0 to 1.
+- **Detail where nothing moves**: the strip is drawn at once with the light meshes and refined stop by stop in
+  the background (the endpoints first; "refining…" in the panel until every stop is detailed); the slider's
+  shape is the light mesh while it moves and the detailed one once it rests (:mod:`corepp_viewer.interpolation`).
+  The detailed meshes are made on their own workers, so a slider step never waits for one.
 - **Save strip as PNG**: the browser renders the row alone (``client.get_render`` with a camera framed on it)
   and the PNG is offered as a download (``client.send_file_download``).
 """
@@ -21,7 +25,7 @@ import numpy as np
 
 from corepp.errors import CoreppError
 from corepp_viewer import scene as sc
-from corepp_viewer.interpolation import N_STOPS, SLIDER_START_T, LatentShape
+from corepp_viewer.interpolation import N_STOPS, SLIDER_START_T, LatentShape, detail_order, stop_positions
 from corepp_viewer.nodes import SceneNodes
 from corepp_viewer.tabs.comparison import SOLID_COLORS
 from corepp_viewer.workers import LatestWorker
@@ -42,6 +46,9 @@ class LatentTab:
         stops: The strip's shapes (empty before it is drawn).
         spacing_m: Distance between neighbouring stops.
         latencies_ms: Request-to-mesh times of the newest slider requests (bounded).
+        latent_detail: Whether the slider's shape shown is the detailed mesh (it is the light one while moving).
+        strip_detailed_at: ``time.perf_counter()`` when every stop of the strip shown became detailed (None
+            while it is refining).
     """
 
     def __init__(self, client: Any, state: Any, nodes: SceneNodes, *,
@@ -59,12 +66,13 @@ class LatentTab:
         self.save_png = gui.add_button("Save strip as PNG")
         self.readout = gui.add_markdown("")
         self.strip_md = gui.add_markdown("")
-        gui.add_markdown("Meshes: the star mesher (about 550 decoder queries), bf16 decoder where this machine "
-                         "computes bf16 natively.")
+        self.mesh_md = gui.add_markdown("")
         self.latent_t: float | None = None
         self.latent_volume_ml: float | None = None
         self.latent_reason = ""
         self.latent_mesh_vertices = 0
+        self.latent_detail = False
+        self.strip_detailed_at: float | None = None
         self.stops: list[LatentShape] = []
         self.spacing_m = 0.1
         self.latencies_ms: deque[float] = deque(maxlen=1000)  # the newest only: a long session stays bounded
@@ -72,8 +80,12 @@ class LatentTab:
         self.last_render: np.ndarray | None = None  # the strip as the browser rendered it (tests check it)
         self._endpoints: tuple[str, str] | None = None
         self._lock = threading.RLock()
+        self._drawn = 0  # counts the slider's light draws: a detailed shape is drawn only over the one it refines
         self.sweep = Sweep(self.t_slider, self.play_button)
-        self.worker = LatestWorker(self._show, name=f"latent-{getattr(client, 'client_id', '?')}")
+        name = getattr(client, "client_id", "?")
+        self.worker = LatestWorker(self._show, name=f"latent-{name}")
+        self.rest_worker = LatestWorker(self._rest, name=f"latent-rest-{name}")
+        self.refiner = LatestWorker(self._refine, name=f"latent-refine-{name}")
         for handle in (self.end_a, self.end_b, self.t_slider):
             handle.on_update(lambda _: self.request())
         self.play_button.on_click(lambda _: self.toggle_play())
@@ -83,7 +95,14 @@ class LatentTab:
 
     def close(self) -> None:
         self.sweep.stop()
-        self.worker.close(join_timeout_s=10.0)
+        for worker in (self.worker, self.rest_worker, self.refiner):
+            worker.close(join_timeout_s=10.0)
+
+    def wait_detail(self, timeout_s: float = 60.0) -> bool:
+        """Wait until the slider's shape and the strip are as detailed as they will get (tests, benchmarks)."""
+        deadline = time.monotonic() + timeout_s
+        return all(w.wait_idle(max(0.1, deadline - time.monotonic()))
+                   for w in (self.worker, self.rest_worker, self.refiner))
 
     def request(self, t: float | None = None) -> None:
         """Ask for the shape at ``t``, by default the slider's value *when the worker starts on it*.
@@ -92,44 +111,71 @@ class LatentTab:
         order; reading the slider when the work starts makes the latest value win whatever the order (the
         submit time is kept for the latency).
         """
-        self.worker.submit((None if t is None else float(t), time.perf_counter(), False))
+        self.worker.submit((None if t is None else float(t), time.perf_counter()))
 
     # ------------------------------------------------------------------ drawing
-    def _show(self, request: tuple[float | None, float, bool]) -> None:
-        t, t_submit, detail = request
-        t = float(self.t_slider.value) if t is None else t
-        if detail:  # the slider rests: once no newer value came for REST_S, draw its shape finer
-            deadline = time.monotonic() + REST_S
-            while time.monotonic() < deadline:
-                if self.worker.has_pending():
-                    return
-                time.sleep(0.02)
+    def _show(self, request: tuple[float | None, float]) -> None:
+        """The slider's light shape at the requested t (then the rest worker's detailed one, once it rests)."""
+        t_req, t_submit = request
+        t = float(self.t_slider.value) if t_req is None else t_req
         if self._endpoints != (self.end_a.value, self.end_b.value):  # the strip is (re)made first: say so
             self.readout.content = (f"*computing the {N_STOPS} stops between {self.end_a.value} and "
                                     f"{self.end_b.value}…*")
         try:
             a, b = self._ensure_endpoints()
-            shape = self.state.interpolation.shape_at(a, b, t, detail=detail)
+            shape = self.state.interpolation.shape_at(a, b, t)
         except CoreppError as err:
             shape = LatentShape(t, None, None, str(err))
         row = self._slider_row()
         with self._lock, self.client.atomic():
-            if shape.mesh is not None:
-                self.nodes.add_mesh("mesh", shape.mesh, color=SOLID_COLORS["latent"], position=row)
-            else:
-                self.nodes.remove("mesh")
+            self._drawn += 1
+            drawn = self._drawn
+            self._draw_slider_mesh(shape)
             text = _label(t, shape)
             self.nodes.add_label("label", text, position=row + 0.6 * self.spacing_m * self.nodes.up)
+            self.latent_t, self.latent_volume_ml, self.latent_reason = t, shape.volume_ml, shape.reason
         self.client.flush()
-        self.latent_t, self.latent_volume_ml, self.latent_reason = t, shape.volume_ml, shape.reason
-        self.latent_mesh_vertices = 0 if shape.mesh is None else len(shape.mesh.vertices)
-        if detail:
-            return  # the latency and the readout are those of the request itself
         latency = (time.perf_counter() - t_submit) * 1000
         self.latencies_ms.append(latency)
         self.readout.content = f"**{text}** · {latency:.0f} ms from the request to the mesh"
-        if shape.mesh is not None:  # the finer mesh once the slider rests; never in place of a newer value
-            self.worker.submit_if_idle((t, t_submit, True))
+        if shape.mesh is not None:  # the detailed mesh once the slider rests; never in place of a newer value
+            self.rest_worker.submit((t, drawn))
+
+    def _draw_slider_mesh(self, shape: LatentShape) -> None:
+        if shape.mesh is not None:
+            self.nodes.add_mesh("mesh", shape.mesh, color=SOLID_COLORS["latent"], position=self._slider_row())
+        else:
+            self.nodes.remove("mesh")
+        self.latent_mesh_vertices = 0 if shape.mesh is None else len(shape.mesh.vertices)
+        self.latent_detail = shape.detail
+
+    def _rest(self, request: tuple[float, int]) -> None:
+        """Once the slider rests (no new value for :data:`REST_S`), draw its shape detailed, unless a newer value
+        came meanwhile (the detailed mesh is made here, not on the slider's worker, which stays free)."""
+        t, drawn = request
+
+        def moved() -> bool:
+            return self._drawn != drawn or self.worker.has_pending()
+
+        deadline = time.monotonic() + REST_S
+        while time.monotonic() < deadline:
+            if moved():
+                return
+            time.sleep(0.02)
+        pair = self._endpoints
+        if pair is None or moved():
+            return
+        try:
+            shape = self.state.interpolation.shape_at(*pair, t, detail=True)
+        except CoreppError:
+            return  # the light shape stays (its reason is in the label already)
+        if not shape.detail:
+            return
+        with self._lock, self.client.atomic():
+            if moved() or self._endpoints != pair:
+                return
+            self._draw_slider_mesh(shape)
+        self.client.flush()
 
     def _slider_row(self) -> np.ndarray:
         return 1.4 * self.spacing_m * self.nodes.up
@@ -144,21 +190,24 @@ class LatentTab:
         return a, b
 
     def _draw_strip(self, a: str, b: str) -> None:
-        """The paper's stops side by side, centred, each labelled with t and its volume."""
-        stops = self.state.interpolation.stops(a, b)
+        """The paper's stops side by side, centred, each labelled with t and its volume: the detailed meshes
+        made already, the light ones for the rest (refined in the background: :meth:`_refine`)."""
+        interp = self.state.interpolation
+        stops = [interp.peek(a, b, t, detail=True) or interp.stop(a, b, t, detail=False) for t in stop_positions()]
         extents = [float(np.max(s.mesh.extents)) for s in stops if s.mesh is not None]
         self.spacing_m = max(0.06, 1.3 * max(extents, default=0.08))
         with self._lock, self.client.atomic():
             self.nodes.remove("strip")
+            self.strip_detailed_at = None
             for k, s in enumerate(stops):
-                pos = (k - (len(stops) - 1) / 2) * self.spacing_m * self.nodes.side
-                if s.mesh is not None:
-                    self.nodes.add_mesh(f"strip/stop_{k}", s.mesh, color=SOLID_COLORS["latent"], position=pos,
-                                        visible=self.show_strip.value)
+                pos = self._stop_position(k)
+                self._draw_stop(k, s)
                 lift = (0.5 if k % 2 == 0 else 0.8) * self.spacing_m  # staggered: neighbours' labels do not overlap
                 self.nodes.add_label(f"strip/stop_{k}_label", _label(s.t, s, short=True),
                                      position=pos + lift * self.nodes.up, visible=self.show_strip.value)
-        self.stops = stops
+            self.stops = stops
+        self._refine_state(a, b)
+        self.refiner.submit((a, b))
         truths = [""] * len(stops)
         if self.state.ground_truth:
             for k, tid in ((0, a), (len(stops) - 1, b)):
@@ -176,6 +225,50 @@ class LatentTab:
                                  f"predictions, not the ground truths (grey, beside the slider).\n\n" +
                                  "\n".join(lines))
         self.on_strip()
+
+    def _stop_position(self, k: int) -> np.ndarray:
+        return (k - (N_STOPS - 1) / 2) * self.spacing_m * self.nodes.side
+
+    def _draw_stop(self, k: int, shape: LatentShape) -> None:
+        if shape.mesh is not None:
+            self.nodes.add_mesh(f"strip/stop_{k}", shape.mesh, color=SOLID_COLORS["latent"],
+                                position=self._stop_position(k), visible=self.show_strip.value)
+
+    def _refine(self, pair: tuple[str, str]) -> None:
+        """Swap the strip's light stops for detailed ones, one by one as they are made (the endpoints first),
+        while ``pair`` is still the strip shown."""
+        index = {t: k for k, t in enumerate(stop_positions())}
+        for t in detail_order():
+            k = index[t]
+            if self._endpoints != pair:
+                return
+            if self.stops[k].detail or self.stops[k].mesh is None:
+                continue
+            shape = self.state.interpolation.stop(*pair, t, detail=True)
+            if not shape.detail:
+                continue  # the detailed mesher failed here: the light stop stays (its reason is kept)
+            with self._lock, self.client.atomic():
+                if self._endpoints != pair:
+                    return
+                self._draw_stop(k, shape)
+                self.stops[k] = shape
+            self.client.flush()
+            self._refine_state(*pair)
+
+    def _refine_state(self, a: str, b: str) -> None:
+        """Say in the panel how far the strip's refinement is (and note when it is done)."""
+        with self._lock:
+            if self._endpoints != (a, b):
+                return
+            done = sum(s.detail for s in self.stops)
+            todo = sum(s.mesh is not None and not s.detail for s in self.stops)
+            if todo == 0 and self.strip_detailed_at is None:
+                self.strip_detailed_at = time.perf_counter()
+        state = (f"*refining… {done} of {done + todo} stops detailed (light meshes meanwhile)*" if todo else
+                 "Detailed meshes: the adaptive grid mesher, decimated to 5,120 triangles")
+        self.mesh_md.content = (f"{state}. The slider's shape is the light star mesh while it moves and detailed "
+                                f"once it rests; every volume is the star mesher's (the CoRe++ prediction); bf16 "
+                                f"decoder where this machine computes bf16 natively.")
 
     def _draw_endpoints(self, a: str, b: str) -> None:
         if not self.state.ground_truth:
