@@ -28,11 +28,11 @@ from corepp.errors import CoreppError
 from corepp_viewer.config import ViewerConfig, parse_args
 from corepp_viewer.demo import demo_dir, ensure_demo_dataset, results_dir_for
 from corepp_viewer.frames import unexpected
+from corepp_viewer.prefetch import start_prefetch
 from corepp_viewer.results import is_predict_output, predict_data_roots, predict_n_frames
 from corepp_viewer.serve import check_bind, port_problem, start_viser
 from corepp_viewer.session import COMPARE_VIEW, ClientSession
 from corepp_viewer.state import SharedState
-from corepp_viewer.tabs.latent import default_endpoints
 
 
 class ViewerApp:
@@ -160,9 +160,9 @@ class ViewerApp:
             st.set_progress(100, f"results ready: {len(st.frames_by_name)} frames ({st.results_dir})", done=True)
         if st.results is not None:
             st.bus.emit("table")
-        # Load the models and mesh the Latent tab's default stops in the background now, so that its first
-        # visit (and the first frame's completions) does not wait for them.
-        st.interpolation.prefill(*default_endpoints(st), line=False)
+        # Load the models, complete the first frame and mesh the Latent tab's default stops in the background
+        # now, so that a page's first readout and the tab's first visit do not wait for them.
+        start_prefetch(st)
 
     def wait_ready(self, timeout_s: float = 120.0) -> bool:
         """Block until the dataset is open and the status says what comes next (True), or the timeout / a load

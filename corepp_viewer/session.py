@@ -192,8 +192,8 @@ class ClientSession:
             results[m] = st.frames.result(frame, tuber, m)
             if m in ("corepp", "core") and self.frame_name == name:
                 self.comparison.draw(frame, results)
-        if self.frame_name == name:
-            self.tubers.show_readout(frame, results, self.comparison.placement_method)
+            if self.frame_name == name:  # method by method: CoRe++'s numbers do not wait for the others
+                self.tubers.show_readout(frame, results, self.comparison.placement_method)
 
     # ------------------------------------------------------------------ what the tests read
     def visible_nodes(self) -> set[str]:

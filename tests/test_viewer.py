@@ -372,14 +372,16 @@ def test_vertex_coloured_meshes_are_not_metallic():
 
 
 def test_the_latent_stops_are_prefetched_before_any_page_asks(viewer_data, viewer_assets, tmp_path):  # noqa: F811
-    """Once the dataset is open the app loads the models and meshes the Latent tab's default stops in the
-    background, so the tab's first visit does not wait for them (it took 2-7 s on a fresh server)."""
+    """Once the dataset is open the app completes the first frame a page shows (loading every model), then
+    meshes the Latent tab's default stops, light and detailed, in the background, so neither the first readout
+    nor the tab's first visit waits for them (it took 2-7 s on a fresh server)."""
     from viewer_helpers import wait_for
 
     from corepp_viewer.app import ViewerApp, ViewerConfig
     from corepp_viewer.interpolation import SLIDER_START_T, T_UNITS, stop_positions
     from corepp_viewer.scene import DISPLAY_MAX_FACES
     from corepp_viewer.tabs.latent import default_endpoints
+    from corepp_viewer.tabs.tubers import first_frame
 
     application = ViewerApp(ViewerConfig(data=viewer_data, results=tmp_path, port=0, evaluate=False)).start()
     try:
@@ -399,6 +401,10 @@ def test_the_latent_stops_are_prefetched_before_any_page_asks(viewer_data, viewe
             assert light is not None and not light.detail and shape.volume_ml == light.volume_ml
         # the endpoints' ground truths, decimated for display, are ready too
         assert all(st.frames.display_meshes.peek(t) is not None for t in (a, b))
+        # and first of all the frame a page shows first, with every method (its models loaded and warm)
+        frame = first_frame(st)
+        assert all(st.frames.results.peek((frame.name, m)) is not None for m in st.shown_methods())
+        assert st.frames.display_meshes.peek(frame.tuber_id) is not None
     finally:
         application.stop()
 

@@ -31,7 +31,7 @@ from corepp_viewer.tabs.comparison import ComparisonTab
 from corepp_viewer.tabs.frame import FrameTab
 from corepp_viewer.tabs.latent import LatentTab
 from corepp_viewer.tabs.regions import RegionsTab
-from corepp_viewer.tabs.tubers import TubersTab
+from corepp_viewer.tabs.tubers import TubersTab, first_frame
 
 
 @pytest.fixture(scope="module")
@@ -171,6 +171,30 @@ def test_readout_says_computing_for_a_frame_without_rows(client, viewer_data, tm
     assert tab.show_computing(frame) and "computing CoRe++, CoRe, Linear regression" in tab.metrics.content
     st.set_results(rs.ResultsTable.from_rows(_rows(st.tubers), st.frame_index))
     assert not tab.show_computing(frame)  # the table has its rows: nothing to wait for
+
+
+def test_readout_fills_in_method_by_method(client, viewer_data, tmp_path):  # noqa: F811
+    """A frame without rows shows CoRe++'s numbers as soon as it is completed, the other methods "computing…"
+    until theirs are (the whole readout waited for all three before: 1.7 s warm here, CoRe++ alone ~1 s)."""
+    st = _state(viewer_data, tmp_path / "res", rows=False)
+    tab = TubersTab(client, st, on_frame=lambda f: None)
+    frame = st.tubers[0].frames[0]
+    tab.show_readout(frame, {"corepp": FrameResult("corepp", "ok", "", 101.25)}, "pose")
+    table = {line.split("|")[1].strip(): [c.strip() for c in line.split("|")[2:-1]]
+             for line in tab.metrics.content.splitlines() if line.startswith("| ")}
+    assert table[""] == ["CoRe++", "CoRe", "Linear regression"]
+    assert table["status"] == ["ok", "computing…", "computing…"] and table["volume ml"][0] == "101.2"
+    assert table["source"] == ["computed now", "computing now", "computing now"]
+
+
+def test_first_frame_is_the_one_a_new_page_shows(client, state):
+    """The frame the app completes at start is the one the Tubers tab selects first (worst-first list, its
+    worst frame)."""
+    shown = []
+    tab = TubersTab(client, state, on_frame=shown.append)
+    tab.refresh()
+    assert shown and first_frame(state) == shown[0]
+    assert shown[0].name == state.tuber_summary().set_index("tuber_id").loc[tab.tuber_id, "worst_frame"]
 
 
 def test_readout_lists_every_stage_and_dashes_the_missing_ones(client, state):

@@ -77,17 +77,7 @@ class TubersTab:
 
     # ------------------------------------------------------------------ the list
     def _labels(self) -> dict[str, str]:
-        summary = self.state.tuber_summary()
-        if self.cultivar.value != "all":
-            summary = summary[summary["cultivar"] == self.cultivar.value]
-        if self.size.value != "all":
-            summary = summary[summary["size_class"] == self.size.value]
-        by, ascending = _SORT_KEYS[self.sort_by.value]
-        reference = self.state.reference
-        if reference is not None:
-            advantage = [reference.advantage_ml.get(t, math.nan) for t in summary["tuber_id"]]
-            summary = summary.assign(advantage_ml=advantage)
-        summary = summary.sort_values(by, ascending=ascending, na_position="last")
+        summary = listed(self.state, self.sort_by.value, cultivar=self.cultivar.value, size=self.size.value)
         labels = {}
         for r in summary.itertuples(index=False):
             if self.state.ground_truth:
@@ -141,9 +131,7 @@ class TubersTab:
         self.select_frame(idx)
 
     def _worst_index(self) -> int:
-        worst = self.state.tuber_summary().set_index("tuber_id").loc[self.tuber_id, "worst_frame"]
-        names = [f.name for f in self.state.tuber(self.tuber_id).frames]
-        return names.index(worst) if worst in names else 0
+        return worst_index(self.state, self.tuber_id)
 
     def has_errors(self) -> bool:
         """Whether the selected tuber has a CoRe++ volume error in the results table (a worst frame to jump to)."""
@@ -179,7 +167,8 @@ class TubersTab:
 
     # ------------------------------------------------------------------ the readout
     def show_readout(self, frame: Frame, results: dict[str, FrameResult], placement: str) -> None:
-        """The frame's numbers per method: from the results table when it has the row, else computed now.
+        """The frame's numbers per method: from the results table when it has the row, else computed now
+        (``results``; a method not in it yet reads "computing…", so the readout can be drawn after each one).
 
         A ``corepp predict`` output shows only the methods it predicted (nothing else is computed for it).
         """
@@ -194,7 +183,8 @@ class TubersTab:
                 rows[m] = {**row, "source": "results table"}
                 continue
             r = results.get(m)
-            if r is None:
+            if r is None:  # still being completed: the readout fills in method by method
+                rows[m] = {"status": "computing…", "source": "computing now"}
                 continue
             self._live_methods.add(m)
             err = (r.volume_ml - true) if (r.volume_ml is not None and true is not None) else math.nan
@@ -250,3 +240,36 @@ class TubersTab:
         # Saved at once: without it viser only shows a toast with a link, and the file comes when that is clicked.
         self.client.send_file_download(name, data, save_immediately=True)
         self.last_download = (name, len(data))
+
+
+def listed(state: Any, sort_by: str, *, cultivar: str = "all", size: str = "all") -> Any:
+    """The tuber summary as the list shows it: filtered by cultivar and size class, sorted by ``sort_by``."""
+    summary = state.tuber_summary()
+    if cultivar != "all":
+        summary = summary[summary["cultivar"] == cultivar]
+    if size != "all":
+        summary = summary[summary["size_class"] == size]
+    by, ascending = _SORT_KEYS[sort_by]
+    reference = state.reference
+    if reference is not None:
+        advantage = [reference.advantage_ml.get(t, math.nan) for t in summary["tuber_id"]]
+        summary = summary.assign(advantage_ml=advantage)
+    return summary.sort_values(by, ascending=ascending, na_position="last")
+
+
+def worst_index(state: Any, tuber_id: str) -> int:
+    """The index of the tuber's frame with the largest CoRe++ volume error (its first frame without one)."""
+    worst = state.tuber_summary().set_index("tuber_id").loc[tuber_id, "worst_frame"]
+    names = [f.name for f in state.tuber(tuber_id).frames]
+    return names.index(worst) if worst in names else 0
+
+
+def first_frame(state: Any) -> Frame | None:
+    """The frame a new page shows first: the first listed tuber's worst frame, with the default sort and no
+    filter (the app completes it as soon as the dataset is open, so the first readout does not wait)."""
+    sorts = SORT_GT if state.ground_truth else SORT_PREDICTED
+    summary = listed(state, sorts[0])
+    if summary.empty:
+        return None
+    tuber_id = str(summary["tuber_id"].iloc[0])
+    return state.tuber(tuber_id).frames[worst_index(state, tuber_id)]
