@@ -143,10 +143,11 @@ class Interpolation:
 
     def prefill(self, a: str, b: str, *, line: bool = True) -> None:
         """Mesh the line between ``a`` and ``b`` in the background: the light stops and the slider's starting
-        shape first, then the detailed ones (:func:`detail_order`: the endpoints first), then (``line``) the
-        light shape every 0.01 (a newer pair interrupts an older one). ``line=False`` (the app, as soon as the
-        dataset is open) loads the models and also decimates the endpoints' ground truths for display (before
-        the detailed shapes, which the tab can do without), but leaves the line alone."""
+        shape first, then (``line``, a tab's visit) the light shape every 0.01 (a newer pair interrupts an older
+        one). ``line=False`` (the app, as soon as the dataset is open, before any page asks) instead loads the
+        models, decimates the endpoints' ground truths for display and makes the detailed stops
+        (:func:`detail_order`: the endpoints first) and starting shape; on a tab's visit the tab refines its
+        strip itself, in the slider's pauses."""
         self._prefill_pair = (a, b)
         self._prefill.submit((a, b, line))
 
@@ -157,13 +158,15 @@ class Interpolation:
         detailed = [(t, True) for t in [*detail_order(), SLIDER_START_T]]
         if not self._mesh_all(pair, light):
             return
-        if not line:  # the first visit also draws the endpoints' ground truths (decimating a scan takes seconds)
-            for tid in pair:
-                try:
-                    self.frames.gt_display_mesh(self.tuber(tid))
-                except CoreppError:
-                    pass  # no ground truth shown (a predict output): the tab draws none either
-        self._mesh_all(pair, detailed + ([(s / 100, False) for s in range(101)] if line else []))
+        if line:
+            self._mesh_all(pair, [(s / 100, False) for s in range(101)])
+            return
+        for tid in pair:  # the first visit also draws the endpoints' ground truths (decimating a scan takes seconds)
+            try:
+                self.frames.gt_display_mesh(self.tuber(tid))
+            except CoreppError:
+                pass  # no ground truth shown (a predict output): the tab draws none either
+        self._mesh_all(pair, detailed)
 
     def _mesh_all(self, pair: tuple[str, str], jobs: list[tuple[float, bool]]) -> bool:
         """Mesh ``jobs`` (t, detail) of ``pair`` in order; False once a newer pair came or a shape cannot be made."""

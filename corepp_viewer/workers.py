@@ -96,6 +96,11 @@ class LatestWorker:
         with self._cond:
             return bool(self._pending) or self._closed
 
+    def busy(self) -> bool:
+        """Whether a value waits or is being worked on (another worker may hold back for it)."""
+        with self._cond:
+            return bool(self._pending) or self._busy
+
     def _run(self) -> None:
         while True:
             with self._cond:

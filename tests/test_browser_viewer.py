@@ -145,13 +145,19 @@ def test_drag_latent_slider_changes_the_mesh(page, browser_app):
     if lat.latent_mesh_vertices:
         after = _node(page, "/latent/mesh", GEOMETRY)
         assert after is not None and after != before
+    # At rest the slider's shape and the strip's stops are the detailed meshes (the adaptive mesher's, decimated
+    # to the display budget), in the page too; only while the slider moved was its shape the light one.
+    assert lat.wait_detail(180) and not lat.rest_worker.errors and not lat.refiner.errors
+    assert lat.latent_detail and all(s.detail for s in lat.stops if s.mesh)
+    light = session.state.interpolation.peek(lat.end_a.value, lat.end_b.value, 1.0)
+    assert light is not None and lat.latent_mesh_vertices != len(light.mesh.vertices)
+    _wait_node(page, "/latent/mesh", "(() => { let c = 0; n.traverse(o => { if (o.geometry) "
+               "c += o.geometry.attributes.position.count; }); return c; })()", lat.latent_mesh_vertices, 60)
     # Cheap to draw for a browser without a GPU (this one: SwiftShader): no shadow maps, no environment map;
-    # at rest the 8 latent shapes are the star mesher's level 4 (5,120 triangles; 1,280 only while the slider
-    # moves) and the two ground truths are within the display budget.
+    # the 8 detailed latent shapes and the two ground truths are within the display budget.
     cost = page.evaluate(DRAW_COST)
     assert cost["shadow_lights"] == cost["shadow_meshes"] == 0 and not cost["environment"], cost
-    assert lat.latent_mesh_vertices == 2562 and all(len(s.mesh.vertices) == 2562 for s in lat.stops if s.mesh)
-    assert cost["triangles"] <= 8 * 5120 + 2 * DISPLAY_MAX_FACES, cost
+    assert cost["triangles"] <= 10 * DISPLAY_MAX_FACES, cost
 
 
 def test_latent_strip_shows_seven_stops_and_saves_a_png(page, browser_app):
@@ -179,8 +185,11 @@ def test_latent_strip_shows_seven_stops_and_saves_a_png(page, browser_app):
             xs.append(_node(page, f"/latent/strip/stop_{k}", "(() => { const v = new n.position.constructor(); "
                             "n.getWorldPosition(v); return v.x; })()"))
     assert xs == sorted(xs) and len(set(xs)) == len(xs), xs
+    # the panel says when the stops are detailed (it said "refining…" while they were light)
+    assert lat.wait_detail(180) and lat.strip_detailed_at is not None
+    page.wait_for_function("() => document.body.innerText.includes('Detailed meshes')", timeout=60_000)
     body = page.inner_text("body")
-    assert "7 stops" in body and "CoRe++ ml" in body and "CoRe++ predictions" in body
+    assert "7 stops" in body and "CoRe++ ml" in body and "CoRe++ predictions" in body and "refining" not in body
     for stop in lat.stops:
         if stop.volume_ml is not None:
             assert f"{stop.volume_ml:.1f}" in body  # the stops' table in the panel

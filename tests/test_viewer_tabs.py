@@ -435,8 +435,9 @@ def test_regions_tab_counts_agree_between_tables_and_chart_on_partial_results(cl
 def test_latent_strip_is_drawn_light_then_refined_with_a_visible_refining_state(client, state):
     """The strip appears at once with the light meshes and says "refining…"; the detailed stops replace them in
     the background, the endpoints first, and the panel says when every stop is detailed. The slider's worker is
-    never the one that makes a detailed stop, so it answers a new value while the strip is refining."""
-    fake = FakeInterpolation(detail_s=0.3)
+    never the one that makes a detailed stop, so it answers a new value while the strip is refining, and the
+    refinement waits while the slider moves."""
+    fake = FakeInterpolation(detail_s=0.5)
     state.interpolation = fake
     nodes = SceneNodes(client, "/lat_refine", up=state.up_vector(), visible=True)
     tab = LatentTab(client, state, nodes)
@@ -445,12 +446,18 @@ def test_latent_strip_is_drawn_light_then_refined_with_a_visible_refining_state(
     assert tab.worker.wait_idle(30) and not tab.worker.errors
     assert len(tab.stops) == 7 and tab.strip_detailed_at is None
     assert "refining" in tab.mesh_md.content
-    # the slider answers while the strip refines (each detailed stop takes 0.3 s here)
+    # the slider answers while the strip refines (each detailed stop takes 0.5 s here)
     t0 = time.perf_counter()
     tab.request(0.4)
     assert tab.worker.wait_idle(30) and tab.latent_t == 0.4
-    assert time.perf_counter() - t0 < 0.25 and tab.refiner.has_pending() is False
+    assert time.perf_counter() - t0 < 0.45 and tab.refiner.has_pending() is False
     assert tab.strip_detailed_at is None  # still refining: the answer did not wait for it
+    # while the slider moves the refinement holds back (at most the stop under way when the drag began finishes)
+    before = sum(d for _, d in fake.asked)
+    for k in range(20):
+        tab.request(0.4 + 0.01 * k)
+        time.sleep(0.05)
+    assert sum(d for _, d in fake.asked) - before <= 1 and tab.strip_detailed_at is None
     assert tab.wait_detail(60) and not tab.refiner.errors and not tab.rest_worker.errors
     assert all(s.detail and len(s.mesh.vertices) == fine for s in tab.stops)
     assert tab.strip_detailed_at is not None and "refining" not in tab.mesh_md.content

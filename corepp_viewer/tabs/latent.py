@@ -8,13 +8,16 @@
 - **Detail where nothing moves**: the strip is drawn at once with the light meshes and refined stop by stop in
   the background (the endpoints first; "refining…" in the panel until every stop is detailed); the slider's
   shape is the light mesh while it moves and the detailed one once it rests (:mod:`corepp_viewer.interpolation`).
-  The detailed meshes are made on their own workers, so a slider step never waits for one.
+  The detailed meshes are made on their own workers, so a slider step never waits for one, and the strip's
+  refinement holds back while the slider moves (a detailed mesh costs ~100 light ones: on two cores it
+  would slow every step).
 - **Save strip as PNG**: the browser renders the row alone (``client.get_render`` with a camera framed on it)
   and the PNG is offered as a download (``client.send_file_download``).
 """
 
 from __future__ import annotations
 
+import math
 import threading
 import time
 from collections import deque
@@ -81,6 +84,7 @@ class LatentTab:
         self._endpoints: tuple[str, str] | None = None
         self._lock = threading.RLock()
         self._drawn = 0  # counts the slider's light draws: a detailed shape is drawn only over the one it refines
+        self._requested_at = -math.inf  # time.monotonic() of the newest slider request
         self.sweep = Sweep(self.t_slider, self.play_button)
         name = getattr(client, "client_id", "?")
         self.worker = LatestWorker(self._show, name=f"latent-{name}")
@@ -111,7 +115,12 @@ class LatentTab:
         order; reading the slider when the work starts makes the latest value win whatever the order (the
         submit time is kept for the latency).
         """
+        self._requested_at = time.monotonic()
         self.worker.submit((None if t is None else float(t), time.perf_counter()))
+
+    def slider_moving(self) -> bool:
+        """Whether the slider is being moved: a request waits or runs, or came less than :data:`REST_S` ago."""
+        return self.worker.busy() or time.monotonic() - self._requested_at < REST_S
 
     # ------------------------------------------------------------------ drawing
     def _show(self, request: tuple[float | None, float]) -> None:
@@ -244,6 +253,8 @@ class LatentTab:
                 return
             if self.stops[k].detail or self.stops[k].mesh is None:
                 continue
+            while self.slider_moving() and self._endpoints == pair and not self.refiner.has_pending():
+                time.sleep(0.05)  # the slider first: refine in its pauses
             shape = self.state.interpolation.stop(*pair, t, detail=True)
             if not shape.detail:
                 continue  # the detailed mesher failed here: the light stop stays (its reason is kept)
