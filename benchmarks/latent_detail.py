@@ -108,9 +108,9 @@ def main() -> None:
             during, refining = step(page, tab, a.steps, 0.1)
             tab.wait_detail(600)
             after, _ = step(page, tab, a.steps, 0.1)
-            print(f"slider steps every 100 ms, server request -> mesh sent: while the strip refines "
-                  f"({refining} of {len(during)} steps pressed before it was detailed) {quantiles(during)}; "
-                  f"once it is detailed {quantiles(after)}")
+            print(f"{a.steps} slider steps every 100 ms, server request -> mesh sent (a request the next one "
+                  f"overtook is not served): while the strip refines ({refining} of the {a.steps} presses came "
+                  f"before it was detailed) {quantiles(during)}; once it is detailed {quantiles(after)}")
             browser.close()
     finally:
         app.stop()

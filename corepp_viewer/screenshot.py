@@ -4,7 +4,7 @@ headless Chromium.
 ``python -m corepp_viewer.screenshot [--data DIR] [--tabs all] [--out-dir assets] [--gif assets/latent_sweep.gif]``
 serves the viewer in-process (without the background evaluation), opens it in Debian's Chromium through
 playwright, waits for the first frame's completions, and writes one PNG per tab (``tab_<name>.png``: each tab
-clicked and waited for: the Latent tab's seven stops, the Regions chart) and, with ``--gif``, a GIF of the
+clicked and waited for: the Latent tab's seven detailed stops, the Regions chart) and, with ``--gif``, a GIF of the
 latent slider swept from t = 0 to 1 and back. ``--tab T --out FILE`` writes one tab's screenshot. The browser
 tests take their tab screenshots with :func:`capture_tabs` too. Needs ``playwright`` (Python) and
 ``/usr/lib/chromium/chromium``.
@@ -60,6 +60,7 @@ def show_tab(page: Any, session: Any, tab: str, *, timeout_s: float = 600.0) -> 
     session.wait_idle(timeout_s)
     if tab == "Latent":
         _wait(lambda: len(session.latent.stops) == N_STOPS, timeout_s)
+        session.latent.wait_detail(timeout_s)  # the detailed stops, not the light ones drawn first
         session.wait_idle(timeout_s)
     if tab == "Regions":
         page.wait_for_selector(".js-plotly-plot", timeout=timeout_s * 1000)
