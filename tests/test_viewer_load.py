@@ -167,7 +167,9 @@ def test_eight_clients_drag_the_latent_slider(viewer_data, viewer_assets, tmp_pa
         st = app.state
         a, b = sessions[0].latent.end_a.value, sessions[0].latent.end_b.value
         for i, (s, c) in enumerate(zip(sessions, clients)):
-            shape = st.interpolation.shape_at(a, b, finals[i], detail=True)  # at rest: the finer mesh
+            assert s.latent.wait_detail(600)  # at rest: the detailed mesh, drawn by the tab's rest worker
+            shape = st.interpolation.shape_at(a, b, finals[i], detail=True)
+            assert shape.detail or shape.mesh is None
             mesh, volume = shape.mesh, shape.volume_ml
             expected_label = f"t = {finals[i]:.2f}: {volume:.1f} ml" if volume is not None else f"t = {finals[i]:.2f}:"
             assert s.labels["/latent/label"].startswith(expected_label)
@@ -178,7 +180,7 @@ def test_eight_clients_drag_the_latent_slider(viewer_data, viewer_assets, tmp_pa
                 assert wait_for(lambda c=c, mesh=mesh: c.vertices is not None
                              and c.vertices.shape == np.shape(mesh.vertices), 60)
                 assert np.allclose(c.vertices, np.asarray(mesh.vertices, np.float32))
-            assert not s.latent.worker.errors and not s.frame_worker.errors
+            assert not s.latent.worker.errors and not s.latent.rest_worker.errors and not s.frame_worker.errors
             assert not c.errors
         rss_end = rss_mb()
         report = (f"load: {N_CLIENTS} clients x {N_EVENTS} slider events; RSS {rss_start:.0f} MB at start, "
