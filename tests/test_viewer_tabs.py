@@ -18,6 +18,7 @@ from viewer_helpers import HeadlessClient
 
 from corepp.data import open_dataset
 from corepp.errors import CoreppError
+from corepp.records import MeshTraits
 from corepp_viewer import results as rs
 from corepp_viewer import scene as sc
 from corepp_viewer.config import ViewerConfig
@@ -195,6 +196,38 @@ def test_first_frame_is_the_one_a_new_page_shows(client, state):
     tab.refresh()
     assert shown and first_frame(state) == shown[0]
     assert shown[0].name == state.tuber_summary().set_index("tuber_id").loc[tab.tuber_id, "worst_frame"]
+
+
+def _traits(label: str, sphericity: float) -> MeshTraits:
+    return MeshTraits(label=label, year="2023", volume_ml=None, minor_axis_cm=4.0, middle_axis_cm=5.0,
+                      major_axis_cm=7.0, area_cm2=None, aspect_ratio=1.4, volume_surface_ratio=None,
+                      sphericity=sphericity, convexity=0.98, line=2)
+
+
+def test_tubers_tab_filters_by_a_mesh_trait_and_counts_the_tubers_without_it(client, state, predict_state):
+    """A trait (mesh_traits.csv) narrows the list to a range; tubers without the trait are counted as hidden,
+    not dropped silently; without traits (the synthetic sets) or ground truth (a prediction) there is no filter."""
+    assert not TubersTab(client, state, on_frame=lambda f: None).trait.visible  # synthetic: no mesh_traits.csv
+    assert not TubersTab(client, predict_state, on_frame=lambda f: None).trait.visible
+    spheric = {t.tuber_id: 0.60 + 0.03 * k for k, t in enumerate(state.tubers[1:])}  # the first has no traits
+    state.tubers = [dataclasses.replace(t, traits=_traits(t.tuber_id, spheric[t.tuber_id]))
+                    if t.tuber_id in spheric else t for t in state.tubers]
+    tab = TubersTab(client, state, on_frame=lambda f: None)
+    tab.refresh()
+    assert tab.trait.visible and "sphericity" in tab.trait.options and not tab.trait_range.visible
+    everyone = set(tab.tuber_order())
+    tab.trait.value = "sphericity"
+    assert tab.trait_range.visible and tab.trait_column() == "sphericity"
+    lo, hi = tab.trait_range.value
+    assert lo <= min(spheric.values()) and hi >= max(spheric.values())
+    assert set(tab.tuber_order()) == set(spheric)  # the whole range: all but the tuber without traits
+    assert "1 without it hidden" in tab.trait_md.content
+    tab.trait_range.value = (0.62, 0.67)
+    want = {tid for tid, v in spheric.items() if 0.62 <= v <= 0.67}
+    assert want and set(tab.tuber_order()) == want and tab.tuber_id in want
+    assert f"{len(want)} tuber(s) listed with sphericity 0.62-0.67" in tab.trait_md.content
+    tab.trait.value = "none"
+    assert set(tab.tuber_order()) == everyone and not tab.trait_range.visible
 
 
 def test_readout_lists_every_stage_and_dashes_the_missing_ones(client, state):

@@ -1,7 +1,10 @@
 """The Tubers tab: the tuber list, the frame slider, the selected frame's numbers and the downloads.
 
 With ground truth the list is worst-first by CoRe++ volume error (or by volume, cultivar, id) and the
-"Worst frame" button jumps to the tuber's frame with the largest error. For a ``corepp predict`` output (no
+"Worst frame" button jumps to the tuber's frame with the largest error. Where the data has ``mesh_traits.csv``
+(the real 3DPotatoTwin tables; the synthetic sets have none) the list can also be narrowed to a range of one
+mesh trait (axes, aspect ratio, sphericity, convexity); the tubers without that trait are counted, not dropped
+silently. For a ``corepp predict`` output (no
 ground truth) it is sorted by predicted volume and the ground-truth columns, filters and buttons are hidden.
 """
 
@@ -15,7 +18,7 @@ from typing import Any
 import numpy as np
 
 from corepp.evaluate import SIZE_LABELS
-from corepp.records import Frame
+from corepp.records import TRAIT_COLUMNS, Frame
 from corepp_viewer import charts
 from corepp_viewer import scene as sc
 from corepp_viewer.frames import FrameResult
@@ -31,6 +34,11 @@ _SORT_KEYS = {"error": (["abs_error_ml", "tuber_id"], [False, True]),
               "cultivar": (["cultivar", "tuber_id"], [True, True]), "id": (["tuber_id"], [True]),
               "beats reference most": (["advantage_ml", "tuber_id"], [False, True]),
               "beats reference least": (["advantage_ml", "tuber_id"], [True, True])}
+NO_TRAIT = "none"
+TRAIT_TITLES = {"major_axis_cm": "major axis (cm)", "middle_axis_cm": "middle axis (cm)",
+                "minor_axis_cm": "minor axis (cm)", "aspect_ratio": "aspect ratio", "sphericity": "sphericity",
+                "convexity": "convexity"}
+TRAIT_STEPS = 100  # the trait range slider's steps from the smallest to the largest value
 PLACEMENTS = {"pose": "by the recording's true pose", "icp": "registered to the CoRe++ completion (ICP)",
               "centroid": "by centroid only"}
 
@@ -50,6 +58,12 @@ class TubersTab:
         self.sort_by = gui.add_dropdown("Sort by", sorts, initial_value=sorts[0])
         self.cultivar = gui.add_dropdown("Cultivar", ("all", *state.cultivars()), initial_value="all")
         self.size = gui.add_dropdown("Size class", ("all", *SIZE_LABELS), initial_value="all", visible=gt)
+        traits = known_traits(state) if gt else ()  # mesh traits are ground truth: none for a prediction
+        self.trait = gui.add_dropdown("Trait", (NO_TRAIT, *(TRAIT_TITLES[c] for c in traits)), initial_value=NO_TRAIT,
+                                      visible=bool(traits))
+        self.trait_range = gui.add_multi_slider("Trait range", min=0.0, max=1.0, step=0.01, initial_value=(0.0, 1.0),
+                                                visible=False)
+        self.trait_md = gui.add_markdown("", visible=False)
         self.tuber = gui.add_dropdown("Tuber", ("(none)",), initial_value="(none)")
         # Counts 1..n, as the text under it does ("frame 544 (10 of 12)").
         self.frame_slider = gui.add_slider("Frame", min=1, max=2, step=1, initial_value=1)
@@ -68,6 +82,8 @@ class TubersTab:
         self._suspend = False
         for handle in (self.sort_by, self.cultivar, self.size):
             handle.on_update(lambda _: self.refresh())
+        self.trait.on_update(lambda _: self._on_trait())
+        self.trait_range.on_update(lambda _: None if self._suspend else self.refresh())
         self.tuber.on_update(lambda _: self._on_tuber())
         self.frame_slider.on_update(
             lambda _: None if self._suspend else self.select_frame(int(self.frame_slider.value) - 1))
@@ -76,8 +92,37 @@ class TubersTab:
         self.export_csv.on_click(lambda _: self.download_csv())
 
     # ------------------------------------------------------------------ the list
+    def trait_column(self) -> str | None:
+        """The trait the list is narrowed by (a :data:`~corepp.records.TRAIT_COLUMNS` name), or None."""
+        return next((c for c, title in TRAIT_TITLES.items() if title == self.trait.value), None)
+
+    def _on_trait(self) -> None:
+        """Show the range slider over the chosen trait's values (all of them at first) and re-filter."""
+        column = self.trait_column()
+        with self._lock:
+            self._suspend = True
+            try:
+                if column is not None:
+                    values = trait_values(self.state, column).values()
+                    lo, hi, step = _slider_range(min(values), max(values))
+                    self.trait_range.min, self.trait_range.max, self.trait_range.step = lo, hi, step
+                    self.trait_range.precision = max(0, -math.floor(math.log10(step)))
+                    self.trait_range.value = (lo, hi)
+                self.trait_range.visible = self.trait_md.visible = column is not None
+            finally:
+                self._suspend = False
+        self.refresh()
+
     def _labels(self) -> dict[str, str]:
-        summary = listed(self.state, self.sort_by.value, cultivar=self.cultivar.value, size=self.size.value)
+        column = self.trait_column()
+        lo, hi = (float(v) for v in self.trait_range.value)
+        summary = listed(self.state, self.sort_by.value, cultivar=self.cultivar.value, size=self.size.value,
+                         trait=None if column is None else (column, lo, hi))
+        if column is not None:
+            have = trait_values(self.state, column)
+            missing = len(self.state.tubers) - len(have)
+            self.trait_md.content = (f"{len(summary)} tuber(s) listed with {TRAIT_TITLES[column]} "
+                                     f"{lo:g}-{hi:g}" + (f"; {missing} without it hidden" if missing else ""))
         labels = {}
         for r in summary.itertuples(index=False):
             if self.state.ground_truth:
@@ -242,9 +287,16 @@ class TubersTab:
         self.last_download = (name, len(data))
 
 
-def listed(state: Any, sort_by: str, *, cultivar: str = "all", size: str = "all") -> Any:
-    """The tuber summary as the list shows it: filtered by cultivar and size class, sorted by ``sort_by``."""
+def listed(state: Any, sort_by: str, *, cultivar: str = "all", size: str = "all",
+           trait: tuple[str, float, float] | None = None) -> Any:
+    """The tuber summary as the list shows it: filtered by cultivar, size class and ``trait`` (``(column, low,
+    high)``: the tubers whose trait is in the range, both ends included), sorted by ``sort_by``."""
     summary = state.tuber_summary()
+    if trait is not None:
+        column, lo, hi = trait
+        tol = 1e-9 * max(1.0, abs(lo), abs(hi))  # the slider's ends are rounded to its step
+        keep = {tid for tid, v in trait_values(state, column).items() if lo - tol <= v <= hi + tol}
+        summary = summary[summary["tuber_id"].isin(keep)]
     if cultivar != "all":
         summary = summary[summary["cultivar"] == cultivar]
     if size != "all":
@@ -273,3 +325,25 @@ def first_frame(state: Any) -> Frame | None:
         return None
     tuber_id = str(summary["tuber_id"].iloc[0])
     return state.tuber(tuber_id).frames[worst_index(state, tuber_id)]
+
+
+def trait_values(state: Any, column: str) -> dict[str, float]:
+    """Tuber id -> its mesh trait ``column`` (``mesh_traits.csv``), for the tubers that have one."""
+    out = {}
+    for t in state.tubers:
+        value = t.traits.columns()[column] if t.traits is not None else math.nan
+        if math.isfinite(value):
+            out[t.tuber_id] = value
+    return out
+
+
+def known_traits(state: Any) -> tuple[str, ...]:
+    """The trait columns at least one tuber has (none on the synthetic sets: they write no ``mesh_traits.csv``)."""
+    return tuple(c for c in TRAIT_COLUMNS if trait_values(state, c))
+
+
+def _slider_range(lo: float, hi: float) -> tuple[float, float, float]:
+    """Ends and step of a range slider that holds ``lo``..``hi`` in about :data:`TRAIT_STEPS` round steps."""
+    span = hi - lo if hi > lo else max(abs(hi), 1.0)
+    step = 10.0 ** math.floor(math.log10(span / TRAIT_STEPS))
+    return math.floor(lo / step) * step, math.ceil(hi / step) * step, step
