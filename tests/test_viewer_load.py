@@ -156,8 +156,8 @@ def test_eight_clients_drag_the_latent_slider(viewer_data, viewer_assets, tmp_pa
 
         clients[0].send_value(sessions[0].tabs.buttons._impl.uuid, "Latent")  # a click on the Latent tab
         first_s = round_(N_EVENTS // 2, False)
-        for s in sessions:
-            assert s.wait_idle(600)
+        for s in sessions:  # quiet: the slider's shapes and (once at rest) their detailed meshes are drawn
+            assert s.wait_idle(600) and s.latent.wait_detail(600)
         rss_mid = rss_mb()
         second_s = round_(N_EVENTS - N_EVENTS // 2, True)
         for s in sessions:
