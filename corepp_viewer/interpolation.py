@@ -13,9 +13,10 @@ the line is prefilled.
 Two meshes per point of the line (README "The viewer", Latent): a **light** one (the star mesher, icosphere
 level 3) while the slider moves, and a **detailed** one for the shapes that stay (the strip's stops and the
 slider's shape at rest): the adaptive grid mesher at its default resolution (16 -> 64 cells), which follows the
-decoder's own surface with its bumps, where the star surface interpolates 110 ray radii into a smooth
-ellipsoid; it is decimated to the display budget (:data:`~corepp_viewer.scene.DISPLAY_MAX_FACES` triangles) so
-a browser without a GPU draws it as fast as the star mesh it replaces. Both carry the star mesher's quadrature
+decoder's own surface where the star surface interpolates 110 ray radii (with the shipped weights the two agree
+to under a millimetre: README "The viewer", so the gain is the finer surface, not new shapes); it is decimated
+to the display budget (:data:`~corepp_viewer.scene.DISPLAY_MAX_FACES` triangles) so a browser without a GPU
+draws it as fast as the star mesh it replaces. Both carry the star mesher's quadrature
 volume, the CoRe++ prediction everywhere else in the viewer, so a number never changes when the mesh does.
 """
 

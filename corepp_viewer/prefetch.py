@@ -37,6 +37,8 @@ def start_prefetch(state: SharedState) -> threading.Thread:
 def prefetch(state: SharedState) -> None:
     """The light latent strip, the first frame with every shown method, then the rest of the Latent tab's
     prefill (module docstring). A failure here is the page's to report when it asks: never raised."""
+    if not state.tubers:
+        return  # nothing to show, nothing to prefetch (the page says why)
     a, b = default_endpoints(state)
     interp = state.interpolation
     try:

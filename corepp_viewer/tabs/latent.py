@@ -255,6 +255,8 @@ class LatentTab:
                 continue
             while self.slider_moving() and self._endpoints == pair and not self.refiner.has_pending():
                 time.sleep(0.05)  # the slider first: refine in its pauses
+            if self.refiner.has_pending():
+                return  # a newer strip to refine, or the tab closed
             shape = self.state.interpolation.stop(*pair, t, detail=True)
             if not shape.detail:
                 continue  # the detailed mesher failed here: the light stop stays (its reason is kept)
