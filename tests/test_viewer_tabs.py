@@ -18,6 +18,7 @@ from viewer_helpers import HeadlessClient
 
 from corepp.data import open_dataset
 from corepp.errors import CoreppError
+from corepp.records import MeshTraits
 from corepp_viewer import results as rs
 from corepp_viewer import scene as sc
 from corepp_viewer.config import ViewerConfig
@@ -31,7 +32,7 @@ from corepp_viewer.tabs.comparison import ComparisonTab
 from corepp_viewer.tabs.frame import FrameTab
 from corepp_viewer.tabs.latent import LatentTab
 from corepp_viewer.tabs.regions import RegionsTab
-from corepp_viewer.tabs.tubers import TubersTab
+from corepp_viewer.tabs.tubers import TubersTab, first_frame
 
 
 @pytest.fixture(scope="module")
@@ -173,6 +174,62 @@ def test_readout_says_computing_for_a_frame_without_rows(client, viewer_data, tm
     assert not tab.show_computing(frame)  # the table has its rows: nothing to wait for
 
 
+def test_readout_fills_in_method_by_method(client, viewer_data, tmp_path):  # noqa: F811
+    """A frame without rows shows CoRe++'s numbers as soon as it is completed, the other methods "computing…"
+    until theirs are (the whole readout waited for all three before: 1.7 s warm here, CoRe++ alone ~1 s)."""
+    st = _state(viewer_data, tmp_path / "res", rows=False)
+    tab = TubersTab(client, st, on_frame=lambda f: None)
+    frame = st.tubers[0].frames[0]
+    tab.show_readout(frame, {"corepp": FrameResult("corepp", "ok", "", 101.25)}, "pose")
+    table = {line.split("|")[1].strip(): [c.strip() for c in line.split("|")[2:-1]]
+             for line in tab.metrics.content.splitlines() if line.startswith("| ")}
+    assert table[""] == ["CoRe++", "CoRe", "Linear regression"]
+    assert table["status"] == ["ok", "computing…", "computing…"] and table["volume ml"][0] == "101.2"
+    assert table["source"] == ["computed now", "computing now", "computing now"]
+
+
+def test_first_frame_is_the_one_a_new_page_shows(client, state):
+    """The frame the app completes at start is the one the Tubers tab selects first (worst-first list, its
+    worst frame)."""
+    shown = []
+    tab = TubersTab(client, state, on_frame=shown.append)
+    tab.refresh()
+    assert shown and first_frame(state) == shown[0]
+    assert shown[0].name == state.tuber_summary().set_index("tuber_id").loc[tab.tuber_id, "worst_frame"]
+
+
+def _traits(label: str, sphericity: float) -> MeshTraits:
+    return MeshTraits(label=label, year="2023", volume_ml=None, minor_axis_cm=4.0, middle_axis_cm=5.0,
+                      major_axis_cm=7.0, area_cm2=None, aspect_ratio=1.4, volume_surface_ratio=None,
+                      sphericity=sphericity, convexity=0.98, line=2)
+
+
+def test_tubers_tab_filters_by_a_mesh_trait_and_counts_the_tubers_without_it(client, state, predict_state):
+    """A trait (mesh_traits.csv) narrows the list to a range; tubers without the trait are counted as hidden,
+    not dropped silently; without traits (the synthetic sets) or ground truth (a prediction) there is no filter."""
+    assert not TubersTab(client, state, on_frame=lambda f: None).trait.visible  # synthetic: no mesh_traits.csv
+    assert not TubersTab(client, predict_state, on_frame=lambda f: None).trait.visible
+    spheric = {t.tuber_id: 0.60 + 0.03 * k for k, t in enumerate(state.tubers[1:])}  # the first has no traits
+    state.tubers = [dataclasses.replace(t, traits=_traits(t.tuber_id, spheric[t.tuber_id]))
+                    if t.tuber_id in spheric else t for t in state.tubers]
+    tab = TubersTab(client, state, on_frame=lambda f: None)
+    tab.refresh()
+    assert tab.trait.visible and "sphericity" in tab.trait.options and not tab.trait_range.visible
+    everyone = set(tab.tuber_order())
+    tab.trait.value = "sphericity"
+    assert tab.trait_range.visible and tab.trait_column() == "sphericity"
+    lo, hi = tab.trait_range.value
+    assert lo <= min(spheric.values()) and hi >= max(spheric.values())
+    assert set(tab.tuber_order()) == set(spheric)  # the whole range: all but the tuber without traits
+    assert "1 without it hidden" in tab.trait_md.content
+    tab.trait_range.value = (0.62, 0.67)
+    want = {tid for tid, v in spheric.items() if 0.62 <= v <= 0.67}
+    assert want and set(tab.tuber_order()) == want and tab.tuber_id in want
+    assert f"{len(want)} tuber(s) listed with sphericity 0.62-0.67" in tab.trait_md.content
+    tab.trait.value = "none"
+    assert set(tab.tuber_order()) == everyone and not tab.trait_range.visible
+
+
 def test_readout_lists_every_stage_and_dashes_the_missing_ones(client, state):
     """Stages add up to the total (loading is listed), and a stage a method lacks reads "–", not "0.0"."""
     from corepp_viewer import charts
@@ -268,20 +325,29 @@ def test_comparison_tab_of_a_prediction_has_no_ground_truth(client, predict_stat
 
 # ---------------------------------------------------------------------------------------------- Latent
 class FakeInterpolation:
-    """Spheres that grow along the line (volume = the sphere's), instantly."""
+    """Spheres that grow along the line (volume = the sphere's), instantly; detailed ones take ``detail_s``."""
 
-    def __init__(self):
+    def __init__(self, detail_s: float = 0.0):
         self.prefilled = []
         self.asked: list[tuple[float, bool]] = []
+        self.detail_s = detail_s
+        self.made: dict[tuple[float, bool], LatentShape] = {}
 
     def shape_at(self, a, b, t, *, detail=False):
         """Light shapes are icospheres of level 1, detailed ones of level 2 (the same volume)."""
         self.asked.append((t, detail))
+        if detail:
+            time.sleep(self.detail_s)
         mesh = trimesh.creation.icosphere(subdivisions=2 if detail else 1, radius=0.02 + 0.01 * t)
-        return LatentShape(t, mesh, float(4 / 3 * math.pi * (0.02 + 0.01 * t) ** 3 * 1e6))
+        shape = LatentShape(t, mesh, float(4 / 3 * math.pi * (0.02 + 0.01 * t) ** 3 * 1e6), detail=detail)
+        self.made[(t, detail)] = shape
+        return shape
 
-    def stops(self, a, b, n=7):
-        return [self.shape_at(a, b, t, detail=True) for t in stop_positions(n)]
+    def peek(self, a, b, t, *, detail=False):
+        return self.made.get((t, detail))
+
+    def stop(self, a, b, t, *, detail):
+        return self.shape_at(a, b, t, detail=detail)
 
     def prefill(self, a, b):
         self.prefilled.append((a, b))
@@ -399,9 +465,46 @@ def test_regions_tab_counts_agree_between_tables_and_chart_on_partial_results(cl
     assert "100\u2011150" in tab.size_md.content or "100-150" not in tab.size_md.content  # cells do not wrap
 
 
-def test_latent_slider_draws_light_shapes_while_moving_and_a_finer_one_at_rest(client, state, monkeypatch):
+def test_latent_strip_is_drawn_light_then_refined_with_a_visible_refining_state(client, state):
+    """The strip appears at once with the light meshes and says "refining…"; the detailed stops replace them in
+    the background, the endpoints first, and the panel says when every stop is detailed. The slider's worker is
+    never the one that makes a detailed stop, so it answers a new value while the strip is refining, and the
+    refinement waits while the slider moves."""
+    fake = FakeInterpolation(detail_s=0.5)
+    state.interpolation = fake
+    nodes = SceneNodes(client, "/lat_refine", up=state.up_vector(), visible=True)
+    tab = LatentTab(client, state, nodes)
+    light, fine = len(_ico(1).vertices), len(_ico(2).vertices)
+    tab.request(0.1)
+    assert tab.worker.wait_idle(30) and not tab.worker.errors
+    assert len(tab.stops) == 7 and tab.strip_detailed_at is None
+    assert "refining" in tab.mesh_md.content
+    # the slider answers while the strip refines (each detailed stop takes 0.5 s here)
+    t0 = time.perf_counter()
+    tab.request(0.4)
+    assert tab.worker.wait_idle(30) and tab.latent_t == 0.4
+    assert time.perf_counter() - t0 < 0.45 and tab.refiner.has_pending() is False
+    assert tab.strip_detailed_at is None  # still refining: the answer did not wait for it
+    # while the slider moves the refinement holds back (at most the stop under way when the drag began finishes)
+    before = sum(d for _, d in fake.asked)
+    for k in range(20):
+        tab.request(0.4 + 0.01 * k)
+        time.sleep(0.05)
+    assert sum(d for _, d in fake.asked) - before <= 1 and tab.strip_detailed_at is None
+    assert tab.wait_detail(60) and not tab.refiner.errors and not tab.rest_worker.errors
+    assert all(s.detail and len(s.mesh.vertices) == fine for s in tab.stops)
+    assert tab.strip_detailed_at is not None and "refining" not in tab.mesh_md.content
+    for k in range(7):  # the scene holds the detailed meshes
+        assert len(nodes.nodes[f"/lat_refine/strip/stop_{k}"].vertices) == fine
+    made = [t for t, d in fake.asked if d and t in stop_positions(7)]
+    assert made[:2] == [0.0, 1.0]  # the endpoints first
+    assert light != fine
+    tab.close()
+
+
+def test_latent_slider_draws_light_shapes_while_moving_and_a_detailed_one_at_rest(client, state, monkeypatch):
     """While values keep coming the slider's shape is the light mesh; once the slider rests (REST_S without a new
-    value) the same shape is drawn finer; the strip's stops are the finer meshes from the start."""
+    value) the same shape is drawn detailed, on the rest worker, and not over a newer value."""
     from corepp_viewer.tabs import latent as latent_module
 
     monkeypatch.setattr(latent_module, "REST_S", 1.0)  # a drag's values come far faster than this, even here
@@ -409,19 +512,21 @@ def test_latent_slider_draws_light_shapes_while_moving_and_a_finer_one_at_rest(c
     state.interpolation = fake
     nodes = SceneNodes(client, "/lat_rest", up=state.up_vector(), visible=True)
     tab = LatentTab(client, state, nodes)
-    fine = len(_ico(2).vertices)
+    light, fine = len(_ico(1).vertices), len(_ico(2).vertices)
     tab.request(0.1)
     assert tab.worker.wait_idle(30) and not tab.worker.errors
-    assert all(len(s.mesh.vertices) == fine for s in tab.stops)
-    assert tab.latent_mesh_vertices == fine and fake.asked[-2:] == [(0.1, False), (0.1, True)]
+    assert tab.latent_mesh_vertices == light and not tab.latent_detail  # drawn light first
+    assert tab.wait_detail(30)
+    assert tab.latent_mesh_vertices == fine and tab.latent_detail and (0.1, True) in fake.asked
+    assert len(nodes.nodes["/lat_rest/mesh"].vertices) == fine
     fake.asked.clear()
     for k in range(8):  # a drag: a new value well within REST_S each time
         tab.request(0.2 + 0.05 * k)
         time.sleep(0.05)
-    during = list(fake.asked)
-    assert tab.worker.wait_idle(30) and not tab.worker.errors
-    assert not any(detail for _, detail in during[:-1]), during  # nothing finer while it moved
-    assert fake.asked[-1] == (0.55, True) and tab.latent_mesh_vertices == fine
+        assert not tab.latent_detail or k == 0  # light while it moves
+    assert tab.wait_detail(30) and not tab.worker.errors and not tab.rest_worker.errors
+    assert [x for x in fake.asked if x[1]] == [(0.55, True)], fake.asked  # nothing detailed while it moved
+    assert fake.asked[-1] == (0.55, True) and tab.latent_mesh_vertices == fine and tab.latent_detail
     assert tab.latent_t == 0.55 and nodes.labels["/lat_rest/label"].startswith("t = 0.55:")
     assert len(tab.latencies_ms) == 1 + sum(not d for _, d in fake.asked)  # the rest redraw is not a request
     tab.close()
