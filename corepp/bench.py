@@ -652,7 +652,8 @@ def _engine_bench(a: argparse.Namespace) -> int:
     chosen = [refs[i % len(refs)] for i in range(a.frames)]  # cycled: a long run from a small set
     head = a.volume_head or weights.assets_dir() / "volume_head"
     volume: VolumeSource = "head" if weights.model_paths(head)[1].is_file() else "mesh"
-    config = PredictConfig(methods=("corepp",), volume=volume, dtype="auto", threads=a.threads or 1)
+    config = PredictConfig(methods=("corepp",), completion=CompleterConfig(volume=volume, dtype="auto"),
+                           threads=a.threads or 1)
     paths = {"corepp": {"volume_head_path": head}} if volume == "head" else None
     table = bench_engines(chosen, config=config, model_paths=paths)
     with pd.option_context("display.width", 200, "display.float_format", "{:.3g}".format):
@@ -664,7 +665,8 @@ def _engine_bench(a: argparse.Namespace) -> int:
     sample = chosen[: 3 * config.batch_size]
     sources: list[VolumeSource] = [volume] if volume == "mesh" else [volume, "mesh"]
     for v in sources:
-        cost = frame_cost(sample, config=replace(config, volume=v), model_paths=paths)
+        completion = replace(config.completion, volume=v)
+        cost = frame_cost(sample, config=replace(config, completion=completion), model_paths=paths)
         print(f"per-frame cost, volume from {v} ({len(sample)} frames): "
               + ", ".join(f"{k} {x:.3g}" for k, x in cost.items()))
     if a.out:

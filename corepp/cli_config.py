@@ -14,9 +14,12 @@ API:
         With ``unset_means`` (e.g. ``"the preset's"``; a str, or a dict field -> str) every option defaults
         to None and the help says what an unset option means: for configs built from presets, whose values
         are not the dataclass defaults.
-    :func:`config_kwargs` ``(args, names) -> dict``
+    :func:`config_kwargs` ``(args, names, *, drop_none=False, cls=None) -> dict``
         The parsed values of those fields, keyed by field name (None values dropped with ``unset_means``:
-        pass ``drop_none=True``).
+        pass ``drop_none=True``); with nested fields pass ``cls``: their values are built from its defaults.
+    :func:`to_argv` ``(config, *, full=False) -> list[str]``
+        The inverse: the options that give ``config`` (those that differ from the defaults, or all with
+        ``full``), so that parsing them gives ``config`` back; a child process's command line is built with it.
     :func:`check_ranges` ``(config) -> None``
         For ``__post_init__``: raises CoreppError for a field below its ``min`` (the same bound the option
         checks at parse time, so the library and the CLI cannot disagree).
@@ -30,7 +33,13 @@ How a field's type becomes an option (``--field-name``, underscores as dashes; `
     ``X | None``                 as ``X``, default None (the help must say what None means)
     ``tuple[X, ...]``            ``nargs="+"``; with ``sep=","`` one comma-separated value instead
     ``tuple[X, Y]``              ``nargs=2`` (``metavar=("MIN", "MAX")``)
-    anything else                (a nested dataclass, a dict) must be skipped: ``cli(skip=True)`` or ``exclude``
+    a nested dataclass           its fields' options, flat (``--meshing``, not ``--completion.meshing``): one
+                                 declaration of a config nested in several (``CompleterConfig`` in
+                                 ``EvaluateConfig`` and ``PredictConfig``). The nested field's metadata picks
+                                 them (``only``, ``exclude``), renames them (``prefix="fit-"``: ``--iterations``
+                                 becomes ``--fit-iterations``) and may lead their help (``help``).
+                                 The names returned are dotted (``completion.meshing``).
+    anything else                (a dict) must be skipped: ``cli(skip=True)`` or ``exclude``
 
 The default is appended to the help (``(default: 5.0)``; for a bool, the flag in effect); a None default is
 not, the help text says what it means.
@@ -50,7 +59,7 @@ from typing import Any, Union
 from corepp.checks import float_at_least, int_at_least
 from corepp.errors import CoreppError
 
-__all__ = ["cli", "add_config_arguments", "config_kwargs", "check_ranges", "option_name"]
+__all__ = ["cli", "add_config_arguments", "config_kwargs", "check_ranges", "option_name", "to_argv"]
 
 _KEY = "corepp.cli"
 
@@ -66,6 +75,9 @@ def cli(
     sep: str | None = None,
     min: float | None = None,
     skip: bool = False,
+    prefix: str = "",
+    only: Sequence[str] | None = None,
+    exclude: Sequence[str] = (),
 ) -> dict[str, Any]:
     """Field metadata describing the field's command-line option (see the module docstring).
 
@@ -78,10 +90,13 @@ def cli(
         metavar: argparse's metavar.
         sep: For a tuple field: one value split at ``sep`` instead of several values.
         min: Lower bound, checked by the parser and by :func:`check_ranges`.
-        skip: Never an option (nested configs, values only code sets).
+        skip: Never an option (values only code sets).
+        prefix: A nested config's field: put before each of its options' names (``"fit-"``).
+        only, exclude: A nested config's field: which of its fields become options (default: those not skipped).
     """
     spec = {"help": help, "flag": flag, "negative_flag": negative_flag, "choices": choices, "type": type,
-            "metavar": metavar, "sep": sep, "min": min, "skip": skip}
+            "metavar": metavar, "sep": sep, "min": min, "skip": skip, "prefix": prefix, "only": only,
+            "exclude": tuple(exclude)}
     return {_KEY: spec}
 
 
@@ -172,6 +187,38 @@ def _fields(cls: type, only: Iterable[str] | None, exclude: Iterable[str]) -> li
     return [f for f in by_name.values() if f.name not in skip and not _spec(f)["skip"] and f.init]
 
 
+def _default(f: dataclasses.Field[Any], parent: Any = None) -> Any:
+    """A field's default: the parent instance's value (a nested config's default), else the field's own."""
+    if parent is not None:
+        return getattr(parent, f.name)
+    if f.default is not dataclasses.MISSING:
+        return f.default
+    return f.default_factory() if f.default_factory is not dataclasses.MISSING else None
+
+
+def _nested(tp: Any) -> bool:
+    return dataclasses.is_dataclass(tp) and isinstance(tp, type)
+
+
+def _options(cls: type, only: Iterable[str] | None, exclude: Iterable[str], *, parent: Any = None, path: str = "",
+             prefix: str = "", lead: str = "") -> list[tuple[str, str, dataclasses.Field[Any], Any, Any, str]]:
+    """``(dotted name, option, field, type, default, help lead)`` of every option of ``cls``, nested configs
+    flattened (module docstring)."""
+    hints = typing.get_type_hints(cls)
+    out = []
+    for f in _fields(cls, only, exclude):
+        spec = _spec(f)
+        tp, _ = _unwrap_optional(hints[f.name])
+        default = _default(f, parent)
+        if _nested(tp):
+            sub_lead = " ".join(t for t in (lead, spec["help"]) if t)
+            out += _options(tp, spec["only"], spec["exclude"], parent=default, path=f"{path}{f.name}.",
+                            prefix=prefix + spec["prefix"], lead=sub_lead)
+            continue
+        out.append((path + f.name, "--" + prefix + option_name(f)[2:], f, tp, default, lead))
+    return out
+
+
 def add_config_arguments(
     parser: argparse.ArgumentParser | argparse._ArgumentGroup,
     cls: type,
@@ -183,33 +230,28 @@ def add_config_arguments(
     """Add an option per field of the dataclass ``cls`` to ``parser`` (see the module docstring).
 
     Returns:
-        The names of the fields added (pass them to :func:`config_kwargs`).
+        The names of the fields added, dotted for nested configs (pass them to :func:`config_kwargs`).
     """
-    hints = typing.get_type_hints(cls)
     names = []
-    for f in _fields(cls, only, exclude):
+    for name, flag, f, tp, default, lead in _options(cls, only, exclude):
         spec = _spec(f)
-        tp, optional = _unwrap_optional(hints[f.name])
-        flag = option_name(f)
-        default = f.default if f.default is not dataclasses.MISSING else (
-            f.default_factory() if f.default_factory is not dataclasses.MISSING else None)
         if unset_means is not None:
-            means = unset_means if isinstance(unset_means, str) else unset_means.get(f.name, "")
+            means = unset_means if isinstance(unset_means, str) else unset_means.get(name, "")
             default, suffix = None, f" (default: {means})" if means else ""
         elif default is None:
             suffix = ""
         elif tp is bool:
-            suffix = f" (default: {flag if default else spec['negative_flag'] or '--no-' + flag[2:]})"
+            suffix = f" (default: {flag if default else _negative(spec, flag)})"
         else:
             suffix = f" (default: {_shown(default, spec['sep'])})"
-        text = (spec["help"] + suffix).strip() or None
-        kwargs: dict[str, Any] = {"dest": f.name, "default": default, "help": text}
+        text = " ".join(t for t in (lead, spec["help"] + suffix) if t.strip()).strip() or None
+        kwargs: dict[str, Any] = {"dest": name, "default": default, "help": text}
         if spec["metavar"] is not None:
             kwargs["metavar"] = spec["metavar"]
         if tp is bool:
-            negative = spec["negative_flag"] or "--no-" + flag[2:]
+            negative = _negative(spec, flag)
             parser.add_argument(flag, negative, action=_BoolAction, negative=negative, **kwargs)
-            names.append(f.name)
+            names.append(name)
             continue
         origin, args = typing.get_origin(tp), typing.get_args(tp)
         if origin in (tuple, list):
@@ -230,23 +272,109 @@ def add_config_arguments(
             choices = tuple(spec["choices"]) if spec["choices"] is not None else choices
             if choices is not None:
                 kwargs["choices"] = choices
-        del optional  # None is the default; argparse never produces it from a value
+        if "." in name and "metavar" not in kwargs and "choices" not in kwargs:
+            kwargs["metavar"] = flag[2:].replace("-", "_").upper()  # argparse would show the dotted dest
+        # An ``X | None`` field defaults to None; argparse never produces it from a value.
         parser.add_argument(flag, **kwargs)
-        names.append(f.name)
+        names.append(name)
     return names
 
 
-def config_kwargs(args: argparse.Namespace, names: Iterable[str], *, drop_none: bool = False) -> dict[str, Any]:
-    """The parsed values of the fields ``names`` (tuple fields as tuples), keyed by field name."""
-    out = {}
+def _negative(spec: dict[str, Any], flag: str) -> str:
+    return str(spec["negative_flag"] or "--no-" + flag[2:])
+
+
+def config_kwargs(args: argparse.Namespace, names: Iterable[str], *, drop_none: bool = False,
+                  cls: type | None = None) -> dict[str, Any]:
+    """The parsed values of the fields ``names`` (tuple fields as tuples), keyed by field name.
+
+    A dotted name (an option of a nested config) needs ``cls``: the nested config is its default in ``cls``
+    with the parsed values replaced (``{"completion": CompleterConfig(meshing="hull", ...)}``).
+    """
+    out: dict[str, Any] = {}
+    nested: dict[str, dict[str, Any]] = {}
     for name in names:
         value = getattr(args, name)
         if isinstance(value, list):
             value = tuple(value)
         if value is None and drop_none:
             continue
-        out[name] = value
+        if "." in name:
+            head, rest = name.split(".", 1)
+            nested.setdefault(head, {})[rest] = value
+        else:
+            out[name] = value
+    if nested and cls is None:
+        raise TypeError(f"config_kwargs needs cls for the nested options {sorted(nested)}")
+    for head, values in nested.items():
+        assert cls is not None
+        by_name = {f.name: f for f in dataclasses.fields(cls)}
+        out[head] = _replaced(_default(by_name[head]), values)
     return out
+
+
+def _replaced(config: Any, values: Mapping[str, Any]) -> Any:
+    """``config`` with the dotted ``values`` replaced, nested configs rebuilt (their checks run again)."""
+    direct: dict[str, Any] = {}
+    deeper: dict[str, dict[str, Any]] = {}
+    for name, value in values.items():
+        if "." in name:
+            head, rest = name.split(".", 1)
+            deeper.setdefault(head, {})[rest] = value
+        else:
+            direct[name] = value
+    for head, sub in deeper.items():
+        direct[head] = _replaced(getattr(config, head), sub)
+    return dataclasses.replace(config, **direct)
+
+
+def to_argv(config: Any, *, full: bool = False) -> list[str]:
+    """The command-line options that give ``config``: parsing them with :func:`add_config_arguments` and
+    :func:`config_kwargs` gives ``config`` back (a child process gets the settings it was meant to get).
+
+    Only the options whose value differs from the default are written, unless ``full``.
+
+    Raises:
+        CoreppError: ``config`` differs from the defaults in a setting no option says (a skipped field, a
+            None where the default is not None), named; it is never dropped from the command line silently.
+    """
+    cls = type(config)
+    out: list[str] = []
+    for name, flag, f, tp, default, _ in _options(cls, None, ()):
+        value = config
+        for part in name.split("."):
+            value = getattr(value, part)
+        if (value == default and not full) or value is None:
+            continue
+        spec = _spec(f)
+        if tp is bool:
+            out.append(flag if value else _negative(spec, flag))
+        elif isinstance(value, (tuple, list)):
+            items = [_text(v) for v in value]
+            out += [flag, spec["sep"].join(items)] if spec["sep"] is not None else [flag, *items]
+        else:
+            out += [flag, _text(value)]
+    parser = argparse.ArgumentParser(add_help=False)
+    names = add_config_arguments(parser, cls)
+    back = cls(**config_kwargs(parser.parse_args(out), names, cls=cls))
+    unsaid = _differences(config, back)
+    if unsaid:
+        raise CoreppError(f"{', '.join(unsaid)}: no command-line option gives "
+                          f"{'this setting' if len(unsaid) == 1 else 'these settings'} of {cls.__name__}")
+    return out
+
+
+def _differences(a: Any, b: Any, path: str = "") -> list[str]:
+    """The dotted names of the fields where the configs ``a`` and ``b`` differ."""
+    if not (dataclasses.is_dataclass(a) and dataclasses.is_dataclass(b)):
+        return [] if a == b else [path.rstrip(".")]
+    return [d for f in dataclasses.fields(a) for d in _differences(getattr(a, f.name), getattr(b, f.name),
+                                                                   f"{path}{f.name}.")]
+
+
+def _text(value: Any) -> str:
+    """A value as an option's text that parses back to it (``repr`` keeps every bit of a float)."""
+    return repr(value) if isinstance(value, float) else str(value)
 
 
 def check_ranges(config: Any) -> None:

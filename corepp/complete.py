@@ -37,9 +37,9 @@ from corepp import data, layout, models, weights
 from corepp.accel import Dtype, resolve_dtype
 from corepp.baseline import VolumeRegression, partial_cloud_dims_mm
 from corepp.camera import Intrinsics, depth_to_points
-from corepp.checks import ArgumentParser, check_output_dir
-from corepp.cli_config import add_config_arguments, cli, config_kwargs
+from corepp.cli_config import cli
 from corepp.cloud_fit import CloudFitConfig, fit_partial_cloud, shipped_latent_prior
+from corepp.config_io import Moved
 from corepp.decode import Decoded, decode_latents, manifest_cube, manifest_meshing
 from corepp.errors import CoreppError
 from corepp.meshing import MeshingConfig, MeshMode, QueryCube
@@ -54,7 +54,10 @@ Method = Literal["corepp", "core", "deepsdf", "linear"]
 VolumeSource = Literal["mesh", "head"]
 VOLUME_SOURCES: tuple[str, ...] = ("mesh", "head")
 METHODS: tuple[str, ...] = ("corepp", "core", "deepsdf", "linear")
-PAPER_MESHING: dict[str, str] = {"corepp": "hull", "core": "mcubes", "deepsdf": "mcubes"}
+#: Each method's published mesher (paper, Sec. 2.3; CoRe's reference code): ``--meshing paper``.
+PAPER_MESHING: dict[str, MeshMode] = {"corepp": "hull", "core": "mcubes", "deepsdf": "mcubes"}
+#: A mesher, or ``paper``: each method's own published one (:meth:`CompleterConfig.with_paper_meshing`).
+Meshing = Literal["star", "hull", "mcubes", "adaptive", "paper"]
 STAGES = ("load", "preprocess", "encoder", "decoder", "meshing", "volume")
 # Frames of a batch are read by this many threads (PNG decoding, 25-45 ms of CPU per 1280x720 RGBA + 16-bit
 # depth frame, releases the GIL in OpenCV).
@@ -64,14 +67,19 @@ log = logging.getLogger(__name__)
 
 @dataclass(frozen=True)
 class CompleterConfig:
-    """How to complete a frame.
+    """How to complete a frame: the one declaration of the completion settings, nested in
+    :class:`corepp.evaluate.EvaluateConfig` and :class:`corepp.predict.PredictConfig` (their ``--meshing``,
+    ``--dtype``, ``--volume``, ``--belt-depth-mm``, ``--fit-iterations`` and ``--fit-seed`` are these fields,
+    flattened by :mod:`corepp.cli_config`).
 
     Attributes:
-        method: See the module docstring.
+        method: See the module docstring. Where a config runs several methods, each gets this config through
+            :meth:`for_method`.
         meshing: Mesher; ``None`` = ``star`` (ours: one root per ray from the cube centre, ≈10x fewer decoder
             queries than the 20³ grid, Lebedev-quadrature volume, watertight by construction; falls back to
             ``adaptive`` where the shape is not star-shaped). ``adaptive`` is the grid mesher that keeps
-            concavities. Use :meth:`paper` for the published per-method meshers.
+            concavities. ``paper`` (:meth:`with_paper_meshing`) is each method's published mesher
+            (:data:`PAPER_MESHING`); :attr:`mesh_mode` names the mesher that runs.
         dtype: ``bfloat16`` runs the networks under CPU/CUDA autocast (several times faster on AMX CPUs,
             slower on CPUs without native bf16); ``auto`` picks bf16 only where it is native
             (:mod:`corepp.accel`); the resolved value is the completer's ``dtype``.
@@ -89,27 +97,31 @@ class CompleterConfig:
         volume: Where the volume comes from: ``mesh`` (the mesher's watertight mesh, signed tetrahedra) or
             ``head`` (:mod:`corepp.volume_head`: a small MLP fitted to this decoder's mesher, ≈0.04 MFLOP
             instead of ≈520 decoder queries x 3.67 MFLOP; its error against the mesher is in its manifest).
+            The linear regression has no latent: :meth:`for_method` gives it ``mesh``.
         build_mesh: Whether completions carry a mesh; None = only when the volume comes from it. With
-            ``volume="head"`` a mesh is built only when asked (``--out``, the viewer), and then
-            :attr:`Completion.volume_mesh_ml` holds the mesher's volume beside the head's.
+            ``volume="head"`` a mesh is built only when asked (``--out``, the viewer, evaluation's Chamfer),
+            and then :attr:`Completion.volume_mesh_ml` holds the mesher's volume beside the head's.
     """
 
     method: Method = field(default="corepp", metadata=cli(
         "corepp (CoRe++), core (CoRe), deepsdf (latent + pose fit to the partial cloud from CoRe++'s latent; "
         "seconds) or linear (box regression)"))
-    meshing: MeshMode | None = field(default=None, metadata=cli(
-        "default star (rays from the centre; adaptive grid fallback where not star-shaped)"))
-    dtype: Dtype = field(default="float32", metadata=cli("auto: bfloat16 only where this machine computes it natively"))
-    mesh_resolution: tuple[int, int] | None = None
-    star_mesh_subdivisions: int | None = None
-    cloud_fit: CloudFitConfig = CloudFitConfig()
-    device: str | None = None
+    meshing: Meshing | None = field(default=None, metadata=cli(
+        "mesher of the neural methods (default star: rays from the centre, adaptive grid fallback where not "
+        "star-shaped; 'paper' = each method's published one: hull for CoRe++, mcubes for CoRe and DeepSDF)"))
+    dtype: Dtype = field(default="float32", metadata=cli(
+        "network precision; auto = bfloat16 only where this machine computes it natively"))
+    mesh_resolution: tuple[int, int] | None = field(default=None, metadata=cli(skip=True))
+    star_mesh_subdivisions: int | None = field(default=None, metadata=cli(skip=True))
+    cloud_fit: CloudFitConfig = field(default=CloudFitConfig(), metadata=cli(
+        "DeepSDF row:", prefix="fit-", only=("max_iterations", "seed")))
+    device: str | None = field(default=None, metadata=cli(skip=True))
     belt_depth_mm: float | None = field(default=None, metadata=cli(
         "belt depth for belt-relative depth normalisation where the frame shows no belt (default: estimated)"))
     volume: VolumeSource = field(default="mesh", metadata=cli(
-        "mesh: the mesher's watertight mesh; head: the volume head fitted to the decoder (no mesh unless --out "
-        "is given)"))
-    build_mesh: bool | None = None
+        "mesh: the mesher's watertight mesh; head: the volume head fitted to the decoder (a mesh is then built "
+        "only where one is needed: evaluate's Chamfer/F-score, complete's --out)"))
+    build_mesh: bool | None = field(default=None, metadata=cli(skip=True))
 
     def __post_init__(self) -> None:
         if self.volume not in VOLUME_SOURCES:
@@ -117,7 +129,10 @@ class CompleterConfig:
         check_belt_depth_mm(self.belt_depth_mm, name="--belt-depth-mm")
 
     @property
-    def mesh_mode(self) -> str:
+    def mesh_mode(self) -> MeshMode:
+        """The mesher that runs: ``meshing``, ``star`` for None, the method's published one for ``paper``."""
+        if self.meshing == "paper":
+            return PAPER_MESHING.get(self.method, "adaptive")
         return self.meshing or "star"
 
     @property
@@ -137,15 +152,24 @@ class CompleterConfig:
         return out
 
     def with_paper_meshing(self) -> CompleterConfig:
-        """This config with its method's published mesher (``--meshing paper``: hull for CoRe++, marching cubes
-        for CoRe and DeepSDF), every other setting kept: a transform, so ``--meshing paper --volume head`` or
-        ``--dtype bfloat16`` are honoured rather than reset."""
-        return replace(self, meshing=PAPER_MESHING.get(self.method, "adaptive"))  # type: ignore[arg-type]
+        """This config with each method's published mesher (``--meshing paper``: hull for CoRe++, marching
+        cubes for CoRe and DeepSDF), every other setting kept: a transform, so ``--meshing paper --volume head``
+        or ``--dtype bfloat16`` are honoured rather than reset."""
+        return replace(self, meshing="paper")
 
-    @classmethod
-    def paper(cls, method: Method = "corepp") -> CompleterConfig:
-        """The published pipeline of ``method``: its paper mesher, float32, everything else at the defaults."""
-        return cls(method=method, dtype="float32").with_paper_meshing()
+    def for_method(self, method: Method) -> CompleterConfig:
+        """This config for ``method``, every other setting kept, except that the linear regression's volume is
+        always ``mesh`` (it has no latent for the head; the one place that rule is written)."""
+        return replace(self, method=method, volume="mesh" if method == "linear" else self.volume)
+
+
+#: How a config that nests :class:`CompleterConfig` as ``completion`` reads its files from before the nesting
+#: (``corepp evaluate``'s config.json, ``corepp predict``'s predict.json): the flat keys move in.
+COMPLETION_MOVED: tuple[Moved, ...] = tuple(
+    Moved(old, f"completion.{new}", why="the completion settings are declared once, in CompleterConfig")
+    for old, new in (("meshing", "meshing"), ("dtype", "dtype"), ("volume", "volume"),
+                     ("belt_depth_mm", "belt_depth_mm"), ("fit_iterations", "cloud_fit.max_iterations"),
+                     ("fit_seed", "cloud_fit.seed")))
 
 
 @dataclass
@@ -348,7 +372,7 @@ class Completer:
         self.decoder_manifest = manifest
         self.cube = manifest_cube(manifest, path=weights.model_paths(decoder_path or paths["decoder"])[1])
         self.clamp_m = decoder_clamp_m(manifest)
-        self.meshing = manifest_meshing(manifest, config.mesh_mode, **config.mesh_overrides)  # type: ignore[arg-type]
+        self.meshing = manifest_meshing(manifest, config.mesh_mode, **config.mesh_overrides)
         if config.volume == "head":
             self.volume_head, self.volume_head_manifest = load_volume_head(
                 volume_head_path or weights.assets_dir() / "volume_head", decoder_manifest=manifest)
@@ -525,60 +549,6 @@ def _latents(results: Sequence[Completion]) -> list[np.ndarray]:
         assert r.latent is not None
         out.append(r.latent)
     return out
-
-
-def with_method(config: CompleterConfig, method: Method) -> CompleterConfig:
-    """``config`` with another method (keeping mesher, precision and device)."""
-    return replace(config, method=method)
-
-
-def cli_main(argv: list[str]) -> int:
-    """``corepp complete FRAME_RGB.png | --data DIR --tuber ID``: print the volume and write the mesh."""
-    p = ArgumentParser(prog="corepp complete", description=cli_main.__doc__)
-    p.add_argument("rgb", nargs="?", type=Path, help="an <id>_rgb_<NNN>.png of a dataset in the public layout")
-    p.add_argument("--data", type=Path, help="dataset root (with --tuber)")
-    p.add_argument("--tuber", help="complete every frame of this tuber")
-    names = add_config_arguments(p, CompleterConfig, only=("method", "meshing", "dtype", "volume"))
-    p.add_argument("--out", type=Path, default=None,
-                   help="folder for the meshes (PLY; default: the current folder, or no meshes with --volume head)")
-    names += add_config_arguments(p, CompleterConfig, only=("belt_depth_mm",))
-    a = p.parse_args(argv)
-    # Inputs and the output folder are checked before the models load, so a bad --out costs no computation.
-    frames = _frames_for_cli(a, data)
-    write_meshes = a.out is not None or a.volume == "mesh"
-    a.out = a.out or Path(".")
-    if write_meshes:
-        check_output_dir(a.out)
-    volume = "mesh" if a.method == "linear" else a.volume
-    given = {**config_kwargs(a, names), "volume": volume, "build_mesh": write_meshes}
-    completer = Completer(CompleterConfig(**given))
-    if write_meshes:
-        a.out.mkdir(parents=True, exist_ok=True)
-    failed = 0
-    for frame, r in zip(frames, completer.complete_batch(frames)):
-        if not r.ok:
-            failed += 1
-            print(f"{frame.name}: FAILED ({r.reason})")
-            continue
-        line = f"{frame.name}: volume_ml {r.volume_ml:.1f}  ({r.timings_ms['total']:.0f} ms)"
-        if r.volume_head_ml is not None and r.volume_mesh_ml is not None:
-            line += f"  (mesh {r.volume_mesh_ml:.1f} ml)"
-        if r.mesh is not None and write_meshes:
-            path = a.out / f"{frame.name}_{a.method}.ply"
-            r.mesh.export(path)
-            line += f"  mesh {path}"
-        # Warnings (a tuber cut by the image border under-reports its volume) stay on the result's line.
-        line += "".join(f"  WARNING: {w}" for w in r.warnings)
-        print(line)
-    return 1 if failed else 0
-
-
-def _frames_for_cli(a, data) -> list[Frame]:
-    if a.rgb is not None:
-        return frames_of_rgb(a.rgb)
-    if a.data is None or a.tuber is None:
-        raise CoreppError("give an <id>_rgb_<NNN>.png, or --data DIR --tuber ID")
-    return data.open_dataset(a.data).frames(tuber_id=a.tuber)
 
 
 def frames_of_rgb(rgb: Path) -> list[Frame]:

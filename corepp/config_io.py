@@ -22,6 +22,8 @@ API:
     :class:`Added` ``(key, value, why)``
         A migration: ``key`` was added to the config after files were written without it; such files are
         read with ``value`` (what they were made with), not the field's default.
+    :class:`Moved` ``(key, to, why)``
+        A migration: the setting ``key`` moved to the dotted place ``to`` (into a nested config).
 
 Backward compatibility is only ever an explicit migration, applied to the raw dict before the strict read
 (a migration is any ``dict -> dict`` callable; the ``why`` of each is its documentation), never a reader
@@ -46,7 +48,7 @@ from typing import Any, ClassVar, TypeVar, Union
 
 from corepp.errors import CoreppError
 
-__all__ = ["DictConfig", "Added", "Migration", "to_dict", "from_dict"]
+__all__ = ["DictConfig", "Added", "Moved", "Migration", "to_dict", "from_dict"]
 
 T = TypeVar("T")
 #: A migration turns a stored dict of an older version into the current form (see the module docstring).
@@ -69,6 +71,36 @@ class Added:
 
     def __call__(self, doc: dict[str, Any]) -> dict[str, Any]:
         return doc if self.key in doc else {**doc, self.key: self.value}
+
+
+@dataclasses.dataclass(frozen=True)
+class Moved:
+    """A setting that moved into a nested config after files were written with it at the top: files with
+    ``key`` are read with its value at ``to`` (dotted, ``"completion.cloud_fit.seed"``).
+
+    Attributes:
+        key: The old top-level key.
+        to: Its dotted place now.
+        why: Why it moved: the migration's documentation.
+    """
+
+    key: str
+    to: str
+    why: str
+
+    def __call__(self, doc: dict[str, Any]) -> dict[str, Any]:
+        if self.key not in doc:
+            return doc
+        out = dict(doc)
+        value = out.pop(self.key)
+        *parents, leaf = self.to.split(".")
+        node = out
+        for name in parents:
+            child = node.get(name)
+            node[name] = dict(child) if isinstance(child, Mapping) else {}
+            node = node[name]
+        node.setdefault(leaf, value)
+        return out
 
 
 def to_dict(config: Any) -> dict[str, Any]:

@@ -1,4 +1,5 @@
-"""``corepp evaluate``: every method on every frame of a split, and the paper's analysis tables.
+"""``corepp evaluate``: every method on every frame of a split, and the paper's analysis tables (its command
+line: :mod:`corepp.cli.evaluate`).
 
 Outputs in ``--out`` (all reproducible from the per-frame table):
 
@@ -26,14 +27,11 @@ import hashlib
 import json
 import math
 import os
-import sys
-import time
-from collections import Counter
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field, replace
 from functools import partial
 from pathlib import Path
-from typing import Literal
+from typing import ClassVar, Literal
 
 import numpy as np
 import pandas as pd
@@ -41,12 +39,12 @@ import torch
 import trimesh
 from tqdm import tqdm
 
-from corepp import layout, weights
-from corepp.accel import Dtype, resolve_dtype
-from corepp.checks import ArgumentParser, check_output_dir, non_negative_int
-from corepp.cli_config import add_config_arguments, check_ranges, cli, config_kwargs
-from corepp.cloud_fit import CloudFitConfig
+from corepp import resume, weights
+from corepp.accel import resolve_dtype
+from corepp.checks import check_output_dir
+from corepp.cli_config import check_ranges, cli
 from corepp.complete import (
+    COMPLETION_MOVED,
     METHODS,
     STAGES,
     Completer,
@@ -54,11 +52,9 @@ from corepp.complete import (
     Completion,
     LoadedFrame,
     Method,
-    VolumeSource,
     load_frame,
 )
-from corepp.config_io import DictConfig
-from corepp.data import Dataset, open_dataset, read_ground_truth
+from corepp.config_io import DictConfig, Migration
 from corepp.engine import check_engine
 from corepp.engine import run as run_engine
 from corepp.errors import CoreppError
@@ -66,7 +62,6 @@ from corepp.metrics import concavity_factor_mm, elongation_factor, surface_metri
 from corepp.models import default_device
 from corepp.outdir import claim, locked, refuse_foreign, write_atomic, write_text_atomic
 from corepp.records import TRAIT_COLUMNS, Frame, Tuber
-from corepp.selection import SPLIT_HELP, add_season_option, add_split_file_option
 
 # The paper's 13 horizontal image bands (vertical pixel position of the tuber's centre) and size classes.
 BAND_EDGES_PX: tuple[int, ...] = (0, 100, 150, 200, 250, 300, 350, 400, 450, 500, 550, 600, 650, 720)
@@ -100,18 +95,16 @@ def size_class(volume_ml: float | None) -> str:
 SIZE_LABELS: tuple[str, ...] = tuple(f"{lo:g}-{hi:g}" for lo, hi in zip(SIZE_EDGES_ML[:-1], SIZE_EDGES_ML[1:]))
 
 
-EvalMeshing = Literal["hull", "mcubes", "adaptive", "star", "paper"]
-
-
 @dataclass(frozen=True)
 class EvaluateConfig(DictConfig):
     """What to evaluate (each field is also a ``corepp evaluate`` option; its help is in the metadata).
 
     Attributes:
         methods: Methods to run (see :mod:`corepp.complete`).
-        meshing: Mesher for the neural methods; None = ``star`` (the library default); ``"paper"`` = each
-            method's published one.
-        dtype: Network precision: ``float32``, ``bfloat16`` or ``auto`` (bf16 where it is native).
+        completion: How each method completes a frame (:class:`corepp.complete.CompleterConfig`: mesher,
+            precision, volume source, belt depth, the DeepSDF fit; its options are flat: ``--meshing``,
+            ``--volume``, ``--fit-iterations``); each method runs ``completion.for_method(m)``, with meshes built
+            for Chamfer/F-score (so ``--volume head`` rows keep both ``volume_head_ml`` and ``volume_mesh_ml``).
         chamfer_points: Points sampled on each predicted mesh for Chamfer/F-score (the paper's evaluation
             code samples 1,000,000).
         threshold_mm: F-score threshold (paper: 5 mm).
@@ -119,12 +112,7 @@ class EvaluateConfig(DictConfig):
             on this many frames per tuber (the ones nearest the image centre; 0 = all frames, the same frames
             as every other method).
         deepsdf_max_tubers: ...and on at most this many tubers (0 = all), spread evenly over the list.
-        fit_iterations: Upper bound on the DeepSDF fit's iterations (``corepp complete-cloud --iterations``).
-        fit_seed: Seed of the DeepSDF fit's point subsample (``corepp complete-cloud --seed``).
         workers: Parallel worker processes (each with one torch thread).
-        belt_depth_mm: Belt depth for belt-relative normalisation where frames show no belt (None = estimated).
-        volume: ``mesh`` or ``head`` (the volume head; meshes are still built for Chamfer/F-score, and each row
-            keeps both ``volume_head_ml`` and ``volume_mesh_ml``).
         batch: Frames completed together (encoder batched, the ``star`` rays of all of them solved in one
             decoder call per step); the next batch is decoded while one runs. Rows depend on it only in float
             rounding (batched GEMMs; ~1e-4 ml).
@@ -133,26 +121,22 @@ class EvaluateConfig(DictConfig):
         address: ``ray`` only: an existing cluster's address (None = a local cluster).
     """
 
+    #: Settings a resumed run may change (:mod:`corepp.resume`): rows are per method, and the others say
+    #: how the run is scheduled (a batch changes a row only in float32 rounding).
+    RESUME_MAY_DIFFER: ClassVar[frozenset[str]] = frozenset({"methods", "workers", "batch", "engine", "address"})
+    #: config.json files from before the completion settings were nested in ``completion``.
+    MIGRATIONS: ClassVar[tuple[Migration, ...]] = COMPLETION_MOVED
+
     methods: tuple[Method, ...] = field(default=("corepp", "core", "linear"),
                                         metadata=cli("comma-separated methods", sep=","))
-    meshing: EvalMeshing | None = field(default=None, metadata=cli(
-        "mesher of the neural methods (default star; 'paper' = hull for CoRe++, mcubes for CoRe)"))
-    dtype: Dtype = field(default="float32", metadata=cli(
-        "network precision; auto = bfloat16 only where this machine computes it natively"))
+    completion: CompleterConfig = field(default=CompleterConfig(), metadata=cli(exclude=("method",)))
     chamfer_points: int = field(default=1_000_000, metadata=cli("points sampled per predicted mesh for "
                                                                 "Chamfer/F-score", min=1))
     threshold_mm: float = field(default=5.0, metadata=cli("F-score distance threshold (> 0)"))
     deepsdf_frames_per_tuber: int = field(default=0, metadata=cli(
         "DeepSDF frames per tuber, those nearest the image centre (0 = all)", min=0))
     deepsdf_max_tubers: int = field(default=0, metadata=cli("run DeepSDF on at most N tubers (0 = all)", min=0))
-    fit_iterations: int = field(default=CloudFitConfig.max_iterations, metadata=cli(
-        "upper bound on the DeepSDF fit's iterations", min=1))
-    fit_seed: int = field(default=CloudFitConfig.seed, metadata=cli("seed of the DeepSDF fit's point subsample"))
     workers: int = field(default=1, metadata=cli("parallel worker processes (one torch thread each)", min=1))
-    belt_depth_mm: float | None = field(default=None, metadata=cli(
-        "belt depth for belt-relative depth normalisation where frames show no belt (default: estimated)"))
-    volume: VolumeSource = field(default="mesh", metadata=cli(
-        "volume from the mesh, or from the volume head (rows keep both)"))
     batch: int = field(default=8, metadata=cli("frames completed together (the next batch is decoded meanwhile)",
                                                min=1))
     engine: Literal["local", "ray"] = field(default="local", metadata=cli(
@@ -174,17 +158,10 @@ class _Job:
     methods: list[Method]
 
 
-def _completer_config(method: str, config, *, build_mesh: bool | None = True) -> CompleterConfig:
-    """The completer of ``method`` under ``config`` (an :class:`EvaluateConfig`, or ``corepp predict``'s config
-    with the same fields); evaluation builds meshes for Chamfer/F-score, prediction only where the volume needs one."""
-    paper = config.meshing == "paper"
-    completer = CompleterConfig(method=method, meshing=None if paper else config.meshing,  # type: ignore[arg-type]
-                                dtype=config.dtype,
-                                cloud_fit=replace(CompleterConfig.cloud_fit, max_iterations=config.fit_iterations,
-                                                  seed=config.fit_seed),
-                                belt_depth_mm=config.belt_depth_mm,
-                                volume=config.volume if method != "linear" else "mesh", build_mesh=build_mesh)
-    return completer.with_paper_meshing() if paper else completer
+def completer_config(config: EvaluateConfig, method: Method) -> CompleterConfig:
+    """The completion of ``method`` under ``config``: ``config.completion`` for that method, with meshes built
+    (Chamfer and F-score are measured on them, also where the volume comes from the head)."""
+    return replace(config.completion.for_method(method), build_mesh=True)
 
 
 def completion_row(r: Completion) -> dict:
@@ -203,7 +180,7 @@ class _Evaluator:
 
     def __init__(self, config: EvaluateConfig, paths: dict) -> None:
         self.config = config
-        self.completers = {m: Completer(_completer_config(m, config), **paths.get(m, {})) for m in config.methods}
+        self.completers = {m: Completer(completer_config(config, m), **paths.get(m, {})) for m in config.methods}
         self._gt_points: dict[str, np.ndarray] = {}
 
     def gt_points(self, tuber: Tuber) -> np.ndarray:
@@ -326,7 +303,8 @@ def evaluate(
     check_output_dir(out_dir)
     refuse_foreign(out_dir, "evaluate")  # a predict output's tables are not ours to replace
     # "auto" is resolved here, once, so config.json says which precision ran and every worker uses it.
-    config = replace(config, dtype=resolve_dtype(config.dtype, default_device()))
+    config = replace(config, completion=replace(config.completion, dtype=resolve_dtype(config.completion.dtype,
+                                                                                        default_device())))
     paths = model_paths or {}
     stored = {**config.to_dict(), "weights": weights_identity(config.methods, paths)}
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -343,9 +321,9 @@ def _evaluate_locked(tubers: Sequence[Tuber], frames: list[Frame], tuber_by_id: 
     """:func:`evaluate`'s work, with the folder locked and claimed."""
     rows_path = out_dir / "rows.jsonl"
     if restart:
-        _discard_results(out_dir)
+        resume.discard(_own_results(out_dir))
     else:
-        _check_resumable(out_dir, stored)
+        _check_resumable(out_dir, config, stored["weights"])
     write_text_atomic(out_dir / CONFIG_JSON, json.dumps(stored, indent=1))
     done = _read_rows(rows_path)
     done_keys = {(r["frame"], r["method"]) for r in done}
@@ -397,9 +375,6 @@ def _evaluate_locked(tubers: Sequence[Tuber], frames: list[Frame], tuber_by_id: 
 
 
 CONFIG_JSON = "config.json"
-# Settings that do not change a row: the methods (rows are per method), the number of workers, the batch
-# size (batched GEMMs may round differently in the last float32 bits, nothing more) and the engine.
-_RESUME_IGNORES = ("methods", "workers", "batch", "engine", "address")
 
 
 def weights_identity(methods: Sequence[str], model_paths: dict) -> dict[str, dict[str, str]]:
@@ -432,35 +407,21 @@ def weights_identity(methods: Sequence[str], model_paths: dict) -> dict[str, dic
     return out
 
 
-def _check_resumable(out_dir: Path, stored: dict) -> None:
-    """Refuse to mix rows made with other settings or weights into this run's tables (one line)."""
+def _check_resumable(out_dir: Path, config: EvaluateConfig, weights_ids: dict) -> None:
+    """Refuse to mix rows made with other settings or weights into this run's tables (:mod:`corepp.resume`)."""
     rows_path, config_path = out_dir / "rows.jsonl", out_dir / CONFIG_JSON
     if not rows_path.is_file() or rows_path.stat().st_size == 0:
         return
-    hint = "use another --out, or --restart to discard them"
-    try:
-        old = json.loads(config_path.read_text())
-    except FileNotFoundError:
-        raise CoreppError(f"rows.jsonl holds results but {CONFIG_JSON} is missing, so their settings are "
-                          f"unknown: {hint}", path=out_dir) from None
-    except (OSError, ValueError) as err:
-        raise CoreppError(f"cannot read the stored settings ({err}): {hint}", path=config_path) from err
-    new = json.loads(json.dumps(stored))  # tuples -> lists, as stored
-    diffs = [f"{k}={old.get(k)!r}, now {new.get(k)!r}" for k in new
-             if k not in _RESUME_IGNORES and k != "weights" and old.get(k) != new.get(k)]
-    old_w, new_w = old.get("weights"), new["weights"]
-    if isinstance(old_w, dict):
-        diffs += [f"{m} weights differ" for m in new_w if m in old_w and old_w[m] != new_w[m]]
-    if diffs:
-        raise CoreppError(f"the results here were made with other settings ({'; '.join(diffs)}): {hint}",
-                          path=config_path)
+    stored = resume.read_settings(config_path, results=rows_path.name)
+    stored_weights = stored.pop("weights", None)
+    resume.refuse(config_path, [*resume.config_differences(stored, config, path=config_path),
+                                *resume.weights_differences(stored_weights, weights_ids, per_method=True)])
 
 
-def _discard_results(out_dir: Path) -> None:
-    """Remove what :func:`evaluate` wrote in ``out_dir`` (and nothing else) for ``--restart``."""
-    for path in (out_dir / "rows.jsonl", out_dir / CONFIG_JSON, out_dir / "frames.parquet", out_dir / "frames.csv",
-                 out_dir / "summary.md", *out_dir.glob("summary_*.csv")):
-        path.unlink(missing_ok=True)
+def _own_results(out_dir: Path) -> list[Path]:
+    """What :func:`evaluate` writes in ``out_dir`` (``--restart`` removes these, and nothing else)."""
+    return [out_dir / "rows.jsonl", out_dir / CONFIG_JSON, out_dir / "frames.parquet", out_dir / "frames.csv",
+            out_dir / "summary.md", *out_dir.glob("summary_*.csv")]
 
 
 def _read_rows(path: Path) -> list[dict]:
@@ -650,72 +611,3 @@ def write_summaries(table: pd.DataFrame, methods: Sequence[str], out_dir: Path) 
         parts += ["", f"## {TITLES[name]}", "", markdown_text(df)]
     write_text_atomic(out_dir / "summary.md", "\n".join(parts) + "\n")
     return tables
-
-
-def cli_main(argv: list[str]) -> int:
-    """``corepp evaluate --data DIR --split test --out RESULTS``."""
-    p = ArgumentParser(prog="corepp evaluate", description=cli_main.__doc__)
-    p.add_argument("--data", type=Path, required=True)
-    p.add_argument("--split", default="test", help=f"{SPLIT_HELP} (default: test)")
-    add_split_file_option(p)
-    add_season_option(p)
-    p.add_argument("--out", type=Path, required=True)
-    names = add_config_arguments(p, EvaluateConfig)
-    p.add_argument("--tubers", type=non_negative_int, default=0, help="evaluate only the first N tubers (0 = all)")
-    p.add_argument("--restart", action="store_true",
-                   help="discard results in --out made with other settings and start a new table")
-    a = p.parse_args(argv)
-    check_output_dir(a.out)  # before the dataset is listed or any model loads
-    config = EvaluateConfig(**config_kwargs(a, names))
-    ds = open_dataset(a.data, split_file=a.split_file)
-    selected = ds.tubers(split=a.split, season=a.season)
-    tubers = [t for t in selected if t.frames]
-    if not tubers:
-        raise CoreppError(f"no frames to evaluate: {_why_no_frames(ds, a.split, selected)}", path=a.data)
-    unseen = _ground_truth_without_frames(ds, a.split, selected)
-    if unseen:
-        print(f"corepp evaluate: warning: {unseen}", file=sys.stderr)
-    if a.tubers:
-        tubers = tubers[: a.tubers]
-    # Every evaluated tuber needs its mesh, GT points and mesh volume: one error lists all that lack them.
-    ds.check_ground_truth(tubers)
-    t0 = time.perf_counter()
-    evaluate(tubers, a.out, config=config, restart=a.restart)
-    print((a.out / "summary.md").read_text())
-    print(f"evaluated in {time.perf_counter() - t0:.0f} s; tables in {a.out}")
-    return 0
-
-
-def _why_no_frames(ds: Dataset, split: str, selected: Sequence[Tuber]) -> str:
-    """Why split ``split`` of ``ds`` gives no frame, in words: no table, no split column, an empty split, or
-    tubers without images."""
-    if selected:
-        return (f"the {len(selected)} tuber(s) of split {split!r} have no frames (expected "
-                f"{layout.IMAGE_DIR}/<id>/<id>_rgb_<NNN>.png)")
-    counts = Counter(t.split for t in ds.tubers() if t.split)
-    if counts:
-        have = ", ".join(f"{k} {counts[k]}" for k in sorted(counts))
-        return f"split {split!r} has no tubers (this dataset's splits: {have} tubers)"
-    csv = ds.root / layout.GROUND_TRUTH_CSV
-    if ds.layout == "public" and not csv.is_file():
-        return f"split {split!r} has no tubers: there is no {csv}, which gives each tuber its split"
-    return (f"split {split!r} has no tubers: no tuber of the {len(ds.tubers())} has a split ({csv} has no split "
-            "column, or every row is excluded)")
-
-
-def _ground_truth_without_frames(ds: Dataset, split: str, selected: Sequence[Tuber]) -> str:
-    """A warning naming the tubers of ``split`` with ground truth but no frame (not evaluated), or ""."""
-    listed = [t.tuber_id for t in selected if not t.frames]
-    csv = ds.root / layout.GROUND_TRUTH_CSV
-    known = {t.tuber_id for t in ds.tubers()}
-    try:
-        rows = read_ground_truth(csv) if csv.is_file() else {}
-    except CoreppError:  # opening the dataset read it already; a problem there was raised then
-        rows = {}
-    unlisted = [r.label for r in rows.values() if r.split == split and r.label not in known
-                and r.unique_id not in known]
-    ids = listed + unlisted
-    if not ids:
-        return ""
-    shown = ", ".join(ids[:5]) + (", ..." if len(ids) > 5 else "")
-    return (f"{len(ids)} tuber(s) of split {split!r} in {csv} have no frames and are not evaluated: {shown}")

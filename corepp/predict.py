@@ -1,4 +1,5 @@
-"""``corepp predict DATA... --out VOLUMES``: tuber volumes from recordings without any ground truth.
+"""``corepp predict DATA... --out VOLUMES``: tuber volumes from recordings without any ground truth (its command
+line: :mod:`corepp.cli.predict`).
 
 The harvester's job (paper, Sec. 1 and 5): every frame of every recording through the completer, and one
 volume per tuber. ``DATA`` is one or more dataset roots in the public layout (``ground_truth.csv`` and the
@@ -31,42 +32,41 @@ import json
 import math
 import time
 from collections.abc import Sequence
-from dataclasses import asdict, dataclass, field, replace
+from dataclasses import dataclass, field, replace
 from functools import partial
 from pathlib import Path
-from typing import Literal
+from typing import ClassVar, Literal
 
 import numpy as np
 import pandas as pd
 from tqdm import tqdm
 
-from corepp import layout, weights
-from corepp.accel import Dtype, resolve_dtype
-from corepp.checks import ArgumentParser, check_output_dir
-from corepp.cli_config import add_config_arguments, check_ranges, cli, config_kwargs
-from corepp.cloud_fit import CloudFitConfig
+from corepp import layout, resume, weights
+from corepp.accel import resolve_dtype
+from corepp.checks import check_output_dir
+from corepp.cli_config import check_ranges, cli
 from corepp.complete import (
+    COMPLETION_MOVED,
     METHODS,
     STAGES,
-    VOLUME_SOURCES,
     Completer,
     CompleterConfig,
     Method,
     Prepared,
-    VolumeSource,
     load_batch,
     prepare_inputs,
     preprocess_config_for,
 )
+from corepp.config_io import Migration, to_dict
 from corepp.data import open_dataset
 from corepp.data.tables import check_season
 from corepp.engine import check_engine
 from corepp.engine import run as run_engine
 from corepp.errors import CoreppError
-from corepp.evaluate import BAND_EDGES_PX, EvalMeshing, _completer_config, band_label, completion_row, weights_identity
+from corepp.evaluate import BAND_EDGES_PX, band_label, completion_row, weights_identity
 from corepp.models import default_device
 from corepp.outdir import claim, locked, refuse_foreign, write_atomic
-from corepp.preprocess import BORDER_WARNING, check_belt_depth_mm
+from corepp.preprocess import BORDER_WARNING
 from corepp.records import Frame
 from corepp.selection import SEASON_HELP, season_type
 
@@ -80,28 +80,24 @@ KIND, VERSION = "corepp-predict", 1
 BEST_BAND = "350-400"
 BandPolicy = Literal["central", "all"]
 BAND_POLICIES: tuple[str, ...] = ("central", "all")
-# Settings that change no frame row: where and how wide it runs, and the per-tuber policy (tubers.parquet is
-# recomputed from the frame rows on every run).
-_RESUME_IGNORES = ("threads", "workers", "engine", "address", "band_policy", "min_frames")
 
 
 @dataclass(frozen=True)
 class PredictConfig:
     """What to predict and how (defaults: the fast exact path, CoRe++ with the star mesher).
 
-    Each field but ``reconstruct_*`` is also a ``corepp predict`` option (:mod:`corepp.cli_config`; its help is
-    in the metadata), so each default is written once, here.
+    Each field is also a ``corepp predict`` option (:mod:`corepp.cli_config`; its help is in the metadata),
+    so each default is written once, here or in :class:`corepp.complete.CompleterConfig`.
 
     Attributes:
         methods: Methods to run (:data:`corepp.complete.METHODS`).
-        meshing: Mesher of the neural methods; None = ``star``; ``"paper"`` = each method's published one.
-        dtype: ``float32``, ``bfloat16`` or ``auto`` (bf16 where it is native; resolved once, recorded).
-        volume: ``mesh`` (the mesher's watertight mesh) or ``head`` (the volume head; no mesh is built).
+        completion: How each method completes a frame (:class:`corepp.complete.CompleterConfig`; flat options
+            ``--meshing``, ``--dtype``, ``--volume``, ``--belt-depth-mm``, ``--fit-iterations``,
+            ``--fit-seed``); each method runs ``completion.for_method(m)``. ``dtype="auto"`` is resolved once
+            and recorded; with ``volume="head"`` no mesh is built.
         batch_size: Frames completed together (one encoder call; one decoder call per star solver step). The
             batches are cut the same way on every engine, so the numbers do not depend on the engine.
         shard_frames: Frames per shard, the unit of resuming.
-        belt_depth_mm: Belt depth for belt-relative normalisation where frames show no belt (None = estimated).
-        fit_iterations, fit_seed: ``deepsdf`` only (as ``corepp evaluate``).
         band_policy: Which frames make a tuber's volume: ``central`` (the bands nearest the paper's best band,
             see :func:`tuber_table`) or ``all``.
         min_frames: ``central``: widen from the best band until this many successful frames are used.
@@ -113,20 +109,19 @@ class PredictConfig:
             ``measurement_day``, or ``mesh_traits.csv``'s ``year``); None = every frame.
     """
 
+    #: Settings a resumed run may change (:mod:`corepp.resume`): how the run is scheduled (a batch changes a row
+    #: only in float32 rounding; another shard size re-plans the shards), and the per-tuber policy
+    #: (tubers.parquet is recomputed from the frame rows on every run).
+    RESUME_MAY_DIFFER: ClassVar[frozenset[str]] = frozenset({"batch_size", "shard_frames", "threads", "workers",
+                                                             "engine", "address", "band_policy", "min_frames"})
+    #: predict.json files from before the completion settings were nested in ``completion``.
+    MIGRATIONS: ClassVar[tuple[Migration, ...]] = COMPLETION_MOVED
+
     methods: tuple[Method, ...] = field(default=("corepp",), metadata=cli(
         f"comma-separated, from {','.join(METHODS)}", sep=","))
-    meshing: EvalMeshing | None = field(default=None, metadata=cli(
-        "mesher of the neural methods (default star; 'paper' = each method's published one)"))
-    dtype: Dtype = field(default="float32", metadata=cli(
-        "network precision; auto = bfloat16 only where this machine computes it natively"))
-    volume: VolumeSource = field(default="mesh", metadata=cli(
-        "mesh: the mesher's watertight mesh; head: the volume head (fast, no mesh)"))
+    completion: CompleterConfig = field(default=CompleterConfig(), metadata=cli(exclude=("method",)))
     batch_size: int = field(default=16, metadata=cli("frames completed together", min=1))
     shard_frames: int = field(default=256, metadata=cli("frames per resumable shard", min=1))
-    belt_depth_mm: float | None = field(default=None, metadata=cli(
-        "belt depth for belt-relative normalisation where frames show no belt (default: estimated)"))
-    fit_iterations: int = field(default=CloudFitConfig.max_iterations, metadata=cli(min=1, skip=True))
-    fit_seed: int = field(default=CloudFitConfig.seed, metadata=cli(skip=True))
     band_policy: BandPolicy = field(default="central", metadata=cli(
         "frames of a tuber's volume: central (the bands nearest 350-400 px, paper Fig. 8) or all"))
     min_frames: int = field(default=3, metadata=cli(
@@ -149,12 +144,9 @@ class PredictConfig:
                 raise CoreppError(f"--methods: unknown method {m!r}; choose from {', '.join(METHODS)}")
         if len(set(self.methods)) != len(self.methods):
             raise CoreppError(f"--methods: {','.join(self.methods)} names a method twice")
-        if self.volume not in VOLUME_SOURCES:
-            raise CoreppError(f"--volume {self.volume!r}: choose one of {', '.join(VOLUME_SOURCES)}")
         if self.band_policy not in BAND_POLICIES:
             raise CoreppError(f"--band-policy {self.band_policy!r}: choose one of {', '.join(BAND_POLICIES)}")
         check_ranges(self)
-        check_belt_depth_mm(self.belt_depth_mm, name="--belt-depth-mm")
         check_engine(self.engine)
 
 
@@ -316,7 +308,8 @@ class PredictPipeline:
         """The pipeline of ``config`` with ``dtype="auto"`` resolved (recorded as what ran) and each method's
         preprocessing read from its encoder's manifest; no model is loaded here."""
         paths = model_paths or {}
-        config = replace(config, dtype=resolve_dtype(config.dtype, default_device()))
+        completion = replace(config.completion, dtype=resolve_dtype(config.completion.dtype, default_device()))
+        config = replace(config, completion=completion)
         return cls(config, paths, {m: preprocess_config_for(CompleterConfig(method=m),
                                                             encoder_path=paths.get(m, {}).get("encoder_path"))
                                    for m in config.methods})
@@ -329,7 +322,7 @@ class PredictPipeline:
         inputs, load_ms = load_batch([r.frame for r in unit.frames])
         prepared: dict[str, list[Prepared]] = {m: [_slim(p, m) for p in prepare_inputs(inputs, load_ms, method=m,
                                                                preprocess_config=self.preprocess[m],
-                                                               belt_depth_mm=self.config.belt_depth_mm)]
+                                                               belt_depth_mm=self.config.completion.belt_depth_mm)]
                     for m in self.config.methods}
         return unit, prepared
 
@@ -342,7 +335,7 @@ class PredictWorker:
 
     def __init__(self, config: PredictConfig, model_paths: dict) -> None:
         self.config = config
-        self.completers = {m: Completer(_completer_config(m, config, build_mesh=None), **model_paths.get(m, {}))
+        self.completers = {m: Completer(config.completion.for_method(m), **model_paths.get(m, {}))
                            for m in config.methods}
 
     def __call__(self, item: tuple[Unit, dict[str, list[Prepared]]]) -> list[dict]:
@@ -434,49 +427,35 @@ def tuber_table(frames: pd.DataFrame, *, band_policy: str = "central", min_frame
 
 # ------------------------------------------------------------------------------------------------ resume
 def _manifest_settings(config: PredictConfig, weights: dict, data: list[str]) -> dict:
-    return {"kind": KIND, "version": VERSION, "config": json.loads(json.dumps(asdict(config))), "weights": weights,
+    return {"kind": KIND, "version": VERSION, "config": to_dict(config), "weights": weights,
             "methods": list(config.methods), "data": data}
 
 
-def _check_resumable(out_dir: Path, new: dict) -> None:
-    """Refuse to mix shards made with other settings, weights or data into this run (one line)."""
+def _check_resumable(out_dir: Path, config: PredictConfig, new: dict) -> None:
+    """Refuse to mix shards made with other settings, weights or data into this run (:mod:`corepp.resume`)."""
     path = out_dir / MANIFEST
-    if not path.exists():
-        if any((out_dir / SHARD_DIR).glob("*.parquet")):
-            raise CoreppError(f"{SHARD_DIR}/ holds results but {MANIFEST} is missing, so their settings are unknown: "
-                              "use another --out, or --restart to discard them", path=out_dir)
+    if not any((out_dir / SHARD_DIR).glob("*.parquet")):
         return
-    hint = "use another --out, or --restart to discard them"
-    try:
-        old = json.loads(path.read_text())
-    except (OSError, ValueError) as err:
-        raise CoreppError(f"cannot read the stored settings ({err}): {hint}", path=path) from err
-    if not isinstance(old, dict) or old.get("kind") != KIND:
-        raise CoreppError(f"is not a corepp predict manifest: {hint}", path=path)
-    diffs = []
-    old_cfg, new_cfg = old.get("config") or {}, new["config"]
-    diffs += [f"{k}={old_cfg.get(k)!r}, now {v!r}" for k, v in new_cfg.items()
-              if k not in _RESUME_IGNORES and old_cfg.get(k) != v]
-    if old.get("weights") != new["weights"]:
-        diffs.append("the weights differ")
+    old = resume.read_settings(path, results=f"{SHARD_DIR}/")
+    if old.get("kind") != KIND:
+        raise CoreppError(f"is not a corepp predict manifest: {resume.HINT}", path=path)
+    diffs = [*resume.config_differences(old.get("config"), config, path=path),
+             *resume.weights_differences(old.get("weights"), new["weights"])]
     if old.get("data") != new["data"]:
         diffs.append(f"data={old.get('data')!r}, now {new['data']!r}")
-    if diffs:
-        raise CoreppError(f"the results here were made with other settings ({'; '.join(diffs)}): {hint}", path=path)
+    resume.refuse(path, diffs)
 
 
-def _discard(out_dir: Path) -> None:
-    """Remove what :func:`predict` wrote in ``out_dir`` (and nothing else), for ``--restart``."""
-    for p in (out_dir / SHARD_DIR).glob("*.parquet"):
-        p.unlink()
-    for name in (MANIFEST, FRAMES_PARQUET, TUBERS_PARQUET):
-        (out_dir / name).unlink(missing_ok=True)
+def _own_results(out_dir: Path) -> list[Path]:
+    """What :func:`predict` writes in ``out_dir`` (``--restart`` removes these, and nothing else)."""
+    return [*(out_dir / SHARD_DIR).glob("*.parquet"), *(out_dir / name for name in (MANIFEST, FRAMES_PARQUET,
+                                                                                      TUBERS_PARQUET))]
 
 
 def _weights(config: PredictConfig, model_paths: dict) -> dict:
     """:func:`corepp.evaluate.weights_identity`, plus the volume head's sha256 when the volume comes from it."""
     ids = weights_identity(config.methods, model_paths)
-    if config.volume == "head":
+    if config.completion.volume == "head":
         for m in config.methods:
             if m == "linear":
                 continue
@@ -541,9 +520,9 @@ def _predict_locked(frames: list[FrameRef], out_dir: Path, pipeline: PredictPipe
     """:func:`predict`'s work, with the folder locked and claimed."""
     config = pipeline.config
     if restart:
-        _discard(out_dir)
+        resume.discard(_own_results(out_dir))
     else:
-        _check_resumable(out_dir, settings)
+        _check_resumable(out_dir, config, settings)
     shard_dir = out_dir / SHARD_DIR
     shard_dir.mkdir(parents=True, exist_ok=True)
     shards = plan_shards(frames, config.shard_frames)
@@ -581,24 +560,3 @@ def _predict_locked(frames: list[FrameRef], out_dir: Path, pipeline: PredictPipe
     manifest["complete"] = True
     write_atomic(out_dir / MANIFEST, lambda p: p.write_text(json.dumps(manifest, indent=1)))
     return PredictResult(table, tubers, len(shards), len(shards) - len(todo), wall, sum(len(s.frames) for s in todo))
-
-
-def cli_main(argv: list[str]) -> int:
-    """``corepp predict DATA... --out VOLUMES``: per-frame and per-tuber volumes of recordings without ground truth."""
-    p = ArgumentParser(prog="corepp predict", description=cli_main.__doc__)
-    p.add_argument("data", nargs="+",
-                   help="dataset roots (public layout), or globs of <id>_rgb_<NNN>.png frames in them")
-    p.add_argument("--out", type=Path, required=True,
-                   help="output folder (predict.json, frames.parquet, tubers.parquet)")
-    names = add_config_arguments(p, PredictConfig)
-    p.add_argument("--restart", action="store_true", help="discard results in --out made with other settings")
-    a = p.parse_args(argv)
-    config = PredictConfig(**config_kwargs(a, names))
-    res = predict(a.data, a.out, config=config, restart=a.restart)
-    n_failed = int((res.frames["status"] != "ok").sum())
-    skipped = f", {res.n_shards_skipped} already done" if res.n_shards_skipped else ""
-    print(f"{res.frames['frame'].nunique()} frames of {len(res.tubers.groupby(['source', 'tuber_id']))} tubers, "
-          f"{len(res.frames)} rows ({n_failed} failed) in {res.n_shards} shards{skipped}; "
-          f"{res.n_frames_run} frames in {res.wall_s:.1f} s")
-    print(f"tables in {a.out}: {FRAMES_PARQUET}, {TUBERS_PARQUET}")
-    return 0

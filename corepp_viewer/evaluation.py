@@ -21,8 +21,11 @@ import threading
 import time
 import traceback
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, cast
 
+from corepp.cli_config import to_argv
+from corepp.complete import Method
+from corepp.evaluate import EvaluateConfig
 from corepp.outdir import owner_problem
 from corepp_viewer.results import ROWS_FILE, TABLE_METHODS
 
@@ -87,14 +90,17 @@ class EvaluationJob:
         return self.state.results_dir
 
     def command(self) -> list[str]:
-        """The child process that fills ``rows.jsonl`` (``corepp evaluate``, resumable; tests swap it)."""
+        """The child process that fills ``rows.jsonl`` (``corepp evaluate``, resumable; tests swap it). Its
+        settings are an :class:`corepp.evaluate.EvaluateConfig`, said by :func:`corepp.cli_config.to_argv`, so
+        the child runs exactly the config built here."""
         st = self.state
         assert st.dataset is not None  # the job starts once the dataset is open
         selection = [*(["--split-file", str(st.config.split_file)] if st.config.split_file else []),
                      *(["--season", st.config.season] if st.config.season else [])]
+        config = EvaluateConfig(methods=cast("tuple[Method, ...]", TABLE_METHODS),
+                                chamfer_points=st.config.chamfer_points)
         return [sys.executable, "-m", "corepp.cli", "evaluate", "--data", str(st.dataset.root), "--split",
-                st.config.split, *selection, "--out", str(self.results_dir), "--methods", ",".join(TABLE_METHODS),
-                "--chamfer-points", str(st.config.chamfer_points)]
+                st.config.split, *selection, "--out", str(self.results_dir), *to_argv(config)]
 
     def writable_problem(self) -> str | None:
         """Why the evaluation cannot write into the results folder (None when it can)."""

@@ -16,6 +16,7 @@ import trimesh
 
 from corepp import layout
 from corepp.canonical import canonical_frame, surface_centroid_m
+from corepp.complete import CompleterConfig
 from corepp.data import open_dataset
 from corepp.data.ply import read_ply_vertices
 from corepp.errors import CoreppError
@@ -111,7 +112,7 @@ def moved_copy(tiny_assets, tmp_path):
 def test_evaluation_metrics_do_not_depend_on_where_the_gt_sits(tiny_assets, moved_copy, tmp_path):
     a = tiny_assets.assets
     paths = {"corepp": {"decoder_path": a / "decoder", "encoder_path": a / "encoder_corepp"}}
-    config = EvaluateConfig(methods=("corepp",), meshing="mcubes", chamfer_points=20_000)
+    config = EvaluateConfig(methods=("corepp",), completion=CompleterConfig(meshing="mcubes"), chamfer_points=20_000)
     tables = []
     for root, name in ((tiny_assets.root, "orig"), (moved_copy, "moved")):
         tubers = open_dataset(root).tubers(split="test")

@@ -2,15 +2,19 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields, replace
 from pathlib import Path
 from typing import Literal
 
 import pytest
 
 from corepp.checks import ArgumentParser
-from corepp.cli_config import add_config_arguments, check_ranges, cli, config_kwargs
+from corepp.cli_config import add_config_arguments, check_ranges, cli, config_kwargs, to_argv
+from corepp.cloud_fit import CloudFitConfig
+from corepp.complete import CompleterConfig
 from corepp.errors import CoreppError
+from corepp.evaluate import EvaluateConfig
+from corepp.predict import PredictConfig
 
 
 @dataclass(frozen=True)
@@ -91,8 +95,87 @@ def test_the_library_refuses_what_the_parser_refuses():
 
 def test_a_field_without_an_option_kind_must_opt_out():
     @dataclass
-    class Nested:
-        inner: Demo = field(default_factory=Demo)
+    class Table:
+        table: dict = field(default_factory=dict)
 
     with pytest.raises(TypeError, match="cli\\(skip=True\\)"):
-        add_config_arguments(ArgumentParser(prog="d"), Nested)
+        add_config_arguments(ArgumentParser(prog="d"), Table)
+
+
+@dataclass(frozen=True)
+class Outer:
+    inner: Demo = field(default=Demo(count=5), metadata=cli("inner:", prefix="in-", only=("count", "tare", "names")))
+    level: int = 1
+
+
+def _parse_outer(argv: list[str]) -> Outer:
+    p = ArgumentParser(prog="outer")
+    names = add_config_arguments(p, Outer)
+    return Outer(**config_kwargs(p.parse_args(argv), names, cls=Outer))
+
+
+def test_a_nested_config_gives_flat_options_with_the_parents_defaults(capsys):
+    assert _parse_outer([]) == Outer()
+    assert _parse_outer(["--in-count", "7", "--no-in-tare", "--level", "2"]) == Outer(
+        inner=Demo(count=7, tare=False), level=2)
+    with pytest.raises(SystemExit):
+        _parse_outer(["--help"])
+    out = " ".join(capsys.readouterr().out.split())
+    assert "--in-count IN_COUNT inner: how many (default: 5)" in out  # the parent's default, not Demo's 3
+    assert "--in-tare, --no-in-tare" in out and "--in-ratio" not in out and "--count" not in out
+    with pytest.raises(SystemExit):
+        _parse_outer(["--in-count", "0"])
+    assert "argument --in-count: must be >= 1, got 0" in capsys.readouterr().err
+    p = ArgumentParser(prog="outer")
+    names = add_config_arguments(p, Outer)
+    with pytest.raises(TypeError, match="needs cls"):
+        config_kwargs(p.parse_args([]), names)
+
+
+def test_to_argv_is_the_inverse_of_the_options():
+    demo = Demo(count=7, ratio=0.1 + 0.2, mode="fast", names=("x", "y"), span=(1, 9), tare=False, progress=False,
+                fast_path=True, where=Path("/tmp/w"))
+    for full in (False, True):
+        assert _parse(to_argv(demo, full=full)) == demo
+        assert _parse(to_argv(Demo(), full=full)) == Demo()
+    assert to_argv(Demo()) == [] and to_argv(Demo(count=4)) == ["--count", "4"]
+    assert to_argv(Demo(tare=False, progress=False)) == ["--no-tare", "--quiet"]
+    outer = Outer(inner=Demo(count=2, tare=False, names=("z",)), level=3)
+    assert _parse_outer(to_argv(outer)) == outer
+    # A setting no option can say is an error naming it, never dropped from the child's command line.
+    with pytest.raises(CoreppError, match="inner.ratio"):
+        to_argv(Outer(inner=Demo(ratio=9.0)))
+
+
+def test_to_argv_round_trips_evaluate_config():
+    p = ArgumentParser(prog="corepp evaluate")
+    names = add_config_arguments(p, EvaluateConfig)
+
+    def parse(argv: list[str]) -> EvaluateConfig:
+        return EvaluateConfig(**config_kwargs(p.parse_args(argv), names, cls=EvaluateConfig))
+
+    fit = replace(CloudFitConfig(), max_iterations=40, seed=3)
+    configs = [EvaluateConfig(), EvaluateConfig(methods=("linear", "deepsdf"), chamfer_points=2_000, batch=3),
+               EvaluateConfig(completion=CompleterConfig(meshing="paper", dtype="auto", volume="head",
+                                                         belt_depth_mm=431.5, cloud_fit=fit),
+                              threshold_mm=2.5, workers=2, engine="ray", address="10.0.0.1:6379")]
+    for config in configs:
+        for full in (False, True):
+            assert parse(to_argv(config, full=full)) == config
+    assert to_argv(configs[1]) == ["--methods", "linear,deepsdf", "--chamfer-points", "2000", "--batch", "3"]
+    with pytest.raises(CoreppError, match="completion.mesh_resolution"):
+        to_argv(EvaluateConfig(completion=CompleterConfig(mesh_resolution=(8, 32))))
+
+
+def test_the_completion_settings_are_declared_once():
+    """``meshing``, ``dtype``, ``volume``, ... are fields of CompleterConfig only: evaluate and predict nest it."""
+    completion = {f.name for f in fields(CompleterConfig)}
+    for config in (EvaluateConfig, PredictConfig):
+        own = {f.name for f in fields(config)}
+        assert "completion" in own and not own & completion, own & completion
+    helps = set()
+    for cls in (EvaluateConfig, PredictConfig, CompleterConfig):
+        p = ArgumentParser(prog="x")
+        add_config_arguments(p, cls)
+        helps.add(next(a.help for a in p._actions if "--volume" in a.option_strings))
+    assert len(helps) == 1  # one help text wherever the option appears

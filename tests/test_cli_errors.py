@@ -432,7 +432,7 @@ def test_case51_resume_only_with_the_same_settings(tiny_copy, tmp_path, capsys):
     assert "config.json" in err and "meshing=None, now 'hull'" in err and "--restart" in err
     assert (out / "config.json").read_text() == stored  # nothing rewritten
     assert main(_eval_argv(tiny_copy, out, "--meshing", "hull", "--restart")) == 0
-    assert json.loads((out / "config.json").read_text())["meshing"] == "hull"
+    assert json.loads((out / "config.json").read_text())["completion"]["meshing"] == "hull"
 
 
 def test_case51_other_weights_are_not_resumed(tiny_assets, tmp_path):

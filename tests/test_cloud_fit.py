@@ -11,6 +11,7 @@ import torch
 
 from corepp.cli import main
 from corepp.cloud_fit import CloudFitConfig, fit_partial_cloud
+from corepp.complete import CompleterConfig
 from corepp.data import open_dataset
 from corepp.errors import CoreppError
 from corepp.evaluate import EvaluateConfig, evaluate
@@ -129,8 +130,9 @@ def test_complete_cloud_and_the_deepsdf_row_give_the_same_volume(tiny_assets, tm
     """One fit: ``corepp complete-cloud FRAME_rgb.png`` prints the volume of the frame's ``deepsdf`` row."""
     monkeypatch.setenv("COREPP_ASSETS", str(tiny_assets.assets))
     tubers = open_dataset(tiny_assets.root).tubers(split="test")[:1]
-    config = EvaluateConfig(methods=("deepsdf",), dtype="auto", chamfer_points=2_000, fit_iterations=40, fit_seed=3,
-                            deepsdf_frames_per_tuber=1)
+    fit = CloudFitConfig(max_iterations=40, seed=3)
+    config = EvaluateConfig(methods=("deepsdf",), completion=CompleterConfig(dtype="auto", cloud_fit=fit),
+                            chamfer_points=2_000, deepsdf_frames_per_tuber=1)
     table = evaluate(tubers, tmp_path / "results", config=config, progress=False)
     row = table[table["deepsdf_status"] == "ok"].iloc[0]
     frame = next(f for f in tubers[0].frames if f.name == row["frame"])

@@ -2,15 +2,16 @@
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 
+from corepp.cli import main
 from corepp.complete import STAGES, Completer, CompleterConfig
 from corepp.data import open_dataset
-from corepp.evaluate import EvaluateConfig, _completer_config
 from corepp.metrics import is_watertight, mesh_volume_ml
 from corepp.models import encode
-from corepp.predict import PredictConfig
 from corepp.records import FrameImages
 
 
@@ -79,7 +80,7 @@ def test_linear_baseline_and_paper_meshers(tiny_assets, frames):
     lin = Completer(CompleterConfig(method="linear"), **_paths(tiny_assets, "corepp"))
     r = lin.complete(frames[0])
     assert r.ok and r.volume_ml > 0 and r.mesh is None
-    hull = Completer(CompleterConfig.paper("corepp"), **_paths(tiny_assets, "corepp"))
+    hull = Completer(CompleterConfig(method="corepp").with_paper_meshing(), **_paths(tiny_assets, "corepp"))
     assert hull.meshing.mode == "hull" and hull.config.dtype == "float32"
     r = hull.complete(frames[0])
     if r.ok:
@@ -184,16 +185,41 @@ def test_frames_loaded_ahead_complete_as_frames_do(corepp_completer, frames, tmp
     assert r.status == "failed" and bad.depth_path.name in r.reason
 
 
-@pytest.mark.parametrize("config_type", ["evaluate", "predict"])
-def test_meshing_paper_changes_the_mesher_only(config_type):
+def test_paper_meshing_is_a_transform_and_linear_takes_the_mesh_volume():
+    config = CompleterConfig(volume="head", dtype="bfloat16", belt_depth_mm=460.0, build_mesh=False)
+    paper = config.with_paper_meshing()
+    assert replace(paper, meshing=None) == config  # nothing but the mesher changed
+    assert [paper.for_method(m).mesh_mode for m in ("corepp", "core", "deepsdf")] == ["hull", "mcubes", "mcubes"]
+    assert paper.for_method("corepp").volume == "head"
+    assert paper.for_method("linear").volume == "mesh"  # the regression has no latent for the head
+
+
+class _Reached(Exception):
+    """Raised by the stand-in Completer once every method's settings arrived."""
+
+
+@pytest.mark.parametrize("command", ["evaluate", "predict"])
+def test_meshing_paper_and_volume_head_reach_the_completer(command, tiny_assets, tmp_path, monkeypatch):
     """``--meshing paper`` used to return the paper's config whole, dropping ``--volume head``, ``--dtype`` and
-    the belt depth: ``predict --meshing paper --volume head`` then built meshes instead of using the head."""
-    kind = EvaluateConfig if config_type == "evaluate" else PredictConfig
-    config = kind(meshing="paper", volume="head", dtype="bfloat16", belt_depth_mm=460.0, fit_iterations=7)
-    for method, mesher in (("corepp", "hull"), ("core", "mcubes"), ("deepsdf", "mcubes")):
-        got = _completer_config(method, config, build_mesh=None)
-        assert got.meshing == mesher
-        assert (got.volume, got.dtype, got.belt_depth_mm, got.build_mesh) == ("head", "bfloat16", 460.0, None)
-        assert got.cloud_fit.max_iterations == 7
-    assert _completer_config("linear", config).volume == "mesh"  # the regression has no head
-    assert CompleterConfig.paper("core") == CompleterConfig(method="core", meshing="mcubes", dtype="float32")
+    the belt depth: ``predict --meshing paper --volume head`` then built meshes instead of using the head. The
+    settings that reach each method's Completer, from the command line, carry the paper mesher and the rest."""
+    monkeypatch.setenv("COREPP_ASSETS", str(tiny_assets.assets))
+    reached: list[CompleterConfig] = []
+
+    def record(self, config, **paths):
+        reached.append(config)
+        if len(reached) == 3:
+            raise _Reached
+
+    monkeypatch.setattr(Completer, "__init__", record)
+    where = ["--data", str(tiny_assets.root), "--split", "test"] if command == "evaluate" else [str(tiny_assets.root)]
+    argv = [command, *where, "--out", str(tmp_path / "out"), "--methods", "corepp,core,linear", "--meshing", "paper",
+            "--volume", "head", "--dtype", "bfloat16", "--belt-depth-mm", "460", "--fit-iterations", "7"]
+    with pytest.raises(_Reached):
+        main(argv)
+    assert [(c.method, c.mesh_mode, c.volume) for c in reached] == [
+        ("corepp", "hull", "head"), ("core", "mcubes", "head"), ("linear", "adaptive", "mesh")]
+    for c in reached:
+        assert (c.dtype, c.belt_depth_mm, c.cloud_fit.max_iterations) == ("bfloat16", 460.0, 7)
+    # Evaluation meshes every frame for Chamfer/F-score; prediction with the head builds no mesh.
+    assert {c.meshes for c in reached if c.method != "linear"} == {command == "evaluate"}

@@ -18,6 +18,7 @@ import torch
 
 from corepp import complete
 from corepp.cli import main
+from corepp.complete import CompleterConfig
 from corepp.data import open_dataset
 from corepp.errors import CoreppError
 from corepp.evaluate import EvaluateConfig, evaluate
@@ -137,11 +138,12 @@ def test_resume_skips_finished_shards_refuses_other_settings_and_survives_a_cut_
     assert calls["frames"] == 0 and again.n_shards_skipped == again.n_shards
     pd.testing.assert_frame_equal(again.frames.drop(columns=TIMING), res.frames.drop(columns=TIMING))
 
-    other = PredictConfig(methods=("linear",), shard_frames=4, batch_size=3)
-    with pytest.raises(CoreppError, match=r"other settings \(batch_size=2, now 3\).*--restart"):
+    other = PredictConfig(methods=("linear",), shard_frames=4, batch_size=2,
+                          completion=CompleterConfig(belt_depth_mm=460.0))
+    with pytest.raises(CoreppError, match=r"other settings \(completion.belt_depth_mm=None, now 460.0\).*--restart"):
         predict([no_gt], out, config=other, model_paths=paths, progress=False)
-    # Where and how wide it runs changes no row: not a different setting.
-    predict([no_gt], out, config=PredictConfig(methods=("linear",), shard_frames=4, batch_size=2, threads=2),
+    # How the run is scheduled (batch, threads) changes no row: not a different setting (corepp.resume).
+    predict([no_gt], out, config=PredictConfig(methods=("linear",), shard_frames=4, batch_size=3, threads=2),
             model_paths=paths, progress=False)
     fresh = predict([no_gt], out, config=other, model_paths=paths, progress=False, restart=True)
     assert fresh.n_shards_skipped == 0 and len(list((out / "shards").iterdir())) == fresh.n_shards

@@ -182,9 +182,12 @@ def test_make_weights_uses_the_papers_split_on_the_real_dataset(tmp_path: Path, 
 
 
 def test_viewer_takes_split_file_and_season_and_passes_them_to_its_evaluation(tmp_path: Path) -> None:
+    from corepp.cli.evaluate import parse_args as parse_evaluate
+    from corepp.evaluate import EvaluateConfig
     from corepp_viewer.config import parse_args
     from corepp_viewer.demo import results_dir_for
     from corepp_viewer.evaluation import EvaluationJob
+    from corepp_viewer.results import TABLE_METHODS
     from corepp_viewer.state import SharedState
 
     root = build_real_tables(tmp_path / "real", split_json=False)
@@ -195,6 +198,11 @@ def test_viewer_takes_split_file_and_season_and_passes_them_to_its_evaluation(tm
     assert [t.tuber_id for t in st.tubers] == [f"2025-00{i}" for i in range(6)]
     command = EvaluationJob(st).command()
     assert command[command.index("--split-file") + 1] == "paper" and command[command.index("--season") + 1] == "2025"
+    # The child's settings are the EvaluateConfig the viewer built (corepp.cli_config.to_argv), read back whole.
+    assert command[1:4] == ["-m", "corepp.cli", "evaluate"]
+    options, child = parse_evaluate(command[4:])
+    assert child == EvaluateConfig(methods=TABLE_METHODS, chamfer_points=config.chamfer_points)
+    assert (options.split, options.split_file, options.season) == ("all", "paper", "2025")
     # Another split file or season is another evaluation: another cache folder.
     assert results_dir_for(root, "all") != results_dir_for(root, "all", season="2025")
     assert results_dir_for(root, "all", split_file="paper") != results_dir_for(root, "all")

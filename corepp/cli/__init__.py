@@ -20,10 +20,10 @@ COMMANDS: dict[str, tuple[str, str]] = {
                        "complete a partial cloud PLY (or a frame) by fitting the decoder's latent and pose"),
     "train-encoder": ("corepp.train.cli:train_encoder_main", "stage 2: train the CoRe++ or CoRe encoder"),
     "fit-baseline": ("corepp.train.cli:fit_baseline_main", "fit the oriented-box linear regression on train + val"),
-    "complete": ("corepp.complete:cli_main", "complete one frame (or a tuber of a dataset) and print its volume"),
-    "evaluate": ("corepp.evaluate:cli_main", "evaluate methods on a dataset split and write the paper's tables"),
+    "complete": ("corepp.cli.complete:cli_main", "complete one frame (or a tuber of a dataset) and print its volume"),
+    "evaluate": ("corepp.cli.evaluate:cli_main", "evaluate methods on a dataset split and write the paper's tables"),
     "compare": ("corepp.compare:cli_main", "published per-frame results beside an evaluation, on the frames both have"),
-    "predict": ("corepp.predict:cli_main", "per-frame and per-tuber volumes of recordings without ground truth"),
+    "predict": ("corepp.cli.predict:cli_main", "per-frame and per-tuber volumes of recordings without ground truth"),
     "bench": ("corepp.bench:cli_main", "per-stage timings of the paper-faithful and the fastest path"),
     "fit-volume-head": ("corepp.volume_head:cli_main", "fit the latent -> volume head to a decoder's exact mesher"),
 }
