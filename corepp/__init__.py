@@ -22,9 +22,11 @@ The library is importable without any GUI. Modules, each with one job (dependenc
 - :mod:`corepp.baseline`    oriented-box linear regression
 - :mod:`corepp.train`       stage 1 (decoder), latent reconstruction, stage 2 (encoders), their epoch loop
 - :mod:`corepp.complete`    Completer: the one inference entry point
+- :mod:`corepp.resume`      the one resume policy of evaluate and predict
 - :mod:`corepp.evaluate`    per-frame table and the paper's summary tables
 - :mod:`corepp.interpolate` latent interpolation
 - :mod:`corepp.bench`       per-stage timings
+- :mod:`corepp.cli`         the ``corepp`` command: the dispatcher and the command lines
 
 No import cycles, and imports at the top of their module (``tests/test_imports.py`` checks both).
 """
