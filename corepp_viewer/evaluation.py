@@ -26,9 +26,13 @@ import threading
 import time
 import traceback
 from pathlib import Path
+from typing import cast
 
 import pandas as pd
 
+from corepp.cli_config import to_argv
+from corepp.complete import Method
+from corepp.evaluate import EvaluateConfig
 from corepp.outdir import owner_problem
 from corepp_viewer.config import ViewerConfig
 from corepp_viewer.events import EventBus, JobReport, NewRows, Problem, Progress, Stopped
@@ -96,13 +100,15 @@ class EvaluationJob:
         self._closing = False
 
     def command(self, data_root: Path) -> list[str]:
-        """The child process that fills ``rows.jsonl`` (``corepp evaluate``, resumable; tests swap it)."""
+        """The child process that fills ``rows.jsonl`` (``corepp evaluate``, resumable; tests swap it). Its
+        settings are an :class:`corepp.evaluate.EvaluateConfig`, said by :func:`corepp.cli_config.to_argv`, so
+        the child runs exactly the config built here."""
         cfg = self.config
         selection = [*(["--split-file", str(cfg.split_file)] if cfg.split_file else []),
                      *(["--season", cfg.season] if cfg.season else [])]
+        config = EvaluateConfig(methods=cast("tuple[Method, ...]", TABLE_METHODS), chamfer_points=cfg.chamfer_points)
         return [sys.executable, "-m", "corepp.cli", "evaluate", "--data", str(data_root), "--split",
-                cfg.split, *selection, "--out", str(self.results_dir), "--methods", ",".join(TABLE_METHODS),
-                "--chamfer-points", str(cfg.chamfer_points)]
+                cfg.split, *selection, "--out", str(self.results_dir), *to_argv(config)]
 
     def writable_problem(self) -> str | None:
         """Why the evaluation cannot write into the results folder (None when it can)."""
