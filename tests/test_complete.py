@@ -203,7 +203,7 @@ def test_frames_loaded_ahead_complete_as_frames_do(corepp_completer, frames, tmp
 def test_paper_meshing_is_a_transform_and_linear_takes_the_mesh_volume():
     config = CompleterConfig(volume="head", dtype="bfloat16", belt_depth_mm=460.0, build_mesh=False)
     paper = config.with_paper_meshing()
-    assert replace(paper, meshing=None) == config  # nothing but the mesher changed
+    assert replace(paper, meshing="star") == config  # nothing but the mesher changed
     assert [paper.for_method(m).mesh_mode for m in ("corepp", "core", "deepsdf")] == ["hull", "mcubes", "mcubes"]
     assert paper.for_method("corepp").volume == "head"
     assert paper.for_method("linear").volume == "mesh"  # the regression has no latent for the head

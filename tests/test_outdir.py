@@ -176,7 +176,7 @@ def test_n12_n13_two_evaluates_at_once_the_second_refuses(data, tmp_path):
     rows = [json.loads(line) for line in (out / "rows.jsonl").read_text().splitlines()]
     n_frames = len(open_dataset(data).frames(split="test"))
     assert len(rows) == n_frames == len({(r["frame"], r["method"]) for r in rows})  # no duplicate, no mixed rows
-    assert json.loads((out / "config.json").read_text())["completion"]["meshing"] is None  # the first run's settings
+    assert json.loads((out / "config.json").read_text())["completion"]["meshing"] == "star"  # the first run's settings
 
 
 def test_claim_and_lock_in_the_library(tmp_path, caplog):

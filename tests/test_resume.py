@@ -95,7 +95,7 @@ def test_an_evaluation_from_before_the_nesting_resumes_like_for_like(tiny_assets
     _run("evaluate", tiny_assets, out, config)
     assert completed["frames"] == 0
     (out / "config.json").write_text(json.dumps({**flat, "meshing": "hull"}))
-    with pytest.raises(CoreppError, match=r"completion\.meshing='hull', now None"):
+    with pytest.raises(CoreppError, match=r"completion\.meshing='hull', now 'star'"):
         _run("evaluate", tiny_assets, out, config)
 
 
