@@ -7,6 +7,7 @@ The library is importable without any GUI. Modules, each with one job (dependenc
 - :mod:`corepp.layout`      where each file of the public 3DPotatoTwin layout lives
 - :mod:`corepp.accel`       bf16 autocast only where the hardware computes it natively
 - :mod:`corepp.stream`      frames read in batches, the next batch decoded while this one computes
+- :mod:`corepp.bands`       the paper's 13 image bands and 4 size classes, by name
 - :mod:`corepp.metrics`     Chamfer distance, precision/recall/F-score, mesh volume, RMSE, shape factors
 - :mod:`corepp.canonical`   the one canonical frame of ground truth
 - :mod:`corepp.records`     Frame / Tuber records (they read through the readers corepp.data registers)
@@ -25,6 +26,7 @@ The library is importable without any GUI. Modules, each with one job (dependenc
 - :mod:`corepp.evaluate`    per-frame table and the paper's summary tables
 - :mod:`corepp.interpolate` latent interpolation
 - :mod:`corepp.bench`       per-stage timings
+- :mod:`corepp.cli`         the ``corepp`` command line, one module per command family
 
 No import cycles, and imports at the top of their module (``tests/test_imports.py`` checks both).
 """

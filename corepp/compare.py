@@ -19,7 +19,6 @@ reference, season and method: n, RMSE, bias, MAE, Chamfer, F), ``comparison_fram
 
 from __future__ import annotations
 
-import argparse
 import csv
 import math
 import re
@@ -30,7 +29,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from corepp.checks import ArgumentParser, check_output_dir, positive_int
+from corepp.checks import check_output_dir
 from corepp.errors import CoreppError
 from corepp.evaluate import group_stats, markdown_text
 
@@ -238,27 +237,3 @@ def compare(results: str | Path, references: Sequence[Reference], out_dir: str |
         tables[key].to_csv(out / f"comparison_{key}.csv", index=False)
     (out / "comparison.md").write_text("\n".join(parts) + "\n")
     return tables
-
-
-def cli_main(argv: list[str]) -> int:
-    """``corepp compare RESULTS FILE.csv [FILE.csv ...] [--name NAME ...]``: published per-frame results beside
-    a ``corepp evaluate`` folder's, on the frames both have."""
-    p = ArgumentParser(prog="corepp compare", description=cli_main.__doc__,
-                       formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("results", type=Path, help="a corepp evaluate output folder (frames.parquet)")
-    p.add_argument("references", type=Path, nargs="+", help="per-frame results CSVs (file_name, pred_volume_ml, ...)")
-    p.add_argument("--name", action="append", default=None,
-                   help="the reference's name in the tables, once per file in order (default: the file's stem)")
-    p.add_argument("--out", type=Path, default=None, help="where the comparison tables go (default: RESULTS)")
-    p.add_argument("--top", type=positive_int, default=10, help="frames listed where the volumes differ most")
-    a = p.parse_args(argv)
-    names = a.name or []
-    if len(names) > len(a.references):
-        p.error(f"argument --name: {len(names)} names for {len(a.references)} files")
-    refs = [read_reference(path, names[i] if i < len(names) else None) for i, path in enumerate(a.references)]
-    if len({r.name for r in refs}) != len(refs):
-        p.error("two references have the same name; give each a --name")
-    out = a.out or a.results
-    compare(a.results, refs, out, top=a.top)
-    print((out / "comparison.md").read_text())
-    return 0

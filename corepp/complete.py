@@ -21,7 +21,6 @@ from __future__ import annotations
 
 import logging
 import math
-import os
 import time
 from collections.abc import Sequence
 from concurrent.futures import ThreadPoolExecutor
@@ -47,6 +46,7 @@ from corepp.models import encode
 from corepp.plausibility import check_frame
 from corepp.preprocess import PreprocessConfig, Preprocessed, check_belt_depth_mm, preprocess_frame
 from corepp.records import Frame, FrameImages
+from corepp.stream import LOAD_THREADS
 from corepp.volume_head import VolumeHead, load_volume_head
 from corepp.weights import decoder_clamp_m
 
@@ -56,9 +56,6 @@ VOLUME_SOURCES: tuple[str, ...] = ("mesh", "head")
 METHODS: tuple[str, ...] = ("corepp", "core", "deepsdf", "linear")
 PAPER_MESHING: dict[str, str] = {"corepp": "hull", "core": "mcubes", "deepsdf": "mcubes"}
 STAGES = ("load", "preprocess", "encoder", "decoder", "meshing", "volume")
-# Frames of a batch are read by this many threads (PNG decoding, 25-45 ms of CPU per 1280x720 RGBA + 16-bit
-# depth frame, releases the GIL in OpenCV).
-LOAD_THREADS = max(1, min(4, os.cpu_count() or 1))
 log = logging.getLogger(__name__)
 
 

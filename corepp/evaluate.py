@@ -43,6 +43,7 @@ from tqdm import tqdm
 
 from corepp import layout, weights
 from corepp.accel import Dtype, resolve_dtype
+from corepp.bands import BAND_LABELS, SIZE_LABELS, band_label, size_class
 from corepp.checks import ArgumentParser, check_output_dir, non_negative_int
 from corepp.cli_config import add_config_arguments, check_ranges, cli, config_kwargs
 from corepp.cloud_fit import CloudFitConfig
@@ -68,36 +69,9 @@ from corepp.outdir import claim, locked, refuse_foreign, write_atomic, write_tex
 from corepp.records import TRAIT_COLUMNS, Frame, Tuber
 from corepp.selection import SPLIT_HELP, add_season_option, add_split_file_option
 
-# The paper's 13 horizontal image bands (vertical pixel position of the tuber's centre) and size classes.
-BAND_EDGES_PX: tuple[int, ...] = (0, 100, 150, 200, 250, 300, 350, 400, 450, 500, 550, 600, 650, 720)
-SIZE_EDGES_ML: tuple[float, ...] = (0.0, 100.0, 150.0, 200.0, 500.0)
 METRIC_FIELDS = ("volume_ml", "error_ml", "rel_error_pct", "chamfer_mm", "precision", "recall", "fscore")
 #: ``volume_source`` of a tuber with a weight and no volume in any table: its frames are listed, not scored.
 WEIGHT_ONLY = "weight only"
-
-
-def band_label(vertical_px: float) -> str:
-    """The paper's band of a vertical position: ``"0-100"``, ``"100-150"``, ..., ``"650-720"``."""
-    for lo, hi in zip(BAND_EDGES_PX[:-1], BAND_EDGES_PX[1:]):
-        if vertical_px < hi or hi == BAND_EDGES_PX[-1]:
-            return f"{lo}-{hi}"
-    return f"{BAND_EDGES_PX[-2]}-{BAND_EDGES_PX[-1]}"  # pragma: no cover
-
-
-BAND_LABELS: tuple[str, ...] = tuple(f"{lo}-{hi}" for lo, hi in zip(BAND_EDGES_PX[:-1], BAND_EDGES_PX[1:]))
-
-
-def size_class(volume_ml: float | None) -> str:
-    """The paper's size class of a true volume: ``"0-100"``, ``"100-150"``, ``"150-200"``, ``"200-500"``."""
-    if volume_ml is None or not math.isfinite(volume_ml):
-        return ""
-    for lo, hi in zip(SIZE_EDGES_ML[:-1], SIZE_EDGES_ML[1:]):
-        if volume_ml < hi:
-            return f"{lo:g}-{hi:g}"
-    return f">{SIZE_EDGES_ML[-1]:g}"
-
-
-SIZE_LABELS: tuple[str, ...] = tuple(f"{lo:g}-{hi:g}" for lo, hi in zip(SIZE_EDGES_ML[:-1], SIZE_EDGES_ML[1:]))
 
 
 EvalMeshing = Literal["hull", "mcubes", "adaptive", "star", "paper"]

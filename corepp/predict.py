@@ -42,6 +42,7 @@ from tqdm import tqdm
 
 from corepp import layout, weights
 from corepp.accel import Dtype, resolve_dtype
+from corepp.bands import BAND_EDGES_PX, band_label
 from corepp.checks import ArgumentParser, check_output_dir
 from corepp.cli_config import add_config_arguments, check_ranges, cli, config_kwargs
 from corepp.cloud_fit import CloudFitConfig
@@ -63,7 +64,7 @@ from corepp.data.tables import check_season
 from corepp.engine import check_engine
 from corepp.engine import run as run_engine
 from corepp.errors import CoreppError
-from corepp.evaluate import BAND_EDGES_PX, EvalMeshing, _completer_config, band_label, completion_row, weights_identity
+from corepp.evaluate import EvalMeshing, _completer_config, completion_row, weights_identity
 from corepp.models import default_device
 from corepp.outdir import claim, locked, refuse_foreign, write_atomic
 from corepp.preprocess import BORDER_WARNING, check_belt_depth_mm

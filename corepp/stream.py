@@ -9,13 +9,18 @@ and ``corepp predict`` read their frames through :func:`prefetch_batches`.
 
 from __future__ import annotations
 
+import os
 from collections.abc import Callable, Iterator, Sequence
 from concurrent.futures import Future, ThreadPoolExecutor
 from typing import TypeVar
 
 from corepp.errors import CoreppError
 
-__all__ = ["prefetch_batches"]
+__all__ = ["LOAD_THREADS", "prefetch_batches"]
+
+# Threads that read the frames of a batch (PNG decoding, 25-45 ms of CPU per 1280x720 RGBA + 16-bit depth
+# frame, releases the GIL in OpenCV): the completer's own batch reads and every prefetching stream.
+LOAD_THREADS = max(1, min(4, os.cpu_count() or 1))
 
 T = TypeVar("T")
 U = TypeVar("U")

@@ -26,7 +26,7 @@ from typing import Any, Literal
 import numpy as np
 import pandas as pd
 
-from corepp.evaluate import BAND_LABELS, SIZE_LABELS, band_label, size_class
+from corepp.bands import BAND_LABELS, SIZE_LABELS, band_label, size_class
 from corepp.records import Tuber
 
 Kind = Literal["evaluation", "predict"]

@@ -8,7 +8,8 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from corepp.evaluate import BAND_LABELS, band_label, size_class, summary_tables, write_summaries
+from corepp.bands import BAND_LABELS, band_label, size_class
+from corepp.evaluate import summary_tables, write_summaries
 
 
 def test_band_and_size_class_edges():

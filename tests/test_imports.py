@@ -21,6 +21,11 @@ LAZY_ALLOWED: dict[str, str] = {
     "ray": "optional distributed extra",
     "playwright": "browser tests only",
 }
+# The one import of the package's own modules that waits for its function, as ``(file, module)``.
+DEFERRED_ALLOWED: dict[tuple[str, str], str] = {
+    ("corepp/cli/__init__.py", "corepp.cli.commands"): "`corepp --help` prints the usage in 0.15 s; the command "
+    "modules (torch, the whole library) take 6.5 s and are imported only once there is a command to run",
+}
 
 
 def module_files(package_dir: Path) -> dict[str, Path]:
@@ -140,14 +145,15 @@ def function_level_imports(package_dir: Path) -> list[str]:
                 else:
                     continue
                 for name in names:
-                    if name.split(".")[0] not in LAZY_ALLOWED:
+                    file = path.relative_to(package_dir.parent).as_posix()
+                    if name.split(".")[0] not in LAZY_ALLOWED and (file, name) not in DEFERRED_ALLOWED:
                         out.append(f"{path.relative_to(package_dir.parent)}:{node.lineno}: {name}")
     return sorted(set(out))
 
 
 def imported_names(package_dir: Path) -> set[tuple[str, str]]:
-    """``(file, module)`` of every import anywhere in the package (functions and TYPE_CHECKING included), plus
-    ``importlib.import_module("...")`` calls with a literal name."""
+    """``(file, module)`` of every import anywhere in the package (functions and TYPE_CHECKING included; for
+    ``from a import b`` both ``a`` and ``a.b``), plus ``importlib.import_module("...")`` calls with a literal name."""
     out = set()
     for path in sorted(package_dir.rglob("*.py")):
         for node in ast.walk(ast.parse(path.read_text(), filename=str(path))):
@@ -155,6 +161,7 @@ def imported_names(package_dir: Path) -> set[tuple[str, str]]:
                 out |= {(str(path), alias.name) for alias in node.names}
             elif isinstance(node, ast.ImportFrom) and node.level == 0 and node.module:
                 out.add((str(path), node.module))
+                out |= {(str(path), f"{node.module}.{alias.name}") for alias in node.names}  # may be a module
             elif (
                 isinstance(node, ast.Call)
                 and getattr(node.func, "attr", getattr(node.func, "id", "")) == "import_module"
@@ -164,6 +171,16 @@ def imported_names(package_dir: Path) -> set[tuple[str, str]]:
             ):
                 out.add((str(path), node.args[0].value))
     return out
+
+
+def importers_of(module: str, package_dirs: list[Path], *, allowed: list[Path]) -> list[str]:
+    """``file: name`` of every import of ``module`` (or a submodule) in files outside the ``allowed`` folders."""
+    return sorted(
+        f"{Path(f).as_posix()}: {m}"
+        for package_dir in package_dirs
+        for f, m in imported_names(package_dir)
+        if (m == module or m.startswith(module + ".")) and not any(Path(f).is_relative_to(a) for a in allowed)
+    )
 
 
 # ------------------------------------------------------------------------------------------------ the package
@@ -194,8 +211,17 @@ def test_records_sit_below_the_data_layer_and_training_below_nothing_it_feeds():
     for stage in ("corepp.train.decoder", "corepp.train.encoder", "corepp.cloud_fit"):
         assert reaches(stage, "corepp.decode") and not reaches(stage, "corepp.complete"), stage
     # Inference never imports training: the DeepSDF fit and everything that completes frames.
-    for inference in ("corepp.cloud_fit", "corepp.complete", "corepp.complete_cloud", "corepp.evaluate"):
+    for inference in ("corepp.cloud_fit", "corepp.complete", "corepp.cli.complete_cloud", "corepp.evaluate"):
         assert not any(reaches(inference, m) for m in graph if m.startswith("corepp.train")), inference
+
+
+def test_only_training_and_the_command_line_import_training():
+    # Inference, evaluation, the bench and the viewer run on weights; only corepp/train and the commands that
+    # start a training stage (corepp/cli) may import corepp.train, anywhere in a file (functions included).
+    bad = importers_of("corepp.train", [ROOT / "corepp", ROOT / "corepp_viewer"],
+                       allowed=[ROOT / "corepp" / "train", ROOT / "corepp" / "cli"])
+    assert not bad, bad
+    assert importers_of("corepp.train", [ROOT / "corepp"], allowed=[])  # the training commands do import it
 
 
 def test_corepp_imports_at_module_level_only():
@@ -244,6 +270,16 @@ def test_checks_catch_a_cycle_through_a_package_init(toy):
     write("sub/other.py", "")
     cycle = find_cycle(import_graph(pkg))
     assert cycle is not None and "toy.sub" in cycle and "toy.high" in cycle
+
+
+def test_checks_catch_an_import_of_a_forbidden_package_inside_a_function(toy):
+    pkg, write = toy
+    (pkg / "train").mkdir()
+    write("train/__init__.py", "")
+    write("train/fit.py", "from toy.train import other\n")
+    assert importers_of("toy.train", [pkg], allowed=[pkg / "train"]) == []  # training may import itself
+    write("low.py", "def g():\n    from toy import train\n    return train\n")
+    assert importers_of("toy.train", [pkg], allowed=[pkg / "train"]) == [f"{(pkg / 'low.py').as_posix()}: toy.train"]
 
 
 def test_checks_catch_a_function_level_import(toy):

@@ -235,7 +235,7 @@ def test_bad_config_raises_coreppError() -> None:
 
 
 def test_report_cli_prints_table(tiny: Path, capsys: pytest.CaptureFixture[str]) -> None:
-    from corepp.synth.cli import main
+    from corepp.cli.synth import main
 
     main(["--report", str(tiny), "--quiet"])
     out = capsys.readouterr().out

@@ -11,7 +11,7 @@ from corepp.synth.shapes import CULTIVAR_SHAPES
 @pytest.fixture(scope="module")
 def sample() -> dict:
     # Same sample as the default ``corepp synth --report -`` prints (150 shapes per cultivar, seed 0).
-    from corepp.synth.cli import DEFAULT_REPORT_SAMPLE
+    from corepp.cli.synth import DEFAULT_REPORT_SAMPLE
 
     return sample_stats(DEFAULT_REPORT_SAMPLE, seed=0, cultivars=("Sayaka", "Kitahime", "Corolle"), progress=False)
 
@@ -44,7 +44,7 @@ def test_workers_do_not_change_results(tmp_path) -> None:
 
 def test_report_dash_prints_a_fresh_sample_by_default(monkeypatch, capsys) -> None:
     """``corepp synth --report -`` alone must compare a fresh sample, not print nothing and succeed."""
-    from corepp.synth import cli
+    from corepp.cli import synth as cli
 
     monkeypatch.setattr(cli, "DEFAULT_REPORT_SAMPLE", 2)
     code = cli.main(["--report", "-", "--quiet", "--cultivars", "Kitahime"])

@@ -258,8 +258,8 @@ def test_scaled_encoder_presets_end_at_the_paper_learning_rate(name):
     ],
 )
 def test_train_encoder_cli_loss_flags_reach_the_config(tiny_assets, tmp_path, monkeypatch, argv, expected):
-    import corepp.train.cli as cli
-    from corepp.train.cli import train_encoder_main
+    import corepp.cli.train as cli
+    from corepp.cli.train import train_encoder_main
 
     seen = {}
 
@@ -335,7 +335,7 @@ def test_encoder_init_from_copies_the_features_not_the_head(tiny_assets):
 
 
 def test_train_cli_init_from_reaches_the_stages(tiny_assets, tmp_path, monkeypatch):
-    import corepp.train.cli as cli
+    import corepp.cli.train as cli
 
     seen = {}
 

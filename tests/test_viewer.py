@@ -101,9 +101,9 @@ def train_smoke_weights(data: Path, out: Path) -> Path:
     import shutil
 
     from corepp.baseline import VolumeRegression, partial_cloud_dims_mm
+    from corepp.cli import train as cli
     from corepp.data import open_dataset
     from corepp.preprocess import preprocess_frame
-    from corepp.train import cli
 
     run, assets = out / "run", out / "assets"
     assets.mkdir(parents=True, exist_ok=True)

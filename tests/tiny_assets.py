@@ -19,9 +19,9 @@ class TinyAssets:
 
 
 def build_tiny_assets(root: Path) -> TinyAssets:
+    from corepp.cli.train import fit_baseline_main
     from corepp.data import open_dataset
     from corepp.synth import SynthConfig, synthesize
-    from corepp.train.cli import fit_baseline_main
     from corepp.train.config import decoder_preset, encoder_preset
     from corepp.train.decoder import train_decoder
     from corepp.train.encoder import train_encoder

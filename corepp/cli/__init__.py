@@ -1,31 +1,33 @@
-"""The ``corepp`` command line: one subcommand per job, each implemented next to the code it drives.
+"""The ``corepp`` command line: one subcommand per job, one module per command family under ``corepp/cli/``.
 
-Each entry maps a subcommand to ``module:function``; the function takes the remaining arguments
-(``list[str]``) and returns an exit code. Modules are imported only when their command runs, so
-``corepp --help`` is instant and one broken optional piece cannot take the whole CLI down.
+:data:`COMMANDS` is the usage text (name -> one line); :mod:`corepp.cli.commands` maps each name to its
+function, importing every command module directly (a reader follows the import to the code). Printing the
+usage needs no command module: they pull in torch and the whole library (≈6.5 s on a 2-core machine against
+≈0.15 s for the usage alone, README "Command line"), so :func:`main` imports :mod:`corepp.cli.commands` only
+once it has a command to run — the one import of the package that waits (``tests/test_imports.py`` pins it).
+A new command is one line here and one in :mod:`corepp.cli.commands` (a test checks they name the same
+commands).
 """
 
 from __future__ import annotations
 
-import importlib
 import sys
 
 from corepp.errors import CoreppError
 
-COMMANDS: dict[str, tuple[str, str]] = {
-    "synth": ("corepp.synth.cli:main", "write synthetic harvester recordings in the public layout (or --report)"),
-    "train-decoder": ("corepp.train.cli:train_decoder_main", "stage 1: train the DeepSDF decoder + latents"),
-    "reconstruct": ("corepp.train.cli:reconstruct_main", "latent optimisation with the decoder frozen"),
-    "complete-cloud": ("corepp.complete_cloud:cli_main",
-                       "complete a partial cloud PLY (or a frame) by fitting the decoder's latent and pose"),
-    "train-encoder": ("corepp.train.cli:train_encoder_main", "stage 2: train the CoRe++ or CoRe encoder"),
-    "fit-baseline": ("corepp.train.cli:fit_baseline_main", "fit the oriented-box linear regression on train + val"),
-    "complete": ("corepp.complete:cli_main", "complete one frame (or a tuber of a dataset) and print its volume"),
-    "evaluate": ("corepp.evaluate:cli_main", "evaluate methods on a dataset split and write the paper's tables"),
-    "compare": ("corepp.compare:cli_main", "published per-frame results beside an evaluation, on the frames both have"),
-    "predict": ("corepp.predict:cli_main", "per-frame and per-tuber volumes of recordings without ground truth"),
-    "bench": ("corepp.bench:cli_main", "per-stage timings of the paper-faithful and the fastest path"),
-    "fit-volume-head": ("corepp.volume_head:cli_main", "fit the latent -> volume head to a decoder's exact mesher"),
+COMMANDS: dict[str, str] = {
+    "synth": "write synthetic harvester recordings in the public layout (or --report)",
+    "train-decoder": "stage 1: train the DeepSDF decoder + latents",
+    "reconstruct": "latent optimisation with the decoder frozen",
+    "complete-cloud": "complete a partial cloud PLY (or a frame) by fitting the decoder's latent and pose",
+    "train-encoder": "stage 2: train the CoRe++ or CoRe encoder",
+    "fit-baseline": "fit the oriented-box linear regression on train + val",
+    "complete": "complete one frame (or a tuber of a dataset) and print its volume",
+    "evaluate": "evaluate methods on a dataset split and write the paper's tables",
+    "compare": "published per-frame results beside an evaluation, on the frames both have",
+    "predict": "per-frame and per-tuber volumes of recordings without ground truth",
+    "bench": "per-stage timings of the paper-faithful and the fastest path",
+    "fit-volume-head": "fit the latent -> volume head to a decoder's exact mesher",
 }
 
 
@@ -36,7 +38,7 @@ RESUMABLE = frozenset({"evaluate", "predict", "train-decoder", "train-encoder"})
 def _usage() -> str:
     width = max(len(name) for name in COMMANDS)
     lines = ["usage: corepp COMMAND [options]   (corepp COMMAND --help for its options)", "", "commands:"]
-    lines += [f"  {name.ljust(width)}  {help_}" for name, (_, help_) in COMMANDS.items()]
+    lines += [f"  {name.ljust(width)}  {help_}" for name, help_ in COMMANDS.items()]
     return "\n".join(lines)
 
 
@@ -50,10 +52,11 @@ def main(argv: list[str] | None = None) -> int:
     if name not in COMMANDS:
         print(f"corepp: unknown command {name!r}\n\n{_usage()}", file=sys.stderr)
         return 2
-    module_name, func_name = COMMANDS[name][0].split(":")
-    func = getattr(importlib.import_module(module_name), func_name)
+    # Here, not at the top: the usage above must not wait for torch (see the module docstring).
+    from corepp.cli.commands import HANDLERS
+
     try:
-        return int(func(rest) or 0)
+        return int(HANDLERS[name](rest) or 0)
     except CoreppError as err:
         print(f"corepp {name}: error: {err}", file=sys.stderr)
         return 1
@@ -73,4 +76,3 @@ def _os_error(err: OSError) -> str:
     reason = err.strerror or str(err)
     files = [f for f in (err.filename, err.filename2) if f is not None]
     return f"{' -> '.join(str(f) for f in files)}: {reason}" if files else reason
-

@@ -10,8 +10,7 @@ from typing import Any
 
 import torch
 
-from corepp.complete import LOAD_THREADS
-from corepp.stream import prefetch_batches
+from corepp.stream import LOAD_THREADS, prefetch_batches
 
 _WORKER: Callable[[Any], Any] | None = None
 _PIPELINE: Any = None

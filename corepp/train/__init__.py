@@ -4,6 +4,7 @@
 - :mod:`corepp.train.checkpoint`  resumable checkpoints (torch state dicts loaded with ``weights_only=True``)
 - :mod:`corepp.train.loop`        the epoch loop both stages share (resume, validation cadence, best epoch)
 - :mod:`corepp.train.decoder`     stage 1: decoder + one latent per shape
-- :mod:`corepp.train.reconstruct` latent optimisation with the decoder frozen (complete shape or partial cloud)
+- :mod:`corepp.train.reconstruct` latent optimisation with the decoder frozen, on complete shapes (the encoder's
+  targets, the decoder's validation); the fit to a partial cloud is inference: :mod:`corepp.cloud_fit`
 - :mod:`corepp.train.encoder`     stage 2: CoRe++ / CoRe encoder onto the decoder's latents
 """

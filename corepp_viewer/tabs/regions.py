@@ -11,7 +11,7 @@ from typing import Any
 
 import pandas as pd
 
-from corepp.evaluate import BAND_LABELS
+from corepp.bands import BAND_LABELS
 from corepp_viewer import charts
 from corepp_viewer.results import TABLE_METHODS
 

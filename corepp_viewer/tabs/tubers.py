@@ -14,7 +14,7 @@ from typing import Any
 
 import numpy as np
 
-from corepp.evaluate import SIZE_LABELS
+from corepp.bands import SIZE_LABELS
 from corepp.records import Frame
 from corepp_viewer import charts
 from corepp_viewer import scene as sc
