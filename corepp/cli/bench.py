@@ -254,7 +254,7 @@ def cli_main(argv: list[str]) -> int:
 
 
 def _engine_bench(a: argparse.Namespace) -> int:
-    """``corepp bench --engine ray``: :func:`corepp.predict.bench_engines` on ``--frames`` frames of ``--data``
+    """``corepp bench --engine ray``: :func:`corepp.bench.bench_engines` on ``--frames`` frames of ``--data``
     (all of its frames, cycled; no ground truth needed), with the harvester's path: CoRe++, volume head where
     shipped, bf16 where native."""
     check_engine(a.engine)
