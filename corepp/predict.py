@@ -43,6 +43,7 @@ from tqdm import tqdm
 
 from corepp import layout, resume, weights
 from corepp.accel import resolve_dtype
+from corepp.bands import BAND_EDGES_PX, band_label
 from corepp.checks import check_output_dir
 from corepp.cli_config import check_ranges, cli
 from corepp.complete import (
@@ -63,7 +64,7 @@ from corepp.data.tables import check_season
 from corepp.engine import check_engine
 from corepp.engine import run as run_engine
 from corepp.errors import CoreppError
-from corepp.evaluate import BAND_EDGES_PX, band_label, completion_row, weights_identity
+from corepp.evaluate import completion_row, weights_identity
 from corepp.models import default_device
 from corepp.outdir import claim, locked, refuse_foreign, write_atomic
 from corepp.preprocess import BORDER_WARNING

@@ -13,7 +13,7 @@ from typing import Protocol
 import pandas as pd
 import viser
 
-from corepp.evaluate import BAND_LABELS
+from corepp.bands import BAND_LABELS
 from corepp.records import Frame
 from corepp_viewer import charts
 from corepp_viewer.results import TABLE_METHODS, ResultsTable

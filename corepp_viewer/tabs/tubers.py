@@ -19,7 +19,7 @@ import numpy as np
 import pandas as pd
 import viser
 
-from corepp.evaluate import SIZE_LABELS
+from corepp.bands import SIZE_LABELS
 from corepp.records import TRAIT_COLUMNS, Frame, Tuber
 from corepp_viewer import charts
 from corepp_viewer import scene as sc
