@@ -19,6 +19,12 @@ postprocessing"), in this order:
    given (``belt_depth_mm``, the CLIs' ``--belt-depth-mm``) where no belt is in view; with neither, the fixed
    window is used and a warning says so. Values are not clipped; a warning is recorded when valid depth
    falls outside the window.
+   **Holes** (``fill_holes_px``; our addition, not the paper's): a hole on the tuber is a camera's
+   failure, not the tuber's shape, and the paper's masking shows it to the network as a black patch (RGB
+   masked to the pixels with depth, depth 0) whose extent changes with texture and lighting. With
+   ``fill_holes_px`` > 0 the tensor covers the kept pixels closed with a disc of that radius and every hole
+   they enclose, within the mask; each filled pixel takes the depth of the nearest kept one and its own RGB.
+   ``valid_mask`` and ``filtered_depth_mm`` (the measured cloud of the baseline and the viewer) keep the holes.
 5. **Pad** centred with zeros to 304x304. A crop larger than 304 px is downscaled to fit (RGB with
    ``cv2.INTER_AREA``, depth and mask with nearest neighbour so no depth is invented at the edges), the
    factor is returned in ``scale`` and a warning is recorded; nothing is silently cut.
@@ -41,6 +47,7 @@ from typing import ClassVar, Literal
 
 import cv2
 import numpy as np
+from scipy import ndimage
 
 from corepp.config_io import Added, DictConfig, Migration
 from corepp.errors import CoreppError
@@ -84,12 +91,17 @@ class PreprocessConfig(DictConfig):
             (2025); measured, an encoder trained on both heights without it over-predicted 2023 tubers by
             +38 ml and under-predicted 2025 ones by -56 ml. Manifests written before this setting existed
             read as None (the migration in ``MIGRATIONS``).
+        fill_holes_px: Fill the tensor's holes (module docstring, "Holes"): closing radius in pixels, enclosed
+            holes always; 0 = off (the paper). Measured with the previous shipped encoder (README, "Robustness
+            to frame perturbations"): 15 % more holes moved its volumes by a median 9.4 % unfilled. Manifests
+            written before this setting read as 0.
     """
 
     WHAT: ClassVar[str] = "preprocessing"
     MIGRATIONS: ClassVar[tuple[Migration, ...]] = (
         Added("reference_depth_mm", None, why="encoders trained before metric resampling existed saw the crop at "
               "the camera's own pixels (the paper's preprocessing)"),
+        Added("fill_holes_px", 0, why="encoders trained before hole filling saw every hole as a black patch"),
     )
 
     variant: Literal["corepp", "core"] = "corepp"
@@ -105,6 +117,7 @@ class PreprocessConfig(DictConfig):
     filter_min_share: float = 0.05
     depth_filter: bool = True
     reference_depth_mm: float | None = 300.0
+    fill_holes_px: int = 8
 
     def __post_init__(self) -> None:
         if self.variant not in ("corepp", "core"):
@@ -121,6 +134,8 @@ class PreprocessConfig(DictConfig):
             raise CoreppError(f"filter_min_share must be in [0, 1), got {self.filter_min_share}")
         if self.reference_depth_mm is not None and not 50.0 <= self.reference_depth_mm <= 5000.0:
             raise CoreppError(f"reference_depth_mm must be in 50..5000 mm (or None), got {self.reference_depth_mm}")
+        if not 0 <= self.fill_holes_px <= 50:
+            raise CoreppError(f"fill_holes_px must be in 0..50 px, got {self.fill_holes_px}")
 
 
 @dataclass
@@ -248,6 +263,21 @@ def estimate_belt_depth_mm(depth_mm: np.ndarray, mask: np.ndarray | None = None,
     return float(np.median(inbin))
 
 
+def _fill_holes(filt: np.ndarray, m_c: np.ndarray, close_px: int) -> tuple[np.ndarray, np.ndarray]:
+    """The kept depth with its holes filled (module docstring, "Holes"): the cover is the kept pixels closed
+    with a ``close_px`` disc, every enclosed hole filled, within the mask; each new pixel takes the depth of
+    the nearest kept one. Returns the cover and its depth (mm) on the crop."""
+    kept = filt > 0
+    if not kept.any():
+        return kept, filt
+    disc = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * close_px + 1, 2 * close_px + 1))
+    pad = close_px + 1  # closing near the crop's edge must not see the image border as a hole's rim
+    closed = cv2.morphologyEx(np.pad(kept, pad).astype(np.uint8), cv2.MORPH_CLOSE, disc)[pad:-pad, pad:-pad] > 0
+    cover = (ndimage.binary_fill_holes(closed) & m_c) | kept
+    _, (ri, ci) = ndimage.distance_transform_edt(~kept, return_indices=True)
+    return cover, np.where(cover, filt[ri, ci], 0).astype(np.float32)
+
+
 def crop_box(mask: np.ndarray, margin_px: int) -> tuple[int, int, int, int]:
     """``(row0, row1, col0, col1)``: the mask's bounding box ± ``margin_px``, clamped (end exclusive)."""
     m = np.asarray(mask) > 0
@@ -344,7 +374,10 @@ def preprocess_frame(
                 hi = belt + (config.depth_max_mm - config.belt_ref_mm)
         else:
             lo, hi = config.depth_min_mm, config.depth_max_mm
-        depth_ch: np.ndarray = np.where(valid, (filt - lo) / (hi - lo), 0).astype(np.float32)
+        cover, cover_mm = valid, filt  # what the tensor covers, and its depth
+        if config.fill_holes_px:
+            cover, cover_mm = _fill_holes(filt, m_c, config.fill_holes_px)
+        depth_ch: np.ndarray = np.where(cover, (cover_mm - lo) / (hi - lo), 0).astype(np.float32)
         zv = filt[valid]
         if zv.size and (zv.min() < lo or zv.max() > hi):
             warnings.append(
@@ -352,24 +385,27 @@ def preprocess_frame(
                 f"{lo:.0f}–{hi:.0f} mm"
             )
         kept_mm = filt
+        scale_mm = cover_mm[cover]
     else:  # CoRe: no filter; depth in metres on the whole crop
         valid = m_c & (d_c > 0)
+        cover = valid
         depth_ch = (d_c / 1000.0).astype(np.float32)
         lo, hi = 0.0, 1000.0
         kept_mm = np.where(valid, d_c, 0)
+        scale_mm = kept_mm[valid]
 
-    rgb_c: np.ndarray = np.where(valid[..., None], rgb[r0:r1, c0:c1], 0).astype(np.uint8)
+    rgb_c: np.ndarray = np.where(cover[..., None], rgb[r0:r1, c0:c1], 0).astype(np.uint8)
     ch, cw = valid.shape
     scale = 1.0
     size = config.size_px
-    valid_t = valid  # the crop's valid pixels as resampled for the tensor
+    valid_t = cover  # the crop's covered pixels as resampled for the tensor
     if config.reference_depth_mm is not None and np.any(valid):
-        metric = float(np.median(kept_mm[valid])) / config.reference_depth_mm
+        metric = float(np.median(scale_mm)) / config.reference_depth_mm
         nw, nh = max(1, round(cw * metric)), max(1, round(ch * metric))
         if (nw, nh) != (cw, ch):
             rgb_c = cv2.resize(rgb_c, (nw, nh), interpolation=cv2.INTER_LINEAR if metric > 1 else cv2.INTER_AREA)
             depth_ch = cv2.resize(depth_ch, (nw, nh), interpolation=cv2.INTER_NEAREST)
-            valid_t = cv2.resize(valid.astype(np.uint8), (nw, nh), interpolation=cv2.INTER_NEAREST) > 0
+            valid_t = cv2.resize(cover.astype(np.uint8), (nw, nh), interpolation=cv2.INTER_NEAREST) > 0
             rgb_c[~valid_t] = 0
             if config.variant == "corepp":
                 depth_ch[~valid_t] = 0

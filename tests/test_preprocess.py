@@ -267,3 +267,51 @@ def test_metric_resampling_gives_the_same_pixels_per_mm_at_both_camera_heights()
     # manifests written before the setting existed keep the paper's pixels
     assert PreprocessConfig.from_dict({k: v for k, v in PreprocessConfig().to_dict().items()
                                        if k != "reference_depth_mm"}).reference_depth_mm is None
+
+
+def _with_holes(depth: np.ndarray, mask: np.ndarray, seed: int = 3) -> np.ndarray:
+    """The depth with 6x6 px holes punched at random on the tuber, away from its outline."""
+    rng = np.random.default_rng(seed)
+    out = depth.copy()
+    rows, cols = np.nonzero(mask)
+    for k in rng.choice(rows.size, 12, replace=False):
+        r, c = rows[k], cols[k]
+        if mask[r - 9 : r + 10, c - 9 : c + 10].all():
+            out[r - 3 : r + 3, c - 3 : c + 3] = 0
+    return out
+
+
+def test_hole_filling_hides_holes_from_the_tensor_and_keeps_them_in_the_measured_cloud() -> None:
+    rgb, depth, mask = _scene()
+    holed = _with_holes(depth, mask)
+    assert (holed == 0).sum() > 100
+    plain, filled = PIXELS, PreprocessConfig(fill_holes_px=4, reference_depth_mm=None)
+    full = preprocess_frame(rgb, depth, mask, config=filled)
+    with_holes = preprocess_frame(rgb, holed, mask, config=filled)
+    # The paper's masking shows every hole as a black patch (depth 0, RGB 0) ...
+    unfilled = preprocess_frame(rgb, holed, mask, config=plain).tensor
+    assert np.abs(unfilled - preprocess_frame(rgb, depth, mask, config=plain).tensor).max() > 0.5
+    # ... filled, the holes take their nearest neighbour's depth (3 px away at most: within 5 mm on this
+    # tuber's flanks, 1 mm on average) and their own RGB.
+    window_mm = with_holes.depth_window_mm[1] - with_holes.depth_window_mm[0]
+    error_mm = np.abs(with_holes.tensor[3] - full.tensor[3]) * window_mm
+    assert error_mm.max() < 5.0 and error_mm[full.tensor[3] > 0].mean() < 0.1
+    np.testing.assert_array_equal(with_holes.tensor[:3], full.tensor[:3])
+    # The measured cloud (the baseline's and the viewer's) keeps the holes.
+    assert not with_holes.valid_mask[holed == 0].any()
+    assert (with_holes.filtered_depth_mm[holed == 0] == 0).all()
+
+
+def test_hole_filling_stays_inside_the_mask_and_old_manifests_read_without_it() -> None:
+    rgb, depth, mask = _scene()
+    cut = depth.copy()
+    cut[:, 160:] = 0  # half the tuber has no depth at all: an open side, not a hole
+    out = preprocess_frame(rgb, cut, mask, config=PreprocessConfig(fill_holes_px=4, reference_depth_mm=None))
+    r0, r1, c0, c1 = out.crop_box
+    covered = out.tensor[3] > 0
+    assert covered.sum() < 0.6 * mask.sum()  # the open half is not filled in
+    assert covered.sum() <= mask[r0:r1, c0:c1].sum()
+    old = {k: v for k, v in PreprocessConfig().to_dict().items() if k != "fill_holes_px"}
+    assert PreprocessConfig.from_dict(old).fill_holes_px == 0  # encoders trained before it keep their input
+    with pytest.raises(CoreppError, match="fill_holes_px"):
+        PreprocessConfig(fill_holes_px=-1)

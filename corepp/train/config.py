@@ -107,6 +107,11 @@ class EncoderTrainConfig(DictConfig):
     saturation: float = 0.5
     hue: float = 0.1
     frames_per_tuber: int = field(default=0, metadata=cli("frames of each training tuber per epoch (0 = all)", min=0))
+    # Frame nuisances as augmentation (corepp.train.nuisance; issue #19): K perturbed copies of every training
+    # frame, prepared once; each batch takes every frame as recorded or as one of its copies.
+    perturb_copies: int = field(default=0, metadata=cli(
+        "perturbed copies of each training frame (random skirt, holes, mask, noise, camera height, brightness)",
+        min=0))
     val_frames_per_tuber: int = 0  # 0 = all; validation frames per val tuber
     val_meshing: Literal["hull", "mcubes", "adaptive", "star"] = "hull"
     val_metric: Literal["volume_rmse", "chamfer"] = "volume_rmse"  # CoRe validated with marching cubes + Chamfer

@@ -19,7 +19,7 @@ from __future__ import annotations
 import json
 import math
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
 
@@ -38,15 +38,23 @@ from corepp.train.augment import augment_batch
 from corepp.train.config import EncoderTrainConfig
 from corepp.train.init_from import init_encoder_features_from
 from corepp.train.loop import Stage, run_epochs
+from corepp.train.nuisance import random_nuisance
 
 
 @dataclass
 class PreparedFrames:
-    """Preprocessed network inputs of many frames (float16 to halve memory) and what could not be used."""
+    """Preprocessed network inputs of many frames (float16 to halve memory) and what could not be used.
+
+    ``copies`` holds each frame's perturbed copies (``perturb_copies`` of :class:`EncoderTrainConfig`;
+    :mod:`corepp.train.nuisance`), ``(N, K, 4, 304, 304)``, K = 0 without them; ``nuisances`` counts the
+    nuisance combinations applied (``""``: a copy no nuisance could apply to, the recorded frame again).
+    """
 
     frames: list[Frame]
     tensors: np.ndarray  # (N, 4, 304, 304) float16
     failures: list[tuple[str, str]]  # (frame name, reason)
+    copies: np.ndarray | None = None
+    nuisances: dict[str, int] = field(default_factory=dict)
 
 
 def select_frames(frames: list[Frame], per_tuber: int) -> list[Frame]:
@@ -65,10 +73,16 @@ def select_frames(frames: list[Frame], per_tuber: int) -> list[Frame]:
 
 
 def prepare_frames(frames: list[Frame], preprocess_config: PreprocessConfig, *,
-                   desc: str = "preprocessing") -> PreparedFrames:
-    """Read and preprocess frames with the one preprocessing function; failures are kept with their reason."""
-    kept, tensors, failures = [], [], []
-    for frame in tqdm(frames, desc=desc, unit="frame", leave=False):
+                   desc: str = "preprocessing", copies: int = 0, seed: int = 0) -> PreparedFrames:
+    """Read and preprocess frames with the one preprocessing function; failures are kept with their reason.
+
+    ``copies``: perturbed copies of each frame, each under random nuisances (:func:`random_nuisance`) drawn
+    from ``default_rng([seed, frame index, copy])``, preprocessed the same way. A copy that fails
+    preprocessing is the recorded frame again (counted in ``nuisances`` as ``"failed"``).
+    """
+    kept, tensors, copy_tensors, failures = [], [], [], []
+    applied: dict[str, int] = {}
+    for i, frame in enumerate(tqdm(frames, desc=desc, unit="frame", leave=False)):
         try:
             images = frame.load()
             pre = preprocess_frame(images.rgb, images.depth_mm, images.mask, config=preprocess_config)
@@ -77,8 +91,18 @@ def prepare_frames(frames: list[Frame], preprocess_config: PreprocessConfig, *,
             continue
         kept.append(frame)
         tensors.append(pre.tensor.astype(np.float16))
-    shape = (0, 4, preprocess_config.size_px, preprocess_config.size_px)
-    return PreparedFrames(kept, np.stack(tensors) if tensors else np.zeros(shape, np.float16), failures)
+        for k in range(copies):
+            changed, names = random_nuisance(images, frame.intrinsics, np.random.default_rng([seed, i, k]))
+            try:
+                t = preprocess_frame(changed.rgb, changed.depth_mm, changed.mask, config=preprocess_config).tensor
+            except CoreppError:
+                t, names = pre.tensor, "failed"
+            applied[names] = applied.get(names, 0) + 1
+            copy_tensors.append(t.astype(np.float16))
+    size = preprocess_config.size_px
+    stacked = np.stack(tensors) if tensors else np.zeros((0, 4, size, size), np.float16)
+    extra = (np.stack(copy_tensors).reshape(len(kept), copies, 4, size, size) if copies and kept else None)
+    return PreparedFrames(kept, stacked, failures, copies=extra, nuisances=dict(sorted(applied.items())))
 
 
 def check_latent_loss(config: EncoderTrainConfig) -> None:
@@ -133,6 +157,19 @@ def _pair_batches(tuber_index: np.ndarray, batch_size: int, rng: np.random.Gener
     return [np.array([j for p in order[i : i + per_batch] for j in pairs[p]]) for i in range(0, len(order), per_batch)]
 
 
+def _batch_inputs(prepared: PreparedFrames, idx: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    """The batch's float32 inputs: each frame as recorded or, with perturbed copies, one of its K + 1 versions
+    (the recorded one included) drawn uniformly from ``rng``."""
+    if prepared.copies is None:
+        return prepared.tensors[idx].astype(np.float32)
+    pick = rng.integers(0, prepared.copies.shape[1] + 1, size=len(idx))
+    out = prepared.tensors[idx].astype(np.float32)
+    for j, (i, p) in enumerate(zip(idx, pick)):
+        if p:
+            out[j] = prepared.copies[i, p - 1]
+    return out
+
+
 def train_encoder(
     train_frames: list[Frame],
     val_tubers: list[Tuber],
@@ -173,7 +210,8 @@ def train_encoder(
     if not frames:
         raise CoreppError("no training frames with a decoder latent: train the decoder on these tubers first",
                           path=latents_path)
-    train = prepare_frames(frames, preprocess_config, desc="preprocessing train frames")
+    train = prepare_frames(frames, preprocess_config, desc="preprocessing train frames",
+                           copies=config.perturb_copies, seed=config.seed)
     val_frames = select_frames([f for t in val_tubers for f in t.frames], config.val_frames_per_tuber)
     val = prepare_frames(val_frames, preprocess_config, desc="preprocessing val frames")
     volumes = {t.tuber_id: t.volume_ml for t in val_tubers}
@@ -195,8 +233,9 @@ def train_encoder(
         gen.manual_seed(config.seed * 1000 + epoch)
         encoder.train()
         losses = []
+        pick = np.random.default_rng([config.seed, 1, epoch])  # which version of each frame (resumable)
         for idx in _pair_batches(tuber_index, config.batch_size, rng):
-            x = torch.from_numpy(train.tensors[idx].astype(np.float32))
+            x = torch.from_numpy(_batch_inputs(train, idx, pick))
             x = augment_batch(x, gen, config).to(device)
             y = targets[idx].to(device)
             with accel.autocast(device, bf16=config.bf16):
@@ -251,6 +290,7 @@ def train_encoder(
         "training": {
             "stage": "encoder", "arch": config.arch, "data": data_note, "n_train_frames": len(train.frames),
             "n_train_tubers": len(tuber_names), "preprocess_failures": len(train.failures),
+            "perturbed_copies": train.nuisances,
             "n_val_frames": len(val.frames), "schedule": config.to_dict(), "best_epoch": best["epoch"],
             "precision": accel.precision(device, bf16=config.bf16),
             "seconds": time.perf_counter() - t_start,
