@@ -285,7 +285,8 @@ def test_hole_filling_hides_holes_from_the_tensor_and_keeps_them_in_the_measured
     rgb, depth, mask = _scene()
     holed = _with_holes(depth, mask)
     assert (holed == 0).sum() > 100
-    plain, filled = PIXELS, PreprocessConfig(fill_holes_px=4, reference_depth_mm=None)
+    plain = PreprocessConfig(fill_holes_px=0, reference_depth_mm=None)  # the paper's masking
+    filled = PreprocessConfig(fill_holes_px=4, reference_depth_mm=None)
     full = preprocess_frame(rgb, depth, mask, config=filled)
     with_holes = preprocess_frame(rgb, holed, mask, config=filled)
     # The paper's masking shows every hole as a black patch (depth 0, RGB 0) ...

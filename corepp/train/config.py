@@ -16,10 +16,10 @@ manifests record the precision that ran.
 from __future__ import annotations
 
 from dataclasses import dataclass, field, replace
-from typing import Any, Literal
+from typing import Any, ClassVar, Literal
 
 from corepp.cli_config import cli
-from corepp.config_io import DictConfig
+from corepp.config_io import Added, DictConfig, Migration
 from corepp.errors import CoreppError
 
 
@@ -85,6 +85,10 @@ class EncoderTrainConfig(DictConfig):
 
     The defaults are CoRe++'s; :data:`ARCH_DEFAULTS` says what CoRe trains differently.
     """
+
+    MIGRATIONS: ClassVar[tuple[Migration, ...]] = (
+        Added("perturb_copies", 0, why="encoders trained before nuisance augmentation saw the recorded frames only"),
+    )
 
     arch: Arch = field(default="corepp", metadata=cli("encoder: CoRe++ or its predecessor CoRe"))
     epochs: int = field(default=100, metadata=cli(
