@@ -65,6 +65,9 @@ INIT_FROM ?=
 DEC_INIT_FLAG = $(if $(INIT_FROM),--init-from $(INIT_FROM)/decoder,)
 ENC_INIT_FLAG = $(if $(INIT_FROM),--init-from $(INIT_FROM)/encoder_$(1),)
 DEVICE_FLAG = $(if $(DEVICE),--device $(DEVICE),)
+# Perturbed copies of each training frame for the CoRe++ encoder (frame nuisances as augmentation, README
+# "Training"; the shipped CoRe++ encoder: 3); 0 = none.
+PERTURB_COPIES ?= 3
 TRAIN = --threads $(THREADS) $(DEVICE_FLAG)
 DEC_EPOCHS_FLAG = $(if $(DECODER_EPOCHS),--epochs $(DECODER_EPOCHS),)
 ENC_EPOCHS_FLAG = $(if $(ENCODER_EPOCHS),--epochs $(ENCODER_EPOCHS),)
@@ -85,7 +88,7 @@ weights: $(DATA)/ground_truth.csv
 		--out $(WEIGHTS)/volume_head --threads $(THREADS)
 	corepp train-encoder --data $(DATA) $(SPLIT_FLAG) --arch corepp --decoder $(RUNS)/decoder/decoder \
 		--latents $(RUNS)/decoder/train_latents --out $(RUNS)/enc_corepp --preset $(ENCODER_PRESET) $(ENC_EPOCHS_FLAG) $(TRAIN) \
-		$(call ENC_INIT_FLAG,corepp)
+		--perturb-copies $(PERTURB_COPIES) $(call ENC_INIT_FLAG,corepp)
 	corepp train-encoder --data $(DATA) $(SPLIT_FLAG) --arch core --decoder $(RUNS)/decoder/decoder \
 		--latents $(RUNS)/decoder/train_latents --out $(RUNS)/enc_core --preset $(ENCODER_PRESET) $(ENC_EPOCHS_FLAG) $(TRAIN) \
 		$(call ENC_INIT_FLAG,core)
