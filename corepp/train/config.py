@@ -16,10 +16,10 @@ manifests record the precision that ran.
 from __future__ import annotations
 
 from dataclasses import dataclass, field, replace
-from typing import Any, Literal
+from typing import Any, ClassVar, Literal
 
 from corepp.cli_config import cli
-from corepp.config_io import DictConfig
+from corepp.config_io import Added, DictConfig, Migration
 from corepp.errors import CoreppError
 
 
@@ -86,6 +86,10 @@ class EncoderTrainConfig(DictConfig):
     The defaults are CoRe++'s; :data:`ARCH_DEFAULTS` says what CoRe trains differently.
     """
 
+    MIGRATIONS: ClassVar[tuple[Migration, ...]] = (
+        Added("perturb_copies", 0, why="encoders trained before nuisance augmentation saw the recorded frames only"),
+    )
+
     arch: Arch = field(default="corepp", metadata=cli("encoder: CoRe++ or its predecessor CoRe"))
     epochs: int = field(default=100, metadata=cli(
         "epochs; alone it keeps the preset's final learning rate", min=1))
@@ -107,6 +111,11 @@ class EncoderTrainConfig(DictConfig):
     saturation: float = 0.5
     hue: float = 0.1
     frames_per_tuber: int = field(default=0, metadata=cli("frames of each training tuber per epoch (0 = all)", min=0))
+    # Frame nuisances as augmentation (corepp.train.nuisance; issue #19): K perturbed copies of every training
+    # frame, prepared once; each batch takes every frame as recorded or as one of its copies.
+    perturb_copies: int = field(default=0, metadata=cli(
+        "perturbed copies of each training frame (random skirt, holes, mask, noise, camera height, brightness)",
+        min=0))
     val_frames_per_tuber: int = 0  # 0 = all; validation frames per val tuber
     val_meshing: Literal["hull", "mcubes", "adaptive", "star"] = "hull"
     val_metric: Literal["volume_rmse", "chamfer"] = "volume_rmse"  # CoRe validated with marching cubes + Chamfer
