@@ -429,7 +429,7 @@ def test_case51_resume_only_with_the_same_settings(tiny_copy, tmp_path, capsys):
     stored = (out / "config.json").read_text()
     assert main(_eval_argv(tiny_copy, out, "--meshing", "hull")) == 1
     err = _err_line(capsys)
-    assert "config.json" in err and "meshing=None, now 'hull'" in err and "--restart" in err
+    assert "config.json" in err and "meshing='star', now 'hull'" in err and "--restart" in err
     assert (out / "config.json").read_text() == stored  # nothing rewritten
     assert main(_eval_argv(tiny_copy, out, "--meshing", "hull", "--restart")) == 0
     assert json.loads((out / "config.json").read_text())["completion"]["meshing"] == "hull"
