@@ -8,8 +8,8 @@ wrote; it prints, per run and table, every non-timing column as ``equal`` (bit-i
 largest absolute difference. It never asserts anything, least of all a timing (``*_ms`` and ``*_s`` columns
 are left out).
 
-How the folders were made (``$RUNS`` = /tmp/same-runs; each command with ``OMP_NUM_THREADS=1`` and
-``nice -n 10``)::
+How the folders were made (``$RUNS`` = /tmp/same-runs, ``$AFTER`` = a checkout of the code after, e.g. this
+repository; each command with ``OMP_NUM_THREADS=1`` and ``nice -n 10``)::
 
     git -C /work/main archive 86e629f | tar -x -C /tmp/same-before        # the code before
     cp -r /tmp/same-before/corepp/assets /tmp/same-assets                   # the OLD shipped weights
@@ -17,7 +17,7 @@ How the folders were made (``$RUNS`` = /tmp/same-runs; each command with ``OMP_N
         --frames-per-tuber 2 2 --workers 1                                  # written once, by the new code
     # then for (LABEL, CODE, ASSETS) in (before, /tmp/same-before, /tmp/same-assets),
     #                                   (after, $AFTER, /tmp/same-assets),
-    #                                   (after-new-weights, $AFTER, $AFTER/corepp/assets):
+    #                                   (after-new-weights, $AFTER, $AFTER/corepp/assets; the two evaluates):
     export PYTHONPATH=$CODE COREPP_ASSETS=$ASSETS OMP_NUM_THREADS=1
     python -m corepp.cli evaluate --data /tmp/same-data --split test --methods corepp,core,linear \\
         --workers 1 --out $RUNS/$LABEL/eval_star
@@ -25,13 +25,16 @@ How the folders were made (``$RUNS`` = /tmp/same-runs; each command with ``OMP_N
         --workers 1 --meshing paper --volume head --out $RUNS/$LABEL/eval_paper_head
     python -m corepp.cli predict /tmp/same-data --methods corepp,linear --threads 1 --workers 1 \\
         --out $RUNS/$LABEL/predict
+    python -m corepp.cli predict /tmp/same-data --methods corepp,linear --threads 1 --workers 1 \\
+        --meshing paper --volume head --out $RUNS/$LABEL/predict_paper_head    # issue #24's finding 1
     python -m corepp.cli complete /tmp/same-data/1_rgbd/1_image/syn77-000/syn77-000_rgb_043.png \\
         --method M --out $RUNS/$LABEL/complete_M > $RUNS/$LABEL/complete_M.stdout     # M = corepp, core, linear
 
 Then::
 
     python benchmarks/same_rows.py /tmp/same-runs/before /tmp/same-runs/after
-    python benchmarks/same_rows.py /tmp/same-runs/before /tmp/same-runs/after-new-weights --only eval_star
+    python benchmarks/same_rows.py /tmp/same-runs/before /tmp/same-runs/after-new-weights \\
+        --only eval_star eval_paper_head
 
 A run or table missing from either side is reported as missing, not skipped silently.
 """
@@ -44,6 +47,7 @@ from pathlib import Path
 
 import numpy as np
 import pandas as pd
+import trimesh
 
 #: (run folder, table file, key columns that order the rows)
 TABLES: tuple[tuple[str, str, tuple[str, ...]], ...] = (
@@ -53,6 +57,8 @@ TABLES: tuple[tuple[str, str, tuple[str, ...]], ...] = (
     ("eval_paper_head", "summary_methods.csv", ("method",)),
     ("predict", "frames.parquet", ("source", "tuber_id", "frame_key", "method")),
     ("predict", "tubers.parquet", ("source", "tuber_id", "method")),
+    ("predict_paper_head", "frames.parquet", ("source", "tuber_id", "frame_key", "method")),
+    ("predict_paper_head", "tubers.parquet", ("source", "tuber_id", "method")),
 )
 COMPLETE_METHODS = ("corepp", "core", "linear")
 EPS32 = float(np.finfo(np.float32).eps)
@@ -123,6 +129,24 @@ def read_table(path: Path) -> pd.DataFrame:
     return pd.read_csv(path) if path.suffix == ".csv" else pd.read_parquet(path)
 
 
+def compare_meshes(before: Path, after: Path) -> list[tuple[str, str, float]]:
+    """The PLY meshes ``corepp complete --out`` wrote, file by file: vertices and faces."""
+    names = sorted({p.name for p in before.glob("*.ply")} | {p.name for p in after.glob("*.ply")})
+    out: list[tuple[str, str, float]] = []
+    for name in names:
+        if not (before / name).is_file() or not (after / name).is_file():
+            out.append((name, "only " + ("before" if (before / name).is_file() else "after"), float("nan")))
+            continue
+        a = trimesh.load(before / name, process=False)
+        b = trimesh.load(after / name, process=False)
+        if a.faces.shape != b.faces.shape or not np.array_equal(a.faces, b.faces):
+            out.append((f"{name} faces", f"DIFF ({len(a.faces)} vs {len(b.faces)})", float("nan")))
+            continue
+        out.append((f"{name} faces", f"equal ({len(a.faces)})", 0.0))
+        out.append((f"{name} vertices", *compare_column(pd.Series(a.vertices.ravel()), pd.Series(b.vertices.ravel()))))
+    return out
+
+
 def report(name: str, rows: list[tuple[str, str, float]]) -> int:
     """Print one table's verdicts; returns how many columns differ beyond float32 rounding."""
     print(f"\n## {name}")
@@ -168,7 +192,9 @@ def main() -> None:
             continue
         a, b = complete_numbers(paths[0]), complete_numbers(paths[1])
         verdict = "equal" if a == b else "DIFF"
-        total += report(f"{run} (printed lines, timings masked)", [("<stdout>", verdict, float("nan"))])
+        meshes = compare_meshes(args.before / run, args.after / run)
+        total += report(f"{run} (printed lines, timings masked; its meshes)", [("<stdout>", verdict, float("nan")),
+                                                                               *meshes])
         if a != b:
             for x, y in zip(a, b, strict=False):
                 if x != y:
