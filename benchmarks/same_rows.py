@@ -129,6 +129,14 @@ def read_table(path: Path) -> pd.DataFrame:
     return pd.read_csv(path) if path.suffix == ".csv" else pd.read_parquet(path)
 
 
+def load_ply(path: Path) -> trimesh.Trimesh:
+    """One mesh file as written, vertices in file order (no merging)."""
+    mesh = trimesh.load(path, force="mesh", process=False)
+    if not isinstance(mesh, trimesh.Trimesh):
+        raise SystemExit(f"{path}: not a triangle mesh")
+    return mesh
+
+
 def compare_meshes(before: Path, after: Path) -> list[tuple[str, str, float]]:
     """The PLY meshes ``corepp complete --out`` wrote, file by file: vertices and faces."""
     names = sorted({p.name for p in before.glob("*.ply")} | {p.name for p in after.glob("*.ply")})
@@ -137,8 +145,7 @@ def compare_meshes(before: Path, after: Path) -> list[tuple[str, str, float]]:
         if not (before / name).is_file() or not (after / name).is_file():
             out.append((name, "only " + ("before" if (before / name).is_file() else "after"), float("nan")))
             continue
-        a = trimesh.load(before / name, process=False)
-        b = trimesh.load(after / name, process=False)
+        a, b = load_ply(before / name), load_ply(after / name)
         if a.faces.shape != b.faces.shape or not np.array_equal(a.faces, b.faces):
             out.append((f"{name} faces", f"DIFF ({len(a.faces)} vs {len(b.faces)})", float("nan")))
             continue
