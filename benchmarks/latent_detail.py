@@ -44,14 +44,14 @@ def quantiles(values: list[float]) -> str:
 def step(page, tab: LatentTab, n: int, interval_s: float) -> tuple[list[float], int]:
     """Press the slider's right arrow ``n`` times; the server latencies of these steps and how many of them
     came while the strip was still refining."""
-    before = len(tab.latencies_ms)
+    before = len(tab.shape.latencies_ms)
     refining = 0
     for _ in range(n):
-        refining += tab.strip_detailed_at is None
+        refining += tab.strip.detailed_at is None
         page.keyboard.press("ArrowRight")
         time.sleep(interval_s)
-    tab.worker.wait_idle(120)
-    return list(tab.latencies_ms)[before:], refining
+    tab.shape.worker.wait_idle(120)
+    return list(tab.shape.latencies_ms)[before:], refining
 
 
 def main() -> None:
@@ -80,11 +80,11 @@ def main() -> None:
             t_click = time.perf_counter()
             page.get_by_role("button", name="Latent", exact=True).click()
             tab = session.latent
-            while not tab.stops:
+            while not tab.strip.stops:
                 time.sleep(0.01)
             t_strip = time.perf_counter()
             tab.wait_detail(600)
-            detailed_at = tab.strip_detailed_at
+            detailed_at = tab.strip.detailed_at
             page.wait_for_function("() => document.body.innerText.includes('Detailed meshes')")
             print(f"server start -> Latent tab clicked {t_click - t_start:.1f} s; click -> strip drawn "
                   f"{t_strip - t_click:.2f} s; server start -> strip detailed "
@@ -92,16 +92,16 @@ def main() -> None:
                   f"(click -> detailed {(detailed_at or time.perf_counter()) - t_click:.1f} s)")
             interp, (ea, eb) = app.state.interpolation, (tab.end_a.value, tab.end_b.value)
             light = interp.peek(ea, eb, 0.5)
-            print(f"stops: {', '.join(str(len(s.mesh.vertices)) for s in tab.stops if s.mesh)} vertices "
-                  f"({', '.join(str(len(s.mesh.faces)) for s in tab.stops if s.mesh)} triangles), all detailed: "
-                  f"{all(s.detail for s in tab.stops)}; the light shape: "
+            print(f"stops: {', '.join(str(len(s.mesh.vertices)) for s in tab.strip.stops if s.mesh)} vertices "
+                  f"({', '.join(str(len(s.mesh.faces)) for s in tab.strip.stops if s.mesh)} triangles), all detailed: "
+                  f"{all(s.detail for s in tab.strip.stops)}; the light shape: "
                   f"{len(light.mesh.vertices) if light and light.mesh else '-'} vertices; the slider at rest: "
-                  f"{tab.latent_mesh_vertices} vertices (detailed: {tab.latent_detail})")
+                  f"{tab.shape.latent_mesh_vertices} vertices (detailed: {tab.shape.latent_detail})")
             # A pair nothing has meshed: its strip refines while the slider is stepped.
             ids = [t.tuber_id for t in app.state.tubers]
             other = next(t for t in ids if t not in (ea, eb))
             tab.end_b.value = other  # the tab redraws its strip, light, and refines it
-            tab.worker.wait_idle(120)
+            tab.shape.worker.wait_idle(120)
             slider = page.get_by_role("slider").first
             slider.focus()
             page.keyboard.press("Home")

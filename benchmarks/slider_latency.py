@@ -89,7 +89,7 @@ def main() -> None:
             # this browser takes to draw one frame of the scene).
             page.evaluate("() => { window.__long = []; new PerformanceObserver(l => l.getEntries().forEach("
                           "e => window.__long.push(e.duration))).observe({type: 'longtask'}); }")
-            server_before = len(list(session.latent.latencies_ms))
+            server_before = len(list(session.latent.shape.latencies_ms))
             # Where the time goes: the server's clock when the slider's update arrives (same machine, so the
             # page's Date.now() and time.time() share an epoch to within a millisecond).
             received: list[float] = []
@@ -106,7 +106,7 @@ def main() -> None:
                 if len(received) > n:
                     to_server_ms.append(received[n] - sent)
                 session.wait_idle(60)
-            server_ms = list(session.latent.latencies_ms)[server_before:]  # a bounded deque
+            server_ms = list(session.latent.shape.latencies_ms)[server_before:]  # a bounded deque
             long_ms = [float(x) for x in page.evaluate("() => window.__long")]
             browser.close()
     finally:

@@ -59,7 +59,7 @@ def show_tab(page: Any, session: Any, tab: str, *, timeout_s: float = 600.0) -> 
     _wait(lambda: session.front == tab, timeout_s)
     session.wait_idle(timeout_s)
     if tab == "Latent":
-        _wait(lambda: len(session.latent.stops) == N_STOPS, timeout_s)
+        _wait(lambda: len(session.latent.strip.stops) == N_STOPS, timeout_s)
         session.latent.wait_detail(timeout_s)  # the detailed stops, not the light ones drawn first
         session.wait_idle(timeout_s)
     if tab == "Regions":
@@ -90,7 +90,7 @@ def capture_latent_sweep(page: Any, session: Any, out: Path, *, steps: int = 21,
     views: list[np.ndarray] = []
     for t in np.linspace(0.0, 1.0, steps):
         lat.t_slider.value = round(float(t), 2)
-        _wait(lambda t=t: lat.latent_t is not None and abs(lat.latent_t - round(float(t), 2)) < 1e-9, 60)
+        _wait(lambda t=t: lat.shape.latent_t is not None and abs(lat.shape.latent_t - round(float(t), 2)) < 1e-9, 60)
         session.wait_idle(60)
         time.sleep(settle_s)
         bgr = cv2.imdecode(np.frombuffer(page.screenshot(type="png"), np.uint8), cv2.IMREAD_COLOR)

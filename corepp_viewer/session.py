@@ -97,7 +97,8 @@ class ClientSession:
         """Wait until the frame and latent workers are idle (tests call this after setting a value)."""
         t0 = time.monotonic()
         ok = self.frame_worker.wait_idle(timeout_s)
-        return ok and (not self.built or self.latent.worker.wait_idle(max(0.1, timeout_s - (time.monotonic() - t0))))
+        left_s = max(0.1, timeout_s - (time.monotonic() - t0))
+        return ok and (not self.built or self.latent.shape.worker.wait_idle(left_s))
 
     # ------------------------------------------------------------------ the front tab
     def show_tab(self, name: str) -> None:
@@ -110,7 +111,7 @@ class ClientSession:
         latent = name in LATENT_TABS
         self.compare_nodes.visible = not latent
         self.latent_nodes.visible = latent
-        if latent and self.latent.latent_t is None:
+        if latent and self.latent.shape.latent_t is None:
             self.latent.request()
         if latent != latent_before:
             self._move_camera(self.latent.home_view(*self._lens()) if latent else

@@ -121,38 +121,38 @@ def test_drag_latent_slider_changes_the_mesh(page, browser_app):
     _tab(page, "Latent")  # the tab alone switches the 3D view (no separate scene control)
     lat = session.latent
     deadline = time.monotonic() + 60
-    while lat.latent_t is None and time.monotonic() < deadline:
+    while lat.shape.latent_t is None and time.monotonic() < deadline:
         time.sleep(0.1)
     assert session.wait_idle(120)
     _wait_node(page, "/latent", "n.visible", True)
     _wait_node(page, "/compare", "n.visible", False)
     before = _node(page, "/latent/mesh", GEOMETRY)
-    before_t = lat.latent_t
+    before_t = lat.shape.latent_t
     thumb = page.get_by_role("slider").first
     thumb.focus()
     for _ in range(10):
         page.keyboard.press("ArrowRight")
     page.keyboard.press("End")
     deadline = time.monotonic() + 60
-    while lat.latent_t != 1.0 and time.monotonic() < deadline:
+    while lat.shape.latent_t != 1.0 and time.monotonic() < deadline:
         time.sleep(0.1)
     assert session.wait_idle(120)
-    assert lat.latent_t == 1.0 != before_t
+    assert lat.shape.latent_t == 1.0 != before_t
     assert session.labels["/latent/label"].startswith("t = 1.00:")
     deadline = time.monotonic() + 30
     while _node(page, "/latent/mesh", GEOMETRY) == before and time.monotonic() < deadline:
         time.sleep(0.1)
-    if lat.latent_mesh_vertices:
+    if lat.shape.latent_mesh_vertices:
         after = _node(page, "/latent/mesh", GEOMETRY)
         assert after is not None and after != before
     # At rest the slider's shape and the strip's stops are the detailed meshes (the adaptive mesher's, decimated
     # to the display budget), in the page too; only while the slider moved was its shape the light one.
-    assert lat.wait_detail(180) and not lat.rest_worker.errors and not lat.refiner.errors
-    assert lat.latent_detail and all(s.detail for s in lat.stops if s.mesh)
+    assert lat.wait_detail(180) and not lat.shape.rest_worker.errors and not lat.strip.refiner.errors
+    assert lat.shape.latent_detail and all(s.detail for s in lat.strip.stops if s.mesh)
     light = session.state.interpolation.peek(lat.end_a.value, lat.end_b.value, 1.0)
-    assert light is not None and lat.latent_mesh_vertices != len(light.mesh.vertices)
+    assert light is not None and lat.shape.latent_mesh_vertices != len(light.mesh.vertices)
     _wait_node(page, "/latent/mesh", "(() => { let c = 0; n.traverse(o => { if (o.geometry) "
-               "c += o.geometry.attributes.position.count; }); return c; })()", lat.latent_mesh_vertices, 60)
+               "c += o.geometry.attributes.position.count; }); return c; })()", lat.shape.latent_mesh_vertices, 60)
     # Cheap to draw for a browser without a GPU (this one: SwiftShader): no shadow maps, no environment map;
     # the 8 detailed latent shapes and the two ground truths are within the display budget.
     cost = page.evaluate(DRAW_COST)
@@ -175,22 +175,22 @@ def test_latent_strip_shows_seven_stops_and_saves_a_png(page, browser_app):
     _tab(page, "Latent")
     lat = session.latent
     deadline = time.monotonic() + 120
-    while len(lat.stops) != 7 and time.monotonic() < deadline:
+    while len(lat.strip.stops) != 7 and time.monotonic() < deadline:
         time.sleep(0.1)
-    assert session.wait_idle(120) and len(lat.stops) == 7
+    assert session.wait_idle(120) and len(lat.strip.stops) == 7
     xs = []
-    for k, stop in enumerate(lat.stops):
+    for k, stop in enumerate(lat.strip.stops):
         if stop.mesh is not None:  # each stop's mesh is in the page's scene, shown, left to right
             _wait_node(page, f"/latent/strip/stop_{k}", "n.visible", True)
             xs.append(_node(page, f"/latent/strip/stop_{k}", "(() => { const v = new n.position.constructor(); "
                             "n.getWorldPosition(v); return v.x; })()"))
     assert xs == sorted(xs) and len(set(xs)) == len(xs), xs
     # the panel says when the stops are detailed (it said "refining…" while they were light)
-    assert lat.wait_detail(180) and lat.strip_detailed_at is not None
+    assert lat.wait_detail(180) and lat.strip.detailed_at is not None
     page.wait_for_function("() => document.body.innerText.includes('Detailed meshes')", timeout=60_000)
     body = page.inner_text("body")
     assert "7 stops" in body and "CoRe++ ml" in body and "CoRe++ predictions" in body and "refining" not in body
-    for stop in lat.stops:
+    for stop in lat.strip.stops:
         if stop.volume_ml is not None:
             assert f"{stop.volume_ml:.1f}" in body  # the stops' table in the panel
     page.get_by_role("button", name="Save strip as PNG").click()
@@ -200,7 +200,7 @@ def test_latent_strip_shows_seven_stops_and_saves_a_png(page, browser_app):
     assert lat.last_download is not None and lat.last_download[0].endswith(".png")
     image = lat.last_render
     assert image.ndim == 3 and image.shape[1] > image.shape[0]
-    if any(s.mesh is not None for s in lat.stops):
+    if any(s.mesh is not None for s in lat.strip.stops):
         assert float(np.asarray(image[..., :3], np.float32).std()) > 2.0  # shapes, not a blank frame
     shots = Path(os.environ.get("COREPP_SCREENSHOT_DIR") or browser_app.state.results_dir)
     shots.mkdir(parents=True, exist_ok=True)
@@ -406,7 +406,7 @@ def test_each_download_button_downloads_a_file(page, browser_app, tmp_path):
         _tab(page, tab)
         if tab == "Latent":
             deadline = time.monotonic() + 120
-            while len(session.latent.stops) != 7 and time.monotonic() < deadline:
+            while len(session.latent.strip.stops) != 7 and time.monotonic() < deadline:
                 time.sleep(0.1)
             assert session.wait_idle(120)
         with page.expect_download(timeout=120_000) as info:

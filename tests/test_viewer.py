@@ -535,8 +535,8 @@ def test_latent_tab_shows_the_seven_stops_and_the_slider(session, app):
     assert {"/latent/gt_a", "/latent/gt_b", "/latent/label"} | stops <= visible
     by_vol = sorted(app.state.tubers, key=lambda t: t.volume_ml)
     assert (lat.end_a.value, lat.end_b.value) == (by_vol[0].tuber_id, by_vol[-1].tuber_id)
-    assert [s.t for s in lat.stops] == stop_positions(7)
-    for k, s in enumerate(lat.stops):  # each stop labelled with its own volume, side by side
+    assert [s.t for s in lat.strip.stops] == stop_positions(7)
+    for k, s in enumerate(lat.strip.stops):  # each stop labelled with its own volume, side by side
         expected = f"{s.volume_ml:.1f} ml" if s.volume_ml is not None else "failed"
         assert session.labels[f"/latent/strip/stop_{k}_label"].endswith(expected)
         assert expected.split()[0] in lat.strip_md.content
@@ -547,12 +547,12 @@ def test_latent_tab_shows_the_seven_stops_and_the_slider(session, app):
     for t in (0.0, 1.0):
         lat.t_slider.value = t
         assert session.wait_idle(120)
-        assert lat.latent_t == t
+        assert lat.shape.latent_t == t
         labels.append(session.labels["/latent/label"])
         assert labels[-1].startswith(f"t = {t:.2f}:")
     assert labels[0] != labels[1]
-    if lat.stops[0].volume_ml is not None:  # the slider at t = 0 is the strip's first stop
-        assert labels[0].endswith(f"{lat.stops[0].volume_ml:.1f} ml")
+    if lat.strip.stops[0].volume_ml is not None:  # the slider at t = 0 is the strip's first stop
+        assert labels[0].endswith(f"{lat.strip.stops[0].volume_ml:.1f} ml")
     lat.show_ends.value = False
     assert "/latent/gt_a" not in session.visible_nodes()
     lat.show_ends.value = True
@@ -573,7 +573,7 @@ def test_latent_play_sweeps_t_and_the_strip_png_downloads(session, app, monkeypa
     lat.t_slider.on_update(lambda _: seen.append(lat.t_slider.value))
     lat.toggle_play()
     assert lat.wait_play(120) and session.wait_idle(120)
-    assert lat.latent_t == 1.0 and lat.play_button.label == "Play"
+    assert lat.shape.latent_t == 1.0 and lat.play_button.label == "Play"
     assert seen[0] == 0.0 and seen[-1] == 1.0 and len(seen) > 10
     lat.save_strip_png()
     name, content = session.client.downloads[-1]
@@ -627,7 +627,7 @@ def test_failed_model_shows_reason_not_crash(viewer_data, tmp_path, monkeypatch)
         assert s.labels["/compare/corepp_label"].startswith("CoRe++ failed: cannot load the corepp model")
         assert "/compare/gt" in s.visible_nodes() and "/compare/partial" in s.visible_nodes()
         s.show_tab("Latent")
-        assert s.wait_idle(60) and not s.latent.worker.errors
+        assert s.wait_idle(60) and not s.latent.shape.worker.errors
         assert "failed" in s.labels["/latent/label"]
         assert s.labels["/latent/strip/stop_0_label"] == "0: failed"
         s.close()

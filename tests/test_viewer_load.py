@@ -163,7 +163,8 @@ def test_eight_clients_drag_the_latent_slider(viewer_data, viewer_assets, tmp_pa
         for s in sessions:
             assert s.wait_idle(600)
         for i, s in enumerate(sessions):
-            assert wait_for(lambda s=s, i=i: s.latent.latent_t == finals[i], 120), (i, s.latent.latent_t, finals[i])
+            shape = s.latent.shape
+            assert wait_for(lambda shape=shape, i=i: shape.latent_t == finals[i], 120), (i, shape.latent_t, finals[i])
         st = app.state
         a, b = sessions[0].latent.end_a.value, sessions[0].latent.end_b.value
         for i, (s, c) in enumerate(zip(sessions, clients)):
@@ -180,7 +181,8 @@ def test_eight_clients_drag_the_latent_slider(viewer_data, viewer_assets, tmp_pa
                 assert wait_for(lambda c=c, mesh=mesh: c.vertices is not None
                              and c.vertices.shape == np.shape(mesh.vertices), 60)
                 assert np.allclose(c.vertices, np.asarray(mesh.vertices, np.float32))
-            assert not s.latent.worker.errors and not s.latent.rest_worker.errors and not s.frame_worker.errors
+            assert not s.latent.shape.worker.errors and not s.latent.shape.rest_worker.errors
+            assert not s.frame_worker.errors
             assert not c.errors
         rss_end = rss_mb()
         report = (f"load: {N_CLIENTS} clients x {N_EVENTS} slider events; RSS {rss_start:.0f} MB at start, "
@@ -188,13 +190,13 @@ def test_eight_clients_drag_the_latent_slider(viewer_data, viewer_assets, tmp_pa
               f"{rss_end:.0f} MB at the end; "
               f"{N_CLIENTS * N_EVENTS / (first_s + second_s):.0f} events/s sent; "
               f"{len(st.interpolation.meshes)} meshes cached; latencies kept per session: "
-              f"{len(sessions[0].latent.latencies_ms)}; "
+              f"{len(sessions[0].latent.shape.latencies_ms)}; "
                   f"{sum(c.n_received for c in clients)} server batches decoded by the clients")
         with capfd.disabled():
             print("\n" + report)
         # bounded: the second half (same caches, all meshes of the line already made) adds next to nothing
         assert rss_end - rss_mid < 200, (rss_start, rss_mid, rss_end)
-        assert all(len(s.latent.latencies_ms) <= 1000 for s in sessions)
+        assert all(len(s.latent.shape.latencies_ms) <= 1000 for s in sessions)
     finally:
         for c in clients:
             c.close()

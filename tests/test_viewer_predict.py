@@ -51,7 +51,7 @@ def test_predict_output_on_a_dataset_with_ground_truth_shows_none(viewer_data, v
             assert not any(w in text for w in GT_WORDS), text
             assert s.regions.size_md.content.startswith("**No ground truth**")
             s.show_tab("Latent")
-            assert s.wait_idle(180) and len(s.latent.stops) == 7
+            assert s.wait_idle(180) and len(s.latent.strip.stops) == 7
             assert (s.latent.end_a.value, s.latent.end_b.value) == (order[-1], order[0])  # by predicted volume
             assert not any(n.startswith("/latent/gt_") for n in s.nodes)
         finally:

@@ -222,7 +222,7 @@ def test_partial_results_folder_shows_its_rows_on_every_tab_with_evaluation_off(
             assert s.labels["/compare/corepp_label"].startswith("CoRe++ ")
             # Latent tab: the endpoints come from the dataset; the strip is drawn
             s.show_tab("Latent")
-            assert s.wait_idle(180) and len(s.latent.stops) == 7
+            assert s.wait_idle(180) and len(s.latent.strip.stops) == 7
         finally:
             s.close()
     finally:

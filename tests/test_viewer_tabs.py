@@ -371,16 +371,16 @@ def test_latent_tab_strip_slider_play_and_png(client, state, monkeypatch):
     by_vol = sorted(state.tubers, key=lambda t: t.volume_ml)
     assert (tab.end_a.value, tab.end_b.value) == (by_vol[0].tuber_id, by_vol[-1].tuber_id)
     tab.request(0.25)
-    assert tab.worker.wait_idle(30) and not tab.worker.errors
+    assert tab.shape.worker.wait_idle(30) and not tab.shape.worker.errors
     assert strips == [1] and state.interpolation.prefilled == [(tab.end_a.value, tab.end_b.value)]
-    assert [s.t for s in tab.stops] == stop_positions(7)
-    volumes = [s.volume_ml for s in tab.stops]
+    assert [s.t for s in tab.strip.stops] == stop_positions(7)
+    volumes = [s.volume_ml for s in tab.strip.stops]
     assert volumes == sorted(volumes)
     labels = [nodes.labels[f"/lat_test/strip/stop_{k}_label"] for k in range(7)]
     assert labels[0] == f"0: {volumes[0]:.1f} ml" and labels[1] == f"1/6: {volumes[1]:.1f} ml"
     assert labels[-1] == f"1: {volumes[-1]:.1f} ml"
     xs = [float(np.asarray(nodes.nodes[f"/lat_test/strip/stop_{k}"].position) @ nodes.side) for k in range(7)]
-    assert np.allclose(np.diff(xs), tab.spacing_m) and abs(sum(xs)) < 1e-9  # evenly spaced, centred
+    assert np.allclose(np.diff(xs), tab.strip.spacing_m) and abs(sum(xs)) < 1e-9  # evenly spaced, centred
     assert nodes.labels["/lat_test/label"] == f"t = 0.25: {FakeInterpolation().shape_at('', '', 0.25).volume_ml:.1f} ml"
     assert all(f"{v:.1f}" in tab.strip_md.content for v in volumes)
     # the stops are said to be CoRe++ predictions, beside the endpoints' ground truths (which may differ)
@@ -397,8 +397,8 @@ def test_latent_tab_strip_slider_play_and_png(client, state, monkeypatch):
     seen = []
     tab.t_slider.on_update(lambda _: seen.append(tab.t_slider.value))
     tab.toggle_play()
-    assert tab.wait_play(30) and tab.worker.wait_idle(30)
-    assert seen[0] == 0.0 and seen[-1] == 1.0 and seen == sorted(seen) and tab.latent_t == 1.0
+    assert tab.wait_play(30) and tab.shape.worker.wait_idle(30)
+    assert seen[0] == 0.0 and seen[-1] == 1.0 and seen == sorted(seen) and tab.shape.latent_t == 1.0
     # the PNG: rendered by the client with a camera on which every stop lies inside the picture
     tab.save_strip_png()
     name, data = client.downloads[-1]
@@ -476,24 +476,24 @@ def test_latent_strip_is_drawn_light_then_refined_with_a_visible_refining_state(
     tab = LatentTab(client, state, nodes)
     light, fine = len(_ico(1).vertices), len(_ico(2).vertices)
     tab.request(0.1)
-    assert tab.worker.wait_idle(30) and not tab.worker.errors
-    assert len(tab.stops) == 7 and tab.strip_detailed_at is None
+    assert tab.shape.worker.wait_idle(30) and not tab.shape.worker.errors
+    assert len(tab.strip.stops) == 7 and tab.strip.detailed_at is None
     assert "refining" in tab.mesh_md.content
     # the slider answers while the strip refines (each detailed stop takes 0.5 s here)
     t0 = time.perf_counter()
     tab.request(0.4)
-    assert tab.worker.wait_idle(30) and tab.latent_t == 0.4
-    assert time.perf_counter() - t0 < 0.45 and tab.refiner.has_pending() is False
-    assert tab.strip_detailed_at is None  # still refining: the answer did not wait for it
+    assert tab.shape.worker.wait_idle(30) and tab.shape.latent_t == 0.4
+    assert time.perf_counter() - t0 < 0.45 and tab.strip.refiner.has_pending() is False
+    assert tab.strip.detailed_at is None  # still refining: the answer did not wait for it
     # while the slider moves the refinement holds back (at most the stop under way when the drag began finishes)
     before = sum(d for _, d in fake.asked)
     for k in range(20):
         tab.request(0.4 + 0.01 * k)
         time.sleep(0.05)
-    assert sum(d for _, d in fake.asked) - before <= 1 and tab.strip_detailed_at is None
-    assert tab.wait_detail(60) and not tab.refiner.errors and not tab.rest_worker.errors
-    assert all(s.detail and len(s.mesh.vertices) == fine for s in tab.stops)
-    assert tab.strip_detailed_at is not None and "refining" not in tab.mesh_md.content
+    assert sum(d for _, d in fake.asked) - before <= 1 and tab.strip.detailed_at is None
+    assert tab.wait_detail(60) and not tab.strip.refiner.errors and not tab.shape.rest_worker.errors
+    assert all(s.detail and len(s.mesh.vertices) == fine for s in tab.strip.stops)
+    assert tab.strip.detailed_at is not None and "refining" not in tab.mesh_md.content
     for k in range(7):  # the scene holds the detailed meshes
         assert len(nodes.nodes[f"/lat_refine/strip/stop_{k}"].vertices) == fine
     made = [t for t, d in fake.asked if d and t in stop_positions(7)]
@@ -505,30 +505,30 @@ def test_latent_strip_is_drawn_light_then_refined_with_a_visible_refining_state(
 def test_latent_slider_draws_light_shapes_while_moving_and_a_detailed_one_at_rest(client, state, monkeypatch):
     """While values keep coming the slider's shape is the light mesh; once the slider rests (REST_S without a new
     value) the same shape is drawn detailed, on the rest worker, and not over a newer value."""
-    from corepp_viewer.tabs import latent as latent_module
+    from corepp_viewer.tabs import latent_slider
 
-    monkeypatch.setattr(latent_module, "REST_S", 1.0)  # a drag's values come far faster than this, even here
+    monkeypatch.setattr(latent_slider, "REST_S", 1.0)  # a drag's values come far faster than this, even here
     fake = FakeInterpolation()
     state.interpolation = fake
     nodes = SceneNodes(client, "/lat_rest", up=state.up_vector(), visible=True)
     tab = LatentTab(client, state, nodes)
     light, fine = len(_ico(1).vertices), len(_ico(2).vertices)
     tab.request(0.1)
-    assert tab.worker.wait_idle(30) and not tab.worker.errors
-    assert tab.latent_mesh_vertices == light and not tab.latent_detail  # drawn light first
+    assert tab.shape.worker.wait_idle(30) and not tab.shape.worker.errors
+    assert tab.shape.latent_mesh_vertices == light and not tab.shape.latent_detail  # drawn light first
     assert tab.wait_detail(30)
-    assert tab.latent_mesh_vertices == fine and tab.latent_detail and (0.1, True) in fake.asked
+    assert tab.shape.latent_mesh_vertices == fine and tab.shape.latent_detail and (0.1, True) in fake.asked
     assert len(nodes.nodes["/lat_rest/mesh"].vertices) == fine
     fake.asked.clear()
     for k in range(8):  # a drag: a new value well within REST_S each time
         tab.request(0.2 + 0.05 * k)
         time.sleep(0.05)
-        assert not tab.latent_detail or k == 0  # light while it moves
-    assert tab.wait_detail(30) and not tab.worker.errors and not tab.rest_worker.errors
+        assert not tab.shape.latent_detail or k == 0  # light while it moves
+    assert tab.wait_detail(30) and not tab.shape.worker.errors and not tab.shape.rest_worker.errors
     assert [x for x in fake.asked if x[1]] == [(0.55, True)], fake.asked  # nothing detailed while it moved
-    assert fake.asked[-1] == (0.55, True) and tab.latent_mesh_vertices == fine and tab.latent_detail
-    assert tab.latent_t == 0.55 and nodes.labels["/lat_rest/label"].startswith("t = 0.55:")
-    assert len(tab.latencies_ms) == 1 + sum(not d for _, d in fake.asked)  # the rest redraw is not a request
+    assert fake.asked[-1] == (0.55, True) and tab.shape.latent_mesh_vertices == fine and tab.shape.latent_detail
+    assert tab.shape.latent_t == 0.55 and nodes.labels["/lat_rest/label"].startswith("t = 0.55:")
+    assert len(tab.shape.latencies_ms) == 1 + sum(not d for _, d in fake.asked)  # the rest redraw is not a request
     tab.close()
 
 
