@@ -158,7 +158,7 @@ class ClientSession:
         self.regions.refresh()
         if self.tubers.sort_by.value in ("error", "predicted volume"):
             self.tubers.refresh()
-        if self.tubers.readout_stale():
+        if self.tubers.readout.stale(self.tubers.frame_name):
             self.redraw()  # the readout now comes from the table
 
     # ------------------------------------------------------------------ the selected frame
@@ -181,7 +181,7 @@ class ClientSession:
         if frame is None:
             return
         if kind == "frame":
-            self.tubers.show_computing(frame)
+            self.tubers.readout.show_computing(frame)
             self.frame.show(frame)
         tuber = st.tuber(frame.tuber_id)
         results: dict[str, FrameResult] = {}
@@ -197,7 +197,7 @@ class ClientSession:
             if m in ("corepp", "core") and self.frame_name == name:
                 self.comparison.draw(frame, results)
             if self.frame_name == name:  # method by method: CoRe++'s numbers do not wait for the others
-                self.tubers.show_readout(frame, results, self.comparison.placement_method)
+                self.tubers.readout.show(frame, results, self.comparison.placement_method)
 
     # ------------------------------------------------------------------ what the tests read
     def visible_nodes(self) -> set[str]:

@@ -196,11 +196,11 @@ def test_viewer_shows_the_reference_beside_ours_and_sorts_by_it(compared) -> Non
             assert tab.tuber_order()[: len(compared_ids)] == compared_ids  # tubers without a reference last
         frame = st.tuber("2025-000").frames[0]
         live = {m: FrameResult(m, "ok", "", 100.0) for m in rs.TABLE_METHODS}
-        tab.show_readout(frame, live, "pose")
+        tab.readout.show(frame, live, "pose")
         published = next(r for r in _reference_rows()
                          if r["unique_id"] == "2025-000" and r["file_name"].endswith(f"_{frame.frame_key}.png"))
-        assert "CoRe++ published" in tab.metrics.content
-        assert f"{float(published['pred_volume_ml']):.1f}" in tab.metrics.content
+        assert "CoRe++ published" in tab.readout.metrics.content
+        assert f"{float(published['pred_volume_ml']):.1f}" in tab.readout.metrics.content
     finally:
         server.stop()
 

@@ -459,7 +459,7 @@ def test_session_shows_the_frame_and_all_layers(session, app):
     assert session.comparison.placement_method == "pose"  # synthetic frames carry their true pose
     assert session.frame.img_rgb.image.shape[2] == 3 and session.frame.img_rgb.image.shape[1] <= 480
     assert session.frame.img_net_rgb.image.shape == (304, 304, 3)
-    text = session.tubers.metrics.content
+    text = session.tubers.readout.metrics.content
     assert "| volume ml |" in text and "| true ml |" in text and "computed now" in text
 
 
@@ -516,7 +516,7 @@ def test_results_table_sorts_worst_first_and_fills_the_charts(session, app):
     assert session.wait_idle(120)
     frames = rows[rows["tuber_id"] == worst]
     assert session.frame_name == frames.loc[frames["abs_error_ml"].idxmax(), "frame"]
-    assert "results table" in tubers.metrics.content
+    assert "results table" in tubers.readout.metrics.content
     fig = session.regions.band_plot.figure
     assert {t.name for t in fig.data} >= {"CoRe++", "CoRe", "Linear regression"}
     assert "Best CoRe++ band" in session.regions.size_md.content

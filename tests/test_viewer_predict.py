@@ -46,7 +46,7 @@ def test_predict_output_on_a_dataset_with_ground_truth_shows_none(viewer_data, v
             assert s.tuber_id == order[0] and s.frame.frame_name == s.frame_name  # its frames are shown
             assert "/compare/corepp_label" in s.visible_nodes() and "/compare/partial" in s.visible_nodes()
             assert not any(n.startswith("/compare/gt") for n in s.nodes)
-            text = "\n".join([s.tubers.metrics.content, *s.labels.values(), *s.tubers.tuber.options])
+            text = "\n".join([s.tubers.readout.metrics.content, *s.labels.values(), *s.tubers.tuber.options])
             assert "| volume ml |" in text and "results table" in text
             assert not any(w in text for w in GT_WORDS), text
             assert s.regions.size_md.content.startswith("**No ground truth**")

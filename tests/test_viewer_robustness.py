@@ -34,7 +34,7 @@ def dataset_state(data: Path, tmp: Path):
 
 def _page_text(session) -> str:
     return "\n".join([session.status.content, session.regions.size_md.content, session.regions.cultivar_md.content,
-                      session.tubers.metrics.content, *session.labels.values()])
+                      session.tubers.readout.metrics.content, *session.labels.values()])
 
 
 # ---------------------------------------------------------------------------------------------- host and port
@@ -216,7 +216,7 @@ def test_partial_results_folder_shows_its_rows_on_every_tab_with_evaluation_off(
             assert order[0] == st.tubers[1].tuber_id
             s.tubers.select_tuber(st.tubers[1].tuber_id)
             assert s.wait_idle(180)
-            assert "results table" in s.tubers.metrics.content
+            assert "results table" in s.tubers.readout.metrics.content
             # Frame and Comparison tabs: an evaluated frame's images and its completions with volumes
             assert s.frame.frame_name == s.frame_name and s.frame.img_rgb.image.shape[2] == 3
             assert s.labels["/compare/corepp_label"].startswith("CoRe++ ")

@@ -135,8 +135,8 @@ def test_tubers_tab_of_a_prediction_sorts_by_predicted_volume_and_hides_ground_t
     assert all("ml predicted" in label and "|err|" not in label for label in tab.tuber.options)
     frame = picked[-1]
     results = {m: FrameResult(m, "ok", "", 101.0) for m in rs.TABLE_METHODS}
-    tab.show_readout(frame, results, "pose")
-    text = tab.metrics.content
+    tab.readout.show(frame, results, "pose")
+    text = tab.readout.metrics.content
     assert "| volume ml |" in text and "results table" in text
     assert not any(k in text for k in ("true ml", "error ml", "Chamfer", "F-score", "true volume"))
     # the per-tuber figure of the list is named as such beside the frame's own
@@ -156,9 +156,9 @@ def test_prediction_shows_only_its_own_methods(client, predict_state, tmp_path):
     tab = TubersTab(client, predict_state, on_frame=lambda f: None)
     tab.refresh()
     frame = predict_state.tuber(tab.tuber_id).frames[0]
-    tab.show_readout(frame, {"corepp": FrameResult("corepp", "ok", "", 101.0)}, "pose")
-    assert "CoRe++" in tab.metrics.content and "| CoRe |" not in tab.metrics.content
-    assert "Linear" not in tab.metrics.content and "computed now" not in tab.metrics.content
+    tab.readout.show(frame, {"corepp": FrameResult("corepp", "ok", "", 101.0)}, "pose")
+    assert "CoRe++" in tab.readout.metrics.content and "| CoRe |" not in tab.readout.metrics.content
+    assert "Linear" not in tab.readout.metrics.content and "computed now" not in tab.readout.metrics.content
     nodes = SceneNodes(client, "/cmp_pred", up=predict_state.up_vector(), visible=True)
     cmp = ComparisonTab(client, predict_state, nodes, on_change=lambda: None)
     cmp.draw(frame, {"corepp": FrameResult("corepp", "ok", "", 101.0, mesh=_sphere(0.03))})
@@ -169,9 +169,10 @@ def test_readout_says_computing_for_a_frame_without_rows(client, viewer_data, tm
     st = _state(viewer_data, tmp_path / "res", rows=False)
     tab = TubersTab(client, st, on_frame=lambda f: None)
     frame = st.tubers[0].frames[0]
-    assert tab.show_computing(frame) and "computing CoRe++, CoRe, Linear regression" in tab.metrics.content
+    assert tab.readout.show_computing(frame)
+    assert "computing CoRe++, CoRe, Linear regression" in tab.readout.metrics.content
     st.set_results(rs.ResultsTable.from_rows(_rows(st.tubers), st.frame_index))
-    assert not tab.show_computing(frame)  # the table has its rows: nothing to wait for
+    assert not tab.readout.show_computing(frame)  # the table has its rows: nothing to wait for
 
 
 def test_readout_fills_in_method_by_method(client, viewer_data, tmp_path):  # noqa: F811
@@ -180,9 +181,9 @@ def test_readout_fills_in_method_by_method(client, viewer_data, tmp_path):  # no
     st = _state(viewer_data, tmp_path / "res", rows=False)
     tab = TubersTab(client, st, on_frame=lambda f: None)
     frame = st.tubers[0].frames[0]
-    tab.show_readout(frame, {"corepp": FrameResult("corepp", "ok", "", 101.25)}, "pose")
+    tab.readout.show(frame, {"corepp": FrameResult("corepp", "ok", "", 101.25)}, "pose")
     table = {line.split("|")[1].strip(): [c.strip() for c in line.split("|")[2:-1]]
-             for line in tab.metrics.content.splitlines() if line.startswith("| ")}
+             for line in tab.readout.metrics.content.splitlines() if line.startswith("| ")}
     assert table[""] == ["CoRe++", "CoRe", "Linear regression"]
     assert table["status"] == ["ok", "computing…", "computing…"] and table["volume ml"][0] == "101.2"
     assert table["source"] == ["computed now", "computing now", "computing now"]
@@ -207,27 +208,28 @@ def _traits(label: str, sphericity: float) -> MeshTraits:
 def test_tubers_tab_filters_by_a_mesh_trait_and_counts_the_tubers_without_it(client, state, predict_state):
     """A trait (mesh_traits.csv) narrows the list to a range; tubers without the trait are counted as hidden,
     not dropped silently; without traits (the synthetic sets) or ground truth (a prediction) there is no filter."""
-    assert not TubersTab(client, state, on_frame=lambda f: None).trait.visible  # synthetic: no mesh_traits.csv
-    assert not TubersTab(client, predict_state, on_frame=lambda f: None).trait.visible
+    synthetic = TubersTab(client, state, on_frame=lambda f: None)
+    assert not synthetic.traits.dropdown.visible  # synthetic: no mesh_traits.csv
+    assert not TubersTab(client, predict_state, on_frame=lambda f: None).traits.dropdown.visible
     spheric = {t.tuber_id: 0.60 + 0.03 * k for k, t in enumerate(state.tubers[1:])}  # the first has no traits
     state.tubers = [dataclasses.replace(t, traits=_traits(t.tuber_id, spheric[t.tuber_id]))
                     if t.tuber_id in spheric else t for t in state.tubers]
     tab = TubersTab(client, state, on_frame=lambda f: None)
     tab.refresh()
-    assert tab.trait.visible and "sphericity" in tab.trait.options and not tab.trait_range.visible
+    assert tab.traits.dropdown.visible and "sphericity" in tab.traits.dropdown.options and not tab.traits.range.visible
     everyone = set(tab.tuber_order())
-    tab.trait.value = "sphericity"
-    assert tab.trait_range.visible and tab.trait_column() == "sphericity"
-    lo, hi = tab.trait_range.value
+    tab.traits.dropdown.value = "sphericity"
+    assert tab.traits.range.visible and tab.traits.column() == "sphericity"
+    lo, hi = tab.traits.range.value
     assert lo <= min(spheric.values()) and hi >= max(spheric.values())
     assert set(tab.tuber_order()) == set(spheric)  # the whole range: all but the tuber without traits
-    assert "1 without it hidden" in tab.trait_md.content
-    tab.trait_range.value = (0.62, 0.67)
+    assert "1 without it hidden" in tab.traits.md.content
+    tab.traits.range.value = (0.62, 0.67)
     want = {tid for tid, v in spheric.items() if 0.62 <= v <= 0.67}
     assert want and set(tab.tuber_order()) == want and tab.tuber_id in want
-    assert f"{len(want)} tuber(s) listed with sphericity 0.62-0.67" in tab.trait_md.content
-    tab.trait.value = "none"
-    assert set(tab.tuber_order()) == everyone and not tab.trait_range.visible
+    assert f"{len(want)} tuber(s) listed with sphericity 0.62-0.67" in tab.traits.md.content
+    tab.traits.dropdown.value = "none"
+    assert set(tab.tuber_order()) == everyone and not tab.traits.range.visible
 
 
 def test_readout_lists_every_stage_and_dashes_the_missing_ones(client, state):

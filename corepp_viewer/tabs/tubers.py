@@ -6,6 +6,9 @@ With ground truth the list is worst-first by CoRe++ volume error (or by volume, 
 mesh trait (axes, aspect ratio, sphericity, convexity); the tubers without that trait are counted, not dropped
 silently. For a ``corepp predict`` output (no
 ground truth) it is sorted by predicted volume and the ground-truth columns, filters and buttons are hidden.
+
+The trait filter is :mod:`corepp_viewer.tabs.tubers_traits` and the frame's numbers
+:mod:`corepp_viewer.tabs.tubers_readout`; this module holds the list, the frame selection and the downloads.
 """
 
 from __future__ import annotations
@@ -20,12 +23,13 @@ import pandas as pd
 import viser
 
 from corepp.bands import SIZE_LABELS
-from corepp.records import TRAIT_COLUMNS, Frame, Tuber
-from corepp_viewer import charts
+from corepp.records import Frame, Tuber
 from corepp_viewer import scene as sc
-from corepp_viewer.frames import FrameCache, FrameResult
+from corepp_viewer.frames import FrameCache
 from corepp_viewer.reference import Reference
-from corepp_viewer.results import METHOD_TITLES, ResultsTable
+from corepp_viewer.results import ResultsTable
+from corepp_viewer.tabs.tubers_readout import FrameReadout
+from corepp_viewer.tabs.tubers_traits import TraitFilter, trait_values
 
 SORT_GT = ("error", "volume", "cultivar", "id")
 SORT_PREDICTED = ("predicted volume", "cultivar", "id")
@@ -37,13 +41,6 @@ _SORT_KEYS = {"error": (["abs_error_ml", "tuber_id"], [False, True]),
               "cultivar": (["cultivar", "tuber_id"], [True, True]), "id": (["tuber_id"], [True]),
               "beats reference most": (["advantage_ml", "tuber_id"], [False, True]),
               "beats reference least": (["advantage_ml", "tuber_id"], [True, True])}
-NO_TRAIT = "none"
-TRAIT_TITLES = {"major_axis_cm": "major axis (cm)", "middle_axis_cm": "middle axis (cm)",
-                "minor_axis_cm": "minor axis (cm)", "aspect_ratio": "aspect ratio", "sphericity": "sphericity",
-                "convexity": "convexity"}
-TRAIT_STEPS = 100  # the trait range slider's steps from the smallest to the largest value
-PLACEMENTS = {"pose": "by the recording's true pose", "icp": "registered to the CoRe++ completion (ICP)",
-              "centroid": "by centroid only"}
 
 
 class TubersState(Protocol):
@@ -92,18 +89,15 @@ class TubersTab:
         self.sort_by = gui.add_dropdown("Sort by", sorts, initial_value=sorts[0])
         self.cultivar = gui.add_dropdown("Cultivar", ("all", *state.cultivars()), initial_value="all")
         self.size = gui.add_dropdown("Size class", ("all", *SIZE_LABELS), initial_value="all", visible=gt)
-        traits = known_traits(state) if gt else ()  # mesh traits are ground truth: none for a prediction
-        self.trait = gui.add_dropdown("Trait", (NO_TRAIT, *(TRAIT_TITLES[c] for c in traits)), initial_value=NO_TRAIT,
-                                      visible=bool(traits))
-        self.trait_range = gui.add_multi_slider("Trait range", min=0.0, max=1.0, step=0.01, initial_value=(0.0, 1.0),
-                                                visible=False)
-        self.trait_md = gui.add_markdown("", visible=False)
+        self._lock = threading.RLock()
+        # mesh traits are ground truth: none for a prediction
+        self.traits = TraitFilter(gui, state, self._lock, on_change=self.refresh, enabled=gt)
         self.tuber = gui.add_dropdown("Tuber", ("(none)",), initial_value="(none)")
         # Counts 1..n, as the text under it does ("frame 544 (10 of 12)").
         self.frame_slider = gui.add_slider("Frame", min=1, max=2, step=1, initial_value=1)
         self.frame_info = gui.add_markdown("")
         self.worst_button = gui.add_button("Worst frame", visible=gt)
-        self.metrics = gui.add_markdown("")
+        self.readout = FrameReadout(state, gui.add_markdown(""))
         with gui.add_folder("Export"):
             self.export_mesh = gui.add_button("Download CoRe++ mesh (PLY)")
             self.export_csv = gui.add_button("Download results (CSV)")
@@ -111,13 +105,9 @@ class TubersTab:
         self.frame_name = ""
         self.last_download: tuple[str, int] | None = None
         self._options: dict[str, str] = {}
-        self._live_methods: set[str] = set()  # methods whose readout was computed now (no table row then)
-        self._lock = threading.RLock()
         self._suspend = False
         for handle in (self.sort_by, self.cultivar, self.size):
             handle.on_update(lambda _: self.refresh())
-        self.trait.on_update(lambda _: self._on_trait())
-        self.trait_range.on_update(lambda _: None if self._suspend else self.refresh())
         self.tuber.on_update(lambda _: self._on_tuber())
         self.frame_slider.on_update(
             lambda _: None if self._suspend else self.select_frame(int(self.frame_slider.value) - 1))
@@ -126,37 +116,11 @@ class TubersTab:
         self.export_csv.on_click(lambda _: self.download_csv())
 
     # ------------------------------------------------------------------ the list
-    def trait_column(self) -> str | None:
-        """The trait the list is narrowed by (a :data:`~corepp.records.TRAIT_COLUMNS` name), or None."""
-        return next((c for c, title in TRAIT_TITLES.items() if title == self.trait.value), None)
-
-    def _on_trait(self) -> None:
-        """Show the range slider over the chosen trait's values (all of them at first) and re-filter."""
-        column = self.trait_column()
-        with self._lock:
-            self._suspend = True
-            try:
-                if column is not None:
-                    values = trait_values(self.state, column).values()
-                    lo, hi, step = _slider_range(min(values), max(values))
-                    self.trait_range.min, self.trait_range.max, self.trait_range.step = lo, hi, step
-                    self.trait_range.precision = max(0, -math.floor(math.log10(step)))
-                    self.trait_range.value = (lo, hi)  # type: ignore[misc]
-                self.trait_range.visible = self.trait_md.visible = column is not None
-            finally:
-                self._suspend = False
-        self.refresh()
-
     def _labels(self) -> dict[str, str]:
-        column = self.trait_column()
-        lo, hi = (float(v) for v in self.trait_range.value)
+        bounds = self.traits.bounds()
         summary = listed(self.state, self.sort_by.value, cultivar=self.cultivar.value, size=self.size.value,
-                         trait=None if column is None else (column, lo, hi))
-        if column is not None:
-            have = trait_values(self.state, column)
-            missing = len(self.state.tubers) - len(have)
-            self.trait_md.content = (f"{len(summary)} tuber(s) listed with {TRAIT_TITLES[column]} "
-                                     f"{lo:g}-{hi:g}" + (f"; {missing} without it hidden" if missing else ""))
+                         trait=bounds)
+        self.traits.describe(bounds, len(summary))
         labels = {}
         for r in summary.itertuples(index=False):
             if self.state.ground_truth:
@@ -244,60 +208,6 @@ class TubersTab:
         else:
             self.frame_slider.value = idx + 1  # type: ignore[misc]
 
-    # ------------------------------------------------------------------ the readout
-    def show_readout(self, frame: Frame, results: dict[str, FrameResult], placement: str) -> None:
-        """The frame's numbers per method: from the results table when it has the row, else computed now
-        (``results``; a method not in it yet reads "computing…", so the readout can be drawn after each one).
-
-        A ``corepp predict`` output shows only the methods it predicted (nothing else is computed for it).
-        """
-        st = self.state
-        tuber = st.tuber(frame.tuber_id)
-        true = tuber.volume_ml if st.ground_truth else None
-        rows: dict[str, dict[str, Any]] = {}
-        self._live_methods = set()
-        for m in st.shown_methods():
-            row = st.results.row(frame.name, m) if st.results is not None else None
-            if row is not None:
-                rows[m] = {**row, "source": "results table"}
-                continue
-            r = results.get(m)
-            if r is None:  # still being completed: the readout fills in method by method
-                rows[m] = {"status": "computing…", "source": "computing now"}
-                continue
-            self._live_methods.add(m)
-            err = (r.volume_ml - true) if (r.volume_ml is not None and true is not None) else math.nan
-            rows[m] = {"status": r.status, "reason": r.reason, "volume_ml": r.volume_ml, "error_ml": err,
-                       **r.metrics, **{f"{k}_ms": v for k, v in r.timings_ms.items()}, "source": "computed now"}
-        reference = st.reference.frames.get(frame.name) if st.reference is not None else None
-        if reference is not None and st.reference is not None:
-            rows[st.reference.name] = reference  # the published volume beside ours (corepp compare)
-        head = f"**{frame.name}**, true volume {true:.1f} ml\n\n" if true else f"**{frame.name}**\n\n"
-        if st.predict:
-            per_tuber = st.tuber_summary().set_index("tuber_id").loc[frame.tuber_id, "predicted_volume_ml"]
-            if math.isfinite(per_tuber):
-                head += (f"Tuber {frame.tuber_id}: **{per_tuber:.1f} ml predicted** (per tuber: the median over its "
-                         "frames, as in the list); below, this frame's own prediction.\n\n")
-        self.metrics.content = (head + charts.metrics_markdown(rows, true, ground_truth=st.ground_truth) +
-                                f"\n\nPartial cloud placed {PLACEMENTS.get(placement, placement)}.")
-
-    def show_computing(self, frame: Frame) -> bool:
-        """Say that ``frame``'s numbers are being computed when the results table lacks a row of a shown method
-        (completing a frame takes seconds here; the readout then fills in). Returns whether it said so."""
-        table = self.state.results
-        missing = [m for m in self.state.shown_methods() if table is None or table.row(frame.name, m) is None]
-        if not missing:
-            return False
-        names = ", ".join(METHOD_TITLES.get(m, m) for m in missing)
-        self.metrics.content = (f"**{frame.name}**\n\n*computing {names} for this frame now (no results row "
-                                "yet)…*")
-        return True
-
-    def readout_stale(self) -> bool:
-        """Whether the results table now has a row the readout computed itself (then it is drawn again)."""
-        table = self.state.results
-        return table is not None and any(table.row(self.frame_name, m) is not None for m in self._live_methods)
-
     # ------------------------------------------------------------------ downloads
     def download_mesh(self) -> None:
         """Send the selected frame's CoRe++ completion as PLY."""
@@ -359,25 +269,3 @@ def first_frame(state: Any) -> Frame | None:
         return None
     tuber_id = str(summary["tuber_id"].iloc[0])
     return state.tuber(tuber_id).frames[worst_index(state, tuber_id)]
-
-
-def trait_values(state: Any, column: str) -> dict[str, float]:
-    """Tuber id -> its mesh trait ``column`` (``mesh_traits.csv``), for the tubers that have one."""
-    out = {}
-    for t in state.tubers:
-        value = t.traits.columns()[column] if t.traits is not None else math.nan
-        if math.isfinite(value):
-            out[t.tuber_id] = value
-    return out
-
-
-def known_traits(state: Any) -> tuple[str, ...]:
-    """The trait columns at least one tuber has (none on the synthetic sets: they write no ``mesh_traits.csv``)."""
-    return tuple(c for c in TRAIT_COLUMNS if trait_values(state, c))
-
-
-def _slider_range(lo: float, hi: float) -> tuple[float, float, float]:
-    """Ends and step of a range slider that holds ``lo``..``hi`` in about :data:`TRAIT_STEPS` round steps."""
-    span = hi - lo if hi > lo else max(abs(hi), 1.0)
-    step = 10.0 ** math.floor(math.log10(span / TRAIT_STEPS))
-    return math.floor(lo / step) * step, math.ceil(hi / step) * step, step
