@@ -444,7 +444,8 @@ class Completer:
             decoded = [results[i] for i in ready if results[i].latent is not None]
             build = self.config.meshes if mesh is None else bool(mesh)
             if self.config.volume == "head" and decoded:
-                self._head_volumes(decoded)
+                assert self.volume_head is not None  # loaded in __init__ for volume="head"
+                _head_volumes(self.volume_head, self.volume_head_manifest, decoded)
             if build and decoded:
                 self._mesh_all(decoded)
         for r in results:
@@ -475,24 +476,6 @@ class Completer:
                 r.warnings.append(d.reason)
             elif d.reason:  # the head gave the volume; the mesh for looking at failed
                 r.warnings.append(f"mesh: {d.reason}")
-
-    def _head_volumes(self, results: list[Completion]) -> None:
-        """Volumes of all ``results`` from the volume head, in one call (its time is the ``volume`` stage)."""
-        assert self.volume_head is not None  # loaded in __init__ for volume="head"
-        t = time.perf_counter()
-        volumes = self.volume_head.predict_ml(np.stack(_latents(results)))
-        per_frame = (time.perf_counter() - t) * 1000 / len(results)
-        lo, hi = self.volume_head_manifest.get("volume_range_ml", (0.0, math.inf))
-        for r, v in zip(results, volumes):
-            r.timings_ms["volume"] = per_frame
-            if not math.isfinite(float(v)) or v <= 0:
-                r.reason = f"volume head returned {v}"
-                continue
-            r.volume_ml = r.volume_head_ml = float(v)
-            r.status = "ok"
-            if not lo <= v <= hi:
-                r.warnings.append(f"volume head extrapolates: {v:.0f} ml is outside the {lo:.0f}-{hi:.0f} ml it was "
-                                  "fitted on (--volume mesh measures it)")
 
     def _encode(self, results: list[Completion], pres: list, idx: list[int]) -> None:
         batch = np.stack([p.tensor for p in pres]).astype(np.float32)
@@ -535,6 +518,25 @@ class Completer:
             r.reason = f"deepsdf: {err}"
         # The fit stands in for the encoder (its time includes the encoder's, where it started from it).
         r.timings_ms["encoder"] = r.timings_ms.get("encoder", 0.0) + (time.perf_counter() - t) * 1000
+
+
+def _head_volumes(head: VolumeHead, manifest: dict, results: list[Completion]) -> None:
+    """Volumes of all ``results`` from the volume ``head`` (``manifest``: its manifest, with the range it was
+    fitted on), in one call (its time is the ``volume`` stage)."""
+    t = time.perf_counter()
+    volumes = head.predict_ml(np.stack(_latents(results)))
+    per_frame = (time.perf_counter() - t) * 1000 / len(results)
+    lo, hi = manifest.get("volume_range_ml", (0.0, math.inf))
+    for r, v in zip(results, volumes):
+        r.timings_ms["volume"] = per_frame
+        if not math.isfinite(float(v)) or v <= 0:
+            r.reason = f"volume head returned {v}"
+            continue
+        r.volume_ml = r.volume_head_ml = float(v)
+        r.status = "ok"
+        if not lo <= v <= hi:
+            r.warnings.append(f"volume head extrapolates: {v:.0f} ml is outside the {lo:.0f}-{hi:.0f} ml it was "
+                              "fitted on (--volume mesh measures it)")
 
 
 def _latents(results: Sequence[Completion]) -> list[np.ndarray]:
