@@ -97,7 +97,8 @@ class ClientSession:
         """Wait until the frame and latent workers are idle (tests call this after setting a value)."""
         t0 = time.monotonic()
         ok = self.frame_worker.wait_idle(timeout_s)
-        return ok and (not self.built or self.latent.worker.wait_idle(max(0.1, timeout_s - (time.monotonic() - t0))))
+        left_s = max(0.1, timeout_s - (time.monotonic() - t0))
+        return ok and (not self.built or self.latent.shape.worker.wait_idle(left_s))
 
     # ------------------------------------------------------------------ the front tab
     def show_tab(self, name: str) -> None:
@@ -110,7 +111,7 @@ class ClientSession:
         latent = name in LATENT_TABS
         self.compare_nodes.visible = not latent
         self.latent_nodes.visible = latent
-        if latent and self.latent.latent_t is None:
+        if latent and self.latent.shape.latent_t is None:
             self.latent.request()
         if latent != latent_before:
             self._move_camera(self.latent.home_view(*self._lens()) if latent else
@@ -157,7 +158,7 @@ class ClientSession:
         self.regions.refresh()
         if self.tubers.sort_by.value in ("error", "predicted volume"):
             self.tubers.refresh()
-        if self.tubers.readout_stale():
+        if self.tubers.readout.stale(self.tubers.frame_name):
             self.redraw()  # the readout now comes from the table
 
     # ------------------------------------------------------------------ the selected frame
@@ -180,7 +181,7 @@ class ClientSession:
         if frame is None:
             return
         if kind == "frame":
-            self.tubers.show_computing(frame)
+            self.tubers.readout.show_computing(frame)
             self.frame.show(frame)
         tuber = st.tuber(frame.tuber_id)
         results: dict[str, FrameResult] = {}
@@ -196,7 +197,7 @@ class ClientSession:
             if m in ("corepp", "core") and self.frame_name == name:
                 self.comparison.draw(frame, results)
             if self.frame_name == name:  # method by method: CoRe++'s numbers do not wait for the others
-                self.tubers.show_readout(frame, results, self.comparison.placement_method)
+                self.tubers.readout.show(frame, results, self.comparison.placement_method)
 
     # ------------------------------------------------------------------ what the tests read
     def visible_nodes(self) -> set[str]:
