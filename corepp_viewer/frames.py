@@ -3,6 +3,11 @@
 Pixels, the preprocessed network input, ground-truth meshes and points, the partial cloud and each method's
 completion (:class:`FrameResult`). Each cache computes a key once even when two clients ask at the same time
 (:class:`~corepp_viewer.workers.LruCache`), so two people on the same frame cost one completion.
+
+A neural completion comes twice: first with the star mesher's mesh (:meth:`FrameCache.result`, which every
+number comes from), then, made in the background, with the detailed mesh of the same latent
+(:meth:`FrameCache.detailed_result`, :mod:`corepp_viewer.detail`): only the mesh and its distance-to-GT colours
+differ, its volume and metrics are the star mesher's.
 """
 
 from __future__ import annotations
@@ -10,7 +15,7 @@ from __future__ import annotations
 import math
 import traceback
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -23,6 +28,7 @@ from corepp.errors import CoreppError
 from corepp.metrics import surface_metrics
 from corepp.preprocess import PreprocessConfig, preprocess_frame
 from corepp.records import Frame, FrameImages, Tuber
+from corepp_viewer.detail import detailed_mesh
 from corepp_viewer.registry import ModelRegistry
 from corepp_viewer.scene import display_mesh, vertex_distances_to_surface_mm
 from corepp_viewer.workers import LruCache
@@ -55,6 +61,8 @@ class FrameResult:
         metrics: chamfer_mm, precision, recall, fscore (NaN when unknown or without ground truth).
         vertex_distance_mm: Each mesh vertex's distance to the ground-truth surface (None without one).
         source: ``table`` (metrics from the results table) or ``live`` (computed in the viewer).
+        detail: Whether ``mesh`` is the detailed mesh (:meth:`FrameCache.detailed_result`); False: the star
+            mesher's, also where the detailed mesher failed (the reason says so).
     """
 
     method: str
@@ -67,6 +75,13 @@ class FrameResult:
     metrics: dict[str, float] = field(default_factory=lambda: {k: math.nan for k in SURFACE_METRICS})
     vertex_distance_mm: np.ndarray | None = None
     source: str = "live"
+    detail: bool = False
+
+
+def refinable(result: FrameResult) -> bool:
+    """Whether :meth:`FrameCache.detailed_result` makes a detailed mesh for ``result``: a decoded latent with a
+    volume and a star mesh (not linear regression, not a failure)."""
+    return result.latent is not None and result.volume_ml is not None and result.mesh is not None
 
 
 class FrameCache:
@@ -89,6 +104,7 @@ class FrameCache:
         self.images: LruCache[str, FrameImages] = LruCache(64)
         self.preprocessed: LruCache[tuple[str, str], Any] = LruCache(64)
         self.results: LruCache[tuple[str, str], FrameResult] = LruCache(256)
+        self.detailed: LruCache[tuple[str, str], FrameResult] = LruCache(64)
         self.meshes: LruCache[str, trimesh.Trimesh] = LruCache(64)
         self.display_meshes: LruCache[str, trimesh.Trimesh] = LruCache(64)
         self.gt_points_cache: LruCache[str, np.ndarray] = LruCache(64)
@@ -151,6 +167,34 @@ class FrameCache:
     def result(self, frame: Frame, tuber: Tuber, method: str) -> FrameResult:
         """``method`` on ``frame``: completed live (cached), with metrics from the table when it has them."""
         return self.results.get((frame.name, method), lambda: self._compute(frame, tuber, method))
+
+    def detailed_result(self, frame: Frame, tuber: Tuber, method: str) -> FrameResult:
+        """:meth:`result` with the detailed mesh of its latent and that mesh's distance-to-GT colours; the
+        volume, metrics and reason stay the star mesher's. A result without a latent or a volume (linear
+        regression, a failure) is returned as it is; a detailed mesh that fails keeps the star one, saying so."""
+        return self.detailed.get((frame.name, method), lambda: self._refine(frame, tuber, method))
+
+    def peek_detailed(self, frame: Frame, method: str) -> FrameResult | None:
+        """The :meth:`detailed_result` if it is made already (None: not yet)."""
+        return self.detailed.peek((frame.name, method))
+
+    def _refine(self, frame: Frame, tuber: Tuber, method: str) -> FrameResult:
+        star = self.result(frame, tuber, method)
+        if star.latent is None or not refinable(star):
+            return star
+        try:
+            mesh, reason = detailed_mesh(self.models.completer(method), star.latent)
+        except CoreppError as err:
+            mesh, reason = None, str(err)
+        except Exception as err:  # noqa: BLE001 - the page keeps the star mesh and says why
+            mesh, reason = None, unexpected(err, f"refining {frame.name} with {method}")
+        if mesh is None:
+            note = f"detailed mesh failed ({reason}); showing the star one"
+            return replace(star, reason=f"{star.reason}; {note}" if star.reason else note)
+        distance = star.vertex_distance_mm
+        if distance is not None:  # the star mesh had colours: the detailed one gets its own
+            distance = vertex_distances_to_surface_mm(np.asarray(mesh.vertices), self.gt_mesh(tuber))
+        return replace(star, mesh=mesh, vertex_distance_mm=distance, detail=True)
 
     def _compute(self, frame: Frame, tuber: Tuber, method: str) -> FrameResult:
         res = FrameResult(method=method)

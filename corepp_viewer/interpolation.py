@@ -12,11 +12,9 @@ the line is prefilled.
 
 Two meshes per point of the line (README "The viewer", Latent): a **light** one (the star mesher, icosphere
 level 3) while the slider moves, and a **detailed** one for the shapes that stay (the strip's stops and the
-slider's shape at rest): the adaptive grid mesher at its default resolution (16 -> 64 cells), which follows the
-decoder's own surface where the star surface interpolates 110 ray radii (with the shipped weights the two agree
-to under a millimetre: README "The viewer", so the gain is the finer surface, not new shapes); it is decimated
-to the display budget (:data:`~corepp_viewer.scene.DISPLAY_MAX_FACES` triangles) so a browser without a GPU
-draws it as fast as the star mesh it replaces. Both carry the star mesher's quadrature
+slider's shape at rest): :func:`corepp_viewer.detail.detailed_mesh`, the adaptive grid mesher decimated to the
+display budget (with the shipped weights it agrees with the star surface to under a millimetre: README "The
+viewer", so the gain is the finer surface, not new shapes). Both carry the star mesher's quadrature
 volume, the CoRe++ prediction everywhere else in the viewer, so a number never changes when the mesh does.
 """
 
@@ -31,18 +29,16 @@ import trimesh
 from corepp.complete import Completer
 from corepp.errors import CoreppError
 from corepp.interpolate import latent_at
-from corepp.meshing import MeshMode
 from corepp.models import encode
 from corepp.records import Tuber
+from corepp_viewer.detail import detailed_mesh
 from corepp_viewer.frames import FrameCache
 from corepp_viewer.registry import ModelRegistry
-from corepp_viewer.scene import display_mesh
 from corepp_viewer.workers import LatestWorker, LruCache
 
 N_STOPS = 7  # the paper's latent-interpolation figure
 T_UNITS = 600  # cache key unit: 1/600 holds both 0.01 and 1/6 exactly
 SLIDER_START_T = 0.5  # where the Latent tab's slider starts
-DETAIL_MESHER: MeshMode = "adaptive"  # the detailed shapes' mesher (corepp.meshing), at its default 16 -> 64 cells
 
 
 @dataclass(frozen=True)
@@ -125,10 +121,10 @@ class Interpolation:
         light = self.shape_at(a, b, units / T_UNITS)
         if light.volume_ml is None:  # the decoder gives no shape here: nothing to refine
             return light
-        decoded = self._completer().decode(self._latent(a, b, units), meshing=DETAIL_MESHER)
-        if decoded.mesh is None:
-            return replace(light, reason=f"detailed mesh failed ({decoded.reason}); showing the light one")
-        return replace(light, mesh=display_mesh(decoded.mesh), detail=True)
+        mesh, reason = detailed_mesh(self._completer(), self._latent(a, b, units))
+        if mesh is None:
+            return replace(light, reason=f"detailed mesh failed ({reason}); showing the light one")
+        return replace(light, mesh=mesh, detail=True)
 
     def stops(self, a: str, b: str, n: int = N_STOPS, *, detail: bool = True) -> list[LatentShape]:
         """The paper's ``n`` stops between ``a`` and ``b``, both ends included, detailed or light (a stop that

@@ -7,7 +7,10 @@ the camera to it), every other tab the comparison of the selected frame (see :mo
 why the tab bar is a row of buttons).
 
 Heavy work runs on per-client :class:`~corepp_viewer.workers.LatestWorker` threads (completing a frame here,
-meshing a latent in the Latent tab): GUI callbacks only submit the newest request and return.
+meshing a latent in the Latent tab): GUI callbacks only submit the newest request and return. The
+Comparison tab's completions are drawn with the star mesher's meshes as soon as they are made and the readout
+follows at once; a third worker then swaps in their detailed meshes (:meth:`FrameCache.detailed_result`), so a
+readout never waits for one.
 """
 
 from __future__ import annotations
@@ -21,7 +24,7 @@ import viser
 from corepp.records import Frame
 from corepp_viewer import scene as sc
 from corepp_viewer.events import Event
-from corepp_viewer.frames import FrameResult
+from corepp_viewer.frames import FrameResult, refinable
 from corepp_viewer.nodes import SceneNodes, light_scene
 from corepp_viewer.state import SharedState
 from corepp_viewer.tabs import LATENT_TABS, TAB_NAMES, TabBar
@@ -32,6 +35,7 @@ from corepp_viewer.tabs.regions import RegionsTab
 from corepp_viewer.tabs.tubers import TubersTab
 from corepp_viewer.workers import LatestWorker, Throttle
 
+REFINED_METHODS = ("corepp", "core")  # the completions drawn with a detailed mesh once it is made, in this order
 TABLE_REFRESH_S = 2.0  # the Regions tab and the tuber order redraw at most this often while rows arrive
 # Looking slightly right of the middle keeps the side-by-side row clear of the control panel.
 COMPARE_VIEW = sc.CameraView(position=(0.06, -0.30, 0.17), look_at=(0.06, 0.0, 0.0))
@@ -57,6 +61,8 @@ class ClientSession:
         self.progress = client.gui.add_progress_bar(state.progress.percent, animated=not state.progress.done)
         self.status = client.gui.add_markdown(self._status_text())
         self.frame_worker = LatestWorker(self._show_frame, name=f"frame-{client.client_id}")
+        self.detail_worker = LatestWorker(self._refine_frame, name=f"detail-{client.client_id}")
+        self._draw_lock = threading.Lock()  # the frame and detail workers both draw the comparison
         self._tables = Throttle(self._refresh_tables, lambda: TABLE_REFRESH_S)
         state.bus.subscribe(self._on_state)
         if state.ready:
@@ -90,14 +96,20 @@ class ClientSession:
         self.state.bus.unsubscribe(self._on_state)
         self._tables.close()
         self.frame_worker.close(join_timeout_s=10.0)
+        self.detail_worker.close(join_timeout_s=10.0)
         if self.built:
             self.latent.close()
 
     def wait_idle(self, timeout_s: float = 60.0) -> bool:
-        """Wait until the frame and latent workers are idle (tests call this after setting a value)."""
+        """Wait until the frame, detail and latent workers are idle (tests call this after setting a value): the
+        comparison's detailed meshes are drawn then too."""
         t0 = time.monotonic()
-        ok = self.frame_worker.wait_idle(timeout_s)
-        return ok and (not self.built or self.latent.worker.wait_idle(max(0.1, timeout_s - (time.monotonic() - t0))))
+
+        def left() -> float:
+            return max(0.1, timeout_s - (time.monotonic() - t0))
+
+        ok = self.frame_worker.wait_idle(timeout_s) and self.detail_worker.wait_idle(left())
+        return ok and (not self.built or self.latent.worker.wait_idle(left()))
 
     # ------------------------------------------------------------------ the front tab
     def show_tab(self, name: str) -> None:
@@ -184,7 +196,7 @@ class ClientSession:
             self.frame.show(frame)
         tuber = st.tuber(frame.tuber_id)
         results: dict[str, FrameResult] = {}
-        self.comparison.draw(frame, results)  # ground truth and partial cloud at once, completions as they come
+        self._draw(frame, results)  # ground truth and partial cloud at once, completions as they come
         framing = (frame.tuber_id, str(self.comparison.layout.value))
         if self.front not in LATENT_TABS and framing != self._framed:  # another tuber's size, or layout: refit
             self._framed = framing
@@ -194,9 +206,41 @@ class ClientSession:
                 return
             results[m] = st.frames.result(frame, tuber, m)
             if m in ("corepp", "core") and self.frame_name == name:
-                self.comparison.draw(frame, results)
+                self._draw(frame, results)
             if self.frame_name == name:  # method by method: CoRe++'s numbers do not wait for the others
                 self.tubers.show_readout(frame, results, self.comparison.placement_method)
+        if self.frame_name == name:  # the readout is out: now the detailed meshes
+            self.detail_worker.submit(name)
+
+    def _draw(self, frame: Frame, results: dict[str, FrameResult]) -> None:
+        """Draw the comparison with ``results`` (the star meshes' results), each completion's detailed mesh in
+        place of its star one where it is made already, and say which meshes are still being refined."""
+        frames = self.state.frames
+        shown = {m: frames.peek_detailed(frame, m) or r for m, r in results.items()}
+        refining = [m for m in REFINED_METHODS
+                    if m in results and refinable(results[m]) and frames.peek_detailed(frame, m) is None]
+        with self._draw_lock:
+            self.comparison.draw(frame, shown)
+            self.comparison.show_refinement(shown, refining)
+
+    def _refine_frame(self, name: str) -> None:
+        """Make the detailed meshes of the selected frame's completions (CoRe++ first) and draw each as it
+        comes, unless another frame was selected meanwhile."""
+        st = self.state
+        frame = st.frames_by_name.get(name)
+        if frame is None:
+            return
+        tuber = st.tuber(frame.tuber_id)
+        methods = st.shown_methods()
+        for m in sorted((m for m in REFINED_METHODS if m in methods), key=REFINED_METHODS.index):
+            if self.frame_name != name:
+                return
+            if st.frames.peek_detailed(frame, m) is not None:
+                continue
+            st.frames.detailed_result(frame, tuber, m)
+            if self.frame_name != name:
+                return
+            self._draw(frame, {k: st.frames.result(frame, tuber, k) for k in methods})
 
     # ------------------------------------------------------------------ what the tests read
     def visible_nodes(self) -> set[str]:

@@ -371,6 +371,65 @@ def test_vertex_coloured_meshes_are_not_metallic():
     assert doc["materials"][prim["material"]]["pbrMetallicRoughness"]["metallicFactor"] == 0.0
 
 
+def test_comparison_meshes_are_first_light_then_detailed(app, monkeypatch):
+    """The Comparison tab draws each neural completion with the star mesher's mesh at once, says "refining…" and
+    shows the readout while the detailed mesh is still being made (on its own worker), then swaps in the
+    detailed mesh with its own distance-to-GT colours; the volume, metrics and label stay the star mesher's."""
+    import threading
+
+    from viewer_helpers import session_for
+
+    import corepp_viewer.frames as frames_mod
+    from corepp_viewer.scene import DISPLAY_MAX_FACES
+    from corepp_viewer.workers import LruCache
+
+    st = app.state
+    monkeypatch.setattr(st.frames, "detailed", LruCache(64))  # no frame refined yet
+    release, real = threading.Event(), frames_mod.detailed_mesh
+
+    def held(completer, latent):  # the detailed mesher, held until the test has seen the star meshes
+        assert release.wait(120)
+        return real(completer, latent)
+
+    monkeypatch.setattr(frames_mod, "detailed_mesh", held)
+    s = session_for(app)
+    drawn: list[dict[str, bool]] = []
+    draw = s.comparison.draw
+
+    def spy(frame, results):
+        drawn.append({m: r.detail for m, r in results.items() if m in ("core", "corepp")})
+        draw(frame, results)
+
+    s.comparison.draw = spy
+    try:
+        assert s.frame_worker.wait_idle(180) and not s.frame_worker.errors
+        frame = st.frames_by_name[s.frame_name]
+        tuber = st.tuber(frame.tuber_id)
+        star = {m: st.frames.result(frame, tuber, m) for m in ("core", "corepp")}
+        assert all(frames_mod.refinable(r) for r in star.values()), {m: r.reason for m, r in star.items()}
+        s.redraw()  # drawn again while the detailed meshes are held back: the star ones, and the readout
+        assert s.frame_worker.wait_idle(120) and drawn[-1] == {"core": False, "corepp": False}
+        assert "refining…" in s.comparison.detail_md.content
+        assert f"{star['corepp'].volume_ml:.1f}" in s.tubers.metrics.content
+        release.set()
+        assert s.wait_idle(300) and not s.detail_worker.errors
+        assert drawn[-1] == {"core": True, "corepp": True}
+        assert "refining" not in s.comparison.detail_md.content and "Detailed meshes" in s.comparison.detail_md.content
+        for m, light in star.items():
+            detailed = st.frames.peek_detailed(frame, m)
+            assert detailed is not None and detailed.detail and 0 < len(detailed.mesh.faces) <= DISPLAY_MAX_FACES
+            assert len(detailed.mesh.vertices) != len(light.mesh.vertices)  # another mesh ...
+            assert detailed.volume_ml == light.volume_ml and detailed.metrics == light.metrics  # ... same numbers
+            assert detailed.vertex_distance_mm is not None and light.vertex_distance_mm is not None
+            assert len(detailed.vertex_distance_mm) == len(detailed.mesh.vertices)  # its own colours
+            assert float(np.median(detailed.vertex_distance_mm)) < 50
+            assert s.labels[f"/compare/{m}_label"].endswith(f"{light.volume_ml:.1f} ml")
+            assert f"/compare/{m}" in s.visible_nodes()
+    finally:
+        release.set()
+        s.close()
+
+
 def test_the_latent_stops_are_prefetched_before_any_page_asks(viewer_data, viewer_assets, tmp_path):  # noqa: F811
     """Once the dataset is open the app completes the first frame a page shows (loading every model), then
     meshes the Latent tab's default stops, light and detailed, in the background, so neither the first readout

@@ -4,6 +4,10 @@ Completions are coloured by each vertex's distance to the ground-truth surface (
 opacity, wireframe or "solid" asks for plain colours. The partial cloud is placed by the recording's true
 pose when it has one, else registered to the CoRe++ completion (so it comes with that completion). For a
 ``corepp predict`` output there is no ground truth: no GT layer, no distance colours.
+
+Each completion is drawn first with the star mesher's mesh and then, once the session's detail worker has made
+it, with its detailed mesh (:mod:`corepp_viewer.detail`; its distance colours recomputed); the panel says
+"refining…" meanwhile. The labels' volumes are the star mesher's throughout.
 """
 
 from __future__ import annotations
@@ -70,6 +74,7 @@ class ComparisonTab:
             f"= {sc.DISTANCE_CMAP_MAX_MM:g} or more.", visible=gt)
         self.solid_note = gui.add_markdown("Solid colours: opacity < 1, wireframe or \"solid\" draws the "
                                            "completions in one colour each.", visible=False)
+        self.detail_md = gui.add_markdown("")  # which completions are still being refined (:meth:`show_refinement`)
         self.placement_method = ""
         self.extent_m = 0.1
         controls: tuple[viser.GuiInputHandle[Any], ...] = (*self.layer.values(), self.layout, self.color_mode,
@@ -88,6 +93,24 @@ class ComparisonTab:
         shown = self.distance_colored()
         self.legend.visible = self.legend_text.visible = shown
         self.solid_note.visible = bool(self.state.ground_truth) and not shown
+
+    def show_refinement(self, results: dict[str, FrameResult], refining: list[str]) -> None:
+        """Say which completion meshes in ``results`` (as drawn) are still being refined (``refining``), which
+        are detailed and which stay the star mesher's (and why)."""
+        title = METHOD_TITLES
+        if refining:
+            names = ", ".join(title[m] for m in refining)
+            self.detail_md.content = f"*refining… {names}: star meshes meanwhile (the volumes stay)*"
+            return
+        detailed = [title[m] for m in ("core", "corepp") if m in results and results[m].detail]
+        kept = [f"{title[m]}: {results[m].reason}" for m in ("core", "corepp")
+                if m in results and not results[m].detail and "detailed mesh failed" in results[m].reason]
+        lines = []
+        if detailed:
+            lines.append(f"Detailed meshes ({', '.join(detailed)}): the adaptive grid mesher, at most "
+                         f"{sc.DISPLAY_MAX_FACES:,} triangles; volumes and metrics from the star mesher.")
+        lines += kept
+        self.detail_md.content = "\n\n".join(lines)
 
     def slot_order(self) -> tuple[str, ...]:
         """The layers left to right side by side: each has its own slot, so the partial cloud hides nothing."""
