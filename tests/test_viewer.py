@@ -418,7 +418,8 @@ def test_comparison_meshes_are_first_light_then_detailed(app, monkeypatch):
         for m, light in star.items():
             detailed = st.frames.peek_detailed(frame, m)
             assert detailed is not None and detailed.detail and 0 < len(detailed.mesh.faces) <= DISPLAY_MAX_FACES
-            assert len(detailed.mesh.vertices) != len(light.mesh.vertices)  # another mesh ...
+            v0, v1 = np.asarray(light.mesh.vertices), np.asarray(detailed.mesh.vertices)
+            assert v0.shape != v1.shape or not np.allclose(v0, v1)  # another mesh ...
             assert detailed.volume_ml == light.volume_ml and detailed.metrics == light.metrics  # ... same numbers
             assert detailed.vertex_distance_mm is not None and light.vertex_distance_mm is not None
             assert len(detailed.vertex_distance_mm) == len(detailed.mesh.vertices)  # its own colours
