@@ -216,10 +216,10 @@ class ClientSession:
         """Draw the comparison with ``results`` (the star meshes' results), each completion's detailed mesh in
         place of its star one where it is made already, and say which meshes are still being refined."""
         frames = self.state.frames
-        shown = {m: frames.peek_detailed(frame, m) or r for m, r in results.items()}
-        refining = [m for m in REFINED_METHODS
-                    if m in results and refinable(results[m]) and frames.peek_detailed(frame, m) is None]
-        with self._draw_lock:
+        with self._draw_lock:  # looked up under the lock: a detailed mesh made meanwhile is drawn after this
+            shown = {m: frames.peek_detailed(frame, m) or r for m, r in results.items()}
+            refining = [m for m in REFINED_METHODS
+                        if m in results and refinable(results[m]) and frames.peek_detailed(frame, m) is None]
             self.comparison.draw(frame, shown)
             self.comparison.show_refinement(shown, refining)
 
@@ -232,7 +232,7 @@ class ClientSession:
             return
         tuber = st.tuber(frame.tuber_id)
         methods = st.shown_methods()
-        for m in sorted((m for m in REFINED_METHODS if m in methods), key=REFINED_METHODS.index):
+        for m in [m for m in REFINED_METHODS if m in methods]:
             if self.frame_name != name:
                 return
             if st.frames.peek_detailed(frame, m) is not None:

@@ -335,15 +335,17 @@ def test_distance_coloured_meshes_are_not_black_where_the_distance_is_small(page
     """The CoRe++ completion in "distance to GT" colours, read back from the page's pixels: where a vertex is
     close to the ground truth (< 5 mm: blue to green) and faces the camera, the pixel is a clear colour, not the
     black a metallic material without an environment map gave (which on this scale reads as "0 mm"). Seen from
-    the usual camera and from below (the undersides that were pitch black)."""
+    the usual camera and from below (the undersides that were pitch black), on the detailed mesh the tab shows
+    once the refinement is over."""
     from corepp_viewer import scene as sc
 
     session = _session(browser_app)
     _tab(page, "Comparison")
     cmp = session.comparison
     assert cmp.distance_colored() and session.wait_idle(180)
-    r = browser_app.state.frames.results.peek((session.frame_name, "corepp"))
-    assert r is not None and r.mesh is not None and r.vertex_distance_mm is not None
+    frames = browser_app.state.frames
+    r = frames.peek_detailed(browser_app.state.frames_by_name[session.frame_name], "corepp")  # the mesh drawn
+    assert r is not None and r.detail and r.mesh is not None and r.vertex_distance_mm is not None
     for layer in ("partial", "gt", "core"):  # the CoRe++ mesh alone, nothing in front of it
         page.get_by_label(sc_title(layer), exact=True).click()
     deadline = time.monotonic() + 60
