@@ -9,7 +9,7 @@ why the tab bar is a row of buttons).
 Heavy work runs on per-client :class:`~corepp_viewer.workers.LatestWorker` threads (completing a frame here,
 meshing a latent in the Latent tab): GUI callbacks only submit the newest request and return. The
 Comparison tab's completions are drawn with the star mesher's meshes as soon as they are made and the readout
-follows at once; a third worker then swaps in their detailed meshes (:meth:`FrameCache.detailed_result`), so a
+follows at once; a third worker then swaps in their detailed meshes (:mod:`corepp_viewer.comparison_detail`), so a
 readout never waits for one.
 """
 
@@ -23,8 +23,9 @@ import viser
 
 from corepp.records import Frame
 from corepp_viewer import scene as sc
+from corepp_viewer.comparison_detail import DetailedComparison
 from corepp_viewer.events import Event
-from corepp_viewer.frames import FrameResult, refinable
+from corepp_viewer.frames import FrameResult
 from corepp_viewer.nodes import SceneNodes, light_scene
 from corepp_viewer.state import SharedState
 from corepp_viewer.tabs import LATENT_TABS, TAB_NAMES, TabBar
@@ -35,7 +36,6 @@ from corepp_viewer.tabs.regions import RegionsTab
 from corepp_viewer.tabs.tubers import TubersTab
 from corepp_viewer.workers import LatestWorker, Throttle
 
-REFINED_METHODS = ("corepp", "core")  # the completions drawn with a detailed mesh once it is made, in this order
 TABLE_REFRESH_S = 2.0  # the Regions tab and the tuber order redraw at most this often while rows arrive
 # Looking slightly right of the middle keeps the side-by-side row clear of the control panel.
 COMPARE_VIEW = sc.CameraView(position=(0.06, -0.30, 0.17), look_at=(0.06, 0.0, 0.0))
@@ -61,8 +61,8 @@ class ClientSession:
         self.progress = client.gui.add_progress_bar(state.progress.percent, animated=not state.progress.done)
         self.status = client.gui.add_markdown(self._status_text())
         self.frame_worker = LatestWorker(self._show_frame, name=f"frame-{client.client_id}")
-        self.detail_worker = LatestWorker(self._refine_frame, name=f"detail-{client.client_id}")
-        self._draw_lock = threading.Lock()  # the frame and detail workers both draw the comparison
+        self.detail = DetailedComparison(state, lambda: self.frame_name, name=f"detail-{client.client_id}")
+        self.detail_worker = self.detail.worker
         self._tables = Throttle(self._refresh_tables, lambda: TABLE_REFRESH_S)
         state.bus.subscribe(self._on_state)
         if state.ready:
@@ -85,6 +85,7 @@ class ClientSession:
             self.frame = FrameTab(self.client, st)
         with self.tabs.folders["Comparison"]:
             self.comparison = ComparisonTab(self.client, st, self.compare_nodes, on_change=self.redraw)
+        self.detail.comparison = self.comparison
         with self.tabs.folders["Latent"]:
             self.latent = LatentTab(self.client, st, self.latent_nodes, on_strip=self._on_strip)
         with self.tabs.folders["Regions"]:
@@ -196,7 +197,7 @@ class ClientSession:
             self.frame.show(frame)
         tuber = st.tuber(frame.tuber_id)
         results: dict[str, FrameResult] = {}
-        self._draw(frame, results)  # ground truth and partial cloud at once, completions as they come
+        self.detail.draw(frame, results)  # ground truth and partial cloud at once, completions as they come
         framing = (frame.tuber_id, str(self.comparison.layout.value))
         if self.front not in LATENT_TABS and framing != self._framed:  # another tuber's size, or layout: refit
             self._framed = framing
@@ -206,41 +207,11 @@ class ClientSession:
                 return
             results[m] = st.frames.result(frame, tuber, m)
             if m in ("corepp", "core") and self.frame_name == name:
-                self._draw(frame, results)
+                self.detail.draw(frame, results)
             if self.frame_name == name:  # method by method: CoRe++'s numbers do not wait for the others
                 self.tubers.readout.show(frame, results, self.comparison.placement_method)
         if self.frame_name == name:  # the readout is out: now the detailed meshes
-            self.detail_worker.submit(name)
-
-    def _draw(self, frame: Frame, results: dict[str, FrameResult]) -> None:
-        """Draw the comparison with ``results`` (the star meshes' results), each completion's detailed mesh in
-        place of its star one where it is made already, and say which meshes are still being refined."""
-        frames = self.state.frames
-        with self._draw_lock:  # looked up under the lock: a detailed mesh made meanwhile is drawn after this
-            shown = {m: frames.peek_detailed(frame, m) or r for m, r in results.items()}
-            refining = [m for m in REFINED_METHODS
-                        if m in results and refinable(results[m]) and frames.peek_detailed(frame, m) is None]
-            self.comparison.draw(frame, shown)
-            self.comparison.show_refinement(shown, refining)
-
-    def _refine_frame(self, name: str) -> None:
-        """Make the detailed meshes of the selected frame's completions (CoRe++ first) and draw each as it
-        comes, unless another frame was selected meanwhile."""
-        st = self.state
-        frame = st.frames_by_name.get(name)
-        if frame is None:
-            return
-        tuber = st.tuber(frame.tuber_id)
-        methods = st.shown_methods()
-        for m in [m for m in REFINED_METHODS if m in methods]:
-            if self.frame_name != name:
-                return
-            if st.frames.peek_detailed(frame, m) is not None:
-                continue
-            st.frames.detailed_result(frame, tuber, m)
-            if self.frame_name != name:
-                return
-            self._draw(frame, {k: st.frames.result(frame, tuber, k) for k in methods})
+            self.detail.refine(name)
 
     # ------------------------------------------------------------------ what the tests read
     def visible_nodes(self) -> set[str]:
