@@ -29,11 +29,10 @@ import viser
 
 from corepp.records import Tuber
 from corepp_viewer import scene as sc
-from corepp_viewer.frames import FrameCache
-from corepp_viewer.interpolation import N_STOPS, SLIDER_START_T, Interpolation
+from corepp_viewer.interpolation import N_STOPS, SLIDER_START_T
 from corepp_viewer.nodes import SceneNodes
-from corepp_viewer.tabs.latent_slider import SliderShape
-from corepp_viewer.tabs.latent_strip import LatentStrip
+from corepp_viewer.tabs.latent_slider import SliderShape, SliderState
+from corepp_viewer.tabs.latent_strip import LatentStrip, StripState
 
 PLAY_STEP = 0.02
 PLAY_INTERVAL_S = 0.08
@@ -41,23 +40,12 @@ STRIP_PNG_PX = (1600, 480)  # width, height of the strip's PNG (the browser rend
 SLIDER_NODES = ("mesh", "label", "gt_")  # the slider row, hidden while the strip is rendered alone
 
 
-class LatentState(Protocol):
+class LatentState(SliderState, StripState, Protocol):
     """What the Latent tab reads from the shared state: the tubers and their summary (the default endpoints),
     ground truth or not, the latent line, and the frame cache (the endpoints' ground-truth meshes)."""
 
     @property
     def tubers(self) -> Sequence[Tuber]: ...
-
-    @property
-    def ground_truth(self) -> bool: ...
-
-    @property
-    def interpolation(self) -> Interpolation: ...
-
-    @property
-    def frames(self) -> FrameCache: ...
-
-    def tuber(self, tuber_id: str) -> Tuber: ...
 
     def tuber_summary(self) -> pd.DataFrame: ...
 

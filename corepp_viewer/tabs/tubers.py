@@ -19,17 +19,14 @@ from collections.abc import Callable
 from typing import Any, Protocol
 
 import numpy as np
-import pandas as pd
 import viser
 
 from corepp.bands import SIZE_LABELS
-from corepp.records import Frame, Tuber
+from corepp.records import Frame
 from corepp_viewer import scene as sc
 from corepp_viewer.frames import FrameCache
-from corepp_viewer.reference import Reference
-from corepp_viewer.results import ResultsTable
-from corepp_viewer.tabs.tubers_readout import FrameReadout
-from corepp_viewer.tabs.tubers_traits import TraitFilter, trait_values
+from corepp_viewer.tabs.tubers_readout import FrameReadout, ReadoutState
+from corepp_viewer.tabs.tubers_traits import TraitFilter, TraitState, trait_values
 
 SORT_GT = ("error", "volume", "cultivar", "id")
 SORT_PREDICTED = ("predicted volume", "cultivar", "id")
@@ -43,35 +40,14 @@ _SORT_KEYS = {"error": (["abs_error_ml", "tuber_id"], [False, True]),
               "beats reference least": (["advantage_ml", "tuber_id"], [True, True])}
 
 
-class TubersState(Protocol):
+class TubersState(ReadoutState, TraitState, Protocol):
     """What the Tubers tab reads from the shared state: the tubers and their summary, the results table (and a
     published reference beside it), the methods shown, and the frame cache (for the mesh download)."""
 
     @property
-    def ground_truth(self) -> bool: ...
-
-    @property
-    def predict(self) -> bool: ...
-
-    @property
-    def results(self) -> ResultsTable | None: ...
-
-    @property
-    def reference(self) -> Reference | None: ...
-
-    @property
     def frames(self) -> FrameCache: ...
 
-    @property
-    def tubers(self) -> list[Tuber]: ...
-
     def cultivars(self) -> list[str]: ...
-
-    def tuber(self, tuber_id: str) -> Tuber: ...
-
-    def tuber_summary(self) -> pd.DataFrame: ...
-
-    def shown_methods(self) -> tuple[str, ...]: ...
 
 
 class TubersTab:
