@@ -12,6 +12,7 @@ import torch
 import trimesh
 
 from corepp import accel, data, weights  # noqa: F401  (corepp.data registers the readers Tuber records use)
+from corepp.errors import CoreppError
 from corepp.records import Tuber
 from corepp.train import decoder as dec
 from corepp.train import loop
@@ -90,8 +91,6 @@ def test_decoder_resume_matches_uninterrupted_run(shapes, tmp_path, monkeypatch)
 
 
 def test_checkpoint_of_other_config_is_refused(shapes, tmp_path):
-    from corepp.errors import CoreppError
-
     train, _ = shapes
     config = decoder_preset("smoke", epochs=1, val_every=100)
     dec.train_decoder(train, [], tmp_path, config=config, cache_dir=tmp_path / "cache")
@@ -113,6 +112,46 @@ def test_reconstruction_fits_better_than_the_mean_shape(trained, shapes):
         model, samples, config=replace(cfg, iterations=1, lr=0.0), show_progress=False
     )
     assert fitted[0] < mean_shape[0]
+
+
+def test_reconstruction_groups_and_warm_start(trained, shapes):
+    """Shapes fitted one group at a time get the fit they get together (the latents are independent; only the
+    sampled points differ), and a warm start from fitted latents keeps their fit where a zero start does not
+    reach it in the same few iterations (what ``corepp reconstruct --init-latents`` relies on)."""
+    from corepp.train.shapes import cached_samples, training_meshes
+
+    result, _ = trained
+    model, _ = weights.load_model(result.decoder_path)
+    samples = [s for _, _, s in cached_samples(training_meshes(shapes[0]), result.out_dir / "cache",
+                                               augment_copies=0, seed=0)]
+    assert len(samples) >= 3
+    cfg = ReconstructConfig(iterations=40, lr_decay_at=30, samples_per_iter=2048)
+    z_all, loss_all = reconstruct_from_samples(model, samples, config=cfg, show_progress=False)
+    z_one, loss_one = reconstruct_from_samples(model, samples, config=replace(cfg, shapes_per_batch=1),
+                                               show_progress=False)
+    assert z_all.shape == z_one.shape == (len(samples), model.latent_size)
+    np.testing.assert_allclose(loss_one, loss_all, rtol=0.25)
+    short = replace(cfg, iterations=3, lr_decay_at=3, lr=0.01)
+    _, warm = reconstruct_from_samples(model, samples, config=short, init=z_all, show_progress=False)
+    _, cold = reconstruct_from_samples(model, samples, config=short, show_progress=False)
+    assert warm.mean() < cold.mean()
+    with pytest.raises(CoreppError, match="starting latents have shape"):
+        reconstruct_from_samples(model, samples, config=short, init=z_all[:1], show_progress=False)
+
+
+def test_init_latents_follow_the_tubers_and_name_the_missing(shapes, tmp_path):
+    """``--init-latents``: each tuber starts from its own row, whatever the file's order; a tuber without one
+    is an error naming it, not a silent zero start."""
+    from corepp.cli.train import _starting_latents
+
+    train, _ = shapes
+    rows = torch.arange(3 * 32, dtype=torch.float32).reshape(3, 32)
+    weights.save_tensors(tmp_path / "lat", {"latents": rows}, manifest={"tuber_ids": ["t2", "t0", "t1"]})
+    got = _starting_latents(tmp_path / "lat", train)
+    np.testing.assert_array_equal(got, rows.numpy()[[1, 2, 0]])
+    weights.save_tensors(tmp_path / "part", {"latents": rows[:2]}, manifest={"tuber_ids": ["t2", "t0"]})
+    with pytest.raises(CoreppError, match="1 of 3 tubers have no latent to start from .*t1"):
+        _starting_latents(tmp_path / "part", train)
 
 
 def test_decoder_validation_and_the_completer_give_identical_volumes(trained, shapes, monkeypatch):

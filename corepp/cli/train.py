@@ -22,6 +22,7 @@ from corepp.data import open_dataset
 from corepp.errors import CoreppError
 from corepp.meshing import QueryCube
 from corepp.preprocess import PreprocessConfig, preprocess_frame
+from corepp.records import Tuber
 from corepp.selection import SPLIT_HELP, add_split_file_option
 from corepp.train.config import (
     ARCH_DEFAULTS,
@@ -117,12 +118,13 @@ def train_encoder_main(argv: list[str]) -> int:
     p = ArgumentParser(prog="corepp train-encoder", description=train_encoder_main.__doc__)
     p.add_argument("--data", type=Path, required=True)
     p.add_argument("--decoder", type=Path, required=True, help="decoder weights (path without .safetensors)")
-    p.add_argument("--latents", type=Path, required=True, help="training latents written by train-decoder")
+    p.add_argument("--latents", type=Path, required=True, help="training latents: train-decoder's train_latents, or "
+                   "corepp reconstruct's latents of the training tubers (the paper's targets)")
     p.add_argument("--out", type=Path, required=True)
     p.add_argument("--preset", default=DEFAULT_PRESET, choices=sorted(ENCODER_PRESETS),
                    help=f"schedule (default: {DEFAULT_PRESET})")
     fields = ("arch", "epochs", "frames_per_tuber", "loss", "w_contrastive", "contrastive_reduction", "perturb_copies",
-              "seed")
+              "val_frames_per_tuber", "seed")
     names = add_config_arguments(p, EncoderTrainConfig, only=fields, unset_means={f: _by_arch(f) for f in fields})
     p.add_argument("--init-from", type=Path, default=None, metavar="WEIGHTS",
                    help="fine-tune: start from the convolutional features of this encoder of the same --arch (path "
@@ -161,7 +163,11 @@ def reconstruct_main(argv: list[str]) -> int:
     add_split_file_option(p)
     p.add_argument("--decoder", type=Path, default=None, help="default: the shipped decoder")
     p.add_argument("--out", type=Path, required=True, help="latents file to write (safetensors + manifest)")
-    names = add_config_arguments(p, ReconstructConfig, only=("iterations", "seed"))
+    names = add_config_arguments(p, ReconstructConfig, only=("iterations", "seed", "samples_per_iter",
+                                                             "shapes_per_batch"))
+    p.add_argument("--init-latents", type=Path, default=None, metavar="LATENTS",
+                   help="start each tuber's fit from its latent in this file (e.g. train-decoder's train_latents, "
+                        "so the fit corrects them for the decoder's final weights); default: DeepSDF's zero start")
     p.add_argument("--cache", type=Path, default=None)
     _threads_option(p)
     a = p.parse_args(argv)
@@ -178,13 +184,27 @@ def reconstruct_main(argv: list[str]) -> int:
                                                sample=sample)]
     given = config_kwargs(a, names)
     config = ReconstructConfig().with_iterations(given.pop("iterations"), **given)
-    latents, losses = reconstruct_from_samples(decoder, samples, config=config)
+    init = None if a.init_latents is None else _starting_latents(a.init_latents, tubers)
+    latents, losses = reconstruct_from_samples(decoder, samples, config=config, init=init)
     weights.save_tensors(a.out, {"latents": torch.from_numpy(latents)},
                          manifest={"tuber_ids": [t.tuber_id for t in tubers], "latent_size": int(latents.shape[1]),
                                    "kind": "reconstructed-latents", "iterations": config.iterations,
+                                   "config": config.to_dict(), "decoder": str(decoder_path),
+                                   "init_latents": None if a.init_latents is None else str(a.init_latents),
                                    "final_loss_mean": float(np.mean(losses))})
     print(f"wrote {len(tubers)} latents to {a.out} (mean final loss {np.mean(losses):.4f})")
     return 0
+
+
+def _starting_latents(path: Path, tubers: list[Tuber]) -> np.ndarray:
+    """``--init-latents``: one starting latent per tuber, in the tubers' order; every tuber must have one."""
+    tensors, manifest = weights.load_tensors(path)
+    by_id = dict(zip(manifest.get("tuber_ids", []), tensors["latents"].float().numpy()))
+    missing = [t.tuber_id for t in tubers if t.tuber_id not in by_id]
+    if missing:
+        raise CoreppError(f"{len(missing)} of {len(tubers)} tubers have no latent to start from (e.g. "
+                          f"{', '.join(missing[:3])})", path=path)
+    return np.stack([by_id[t.tuber_id] for t in tubers])
 
 
 def fit_baseline_main(argv: list[str]) -> int:

@@ -64,7 +64,10 @@ class ReconstructConfig(DictConfig):
     iterations: int = field(default=800, metadata=cli("latent optimisation iterations", min=1))
     lr: float = 0.1
     lr_decay_at: int = 400  # multiply lr by 0.1 here
-    samples_per_iter: int = 8192
+    samples_per_iter: int = field(default=8192, metadata=cli("SDF samples per shape and iteration", min=1))
+    shapes_per_batch: int = field(default=16, metadata=cli(
+        "shapes optimised together (memory grows with it times --samples-per-iter; each latent is independent)",
+        min=1))
     clamp_m: float = 0.01
     code_reg_lambda: float = 1e-4
     bf16: bool = True  # where native (module docstring)
@@ -116,7 +119,8 @@ class EncoderTrainConfig(DictConfig):
     perturb_copies: int = field(default=0, metadata=cli(
         "perturbed copies of each training frame (random skirt, holes, mask, noise, camera height, brightness)",
         min=0))
-    val_frames_per_tuber: int = 0  # 0 = all; validation frames per val tuber
+    val_frames_per_tuber: int = field(default=0, metadata=cli(
+        "validation frames per val tuber (0 = all; more frames steady the best-epoch choice)", min=0))
     val_meshing: Literal["hull", "mcubes", "adaptive", "star"] = "hull"
     val_metric: Literal["volume_rmse", "chamfer"] = "volume_rmse"  # CoRe validated with marching cubes + Chamfer
     bf16: bool = True  # where native (module docstring)

@@ -318,6 +318,8 @@ def train_encoder(
             "n_train_tubers": len(tuber_names), "preprocess_failures": len(train.failures),
             "perturbed_copies": train.nuisances,
             "n_val_frames": len(val.frames), "schedule": config.to_dict(), "best_epoch": best["epoch"],
+            "targets": {"file": Path(latents_path).name, "kind": lat_manifest.get("kind", "train-latents"),
+                        "sha256": lat_manifest.get("sha256")},
             "precision": accel.precision(device, bf16=config.bf16),
             "seconds": time.perf_counter() - t_start,
             "init_from": initial,
