@@ -70,3 +70,22 @@ def test_cli_evaluate_refuses_tubers_without_ground_truth(tiny_assets, tmp_path,
     code = main(["evaluate", "--data", str(root), "--split", "test", "--out", str(tmp_path / "r")])
     assert code == 1
     assert "ground-truth problem" in capsys.readouterr().err
+
+
+def test_unevaluated_ground_truth_follows_the_split_file(tiny_public):
+    """The warning about tubers with ground truth but no frames takes each row's split from the split file when
+    there is one (it wins over the table's column, as everywhere), not from the column."""
+    import json
+
+    from conftest import CSV_ONLY
+
+    from corepp.cli.evaluate import _ground_truth_without_frames
+
+    ds = open_dataset(tiny_public)
+    assert CSV_ONLY in _ground_truth_without_frames(ds, "test", ds.tubers(split="test"))  # the column: test
+    splits = {t.tuber_id: t.split or "test" for t in ds.tubers()} | {CSV_ONLY: "train"}
+    path = tiny_public / "moved.json"
+    path.write_text(json.dumps({s: [i for i, v in splits.items() if v == s] for s in ("train", "val", "test")}))
+    moved = open_dataset(tiny_public, split_file=path)
+    assert CSV_ONLY not in _ground_truth_without_frames(moved, "test", moved.tubers(split="test"))
+    assert CSV_ONLY in _ground_truth_without_frames(moved, "train", moved.tubers(split="train"))

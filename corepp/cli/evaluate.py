@@ -12,7 +12,8 @@ from pathlib import Path
 from corepp import layout
 from corepp.checks import ArgumentParser, check_output_dir, non_negative_int
 from corepp.cli_config import add_config_arguments, config_kwargs
-from corepp.data import Dataset, open_dataset, read_ground_truth
+from corepp.data import Dataset, open_dataset, read_ground_truth, read_split_json
+from corepp.data.index import GroundTruthRow
 from corepp.errors import CoreppError
 from corepp.evaluate import EvaluateConfig, evaluate
 from corepp.records import Tuber
@@ -87,7 +88,13 @@ def _ground_truth_without_frames(ds: Dataset, split: str, selected: Sequence[Tub
         rows = read_ground_truth(csv) if csv.is_file() else {}
     except CoreppError:  # opening the dataset read it already; a problem there was raised then
         rows = {}
-    unlisted = [r.label for r in rows.values() if r.split == split and r.label not in known
+    # A split file wins over the table's split column (corepp.data.open_dataset), here as well.
+    splits = read_split_json(ds.split_path) if ds.split_path is not None else None
+
+    def split_of(row: GroundTruthRow) -> str:
+        return row.split if splits is None else splits.get(row.unique_id) or splits.get(row.label, "")
+
+    unlisted = [r.label for r in rows.values() if split_of(r) == split and r.label not in known
                 and r.unique_id not in known]
     ids = listed + unlisted
     if not ids:
