@@ -38,8 +38,10 @@ test-fast:
 #                                              puts 33 of the paper's 51 test tubers into training), e.g. with
 #                                              DEVICE=cuda on a GPU. A split.json at DATA's root wins, and so does
 #                                              SPLIT_FILE=PATH; SPLIT_FILE= (empty) uses the dataset's own split.
-# Every stage resumes when rerun (RUNS holds data, checkpoints and logs). WEIGHTS is where the finished
-# weights are copied (default: corepp/assets, the package data a wheel ships).
+# Every training stage resumes when rerun (RUNS holds data, checkpoints and logs); `corepp reconstruct` (the
+# encoders' targets: the training tubers' latents re-optimised with the decoder frozen, README "Training";
+# about 30 min for 168 tubers on 2 AMX cores) starts over. WEIGHTS is where the finished weights are copied
+# (default: corepp/assets, the package data a wheel ships).
 RUNS ?= runs
 THREADS ?= 2
 DATA ?= $(RUNS)/train
@@ -83,14 +85,17 @@ $(RUNS)/test2025/ground_truth.csv:
 
 weights: $(DATA)/ground_truth.csv
 	corepp train-decoder --data $(DATA) $(SPLIT_FLAG) --out $(RUNS)/decoder --preset $(DECODER_PRESET) $(DEC_EPOCHS_FLAG) $(TRAIN) $(DEC_INIT_FLAG)
+	corepp reconstruct --data $(DATA) $(SPLIT_FLAG) --split train --decoder $(RUNS)/decoder/decoder \
+		--out $(RUNS)/decoder/targets --iterations 100 --samples-per-iter 4096 \
+		--init-latents $(RUNS)/decoder/train_latents --cache $(RUNS)/decoder/sdf_cache --threads $(THREADS)
 	mkdir -p $(WEIGHTS)
-	corepp fit-volume-head --decoder $(RUNS)/decoder/decoder --latents $(RUNS)/decoder/train_latents \
+	corepp fit-volume-head --decoder $(RUNS)/decoder/decoder --latents $(RUNS)/decoder/targets \
 		--out $(WEIGHTS)/volume_head --threads $(THREADS)
 	corepp train-encoder --data $(DATA) $(SPLIT_FLAG) --arch corepp --decoder $(RUNS)/decoder/decoder \
-		--latents $(RUNS)/decoder/train_latents --out $(RUNS)/enc_corepp --preset $(ENCODER_PRESET) $(ENC_EPOCHS_FLAG) $(TRAIN) \
+		--latents $(RUNS)/decoder/targets --out $(RUNS)/enc_corepp --preset $(ENCODER_PRESET) $(ENC_EPOCHS_FLAG) $(TRAIN) \
 		--perturb-copies $(PERTURB_COPIES) $(call ENC_INIT_FLAG,corepp)
 	corepp train-encoder --data $(DATA) $(SPLIT_FLAG) --arch core --decoder $(RUNS)/decoder/decoder \
-		--latents $(RUNS)/decoder/train_latents --out $(RUNS)/enc_core --preset $(ENCODER_PRESET) $(ENC_EPOCHS_FLAG) $(TRAIN) \
+		--latents $(RUNS)/decoder/targets --out $(RUNS)/enc_core --preset $(ENCODER_PRESET) $(ENC_EPOCHS_FLAG) $(TRAIN) \
 		$(call ENC_INIT_FLAG,core)
 	corepp fit-baseline --data $(DATA) $(SPLIT_FLAG) --out $(WEIGHTS)/baseline.json
 	cp $(RUNS)/decoder/decoder.safetensors $(RUNS)/decoder/decoder.json $(WEIGHTS)/

@@ -149,15 +149,17 @@ def test_volumes_on_fixed_latents_are_those_recorded_before_the_refactoring(mode
 
 
 def test_the_shipped_volume_heads_mesher_reads_as_the_decoders_star_mesher():
-    """The shipped volume head's manifest stores its mesher with the twelve star settings flat (``star_order``,
-    ...), as written before StarConfig; it is read (by migration) as the mesher the Completer builds today."""
+    """The shipped volume head was fitted to the mesher the Completer builds today; a manifest written before
+    StarConfig, with the twelve star settings flat (``star_order``, ...), reads (by migration) as the same."""
     assets = weights.assets_dir()
     head = json.loads((assets / "volume_head.json").read_text())
     stored = head["targets"]["mesher"]
-    assert "star_order" in stored and "star" not in stored
     mesher = MeshingConfig.from_dict(stored, path=assets / "volume_head.json")
     decoder_manifest = json.loads((assets / "decoder.json").read_text())
     assert mesher == Decoding.from_manifest(torch.nn.Module(), decoder_manifest).mesher  # type: ignore[arg-type]
-    assert MeshingConfig.from_dict(mesher.to_dict()) == mesher and "star_order" not in mesher.to_dict()
+    nested = mesher.to_dict()
+    flat = {k: v for k, v in nested.items() if k != "star"} | {f"star_{k}": v for k, v in nested["star"].items()}
+    assert len(flat) == len(nested) - 1 + 12
+    assert MeshingConfig.from_dict(flat) == mesher and MeshingConfig.from_dict(nested) == mesher
     with pytest.raises(CoreppError, match="both 'star' and the older flat keys"):
-        MeshingConfig.from_dict({**stored, "star": {}})
+        MeshingConfig.from_dict({**flat, "star": {}})

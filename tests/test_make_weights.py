@@ -45,4 +45,6 @@ def test_make_weights_trains_every_model_on_a_public_layout_dataset(tiny_assets,
     for arch in ("corepp", "core"):
         _, enc = weights.load_model(out / f"encoder_{arch}", expect_architecture=f"{arch}-encoder")
         assert enc["preprocess"]["variant"] == arch
+        # The encoders regress the paper's targets: latents re-optimised on the complete training shapes.
+        assert enc["training"]["targets"]["kind"] == "reconstructed-latents"
     assert (out / "baseline.json").is_file()

@@ -172,8 +172,9 @@ def test_make_weights_uses_the_papers_split_on_the_real_dataset(tmp_path: Path, 
                           capture_output=True, text=True, timeout=60)
     assert proc.returncode == 0, proc.stderr
     lines = [ln for ln in proc.stdout.splitlines()
-             if ln.startswith(("corepp train-decoder", "corepp train-encoder", "corepp fit-baseline"))]
-    assert len(lines) == 4
+             if ln.startswith(("corepp train-decoder", "corepp reconstruct", "corepp train-encoder",
+                               "corepp fit-baseline"))]
+    assert len(lines) == 5
     assert all(("--split-file paper" in ln) == real for ln in lines), lines
     (data / "split.json").write_text("{}")  # the dataset's own split.json wins (open_dataset reads it)
     proc = subprocess.run(["make", "-n", "-C", str(REPO), "weights", f"DATA={data}", f"RUNS={tmp_path / 'runs'}"],
