@@ -381,8 +381,30 @@ def test_encoder_init_from_copies_the_features_not_the_head(tiny_assets):
             assert torch.equal(value, head_before[key]), key  # the head starts fresh
         else:
             assert torch.equal(value, source.state_dict()[key]), key
+    assert info["head"] == "fresh"
     with pytest.raises(CoreppError):
         init_encoder_features_from(build_encoder("core", source.latent_size), path, "core")  # a CoRe++ file
+
+
+def test_encoder_init_from_carries_the_head_only_for_the_same_decoder(tiny_assets):
+    """A head maps features into one decoder's latent space: it carries over from an encoder trained against
+    this run's decoder (its manifest's sha256), and starts fresh for any other."""
+    from corepp.models import build_encoder
+    from corepp.train.init_from import HEAD_PREFIX, init_encoder_features_from
+
+    path = tiny_assets.assets / "encoder_corepp"
+    source, manifest = weights.load_model(path, expect_architecture="corepp-encoder")
+    own_decoder = manifest["decoder"]["sha256"]
+    assert own_decoder
+    for sha, expect in ((own_decoder, "carried"), ("0" * 64, "fresh"), (None, "fresh")):
+        fresh = build_encoder("corepp", source.latent_size)
+        head_before = {k: v.clone() for k, v in fresh.state_dict().items() if k.startswith(HEAD_PREFIX)}
+        info = init_encoder_features_from(fresh, path, "corepp", decoder_sha256=sha)
+        assert info["head"] == expect
+        for key, value in fresh.state_dict().items():
+            if key.startswith(HEAD_PREFIX):
+                wanted = source.state_dict()[key] if expect == "carried" else head_before[key]
+                assert torch.equal(value, wanted), (sha, key)
 
 
 def test_train_cli_init_from_reaches_the_stages(tiny_assets, tmp_path, monkeypatch):

@@ -128,7 +128,8 @@ def train_encoder_main(argv: list[str]) -> int:
     names = add_config_arguments(p, EncoderTrainConfig, only=fields, unset_means={f: _by_arch(f) for f in fields})
     p.add_argument("--init-from", type=Path, default=None, metavar="WEIGHTS",
                    help="fine-tune: start from the convolutional features of this encoder of the same --arch (path "
-                        "without .safetensors, e.g. corepp/assets/encoder_corepp); the latent head starts fresh")
+                        "without .safetensors, e.g. corepp/assets/encoder_corepp); its latent head too when it "
+                        "was trained against --decoder, else the head starts fresh")
     p.add_argument("--no-depth-filter", action="store_true",
                    help="ablation: CoRe++ preprocessing without the histogram depth filter")
     add_split_file_option(p)

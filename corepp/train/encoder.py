@@ -212,7 +212,8 @@ def train_encoder(
     """Train (or resume) an encoder; returns where it went, its exported epoch and that epoch's validation.
 
     ``init_from``: a saved encoder of the same architecture whose convolutional features start this one
-    (fine-tuning, :mod:`corepp.train.init_from`; the head starts fresh); None = He initialisation.
+    (fine-tuning, :mod:`corepp.train.init_from`; the head carries over only from an encoder of the same
+    decoder); None = He initialisation.
     """
     check_latent_loss(config)
     t_start = time.perf_counter()
@@ -247,10 +248,13 @@ def train_encoder(
     targets = torch.from_numpy(np.stack([targets_by_id[f.tuber_id] for f in train.frames]))
 
     encoder = models.build_encoder(config.arch, latent_size)
-    initial = init_encoder_features_from(encoder, Path(init_from), config.arch) if init_from is not None else None
+    initial = (init_encoder_features_from(encoder, Path(init_from), config.arch,
+                                          decoder_sha256=dec_manifest.get("sha256"))
+               if init_from is not None else None)
     encoder = encoder.to(device)
-    with torch.no_grad():  # start from the mean latent (a resumed run overwrites this from its checkpoint)
-        encoder.head.bias.copy_(targets.mean(dim=0))
+    if initial is None or initial["head"] == "fresh":
+        with torch.no_grad():  # start from the mean latent (a resumed run overwrites this from its checkpoint)
+            encoder.head.bias.copy_(targets.mean(dim=0))
     opt = torch.optim.Adam(encoder.parameters(), lr=config.lr, weight_decay=config.weight_decay)
     sched = torch.optim.lr_scheduler.ExponentialLR(opt, gamma=config.lr_gamma)
     gen = torch.Generator().manual_seed(config.seed)

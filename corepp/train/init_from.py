@@ -6,9 +6,11 @@ meaning on new data:
 
 - the decoder's weights (stage 1): the shapes are new, so every training shape still gets a new latent,
   drawn as in a run from scratch; the decoder's query cube is derived from the new training meshes as always;
-- an encoder's convolutional features (stage 2), not its head: the head maps features to the latents of the
-  decoder it was trained against, and a retrained decoder's latent space is a new one, so the head starts as
-  in a run from scratch (He initialisation, bias at the mean target latent).
+- an encoder's convolutional features (stage 2), and its head only when the saved encoder was trained against
+  this run's decoder (the same sha256): the head maps features to that decoder's latent space, and a retrained
+  decoder's latent space is a new one, so then the head starts as in a run from scratch (He initialisation,
+  bias at the mean target latent). Against the same decoder a fresh head would only cost the first epochs
+  relearning what the saved one knows.
 
 A resumed run continues from its checkpoint, which holds the fine-tuned weights; the initial weights are
 recorded in the stage's checkpoint identity and in the exported manifest.
@@ -48,17 +50,20 @@ def init_decoder_from(decoder: torch.nn.Module, path: Path) -> dict[str, Any]:
     return _source(Path(path), manifest)
 
 
-def init_encoder_features_from(encoder: torch.nn.Module, path: Path, arch: str) -> dict[str, Any]:
-    """Copy the convolutional features (every parameter but the head) of the saved ``arch`` encoder at
-    ``path`` into ``encoder``; returns what was loaded (path, sha256, tensors copied) for the manifest."""
+def init_encoder_features_from(encoder: torch.nn.Module, path: Path, arch: str, *,
+                               decoder_sha256: str | None = None) -> dict[str, Any]:
+    """Copy the convolutional features of the saved ``arch`` encoder at ``path`` into ``encoder``, and its head
+    too when that encoder's manifest names ``decoder_sha256`` as its decoder (the module docstring); returns
+    what was loaded (path, sha256, tensors copied, ``head``: ``"carried"`` or ``"fresh"``) for the manifest."""
     expected = {"corepp": "corepp-encoder", "core": "core-encoder"}.get(arch)
     if expected is None:
         raise CoreppError(f"unknown encoder architecture {arch!r}; expected 'corepp' or 'core'")
     source, manifest = weights.load_model(path, expect_architecture=expected)
-    state = {k: v for k, v in source.state_dict().items() if not k.startswith(HEAD_PREFIX)}
+    same_decoder = decoder_sha256 is not None and manifest.get("decoder", {}).get("sha256") == decoder_sha256
+    state = {k: v for k, v in source.state_dict().items() if same_decoder or not k.startswith(HEAD_PREFIX)}
     own = encoder.state_dict()
     wrong = [k for k, v in state.items() if k not in own or own[k].shape != v.shape]
     if wrong or not state:
         raise CoreppError(f"--init-from encoder does not match this {arch} encoder ({wrong[:3]})", path=Path(path))
     encoder.load_state_dict(state, strict=False)
-    return {**_source(Path(path), manifest), "tensors": len(state)}
+    return {**_source(Path(path), manifest), "tensors": len(state), "head": "carried" if same_decoder else "fresh"}
