@@ -25,11 +25,6 @@ from corepp.data import open_dataset
 from corepp.decode import Decoding
 
 
-def _by_tuber(path: str) -> dict[str, np.ndarray]:
-    tensors, manifest = weights.load_tensors(path)
-    return dict(zip(manifest["tuber_ids"], tensors["latents"].numpy()))
-
-
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--data", required=True, help="the training recordings (ground_truth.csv gives the volumes)")
@@ -37,7 +32,7 @@ def main() -> None:
     p.add_argument("--embeddings", required=True, help="the decoder's training latents (train-decoder's output)")
     p.add_argument("--reoptimised", required=True, help="corepp reconstruct's latents of (some of) those tubers")
     a = p.parse_args()
-    embeddings, reoptimised = _by_tuber(a.embeddings), _by_tuber(a.reoptimised)
+    (embeddings, _), (reoptimised, _) = weights.load_latents(a.embeddings), weights.load_latents(a.reoptimised)
     truth = {t.tuber_id: t.volume_ml for t in open_dataset(a.data).tubers(split="all")}
     ids = [i for i in reoptimised if i in embeddings and truth.get(i)]
     decoding = Decoding.load(a.decoder)

@@ -44,6 +44,7 @@ __all__ = [
     "default_paths",
     "model_paths",
     "save_model",
+    "load_latents",
     "load_model",
     "save_tensors",
     "load_tensors",
@@ -350,3 +351,25 @@ def load_tensors(path: str | Path) -> tuple[dict[str, torch.Tensor], dict[str, A
         ``(name → float32/int tensor, manifest)``.
     """
     return _read_checked(path)
+
+
+def load_latents(path: str | Path) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
+    """Per-tuber latents saved by ``train-decoder`` (``train_latents``) or ``corepp reconstruct``: one float32
+    row per id of the manifest's ``tuber_ids``.
+
+    Returns:
+        ``(tuber id -> latent, manifest)``.
+
+    Raises:
+        CoreppError: No ``latents`` tensor, no ``tuber_ids``, or a different number of ids and rows (a zip
+            would pair them silently wrong).
+    """
+    tensors, manifest = load_tensors(path)
+    ids = manifest.get("tuber_ids")
+    if "latents" not in tensors or not isinstance(ids, list):
+        raise CoreppError("not a latents file: it needs a 'latents' tensor and the manifest's 'tuber_ids'",
+                          path=model_paths(path)[1])
+    rows = tensors["latents"].float().numpy()
+    if len(ids) != len(rows):
+        raise CoreppError(f"{len(ids)} tuber_ids for {len(rows)} latents", path=model_paths(path)[1])
+    return dict(zip(ids, rows)), manifest

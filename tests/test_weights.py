@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 import torch
 
+from corepp import weights
 from corepp.errors import CoreppError
 from corepp.models import CoReEncoder, DeepSDFDecoder, decoder_sdf
 from corepp.preprocess import PreprocessConfig
@@ -118,3 +119,20 @@ def test_assets_dir_and_default_paths(monkeypatch: pytest.MonkeyPatch, tmp_path:
     assert paths["decoder"] == tmp_path / "decoder"
     assert set(paths) == {"decoder", "encoder_corepp", "encoder_core"}
     assert model_paths(paths["decoder"]) == (tmp_path / "decoder.safetensors", tmp_path / "decoder.json")
+
+
+def test_load_latents_pairs_ids_with_rows_and_refuses_a_mismatch(tmp_path):
+    """Per-tuber latents come back keyed by id; a file whose ids and rows differ in number, or that lacks
+    either, is an error naming the manifest, not a silently truncated pairing."""
+    rows = torch.arange(3 * 4, dtype=torch.float32).reshape(3, 4)
+    weights.save_tensors(tmp_path / "ok", {"latents": rows}, manifest={"tuber_ids": ["a", "b", "c"]})
+    by_id, manifest = weights.load_latents(tmp_path / "ok")
+    assert list(by_id) == ["a", "b", "c"] and manifest["tuber_ids"] == ["a", "b", "c"]
+    np.testing.assert_array_equal(by_id["b"], rows[1].numpy())
+    weights.save_tensors(tmp_path / "short", {"latents": rows}, manifest={"tuber_ids": ["a", "b"]})
+    with pytest.raises(CoreppError, match="2 tuber_ids for 3 latents") as err:
+        weights.load_latents(tmp_path / "short")
+    assert "short.json" in str(err.value)
+    weights.save_tensors(tmp_path / "noids", {"latents": rows}, manifest={})
+    with pytest.raises(CoreppError, match="not a latents file"):
+        weights.load_latents(tmp_path / "noids")

@@ -199,8 +199,7 @@ def reconstruct_main(argv: list[str]) -> int:
 
 def _starting_latents(path: Path, tubers: list[Tuber]) -> np.ndarray:
     """``--init-latents``: one starting latent per tuber, in the tubers' order; every tuber must have one."""
-    tensors, manifest = weights.load_tensors(path)
-    by_id = dict(zip(manifest.get("tuber_ids", []), tensors["latents"].float().numpy()))
+    by_id, _ = weights.load_latents(path)
     missing = [t.tuber_id for t in tubers if t.tuber_id not in by_id]
     if missing:
         raise CoreppError(f"{len(missing)} of {len(tubers)} tubers have no latent to start from (e.g. "

@@ -226,8 +226,7 @@ def train_encoder(
 
     decoder, dec_manifest = weights.load_model(decoder_path, expect_architecture="deepsdf-decoder")
     decoder.to(device).eval()
-    latent_tensors, lat_manifest = weights.load_tensors(latents_path)
-    targets_by_id = dict(zip(lat_manifest["tuber_ids"], latent_tensors["latents"].float().numpy()))
+    targets_by_id, lat_manifest = weights.load_latents(latents_path)
     latent_size = int(dec_manifest["latent_size"])
 
     frames = [f for f in select_frames(train_frames, config.frames_per_tuber) if f.tuber_id in targets_by_id]
