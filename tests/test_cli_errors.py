@@ -19,7 +19,7 @@ import pandas as pd
 import pytest
 import torch
 
-from corepp import layout
+from corepp import layout, weights
 from corepp.camera import Intrinsics
 from corepp.cli import main
 from corepp.complete import Completer, CompleterConfig
@@ -634,3 +634,21 @@ def test_n11_viewer_on_a_predict_output_says_which_data_and_how_many_frames_are_
     app._load(tiny_copy)
     n = len(open_dataset(tiny_copy))
     assert f"{n} of {n} frames predicted; 1 predicted frame(s) are no longer on disk" in app.state.progress.text
+
+
+def test_reconstruct_refuses_bad_starting_latents_before_sampling(tiny_assets, tmp_path, capsys, monkeypatch):
+    """``--init-latents`` that is not a latents file, or lacks a tuber, is one line naming the file, exit 1,
+    before any SDF sample is drawn (the sampling is the minutes-long part)."""
+    import corepp.cli.train as cli_train
+
+    def no_sampling(*args, **kwargs):
+        raise AssertionError("SDF samples drawn before --init-latents was checked")
+
+    monkeypatch.setattr(cli_train, "cached_samples", no_sampling)
+    base = ["reconstruct", "--data", str(tiny_assets.root), "--split", "train", "--decoder",
+            str(tiny_assets.assets / "decoder"), "--out", str(tmp_path / "lat"), "--init-latents"]
+    assert main([*base, str(tiny_assets.assets / "decoder")]) == 1
+    assert "decoder.json: not a latents file" in _err_line(capsys)
+    weights.save_tensors(tmp_path / "one", {"latents": torch.zeros(1, 8)}, manifest={"tuber_ids": ["nobody"]})
+    assert main([*base, str(tmp_path / "one")]) == 1
+    assert "tubers have no latent to start from" in _err_line(capsys)

@@ -178,6 +178,7 @@ def reconstruct_main(argv: list[str]) -> int:
     tubers = open_dataset(a.data, split_file=a.split_file).tubers(split=a.split)
     if not tubers:
         raise CoreppError(f"split {a.split!r} has no tubers", path=a.data)
+    init = None if a.init_latents is None else _starting_latents(a.init_latents, tubers)  # before the sampling
     cache = a.cache or a.out.parent / "sdf_cache"
     sample = sample_config(samples_per_shape=sdf.SdfSampleConfig().n_samples,
                            cube_half_m=QueryCube.from_dict(manifest["query_cube"], path=manifest_path).half_extent_m)
@@ -185,7 +186,6 @@ def reconstruct_main(argv: list[str]) -> int:
                                                sample=sample)]
     given = config_kwargs(a, names)
     config = ReconstructConfig().with_iterations(given.pop("iterations"), **given)
-    init = None if a.init_latents is None else _starting_latents(a.init_latents, tubers)
     latents, losses = reconstruct_from_samples(decoder, samples, config=config, init=init)
     weights.save_tensors(a.out, {"latents": torch.from_numpy(latents)},
                          manifest={"tuber_ids": [t.tuber_id for t in tubers], "latent_size": int(latents.shape[1]),
