@@ -327,6 +327,29 @@ def test_train_encoder_cli_loss_flags_reach_the_config(tiny_assets, tmp_path, mo
                        "val_failures": 1, "seconds": 0.0, "preprocess_failures": 2}
 
 
+def test_train_encoder_cli_lr_reaches_the_config_and_a_zero_lr_is_refused(tiny_assets, tmp_path, monkeypatch,
+                                                                           capsys):
+    import corepp.cli.train as cli
+    from corepp.cli.train import train_encoder_main
+
+    seen = {}
+
+    def fake_train_encoder(*args, config, **kwargs):
+        seen["config"] = config
+        return EncoderTrainResult(out_dir=tmp_path, encoder_path=tmp_path / "x", best_epoch=0, validation={},
+                                  history=[], seconds=0.0, preprocess_failures=0)
+
+    monkeypatch.setattr(cli, "train_encoder", fake_train_encoder)
+    common = ["--data", str(tiny_assets.root), "--decoder", "d", "--latents", "l", "--out", str(tmp_path)]
+    assert train_encoder_main([*common, "--lr", "5e-5", "--epochs", "4"]) == 0
+    assert seen["config"] == encoder_preset("cpu", lr=5e-5, epochs=4)
+    capsys.readouterr()
+    with pytest.raises(SystemExit) as exc:
+        train_encoder_main([*common, "--lr", "0"])
+    assert exc.value.code != 0
+    assert "--lr" in capsys.readouterr().err
+
+
 def test_shortened_presets_keep_their_milestones_at_the_same_fractions():
     # `--epochs N` alone must not leave the paper's milestones behind: the decoder's lr halving and code
     # regulariser ramp scale with the epochs, the encoder's decay still ends at the preset's final lr.
@@ -335,6 +358,20 @@ def test_shortened_presets_keep_their_milestones_at_the_same_fractions():
     assert decoder_preset("cpu", epochs=12, lr_halve_every=7).lr_halve_every == 7
     enc_full, enc_short = encoder_preset("cpu"), encoder_preset("cpu", epochs=8)
     assert enc_short.lr_gamma ** 8 == pytest.approx(enc_full.lr_gamma ** enc_full.epochs, rel=1e-9)
+
+
+def test_a_lower_starting_lr_keeps_the_presets_final_rate_and_never_rises():
+    # A fine-tune (`--init-from`) restarting at the preset's 3e-4 undoes what it starts from; `--lr` lowers the
+    # start and the decay is rescaled so the run still ends at the preset's final rate.
+    full = encoder_preset("cpu")
+    final = full.lr * full.lr_gamma ** full.epochs
+    fine = encoder_preset("cpu", lr=1e-4, epochs=8)
+    assert (fine.lr, fine.epochs) == (1e-4, 8)
+    assert fine.lr * fine.lr_gamma ** 8 == pytest.approx(final, rel=1e-9)
+    assert encoder_preset("cpu", lr=full.lr) == full  # the preset's own values change nothing
+    below = encoder_preset("cpu", lr=final / 2)
+    assert below.lr_gamma == 1.0  # constant, not rising back to the final rate
+    assert encoder_preset("cpu", lr=1e-4, lr_gamma=0.9).lr_gamma == 0.9  # an explicit decay wins
 
 
 def test_decoder_init_from_starts_from_saved_weights_with_fresh_latents(trained, shapes, tmp_path):

@@ -97,7 +97,9 @@ class EncoderTrainConfig(DictConfig):
     epochs: int = field(default=100, metadata=cli(
         "epochs; alone it keeps the preset's final learning rate", min=1))
     batch_size: int = 12
-    lr: float = 1e-4
+    lr: float = field(default=1e-4, metadata=cli(
+        "starting learning rate (a fine-tune from --init-from wants less); alone it keeps the preset's final rate",
+        min=1e-12))
     weight_decay: float = 1e-6
     lr_gamma: float = 0.97  # exponential decay per epoch
     w_mse: float = 1.0
@@ -239,8 +241,10 @@ def encoder_preset(name: str, **overrides: Any) -> EncoderTrainConfig:
     """A named encoder schedule with optional field overrides (None = the preset's value).
 
     The architecture's :data:`ARCH_DEFAULTS` apply first (``arch="core"``: CoRe's loss and validation), the
-    explicit overrides over them. Overriding ``epochs`` alone keeps the preset's final learning rate: the
-    per-epoch decay is rescaled so ``lr_gamma ** epochs`` is unchanged (unless ``lr_gamma`` is overridden too).
+    explicit overrides over them. Overriding ``epochs`` or ``lr`` keeps the preset's final learning rate
+    ``lr * lr_gamma ** epochs``: the per-epoch decay is rescaled to reach it (unless ``lr_gamma`` is overridden
+    too). A starting ``lr`` at or below that final rate stays constant (``lr_gamma`` 1): the schedule never
+    raises the rate.
     """
     if name not in ENCODER_PRESETS:
         raise CoreppError(f"unknown encoder preset {name!r}; choose one of {sorted(ENCODER_PRESETS)}")
@@ -250,6 +254,8 @@ def encoder_preset(name: str, **overrides: Any) -> EncoderTrainConfig:
     if arch not in ARCH_DEFAULTS:
         raise CoreppError(f"unknown encoder architecture {arch!r}; choose one of {sorted(ARCH_DEFAULTS)}")
     given = {**ARCH_DEFAULTS[arch], **given}
-    if "epochs" in given and given["epochs"] != base.epochs:
-        given.setdefault("lr_gamma", base.lr_gamma ** (base.epochs / given["epochs"]))
+    epochs, lr = given.get("epochs", base.epochs), given.get("lr", base.lr)
+    if (epochs, lr) != (base.epochs, base.lr):
+        final_lr = base.lr * base.lr_gamma ** base.epochs
+        given.setdefault("lr_gamma", min(1.0, (final_lr / lr) ** (1.0 / epochs)))
     return replace(base, **given)
