@@ -277,6 +277,55 @@ def test_latent_init_std_sets_the_starting_spread_of_the_codes(shapes, tmp_path)
     assert 0.5 < (cpu.lr_latent * cpu.epochs) / (paper.lr_latent * paper.epochs) < 2.0
 
 
+def test_encoder_weight_averaging_is_exported_and_resumes_exactly(tiny_assets, tmp_path, monkeypatch):
+    # --ema-decay: what is validated and exported is the moving average, not the last step's weights, and an
+    # interrupted run resumes to the same average.
+    from corepp.data import open_dataset
+    from corepp.train.checkpoint import load_checkpoint
+    from corepp.train.config import encoder_preset
+    from corepp.train.encoder import train_encoder
+
+    run = tiny_assets.root.parent / "run" / "decoder"
+    frames = open_dataset(tiny_assets.root).frames(split="train")
+    config = encoder_preset("smoke", epochs=3, ema_decay=0.5)
+
+    def trained(out):
+        return train_encoder(frames, [], run / "decoder", run / "train_latents", out, config=config)
+
+    full = trained(tmp_path / "full")
+    exported, _ = weights.load_model(tmp_path / "full" / "best" / "encoder_corepp")
+    state = load_checkpoint(tmp_path / "full" / "checkpoint.pt")["state"]
+    for name, value in exported.state_dict().items():
+        assert torch.equal(value, state["ema"][f"module.{name}"])
+    assert not all(torch.equal(v, state["encoder"][k]) for k, v in exported.state_dict().items())
+
+    calls = {"n": 0}
+    real_save = loop.save_checkpoint
+
+    def interrupting_save(path, state):
+        real_save(path, state)
+        calls["n"] += 1
+        if calls["n"] == 2:
+            raise KeyboardInterrupt
+
+    monkeypatch.setattr(loop, "save_checkpoint", interrupting_save)
+    with pytest.raises(KeyboardInterrupt):
+        trained(tmp_path / "resumed")
+    monkeypatch.setattr(loop, "save_checkpoint", real_save)
+    resumed = trained(tmp_path / "resumed")
+    assert [h["loss"] for h in resumed.history] == pytest.approx([h["loss"] for h in full.history], rel=1e-6)
+    again, _ = weights.load_model(tmp_path / "resumed" / "best" / "encoder_corepp")
+    for name, value in exported.state_dict().items():
+        assert torch.allclose(value, again.state_dict()[name])
+
+
+def test_an_averaging_decay_of_one_is_refused():
+    from corepp.train.config import encoder_preset
+
+    with pytest.raises(CoreppError, match="--ema-decay"):
+        encoder_preset("cpu", ema_decay=1.0)
+
+
 @pytest.mark.parametrize("name", ["cpu", "cpu-long"])
 def test_scaled_encoder_presets_end_at_the_paper_learning_rate(name):
     """A shortened schedule must not stop at a larger (or far smaller) lr than the paper's 100 epochs reach."""

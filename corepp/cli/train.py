@@ -124,7 +124,7 @@ def train_encoder_main(argv: list[str]) -> int:
     p.add_argument("--preset", default=DEFAULT_PRESET, choices=sorted(ENCODER_PRESETS),
                    help=f"schedule (default: {DEFAULT_PRESET})")
     fields = ("arch", "epochs", "lr", "frames_per_tuber", "loss", "w_contrastive", "contrastive_reduction",
-              "perturb_copies", "val_frames_per_tuber", "seed")
+              "perturb_copies", "ema_decay", "val_frames_per_tuber", "seed")
     names = add_config_arguments(p, EncoderTrainConfig, only=fields, unset_means={f: _by_arch(f) for f in fields})
     p.add_argument("--init-from", type=Path, default=None, metavar="WEIGHTS",
                    help="fine-tune: start from the convolutional features of this encoder of the same --arch (path "

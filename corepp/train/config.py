@@ -91,6 +91,8 @@ class EncoderTrainConfig(DictConfig):
 
     MIGRATIONS: ClassVar[tuple[Migration, ...]] = (
         Added("perturb_copies", 0, why="encoders trained before nuisance augmentation saw the recorded frames only"),
+        Added("ema_decay", 0.0, why="encoders trained before weight averaging validated and saved the last step's "
+                                    "weights"),
     )
 
     arch: Arch = field(default="corepp", metadata=cli("encoder: CoRe++ or its predecessor CoRe"))
@@ -123,10 +125,22 @@ class EncoderTrainConfig(DictConfig):
         min=0))
     val_frames_per_tuber: int = field(default=0, metadata=cli(
         "validation frames per val tuber (0 = all; more frames steady the best-epoch choice)", min=0))
+    # Weight averaging (not in the paper): validate and export an exponential moving average of the weights,
+    # updated after every optimiser step, against validation RMSEs that swing 3-8 ml between neighbouring
+    # epochs. Measured on our CPU fine-tunes it smooths the curve but shrinks volumes toward the mean (README,
+    # Training), so the presets leave it off.
+    ema_decay: float = field(default=0.0, metadata=cli(
+        "weight averaging: validate and export a moving average of the weights with this decay per step (0 = off, "
+        "the paper; 0.99 averages about the last 100 steps)", min=0.0))
     val_meshing: Literal["hull", "mcubes", "adaptive", "star"] = "hull"
     val_metric: Literal["volume_rmse", "chamfer"] = "volume_rmse"  # CoRe validated with marching cubes + Chamfer
     bf16: bool = True  # where native (module docstring)
     seed: int = field(default=0, metadata=cli("seed"))
+
+    def __post_init__(self) -> None:
+        if not 0.0 <= self.ema_decay < 1.0:
+            raise CoreppError(f"--ema-decay must be in [0, 1), got {self.ema_decay:g} (at 1 the average never leaves "
+                              "the starting weights)")
 
 
 #: What CoRe (the predecessor the paper compares with) trains differently from CoRe++: the L1 latent loss, no

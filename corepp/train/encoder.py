@@ -11,7 +11,8 @@ drawn as pairs of frames of the same tuber so the "same tuber" term is never emp
 Each epoch ends with validation on the val split — decode each val frame's latent, mesh it, volume RMSE
 against the ground-truth mesh volume (CoRe: marching cubes + Chamfer distance), decoded by
 :meth:`corepp.decode.Decoding.decode` like every completion — and a checkpoint; the best epoch is exported as
-``encoder_<arch>.safetensors`` (resume, cadence and best epoch: :mod:`corepp.train.loop`).
+``encoder_<arch>.safetensors`` (resume, cadence and best epoch: :mod:`corepp.train.loop`). With
+``ema_decay`` what is validated and exported is a moving average of the weights, not the last step's.
 """
 
 from __future__ import annotations
@@ -25,6 +26,8 @@ from typing import Any, Literal
 
 import numpy as np
 import torch
+from torch import nn
+from torch.optim.swa_utils import AveragedModel, get_ema_multi_avg_fn
 from tqdm import tqdm
 
 from corepp import accel, models, weights
@@ -256,6 +259,11 @@ def train_encoder(
             encoder.head.bias.copy_(targets.mean(dim=0))
     opt = torch.optim.Adam(encoder.parameters(), lr=config.lr, weight_decay=config.weight_decay)
     sched = torch.optim.lr_scheduler.ExponentialLR(opt, gamma=config.lr_gamma)
+    # With ema_decay the moving average is what is validated and exported (EncoderTrainConfig.ema_decay);
+    # its first update copies the weights, so a fine-tune's average starts at the weights it starts from.
+    ema = (AveragedModel(encoder, multi_avg_fn=get_ema_multi_avg_fn(config.ema_decay))
+           if config.ema_decay else None)
+    exported: nn.Module = ema.module if ema is not None else encoder
     gen = torch.Generator().manual_seed(config.seed)
 
     def train_epoch(epoch: int) -> dict[str, Any]:
@@ -281,19 +289,23 @@ def train_encoder(
             opt.zero_grad(set_to_none=True)
             loss.backward()
             opt.step()
+            if ema is not None:
+                ema.update_parameters(encoder)
             losses.append(float(loss.detach()))
         sched.step()
         return {"loss": float(np.mean(losses)), "lr": opt.param_groups[0]["lr"]}
 
     def save_best(epoch: int) -> None:
         (out_dir / "best").mkdir(exist_ok=True)
-        weights.save_model(encoder, out_dir / "best" / f"encoder_{config.arch}",
+        weights.save_model(exported, out_dir / "best" / f"encoder_{config.arch}",
                            manifest={"training": {"epoch": epoch}}, half=False)
 
     def restore(state: dict[str, Any], start: int) -> None:
         encoder.load_state_dict(state["encoder"])
         opt.load_state_dict(state["optimiser"])
         sched.load_state_dict(state["scheduler"])
+        if ema is not None:
+            ema.load_state_dict(state["ema"])
         for _ in range(start):  # keep the random streams identical to an uninterrupted run
             _pair_batches(tuber_index, config.batch_size, rng)
 
@@ -304,10 +316,11 @@ def train_encoder(
         name=f"encoder {config.arch}",
         identity=identity,
         train_epoch=train_epoch,
-        validate=lambda: _validate(encoder, decoder, dec_manifest, val, volumes, gt_points, config=config),
+        validate=lambda: _validate(exported, decoder, dec_manifest, val, volumes, gt_points, config=config),
         score_key="val_chamfer_mm" if config.val_metric == "chamfer" else "val_volume_rmse_ml",
         save_best=save_best,
-        state=lambda: {"encoder": encoder.state_dict(), "optimiser": opt.state_dict(), "scheduler": sched.state_dict()},
+        state=lambda: {"encoder": encoder.state_dict(), "optimiser": opt.state_dict(), "scheduler": sched.state_dict(),
+                       **({"ema": ema.state_dict()} if ema is not None else {})},
         restore=restore,
     ), out_dir=out_dir, epochs=config.epochs)
     history, best = run.history, run.best
