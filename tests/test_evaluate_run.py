@@ -79,13 +79,14 @@ def test_unevaluated_ground_truth_follows_the_split_file(tiny_public):
 
     from conftest import CSV_ONLY
 
-    from corepp.cli.evaluate import _ground_truth_without_frames
+    from corepp.selection import ground_truth_without_frames
 
     ds = open_dataset(tiny_public)
-    assert CSV_ONLY in _ground_truth_without_frames(ds, "test", ds.tubers(split="test"))  # the column: test
+    # the column: test
+    assert CSV_ONLY in ground_truth_without_frames(ds, "test", ds.tubers(split="test"), consequence="-")
     splits = {t.tuber_id: t.split or "test" for t in ds.tubers()} | {CSV_ONLY: "train"}
     path = tiny_public / "moved.json"
     path.write_text(json.dumps({s: [i for i, v in splits.items() if v == s] for s in ("train", "val", "test")}))
     moved = open_dataset(tiny_public, split_file=path)
-    assert CSV_ONLY not in _ground_truth_without_frames(moved, "test", moved.tubers(split="test"))
-    assert CSV_ONLY in _ground_truth_without_frames(moved, "train", moved.tubers(split="train"))
+    assert CSV_ONLY not in ground_truth_without_frames(moved, "test", moved.tubers(split="test"), consequence="-")
+    assert CSV_ONLY in ground_truth_without_frames(moved, "train", moved.tubers(split="train"), consequence="-")

@@ -399,6 +399,36 @@ def test_train_encoder_cli_lr_reaches_the_config_and_a_zero_lr_is_refused(tiny_a
     assert "--lr" in capsys.readouterr().err
 
 
+def test_train_encoder_warns_of_table_rows_without_frames(tiny_assets, tmp_path, monkeypatch, capsys):
+    # A training set that lost tubers (a folder not copied, a broken link) must not train on fewer tubers than
+    # its ground_truth.csv names without a word.
+    import shutil
+
+    import pandas as pd
+
+    import corepp.cli.train as cli
+    from corepp.cli.train import train_encoder_main
+
+    root = tmp_path / "data"
+    shutil.copytree(tiny_assets.root, root)
+    gt = pd.read_csv(root / "ground_truth.csv", dtype=str, keep_default_na=False)
+    extra = gt[gt["split"] == "train"].iloc[:1].copy()
+    extra[["label", "unique_id"]] = "lost-1"
+    pd.concat([gt, extra]).to_csv(root / "ground_truth.csv", index=False)
+    seen = {}
+
+    def fake_train_encoder(train_frames, val_tubers, *args, **kwargs):
+        seen["tubers"] = {f.tuber_id for f in train_frames}
+        return EncoderTrainResult(out_dir=tmp_path, encoder_path=tmp_path / "x", best_epoch=0, validation={},
+                                  history=[], seconds=0.0, preprocess_failures=0)
+
+    monkeypatch.setattr(cli, "train_encoder", fake_train_encoder)
+    assert train_encoder_main(["--data", str(root), "--decoder", "d", "--latents", "l", "--out", str(tmp_path)]) == 0
+    err = capsys.readouterr().err
+    assert "warning: 1 tuber(s) of split 'train'" in err and "are not trained on: lost-1" in err
+    assert "lost-1" not in seen["tubers"] and seen["tubers"]
+
+
 def test_shortened_presets_keep_their_milestones_at_the_same_fractions():
     # `--epochs N` alone must not leave the paper's milestones behind: the decoder's lr halving and code
     # regulariser ramp scale with the epochs, the encoder's decay still ends at the preset's final lr.

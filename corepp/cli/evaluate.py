@@ -12,12 +12,11 @@ from pathlib import Path
 from corepp import layout
 from corepp.checks import ArgumentParser, check_output_dir, non_negative_int
 from corepp.cli_config import add_config_arguments, config_kwargs
-from corepp.data import Dataset, open_dataset, read_ground_truth, read_split_json
-from corepp.data.index import GroundTruthRow
+from corepp.data import Dataset, open_dataset
 from corepp.errors import CoreppError
 from corepp.evaluate import EvaluateConfig, evaluate
 from corepp.records import Tuber
-from corepp.selection import SPLIT_HELP, add_season_option, add_split_file_option
+from corepp.selection import SPLIT_HELP, add_season_option, add_split_file_option, ground_truth_without_frames
 
 __all__ = ["cli_main", "parse_args"]
 
@@ -48,7 +47,7 @@ def cli_main(argv: list[str]) -> int:
     tubers = [t for t in selected if t.frames]
     if not tubers:
         raise CoreppError(f"no frames to evaluate: {_why_no_frames(ds, a.split, selected)}", path=a.data)
-    unseen = _ground_truth_without_frames(ds, a.split, selected)
+    unseen = ground_truth_without_frames(ds, a.split, selected, consequence="are not evaluated")
     if unseen:
         print(f"corepp evaluate: warning: {unseen}", file=sys.stderr)
     if a.tubers:
@@ -77,27 +76,3 @@ def _why_no_frames(ds: Dataset, split: str, selected: Sequence[Tuber]) -> str:
         return f"split {split!r} has no tubers: there is no {csv}, which gives each tuber its split"
     return (f"split {split!r} has no tubers: no tuber of the {len(ds.tubers())} has a split ({csv} has no split "
             "column, or every row is excluded)")
-
-
-def _ground_truth_without_frames(ds: Dataset, split: str, selected: Sequence[Tuber]) -> str:
-    """A warning naming the tubers of ``split`` with ground truth but no frame (not evaluated), or ""."""
-    listed = [t.tuber_id for t in selected if not t.frames]
-    csv = ds.root / layout.GROUND_TRUTH_CSV
-    known = {t.tuber_id for t in ds.tubers()}
-    try:
-        rows = read_ground_truth(csv) if csv.is_file() else {}
-    except CoreppError:  # opening the dataset read it already; a problem there was raised then
-        rows = {}
-    # A split file wins over the table's split column (corepp.data.open_dataset), here as well.
-    splits = read_split_json(ds.split_path) if ds.split_path is not None else None
-
-    def split_of(row: GroundTruthRow) -> str:
-        return row.split if splits is None else splits.get(row.unique_id) or splits.get(row.label, "")
-
-    unlisted = [r.label for r in rows.values() if split_of(r) == split and r.label not in known
-                and r.unique_id not in known]
-    ids = listed + unlisted
-    if not ids:
-        return ""
-    shown = ", ".join(ids[:5]) + (", ..." if len(ids) > 5 else "")
-    return (f"{len(ids)} tuber(s) of split {split!r} in {csv} have no frames and are not evaluated: {shown}")

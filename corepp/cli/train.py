@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -23,7 +24,7 @@ from corepp.errors import CoreppError
 from corepp.meshing import QueryCube
 from corepp.preprocess import PreprocessConfig, preprocess_frame
 from corepp.records import Tuber
-from corepp.selection import SPLIT_HELP, add_split_file_option
+from corepp.selection import SPLIT_HELP, add_split_file_option, ground_truth_without_frames
 from corepp.train.config import (
     ARCH_DEFAULTS,
     DECODER_PRESETS,
@@ -140,6 +141,10 @@ def train_encoder_main(argv: list[str]) -> int:
     config = encoder_preset(a.preset, **config_kwargs(a, names, drop_none=True))
     check_latent_loss(config)  # before the dataset is read: a refused option costs nothing
     ds = open_dataset(a.data, split_file=a.split_file)
+    for split, consequence in (("train", "are not trained on"), ("val", "are not validated on")):
+        unseen = ground_truth_without_frames(ds, split, ds.tubers(split=split), consequence=consequence)
+        if unseen:
+            print(f"corepp train-encoder: warning: {unseen}", file=sys.stderr)
     preprocess = None
     if a.no_depth_filter:
         if config.arch == "core":
