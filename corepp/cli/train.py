@@ -19,7 +19,7 @@ from corepp import models, sdf, weights
 from corepp.baseline import VolumeRegression, partial_cloud_dims_mm
 from corepp.checks import ArgumentParser, positive_int
 from corepp.cli_config import add_config_arguments, config_kwargs
-from corepp.data import open_dataset
+from corepp.data import Split, open_dataset
 from corepp.errors import CoreppError
 from corepp.meshing import QueryCube
 from corepp.preprocess import PreprocessConfig, preprocess_frame
@@ -141,7 +141,8 @@ def train_encoder_main(argv: list[str]) -> int:
     config = encoder_preset(a.preset, **config_kwargs(a, names, drop_none=True))
     check_latent_loss(config)  # before the dataset is read: a refused option costs nothing
     ds = open_dataset(a.data, split_file=a.split_file)
-    for split, consequence in (("train", "are not trained on"), ("val", "are not validated on")):
+    unused: tuple[tuple[Split, str], ...] = (("train", "are not trained on"), ("val", "are not validated on"))
+    for split, consequence in unused:
         unseen = ground_truth_without_frames(ds, split, ds.tubers(split=split), consequence=consequence)
         if unseen:
             print(f"corepp train-encoder: warning: {unseen}", file=sys.stderr)
