@@ -376,19 +376,27 @@ def test_train_encoder_cli_loss_flags_reach_the_config(tiny_assets, tmp_path, mo
                        "val_failures": 1, "seconds": 0.0, "preprocess_failures": 2}
 
 
-def test_train_encoder_cli_lr_reaches_the_config_and_a_zero_lr_is_refused(tiny_assets, tmp_path, monkeypatch,
-                                                                           capsys):
+def _recording_train_encoder(monkeypatch, out_dir: Path) -> dict:
+    """Replace the CLI's ``train_encoder`` by a stub that records what it was given (``train_frames`` and the
+    keyword arguments) and returns an empty result: the CLI tests check what reaches training, not training."""
     import corepp.cli.train as cli
-    from corepp.cli.train import train_encoder_main
 
-    seen = {}
+    seen: dict = {}
 
-    def fake_train_encoder(*args, config, **kwargs):
-        seen["config"] = config
-        return EncoderTrainResult(out_dir=tmp_path, encoder_path=tmp_path / "x", best_epoch=0, validation={},
+    def fake(train_frames, val_tubers, *args, **kwargs):
+        seen.update(kwargs, train_frames=train_frames)
+        return EncoderTrainResult(out_dir=out_dir, encoder_path=out_dir / "x", best_epoch=0, validation={},
                                   history=[], seconds=0.0, preprocess_failures=0)
 
-    monkeypatch.setattr(cli, "train_encoder", fake_train_encoder)
+    monkeypatch.setattr(cli, "train_encoder", fake)
+    return seen
+
+
+def test_train_encoder_cli_lr_reaches_the_config_and_a_zero_lr_is_refused(tiny_assets, tmp_path, monkeypatch,
+                                                                           capsys):
+    from corepp.cli.train import train_encoder_main
+
+    seen = _recording_train_encoder(monkeypatch, tmp_path)
     common = ["--data", str(tiny_assets.root), "--decoder", "d", "--latents", "l", "--out", str(tmp_path)]
     assert train_encoder_main([*common, "--lr", "5e-5", "--epochs", "4"]) == 0
     assert seen["config"] == encoder_preset("cpu", lr=5e-5, epochs=4)
@@ -406,7 +414,6 @@ def test_train_encoder_warns_of_table_rows_without_frames(tiny_assets, tmp_path,
 
     import pandas as pd
 
-    import corepp.cli.train as cli
     from corepp.cli.train import train_encoder_main
 
     root = tmp_path / "data"
@@ -415,18 +422,12 @@ def test_train_encoder_warns_of_table_rows_without_frames(tiny_assets, tmp_path,
     extra = gt[gt["split"] == "train"].iloc[:1].copy()
     extra[["label", "unique_id"]] = "lost-1"
     pd.concat([gt, extra]).to_csv(root / "ground_truth.csv", index=False)
-    seen = {}
-
-    def fake_train_encoder(train_frames, val_tubers, *args, **kwargs):
-        seen["tubers"] = {f.tuber_id for f in train_frames}
-        return EncoderTrainResult(out_dir=tmp_path, encoder_path=tmp_path / "x", best_epoch=0, validation={},
-                                  history=[], seconds=0.0, preprocess_failures=0)
-
-    monkeypatch.setattr(cli, "train_encoder", fake_train_encoder)
+    seen = _recording_train_encoder(monkeypatch, tmp_path)
     assert train_encoder_main(["--data", str(root), "--decoder", "d", "--latents", "l", "--out", str(tmp_path)]) == 0
     err = capsys.readouterr().err
     assert "warning: 1 tuber(s) of split 'train'" in err and "are not trained on: lost-1" in err
-    assert "lost-1" not in seen["tubers"] and seen["tubers"]
+    trained = {f.tuber_id for f in seen["train_frames"]}
+    assert "lost-1" not in trained and trained
 
 
 def test_shortened_presets_keep_their_milestones_at_the_same_fractions():
@@ -526,14 +527,7 @@ def test_encoder_init_from_carries_the_head_only_for_the_same_decoder(tiny_asset
 def test_train_cli_init_from_reaches_the_stages(tiny_assets, tmp_path, monkeypatch):
     import corepp.cli.train as cli
 
-    seen = {}
-
-    def fake_encoder(*args, init_from, **kwargs):
-        seen["encoder"] = init_from
-        return EncoderTrainResult(out_dir=tmp_path, encoder_path=tmp_path / "x", best_epoch=0, validation={},
-                                  history=[], seconds=0.0, preprocess_failures=0)
-
-    monkeypatch.setattr(cli, "train_encoder", fake_encoder)
+    seen = _recording_train_encoder(monkeypatch, tmp_path)
     assert cli.train_encoder_main(["--data", str(tiny_assets.root), "--decoder", "d", "--latents", "l", "--out",
                                    str(tmp_path), "--init-from", str(tiny_assets.assets / "encoder_corepp")]) == 0
-    assert seen["encoder"] == tiny_assets.assets / "encoder_corepp"
+    assert seen["init_from"] == tiny_assets.assets / "encoder_corepp"
