@@ -12,12 +12,14 @@ import numpy as np
 import open3d as o3d
 import pytest
 import trimesh
+from scipy.special import ndtr
 
 from corepp import camera, layout
 from corepp.errors import CoreppError
 from corepp.synth import SynthConfig, synthesize, tuber_id_for
 from corepp.synth.flank import FlankStats, flank_stats
 from corepp.synth.noise import DepthNoise, DepthNoiseRanges
+from corepp.synth.pipeline import _plan_tasks
 from corepp.synth.real_stats import (
     MAX_VOLUME_MARGIN,
     MAX_VOLUME_ML,
@@ -25,7 +27,13 @@ from corepp.synth.real_stats import (
     SEASON_2025_MAX_VOLUME_ML,
     SEASON_2025_VOLUME_ML,
 )
-from corepp.synth.shapes import CULTIVAR_SHAPES, generate_tuber_mesh, mesh_defects, season_volume_ml
+from corepp.synth.shapes import (
+    CULTIVAR_SHAPES,
+    generate_tuber_mesh,
+    mesh_defects,
+    season_volume_ml,
+    stratified_size_normals,
+)
 
 INTR = camera.D405_1280x720
 
@@ -204,6 +212,28 @@ def test_2025_kitahime_sizes_follow_the_2025_table() -> None:
     a = generate_tuber_mesh("Sayaka", np.random.default_rng(2), season="2025")
     b = generate_tuber_mesh("Sayaka", np.random.default_rng(2), season="2023")
     assert np.array_equal(a.vertices, b.vertices)
+
+
+def test_size_quantiles_band_the_stratified_sizes() -> None:
+    """``size_quantiles`` puts every size score of every tuber inside the band, one stratum per tuber (so a
+    band's tubers still spread over it), and the default band is the whole distribution, draw for draw."""
+    assert np.array_equal(stratified_size_normals(9, np.random.default_rng(4)),
+                          stratified_size_normals(9, np.random.default_rng(4), (0.0, 1.0)))
+    u = ndtr(stratified_size_normals(10, np.random.default_rng(4), (0.8, 1.0)))
+    assert u.min() >= 0.8 - 1e-9
+    for axis in range(3):  # Latin hypercube: one tuber in each tenth of the band
+        assert sorted(np.floor((u[:, axis] - 0.8) / 0.02).astype(int)) == list(range(10))
+    config = SynthConfig(tubers=8, seed=5, cultivars=("Kitahime",), setup="2025", size_quantiles=(0.8, 1.0))
+    tasks = _plan_tasks(Path("unused"), config)
+    assert min(ndtr(np.asarray([t.size_normal for t in tasks])).ravel()) >= 0.8 - 1e-9
+    # 2025 Kitahime take their volume from the first score: every one is at least the table's 80th percentile.
+    q80 = season_volume_ml("Kitahime", 0.8416)
+    volume_ml = generate_tuber_mesh("Kitahime", np.random.default_rng(1), size_normal=np.asarray(tasks[0].size_normal),
+                                    season="2025").volume * 1e6
+    assert volume_ml >= q80 * 0.99
+    for bad in ((0.5, 0.5), (0.9, 0.2), (-0.1, 1.0), (0.0, 1.1)):
+        with pytest.raises(CoreppError, match="size_quantiles"):
+            SynthConfig(size_quantiles=bad)
 
 
 @pytest.mark.slow

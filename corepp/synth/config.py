@@ -63,6 +63,11 @@ class SynthConfig:
             ``out_dir`` is refused.
         tare: Soil clods and stones on field-harvested (Sayaka) recordings.
         neighbours: Inclusive range of how many other tubers share the belt with the marked one.
+        size_quantiles: The band of each cultivar's size distribution the marked tubers are stratified over,
+            as quantiles of every size score; (0, 1) = the whole distribution, as the real tables have it.
+            A narrower upper band (e.g. 0.85 1) enriches a training set in the rare large tubers, of which
+            the real distribution gives a few per hundred (2025 Kitahime: 7 % over 400 ml); a test set
+            keeps the default.
         workers: Processes; results do not depend on it.
         progress: Show a tqdm progress bar.
     """
@@ -93,6 +98,9 @@ class SynthConfig:
     tare: bool = field(default=True, metadata=cli("soil clods and stones on field-harvested (Sayaka) recordings"))
     neighbours: tuple[int, int] = field(default=(6, 14), metadata=cli(
         "inclusive range of other tubers on the belt", metavar=("MIN", "MAX"), min=0))
+    size_quantiles: tuple[float, float] = field(default=(0.0, 1.0), metadata=cli(
+        "band of each cultivar's size distribution (quantiles of every size score) the tubers are stratified "
+        "over; e.g. 0.85 1 for large tubers only", metavar=("LO", "HI"), min=0.0))
     workers: int = field(default=1, metadata=cli("processes (results do not depend on it)", min=1))
     progress: bool = field(default=True, metadata=cli("progress bar", negative_flag="--quiet"))
 
@@ -121,6 +129,8 @@ class SynthConfig:
             raise CoreppError(f"camera_height_mm {self.camera_height_mm} is outside 150..1000")
         if not 0 <= self.neighbours[0] <= self.neighbours[1] <= 60:
             raise CoreppError(f"neighbours must satisfy 0 <= lo <= hi <= 60, got {self.neighbours}")
+        if not 0.0 <= self.size_quantiles[0] < self.size_quantiles[1] <= 1.0:
+            raise CoreppError(f"size_quantiles must satisfy 0 <= lo < hi <= 1, got {self.size_quantiles}")
 
     def weights(self) -> list[float]:
         if self.cultivar_weights is not None:

@@ -226,7 +226,7 @@ def _plan_tasks(out_dir: Path, config: SynthConfig) -> list[_Task]:
     for c in range(len(config.cultivars)):
         members = [i for i in range(config.tubers) if cultivar_idx[i] == c]
         if members:
-            sizes[members] = stratified_size_normals(len(members), top)
+            sizes[members] = stratified_size_normals(len(members), top, config.size_quantiles)
     if config.setup == "mixed":
         names = sorted(SETUPS)
         setups = [names[j] for j in _allot(config.tubers, [1.0 / len(names)] * len(names), top)]

@@ -123,11 +123,17 @@ def _quantile_function(levels: Float64Array, values: Float64Array, u: Float64Arr
     return np.exp(out)
 
 
-def stratified_size_normals(n: int, rng: np.random.Generator) -> Float64Array:
+def stratified_size_normals(
+    n: int, rng: np.random.Generator, quantiles: tuple[float, float] = (0.0, 1.0)
+) -> Float64Array:
     """``n`` x 3 standard-normal size scores from a Latin hypercube: every marginal is stratified, so the
     size quantiles of a modest sample (a dataset's tubers of one cultivar, a calibration sample) sit close
-    to the target ones instead of wandering by +-10 % as independent draws do at n = 60."""
-    u = qmc.LatinHypercube(d=3, seed=rng).random(n)
+    to the target ones instead of wandering by +-10 % as independent draws do at n = 60.
+
+    ``quantiles`` narrows every marginal to that band of the standard normal (the hypercube's strata are
+    spread over it), so (0.85, 1) gives only the large tubers; the default is the whole distribution."""
+    lo, hi = quantiles
+    u = lo + (hi - lo) * qmc.LatinHypercube(d=3, seed=rng).random(n)
     return np.sqrt(2.0) * erfinv(np.clip(2.0 * u - 1.0, -0.9999, 0.9999))
 
 
