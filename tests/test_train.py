@@ -18,7 +18,8 @@ from corepp.train import decoder as dec
 from corepp.train import loop
 from corepp.train.augment import colour, geometric
 from corepp.train.config import ENCODER_PRESETS, ReconstructConfig, decoder_preset, encoder_preset
-from corepp.train.encoder import EncoderTrainResult, _pair_batches, contrastive_loss
+from corepp.preprocess import PreprocessConfig, preprocess_frame
+from corepp.train.encoder import EncoderTrainResult, _pair_batches, contrastive_loss, prepare_frames
 from corepp.train.reconstruct import reconstruct_from_samples
 
 
@@ -531,3 +532,26 @@ def test_train_cli_init_from_reaches_the_stages(tiny_assets, tmp_path, monkeypat
     assert cli.train_encoder_main(["--data", str(tiny_assets.root), "--decoder", "d", "--latents", "l", "--out",
                                    str(tmp_path), "--init-from", str(tiny_assets.assets / "encoder_corepp")]) == 0
     assert seen["init_from"] == tiny_assets.assets / "encoder_corepp"
+
+
+def test_prepared_frames_line_up_with_the_frames_that_preprocess(tiny_assets, tmp_path):
+    """A frame that cannot be read is named among the failures and leaves no row; every kept row is that
+    frame's own preprocessed tensor (float16) and its copies sit in the same row, so no input is paired with
+    another frame's target latent."""
+    frames = [f for t in data.open_dataset(tiny_assets.root).tubers(split="val") for f in t.frames][:3]
+    broken = tmp_path / "broken_depth.png"
+    broken.write_bytes(b"not a png")
+    frames.insert(1, replace(frames[0], frame_key="999", depth_path=broken))
+    config = PreprocessConfig()
+    prepared = prepare_frames(frames, config, copies=2, seed=5)
+    assert [f.frame_key for f in prepared.frames] == [frames[i].frame_key for i in (0, 2, 3)]
+    assert len(prepared.failures) == 1 and "999" in prepared.failures[0][0]
+    assert prepared.tensors.dtype == np.float16 and prepared.tensors.shape == (3, 4, 304, 304)
+    assert prepared.copies is not None and prepared.copies.shape == (3, 2, 4, 304, 304)
+    for row, frame in enumerate(prepared.frames):
+        images = frame.load()
+        own = preprocess_frame(images.rgb, images.depth_mm, images.mask, config=config).tensor
+        np.testing.assert_array_equal(prepared.tensors[row], own.astype(np.float16))
+    again = prepare_frames([frames[i] for i in (0, 2, 3)], config, copies=2, seed=5)
+    np.testing.assert_array_equal(again.tensors, prepared.tensors)
+    assert prepare_frames(frames[1:2], config, copies=2).copies is None  # nothing kept: no copies either

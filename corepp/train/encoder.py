@@ -109,7 +109,14 @@ def prepare_frames(frames: list[Frame], preprocess_config: PreprocessConfig, *,
     from ``default_rng([seed, frame index, copy])``, preprocessed the same way. A copy that fails
     preprocessing is the recorded frame again (counted in ``nuisances`` as ``"failed"``).
     """
-    kept, tensors, copy_tensors, failures = [], [], [], []
+    # Filled in place, not stacked from lists: a list and its stacked copy would hold every tensor twice at
+    # the end (12 GB for 2,016 frames with 3 copies each, where the arrays alone are 6 GB). Rows of frames
+    # that fail stay untouched, so their pages are never committed.
+    size = preprocess_config.size_px
+    stacked = np.empty((len(frames), 4, size, size), np.float16)
+    extra = np.empty((len(frames), copies, 4, size, size), np.float16)
+    kept: list[Frame] = []
+    failures: list[tuple[str, str]] = []
     applied: dict[str, int] = {}
     for i, frame in enumerate(tqdm(frames, desc=desc, unit="frame", leave=False)):
         try:
@@ -118,8 +125,9 @@ def prepare_frames(frames: list[Frame], preprocess_config: PreprocessConfig, *,
         except CoreppError as err:
             failures.append((frame.name, str(err)))
             continue
+        row = len(kept)
         kept.append(frame)
-        tensors.append(pre.tensor.astype(np.float16))
+        stacked[row] = pre.tensor
         for k in range(copies):
             changed, names = random_nuisance(images, frame.intrinsics, np.random.default_rng([seed, i, k]))
             try:
@@ -127,11 +135,9 @@ def prepare_frames(frames: list[Frame], preprocess_config: PreprocessConfig, *,
             except CoreppError:
                 t, names = pre.tensor, "failed"
             applied[names] = applied.get(names, 0) + 1
-            copy_tensors.append(t.astype(np.float16))
-    size = preprocess_config.size_px
-    stacked = np.stack(tensors) if tensors else np.zeros((0, 4, size, size), np.float16)
-    extra = (np.stack(copy_tensors).reshape(len(kept), copies, 4, size, size) if copies and kept else None)
-    return PreparedFrames(kept, stacked, failures, copies=extra, nuisances=dict(sorted(applied.items())))
+            extra[row, k] = t
+    return PreparedFrames(kept, stacked[: len(kept)], failures, copies=extra[: len(kept)] if copies and kept else None,
+                          nuisances=dict(sorted(applied.items())))
 
 
 def check_latent_loss(config: EncoderTrainConfig) -> None:
