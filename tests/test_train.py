@@ -13,12 +13,12 @@ import trimesh
 
 from corepp import accel, data, weights  # noqa: F401  (corepp.data registers the readers Tuber records use)
 from corepp.errors import CoreppError
+from corepp.preprocess import PreprocessConfig, preprocess_frame
 from corepp.records import Tuber
 from corepp.train import decoder as dec
 from corepp.train import loop
 from corepp.train.augment import colour, geometric
 from corepp.train.config import ENCODER_PRESETS, ReconstructConfig, decoder_preset, encoder_preset
-from corepp.preprocess import PreprocessConfig, preprocess_frame
 from corepp.train.encoder import EncoderTrainResult, _pair_batches, contrastive_loss, prepare_frames
 from corepp.train.reconstruct import reconstruct_from_samples
 
