@@ -28,7 +28,8 @@ from typing import Any
 from corepp.config_io import from_dict, to_dict
 from corepp.errors import CoreppError
 
-__all__ = ["HINT", "read_settings", "config_differences", "weights_differences", "refuse", "discard"]
+__all__ = ["HINT", "read_settings", "config_differences", "settings_differences", "weights_differences", "refuse",
+           "discard"]
 
 HINT = "use another --out, or --restart to discard them"
 _ABSENT = object()
@@ -64,6 +65,17 @@ def config_differences(stored: object, config: Any, *, path: Path) -> list[str]:
     before, now = _leaves(to_dict(old)), _leaves(to_dict(config))
     return [f"{key}={before.get(key)!r}, now {value!r}" for key, value in now.items()
             if key.split(".")[0] not in may_differ and before.get(key, _ABSENT) != value]
+
+
+def settings_differences(stored: Mapping[str, Any], now: Mapping[str, Any], *,
+                         may_differ: Iterable[str] = ()) -> list[str]:
+    """``name=stored, now new`` for each leaf where two plain settings documents (JSON objects, nested) differ,
+    either way round, except under the top-level keys ``may_differ``: for a command whose settings are a
+    document rather than one config class (``corepp bench --robustness``)."""
+    skip = frozenset(may_differ)
+    before, after = _leaves(stored), _leaves(now)
+    return [f"{key}={before.get(key)!r}, now {after.get(key)!r}" for key in sorted({*before, *after})
+            if key.split(".")[0] not in skip and before.get(key, _ABSENT) != after.get(key, _ABSENT)]
 
 
 def _leaves(doc: Mapping[str, Any], prefix: str = "") -> dict[str, Any]:

@@ -31,7 +31,7 @@ import numpy as np
 import pandas as pd
 from tqdm import tqdm
 
-from corepp import layout, perturb
+from corepp import layout, perturb, resume
 from corepp.camera import Intrinsics
 from corepp.cli_config import check_ranges, cli
 from corepp.complete import Completer, CompleterConfig, LoadedFrame, Method, load_frame
@@ -42,7 +42,8 @@ from corepp.synth.noise import DepthNoise
 from corepp.synth.pin import PIN_RGB
 
 __all__ = ["RobustnessConfig", "Perturbation", "perturbations", "TuberNotes", "tuber_notes", "run_robustness",
-           "summarise", "markdown_table", "season_table", "write_outputs"]
+           "summarise", "markdown_table", "season_table", "OUTPUT_FILES", "run_settings", "check_rerun",
+           "write_outputs"]
 
 BASELINE = "none"
 
@@ -298,12 +299,46 @@ def season_table(by_season: pd.DataFrame, methods: Sequence[str]) -> str:
     return "\n".join(lines)
 
 
+#: What a robustness run writes in its ``--out`` (``--restart`` removes these, and nothing else).
+OUTPUT_FILES = ("robustness_frames.csv", "robustness.csv", "robustness_by_season.csv", "robustness.md",
+                "robustness.json")
+#: Settings that only schedule a run: a rerun may change them and still replace the tables.
+SCHEDULE_SETTINGS = ("threads",)
+
+
+def run_settings(config: RobustnessConfig, completer_config: CompleterConfig, *, data: Path,
+                 model_paths: dict[str, dict] | None = None, extra: dict | None = None) -> dict:
+    """What made a robustness table (``robustness.json``): data, perturbations, completion settings, the
+    weights' sha256 and ``extra`` (frames, split, threads), as plain JSON values."""
+    completer = {k: v for k, v in asdict(completer_config).items() if k != "method"}  # one per method
+    settings = {"data": str(data), "robustness": asdict(config), "completer": completer,
+                "weights": weights_identity(config.methods, model_paths or {}), **(extra or {})}
+    return dict(json.loads(json.dumps(settings, default=str)))
+
+
+def check_rerun(out: Path, settings: dict) -> None:
+    """Refuse, before anything runs, to replace tables in ``out`` that other settings or weights made: their
+    numbers would be lost without a word (the same tables from the same settings are simply made again).
+
+    Raises:
+        CoreppError: One line naming each difference (:mod:`corepp.resume`), or that the stored settings are
+            missing or unreadable.
+    """
+    if not any((out / name).exists() for name in OUTPUT_FILES):
+        return
+    path = out / "robustness.json"
+    stored = dict(resume.read_settings(path, results="robustness.csv"))
+    now = dict(settings)
+    stored_weights, now_weights = stored.pop("weights", None), now.pop("weights", {})
+    resume.refuse(path, [*resume.settings_differences(stored, now, may_differ=SCHEDULE_SETTINGS),
+                         *resume.weights_differences(stored_weights, now_weights)])
+
+
 def write_outputs(out: Path, per_frame: pd.DataFrame, summary: pd.DataFrame, *, config: RobustnessConfig,
-                  completer_config: CompleterConfig, data: Path, model_paths: dict[str, dict] | None = None,
-                  extra: dict | None = None) -> None:
+                  data: Path, settings: dict) -> None:
     """``robustness_frames.csv``, ``robustness.csv``, ``robustness_by_season.csv``, ``robustness.md`` (both
-    tables) and the run's settings with the weights' sha256 (``robustness.json``) in ``out``; each file is
-    written whole, then moved into place."""
+    tables) and ``settings`` (:func:`run_settings`, with the weights' sha256) as ``robustness.json`` in
+    ``out``; each file is written whole, then moved into place."""
     out.mkdir(parents=True, exist_ok=True)
     base = per_frame[per_frame["perturbation"] == BASELINE]
     recorded = {m: _rmse(g) for m, g in base.groupby("method", sort=False)}
@@ -316,14 +351,11 @@ def write_outputs(out: Path, per_frame: pd.DataFrame, summary: pd.DataFrame, *, 
     by_season = summarise(per_frame, by_season=True)
     md += ["", "Median signed ΔV/V by season (the year of measurement_day; '?' = not given):", "",
            season_table(by_season, config.methods)]
-    completer = {k: v for k, v in asdict(completer_config).items() if k != "method"}  # one per method
-    settings = {"data": str(data), "robustness": asdict(config), "completer": completer,
-                "weights": weights_identity(config.methods, model_paths or {}), **(extra or {})}
     for name, text in (("robustness_frames.csv", per_frame.to_csv(index=False)),
                        ("robustness.csv", summary.to_csv(index=False)),
                        ("robustness_by_season.csv", by_season.to_csv(index=False)),
                        ("robustness.md", "\n".join(md) + "\n"),
-                       ("robustness.json", json.dumps(settings, indent=2, default=str) + "\n")):
+                       ("robustness.json", json.dumps(settings, indent=2) + "\n")):
         tmp = out / f".{name}.tmp"
         tmp.write_text(text)
         tmp.replace(out / name)

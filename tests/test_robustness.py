@@ -121,3 +121,33 @@ def test_robustness_bench_end_to_end(tiny_assets, tmp_path, monkeypatch, capsys)
     # The skirt reaches the networks and the box regression: their volumes move.
     skirt = summary[summary["perturbation"] == "flank-skirt"].set_index("method")
     assert (skirt["compared"] > 0).all() and (skirt["median_abs_dv_pct"] > 0).all()
+
+
+def test_robustness_tables_of_other_settings_are_not_replaced_without_restart(tiny_assets, tmp_path, monkeypatch,
+                                                                             capsys):
+    """A rerun into a folder whose tables other weights or settings made is refused before it runs, naming the
+    difference, and the old tables are left as they were; ``--restart`` replaces them; the same settings (the
+    thread count may differ) simply make the tables again."""
+    monkeypatch.setenv("COREPP_ASSETS", str(tiny_assets.assets))
+    out = tmp_path / "robust"
+    args = ["bench", "--robustness", "--data", str(tiny_assets.root), "--frames", "2", "--methods", "linear",
+            "--quiet", "--out", str(out)]
+    assert main([*args, "--threads", "1"]) == 0
+    table = (out / "robustness.csv").read_bytes()
+    assert main([*args, "--threads", "2"]) == 0  # a schedule setting: allowed, same numbers
+    assert (out / "robustness.csv").read_bytes() == table
+    capsys.readouterr()
+    assert main([*args, "--seed", "7"]) != 0
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "robustness.json" in err[0] and "robustness.seed=0, now 7" in err[0]
+    assert "--restart" in err[0] and (out / "robustness.csv").read_bytes() == table
+    json_path = out / "robustness.json"
+    stored = json.loads(json_path.read_text())
+    stored["weights"]["linear"] = {"baseline": "0" * 64}  # as if other weights had made them
+    json_path.write_text(json.dumps(stored))
+    assert main(args) != 0
+    assert "linear weights differ" in capsys.readouterr().err
+    assert main([*args, "--seed", "7", "--restart"]) == 0
+    assert json.loads(json_path.read_text())["robustness"]["seed"] == 7
+    assert main(["bench", "--data", str(tiny_assets.root), "--restart"]) != 0  # not a timing-bench option
+    assert "--restart is an option of --robustness" in capsys.readouterr().err

@@ -12,7 +12,7 @@ import numpy as np
 import pandas as pd
 import torch
 
-from corepp import weights
+from corepp import resume, weights
 from corepp.accel import native_bf16
 from corepp.bench import (
     DEFAULT_PATHS,
@@ -36,9 +36,12 @@ from corepp.predict import PredictConfig, list_frames
 from corepp.preprocess import preprocess_frame
 from corepp.records import Frame, Tuber
 from corepp.robustness import (
+    OUTPUT_FILES,
     RobustnessConfig,
+    check_rerun,
     markdown_table,
     run_robustness,
+    run_settings,
     season_table,
     summarise,
     tuber_notes,
@@ -109,18 +112,27 @@ def _chosen_frames(tubers: Sequence[Tuber], n: int, *, split: str, data: Path) -
 
 def _robustness_bench(a: argparse.Namespace, frames: list[Frame], tubers: list[Tuber], config: RobustnessConfig,
                       completer_config: CompleterConfig) -> int:
-    """``corepp bench --robustness``: :func:`corepp.robustness.run_robustness` on ``--frames`` frames."""
+    """``corepp bench --robustness``: :func:`corepp.robustness.run_robustness` on ``--frames`` frames.
+
+    With ``--out``, tables there that other settings or weights made are refused before anything runs, unless
+    ``--restart`` discards them (the bench's own files only)."""
+    threads = torch.get_num_threads()
+    settings = run_settings(config, completer_config, data=a.data,
+                            extra={"frames": len(frames), "split": a.split, "threads": threads})
+    if a.out:
+        if a.restart:
+            resume.discard(a.out / name for name in OUTPUT_FILES)
+        else:
+            check_rerun(a.out, settings)
     per_frame = run_robustness(frames, tubers, config=config, completer_config=completer_config,
                                notes=tuber_notes(a.data))
     summary = summarise(per_frame)
     print(markdown_table(summary, config.methods))
     print("\nmedian signed dV/V by season:\n" + season_table(summarise(per_frame, by_season=True), config.methods))
-    threads = torch.get_num_threads()
     print(f"\n{len(frames)} frames of {a.data} (split {a.split}); mesher {completer_config.mesh_mode}, "
           f"{completer_config.dtype}, {threads} torch thread(s); seed {config.seed}")
     if a.out:
-        write_outputs(a.out, per_frame, summary, config=config, completer_config=completer_config, data=a.data,
-                      extra={"frames": len(frames), "split": a.split, "threads": threads})
+        write_outputs(a.out, per_frame, summary, config=config, data=a.data, settings=settings)
         print(f"tables in {a.out}")
     return 0
 
@@ -151,6 +163,8 @@ def cli_main(argv: list[str]) -> int:
     robust = p.add_argument_group("--robustness (corepp.robustness)")
     robust.add_argument("--robustness", action="store_true",
                         help="instead of the timing table: each method's volume change under frame perturbations")
+    robust.add_argument("--restart", action="store_true",
+                        help="discard robustness tables in --out that other settings or weights made")
     robust_names = add_config_arguments(robust, RobustnessConfig)
     completer_names = add_config_arguments(robust, CompleterConfig, only=("meshing", "dtype"))
     a = p.parse_args(argv)
@@ -160,7 +174,7 @@ def cli_main(argv: list[str]) -> int:
     _positive_int(a.clouds, "--clouds")
     if a.threads:
         torch.set_num_threads(a.threads)
-    stray = [n for n in (*robust_names, *completer_names) if getattr(a, n) != p.get_default(n)]
+    stray = [n for n in (*robust_names, *completer_names, "restart") if getattr(a, n) != p.get_default(n)]
     if stray and not a.robustness:  # they would be ignored without a word
         raise CoreppError(f"--{stray[0].replace('_', '-')} is an option of --robustness; add --robustness or leave "
                           "it out")
