@@ -39,7 +39,8 @@ test-fast:
 #                                              DEVICE=cuda on a GPU. A split.json at DATA's root wins, and so does
 #                                              SPLIT_FILE=PATH; SPLIT_FILE= (empty) uses the dataset's own split.
 # Every training stage resumes when rerun (RUNS holds data, checkpoints and logs); `corepp reconstruct` (the
-# encoders' targets: the training tubers' latents re-optimised with the decoder frozen, README "Training";
+# encoders' targets: the training tubers' latents re-optimised with the decoder frozen, from DeepSDF's zero
+# start, so that tubers the decoder never saw get targets in the same chart, README "Training";
 # about 30 min for 168 tubers on 2 AMX cores) starts over. WEIGHTS is where the finished weights are copied
 # (default: corepp/assets, the package data a wheel ships).
 RUNS ?= runs
@@ -87,7 +88,7 @@ weights: $(DATA)/ground_truth.csv
 	corepp train-decoder --data $(DATA) $(SPLIT_FLAG) --out $(RUNS)/decoder --preset $(DECODER_PRESET) $(DEC_EPOCHS_FLAG) $(TRAIN) $(DEC_INIT_FLAG)
 	corepp reconstruct --data $(DATA) $(SPLIT_FLAG) --split train --decoder $(RUNS)/decoder/decoder \
 		--out $(RUNS)/decoder/targets --iterations 100 --samples-per-iter 4096 \
-		--init-latents $(RUNS)/decoder/train_latents --cache $(RUNS)/decoder/sdf_cache --threads $(THREADS)
+		--cache $(RUNS)/decoder/sdf_cache --threads $(THREADS)
 	mkdir -p $(WEIGHTS)
 	corepp fit-volume-head --decoder $(RUNS)/decoder/decoder --latents $(RUNS)/decoder/targets \
 		--out $(WEIGHTS)/volume_head --threads $(THREADS)
