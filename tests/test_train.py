@@ -66,11 +66,9 @@ def test_decoder_loss_decreases_and_exports(trained, shapes):
     assert lat["latents"].shape == (3, model.latent_size)
 
 
-def test_decoder_resume_matches_uninterrupted_run(shapes, tmp_path, monkeypatch):
-    train, val = shapes
-    config = decoder_preset("smoke", epochs=4, val_every=100)
-    full = dec.train_decoder(train, [], tmp_path / "full", config=config, cache_dir=tmp_path / "cache")
-
+def _interrupt_after_second_checkpoint(monkeypatch, run) -> None:
+    """Run ``run()`` until its 2nd checkpoint is saved, then stop it as a lost machine would (the checkpoint
+    written, nothing after it); the real ``save_checkpoint`` is back afterwards."""
     calls = {"n": 0}
     real_save = loop.save_checkpoint
 
@@ -78,12 +76,22 @@ def test_decoder_resume_matches_uninterrupted_run(shapes, tmp_path, monkeypatch)
         real_save(path, state)
         calls["n"] += 1
         if calls["n"] == 2:
-            raise KeyboardInterrupt  # the machine went away after epoch 2's checkpoint
+            raise KeyboardInterrupt
 
     monkeypatch.setattr(loop, "save_checkpoint", interrupting_save)
     with pytest.raises(KeyboardInterrupt):
-        dec.train_decoder(train, [], tmp_path / "resumed", config=config, cache_dir=tmp_path / "cache")
+        run()
     monkeypatch.setattr(loop, "save_checkpoint", real_save)
+
+
+def test_decoder_resume_matches_uninterrupted_run(shapes, tmp_path, monkeypatch):
+    train, val = shapes
+    config = decoder_preset("smoke", epochs=4, val_every=100)
+    full = dec.train_decoder(train, [], tmp_path / "full", config=config, cache_dir=tmp_path / "cache")
+
+    _interrupt_after_second_checkpoint(  # the machine went away after epoch 2's checkpoint
+        monkeypatch,
+        lambda: dec.train_decoder(train, [], tmp_path / "resumed", config=config, cache_dir=tmp_path / "cache"))
     resumed = dec.train_decoder(train, [], tmp_path / "resumed", config=config, cache_dir=tmp_path / "cache")
     assert [h["loss"] for h in resumed.history] == pytest.approx([h["loss"] for h in full.history], rel=1e-6)
     a, _ = weights.load_tensors(full.latents_path)
@@ -300,19 +308,7 @@ def test_encoder_weight_averaging_is_exported_and_resumes_exactly(tiny_assets, t
         assert torch.equal(value, state["ema"][f"module.{name}"])
     assert not all(torch.equal(v, state["encoder"][k]) for k, v in exported.state_dict().items())
 
-    calls = {"n": 0}
-    real_save = loop.save_checkpoint
-
-    def interrupting_save(path, state):
-        real_save(path, state)
-        calls["n"] += 1
-        if calls["n"] == 2:
-            raise KeyboardInterrupt
-
-    monkeypatch.setattr(loop, "save_checkpoint", interrupting_save)
-    with pytest.raises(KeyboardInterrupt):
-        trained(tmp_path / "resumed")
-    monkeypatch.setattr(loop, "save_checkpoint", real_save)
+    _interrupt_after_second_checkpoint(monkeypatch, lambda: trained(tmp_path / "resumed"))
     resumed = trained(tmp_path / "resumed")
     assert [h["loss"] for h in resumed.history] == pytest.approx([h["loss"] for h in full.history], rel=1e-6)
     again, _ = weights.load_model(tmp_path / "resumed" / "best" / "encoder_corepp")
