@@ -355,9 +355,10 @@ def test_train_encoder_cli_loss_flags_reach_the_config(tiny_assets, tmp_path, mo
     seen = {}
 
     def fake_train_encoder(train_frames, val_tubers, decoder_path, latents_path, out_dir, *, config, data_note, device,
-                           preprocess_config, init_from):
+                           preprocess_config, init_from, train_volumes_ml, volume_head_path):
         seen["config"] = config
         assert init_from is None
+        assert train_volumes_ml is None and volume_head_path is None  # no volume term: nothing read for it
         return EncoderTrainResult(out_dir=out_dir, encoder_path=out_dir / "x", best_epoch=3,
                                   validation={"val_volume_rmse_ml": 12.5, "val_failures": 1}, history=[],
                                   seconds=0.04, preprocess_failures=2)
@@ -402,6 +403,23 @@ def test_train_encoder_cli_lr_reaches_the_config_and_a_zero_lr_is_refused(tiny_a
         train_encoder_main([*common, "--lr", "0"])
     assert exc.value.code != 0
     assert "--lr" in capsys.readouterr().err
+
+
+def test_train_encoder_cli_w_volume_passes_the_volumes_and_the_shipped_head(tiny_assets, tmp_path, monkeypatch):
+    from corepp.cli.train import train_encoder_main
+    from corepp.data import open_dataset
+
+    seen = _recording_train_encoder(monkeypatch, tmp_path)
+    common = ["--data", str(tiny_assets.root), "--decoder", "d", "--latents", "l", "--out", str(tmp_path)]
+    assert train_encoder_main(common) == 0
+    assert seen["train_volumes_ml"] is None and seen["volume_head_path"] is None  # off by default (the paper)
+    assert train_encoder_main([*common, "--w-volume", "0.5"]) == 0
+    assert seen["config"].w_volume == 0.5
+    train = open_dataset(tiny_assets.root).tubers(split="train")
+    assert seen["train_volumes_ml"] == {t.tuber_id: t.volume_ml for t in train}
+    assert seen["volume_head_path"] == weights.assets_dir() / "volume_head"
+    assert train_encoder_main([*common, "--w-volume", "0.5", "--volume-head", str(tmp_path / "h")]) == 0
+    assert seen["volume_head_path"] == tmp_path / "h"
 
 
 def test_train_encoder_warns_of_table_rows_without_frames(tiny_assets, tmp_path, monkeypatch, capsys):

@@ -1,4 +1,5 @@
-"""The volume head: fitted to a decoder's exact mesher, tied to that decoder, used by the Completer."""
+"""The volume head: fitted to a decoder's exact mesher, tied to that decoder, used by the Completer and by the
+encoder's volume term."""
 
 from __future__ import annotations
 
@@ -143,3 +144,90 @@ def test_cli_fit_and_complete_with_the_head(fitted, tiny_assets, tmp_path, monke
     printed = capsys.readouterr().out
     if code == 0:
         assert list((tmp_path / "meshes").glob("*.ply")) and "mesh" in printed
+
+
+# ----------------------------------------------------------------------------- the encoder's volume term
+def test_volume_loss_scores_the_frames_with_a_true_volume_only(fitted):
+    import torch
+
+    from corepp.train.encoder import volume_loss
+
+    head = fitted[3]
+    gen = torch.Generator().manual_seed(0)
+    z = (head.z_mean + 0.3 * head.z_std * torch.randn(3, head.latent_size, generator=gen)).requires_grad_()
+    predicted = head(z).detach()
+    true = torch.stack([predicted[0] + 10.0, torch.tensor(float("nan")), predicted[2] - 20.0])
+    loss = volume_loss(head, z, true, scale_ml=100.0)
+    # The error in ml to first order, V * (log V_pred - log V), over 100 ml, squared and averaged.
+    first_order = [float(t * torch.log(p / t)) / 100.0 for t, p in ((true[0], predicted[0]), (true[2], predicted[2]))]
+    assert float(loss.detach()) == pytest.approx(np.mean(np.square(first_order)), rel=1e-4)
+    assert float(loss.detach()) == pytest.approx((0.1**2 + 0.2**2) / 2, rel=0.3)  # about (error / 100 ml)^2
+    loss.backward()
+    assert z.grad is not None and float(z.grad[1].abs().sum()) == 0.0  # no truth: no pull on that latent
+    assert float(z.grad[0].abs().sum()) > 0 and float(z.grad[2].abs().sum()) > 0
+    assert float(volume_loss(head, z, torch.full((3,), float("nan")), scale_ml=100.0)) == 0.0
+
+
+def _head_volume_rmse_ml(encoder_path, head, frames, volumes) -> float:
+    from corepp import weights
+    from corepp.models import encode
+    from corepp.preprocess import PreprocessConfig
+    from corepp.train.encoder import prepare_frames
+
+    encoder, _ = weights.load_model(encoder_path, expect_architecture="corepp-encoder")
+    prepared = prepare_frames(frames, PreprocessConfig(variant="corepp"))
+    latents = encode(encoder, prepared.tensors.astype(np.float32))
+    errors = head.predict_ml(latents) - np.array([volumes[f.tuber_id] for f in prepared.frames])
+    return float(np.sqrt(np.mean(errors**2)))
+
+
+@pytest.mark.slow
+def test_the_volume_term_brings_the_encoders_volumes_to_the_truth(fitted, tiny_assets, tmp_path):
+    # Same seed, same data, same latent loss: the run with the volume term ends with its training frames'
+    # volumes (through the head it trained against) closer to the true mesh volumes, and says so in its manifest.
+    # Without augmentation and at lr 1e-3 the 10 frames are fitted within 10 epochs (measured: 35 against 83 ml);
+    # the smoke preset's 2 augmented epochs leave every frame at about the mean volume either way.
+    from corepp import weights
+    from corepp.train.config import encoder_preset
+    from corepp.train.encoder import train_encoder
+
+    assets, head = fitted[0], fitted[3]
+    ds = open_dataset(tiny_assets.root)
+    frames = ds.frames(split="train")
+    volumes = {t.tuber_id: t.volume_ml for t in ds.tubers(split="train")}
+    run = tiny_assets.root.parent / "run" / "decoder"
+    rmse = {}
+    for w in (0.0, 1.0):
+        config = encoder_preset("smoke", epochs=10, lr=1e-3, w_volume=w, rotate_deg=0.0, flip=False, brightness=0.0,
+                                saturation=0.0, hue=0.0)
+        out = train_encoder(frames, [], run / "decoder", run / "train_latents", tmp_path / f"w{w}", config=config,
+                            train_volumes_ml=volumes, volume_head_path=assets / "volume_head")
+        rmse[w] = _head_volume_rmse_ml(out.encoder_path, head, frames, volumes)
+        _, manifest = weights.load_model(out.encoder_path)
+        term = manifest["training"]["volume_term"]
+        saved_sha = weights.load_tensors(assets / "volume_head")[1]["sha256"]
+        assert term == ({"volume_head_sha256": saved_sha, "frames_without_volume": 0} if w else None)
+    assert rmse[1.0] < 0.6 * rmse[0.0], rmse
+
+
+def test_the_volume_term_refuses_a_missing_head_and_a_head_of_another_decoder(fitted, tiny_assets, tmp_path):
+    from corepp.train.config import encoder_preset
+    from corepp.train.encoder import train_encoder
+
+    assets, head, head_manifest = fitted[0], fitted[3], fitted[4]
+    ds = open_dataset(tiny_assets.root)
+    frames = ds.frames(split="train")
+    volumes = {t.tuber_id: t.volume_ml for t in ds.tubers(split="train")}
+    run = tiny_assets.root.parent / "run" / "decoder"
+    config = encoder_preset("smoke", w_volume=1.0)
+    with pytest.raises(CoreppError, match="--w-volume 1 needs a volume head"):
+        train_encoder(frames, [], run / "decoder", run / "train_latents", tmp_path / "a", config=config,
+                      train_volumes_ml=volumes)
+    save_volume_head(head, tmp_path / "other", {**head_manifest, "decoder_sha256": "0" * 64})
+    with pytest.raises(CoreppError, match="fitted to decoder 000000000000") as err:
+        train_encoder(frames, [], run / "decoder", run / "train_latents", tmp_path / "b", config=config,
+                      train_volumes_ml=volumes, volume_head_path=tmp_path / "other")
+    assert "other.json" in str(err.value)
+    with pytest.raises(CoreppError, match="no training tuber has a true volume"):
+        train_encoder(frames, [], run / "decoder", run / "train_latents", tmp_path / "c", config=config,
+                      train_volumes_ml={k: None for k in volumes}, volume_head_path=assets / "volume_head")

@@ -125,12 +125,15 @@ def train_encoder_main(argv: list[str]) -> int:
     p.add_argument("--preset", default=DEFAULT_PRESET, choices=sorted(ENCODER_PRESETS),
                    help=f"schedule (default: {DEFAULT_PRESET})")
     fields = ("arch", "epochs", "lr", "frames_per_tuber", "loss", "w_contrastive", "contrastive_reduction",
-              "perturb_copies", "ema_decay", "val_frames_per_tuber", "seed")
+              "perturb_copies", "ema_decay", "val_frames_per_tuber", "w_volume", "seed")
     names = add_config_arguments(p, EncoderTrainConfig, only=fields, unset_means={f: _by_arch(f) for f in fields})
     p.add_argument("--init-from", type=Path, default=None, metavar="WEIGHTS",
                    help="fine-tune: start from the convolutional features of this encoder of the same --arch (path "
                         "without .safetensors, e.g. corepp/assets/encoder_corepp); its latent head too when it "
                         "was trained against --decoder, else the head starts fresh")
+    p.add_argument("--volume-head", type=Path, default=None, metavar="HEAD",
+                   help="the volume head of --w-volume, fitted to --decoder (path without .safetensors; default: the "
+                        "shipped corepp/assets/volume_head)")
     p.add_argument("--no-depth-filter", action="store_true",
                    help="ablation: CoRe++ preprocessing without the histogram depth filter")
     add_split_file_option(p)
@@ -151,10 +154,13 @@ def train_encoder_main(argv: list[str]) -> int:
         if config.arch == "core":
             raise CoreppError("--no-depth-filter is a CoRe++ ablation; CoRe has no depth filter")
         preprocess = PreprocessConfig(variant="corepp", depth_filter=False)
+    use_volume = config.w_volume > 0  # the volume term's head and truths (EncoderTrainConfig.w_volume)
     result = train_encoder(
         ds.frames(split="train"), ds.tubers(split="val"), a.decoder, a.latents, a.out, config=config,
         data_note=f"{ds.root.name} ({ds.layout} layout), preset {a.preset}", device=device,
         preprocess_config=preprocess, init_from=a.init_from,
+        train_volumes_ml={t.tuber_id: t.volume_ml for t in ds.tubers(split="train")} if use_volume else None,
+        volume_head_path=(a.volume_head or weights.assets_dir() / "volume_head") if use_volume else None,
     )
     print(json.dumps({"encoder": str(result.encoder_path), "best_epoch": result.best_epoch, **result.validation,
                       "seconds": round(result.seconds, 1), "preprocess_failures": result.preprocess_failures},

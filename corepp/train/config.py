@@ -93,6 +93,8 @@ class EncoderTrainConfig(DictConfig):
         Added("perturb_copies", 0, why="encoders trained before nuisance augmentation saw the recorded frames only"),
         Added("ema_decay", 0.0, why="encoders trained before weight averaging validated and saved the last step's "
                                     "weights"),
+        Added("w_volume", 0.0, why="encoders trained before the volume term learnt from the latent loss alone"),
+        Added("volume_scale_ml", 100.0, why="the volume term's unit, added with it (unused at w_volume 0)"),
     )
 
     arch: Arch = field(default="corepp", metadata=cli("encoder: CoRe++ or its predecessor CoRe"))
@@ -132,12 +134,24 @@ class EncoderTrainConfig(DictConfig):
     ema_decay: float = field(default=0.0, metadata=cli(
         "weight averaging: validate and export a moving average of the weights with this decay per step (0 = off, "
         "the paper; 0.99 averages about the last 100 steps)", min=0.0))
+    # Volume term (not in the paper): the latent loss weighs every dimension alike, so it lets predictions shrink
+    # toward the mean shape, and the large tubers (all of them 2025 Kitahime, issue #19) come out small. The
+    # frozen volume head (corepp.volume_head, fitted to this decoder's mesher) turns each predicted latent into a
+    # volume, differentiably; the term is its error against the tuber's true mesh volume, in millilitres to
+    # first order (corepp.train.encoder.volume_loss) and in units of volume_scale_ml, squared: it weighs absolute
+    # millilitres, the unit the RMSE is reported in.
+    w_volume: float = field(default=0.0, metadata=cli(
+        "weight of a volume term: about ((volume head's volume of the predicted latent - true volume) / 100 ml)^2 "
+        "per frame, through the frozen head fitted to --decoder (0 = off, the paper)", min=0.0))
+    volume_scale_ml: float = 100.0
     val_meshing: Literal["hull", "mcubes", "adaptive", "star"] = "hull"
     val_metric: Literal["volume_rmse", "chamfer"] = "volume_rmse"  # CoRe validated with marching cubes + Chamfer
     bf16: bool = True  # where native (module docstring)
     seed: int = field(default=0, metadata=cli("seed"))
 
     def __post_init__(self) -> None:
+        if self.volume_scale_ml <= 0:
+            raise CoreppError(f"volume_scale_ml must be positive, got {self.volume_scale_ml:g}")
         if not 0.0 <= self.ema_decay < 1.0:
             raise CoreppError(f"--ema-decay must be in [0, 1), got {self.ema_decay:g} (at 1 the average never leaves "
                               "the starting weights)")

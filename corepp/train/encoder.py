@@ -1,12 +1,13 @@
 """Stage 2: train an image encoder (CoRe++ or CoRe) onto the frozen decoder's latents.
 
 Targets are the auto-decoder latents of the training tubers (copy 0 of each shape), so every frame of a tuber
-has the same target. Loss (CoRe++) = ``w_mse * MSE + w_contrastive * contrastive`` where the contrastive term,
-over the pairs of a batch, pulls latents of the same tuber together (their distance) and pushes different
-tubers apart (``max(0, margin - distance)``), summed over all ordered pairs of the batch as the paper and the
-reference's hinge-embedding loss do (``contrastive_reduction="sum"``), or each term averaged over its pairs
-(``"mean"``, the cpu presets); CoRe used L1 alone. Batches are
-drawn as pairs of frames of the same tuber so the "same tuber" term is never empty.
+has the same target. Loss (CoRe++) = ``w_mse * MSE + w_contrastive * contrastive`` (+ ``w_volume`` times the
+volume term of :func:`volume_loss`, not in the paper, off by default) where the contrastive term, over the
+pairs of a batch, pulls latents of the same tuber together (their distance) and pushes different tubers apart
+(``max(0, margin - distance)``), summed over all ordered pairs of the batch as the paper and the reference's
+hinge-embedding loss do (``contrastive_reduction="sum"``), or each term averaged over its pairs (``"mean"``,
+the cpu presets); CoRe used L1 alone. Batches are drawn as pairs of frames of the same tuber so the "same
+tuber" term is never empty.
 
 Each epoch ends with validation on the val split — decode each val frame's latent, mesh it, volume RMSE
 against the ground-truth mesh volume (CoRe: marching cubes + Chamfer distance), decoded by
@@ -20,6 +21,7 @@ from __future__ import annotations
 import json
 import math
 import time
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
@@ -42,6 +44,7 @@ from corepp.train.config import EncoderTrainConfig
 from corepp.train.init_from import init_encoder_features_from
 from corepp.train.loop import Stage, run_epochs
 from corepp.train.nuisance import random_nuisance
+from corepp.volume_head import VolumeHead, load_volume_head
 
 
 @dataclass
@@ -176,6 +179,25 @@ def contrastive_loss(
     return loss
 
 
+def volume_loss(head: VolumeHead, z: torch.Tensor, true_ml: torch.Tensor, *, scale_ml: float) -> torch.Tensor:
+    """Mean of ``(V * (log head(z) - log V) / scale_ml)^2`` over the frames whose tuber has a true volume ``V``
+    (finite ``true_ml``); zero when none has.
+
+    Why (:class:`~corepp.train.config.EncoderTrainConfig`'s ``w_volume``): the latent loss lets predictions
+    shrink toward the mean shape; this term asks for the volume itself, through a head that is the decoder's
+    mesher in closed form. ``V * Δlog V`` is the error in millilitres to first order (the unit the RMSE is
+    reported in, so a large tuber weighs more), but it grows only quadratically where the head's exponential
+    would explode: an encoder early in training, far off the latents the head was fitted on, got losses of
+    1e12 from the plain squared error in millilitres.
+    """
+    known = torch.isfinite(true_ml)
+    if not bool(known.any()):
+        return z.new_zeros(())
+    true = true_ml[known]
+    log_pred = head.standardised_log_volume(z[known]) * head.log_v_std + head.log_v_mean
+    return ((true * (log_pred - torch.log(true)) / scale_ml) ** 2).mean()
+
+
 def _pair_batches(tuber_index: np.ndarray, batch_size: int, rng: np.random.Generator) -> list[np.ndarray]:
     """An epoch of batches, each made of pairs of frames of the same tuber (every frame used once)."""
     by_tuber: dict[int, list[int]] = {}
@@ -217,12 +239,17 @@ def train_encoder(
     data_note: str = "",
     device: torch.device | None = None,
     init_from: Path | None = None,
+    train_volumes_ml: Mapping[str, float | None] | None = None,
+    volume_head_path: Path | None = None,
 ) -> EncoderTrainResult:
     """Train (or resume) an encoder; returns where it went, its exported epoch and that epoch's validation.
 
     ``init_from``: a saved encoder of the same architecture whose convolutional features start this one
     (fine-tuning, :mod:`corepp.train.init_from`; the head carries over only from an encoder of the same
     decoder); None = He initialisation.
+    ``train_volumes_ml`` (tuber id -> true mesh volume) and ``volume_head_path`` (a head fitted to this
+    decoder): what the volume term needs, required when ``config.w_volume > 0``; frames of tubers without a
+    volume train on the latent loss alone (counted in the manifest).
     """
     check_latent_loss(config)
     t_start = time.perf_counter()
@@ -254,6 +281,8 @@ def train_encoder(
     tuber_names = sorted({f.tuber_id for f in train.frames})
     tuber_index = np.array([tuber_names.index(f.tuber_id) for f in train.frames])
     targets = torch.from_numpy(np.stack([targets_by_id[f.tuber_id] for f in train.frames]))
+    volume_head, head_manifest, true_ml = _volume_term(config, train.frames, train_volumes_ml, volume_head_path,
+                                                       dec_manifest)
 
     encoder = models.build_encoder(config.arch, latent_size)
     initial = (init_encoder_features_from(encoder, Path(init_from), config.arch,
@@ -292,6 +321,9 @@ def train_encoder(
                     ids = torch.from_numpy(tuber_index[idx])
                     loss = loss + config.w_contrastive * contrastive_loss(
                         z, ids, margin=config.contrastive_margin, reduction=config.contrastive_reduction)
+                if volume_head is not None:
+                    loss = loss + config.w_volume * volume_loss(volume_head, z, true_ml[idx].to(device),
+                                                                scale_ml=config.volume_scale_ml)
             opt.zero_grad(set_to_none=True)
             loss.backward()
             opt.step()
@@ -318,6 +350,8 @@ def train_encoder(
     identity: dict[str, Any] = {"config": config.to_dict(), "frames": [f.name for f in train.frames]}
     if initial is not None:  # a run from other initial weights is another run (no key: runs from scratch resume)
         identity["init_from"] = initial
+    if head_manifest is not None:  # another head is another loss
+        identity["volume_head"] = head_manifest.get("sha256")
     run = run_epochs(Stage(
         name=f"encoder {config.arch}",
         identity=identity,
@@ -345,6 +379,9 @@ def train_encoder(
             "precision": accel.precision(device, bf16=config.bf16),
             "seconds": time.perf_counter() - t_start,
             "init_from": initial,
+            "volume_term": None if head_manifest is None else {
+                "volume_head_sha256": head_manifest.get("sha256"),
+                "frames_without_volume": int((~torch.isfinite(true_ml)).sum())},
             "history": history,
         },
         "validation": {k: v for k, v in best.items() if k.startswith("val_")},
@@ -361,6 +398,31 @@ def train_encoder(
         seconds=time.perf_counter() - t_start,
         preprocess_failures=len(train.failures) + len(val.failures),
     )
+
+
+def _volume_term(config: EncoderTrainConfig, frames: list[Frame], volumes_ml: Mapping[str, float | None] | None,
+                 head_path: Path | None, dec_manifest: dict
+                 ) -> tuple[VolumeHead | None, dict[str, Any] | None, torch.Tensor]:
+    """The frozen head, its manifest and each frame's true volume (NaN: none) for ``w_volume > 0``; else
+    ``(None, None, NaNs)``.
+
+    Raises:
+        CoreppError: ``w_volume > 0`` without a head or volumes, a head fitted to another decoder (named by
+            :func:`load_volume_head`), or no training tuber with a volume.
+    """
+    none = torch.full((len(frames),), math.nan)
+    if config.w_volume <= 0:
+        return None, None, none
+    if head_path is None or volumes_ml is None:
+        raise CoreppError(f"--w-volume {config.w_volume:g} needs a volume head fitted to the decoder and the training "
+                          "tubers' volumes")
+    head, manifest = load_volume_head(head_path, decoder_manifest=dec_manifest)
+    head.eval().requires_grad_(False)
+    known = {k: float(v) for k, v in volumes_ml.items() if v is not None}
+    true = torch.tensor([known.get(f.tuber_id, math.nan) for f in frames], dtype=torch.float32)
+    if not bool(torch.isfinite(true).any()):
+        raise CoreppError(f"--w-volume {config.w_volume:g}: no training tuber has a true volume to score against")
+    return head, manifest, true
 
 
 def _validate(encoder, decoder, dec_manifest: dict, val: PreparedFrames, volumes: dict, gt_points: dict, *,
