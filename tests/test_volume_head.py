@@ -174,8 +174,8 @@ def _head_volume_rmse_ml(encoder_path, head, frames, volumes) -> float:
     from corepp.preprocess import PreprocessConfig
     from corepp.train.encoder import prepare_frames
 
-    encoder, _ = weights.load_model(encoder_path, expect_architecture="corepp-encoder")
-    prepared = prepare_frames(frames, PreprocessConfig(variant="corepp"))
+    encoder, manifest = weights.load_model(encoder_path, expect_architecture="corepp-encoder")
+    prepared = prepare_frames(frames, PreprocessConfig.from_dict(manifest["preprocess"]))
     latents = encode(encoder, prepared.tensors.astype(np.float32))
     errors = head.predict_ml(latents) - np.array([volumes[f.tuber_id] for f in prepared.frames])
     return float(np.sqrt(np.mean(errors**2)))

@@ -135,7 +135,7 @@ class EncoderTrainConfig(DictConfig):
         "weight averaging: validate and export a moving average of the weights with this decay per step (0 = off, "
         "the paper; 0.99 averages about the last 100 steps)", min=0.0))
     # Volume term (not in the paper): the latent loss weighs every dimension alike, so it lets predictions shrink
-    # toward the mean shape, and the large tubers (all of them 2025 Kitahime, issue #19) come out small. The
+    # toward the mean shape: the largest tubers come out small and the smallest large (README, Training). The
     # frozen volume head (corepp.volume_head, fitted to this decoder's mesher) turns each predicted latent into a
     # volume, differentiably; the term is its error against the tuber's true mesh volume, in millilitres to
     # first order (corepp.train.encoder.volume_loss) and in units of volume_scale_ml, squared: it weighs absolute
