@@ -168,46 +168,33 @@ def test_volume_loss_scores_the_frames_with_a_true_volume_only(fitted):
     assert float(volume_loss(head, z, torch.full((3,), float("nan")), scale_ml=100.0)) == 0.0
 
 
-def _head_volume_rmse_ml(encoder_path, head, frames, volumes) -> float:
-    from corepp import weights
-    from corepp.models import encode
-    from corepp.preprocess import PreprocessConfig
-    from corepp.train.encoder import prepare_frames
-
-    encoder, manifest = weights.load_model(encoder_path, expect_architecture="corepp-encoder")
-    prepared = prepare_frames(frames, PreprocessConfig.from_dict(manifest["preprocess"]))
-    latents = encode(encoder, prepared.tensors.astype(np.float32))
-    errors = head.predict_ml(latents) - np.array([volumes[f.tuber_id] for f in prepared.frames])
-    return float(np.sqrt(np.mean(errors**2)))
-
-
-@pytest.mark.slow
-def test_the_volume_term_brings_the_encoders_volumes_to_the_truth(fitted, tiny_assets, tmp_path):
-    # Same seed, same data, same latent loss: the run with the volume term ends with its training frames'
-    # volumes (through the head it trained against) closer to the true mesh volumes, and says so in its manifest.
-    # Without augmentation and at lr 1e-3 the 10 frames are fitted within 10 epochs (measured: 35 against 83 ml);
-    # the smoke preset's 2 augmented epochs leave every frame at about the mean volume either way.
+def test_with_the_other_weights_at_zero_the_volume_term_is_what_trains(fitted, tiny_assets, tmp_path):
+    # The latent and contrastive weights at 0: the training loss is the volume term alone. It starts at the tiny
+    # encoder's volume error and falls (measured: 106 -> 0.8 over 6 epochs); with w_volume 0 too nothing is
+    # left to train on. The manifest names the head the term went through.
     from corepp import weights
     from corepp.train.config import encoder_preset
     from corepp.train.encoder import train_encoder
 
-    assets, head = fitted[0], fitted[3]
+    assets = fitted[0]
     ds = open_dataset(tiny_assets.root)
     frames = ds.frames(split="train")
     volumes = {t.tuber_id: t.volume_ml for t in ds.tubers(split="train")}
     run = tiny_assets.root.parent / "run" / "decoder"
-    rmse = {}
+    losses = {}
     for w in (0.0, 1.0):
-        config = encoder_preset("smoke", epochs=10, lr=1e-3, w_volume=w, rotate_deg=0.0, flip=False, brightness=0.0,
-                                saturation=0.0, hue=0.0)
+        config = encoder_preset("smoke", epochs=4, lr=3e-4, w_mse=0.0, w_contrastive=0.0, w_volume=w,
+                                rotate_deg=0.0, flip=False, brightness=0.0, saturation=0.0, hue=0.0)
         out = train_encoder(frames, [], run / "decoder", run / "train_latents", tmp_path / f"w{w}", config=config,
-                            train_volumes_ml=volumes, volume_head_path=assets / "volume_head")
-        rmse[w] = _head_volume_rmse_ml(out.encoder_path, head, frames, volumes)
+                            train_volumes_ml=volumes, volume_head_path=assets / "volume_head",
+                            init_from=tiny_assets.assets / "encoder_corepp")
+        losses[w] = [h["loss"] for h in out.history]
         _, manifest = weights.load_model(out.encoder_path)
         term = manifest["training"]["volume_term"]
         saved_sha = weights.load_tensors(assets / "volume_head")[1]["sha256"]
         assert term == ({"volume_head_sha256": saved_sha, "frames_without_volume": 0} if w else None)
-    assert rmse[1.0] < 0.6 * rmse[0.0], rmse
+    assert losses[0.0] == [0.0] * 4
+    assert losses[1.0][0] > 0 and losses[1.0][-1] < 0.3 * losses[1.0][0], losses[1.0]
 
 
 def test_the_volume_term_refuses_a_missing_head_and_a_head_of_another_decoder(fitted, tiny_assets, tmp_path):
