@@ -101,9 +101,13 @@ class VolumeHead(nn.Module):
     def standardised_log_volume(self, latents: torch.Tensor) -> torch.Tensor:
         return self.net((latents - self.z_mean) / self.z_std).squeeze(1)
 
+    def log_volume(self, latents: torch.Tensor) -> torch.Tensor:
+        """``[B, L]`` latents -> ``[B]`` natural logs of the volumes in ml (what the network regresses)."""
+        return self.standardised_log_volume(latents) * self.log_v_std + self.log_v_mean
+
     def forward(self, latents: torch.Tensor) -> torch.Tensor:
         """``[B, L]`` latents -> ``[B]`` volumes in ml."""
-        return torch.exp(self.standardised_log_volume(latents) * self.log_v_std + self.log_v_mean)
+        return torch.exp(self.log_volume(latents))
 
     def predict_ml(self, latents: np.ndarray) -> np.ndarray:
         """Volumes (ml, float64) of ``[B, L]`` (or ``[L]``) latents; deterministic, no autograd."""

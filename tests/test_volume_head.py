@@ -170,7 +170,7 @@ def test_volume_loss_scores_the_frames_with_a_true_volume_only(fitted):
 
 def test_with_the_other_weights_at_zero_the_volume_term_is_what_trains(fitted, tiny_assets, tmp_path):
     # The latent and contrastive weights at 0: the training loss is the volume term alone. It starts at the tiny
-    # encoder's volume error and falls (measured: 106 -> 0.8 over 6 epochs); with w_volume 0 too nothing is
+    # encoder's volume error and falls (measured: 106 -> 1.0 over these 4 epochs); with w_volume 0 too nothing is
     # left to train on. The manifest names the head the term went through.
     from corepp import weights
     from corepp.train.config import encoder_preset

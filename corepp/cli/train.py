@@ -145,8 +145,9 @@ def train_encoder_main(argv: list[str]) -> int:
     check_latent_loss(config)  # before the dataset is read: a refused option costs nothing
     ds = open_dataset(a.data, split_file=a.split_file)
     unused: tuple[tuple[Split, str], ...] = (("train", "are not trained on"), ("val", "are not validated on"))
+    tubers = {split: ds.tubers(split=split) for split, _ in unused}
     for split, consequence in unused:
-        unseen = ground_truth_without_frames(ds, split, ds.tubers(split=split), consequence=consequence)
+        unseen = ground_truth_without_frames(ds, split, tubers[split], consequence=consequence)
         if unseen:
             print(f"corepp train-encoder: warning: {unseen}", file=sys.stderr)
     preprocess = None
@@ -156,10 +157,10 @@ def train_encoder_main(argv: list[str]) -> int:
         preprocess = PreprocessConfig(variant="corepp", depth_filter=False)
     use_volume = config.w_volume > 0  # the volume term's head and truths (EncoderTrainConfig.w_volume)
     result = train_encoder(
-        ds.frames(split="train"), ds.tubers(split="val"), a.decoder, a.latents, a.out, config=config,
+        ds.frames(split="train"), tubers["val"], a.decoder, a.latents, a.out, config=config,
         data_note=f"{ds.root.name} ({ds.layout} layout), preset {a.preset}", device=device,
         preprocess_config=preprocess, init_from=a.init_from,
-        train_volumes_ml={t.tuber_id: t.volume_ml for t in ds.tubers(split="train")} if use_volume else None,
+        train_volumes_ml={t.tuber_id: t.volume_ml for t in tubers["train"]} if use_volume else None,
         volume_head_path=(a.volume_head or weights.assets_dir() / "volume_head") if use_volume else None,
     )
     print(json.dumps({"encoder": str(result.encoder_path), "best_epoch": result.best_epoch, **result.validation,

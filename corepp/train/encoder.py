@@ -194,8 +194,7 @@ def volume_loss(head: VolumeHead, z: torch.Tensor, true_ml: torch.Tensor, *, sca
     if not bool(known.any()):
         return z.new_zeros(())
     true = true_ml[known]
-    log_pred = head.standardised_log_volume(z[known]) * head.log_v_std + head.log_v_mean
-    return ((true * (log_pred - torch.log(true)) / scale_ml) ** 2).mean()
+    return ((true * (head.log_volume(z[known]) - torch.log(true)) / scale_ml) ** 2).mean()
 
 
 def _pair_batches(tuber_index: np.ndarray, batch_size: int, rng: np.random.Generator) -> list[np.ndarray]:
