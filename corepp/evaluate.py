@@ -12,13 +12,15 @@ Outputs in ``--out`` (all reproducible from the per-frame table):
   {m}_preprocess_ms, {m}_encoder_ms, {m}_decoder_ms, {m}_meshing_ms, {m}_volume_ms, {m}_total_ms,
   {m}_n_queries, {m}_status, {m}_reason``.
 - ``summary.md`` and ``summary_<table>.csv`` for the tables ``methods`` (paper Table 3), ``seasons`` (the
-  methods table per growing season, when the tables give seasons), ``size_classes``
+  methods table per growing season, when the tables give seasons), ``season_ratios`` (each later season's RMSE
+  over the first's, in ml and relative to each season's mean volume), ``size_classes``
   (Table 4), ``cultivars`` (Table 5), ``bands`` (13 image bands), ``worst`` (worst tubers).
 - ``rows.jsonl``: the raw (frame, method) rows, appended as they finish; a rerun reuses them (resumable).
 
 Failures are never dropped silently: each table has ``n`` (frames evaluated), ``n_failed``, the RMSE over the
 successful frames and ``rmse_failed_as_zero_ml`` (a failed frame counted as predicting 0 ml, which is what the
-reference implementation records before silently dropping such frames).
+reference implementation records before silently dropping such frames). Beside the RMSE in ml, each group has
+its mean true volume, the RMSE as a percentage of it and the slope of predicted on true volume.
 """
 
 from __future__ import annotations
@@ -466,8 +468,22 @@ def frame_table(frames: Sequence[Frame], tubers: dict[str, Tuber], rows: list[di
     return pd.DataFrame.from_records(records)
 
 
+def volume_slope(true_ml: np.ndarray, predicted_ml: np.ndarray) -> float:
+    """Least-squares slope of predicted on true volume: 1 when the errors do not grow or shrink with size, below
+    1 when large tubers come out too small and small ones too large (NaN for fewer than 2 distinct truths)."""
+    if len(true_ml) < 2 or float(np.ptp(true_ml)) == 0.0:
+        return math.nan
+    return float(np.polyfit(true_ml, predicted_ml, 1)[0])
+
+
 def group_stats(df: pd.DataFrame, m: str) -> dict:
-    """Accuracy and time of method ``m`` over the frames of ``df`` (skipped frames are not counted)."""
+    """Accuracy and time of method ``m`` over the frames of ``df`` (skipped frames are not counted).
+
+    Besides the RMSE in ml it gives the RMSE as a percentage of the group's mean true volume and the slope of
+    predicted on true volume, because two groups with different size mixes (the 2023 and 2025 seasons: the
+    2025 Kitahime are larger) cannot be compared by their RMSE in ml alone: a method whose error grows with
+    size has the larger RMSE on the group of larger tubers.
+    """
     status = df.get(f"{m}_status", pd.Series(["skipped"] * len(df), index=df.index))
     ran = df[status != "skipped"]
     ok_all = ran[ran[f"{m}_status"] == "ok"] if len(ran) else ran
@@ -484,6 +500,8 @@ def group_stats(df: pd.DataFrame, m: str) -> dict:
         else np.zeros(0)
     )
     err_zero = np.concatenate([err, -failed_true])
+    true = ok["true_volume_ml"].to_numpy(dtype=float) if n_ok else np.zeros(0)
+    mean_true = float(np.mean(true)) if n_ok else math.nan
     def mean(col: str) -> float:  # surface metrics and times: every successful frame (no volume needed)
         return (float(np.nanmean(ok_all[col].to_numpy(dtype=float)))
                 if len(ok_all) and col in ok_all and ok_all[col].notna().any() else math.nan)
@@ -492,6 +510,9 @@ def group_stats(df: pd.DataFrame, m: str) -> dict:
         "rmse_ml": float(np.sqrt(np.mean(err**2))) if n_ok else math.nan,
         "rmse_failed_as_zero_ml": float(np.sqrt(np.mean(err_zero**2))) if len(err_zero) else math.nan,
         "bias_ml": float(np.mean(err)) if n_ok else math.nan,
+        "mean_true_volume_ml": mean_true,
+        "rmse_pct_of_mean": 100.0 * float(np.sqrt(np.mean(err**2))) / mean_true if n_ok and mean_true else math.nan,
+        "slope": volume_slope(true, true + err),
         "mae_ml": float(np.mean(np.abs(err))) if n_ok else math.nan,
         "mean_abs_rel_error_pct": float(np.mean(np.abs(ok[f"{m}_rel_error_pct"]))) if n_ok else math.nan,
         "chamfer_mm": mean(f"{m}_chamfer_mm"), "precision_pct": mean(f"{m}_precision"),
@@ -501,9 +522,26 @@ def group_stats(df: pd.DataFrame, m: str) -> dict:
     }
 
 
+def season_ratios(seasons: pd.DataFrame, methods: Sequence[str]) -> pd.DataFrame:
+    """Each later season's RMSE over the first season's, per method: in ml, and as a share of each season's
+    mean true volume. The second takes out the seasons' size mix (the 2025 Kitahime are larger than 2023's, so
+    an error that grows with size alone makes the first ratio exceed 1); what is left is the set-up."""
+    def ratio(a: float, b: float) -> float:
+        return float(a) / float(b) if math.isfinite(a) and math.isfinite(b) and b > 0 else math.nan
+    rows = []
+    for m in methods:
+        per = seasons[seasons["method"] == m].set_index("season")
+        first = per.index[0]
+        for season in per.index[1:]:
+            rows.append({"method": m, "season": season, "against": first, **{
+                f"{col.removesuffix('_ml')}_ratio": ratio(per.at[season, col], per.at[first, col])
+                for col in ("rmse_ml", "rmse_pct_of_mean", "mean_true_volume_ml")}})
+    return pd.DataFrame(rows)
+
+
 def summary_tables(table: pd.DataFrame, methods: Sequence[str]) -> dict[str, pd.DataFrame]:
     """The paper's analysis tables computed from the per-frame table (``seasons``: the methods table of each
-    season, when the tables give seasons)."""
+    season, when the tables give seasons; ``season_ratios``: with two seasons or more)."""
     methods_rows = [{"method": m, **group_stats(table, m)} for m in methods]
     out = {"methods": pd.DataFrame(methods_rows)}
     seasons = sorted(s for s in table["season"].dropna().unique() if s) if "season" in table else []
@@ -511,6 +549,8 @@ def summary_tables(table: pd.DataFrame, methods: Sequence[str]) -> dict[str, pd.
         out["seasons"] = pd.DataFrame([{"season": season, "method": m,
                                         **group_stats(table[table["season"] == season], m)}
                                        for season in seasons for m in methods])
+        if len(seasons) > 1:
+            out["season_ratios"] = season_ratios(out["seasons"], methods)
     for name, col, labels in (("size_classes", "size_class", SIZE_LABELS), ("cultivars", "cultivar", None),
                               ("bands", "band", BAND_LABELS)):
         keys = labels if labels is not None else sorted(table[col].dropna().unique())
@@ -562,6 +602,7 @@ def markdown_text(df: pd.DataFrame) -> str:
 TITLES = {
     "methods": "Methods: accuracy and time per tuber (paper Table 3)",
     "seasons": "Methods per growing season",
+    "season_ratios": "Seasons against the first: RMSE ratio in ml and as a share of each season's mean volume",
     "size_classes": "Size classes (paper Table 4)",
     "cultivars": "Cultivars (paper Table 5)",
     "bands": "13 image bands by vertical position: volume RMSE per region",

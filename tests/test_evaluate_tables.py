@@ -79,6 +79,46 @@ def test_method_table_matches_an_independent_computation():
     )
 
 
+def test_slope_and_share_of_the_mean_volume():
+    """A method that shrinks every volume toward 150 ml by a fifth has slope 0.8 and an RMSE of known share."""
+    df = _table(4)
+    true = df["true_volume_ml"]
+    df["corepp_volume_ml"] = np.where(df.corepp_status == "ok", 150.0 + 0.8 * (true - 150.0), np.nan)
+    df["corepp_error_ml"] = df["corepp_volume_ml"] - true
+    row = summary_tables(df, ["corepp"])["methods"].set_index("method").loc["corepp"]
+    ok = df[df.corepp_status == "ok"]
+    assert row["slope"] == pytest.approx(0.8)
+    assert row["mean_true_volume_ml"] == pytest.approx(ok.true_volume_ml.mean())  # over the scored frames only
+    assert row["rmse_pct_of_mean"] == pytest.approx(100 * _rmse(ok.corepp_error_ml) / ok.true_volume_ml.mean())
+
+
+def test_season_ratios_take_out_the_size_mix():
+    """Errors proportional to the volume, a 2025 season of tubers twice as large: the RMSE doubles (ratio 2),
+    its share of each season's mean volume does not (ratio 1)."""
+    rng = np.random.default_rng(5)
+    base, rel_base = rng.uniform(50, 250, 100), rng.normal(0, 0.08, 100)
+    n = 200
+    season = np.repeat(["2023", "2025"], 100)
+    true = np.concatenate([base, 2 * base])
+    rel = np.concatenate([rel_base, rel_base])  # the same relative errors in both seasons
+    df = pd.DataFrame({"tuber_id": [f"t{i}" for i in range(n)], "frame": [f"t{i}_000" for i in range(n)],
+                       "season": season, "true_volume_ml": true, "corepp_volume_ml": true * (1 + rel),
+                       "corepp_status": "ok", "corepp_total_ms": 1.0})
+    df["corepp_error_ml"] = df.corepp_volume_ml - true
+    df["corepp_rel_error_pct"] = 100 * rel
+    df = df.assign(band="0-100", cultivar="Kitahime", size_class=[size_class(t) for t in true], vertical_px=50)
+    tables = summary_tables(df, ["corepp"])
+    r = tables["season_ratios"].iloc[0]
+    assert (r["season"], r["against"]) == ("2025", "2023")
+    assert r["rmse_ratio"] == pytest.approx(2.0)
+    assert r["rmse_pct_of_mean_ratio"] == pytest.approx(1.0)
+    assert r["mean_true_volume_ratio"] == pytest.approx(2.0)
+    seasons = tables["seasons"].set_index("season")
+    assert seasons.loc["2025", "rmse_ml"] == pytest.approx(_rmse(df.corepp_error_ml[season == "2025"]))
+    one_season = summary_tables(df[season == "2023"], ["corepp"])
+    assert "season_ratios" not in one_season
+
+
 def test_band_size_and_cultivar_tables_match_groupby():
     df = _table(1)
     tables = summary_tables(df, ["corepp", "linear"])
