@@ -370,8 +370,11 @@ class Completer:
                                       dtype=self.dtype, **config.mesh_overrides)
         manifest = self.decoding.manifest
         if config.volume == "head":
-            self.volume_head, self.volume_head_manifest = load_volume_head(
-                volume_head_path or weights.assets_dir() / "volume_head", decoder_manifest=manifest)
+            head_path = volume_head_path or weights.assets_dir() / "volume_head"
+            try:
+                self.volume_head, self.volume_head_manifest = load_volume_head(head_path, decoder_manifest=manifest)
+            except CoreppError as e:  # a completion can measure its mesh instead; training cannot, so not said there
+                raise CoreppError(f"{e.problem}; or use --volume mesh", path=e.path) from e
         self.latent_prior: tuple[np.ndarray, np.ndarray] | None = None
         if config.method == "deepsdf":
             self.latent_prior = shipped_latent_prior(manifest, volume_head_path)

@@ -257,7 +257,7 @@ def load_volume_head(path: str | Path, *, decoder_manifest: Mapping[str, Any] | 
         raise CoreppError(
             f"volume head was fitted to decoder {str(manifest.get('decoder_sha256'))[:12]}…, but the decoder in use is "
             f"{str(decoder_manifest.get('sha256'))[:12]}…: refit it with `corepp fit-volume-head --decoder D "
-            f"--latents L --out {weights.model_paths(path)[0].with_suffix('')}` or use --volume mesh", path=json_path)
+            f"--latents L --out {weights.model_paths(path)[0].with_suffix('')}`", path=json_path)
     head = VolumeHead(int(manifest["latent_size"]), int(manifest.get("hidden", 128)))
     try:
         head.load_state_dict(tensors, strict=True)

@@ -80,6 +80,12 @@ def test_round_trip_and_decoder_mismatch_is_a_clear_error(fitted, tmp_path):
         load_volume_head(assets / "volume_head", decoder_manifest=other)
     with pytest.raises(CoreppError, match="not a volume head"):
         load_volume_head(assets / "decoder")
+    (tmp_path / "h").mkdir()
+    save_volume_head(head, tmp_path / "h" / "volume_head", {**fitted[4], "decoder_sha256": "0" * 64})
+    paths = {**_paths(assets), "volume_head_path": tmp_path / "h" / "volume_head"}
+    with pytest.raises(CoreppError, match="fit-volume-head .*; or use --volume mesh") as err:  # a completion can
+        Completer(CompleterConfig(volume="head"), **paths)
+    assert "volume_head.json" in str(err.value)
 
 
 def test_completer_with_the_head_builds_a_mesh_only_when_asked(fitted, tiny_assets):
@@ -215,6 +221,7 @@ def test_the_volume_term_refuses_a_missing_head_and_a_head_of_another_decoder(fi
         train_encoder(frames, [], run / "decoder", run / "train_latents", tmp_path / "b", config=config,
                       train_volumes_ml=volumes, volume_head_path=tmp_path / "other")
     assert "other.json" in str(err.value)
+    assert "--volume" not in str(err.value)  # train-encoder has no such option: its advice is the refit alone
     with pytest.raises(CoreppError, match="no training tuber has a true volume"):
         train_encoder(frames, [], run / "decoder", run / "train_latents", tmp_path / "c", config=config,
                       train_volumes_ml={k: None for k in volumes}, volume_head_path=assets / "volume_head")
