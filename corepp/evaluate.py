@@ -525,7 +525,8 @@ def group_stats(df: pd.DataFrame, m: str) -> dict:
 def season_ratios(seasons: pd.DataFrame, methods: Sequence[str]) -> pd.DataFrame:
     """Each later season's RMSE over the first season's, per method: in ml, and as a share of each season's
     mean true volume. The second takes out the seasons' size mix (the 2025 Kitahime are larger than 2023's, so
-    an error that grows with size alone makes the first ratio exceed 1); what is left is the set-up."""
+    an error that grows with size alone makes the first ratio exceed 1); what is left is the set-up and whatever
+    else differs between the seasons' tubers (their cultivars, their shapes at a given size)."""
     def ratio(a: float, b: float) -> float:
         return float(a) / float(b) if math.isfinite(a) and math.isfinite(b) and b > 0 else math.nan
     rows = []
