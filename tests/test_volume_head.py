@@ -83,7 +83,8 @@ def test_round_trip_and_decoder_mismatch_is_a_clear_error(fitted, tmp_path):
     (tmp_path / "h").mkdir()
     save_volume_head(head, tmp_path / "h" / "volume_head", {**fitted[4], "decoder_sha256": "0" * 64})
     paths = {**_paths(assets), "volume_head_path": tmp_path / "h" / "volume_head"}
-    with pytest.raises(CoreppError, match="fit-volume-head .*; or use --volume mesh") as err:  # a completion can
+    # a completion can measure its mesh instead, so there the error says so
+    with pytest.raises(CoreppError, match="fit-volume-head .*; or use --volume mesh") as err:
         Completer(CompleterConfig(volume="head"), **paths)
     assert "volume_head.json" in str(err.value)
 
