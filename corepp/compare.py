@@ -31,7 +31,7 @@ import pandas as pd
 
 from corepp.checks import check_output_dir
 from corepp.errors import CoreppError
-from corepp.evaluate import group_stats, markdown_text
+from corepp.summaries import group_stats, markdown_text
 
 __all__ = ["Reference", "read_reference", "join_reference", "compare", "frame_number", "GT_TOLERANCE_ML",
            "REQUIRED_COLUMNS", "tuber_advantage"]

@@ -25,9 +25,10 @@ from corepp.cli import main
 from corepp.complete import Completer, CompleterConfig
 from corepp.data import open_dataset, write_points_ply
 from corepp.errors import CoreppError
-from corepp.evaluate import EvaluateConfig, evaluate, group_stats
+from corepp.evaluate import EvaluateConfig, evaluate
 from corepp.plausibility import check_frame
 from corepp.records import FrameImages
+from corepp.summaries import group_stats
 
 
 def _err_line(capsys) -> str:

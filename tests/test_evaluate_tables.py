@@ -9,7 +9,7 @@ import pandas as pd
 import pytest
 
 from corepp.bands import BAND_LABELS, band_label, size_class
-from corepp.evaluate import summary_tables, write_summaries
+from corepp.summaries import summary_tables, write_summaries
 
 
 def test_band_and_size_class_edges():

@@ -15,7 +15,8 @@ from test_viewer import viewer_data  # noqa: F401  (session fixture)
 from viewer_helpers import fake_rows
 
 from corepp.data import open_dataset
-from corepp.evaluate import frame_table, summary_tables
+from corepp.evaluate import frame_table
+from corepp.summaries import summary_tables
 from corepp_viewer import results as rs
 from corepp_viewer.config import ViewerConfig, build_parser, parse_args
 
