@@ -61,9 +61,6 @@ from corepp.records import TRAIT_COLUMNS, Frame, Tuber
 from corepp.summaries import WEIGHT_ONLY, write_summaries
 
 METRIC_FIELDS = ("volume_ml", "error_ml", "rel_error_pct", "chamfer_mm", "precision", "recall", "fscore")
-#: ``volume_source`` of a tuber with a weight and no volume in any table: its frames are listed, not scored.
-
-
 
 
 @dataclass(frozen=True)

@@ -26,7 +26,7 @@ from corepp.outdir import write_atomic, write_text_atomic
 __all__ = ["WEIGHT_ONLY", "TITLES", "volume_slope", "group_stats", "season_ratios", "summary_tables",
            "markdown_text", "write_summaries"]
 
-#: ``volume_source`` of a tuber with a weight but no volume: listed, never scored.
+#: ``volume_source`` of a tuber with a weight and no volume in any table: its frames are listed, not scored.
 WEIGHT_ONLY = "weight only"
 
 
@@ -64,16 +64,17 @@ def group_stats(df: pd.DataFrame, m: str) -> dict:
     err_zero = np.concatenate([err, -failed_true])
     true = ok["true_volume_ml"].to_numpy(dtype=float) if n_ok else np.zeros(0)
     mean_true = float(np.mean(true)) if n_ok else math.nan
+    rmse = float(np.sqrt(np.mean(err**2))) if n_ok else math.nan
     def mean(col: str) -> float:  # surface metrics and times: every successful frame (no volume needed)
         return (float(np.nanmean(ok_all[col].to_numpy(dtype=float)))
                 if len(ok_all) and col in ok_all and ok_all[col].notna().any() else math.nan)
     return {
         "n": n, "n_failed": n - len(ok_all), "n_no_gt": n - len(scored),
-        "rmse_ml": float(np.sqrt(np.mean(err**2))) if n_ok else math.nan,
+        "rmse_ml": rmse,
         "rmse_failed_as_zero_ml": float(np.sqrt(np.mean(err_zero**2))) if len(err_zero) else math.nan,
         "bias_ml": float(np.mean(err)) if n_ok else math.nan,
         "mean_true_volume_ml": mean_true,
-        "rmse_pct_of_mean": 100.0 * float(np.sqrt(np.mean(err**2))) / mean_true if n_ok and mean_true else math.nan,
+        "rmse_pct_of_mean": 100.0 * rmse / mean_true if n_ok and mean_true else math.nan,
         "slope": volume_slope(true, true + err),
         "mae_ml": float(np.mean(np.abs(err))) if n_ok else math.nan,
         "mean_abs_rel_error_pct": float(np.mean(np.abs(ok[f"{m}_rel_error_pct"]))) if n_ok else math.nan,
