@@ -89,7 +89,17 @@ def test_volumes_come_from_mesh_traits_with_volume_metashape_as_fallback(tmp_pat
     assert t.volume_ml == pytest.approx(155.1429522) and t.volume_source == "mesh_traits"
     assert t.season == "2025" and t.weight_g == pytest.approx(165.56)
     assert t.traits is not None and t.traits.sphericity == pytest.approx(0.889875892)
-    assert t.traits.columns()["major_axis_cm"] == pytest.approx(10.05199999)  # the file's column, as is
+    assert t.traits.columns()["major_axis_cm"] == pytest.approx(10.05199999)
+    # The file's three axis columns are principal extents in the mesh's axis order, not sorted by length:
+    # 2025-002's longest (13.6 cm) is under "middle axis length". Read longest first, they agree with the
+    # published aspect ratio (longest / shortest) on every row.
+    t2 = ds.tuber("2025-002").traits
+    assert t2 is not None and t2.major_axis_cm == pytest.approx(13.5962002, rel=1e-6)
+    assert t2.middle_axis_cm == pytest.approx(8.699699864, rel=1e-6)
+    assert t2.minor_axis_cm == pytest.approx(7.118500024, rel=1e-6)
+    for row in traits.values():
+        assert row.major_axis_cm >= row.middle_axis_cm >= row.minor_axis_cm, row.label
+        assert row.major_axis_cm / row.minor_axis_cm == pytest.approx(row.aspect_ratio, rel=1e-6), row.label
     r12 = ds.tuber("R12-1")
     assert r12.volume_ml == pytest.approx(traits["R12-1"].volume_ml) and r12.volume_source == "mesh_traits"
     # B3R1-1 has no mesh_traits row and no volume_metashape: no mesh volume, but a water volume (not weight only).
