@@ -270,8 +270,12 @@ def test_report_checks_2025_kitahime_against_the_2025_table() -> None:
     like_2025 = np.exp(np.interp(np.linspace(0, 1, 201), [0, 0.05, 0.25, 0.5, 0.75, 0.95, 1.0],
                                  np.log([12, 20, 48, 153, 273, 424, 560])))
     cells = compare({group: stats(like_2025)})
-    assert {c.metric for c in cells} == {"volume_ml"} and len(cells) == 6 and all(c.ok for c in cells)
+    assert [c.metric for c in cells] == ["volume_ml"] * 6 + ["aspect"] and all(c.ok for c in cells)
     assert next(c for c in cells if c.level == MAX_LEVEL).real == 588.0
+    # The median aspect against the 2025 median, 1.28: 1.3 passes, a round 1.1 (2023's q05) fails.
+    assert cells[-1].level == 0.5 and cells[-1].real == 1.28 and cells[-1].synthetic == pytest.approx(1.3)
+    round_ones = [ShapeStats(7.0, 6.0, 5.0, float(v), 1.1, 0.95, 0.98) for v in like_2025]
+    assert [c.ok for c in compare({group: round_ones})] == [True] * 6 + [False]
     # The 2023 Kitahime sizes (86-324 ml) fail the 2025 table at both ends.
     failed = {c.level for c in compare({group: stats(np.linspace(90, 250, 60))}) if not c.ok}
     assert {0.05, 0.25, 0.95} <= failed

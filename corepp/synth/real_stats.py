@@ -69,3 +69,6 @@ MAX_VOLUME_MARGIN = 0.10
 # Kitahime (a quarter under 50 ml, 7 % over 400 ml). Volume quantiles at QUANTILE_LEVELS, and the maximum.
 SEASON_2025_VOLUME_ML: dict[str, tuple[float, ...]] = {"Kitahime": (20.0, 48.0, 153.0, 273.0, 424.0)}
 SEASON_2025_MAX_VOLUME_ML: dict[str, float] = {"Kitahime": 588.0}
+# The 2025 season's median aspect ratio (longest / shortest axis; 2023 Kitahime: 1.21), the one published
+# 2025 shape statistic besides the volumes that does not depend on how the axis columns are ordered.
+SEASON_2025_MEDIAN_ASPECT: dict[str, float] = {"Kitahime": 1.28}

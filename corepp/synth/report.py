@@ -32,6 +32,7 @@ from corepp.synth.real_stats import (
     REAL_STATS,
     RELATIVE_TOLERANCE,
     SEASON_2025_MAX_VOLUME_ML,
+    SEASON_2025_MEDIAN_ASPECT,
     SEASON_2025_VOLUME_ML,
 )
 from corepp.synth.shapes import generate_tuber_mesh, season_sizes, stratified_size_normals
@@ -39,8 +40,8 @@ from corepp.synth.shapes import generate_tuber_mesh, season_sizes, stratified_si
 __all__ = ["ShapeStats", "shape_stats", "compare", "dataset_stats", "sample_stats", "format_table", "ReportCell",
            "SEASON_2025_SUFFIX"]
 
-# A group of 2025 tubers whose sizes follow the 2025 table (``Kitahime 2025``): only their volumes are compared,
-# with the 2025 quantiles and maximum (the only 2025 statistics published).
+# A group of 2025 tubers whose sizes follow the 2025 table (``Kitahime 2025``): their volumes are compared with
+# the 2025 quantiles and maximum, and their median aspect with the 2025 median (the 2025 statistics published).
 SEASON_2025_SUFFIX = " 2025"
 
 REPORT_LEVELS = (0.05, 0.25, 0.50, 0.75, 0.95)
@@ -90,7 +91,8 @@ def compare(stats_by_cultivar: dict[str, list[ShapeStats]]) -> list[ReportCell]:
     for cultivar, stats in stats_by_cultivar.items():
         base = cultivar.removesuffix(SEASON_2025_SUFFIX)
         if cultivar != base and base in SEASON_2025_VOLUME_ML and stats:
-            cells += _season_2025_cells(cultivar, base, np.array([s.volume_ml for s in stats]))
+            cells += _season_2025_cells(cultivar, base, np.array([s.volume_ml for s in stats]),
+                                        np.array([s.aspect for s in stats]))
             continue
         if cultivar not in REAL_STATS or not stats:
             continue
@@ -111,8 +113,9 @@ def compare(stats_by_cultivar: dict[str, list[ShapeStats]]) -> list[ReportCell]:
     return cells
 
 
-def _season_2025_cells(group: str, cultivar: str, volumes: Float64Array) -> list[ReportCell]:
-    """Volume cells of a 2025 group against the 2025 table (±10 %) and its maximum (+10 %)."""
+def _season_2025_cells(group: str, cultivar: str, volumes: Float64Array, aspects: Float64Array) -> list[ReportCell]:
+    """Volume cells of a 2025 group against the 2025 table (±10 %) and its maximum (+10 %), and the median
+    aspect against the 2025 median (±10 %, the aspect's tolerance for 2023)."""
     cells = []
     tolerance = RELATIVE_TOLERANCE["volume_ml"]
     for level in REPORT_LEVELS:
@@ -122,6 +125,9 @@ def _season_2025_cells(group: str, cultivar: str, volumes: Float64Array) -> list
     syn_max, real_max = float(volumes.max()), SEASON_2025_MAX_VOLUME_ML[cultivar]
     cells.append(ReportCell(group, "volume_ml", MAX_LEVEL, syn_max, real_max,
                             syn_max <= real_max * (1.0 + MAX_VOLUME_MARGIN)))
+    if cultivar in SEASON_2025_MEDIAN_ASPECT:
+        syn, real = float(np.median(aspects)), SEASON_2025_MEDIAN_ASPECT[cultivar]
+        cells.append(ReportCell(group, "aspect", 0.5, syn, real, abs(syn / real - 1.0) <= RELATIVE_TOLERANCE["aspect"]))
     return cells
 
 
