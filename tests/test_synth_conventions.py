@@ -242,7 +242,9 @@ def test_2025_kitahime_sample_passes_the_report() -> None:
 
     stats = sample_stats(150, seed=0, cultivars=("Kitahime",), progress=False)
     cells = [c for c in compare(stats) if c.cultivar == "Kitahime" + SEASON_2025_SUFFIX]
-    assert len(cells) == 6 and all(c.ok for c in cells), cells
+    assert [c.metric for c in cells] == ["volume_ml"] * 6 + ["aspect"] and all(c.ok for c in cells), cells
+    # The median aspect passes, but short of the published 1.28 (the 2025 shapes are 2023 shapes scaled).
+    assert 1.15 < cells[-1].synthetic < 1.28
     volumes = np.array([s.volume_ml for s in stats["Kitahime" + SEASON_2025_SUFFIX]])
     assert (volumes < 50).mean() > 0.15 and (volumes > 400).mean() > 0.04
 
