@@ -117,6 +117,18 @@ def test_volumes_come_from_mesh_traits_with_volume_metashape_as_fallback(tmp_pat
     assert "2025-00" not in str(err.value)
 
 
+def test_mesh_traits_axes_sorted_only_when_all_three_are_given(tmp_path: Path) -> None:
+    """A row with all three axis lengths is read longest first; a row missing one keeps its cells as named
+    (there is nothing to sort it against)."""
+    path = tmp_path / "mesh_traits.csv"
+    path.write_text("label,minor axis length (cm),middle axis length (cm),major axis length (cm)\n"
+                    "A,7.0,9.0,8.0\nB,7.0,9.0,\n")
+    traits = read_mesh_traits(path)
+    a, b = traits["A"], traits["B"]
+    assert (a.major_axis_cm, a.middle_axis_cm, a.minor_axis_cm) == (9.0, 8.0, 7.0)
+    assert (b.major_axis_cm, b.middle_axis_cm, b.minor_axis_cm) == (None, 9.0, 7.0)
+
+
 def test_seasons_from_growing_season_measurement_day_or_mesh_traits_year(tmp_path: Path) -> None:
     ds = open_dataset(build_real_tables(tmp_path / "real"))
     assert ds.seasons == ["2023", "2025"]

@@ -168,19 +168,18 @@ def read_mesh_traits(path: str | Path) -> dict[str, MeshTraits]:
     return out
 
 
-def _sorted_axes(values: dict[str, float | None]) -> dict[str, float | None]:
+def _sorted_axes(values: dict[str, float | None]) -> dict[str, float]:
     """The three axis lengths of a ``mesh_traits.csv`` row, longest first.
 
     Why: the published columns are the mesh's three principal extents in the mesh's own axis order, not
     sorted by length. In the published table a 2025 row's ``middle axis length`` can be the longest (2025-002:
     13.6 cm against 8.7 cm under ``major``) and many 2023 rows have ``minor`` above ``middle``, while its
     ``aspect ratio`` is the longest over the shortest on every row. Read as named, the major axis of a 2025
-    tuber would often be its middle one. A row missing any of the three keeps its cells as they are."""
+    tuber would often be its middle one. A row missing any of the three keeps its cells as they are (nothing
+    to update)."""
     names = ("major_axis_cm", "middle_axis_cm", "minor_axis_cm")
-    lengths = [values[n] for n in names]
-    if any(v is None for v in lengths):
-        return {n: values[n] for n in names}
-    return dict(zip(names, sorted((float(v) for v in lengths if v is not None), reverse=True)))
+    lengths = [v for v in (values[n] for n in names) if v is not None]
+    return dict(zip(names, sorted(lengths, reverse=True))) if len(lengths) == len(names) else {}
 
 
 def year_of(text: str) -> str:

@@ -91,21 +91,15 @@ def compare(stats_by_cultivar: dict[str, list[ShapeStats]]) -> list[ReportCell]:
     for cultivar, stats in stats_by_cultivar.items():
         base = cultivar.removesuffix(SEASON_2025_SUFFIX)
         if cultivar != base and base in SEASON_2025_VOLUME_ML and stats:
-            cells += _season_2025_cells(cultivar, base, np.array([s.volume_ml for s in stats]),
-                                        np.array([s.aspect for s in stats]))
+            cells += _season_2025_cells(cultivar, base, stats)
             continue
         if cultivar not in REAL_STATS or not stats:
             continue
         for metric in METRICS:
             values = np.array([getattr(s, metric) for s in stats])
             for level in REPORT_LEVELS:
-                syn = float(np.quantile(values, level))
                 real = float(REAL_STATS[cultivar][metric][QUANTILE_LEVELS.index(level)])
-                if metric in RELATIVE_TOLERANCE:
-                    ok = abs(syn / real - 1.0) <= RELATIVE_TOLERANCE[metric]
-                else:
-                    ok = abs(syn - real) <= ABSOLUTE_TOLERANCE[metric]
-                cells.append(ReportCell(cultivar, metric, level, syn, real, ok))
+                cells.append(_quantile_cell(cultivar, metric, level, values, real))
             if metric == "volume_ml" and cultivar in MAX_VOLUME_ML:
                 syn_max, real_max = float(values.max()), MAX_VOLUME_ML[cultivar]
                 cells.append(ReportCell(cultivar, metric, MAX_LEVEL, syn_max, real_max,
@@ -113,21 +107,30 @@ def compare(stats_by_cultivar: dict[str, list[ShapeStats]]) -> list[ReportCell]:
     return cells
 
 
-def _season_2025_cells(group: str, cultivar: str, volumes: Float64Array, aspects: Float64Array) -> list[ReportCell]:
+def _quantile_cell(group: str, metric: str, level: float, values: Float64Array, real: float) -> ReportCell:
+    """The ``level`` quantile of ``values`` against ``real``, within the metric's tolerance (relative for sizes
+    and aspect, absolute for the [0, 1] shape metrics): the one pass/fail rule of every quantile cell."""
+    syn = float(np.quantile(values, level))
+    if metric in RELATIVE_TOLERANCE:
+        ok = abs(syn / real - 1.0) <= RELATIVE_TOLERANCE[metric]
+    else:
+        ok = abs(syn - real) <= ABSOLUTE_TOLERANCE[metric]
+    return ReportCell(group, metric, level, syn, real, ok)
+
+
+def _season_2025_cells(group: str, cultivar: str, stats: list[ShapeStats]) -> list[ReportCell]:
     """Volume cells of a 2025 group against the 2025 table (±10 %) and its maximum (+10 %), and the median
     aspect against the 2025 median (±10 %, the aspect's tolerance for 2023)."""
-    cells = []
-    tolerance = RELATIVE_TOLERANCE["volume_ml"]
-    for level in REPORT_LEVELS:
-        syn = float(np.quantile(volumes, level))
-        real = float(SEASON_2025_VOLUME_ML[cultivar][QUANTILE_LEVELS.index(level)])
-        cells.append(ReportCell(group, "volume_ml", level, syn, real, abs(syn / real - 1.0) <= tolerance))
+    volumes = np.array([s.volume_ml for s in stats])
+    cells = [_quantile_cell(group, "volume_ml", level, volumes,
+                            float(SEASON_2025_VOLUME_ML[cultivar][QUANTILE_LEVELS.index(level)]))
+             for level in REPORT_LEVELS]
     syn_max, real_max = float(volumes.max()), SEASON_2025_MAX_VOLUME_ML[cultivar]
     cells.append(ReportCell(group, "volume_ml", MAX_LEVEL, syn_max, real_max,
                             syn_max <= real_max * (1.0 + MAX_VOLUME_MARGIN)))
     if cultivar in SEASON_2025_MEDIAN_ASPECT:
-        syn, real = float(np.median(aspects)), SEASON_2025_MEDIAN_ASPECT[cultivar]
-        cells.append(ReportCell(group, "aspect", 0.5, syn, real, abs(syn / real - 1.0) <= RELATIVE_TOLERANCE["aspect"]))
+        cells.append(_quantile_cell(group, "aspect", 0.5, np.array([s.aspect for s in stats]),
+                                    SEASON_2025_MEDIAN_ASPECT[cultivar]))
     return cells
 
 
